@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# One entry point for the README's two Quick-start commands.
+#   bash scripts/dev.sh demo   set up (if needed) and render/run the built-in scenes
+#   bash scripts/dev.sh test   set up (if needed) and run the whole test suite
+# Set-up: Debian EGL/Mesa packages (pyrender headless), a virtual environment in .venv,
+# and the package with torch pinned to 2.13.0 so pip never downloads a CUDA build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=$(pwd)
+VENV=${TORCHOCC_VENV:-$ROOT/.venv}
+TORCH_PIN=${TORCHOCC_TORCH:-torch==2.13.0}
+export PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
+
+need_apt() {
+  local missing=()
+  for p in libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libgl1; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+  done
+  if [ ${#missing[@]} -gt 0 ]; then
+    echo "[setup] installing Debian packages: ${missing[*]}"
+    SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO=sudo
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
+  fi
+}
+
+setup() {
+  need_apt
+  local stamp="$VENV/.torchocc-setup"
+  local want; want=$(cat pyproject.toml scripts/dev.sh | sha256sum | cut -c1-16)
+  if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
+    return 0
+  fi
+  echo "[setup] creating virtual environment in $VENV"
+  [ -x "$VENV/bin/python" ] || python3 -m venv "$VENV"
+  "$VENV/bin/pip" install -q -U pip
+  # torch first and pinned: a bare 'torch' requirement would pull a multi-GB CUDA build.
+  "$VENV/bin/pip" install -q "$TORCH_PIN"
+  "$VENV/bin/pip" install -q -e ".[exr,render,reference,dev]" "$TORCH_PIN"
+  echo "$want" > "$stamp"
+}
+
+cmd=${1:-}
+shift || true
+case "$cmd" in
+  setup) setup ;;
+  demo)
+    setup
+    "$VENV/bin/torchocc" demo --out "${1:-out/demo}"
+    ;;
+  test)
+    setup
+    "$VENV/bin/python" -m pytest -q "$@"
+    ;;
+  *) echo "usage: bash scripts/dev.sh {setup|demo|test} [args]" >&2; exit 2 ;;
+esac

@@ -1,0 +1,244 @@
+"""Camera conventions of SPEC §1: the one place that defines them.
+
+Convention:
+    * View space is the OpenCV / kornia frame: x right, y down, z forward (into the screen).
+    * Depth is view-space z (not ray length), ``(B,1,H,W)``; ``0`` or ``+inf`` marks background.
+    * Pixel (row i, column j) has its centre at ``u = j, v = i``.
+    * Intrinsics ``K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``, ``(B,3,3)`` or ``(3,3)``.
+      A pyrender/OpenGL camera of vertical fov ``y`` at ``W x H`` has
+      ``fx = fy = (H/2)/tan(y/2)``, ``cx = W/2 - 0.5``, ``cy = H/2 - 0.5``.
+    * Poses are ``world_from_view (B,4,4)``: camera-to-world, OpenCV frame.
+    * At background pixels (z = 0 or z = inf) :func:`unproject` returns the zero vector, so no
+      inf or NaN leaves this module; :func:`view_vectors` never depends on depth and is defined
+      everywhere; :func:`project` reports ``z <= eps`` points as invalid instead of dividing.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ._checks import InputError, check_shape, check_tensor, compute_dtype
+
+__all__ = [
+    "intrinsics_from_fov",
+    "intrinsics_from_pyrender",
+    "batch_intrinsics",
+    "scale_intrinsics",
+    "pixel_rays",
+    "valid_depth",
+    "unproject",
+    "view_vectors",
+    "project",
+    "transform_points",
+    "relative_pose",
+    "gl_from_cv",
+    "normals_from_depth",
+    "orient_normals",
+    "prepare_normals",
+]
+
+# Flip between the OpenGL camera frame (x right, y up, -z forward) and OpenCV (x right, y down, z forward).
+_GL_CV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
+
+
+def intrinsics_from_fov(
+    yfov: float,
+    width: int,
+    height: int,
+    *,
+    aspect_ratio: float | None = None,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """Intrinsics ``(3,3)`` of a pinhole camera with vertical field of view ``yfov`` (radians).
+
+    ``aspect_ratio`` (width/height of the frustum, pyrender's ``aspectRatio``) defaults to
+    ``width/height``, which gives square pixels (``fx == fy``). SPEC §1 fixes the principal point
+    at ``(W/2 - 0.5, H/2 - 0.5)``.
+    """
+    if not (0.0 < yfov < math.pi):
+        raise InputError(f"yfov: expected a field of view in (0, pi) radians, got {yfov}")
+    if width < 1 or height < 1:
+        raise InputError(f"width/height: expected positive sizes, got {width}x{height}")
+    fy = (height / 2.0) / math.tan(yfov / 2.0)
+    ar = width / height if aspect_ratio is None else aspect_ratio
+    # pyrender: the horizontal extent is aspectRatio * the vertical one, mapped onto W pixels.
+    fx = fy * (width / height) / ar
+    k = torch.tensor(
+        [[fx, 0.0, width / 2.0 - 0.5], [0.0, fy, height / 2.0 - 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64
+    )
+    return k.to(dtype=dtype, device=device)
+
+
+def intrinsics_from_pyrender(camera, width: int, height: int, **kwargs) -> torch.Tensor:
+    """Intrinsics of a ``pyrender.PerspectiveCamera`` rendered at ``width x height``."""
+    return intrinsics_from_fov(
+        float(camera.yfov), width, height, aspect_ratio=getattr(camera, "aspectRatio", None), **kwargs
+    )
+
+
+def batch_intrinsics(intrinsics: torch.Tensor, batch: int, name: str = "intrinsics") -> torch.Tensor:
+    """Return intrinsics as ``(B,3,3)``, broadcasting a ``(3,3)`` or ``(1,3,3)`` matrix."""
+    check_tensor(intrinsics, name)
+    if intrinsics.dim() == 2:
+        check_shape(intrinsics, ["3", "3"], name)
+        intrinsics = intrinsics.unsqueeze(0)
+    check_shape(intrinsics, ["B", "3", "3"], name)
+    if intrinsics.shape[0] == 1 and batch != 1:
+        intrinsics = intrinsics.expand(batch, 3, 3)
+    elif intrinsics.shape[0] != batch:
+        raise InputError(f"{name}: batch size {intrinsics.shape[0]} does not match the images' {batch}")
+    return intrinsics
+
+
+def scale_intrinsics(intrinsics: torch.Tensor, factor: float) -> torch.Tensor:
+    """Intrinsics of the same camera at ``1/factor`` resolution (pixel-centre convention kept).
+
+    A pixel centre ``u`` at full resolution maps to ``(u + 0.5)/factor - 0.5``.
+    """
+    k = intrinsics.clone()
+    k[..., 0, 0] = intrinsics[..., 0, 0] / factor
+    k[..., 1, 1] = intrinsics[..., 1, 1] / factor
+    k[..., 0, 2] = (intrinsics[..., 0, 2] + 0.5) / factor - 0.5
+    k[..., 1, 2] = (intrinsics[..., 1, 2] + 0.5) / factor - 0.5
+    return k
+
+
+def pixel_rays(intrinsics: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Rays through the pixel centres with unit z: ``((u-cx)/fx, (v-cy)/fy, 1)``, ``(B,3,H,W)``."""
+    k = intrinsics if intrinsics.dim() == 3 else intrinsics.unsqueeze(0)
+    dtype, device = k.dtype, k.device
+    u = torch.arange(width, dtype=dtype, device=device).view(1, 1, width)
+    v = torch.arange(height, dtype=dtype, device=device).view(1, height, 1)
+    fx, fy = k[:, 0, 0].view(-1, 1, 1), k[:, 1, 1].view(-1, 1, 1)
+    cx, cy = k[:, 0, 2].view(-1, 1, 1), k[:, 1, 2].view(-1, 1, 1)
+    x = ((u - cx) / fx).expand(-1, height, width)
+    y = ((v - cy) / fy).expand(-1, height, width)
+    return torch.stack([x, y, torch.ones_like(x)], dim=1)
+
+
+def valid_depth(depth: torch.Tensor) -> torch.Tensor:
+    """Boolean mask of pixels holding a surface: ``0 < z < inf``."""
+    return (depth > 0) & torch.isfinite(depth)
+
+
+def unproject(depth: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
+    """View-space points ``(B,3,H,W)`` of a depth map ``(B,1,H,W)``; zero at background pixels."""
+    b, _, h, w = depth.shape
+    k = batch_intrinsics(intrinsics, b).to(depth.dtype)
+    rays = pixel_rays(k, h, w)
+    valid = valid_depth(depth)
+    z = torch.where(valid, depth, torch.zeros_like(depth))
+    return rays * z
+
+
+def view_vectors(intrinsics: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Unit vectors from each pixel's surface point toward the camera, ``V = -P/|P|``, ``(B,3,H,W)``.
+
+    ``V`` depends only on the pixel, not on its depth, so it is defined at background pixels too.
+    """
+    rays = pixel_rays(intrinsics, height, width)
+    return -rays / rays.norm(dim=1, keepdim=True)
+
+
+def project(points: torch.Tensor, intrinsics: torch.Tensor, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project view-space points ``(B,3,...)`` to pixel coordinates.
+
+    Returns ``(uv (B,2,...), valid (B,1,...))``; ``valid`` is false where ``z <= eps`` (behind or at
+    the camera) or a coordinate is not finite; there ``uv`` holds a finite but meaningless value.
+    """
+    b = points.shape[0]
+    k = batch_intrinsics(intrinsics, b).to(points.dtype)
+    shape = (b,) + (1,) * (points.dim() - 2)
+    fx, fy = k[:, 0, 0].view(shape), k[:, 1, 1].view(shape)
+    cx, cy = k[:, 0, 2].view(shape), k[:, 1, 2].view(shape)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    valid = (z > eps) & torch.isfinite(x) & torch.isfinite(y) & torch.isfinite(z)
+    z_safe = torch.where(valid, z, torch.ones_like(z))
+    u = torch.where(valid, fx * x / z_safe + cx, torch.zeros_like(x))
+    v = torch.where(valid, fy * y / z_safe + cy, torch.zeros_like(y))
+    return torch.stack([u, v], dim=1), valid.unsqueeze(1)
+
+
+def transform_points(transform: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Apply ``transform (B,4,4)`` to points ``(B,3,...)`` (channel-first)."""
+    b = points.shape[0]
+    t = transform.to(points.dtype)
+    flat = points.reshape(b, 3, -1)
+    out = t[:, :3, :3] @ flat + t[:, :3, 3:4]
+    return out.reshape(points.shape)
+
+
+def relative_pose(world_from_a: torch.Tensor, world_from_b: torch.Tensor) -> torch.Tensor:
+    """``b_from_a``: maps points in view ``a`` to view ``b`` (both poses camera-to-world)."""
+    return torch.linalg.inv(world_from_b) @ world_from_a
+
+
+def gl_from_cv(pose: torch.Tensor) -> torch.Tensor:
+    """Convert a camera-to-world pose between the OpenCV and OpenGL camera frames (an involution)."""
+    return pose @ _GL_CV.to(dtype=pose.dtype, device=pose.device)
+
+
+def normals_from_depth(depth: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
+    """Unit view-space normals reconstructed from depth (kornia), facing the camera; zero at background.
+
+    Normals come from the spatial gradient of the unprojected points (kornia's
+    ``depth_to_normals``); pixels next to a depth discontinuity get the normal of the interpolated
+    surface across it. Computed in float32 for half inputs.
+    """
+    from kornia.geometry.depth import depth_to_normals
+
+    b, _, h, w = depth.shape
+    work = compute_dtype(depth.dtype)
+    k = batch_intrinsics(intrinsics, b).to(work)
+    d = depth.to(work)
+    valid = valid_depth(d)
+    # kornia needs finite values everywhere; background becomes a far plane that the mask removes.
+    far = torch.where(valid, d, torch.zeros_like(d)).amax(dim=(1, 2, 3), keepdim=True).clamp_min(1.0) * 2.0
+    d = torch.where(valid, d, far)
+    if h < 3 or w < 3:
+        # kornia returns zeros for degenerate sizes: fall back to the view vector (a fronto-parallel facet).
+        n = view_vectors(k, h, w)
+    else:
+        n = depth_to_normals(d, k)
+        n = orient_normals(n, view_vectors(k, h, w))
+    n = torch.where(valid, n, torch.zeros_like(n))
+    return n.to(depth.dtype)
+
+
+def orient_normals(normal: torch.Tensor, view: torch.Tensor) -> torch.Tensor:
+    """Flip normals that face away from the camera (``dot(n, V) < 0``)."""
+    facing = (normal * view).sum(dim=1, keepdim=True)
+    return torch.where(facing < 0, -normal, normal)
+
+
+def prepare_normals(
+    normal: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor, eps: float = 1e-12
+) -> torch.Tensor:
+    """SPEC §1 normal policy: normalise, flip back-facing, and reconstruct zero-length ones from depth.
+
+    Computes in the normal's dtype (call with float32/float64). Background pixels keep whatever the
+    policy produces; callers mask them by depth.
+    """
+    b, _, h, w = depth.shape
+    length_sq = (normal * normal).sum(dim=1, keepdim=True)
+    degenerate = ~(length_sq > eps)  # also catches NaN lengths
+    unit = normal * torch.rsqrt(torch.where(degenerate, torch.ones_like(length_sq), length_sq))
+    view = view_vectors(batch_intrinsics(intrinsics, b).to(normal.dtype), h, w)
+    unit = orient_normals(unit, view)
+    if _any(degenerate):
+        rebuilt = normals_from_depth(depth.to(normal.dtype), intrinsics.to(normal.dtype))
+        rebuilt = torch.where((rebuilt * rebuilt).sum(1, keepdim=True) > 0.5, rebuilt, view)
+        unit = torch.where(degenerate, rebuilt, unit)
+    return unit
+
+
+def _any(mask: torch.Tensor) -> bool:
+    # Under torch.compile a data-dependent branch would break the graph: take the branch-free path.
+    from ._checks import _is_compiling
+
+    if _is_compiling():
+        return True
+    return bool(mask.any())

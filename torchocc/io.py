@@ -1,0 +1,382 @@
+"""OpenEXR G-buffers and outputs, and PNG previews.
+
+Channel layout of a torchocc G-buffer EXR (one frame per file, scanline, ZIP):
+
+==================  =======  =====================================================
+channel             type     meaning
+==================  =======  =====================================================
+``Z``               float32  view-space depth; 0 = background (SPEC §1)
+``N.x N.y N.z``     float32  view-space normal, OpenCV frame
+``albedo.R/G/B``    half     linear albedo (optional)
+``roughness``       half     perceptual roughness (optional)
+==================  =======  =====================================================
+
+Output layers use ``visibility`` (1 channel), ``bent_normal.x/y/z``, ``multibounce.R/G/B`` and
+``specular_occlusion``. Header attributes: ``torchocc.intrinsics`` (3x3 float64),
+``torchocc.world_from_view`` (4x4 float64, optional), ``torchocc.layout`` (layout version) and
+``torchocc.frame`` (int, optional).
+
+Every write goes to a temporary file in the destination folder and is renamed into place, so an
+interrupted write never leaves a partial file under the final name. Reading a missing,
+truncated or non-EXR file, or one that lacks a required channel, raises :class:`EXRError`
+naming the file (and the channel).
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import tempfile
+import zlib
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+import torch
+
+from .gbuffer import GBuffer
+
+__all__ = [
+    "EXRError",
+    "MissingChannelError",
+    "LAYOUT_VERSION",
+    "LAYER_CHANNELS",
+    "write_exr",
+    "read_exr",
+    "write_gbuffer",
+    "read_gbuffer",
+    "write_png",
+    "normal_preview",
+    "depth_preview",
+    "visibility_preview",
+    "write_previews",
+    "atomic_write_bytes",
+]
+
+LAYOUT_VERSION = 1
+
+# Named multi-channel layers: name -> channel names, in tensor channel order.
+LAYER_CHANNELS: dict[str, tuple[str, ...]] = {
+    "depth": ("Z",),
+    "normal": ("N.x", "N.y", "N.z"),
+    "albedo": ("albedo.R", "albedo.G", "albedo.B"),
+    "roughness": ("roughness",),
+    "visibility": ("visibility",),
+    "bent_normal": ("bent_normal.x", "bent_normal.y", "bent_normal.z"),
+    "multibounce": ("multibounce.R", "multibounce.G", "multibounce.B"),
+    "specular_occlusion": ("specular_occlusion",),
+}
+
+
+class EXRError(OSError):
+    """An EXR file could not be read or written; the message names the file."""
+
+
+class MissingChannelError(EXRError):
+    """A required channel is absent from an EXR file."""
+
+
+def _require_openexr():
+    try:
+        import OpenEXR  # noqa: F401
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "torchocc.io needs OpenEXR: install the 'exr' extra (pip install 'torchocc[exr]')"
+        ) from exc
+    return OpenEXR
+
+
+def _tmp_path(path: Path) -> Path:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write bytes to ``path`` through a temporary file and an atomic rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _to_numpy(x, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu()
+        if x.dtype == torch.bfloat16:
+            x = x.float()
+        x = x.numpy()
+    a = np.asarray(x)
+    if a.dtype not in (np.float16, np.float32):
+        if np.issubdtype(a.dtype, np.floating):
+            a = a.astype(np.float32)
+        else:
+            raise EXRError(f"layer {name!r}: expected float16/float32 data, got {a.dtype}")
+    # OpenEXR ignores strides: a strided view would be written wrongly with no error (notes/deps.md §2).
+    return np.ascontiguousarray(a)
+
+
+def write_exr(
+    path: str | os.PathLike,
+    channels: Mapping[str, object],
+    header: Mapping[str, object] | None = None,
+    *,
+    compression: str = "zip",
+) -> None:
+    """Write named single channels ``{name: (H,W) array}`` (float16 or float32) atomically.
+
+    A ``(C,H,W)`` tensor under a name listed in :data:`LAYER_CHANNELS` is split into that
+    layer's channels. Extra header attributes (str, int, float, numpy matrices) are stored as
+    they are.
+    """
+    OpenEXR = _require_openexr()
+    path = Path(path)
+    flat: dict[str, np.ndarray] = {}
+    for name, value in channels.items():
+        arr = _to_numpy(value, name)
+        if arr.ndim == 3:
+            names = LAYER_CHANNELS.get(name)
+            if names is None or len(names) != arr.shape[0]:
+                raise EXRError(f"{path}: layer {name!r} has shape {arr.shape}; give (H,W) arrays or a known layer")
+            for i, cname in enumerate(names):
+                flat[cname] = np.ascontiguousarray(arr[i])
+        elif arr.ndim == 2:
+            flat[name] = arr
+        else:
+            raise EXRError(f"{path}: channel {name!r} must be (H,W), got shape {arr.shape}")
+    shapes = {a.shape for a in flat.values()}
+    if len(shapes) != 1:
+        raise EXRError(f"{path}: channels have different sizes {sorted(shapes)}")
+    comp = {
+        "zip": OpenEXR.ZIP_COMPRESSION,
+        "piz": OpenEXR.PIZ_COMPRESSION,
+        "none": OpenEXR.NO_COMPRESSION,
+    }[compression]
+    hdr = {"compression": comp, "type": OpenEXR.scanlineimage}
+    if header:
+        hdr.update(header)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_path(path)
+    try:
+        # OpenEXR.File replaces the values of the dict it is given: pass a fresh one.
+        with OpenEXR.File(hdr, dict(flat)) as f:
+            f.write(str(tmp))
+        os.replace(tmp, path)
+    except BaseException as exc:
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, RuntimeError):
+            raise EXRError(f"{path}: could not write EXR: {exc}") from exc
+        raise
+
+
+def read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, object]]:
+    """Read every channel of an EXR file: ``({channel: (H,W) array}, header)``."""
+    OpenEXR = _require_openexr()
+    path = Path(path)
+    if not path.is_file():
+        raise EXRError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"\x76\x2f\x31\x01":
+        raise EXRError(f"{path}: not an OpenEXR file (bad magic number)")
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            header = dict(f.header())
+            channels = {name: np.array(ch.pixels) for name, ch in f.channels().items()}
+    except Exception as exc:  # OpenEXR raises RuntimeError for truncated / damaged files
+        raise EXRError(f"{path}: unreadable or truncated EXR ({exc})") from exc
+    return channels, header
+
+
+def _layer(channels: dict[str, np.ndarray], layer: str, path: Path, required: bool) -> np.ndarray | None:
+    names = LAYER_CHANNELS[layer]
+    present = [n in channels for n in names]
+    if not all(present):
+        if required or any(present):
+            missing = [n for n, p in zip(names, present) if not p]
+            raise MissingChannelError(f"{path}: missing channel {missing[0]!r} of layer {layer!r}")
+        return None
+    return np.stack([channels[n].astype(np.float32) for n in names], axis=0)
+
+
+def write_gbuffer(
+    path: str | os.PathLike,
+    gbuffer: GBuffer,
+    *,
+    outputs: Mapping[str, torch.Tensor] | None = None,
+    frame: int | None = None,
+    half_material: bool = True,
+) -> None:
+    """Write a one-frame G-buffer (batch size 1) with optional output layers (``(1,C,H,W)`` each).
+
+    Depth and normals are float32; albedo and roughness are half unless ``half_material=False``.
+    Output layers keep their dtype (float16 stays half, anything else is written as float32).
+    """
+    if gbuffer.batch_size != 1:
+        raise EXRError(f"{path}: write_gbuffer writes one frame; got batch size {gbuffer.batch_size} (use gbuffer[i])")
+    channels: dict[str, object] = {
+        "depth": gbuffer.depth[0].float(),
+        "normal": gbuffer.normal[0].float(),
+    }
+    mat_dtype = torch.float16 if half_material else torch.float32
+    if gbuffer.albedo is not None:
+        channels["albedo"] = gbuffer.albedo[0].to(mat_dtype)
+    if gbuffer.roughness is not None:
+        channels["roughness"] = gbuffer.roughness[0].to(mat_dtype)
+    for name, value in (outputs or {}).items():
+        if value.dim() == 4:
+            value = value[0]
+        if value.dtype != torch.float16:
+            value = value.float()
+        if value.shape[0] == 1 and name not in LAYER_CHANNELS:
+            value = value[0]
+        channels[name] = value
+    # Background depth is stored as 0 (inf also round-trips, but 0 previews better).
+    depth = channels["depth"]
+    channels["depth"] = torch.where(torch.isfinite(depth), depth, torch.zeros_like(depth))
+    header: dict[str, object] = {
+        "torchocc.layout": LAYOUT_VERSION,
+        "torchocc.intrinsics": gbuffer.intrinsics[0].detach().cpu().double().numpy().copy(),
+    }
+    if gbuffer.world_from_view is not None:
+        header["torchocc.world_from_view"] = gbuffer.world_from_view[0].detach().cpu().double().numpy().copy()
+    if frame is not None:
+        header["torchocc.frame"] = int(frame)
+    write_exr(path, channels, header)
+
+
+def read_gbuffer(
+    path: str | os.PathLike, *, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
+) -> GBuffer:
+    """Read a G-buffer EXR written by :func:`write_gbuffer` into a batch-1 :class:`GBuffer`."""
+    path = Path(path)
+    channels, header = read_exr(path)
+    depth = _layer(channels, "depth", path, True)
+    normal = _layer(channels, "normal", path, True)
+    albedo = _layer(channels, "albedo", path, False)
+    rough = _layer(channels, "roughness", path, False)
+    if "torchocc.intrinsics" not in header:
+        raise MissingChannelError(f"{path}: missing header attribute 'torchocc.intrinsics'")
+    k = np.asarray(header["torchocc.intrinsics"], dtype=np.float64)
+    if k.shape != (3, 3):
+        raise EXRError(f"{path}: header 'torchocc.intrinsics' must be 3x3, got shape {k.shape}")
+    pose = header.get("torchocc.world_from_view")
+
+    def t(a):
+        return None if a is None else torch.from_numpy(np.ascontiguousarray(a)).to(dtype=dtype, device=device)[None]
+
+    try:
+        return GBuffer(
+            depth=t(depth),
+            normal=t(normal),
+            intrinsics=t(k),
+            albedo=t(albedo),
+            roughness=t(rough),
+            world_from_view=None if pose is None else t(np.asarray(pose, dtype=np.float64)),
+        )
+    except ValueError as exc:
+        raise type(exc)(f"{path}: {exc}") from exc
+
+
+def read_layers(path: str | os.PathLike, layers: tuple[str, ...]) -> dict[str, torch.Tensor]:
+    """Read named layers (see :data:`LAYER_CHANNELS`) as ``(1,C,H,W)`` float32 tensors."""
+    path = Path(path)
+    channels, _ = read_exr(path)
+    return {name: torch.from_numpy(_layer(channels, name, path, True))[None] for name in layers}
+
+
+# ---------------------------------------------------------------------------- PNG previews
+def _png_bytes(image: np.ndarray) -> bytes:
+    """Encode an 8-bit (H,W) or (H,W,3) array as PNG (no third-party dependency)."""
+    if image.ndim == 2:
+        color_type, channels = 0, 1
+        image = image[:, :, None]
+    else:
+        color_type, channels = 2, image.shape[2]
+        if channels != 3:
+            raise ValueError(f"PNG preview expects 1 or 3 channels, got {channels}")
+    h, w = image.shape[:2]
+    raw = b"".join(b"\x00" + np.ascontiguousarray(image[y]).tobytes() for y in range(h))
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, color_type, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+
+
+def _as_hwc(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().float().cpu()
+        if x.dim() == 4:
+            x = x[0]
+        x = x.permute(1, 2, 0).numpy()
+    a = np.asarray(x, dtype=np.float32)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    return a
+
+
+def write_png(path: str | os.PathLike, image, *, srgb: bool = False) -> None:
+    """Write a float image in [0,1] (``(H,W)``, ``(H,W,3)`` or a ``(1,C,H,W)``/``(C,H,W)`` tensor) as PNG."""
+    a = np.nan_to_num(_as_hwc(image), nan=0.0)
+    a = np.clip(a, 0.0, 1.0)
+    if srgb:
+        a = np.where(a <= 0.0031308, 12.92 * a, 1.055 * np.power(a, 1 / 2.4) - 0.055)
+    atomic_write_bytes(path, _png_bytes((a * 255.0 + 0.5).astype(np.uint8)))
+
+
+def normal_preview(normal: torch.Tensor, depth: torch.Tensor | None = None) -> np.ndarray:
+    """``0.5 n + 0.5`` colour coding of view-space normals, black at background."""
+    n = _as_hwc(normal)
+    img = 0.5 * n + 0.5
+    if depth is not None:
+        d = _as_hwc(depth)
+        img = np.where(((d > 0) & np.isfinite(d))[..., None], img, 0.0)
+    return img
+
+
+def depth_preview(depth: torch.Tensor) -> np.ndarray:
+    """Inverse depth normalised to [0,1] over the valid pixels (near = bright), black background."""
+    d = _as_hwc(depth)
+    valid = (d > 0) & np.isfinite(d)
+    inv = np.where(valid, 1.0 / np.where(valid, d, 1.0), 0.0)
+    if valid.any():
+        lo, hi = inv[valid].min(), inv[valid].max()
+        inv = np.where(valid, 0.1 + 0.9 * (inv - lo) / max(hi - lo, 1e-12), 0.0)
+    return inv
+
+
+def visibility_preview(visibility: torch.Tensor) -> np.ndarray:
+    return np.clip(_as_hwc(visibility), 0.0, 1.0)
+
+
+def write_previews(prefix: str | os.PathLike, gbuffer: GBuffer, outputs: Mapping[str, torch.Tensor] | None = None):
+    """Write ``<prefix>_normal.png``, ``_depth.png``, ``_albedo.png`` and one PNG per output layer."""
+    prefix = str(prefix)
+    written = []
+    for i in range(gbuffer.batch_size):
+        tag = "" if gbuffer.batch_size == 1 else f"_{i}"
+        g = gbuffer[i]
+        items = {
+            "normal": normal_preview(g.normal, g.depth),
+            "depth": depth_preview(g.depth),
+        }
+        if g.albedo is not None:
+            items["albedo"] = _as_hwc(g.albedo)
+        for name, value in (outputs or {}).items():
+            v = value[i : i + 1]
+            items[name] = normal_preview(v, g.depth) if name == "bent_normal" else _as_hwc(v)
+        for name, img in items.items():
+            p = f"{prefix}{tag}_{name}.png"
+            write_png(p, img, srgb=name in ("albedo", "multibounce"))
+            written.append(p)
+    return written
