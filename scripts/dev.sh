@@ -13,9 +13,12 @@ export PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
 
 need_apt() {
   local missing=()
+  command -v dpkg-query >/dev/null 2>&1 || return 0   # not a Debian system: nothing to check
   for p in libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libgl1; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
   done
+  # Debian's own python3 needs python3-venv for 'python3 -m venv'
+  python3 -c "import ensurepip" >/dev/null 2>&1 || missing+=(python3-venv)
   if [ ${#missing[@]} -gt 0 ]; then
     echo "[setup] installing Debian packages: ${missing[*]}"
     SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO=sudo

@@ -86,9 +86,19 @@ def _require_openexr():
     return OpenEXR
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_umask()
+
+
 def _tmp_path(path: Path) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
     os.close(fd)
+    os.chmod(tmp, _FILE_MODE)  # mkstemp makes 0600; the final file gets the usual permissions
     return Path(tmp)
 
 
@@ -142,6 +152,8 @@ def write_exr(
     flat: dict[str, np.ndarray] = {}
     for name, value in channels.items():
         arr = _to_numpy(value, name)
+        if arr.ndim == 3 and arr.shape[0] == 1 and name not in LAYER_CHANNELS:
+            arr = arr[0]
         if arr.ndim == 3:
             names = LAYER_CHANNELS.get(name)
             if names is None or len(names) != arr.shape[0]:
@@ -236,8 +248,6 @@ def write_gbuffer(
             value = value[0]
         if value.dtype != torch.float16:
             value = value.float()
-        if value.shape[0] == 1 and name not in LAYER_CHANNELS:
-            value = value[0]
         channels[name] = value
     # Background depth is stored as 0 (inf also round-trips, but 0 previews better).
     depth = channels["depth"]

@@ -1,0 +1,114 @@
+import math
+
+import pytest
+import torch
+
+from torchocc import camera
+from torchocc._checks import InputError
+
+from conftest import analytic_plane
+
+
+def test_intrinsics_from_fov_matches_spec():
+    k = camera.intrinsics_from_fov(math.radians(60), 640, 480, dtype=torch.float64)
+    f = 240 / math.tan(math.radians(30))
+    assert k[0, 0].item() == pytest.approx(f, rel=1e-12)
+    assert k[1, 1].item() == pytest.approx(f, rel=1e-12)
+    assert k[0, 2].item() == 319.5 and k[1, 2].item() == 239.5
+    with pytest.raises(InputError, match="yfov"):
+        camera.intrinsics_from_fov(4.0, 10, 10)
+
+
+def test_intrinsics_from_pyrender_camera_object():
+    class Cam:
+        yfov = math.radians(50)
+        aspectRatio = 2.0
+
+    k = camera.intrinsics_from_pyrender(Cam(), 200, 100, dtype=torch.float64)
+    assert k[0, 0].item() == pytest.approx(k[1, 1].item())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_unproject_project_round_trip(dtype):
+    k = camera.intrinsics_from_fov(1.1, 16, 12, dtype=dtype)
+    depth = torch.rand(2, 1, 12, 16, dtype=dtype) * 5 + 0.5
+    pts = camera.unproject(depth, k)
+    assert torch.allclose(pts[:, 2:3], depth)
+    uv, valid = camera.project(pts, k)
+    assert bool(valid.all())
+    u = torch.arange(16, dtype=dtype).view(1, 1, 16).expand(2, 12, 16)
+    v = torch.arange(12, dtype=dtype).view(1, 12, 1).expand(2, 12, 16)
+    tol = 1e-4 if dtype == torch.float32 else 1e-10
+    assert torch.allclose(uv[:, 0], u, atol=tol) and torch.allclose(uv[:, 1], v, atol=tol)
+
+
+def test_background_conventions():
+    k = camera.intrinsics_from_fov(1.0, 4, 3)
+    depth = torch.tensor([[0.0, math.inf, 2.0, 1.0]]).expand(3, 4).reshape(1, 1, 3, 4).contiguous()
+    pts = camera.unproject(depth, k)
+    assert torch.isfinite(pts).all()
+    assert (pts[..., 0:2] == 0).all()
+    assert torch.equal(camera.valid_depth(depth)[0, 0, 0], torch.tensor([False, False, True, True]))
+    view = camera.view_vectors(k, 3, 4)
+    assert torch.allclose(view.norm(dim=1), torch.ones(1, 3, 4))
+    # behind/at the camera: reported invalid, finite output
+    uv, valid = camera.project(torch.tensor([[[0.0], [0.0], [0.0]], [[1.0], [1.0], [-1.0]]]).view(2, 3, 1), k)
+    assert not bool(valid.any()) and torch.isfinite(uv).all()
+
+
+def test_view_vector_points_to_camera():
+    k = camera.intrinsics_from_fov(1.0, 8, 6, dtype=torch.float64)
+    depth = torch.full((1, 1, 6, 8), 3.0, dtype=torch.float64)
+    p = camera.unproject(depth, k)
+    v = camera.view_vectors(k, 6, 8)
+    assert torch.allclose(v, -p / p.norm(dim=1, keepdim=True))
+
+
+def test_transform_and_relative_pose():
+    torch.manual_seed(0)
+    q, _ = torch.linalg.qr(torch.randn(3, 3, dtype=torch.float64))
+    a = torch.eye(4, dtype=torch.float64)
+    a[:3, :3], a[:3, 3] = q, torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    b = torch.eye(4, dtype=torch.float64)
+    b[:3, 3] = torch.tensor([0.5, -1.0, 0.0], dtype=torch.float64)
+    pts = torch.randn(1, 3, 5, 5, dtype=torch.float64)
+    world = camera.transform_points(a[None], pts)
+    in_b = camera.transform_points(camera.relative_pose(a[None], b[None]), pts)
+    assert torch.allclose(camera.transform_points(b[None], in_b), world)
+    assert torch.allclose(camera.gl_from_cv(camera.gl_from_cv(a)), a)
+
+
+def test_normals_from_depth_plane_faces_camera():
+    z, n, k = analytic_plane(24, 32, 60.0, 40.0)
+    rebuilt = camera.normals_from_depth(z, k)
+    interior = rebuilt[:, :, 2:-2, 2:-2]
+    cos = (interior * n[:, :, 2:-2, 2:-2]).sum(1)
+    assert float(cos.min()) > 1 - 1e-9
+    view = camera.view_vectors(k, 24, 32)
+    assert float((rebuilt * view).sum(1).min()) >= 0
+
+
+def test_normals_from_depth_tiny_image_and_half():
+    k = camera.intrinsics_from_fov(1.0, 2, 1)
+    n = camera.normals_from_depth(torch.ones(1, 1, 1, 2), k)
+    assert torch.allclose(n.norm(dim=1), torch.ones(1, 1, 2))
+    n16 = camera.normals_from_depth(torch.full((1, 1, 8, 8), 2.0, dtype=torch.float16), camera.intrinsics_from_fov(1.0, 8, 8))
+    assert n16.dtype == torch.float16 and torch.isfinite(n16).all()
+
+
+def test_prepare_normals_policy():
+    z, n, k = analytic_plane(8, 8, 60.0, 20.0)
+    raw = n.clone() * 3.0  # non-unit
+    raw[:, :, 0, 0] = -n[:, :, 0, 0]  # back-facing
+    raw[:, :, 4, 4] = 0.0  # zero length at a valid pixel
+    out = camera.prepare_normals(raw, z, k)
+    assert torch.allclose(out.norm(dim=1), torch.ones(1, 8, 8, dtype=torch.float64))
+    assert torch.allclose(out[:, :, 0, 0], n[:, :, 0, 0])
+    assert float((out[:, :, 4, 4] * n[:, :, 4, 4]).sum()) > 1 - 1e-9  # rebuilt from depth
+
+
+def test_scale_intrinsics_pixel_centres():
+    k = camera.intrinsics_from_fov(1.0, 64, 48, dtype=torch.float64)
+    half = camera.scale_intrinsics(k, 2)
+    assert half[0, 2].item() == pytest.approx((31.5 + 0.5) / 2 - 0.5)
+    assert torch.allclose(half, camera.intrinsics_from_fov(1.0, 32, 24, dtype=torch.float64))
