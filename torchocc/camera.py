@@ -223,6 +223,7 @@ def prepare_normals(
     policy produces; callers mask them by depth.
     """
     b, _, h, w = depth.shape
+    normal = torch.where(torch.isfinite(normal), normal, torch.zeros_like(normal))  # NaN/inf -> rebuilt
     length_sq = (normal * normal).sum(dim=1, keepdim=True)
     degenerate = ~(length_sq > eps)  # also catches NaN lengths
     unit = normal * torch.rsqrt(torch.where(degenerate, torch.ones_like(length_sq), length_sq))

@@ -117,7 +117,7 @@ def _noise(kind: str, height: int, width: int, frame, device, dtype):
     return r2_noise(height, width, frame, device, dtype)
 
 
-def _safe_normalize(x: torch.Tensor, dim: int = 1, eps: float = 1e-20) -> torch.Tensor:
+def _safe_normalize(x: torch.Tensor, dim: int = 1, eps: float = 1e-12) -> torch.Tensor:
     return x * torch.rsqrt((x * x).sum(dim=dim, keepdim=True) + eps)
 
 
@@ -240,6 +240,7 @@ def gtao(
     bent_normals: bool = False,
     depth_sampling: str = "bilinear_inv",
     step_power: float = 2.0,
+    clamp: bool = True,
 ) -> GTAOResult:
     """Ground-truth ambient occlusion from a depth buffer and normals.
 
@@ -264,6 +265,9 @@ def gtao(
         depth_sampling: ``"nearest"``, ``"bilinear"`` (in z) or ``"bilinear_inv"`` (in 1/z).
         step_power: sample distribution exponent: step k sits at ``((k+offset)/steps)**power``
             of the radius (XeGTAO's SampleDistributionPower); unused for ``steps="all"``.
+        clamp: clamp the visibility to [0,1] (default). The estimate never exceeds 1, but a few
+            noisy slices of a heavily occluded pixel can fall below 0; denoisers that average
+            noisy estimates (``clamp=False``) clamp after averaging to stay unbiased.
 
     Returns:
         :class:`GTAOResult` with ``visibility (B,1,H,W)`` and optionally ``bent_normal (B,3,H,W)``,
@@ -298,17 +302,19 @@ def gtao(
         z, n_in, k, radius=float(radius), slices=slices, steps=steps, falloff=float(falloff),
         thickness=float(thickness), weighting=weighting, noise=noise, frame=frame,
         max_radius_px=float(max_radius_px), bent_normals=bent_normals, depth_sampling=depth_sampling,
-        step_power=float(step_power), out_dtype=out_dtype,
+        step_power=float(step_power), clamp=bool(clamp), out_dtype=out_dtype,
     )
 
 
 def _gtao_impl(
     z, normal, k, *, radius, slices, steps, falloff, thickness, weighting, noise, frame, max_radius_px,
-    bent_normals, depth_sampling, step_power, out_dtype,
+    bent_normals, depth_sampling, step_power, clamp, out_dtype,
 ) -> GTAOResult:
     b, _, h, w = z.shape
     dtype, device = z.dtype, z.device
-    tiny = 1e-30 if dtype == torch.float64 else 1e-20
+    # Floors for norms and divisions: small enough to be invisible in the result, large enough
+    # that their squares stay finite in gradients (no 0 * inf = NaN through torch.where).
+    tiny = 1e-24 if dtype == torch.float64 else 1e-12
     acos_eps = 1e-7 if dtype == torch.float64 else 1e-6
 
     valid = valid_depth(z)
@@ -397,7 +403,7 @@ def _gtao_impl(
                     # distance falloff: full weight to radius*(1-falloff), zero at radius
                     reach_iz = radius * iz_s
                     if falloff > 0:
-                        weight = ((reach_iz - delta_len) / (falloff * reach_iz + tiny)).clamp(0.0, 1.0)
+                        weight = ((reach_iz - delta_len) / (falloff * reach_iz).clamp_min(tiny)).clamp(0.0, 1.0)
                     else:
                         weight = (delta_len <= reach_iz).to(dtype)
                     cos_s = low + weight * (cos_s - low)
@@ -414,17 +420,30 @@ def _gtao_impl(
         c_pos, c_neg = sides
         h_pos = torch.acos(c_pos.clamp(-1 + acos_eps, 1 - acos_eps))
         h_neg = -torch.acos(c_neg.clamp(-1 + acos_eps, 1 - acos_eps))
-        # ---- inner integral (lines 18-26)
+        # ---- inner integral (lines 18-26), as occlusion = open value - visible value: the open
+        # slice's value integrates to exactly 1 over the azimuth, so only the occluded part is
+        # estimated by quadrature (a control variate). An unoccluded pixel is exactly 1 for any
+        # slice count and any noise, and a single noisy slice is never above 1.
+        # Per side: occlusion = arc(open horizon) − arc(h), exactly 0 where no sample rose above
+        # the tangent plane. Open horizons: arc(γ ± π/2) = ¼(2 cos γ + (2γ ± π) sin γ).
+        raised_pos, raised_neg = c_pos > low_pos, c_neg > low_neg
         if weighting == "cosine":
-            value = n_len * (_arc_cosine(h_neg, gamma, sin_g, cos_g) + _arc_cosine(h_pos, gamma, sin_g, cos_g))
+            open_pos = 0.25 * (2.0 * cos_g + (2.0 * gamma + math.pi) * sin_g)
+            open_neg = 0.25 * (2.0 * cos_g + (2.0 * gamma - math.pi) * sin_g)
+            occ_pos = open_pos - _arc_cosine(h_pos, gamma, sin_g, cos_g)
+            occ_neg = open_neg - _arc_cosine(h_neg, gamma, sin_g, cos_g)
+            occluded = n_len * (torch.where(raised_pos, occ_pos, 0.0) + torch.where(raised_neg, occ_neg, 0.0))
         else:
-            value = 0.5 * ((1.0 - torch.cos(h_neg)) + (1.0 - torch.cos(h_pos)))
-        total = total + value
+            # uniform: ½(1 − cos h) per side, so the occluded part is ½(cos h − cos h_open)
+            occluded = 0.5 * (torch.where(raised_pos, c_pos - low_pos, 0.0) + torch.where(raised_neg, c_neg - low_neg, 0.0))
+        total = total + occluded
         if bent_normals:
             t0, t1 = _bent_slice(h_neg, h_pos, gamma)
             bent_sum = bent_sum + n_len * (t0 * tangent + t1 * view)
 
-    visibility = (total / slices).clamp(0.0, 1.0)
+    visibility = 1.0 - total / slices
+    if clamp:
+        visibility = visibility.clamp(0.0, 1.0)
     visibility = torch.where(valid, visibility, torch.ones_like(visibility))
     bent = None
     if bent_normals:

@@ -90,7 +90,8 @@ def heightfield_ao(
     step_px: float = 0.5,
     chunk_rays: int = 1 << 18,
     weighting: str = "cosine",
-) -> torch.Tensor:
+    return_bent_normal: bool = False,
+):
     """Monte Carlo ambient occlusion of the depth buffer's heightfield, ``(B,1,H,W)`` in [0,1].
 
     Args:
@@ -101,8 +102,13 @@ def heightfield_ao(
         step_px: screen-space march step in pixels.
         chunk_rays: rays traced at once (memory bound).
         weighting: ``"cosine"`` (AO) or ``"uniform"`` (uniform hemisphere, for the HBAO baseline).
+        return_bent_normal: also return the bent normal ``(B,3,H,W)``: the normalised mean of the
+            escaped cosine-distributed directions, i.e. of ``∫ V(ω) ω (n·ω) dω`` (the normal where
+            nothing escapes or at background).
 
-    Background pixels are 1. Computed in float64.
+    Returns:
+        visibility ``(B,1,H,W)``, or ``(visibility, bent_normal)``. Background pixels are 1.
+        Computed in float64, returned in the input dtype.
     """
     check_tensor(depth, "depth")
     check_tensor(normal, "normal")
@@ -128,8 +134,10 @@ def heightfield_ao(
 
     idx = valid[:, 0].nonzero(as_tuple=False)  # (M,3): batch, row, col
     result = torch.ones(b, h, w, dtype=f64, device=device)
+    bent_out = n.clone()
     if idx.numel() == 0 or radius == 0:
-        return result[:, None].to(out_dtype)
+        vis = result[:, None].to(out_dtype)
+        return (vis, bent_out.to(out_dtype)) if return_bent_normal else vis
     bi, yi, xi = idx[:, 0], idx[:, 1], idx[:, 2]
     p_all = points[bi, :, yi, xi]
     n_all = n[bi, :, yi, xi]
@@ -141,6 +149,7 @@ def heightfield_ao(
         u1 = 1.0 - (1.0 - u1) ** 2  # uniform hemisphere: cos(theta) = 1 - u, i.e. r^2 = 1 - (1-u)^2
     pixels_per_chunk = max(1, chunk_rays // spp)
     visible = torch.empty(len(idx), dtype=f64, device=device)
+    bent = torch.empty(len(idx), 3, dtype=f64, device=device)
     for start in range(0, len(idx), pixels_per_chunk):
         sl = slice(start, start + pixels_per_chunk)
         dirs = cosine_directions(n_all[sl], u1[sl], u2[sl])  # (m,S,3)
@@ -154,9 +163,18 @@ def heightfield_ao(
             cx.expand(m, spp).reshape(-1), cy.expand(m, spp).reshape(-1),
             bi[sl, None].expand(m, spp).reshape(-1), iz_buffer, radius, step_px, u3[sl].reshape(-1),
         )
-        visible[sl] = escaped.reshape(m, spp).to(f64).mean(dim=1)
+        escaped = escaped.reshape(m, spp).to(f64)
+        visible[sl] = escaped.mean(dim=1)
+        bent[sl] = (escaped[..., None] * dirs).sum(dim=1)
     result[bi, yi, xi] = visible
-    return result[:, None].to(out_dtype)
+    vis = result[:, None].to(out_dtype)
+    if not return_bent_normal:
+        return vis
+    length = bent.norm(dim=1, keepdim=True)
+    bent = torch.where(length > 0, bent / length.clamp_min(1e-300), n_all)
+    bent_out = bent_out.permute(0, 2, 3, 1).clone()
+    bent_out[bi, yi, xi] = bent
+    return vis, bent_out.permute(0, 3, 1, 2).contiguous().to(out_dtype)
 
 
 def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter) -> torch.Tensor:

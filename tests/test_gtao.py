@@ -1,0 +1,303 @@
+import math
+
+import pytest
+import torch
+
+import torchocc
+from torchocc import GTAO, InputError, gtao
+from torchocc.gtao import PRESETS, _bent_slice, paper_noise, r2_noise
+from torchocc.reference import heightfield_ao
+
+from conftest import analytic_plane
+
+SCENES = ["plane", "corner", "spheres", "pillars", "stairs", "box"]
+
+
+def block_mean(x, size=8):
+    return torch.nn.functional.avg_pool2d(x.double(), size)
+
+
+# ---------------------------------------------------------------------------------- analytic
+@pytest.mark.parametrize("tilt", [5, 30, 55, 85])
+@pytest.mark.parametrize("roll", [0, 130])
+def test_open_plane_is_one_anywhere_in_a_wide_fov(tilt, roll):
+    # 120 degree field of view: off-axis pixels are where screen-uniform slices are biased.
+    z, n, k = analytic_plane(24, 32, 120.0, tilt, roll)
+    valid = z > 0
+    for slices, tol in ((16, 2e-3), (64, 1e-4)):
+        v = gtao(z, n, k, radius=math.inf, slices=slices, steps=8).visibility
+        assert float((1 - v[valid]).abs().max()) <= tol, (slices, tol)
+
+
+def test_open_plane_finite_radius_float32_and_noise():
+    z, n, k = analytic_plane(24, 32, 90.0, 60, 20, dtype=torch.float32)
+    valid = z > 0
+    v = gtao(z, n, k, radius=0.8, slices=16, steps=6, falloff=0.4).visibility
+    assert float((1 - v[valid]).abs().max()) <= 2e-3
+    for noise in ("paper", "r2"):
+        # Jittered slices no longer bracket the grazing-angle kink symmetrically: per-pixel
+        # quadrature error, zero on average.
+        v = gtao(z, n, k, radius=0.8, slices=16, steps=6, falloff=0.4, noise=noise, frame=5).visibility
+        assert float((1 - v[valid]).abs().max()) <= 5e-3, noise
+        assert float((1 - v[valid]).mean()) <= 5e-4, noise
+
+
+def test_one_noisy_slice_per_pixel_is_unbiased_on_an_open_plane():
+    # Slices uniform in azimuth: averaging the paper's 4x4 tile over its 6 rotations gives 1
+    # (unclamped: a single slice overshoots 1 in some directions, undershoots in others).
+    z, n, k = analytic_plane(32, 32, 90.0, 50, 30)
+    total = torch.zeros_like(z)
+    for frame in range(6):
+        total += gtao(z, n, k, radius=math.inf, slices=1, steps=4, noise="paper", frame=frame, clamp=False).visibility
+    tile_mean = torch.nn.functional.avg_pool2d(total / 6, 4)
+    assert float((tile_mean - 1).abs().max()) < 0.02
+    assert float((tile_mean - 1).abs().mean()) < 0.005
+
+
+def test_bent_slice_matches_quadrature():
+    h0, h1, n = torch.tensor([-1.2, -0.3, -1.5]), torch.tensor([0.9, 1.4, 0.2]), torch.tensor([0.3, -0.2, -0.6])
+    t0, t1 = _bent_slice(h0, h1, n)
+    theta = torch.linspace(0, 1, 20001, dtype=torch.float64)
+    for i in range(3):
+        th = h0[i].double() + (h1[i] - h0[i]).double() * theta
+        wgt = torch.cos(th - n[i].double()) * torch.sin(th).abs()
+        bt = torch.trapezoid(torch.sin(th) * wgt, th)
+        bv = torch.trapezoid(torch.cos(th) * wgt, th)
+        assert float(t0[i]) == pytest.approx(float(bt), abs=1e-6)
+        assert float(t1[i]) == pytest.approx(float(bv), abs=1e-6)
+
+
+def test_open_plane_bent_normal_is_the_normal():
+    z, n, k = analytic_plane(16, 20, 80.0, 40, 10)
+    r = gtao(z, n, k, radius=math.inf, slices=32, steps=4, bent_normals=True)
+    cos = (r.bent_normal * n).sum(1)[(z > 0)[:, 0]]
+    assert float(cos.min()) > math.cos(math.radians(0.5))
+
+
+# ---------------------------------------------------------------------------------- heightfield MC
+@pytest.mark.parametrize("name", SCENES)
+def test_exhaustive_gtao_matches_heightfield_reference(name, scene_cache):
+    g, _ = scene_cache(name, 40, 32)
+    ref = heightfield_ao(g.depth, g.normal, g.intrinsics, spp=256, seed=1)
+    opts = dict(radius=math.inf, slices=32, steps="all", falloff=0.0, thickness=0.0)
+    cosine = gtao(g.depth, g.normal, g.intrinsics, **opts).visibility
+    mae = float((block_mean(cosine) - block_mean(ref)).abs().mean())
+    assert mae < 0.01, mae
+    if name != "plane":  # on the open plane both weightings are exactly 1
+        uniform = gtao(g.depth, g.normal, g.intrinsics, weighting="uniform", **opts).visibility
+        valid = g.depth > 0
+        assert float((cosine - ref).abs()[valid].mean()) < float((uniform - ref).abs()[valid].mean())
+
+
+@pytest.mark.parametrize("name", ["corner", "spheres"])
+def test_bent_normals_match_heightfield_reference(name, scene_cache):
+    g, _ = scene_cache(name, 40, 32)
+    _, bent_ref = heightfield_ao(g.depth, g.normal, g.intrinsics, spp=256, seed=2, return_bent_normal=True)
+    r = gtao(g.depth, g.normal, g.intrinsics, radius=math.inf, slices=32, steps="all", falloff=0.0, bent_normals=True)
+    valid = (g.depth > 0)[:, 0]
+    angle = torch.rad2deg(torch.acos((r.bent_normal.double() * bent_ref.double()).sum(1).clamp(-1, 1)))[valid]
+    assert float(angle.mean()) < 2.0
+    assert torch.allclose(r.bent_normal.norm(dim=1), torch.ones(1))
+
+
+def test_more_samples_converge_toward_exhaustive(scene_cache):
+    g, _ = scene_cache("box", 40, 32)
+    args = (g.depth, g.normal, g.intrinsics)
+    exact = gtao(*args, radius=math.inf, slices=32, steps="all", falloff=0.0).visibility
+    errs = [float((gtao(*args, radius=math.inf, slices=s, steps=t, falloff=0.0).visibility - exact).abs().mean())
+            for s, t in ((2, 4), (8, 16), (32, 48))]
+    assert errs[0] > errs[1] > errs[2]
+
+
+def test_radius_limits_occlusion(scene_cache):
+    g, _ = scene_cache("corner", 40, 32)
+    args = (g.depth, g.normal, g.intrinsics)
+    small = gtao(*args, radius=0.05).visibility
+    large = gtao(*args, radius=2.0).visibility
+    assert float(small.mean()) > float(large.mean())
+    assert torch.equal(gtao(*args, radius=0.0).visibility, torch.ones_like(small))
+
+
+def test_thickness_heuristic_lightens_thin_occluders(scene_cache):
+    g, _ = scene_cache("pillars", 40, 32)
+    args = (g.depth, g.normal, g.intrinsics)
+    thick = gtao(*args, radius=1.0, thickness=0.0).visibility
+    thin = gtao(*args, radius=1.0, thickness=0.5).visibility
+    assert bool((thin >= thick - 1e-6).all()) and float(thin.mean()) > float(thick.mean())
+
+
+def test_batched_per_sample_intrinsics(scene_cache):
+    a, _ = scene_cache("corner", 40, 32)
+    b, _ = scene_cache("stairs", 40, 32)
+    kb = b.intrinsics.clone()
+    kb[:, 0, 0] *= 1.3  # fx != fy on one element
+    batch = torchocc.GBuffer.stack([a, b.replace(intrinsics=kb)])
+    both = gtao(batch.depth, batch.normal, batch.intrinsics, slices=3, steps=5, noise="paper", frame=torch.tensor([0, 7]))
+    one = gtao(a.depth, a.normal, a.intrinsics, slices=3, steps=5, noise="paper", frame=0)
+    two = gtao(b.depth, b.normal, kb, slices=3, steps=5, noise="paper", frame=7)
+    assert torch.allclose(both.visibility[:1], one.visibility, atol=1e-6)
+    assert torch.allclose(both.visibility[1:], two.visibility, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------- noise
+def test_paper_noise_tile_and_cycle():
+    direction, offset = paper_noise(4, 4, 5, dtype=torch.float64)  # frame 5: rotation 0, offset 0
+    assert sorted((direction.flatten() * 16).round().long().tolist()) == list(range(16))
+    assert set((offset.flatten() * 4).round().long().tolist()) == {0, 1, 2, 3}
+    frames = [paper_noise(4, 4, f, dtype=torch.float64) for f in range(24)]
+    pairs = {(round(float(d[0, 0, 1, 2]), 6), round(float(o[0, 0, 1, 2]), 6)) for d, o in frames}
+    assert len(pairs) == 24  # a 24-frame cycle
+    assert torch.equal(paper_noise(4, 4, 24)[0], paper_noise(4, 4, 0)[0])
+
+
+def test_r2_noise_keeps_strata_and_never_repeats():
+    direction, _ = r2_noise(4, 4, 3, dtype=torch.float64)
+    assert sorted((direction.flatten() * 16).floor().long().tolist()) == list(range(16))
+    seen = {round(float(r2_noise(4, 4, f, dtype=torch.float64)[0][0, 0, 0, 0]), 9) for f in range(96)}
+    assert len(seen) == 96
+
+
+# ---------------------------------------------------------------------------------- extremes
+def _finite_in_range_with_grads(depth, normal, k, **opts):
+    depth = depth.clone().requires_grad_(True)
+    normal = normal.clone().requires_grad_(True)
+    r = gtao(depth, normal, k, bent_normals=True, **opts)
+    v = r.visibility
+    assert torch.isfinite(v).all() and float(v.min()) >= 0 and float(v.max()) <= 1
+    assert torch.isfinite(r.bent_normal).all()
+    (v.float().sum() + r.bent_normal.float().sum()).backward()
+    assert torch.isfinite(depth.grad).all() and torch.isfinite(normal.grad).all()
+    return v
+
+
+def _scene(h=12, w=16, dtype=torch.float32):
+    z, n, k = analytic_plane(h, w, 70.0, 35, 0, dtype=torch.float64)
+    z = z.clone()
+    z[:, :, h // 3 : h // 2, w // 4 : w // 2] *= 0.6  # a box in front: occlusion
+    return z.to(dtype), n.to(dtype), k.to(dtype)
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["grazing", "perpendicular", "backfacing", "depth_range", "one_by_one", "one_by_n", "n_by_one",
+     "background", "radius0", "radius_huge", "slices1_steps1", "zero_normals", "nan_normals"],
+)
+def test_extremes_finite_in_unit_range_with_finite_gradients(case):
+    z, n, k = _scene()
+    opts = dict(slices=3, steps=4)
+    from torchocc import camera
+
+    view = camera.view_vectors(k, z.shape[2], z.shape[3])
+    if case == "grazing":
+        n = torch.nn.functional.normalize(n - 0.99999 * view * (n * view).sum(1, keepdim=True), dim=1)
+    elif case == "perpendicular":
+        n = torch.nn.functional.normalize(torch.cross(view, torch.ones_like(view), dim=1), dim=1)
+    elif case == "backfacing":
+        n = -n
+    elif case == "depth_range":
+        z = z.clone()
+        z[..., ::2] = 1e-4
+        z[..., 1::2] = 1e5
+    elif case == "one_by_one":
+        z, n, k = z[..., :1, :1], n[..., :1, :1], torchocc.camera.intrinsics_from_fov(1.0, 1, 1)
+    elif case == "one_by_n":
+        z, n = z[..., 5:6, :], n[..., 5:6, :]
+        k = torchocc.camera.intrinsics_from_fov(1.0, z.shape[3], 1)
+    elif case == "n_by_one":
+        z, n = z[..., :, 5:6], n[..., :, 5:6]
+        k = torchocc.camera.intrinsics_from_fov(1.0, 1, z.shape[2])
+    elif case == "background":
+        z = torch.zeros_like(z)
+        z[..., ::2, ::2] = math.inf
+    elif case == "radius0":
+        opts["radius"] = 0.0
+    elif case == "radius_huge":
+        opts["radius"] = 1e9
+    elif case == "slices1_steps1":
+        opts.update(slices=1, steps=1, noise="paper")
+    elif case == "zero_normals":
+        n = torch.zeros_like(n)
+    elif case == "nan_normals":
+        n = n.clone()
+        n[:, :, 0, 0] = float("nan")
+    v = _finite_in_range_with_grads(z, n, k, **opts)
+    if case in ("background", "radius0"):
+        assert torch.equal(v, torch.ones_like(v))
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float64])
+def test_dtypes(dtype):
+    z, n, k = _scene()
+    ref = gtao(z, n, k, slices=3, steps=4, bent_normals=True)
+    out = gtao(z.to(dtype), n.to(dtype), k.to(dtype), slices=3, steps=4, bent_normals=True)
+    assert out.visibility.dtype == dtype and out.bent_normal.dtype == dtype
+    assert torch.isfinite(out.visibility).all() and float(out.visibility.min()) >= 0
+    tol = {torch.float16: 5e-3, torch.bfloat16: 5e-2, torch.float64: 1e-4}[dtype]
+    # half precision inputs (depth rounded to 11/8 bits) change the geometry slightly
+    assert float((out.visibility.double() - ref.visibility.double()).abs().mean()) < tol
+
+
+def test_gradcheck_smooth_scene():
+    # A sphere bulging toward the camera over a plane: smooth depth and normals.
+    h = w = 7
+    k = torchocc.camera.intrinsics_from_fov(1.0, w, h, dtype=torch.float64)
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, h, dtype=torch.float64), torch.linspace(-1, 1, w, dtype=torch.float64), indexing="ij")
+    depth = (3.0 - 0.4 * torch.exp(-(xx**2 + yy**2) * 2)).view(1, 1, h, w)
+    normal = torchocc.camera.normals_from_depth(depth, k).detach()
+    normal = torch.where(torch.isfinite(normal), normal, torch.zeros_like(normal))
+
+    def f(d, nrm):
+        r = gtao(d, nrm, k, radius=math.inf, slices=2, steps=3, bent_normals=True)
+        return r.visibility, r.bent_normal
+
+    assert torch.autograd.gradcheck(f, (depth.requires_grad_(), normal.requires_grad_()), eps=1e-6, atol=1e-5, fast_mode=True)
+
+
+def test_compiled_equals_eager():
+    z, n, k = _scene()
+    module = GTAO(slices=2, steps=3, noise="paper", bent_normals=True)
+    eager = module(z, n, k, frame=2)
+    compiled_fn = torch.compile(module, fullgraph=True, dynamic=False)
+    comp = compiled_fn(z, n, k, frame=2)
+    assert torch.allclose(comp.visibility, eager.visibility, atol=1e-5)
+    assert torch.allclose(comp.bent_normal, eager.bent_normal, atol=1e-4)
+
+
+# ---------------------------------------------------------------------------------- API
+def test_module_equals_function_and_presets():
+    z, n, k = _scene()
+    for name in ("low", "medium", "high", "ultra", "paper", "reference"):
+        assert name in PRESETS
+    module = GTAO.preset("medium", radius=0.7)
+    assert module.slices == 3 and module.radius == 0.7
+    assert torch.equal(module(z, n, k).visibility, gtao(z, n, k, **module.options()).visibility)
+    assert "slices=3" in repr(module)
+    paper = GTAO.preset("paper")
+    assert (paper.slices, paper.steps, paper.noise) == (1, 6, "paper")
+
+
+@pytest.mark.parametrize(
+    "opts,match",
+    [
+        (dict(slices=0), "slices"), (dict(steps=0), "steps"), (dict(steps="most"), "steps"),
+        (dict(radius=-1.0), "radius"), (dict(falloff=2.0), "falloff"), (dict(thickness=-0.1), "thickness"),
+        (dict(weighting="cos"), "weighting"), (dict(noise="blue"), "noise"),
+        (dict(depth_sampling="mip"), "depth_sampling"), (dict(max_radius_px=0), "max_radius_px"),
+    ],
+)
+def test_bad_options(opts, match):
+    z, n, k = _scene()
+    with pytest.raises(InputError, match=match):
+        gtao(z, n, k, **opts)
+
+
+def test_bad_inputs_name_the_tensor():
+    z, n, k = _scene()
+    bad = z.clone()
+    bad[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"depth: 1 NaN value\(s\)"):
+        gtao(bad, n, k)
+    with pytest.raises(InputError, match=r"normal: .*dim 1 must be 3"):
+        gtao(z, n[:, :2], k)
+    with pytest.raises(InputError, match="unknown name"):
+        GTAO.preset("fast")
