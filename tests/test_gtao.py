@@ -152,7 +152,8 @@ def test_paper_noise_tile_and_cycle():
 
 def test_r2_noise_keeps_strata_and_never_repeats():
     direction, _ = r2_noise(4, 4, 3, dtype=torch.float64)
-    assert sorted((direction.flatten() * 16).floor().long().tolist()) == list(range(16))
+    gaps = torch.diff(torch.sort(direction.flatten()).values)
+    assert torch.allclose(gaps, torch.full_like(gaps, 1 / 16), atol=1e-9)  # 16 evenly spaced per tile
     seen = {round(float(r2_noise(4, 4, f, dtype=torch.float64)[0][0, 0, 0, 0]), 9) for f in range(96)}
     assert len(seen) == 96
 

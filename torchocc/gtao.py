@@ -94,18 +94,22 @@ def paper_noise(height: int, width: int, frame, device=None, dtype=torch.float32
 
 
 def r2_noise(height: int, width: int, frame, device=None, dtype=torch.float32):
-    """torchocc's stratified noise: the paper's 4x4 tile of 16 direction strata, each stratum
-    filled over frames by the R2 low-discrepancy sequence, so the 16 pixels a 4x4 filter
-    gathers always cover 16 distinct strata and frames never repeat a direction.
+    """torchocc's noise: the paper's 4x4 tile, rotated every frame by the R2 sequence.
+
+    Each frame the 16 pixels of a tile hold 16 evenly spaced directions (what a 4x4 filter
+    gathers), like the paper; the per-frame rotation and step offset come from the 2-D R2
+    low-discrepancy sequence (Roberts 2018, as XeGTAO uses) instead of a 6 x 4 table, so
+    frames never repeat and any number of accumulated frames is well spread (the paper's
+    table gives 48 distinct directions over its 24 frames, each twice).
     """
     x = torch.arange(width, device=device).view(1, 1, 1, width)
     y = torch.arange(height, device=device).view(1, 1, height, 1)
-    stratum = (4 * ((x + y) & 3) + (y & 3)).to(dtype)
+    spatial_dir = (4 * ((x + y) & 3) + (y & 3)).to(dtype) / 16.0
     spatial_off = 0.25 * ((y - x) & 3).to(dtype)
     f = torch.as_tensor(frame, device=device).reshape(-1, 1, 1, 1).to(torch.float64)
-    jitter_dir = torch.frac(0.5 + f * _R2[0]).to(dtype)
-    jitter_off = torch.frac(0.5 + f * _R2[1]).to(dtype)
-    return (stratum + jitter_dir) / 16.0, torch.frac(spatial_off + jitter_off)
+    rotation = torch.frac(0.5 + f * _R2[0]).to(dtype)
+    offset = torch.frac(0.5 + f * _R2[1]).to(dtype)
+    return torch.frac(spatial_dir + rotation), torch.frac(spatial_off + offset)
 
 
 def _noise(kind: str, height: int, width: int, frame, device, dtype):
@@ -372,7 +376,7 @@ def _gtao_impl(
         low_pos, low_neg = -sin_g, sin_g  # tangent-plane horizon cosines: the hemisphere clamp
 
         # Projected radius in pixels along w: radius * |(fx d_x, fy d_y)| / z.
-        if infinite:
+        if infinite or steps == "all":
             r_px = None
         else:
             r_px = (radius * px_per_unit / z_safe).clamp(max=max_radius_px)
@@ -389,9 +393,10 @@ def _gtao_impl(
                 else:
                     frac = ((j + step_noise) / step_count) ** step_power
                     dist_px = torch.clamp(frac * (border if infinite else r_px), min=1.0)
+                # steps="all" visits every pixel to the border: the 3-D distance test below is the
+                # radius (a point within the radius can project beyond radius*f/z when it is
+                # nearer the camera than P).
                 inside = dist_px <= border
-                if not infinite:
-                    inside = inside & (dist_px <= r_px)
                 us = u_pix + du * dist_px
                 vs = v_pix + dv * dist_px
                 iz_s, uq, vq, hit = reader.read(us, vs)

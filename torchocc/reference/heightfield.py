@@ -11,8 +11,13 @@ The depth buffer as a surface (the "heightfield"), SPEC §5:
   affine in screen space). A quad with a background corner holds no surface.
 * Everything behind the surface is solid (infinite thickness); a ray is blocked as soon as it
   is farther from the camera than the surface at the same screen position.
-* A ray that leaves the texel-centre rectangle ``[0,W-1] x [0,H-1]``, reaches its vanishing
-  point or passes ``radius`` escapes.
+* ``radius`` bounds the occluders, as the horizon search does: a ray is blocked only by a
+  surface point within ``radius`` of the pixel's point that lies in front of it. (Counting
+  instead any solid reached within ``radius`` along the ray would let the infinitely thick
+  column behind a distant foreground object occlude nearby pixels, which no horizon method
+  models; the mesh ray tracer measures real occlusion within a radius.)
+* A ray that leaves the texel-centre rectangle ``[0,W-1] x [0,H-1]`` or reaches its vanishing
+  point escapes.
 
 A ray's screen projection is a straight line along which ``1/z`` is affine, so each ray is
 marched in equal screen steps of ``step_px`` with its inverse depth updated exactly.
@@ -96,7 +101,8 @@ def heightfield_ao(
 
     Args:
         depth, normal, intrinsics: as for :func:`torchocc.gtao` (SPEC §1).
-        radius: view-space ray length; ``math.inf`` marches to the border / vanishing point.
+        radius: only surface points within this distance of the pixel's point occlude
+            (see the module notes); ``math.inf`` for no bound.
         spp: rays per pixel (cosine-weighted around the normal, scrambled Sobol).
         seed: random seed (results are deterministic for a given seed).
         step_px: screen-space march step in pixels.
@@ -199,13 +205,6 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter) -> t
     s_max = torch.minimum(bu, bv)
     s_vanish = torch.where(diz < 0, iz0 / -diz, inf)
     s_max = torch.minimum(s_max, s_vanish)
-    if math.isfinite(radius):
-        end = p + radius * d
-        ez = end[:, 2]
-        eu = fx * end[:, 0] / ez.clamp_min(1e-300) + cx
-        ev = fy * end[:, 1] / ez.clamp_min(1e-300) + cy
-        s_radius = torch.where(ez > 0, torch.sqrt((eu - u0) ** 2 + (ev - v0) ** 2), inf)
-        s_max = torch.minimum(s_max, s_radius)
     # a ray along the pixel's own view ray: toward the camera it escapes, away it is blocked
     blocked = still & (d[:, 2] > 0)
     active = ~still
@@ -219,6 +218,12 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter) -> t
         v = v0 + s * wv
         iz_ray = iz0 + s * diz
         iz_surf, present = _surface_inverse_depth(iz_buffer, u, v, batch)
+        if math.isfinite(radius):
+            # surface point S at (u, v): S - P ∝ r_q - iz P (times iz), so |S-P| <= R without dividing
+            qx = (u - cx) / fx - iz_surf * p[:, 0]
+            qy = (v - cy) / fy - iz_surf * p[:, 1]
+            qz = 1.0 - iz_surf * p[:, 2]
+            present = present & (qx * qx + qy * qy + qz * qz <= (radius * iz_surf) ** 2)
         # behind the surface (farther from the camera), with a relative tolerance for round-off
         hit = live & present & (iz_ray < iz_surf * (1.0 - 1e-7))
         blocked = blocked | hit
