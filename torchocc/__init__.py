@@ -10,6 +10,7 @@ from . import camera
 from ._checks import InputError, set_validation, validation
 from .gbuffer import GBuffer
 from .gtao import GTAO, GTAOResult, gtao
+from .multibounce import MultiBounce, multibounce
 
 __version__ = "0.1.0"
 
@@ -22,6 +23,8 @@ __all__ = [
     "gtao",
     "GTAO",
     "GTAOResult",
+    "multibounce",
+    "MultiBounce",
     "io",
     "scenes",
     "reference",

@@ -2,8 +2,12 @@
 
 ``reference`` never imports the fast path (``torchocc.gtao``) and the fast path never imports
 ``reference``; both share only the camera conventions of :mod:`torchocc.camera`.
+
+* :func:`heightfield_ao`: Monte Carlo through the same depth buffer (isolates estimator bugs).
+* :func:`raytraced_ao`: Embree ray tracing of the real scene, single and multi-bounce.
 """
 
 from .heightfield import heightfield_ao
+from .raytrace import EmbreeTracer, primary_hits, raytraced_ao
 
-__all__ = ["heightfield_ao"]
+__all__ = ["heightfield_ao", "raytraced_ao", "primary_hits", "EmbreeTracer"]

@@ -31,40 +31,9 @@ import torch
 
 from .._checks import InputError, check_depth_values, check_shape, check_tensor
 from ..camera import batch_intrinsics, pixel_rays, prepare_normals, valid_depth
+from .sampling import cosine_directions, sobol_uniforms
 
-__all__ = ["heightfield_ao", "cosine_directions", "orthonormal_basis"]
-
-
-def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Two unit tangents completing unit normals ``n (...,3)`` (Duff et al. 2017, branchless)."""
-    x, y, z = n[..., 0], n[..., 1], n[..., 2]
-    sign = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
-    a = -1.0 / (sign + z)
-    b = x * y * a
-    t1 = torch.stack([1.0 + sign * x * x * a, sign * b, -sign * x], dim=-1)
-    t2 = torch.stack([b, sign + y * y * a, -y], dim=-1)
-    return t1, t2
-
-
-def cosine_directions(normal: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor) -> torch.Tensor:
-    """Cosine-weighted directions around ``normal (N,3)`` from uniforms ``(N,S)`` -> ``(N,S,3)`` (Malley)."""
-    r = torch.sqrt(u1)
-    phi = 2.0 * math.pi * u2
-    lx, ly = r * torch.cos(phi), r * torch.sin(phi)
-    lz = torch.sqrt((1.0 - u1).clamp_min(0.0))
-    t1, t2 = orthonormal_basis(normal)
-    return lx[..., None] * t1[:, None] + ly[..., None] * t2[:, None] + lz[..., None] * normal[:, None]
-
-
-def _sobol(count: int, spp: int, seed: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
-    # Scrambled Sobol points (low discrepancy per pixel), decorrelated across pixels by a
-    # random Cranley-Patterson rotation per pixel.
-    engine = torch.quasirandom.SobolEngine(dimension=3, scramble=True, seed=seed)
-    pts = engine.draw(spp, dtype=torch.float64)  # (spp, 3)
-    gen = torch.Generator().manual_seed(seed + 1)
-    shift = torch.rand(count, 1, 3, generator=gen, dtype=torch.float64)
-    u = torch.frac(pts[None] + shift)
-    return u.to(device=device, dtype=dtype).unbind(-1)
+__all__ = ["heightfield_ao"]
 
 
 def _surface_inverse_depth(iz: torch.Tensor, u: torch.Tensor, v: torch.Tensor, batch: torch.Tensor):
@@ -150,7 +119,7 @@ def heightfield_ao(
     fx_all, fy_all = k[bi, 0, 0], k[bi, 1, 1]
     cx_all, cy_all = k[bi, 0, 2], k[bi, 1, 2]
 
-    u1, u2, u3 = _sobol(len(idx), spp, seed, f64, device)
+    u1, u2, u3 = sobol_uniforms(len(idx), spp, seed, dims=3, dtype=f64, device=device)
     if weighting == "uniform":
         u1 = 1.0 - (1.0 - u1) ** 2  # uniform hemisphere: cos(theta) = 1 - u, i.e. r^2 = 1 - (1-u)^2
     pixels_per_chunk = max(1, chunk_rays // spp)
