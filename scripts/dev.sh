@@ -10,6 +10,9 @@ ROOT=$(pwd)
 VENV=${TORCHOCC_VENV:-$ROOT/.venv}
 TORCH_PIN=${TORCHOCC_TORCH:-torch==2.13.0}
 export PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
+if [ -f /usr/lib/x86_64-linux-gnu/libLLVM-19.so ]; then
+  export DRJIT_LIBLLVM_PATH=${DRJIT_LIBLLVM_PATH:-/usr/lib/x86_64-linux-gnu/libLLVM-19.so}
+fi
 
 need_apt() {
   local missing=()
@@ -19,11 +22,19 @@ need_apt() {
   done
   # Debian's own python3 needs python3-venv for 'python3 -m venv'
   python3 -c "import ensurepip" >/dev/null 2>&1 || missing+=(python3-venv)
+
   if [ ${#missing[@]} -gt 0 ]; then
     echo "[setup] installing Debian packages: ${missing[*]}"
     SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO=sudo
     $SUDO apt-get update -qq
     DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
+  fi
+  # Optional: Mitsuba's llvm variant (the cross-check of the ray tracer) needs LLVM >= 16.
+  if ! dpkg-query -W -f='${Status}' libllvm19 2>/dev/null | grep -q "install ok installed"; then
+    SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO=sudo
+    [ ${#missing[@]} -gt 0 ] || $SUDO apt-get update -qq || true
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends libllvm19 \
+      || echo "[setup] libllvm19 not available: the Mitsuba cross-check will use scalar_rgb or skip"
   fi
 }
 
@@ -39,7 +50,7 @@ setup() {
   "$VENV/bin/pip" install -q -U pip
   # torch first and pinned: a bare 'torch' requirement would pull a multi-GB CUDA build.
   "$VENV/bin/pip" install -q "$TORCH_PIN"
-  "$VENV/bin/pip" install -q -e ".[exr,render,reference,dev]" "$TORCH_PIN"
+  "$VENV/bin/pip" install -q -e ".[exr,render,reference,mitsuba,dev]" "$TORCH_PIN"
   echo "$want" > "$stamp"
 }
 

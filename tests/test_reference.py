@@ -145,3 +145,37 @@ def test_multibounce_module_and_dtypes():
     assert half.dtype == torch.float16 and torch.allclose(half.float(), torchocc.multibounce(x, albedo), atol=2e-3)
     with pytest.raises(ValueError, match="albedo"):
         torchocc.multibounce(x, albedo[:, :2])
+
+
+# ------------------------------------------------------------------------- Mitsuba cross-check
+def _interior(g):
+    d = g.depth
+    hi = torch.nn.functional.max_pool2d(d, 3, 1, 1)
+    lo = -torch.nn.functional.max_pool2d(-d, 3, 1, 1)
+    return (d > 0) & (lo > 0) & (hi / lo.clamp_min(1e-9) < 1.05)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["corner", "spheres"])
+@pytest.mark.parametrize("max_depth,bounces", [(2, 0), (-1, -1)])
+def test_embree_agrees_with_mitsuba(name, max_depth, bounces, scene_cache):
+    pytest.importorskip("mitsuba")
+    from torchocc.reference import raytraced_ao
+    from torchocc.reference.mitsuba_check import mitsuba_available, mitsuba_render
+
+    if not mitsuba_available():
+        pytest.skip("mitsuba has no usable variant here")
+    g, geo = scene_cache(name, 64, 48)
+    theirs = mitsuba_render(geo, g, spp=256, max_depth=max_depth, seed=3)
+    ours = g.albedo * raytraced_ao(geo, g, spp=256, bounces=bounces, seed=3)
+    mask = _interior(g).expand_as(ours)
+    diff = (theirs - ours)[mask].double()
+    sigma_mean = float(diff.std()) / math.sqrt(diff.numel())
+    assert abs(float(diff.mean())) < 3 * sigma_mean + 1e-3
+    # 8x8 block means within Monte Carlo noise too
+    d = torch.where(mask, theirs - ours, torch.zeros_like(ours)).double()
+    cnt = torch.nn.functional.avg_pool2d(mask.double(), 8) * 64
+    block = torch.nn.functional.avg_pool2d(d, 8) * 64 / cnt.clamp_min(1)
+    ok = cnt > 32
+    z = block[ok] / (float(diff.std()) / cnt[ok].sqrt())
+    assert float(z.abs().max()) < 4.5

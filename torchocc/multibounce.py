@@ -70,3 +70,21 @@ class MultiBounce(nn.Module):
 
     def extra_repr(self) -> str:
         return f"coefficients={self.coefficients}"
+
+
+def fit_cubic(x: torch.Tensor, y: torch.Tensor) -> tuple[float, float, float]:
+    """Least-squares ``y ≈ ((a x + b) x + c) x`` (a cubic without constant term, as the paper fits)."""
+    x = x.double().flatten()
+    y = y.double().flatten()
+    design = torch.stack([x**3, x**2, x], dim=1)
+    sol = torch.linalg.lstsq(design, y[:, None]).solution[:, 0]
+    return float(sol[0]), float(sol[1]), float(sol[2])
+
+
+def fit_linear_in_albedo(albedos: Sequence[float], cubics: Sequence[Sequence[float]]) -> tuple[tuple[float, float], ...]:
+    """Fit each of a, b, c linearly in albedo: returns ``((a1, a0), (b1, b0), (c1, c0))``."""
+    rho = torch.tensor(albedos, dtype=torch.float64)
+    coeffs = torch.tensor(cubics, dtype=torch.float64)  # (n, 3)
+    design = torch.stack([rho, torch.ones_like(rho)], dim=1)
+    sol = torch.linalg.lstsq(design, coeffs).solution  # (2, 3): slope, intercept per coefficient
+    return tuple((float(sol[0, i]), float(sol[1, i])) for i in range(3))
