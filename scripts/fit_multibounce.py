@@ -41,6 +41,8 @@ def main() -> None:
     parser.add_argument("--size", default="96x72")
     parser.add_argument("--spp", type=int, default=256)
     parser.add_argument("--albedos", default=",".join(str(a) for a in ALBEDOS))
+    parser.add_argument("--bounces", type=int, default=-1, help="path-tracing bounces (-1: unbounded)")
+    parser.add_argument("--tag", default="", help="suffix of the output file names")
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     if args.quick:
@@ -58,7 +60,7 @@ def main() -> None:
         ao = raytraced_ao(geo, g, spp=args.spp, seed=11, progress=False)[0, 0]
         per_scene_ao[name] = (g, geo, valid, ao)
         for rho in albedos:
-            multi = raytraced_ao(geo.with_albedo(rho), g, spp=args.spp, bounces=-1, seed=13, progress=False)[0, 0]
+            multi = raytraced_ao(geo.with_albedo(rho), g, spp=args.spp, bounces=args.bounces, seed=13, progress=False)[0, 0]
             samples[rho][0].append(ao[valid])
             samples[rho][1].append(multi[valid])
         print(f"{name}: done", flush=True)
@@ -87,7 +89,9 @@ def main() -> None:
         errors["none"][rho] = float((x - y).abs().mean())
 
     result = {
-        "command": "python scripts/fit_multibounce.py " + ("--quick " if args.quick else "") + f"--out {args.out}",
+        "command": "python scripts/fit_multibounce.py " + ("--quick " if args.quick else "")
+        + (f"--bounces {args.bounces} --tag {args.tag} " if args.bounces != -1 else "") + f"--out {args.out}",
+        "bounces": args.bounces,
         "machine": {"platform": platform.platform(), "threads": torch.get_num_threads()},
         "size": [width, height], "spp": args.spp, "scenes": names, "albedos": albedos,
         "per_albedo": {str(r): dict(zip("abc", table[r])) for r in albedos},
@@ -96,17 +100,18 @@ def main() -> None:
         "mae_of_multibounce_of_mc_ao": {k: {str(r): v for r, v in d.items()} for k, d in errors.items()},
     }
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "multibounce_fit.json"), "w") as f:
+    with open(os.path.join(args.out, f"multibounce_fit{args.tag}.json"), "w") as f:
         json.dump(result, f, indent=2)
     md = markdown(result)
-    with open(os.path.join(args.out, "multibounce_fit.md"), "w") as f:
+    with open(os.path.join(args.out, f"multibounce_fit{args.tag}.md"), "w") as f:
         f.write(md)
-    plot(ours, table, albedos, os.path.join(args.out, "multibounce_fit.png"))
+    plot(ours, table, albedos, os.path.join(args.out, f"multibounce_fit{args.tag}.png"))
     print(md)
 
 
 def markdown(r: dict) -> str:
-    lines = [f"Command: `{r['command']}` ({r['size'][0]}x{r['size'][1]}, {r['spp']} paths/px, "
+    bounces = "unbounded" if r["bounces"] == -1 else f"{r['bounces']}"
+    lines = [f"Command: `{r['command']}` ({r['size'][0]}x{r['size'][1]}, {r['spp']} paths/px, {bounces} bounces, "
              f"{len(r['scenes'])} scenes: {', '.join(r['scenes'])}).", "",
              "| albedo | a | b | c | paper a | paper b | paper c | MAE paper fit | MAE our fit | MAE no fit |",
              "|---|---|---|---|---|---|---|---|---|---|"]

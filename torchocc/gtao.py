@@ -41,6 +41,7 @@ __all__ = ["GTAOResult", "gtao", "GTAO", "PRESETS", "paper_noise", "DEPTH_SAMPLI
 DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv")
 NOISE = ("none", "paper", "r2")
 WEIGHTING = ("cosine", "uniform")
+FALLOFF_SHAPES = ("linear", "smooth")
 
 # Paper §5 / slides, as read in HDRP and the notes (notes/anchors-gtao.md §1, "Noise"):
 # temporal rotations in turns of pi, indexed frame % 6, and offsets indexed (frame // 6) % 4.
@@ -204,7 +205,8 @@ def _bent_slice(h0: torch.Tensor, h1: torch.Tensor, n: torch.Tensor):
     return t0, t1
 
 
-def _validate_options(slices, steps, radius, falloff, thickness, weighting, noise, max_radius_px, depth_sampling, step_power):
+def _validate_options(slices, steps, radius, falloff, thickness, weighting, noise, max_radius_px, depth_sampling, step_power,
+                      radius_scale=1.0, falloff_shape="linear"):
     if not isinstance(slices, int) or isinstance(slices, bool) or slices < 1:
         raise InputError(f"slices: expected an integer >= 1, got {slices!r}")
     if not (steps == "all" or (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1)):
@@ -225,6 +227,10 @@ def _validate_options(slices, steps, radius, falloff, thickness, weighting, nois
         raise InputError(f"depth_sampling: expected one of {DEPTH_SAMPLING}, got {depth_sampling!r}")
     if not (step_power >= 1.0):
         raise InputError(f"step_power: expected a number >= 1, got {step_power!r}")
+    if not (radius_scale > 0 and math.isfinite(radius_scale)):
+        raise InputError(f"radius_scale: expected a positive finite number, got {radius_scale!r}")
+    if falloff_shape not in FALLOFF_SHAPES:
+        raise InputError(f"falloff_shape: expected one of {FALLOFF_SHAPES}, got {falloff_shape!r}")
 
 
 def gtao(
@@ -244,6 +250,8 @@ def gtao(
     bent_normals: bool = False,
     depth_sampling: str = "bilinear_inv",
     step_power: float = 2.0,
+    radius_scale: float = 1.0,
+    falloff_shape: str = "linear",
     clamp: bool = True,
 ) -> GTAOResult:
     """Ground-truth ambient occlusion from a depth buffer and normals.
@@ -269,6 +277,10 @@ def gtao(
         depth_sampling: ``"nearest"``, ``"bilinear"`` (in z) or ``"bilinear_inv"`` (in 1/z).
         step_power: sample distribution exponent: step k sits at ``((k+offset)/steps)**power``
             of the radius (XeGTAO's SampleDistributionPower); unused for ``steps="all"``.
+        radius_scale: the horizon search reaches ``radius * radius_scale`` (XeGTAO's
+            RadiusMultiplier): a heuristic that compensates the heightfield's missing geometry,
+            tuned against the mesh ground truth (see the README).
+        falloff_shape: ``"linear"`` ramp of the falloff weight (XeGTAO) or ``"smooth"`` (its smoothstep).
         clamp: clamp the visibility to [0,1] (default). The estimate never exceeds 1, but a few
             noisy slices of a heavily occluded pixel can fall below 0; denoisers that average
             noisy estimates (``clamp=False``) clamp after averaging to stay unbiased.
@@ -288,7 +300,8 @@ def gtao(
         >>> torchocc.gtao(depth, normal, K).visibility.shape
         torch.Size([1, 1, 8, 8])
     """
-    _validate_options(slices, steps, radius, falloff, thickness, weighting, noise, max_radius_px, depth_sampling, step_power)
+    _validate_options(slices, steps, radius, falloff, thickness, weighting, noise, max_radius_px, depth_sampling, step_power,
+                      radius_scale, falloff_shape)
     check_tensor(depth, "depth")
     check_tensor(normal, "normal")
     sizes = check_shape(depth, ["B", "1", "H", "W"], "depth")
@@ -303,16 +316,16 @@ def gtao(
     z = depth.to(work)
     n_in = normal.to(work)
     return _gtao_impl(
-        z, n_in, k, radius=float(radius), slices=slices, steps=steps, falloff=float(falloff),
+        z, n_in, k, radius=float(radius) * float(radius_scale), slices=slices, steps=steps, falloff=float(falloff),
         thickness=float(thickness), weighting=weighting, noise=noise, frame=frame,
         max_radius_px=float(max_radius_px), bent_normals=bent_normals, depth_sampling=depth_sampling,
-        step_power=float(step_power), clamp=bool(clamp), out_dtype=out_dtype,
+        step_power=float(step_power), falloff_shape=falloff_shape, clamp=bool(clamp), out_dtype=out_dtype,
     )
 
 
 def _gtao_impl(
     z, normal, k, *, radius, slices, steps, falloff, thickness, weighting, noise, frame, max_radius_px,
-    bent_normals, depth_sampling, step_power, clamp, out_dtype,
+    bent_normals, depth_sampling, step_power, falloff_shape, clamp, out_dtype,
 ) -> GTAOResult:
     b, _, h, w = z.shape
     dtype, device = z.dtype, z.device
@@ -409,6 +422,8 @@ def _gtao_impl(
                     reach_iz = radius * iz_s
                     if falloff > 0:
                         weight = ((reach_iz - delta_len) / (falloff * reach_iz).clamp_min(tiny)).clamp(0.0, 1.0)
+                        if falloff_shape == "smooth":
+                            weight = weight * weight * (3.0 - 2.0 * weight)
                     else:
                         weight = (delta_len <= reach_iz).to(dtype)
                     cos_s = low + weight * (cos_s - low)
@@ -489,19 +504,24 @@ class GTAO(nn.Module):
         bent_normals: bool = False,
         depth_sampling: str = "bilinear_inv",
         step_power: float = 2.0,
+        radius_scale: float = 1.0,
+        falloff_shape: str = "linear",
     ) -> None:
         super().__init__()
-        _validate_options(slices, steps, radius, falloff, thickness, weighting, noise, max_radius_px, depth_sampling, step_power)
+        _validate_options(slices, steps, radius, falloff, thickness, weighting, noise, max_radius_px, depth_sampling, step_power,
+                          radius_scale, falloff_shape)
         self.radius, self.slices, self.steps = radius, slices, steps
         self.falloff, self.thickness, self.weighting, self.noise = falloff, thickness, weighting, noise
         self.max_radius_px, self.bent_normals = max_radius_px, bent_normals
         self.depth_sampling, self.step_power = depth_sampling, step_power
+        self.radius_scale, self.falloff_shape = radius_scale, falloff_shape
 
     def options(self) -> dict:
         return dict(
             radius=self.radius, slices=self.slices, steps=self.steps, falloff=self.falloff, thickness=self.thickness,
             weighting=self.weighting, noise=self.noise, max_radius_px=self.max_radius_px,
             bent_normals=self.bent_normals, depth_sampling=self.depth_sampling, step_power=self.step_power,
+            radius_scale=self.radius_scale, falloff_shape=self.falloff_shape,
         )
 
     @classmethod

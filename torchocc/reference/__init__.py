@@ -8,6 +8,6 @@
 """
 
 from .heightfield import heightfield_ao
-from .raytrace import EmbreeTracer, primary_hits, raytraced_ao
+from .raytrace import EmbreeTracer, comparison_mask, primary_hits, raytraced_ao
 
-__all__ = ["heightfield_ao", "raytraced_ao", "primary_hits", "EmbreeTracer"]
+__all__ = ["heightfield_ao", "raytraced_ao", "primary_hits", "comparison_mask", "EmbreeTracer"]

@@ -28,7 +28,7 @@ from .._checks import InputError
 from ..camera import pixel_rays
 from .sampling import orthonormal_basis, sobol_uniforms
 
-__all__ = ["EmbreeTracer", "primary_hits", "raytraced_ao"]
+__all__ = ["EmbreeTracer", "primary_hits", "raytraced_ao", "comparison_mask"]
 
 _FAR = 1e30
 
@@ -281,3 +281,12 @@ def _trace_paths(tracer, origin, direction, face_albedo, bounces, tfar_value, rn
         o = _offset(tracer, hit, ng)
         depth += 1
     return result
+
+
+def comparison_mask(geometry, gbuffer, rel_tol: float = 1e-3) -> torch.Tensor:
+    """``(B,1,H,W)`` bool: pixels where the G-buffer and the primary ray see the same surface
+    (both hit, view depths within ``rel_tol``), the pixels on which estimates are compared."""
+    prim = primary_hits(geometry, gbuffer)
+    depth = gbuffer.depth[:, 0].detach().double().cpu().numpy()
+    same = prim["hit"] & (depth > 0) & (np.abs(prim["depth"] - depth) <= rel_tol * np.maximum(depth, 1e-12))
+    return torch.from_numpy(same)[:, None].to(gbuffer.device)

@@ -1,0 +1,105 @@
+"""Evaluation helpers shared by the measurement scripts: scenes with their mesh ground truth,
+cached on disk, and the error of an estimator configuration against it.
+
+Ground truth is :func:`torchocc.reference.raytraced_ao` (Embree) over the comparison mask of
+:func:`torchocc.reference.comparison_mask`. Results are cached under ``.cache/ground_truth``
+(``$TORCHOCC_CACHE``), keyed by scene, size, frame, radius, samples and a hash of the scene code.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Optional
+
+import torch
+
+from .metrics import error_metrics
+
+__all__ = ["EvalFrame", "cache_dir", "load_frame", "load_frames", "ground_truth", "evaluate"]
+
+
+def cache_dir() -> Path:
+    env = os.environ.get("TORCHOCC_CACHE")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parent.parent / ".cache"
+
+
+def _code_hash() -> str:
+    pkg = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in [pkg / "scenes.py", pkg / "camera.py", pkg / "reference" / "raytrace.py", pkg / "reference" / "sampling.py",
+              *sorted((pkg / "shaders").glob("*"))]:
+        h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
+@dataclass
+class EvalFrame:
+    """One rendered frame with its comparison mask and cached references."""
+
+    name: str
+    frame: int
+    gbuffer: object
+    geometry: object
+    mask: torch.Tensor
+    spp: int
+    seed: int
+    _refs: dict = field(default_factory=dict)
+
+    def reference(self, radius: float, bounces: int = 0, albedo: Optional[float] = None) -> torch.Tensor:
+        key = (radius, bounces, albedo)
+        if key not in self._refs:
+            self._refs[key] = ground_truth(self, radius, bounces, albedo)
+        return self._refs[key]
+
+
+def ground_truth(frame: EvalFrame, radius: float, bounces: int = 0, albedo: Optional[float] = None) -> torch.Tensor:
+    """Embree reference for a frame, from the disk cache when available."""
+    from .reference import raytraced_ao
+
+    g = frame.gbuffer
+    tag = f"{frame.name.replace(':', '_')}_{g.width}x{g.height}_f{frame.frame}_r{radius}_b{bounces}_a{albedo}_s{frame.spp}_{frame.seed}"
+    path = cache_dir() / "ground_truth" / _code_hash() / f"{tag}.pt"
+    if path.is_file():
+        try:
+            return torch.load(path)
+        except Exception:
+            pass
+    geometry = frame.geometry if albedo is None else frame.geometry.with_albedo(albedo)
+    ref = raytraced_ao(geometry, g, radius=radius, spp=frame.spp, bounces=bounces, seed=frame.seed, progress=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(ref, tmp)
+    os.replace(tmp, path)
+    return ref
+
+
+def load_frame(name: str, width: int, height: int, frame: int = 0, *, spp: int = 256, seed: int = 0) -> EvalFrame:
+    from . import scenes
+    from .reference import comparison_mask
+
+    g, geo = scenes.render(name, width, height, frame=frame)
+    return EvalFrame(name, frame, g, geo, comparison_mask(geo, g), spp, seed)
+
+
+def load_frames(names: Iterable[str], width: int, height: int, frames: Iterable[int] = (0,), **kwargs) -> list[EvalFrame]:
+    return [load_frame(n, width, height, f, **kwargs) for n in names for f in frames]
+
+
+def evaluate(frames: list[EvalFrame], radius: float, estimate_fn) -> dict:
+    """Metrics per frame name of ``estimate_fn(gbuffer) -> (B,1,H,W)`` against the radius-``radius`` AO."""
+    out = {}
+    for fr in frames:
+        est = estimate_fn(fr.gbuffer)
+        out[f"{fr.name}" if fr.frame == 0 else f"{fr.name}@{fr.frame}"] = error_metrics(est, fr.reference(radius), fr.mask)
+    return out
+
+
+def mean_metric(per_scene: dict, key: str = "mae") -> float:
+    values = [v[key] for v in per_scene.values() if not math.isnan(v[key])]
+    return sum(values) / max(len(values), 1)
