@@ -11,6 +11,8 @@ from ._checks import InputError, set_validation, validation
 from .gbuffer import GBuffer
 from .gtao import GTAO, GTAOResult, gtao
 from .multibounce import MultiBounce, multibounce
+from .pipeline import OcclusionPipeline, PipelineConfig
+from .temporal import TemporalAccumulator
 
 __version__ = "0.1.0"
 
@@ -25,6 +27,9 @@ __all__ = [
     "GTAOResult",
     "multibounce",
     "MultiBounce",
+    "PipelineConfig",
+    "OcclusionPipeline",
+    "TemporalAccumulator",
     "io",
     "scenes",
     "reference",

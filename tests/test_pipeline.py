@@ -1,0 +1,187 @@
+import math
+
+import pytest
+import torch
+
+import torchocc
+from torchocc import GBuffer, OcclusionPipeline, PipelineConfig, TemporalAccumulator, camera
+from torchocc.resample import depth_aware_upsample, downsample_gbuffer_tensors, tile_filter
+
+from conftest import analytic_plane
+
+
+def _plane_gbuffer(h=24, w=32, tilt=30, pose=None, albedo=True):
+    z, n, k = analytic_plane(h, w, 70.0, tilt, 10, dtype=torch.float32)
+    return GBuffer(depth=z, normal=n, intrinsics=k,
+                   albedo=torch.full((1, 3, h, w), 0.5) if albedo else None,
+                   world_from_view=torch.eye(4)[None] if pose is None else pose)
+
+
+def _box_over_plane(shift_x=0.0, h=32, w=40):
+    """Fronto-parallel plane at z=5 with a square occluder at z=2; camera moved by shift_x."""
+    k = camera.intrinsics_from_fov(math.radians(60), w, h)[None]
+    rays = camera.pixel_rays(k, h, w)
+    # camera at (shift_x, 0, 0): a point X seen at pixel p has X = C + rays * z
+    z = torch.full((1, 1, h, w), 5.0)
+    x = rays[:, 0:1] * 2.0 + shift_x
+    y = rays[:, 1:2] * 2.0
+    box = (x.abs() < 0.4) & (y.abs() < 0.4)
+    z = torch.where(box, torch.full_like(z, 2.0), z)
+    n = torch.tensor([0.0, 0.0, -1.0]).view(1, 3, 1, 1).expand(1, 3, h, w).contiguous()
+    pose = torch.eye(4)[None].clone()
+    pose[0, 0, 3] = shift_x
+    return GBuffer(depth=z, normal=n, intrinsics=k, world_from_view=pose), box
+
+
+def test_static_camera_converges_to_the_96_direction_average(scene_cache):
+    g, _ = scene_cache("corner", 40, 32)
+    g = g.replace(albedo=None)
+    cfg = PipelineConfig(gtao=dict(slices=1, steps=6, noise="paper", radius=1.0), temporal=True, temporal_max_frames=24,
+                         outputs=("visibility",))
+    pipe = OcclusionPipeline(cfg)
+    for f in range(24):
+        out = pipe(g, frame=f)
+    mean = sum(torchocc.gtao(g.depth, g.normal, g.intrinsics, slices=1, steps=6, noise="paper", radius=1.0, frame=f,
+                             clamp=False).visibility for f in range(24)) / 24
+    assert torch.allclose(out["visibility"], mean.clamp(0, 1), atol=1e-5)
+    # with the 4x4 filter the 16 x 6 directions approach a many-slice estimate
+    spatial = OcclusionPipeline(cfg.replace(spatial=True))
+    for f in range(24):
+        out = spatial(g, frame=f)
+    dense = torchocc.gtao(g.depth, g.normal, g.intrinsics, slices=48, steps=6, radius=1.0).visibility
+    valid = g.depth > 0
+    assert float((out["visibility"] - dense).abs()[valid].mean()) < 0.02
+    assert spatial.stages == ["gtao", "spatial", "temporal"]
+
+
+def test_disocclusion_is_rejected_not_smeared():
+    first, _ = _box_over_plane(0.0)
+    second, _ = _box_over_plane(0.25)
+    acc = TemporalAccumulator(max_frames=8)
+    acc(torch.zeros(1, 1, 32, 40), first.depth, first.intrinsics, first.world_from_view)
+    out = acc(torch.ones(1, 1, 32, 40), second.depth, second.intrinsics, second.world_from_view)
+    # background points of the second frame that sat behind the box in the first (analytic)
+    k = first.intrinsics
+    rays = camera.pixel_rays(k, 32, 40)
+    world_x = rays[:, 0:1] * 5.0 + 0.25
+    world_y = rays[:, 1:2] * 5.0
+    seen_from_first_x = world_x / 5.0 * 2.0  # where the ray from camera 1 crosses the box plane
+    seen_from_first_y = world_y / 5.0 * 2.0
+    hidden_before = (seen_from_first_x.abs() < 0.4) & (seen_from_first_y.abs() < 0.4) & (second.depth > 4)
+    assert hidden_before.sum() > 10
+    assert torch.equal(out[hidden_before], torch.ones_like(out[hidden_before]))  # restarted, not blended
+    assert torch.equal(acc.count[hidden_before], torch.ones_like(acc.count[hidden_before]))
+    near_edge = torch.nn.functional.max_pool2d(hidden_before.float(), 5, 1, 2) > 0  # silhouette texels of frame 1
+    stable = (second.depth > 4) & ~near_edge
+    interior = torch.zeros_like(stable)
+    interior[..., 3:-3, 3:-6] = True
+    blended = stable & interior
+    assert torch.allclose(out[blended], torch.full_like(out[blended], 0.5))
+
+
+def test_accumulator_state_survives_to_and_reset():
+    g = _plane_gbuffer()
+    acc = TemporalAccumulator(max_frames=4)
+    acc(torch.full((1, 1, 24, 32), 0.2), g.depth, g.intrinsics, g.world_from_view)
+    acc = acc.to(torch.float64)
+    assert acc.history.dtype == torch.float64 and acc.pose.dtype == torch.float64
+    out = acc(torch.full((1, 1, 24, 32), 0.6, dtype=torch.float64), g.depth.double(), g.intrinsics.double(),
+              g.world_from_view.double())
+    assert torch.allclose(out, torch.full_like(out, 0.4))  # (0.2 + 0.6) / 2: history carried through .to()
+    for _ in range(10):
+        out = acc(torch.full((1, 1, 24, 32), 1.0, dtype=torch.float64), g.depth.double(), g.intrinsics.double(),
+                  g.world_from_view.double())
+    assert float(acc.count.max()) == 4  # capped running average
+    acc.reset()
+    assert not acc.has_history
+    out = acc(torch.full((1, 1, 24, 32), 0.3, dtype=torch.float64), g.depth.double(), g.intrinsics.double(),
+              g.world_from_view.double())
+    assert torch.allclose(out, torch.full_like(out, 0.3))
+
+
+def test_each_batch_element_is_its_own_sequence_and_cuts_reset():
+    g = _plane_gbuffer()
+    two = GBuffer.stack([g, g])
+    acc = TemporalAccumulator(max_frames=8, cut_rotation_deg=20)
+    acc(torch.zeros(2, 1, 24, 32), two.depth, two.intrinsics, two.world_from_view)
+    pose = two.world_from_view.clone()
+    rot = torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])  # 90 degree turn of element 1: a cut
+    pose[1, :3, :3] = rot
+    out = acc(torch.ones(2, 1, 24, 32), two.depth, two.intrinsics, pose)
+    assert torch.allclose(out[0], torch.full_like(out[0], 0.5))
+    assert torch.equal(out[1], torch.ones_like(out[1]))
+    with pytest.raises(ValueError, match="world_from_view"):
+        acc(torch.ones(2, 1, 24, 32), two.depth, two.intrinsics, None)
+
+
+def test_size_change_resets_history():
+    acc = TemporalAccumulator()
+    g = _plane_gbuffer()
+    acc(torch.zeros(1, 1, 24, 32), g.depth, g.intrinsics, g.world_from_view)
+    small = _plane_gbuffer(12, 16)
+    out = acc(torch.ones(1, 1, 12, 16), small.depth, small.intrinsics, small.world_from_view)
+    assert torch.equal(out, torch.ones_like(out))
+
+
+def test_stages_follow_config_and_scene():
+    g = _plane_gbuffer()
+    pipe = OcclusionPipeline(PipelineConfig.paper())
+    out = pipe(g)
+    assert pipe.stages == ["downsample", "gtao", "spatial", "temporal", "upsample", "multibounce"]
+    assert set(out) == {"visibility", "multibounce"}
+    pipe = OcclusionPipeline(PipelineConfig.paper())
+    out = pipe(g.replace(albedo=None, world_from_view=None))
+    assert pipe.stages == ["downsample", "gtao", "spatial", "upsample"]
+    assert set(out) == {"visibility"}
+    with pytest.raises(ValueError, match="no world_from_view"):
+        OcclusionPipeline(PipelineConfig.paper(temporal_required=True))(g.replace(world_from_view=None))
+    pipe = OcclusionPipeline(PipelineConfig(outputs=("visibility", "bent_normal")))
+    out = pipe(g)
+    assert pipe.stages == ["gtao"] and out["bent_normal"].shape == (1, 3, 24, 32)
+    assert torch.allclose(out["bent_normal"].norm(dim=1), torch.ones(1, 24, 32), atol=1e-5)
+
+
+def test_open_plane_through_the_paper_pipeline_is_one():
+    g = _plane_gbuffer(32, 40)
+    pipe = OcclusionPipeline(PipelineConfig.paper())
+    for f in range(3):
+        out = pipe(g, frame=f)
+    assert torch.allclose(out["visibility"], torch.ones_like(out["visibility"]), atol=1e-5)
+    assert torch.allclose(out["multibounce"], torch.ones(1, 3, 32, 40), atol=1e-3)
+
+
+@pytest.mark.parametrize("mode", ["nearest", "mean_inv", "min", "max"])
+def test_downsample_keeps_planes_on_the_plane(mode):
+    z, n, k = analytic_plane(24, 32, 70.0, 40, 0, dtype=torch.float64)
+    d, nl, kl = downsample_gbuffer_tensors(z, n, k, 2, mode)
+    assert d.shape == (1, 1, 12, 16) and nl.shape == (1, 3, 12, 16)
+    pts = camera.unproject(d, kl)
+    plane_n = n[0, :, 0, 0]
+    offset = torch.einsum("i,bihw->bhw", plane_n, pts) - plane_n[2] * 3.0
+    if mode in ("nearest", "mean_inv"):
+        assert float(offset.abs().max()) < 1e-9  # exact: the texel's own position / 1/z affine on planes
+    else:
+        # min/max put a texel at the block centre: off the plane by up to half a full-res pixel
+        assert float((offset.abs() / d[:, 0]).max()) < 0.05
+
+
+def test_tile_filter_stops_at_depth_edges_and_upsample_restores():
+    g, box = _box_over_plane()
+    values = torch.where(box, torch.zeros(1, 1, 32, 40), torch.ones(1, 1, 32, 40))
+    out = tile_filter(values, g.depth, g.normal)
+    assert torch.equal(out, values)  # no bleeding across the box's depth edge
+    low_d, _, _ = downsample_gbuffer_tensors(g.depth, g.normal, g.intrinsics, 2, "nearest")
+    low_v = torch.where(low_d < 3, torch.zeros_like(low_d), torch.ones_like(low_d))
+    up = depth_aware_upsample(low_v, low_d, g.depth, 2)
+    assert float((up - values).abs().mean()) < 0.01
+
+
+def test_bad_config_values():
+    with pytest.raises(ValueError, match="resolution"):
+        PipelineConfig(resolution=0)
+    with pytest.raises(ValueError, match="downsample"):
+        PipelineConfig(downsample="bicubic")
+    with pytest.raises(ValueError, match="unknown option"):
+        PipelineConfig(gtao=dict(slises=3))
+    with pytest.raises(ValueError, match="outputs"):
+        PipelineConfig(outputs=("visibility", "ssr"))

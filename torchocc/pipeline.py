@@ -1,0 +1,191 @@
+"""The occlusion pipeline: the paper's production path as composable stages.
+
+``[downsample] -> gtao -> [spatial 4x4 filter] -> [temporal] -> [upsample] -> [multibounce]``
+
+Multi-bounce runs last, at full resolution with the full-resolution albedo: the cubic is
+nonlinear, so applying it to single-slice noise before the filters average it would bias the
+result (E[f(x)] != f(E[x])). GTAO runs unclamped inside the pipeline for the same reason and the
+visibility is clamped to [0,1] at the end.
+
+Only the stages the config asks for and the scene supports are built and run:
+no albedo -> no multi-bounce; no poses -> no temporal (an error when the config requires it);
+bent normals are computed only when they are an output or a later stage consumes them.
+``pipe.stages`` names the stages of the last call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Optional
+
+import torch
+import torch.nn as nn
+
+from ._checks import InputError
+from .gbuffer import GBuffer
+from .gtao import PRESETS, _validate_options, gtao
+from .multibounce import MultiBounce
+from .resample import DOWNSAMPLE_MODES, depth_aware_upsample, downsample_gbuffer_tensors, tile_filter
+from .temporal import TemporalAccumulator
+
+__all__ = ["PipelineConfig", "OcclusionPipeline"]
+
+_OUTPUTS = ("visibility", "bent_normal", "multibounce")
+
+
+@dataclass
+class PipelineConfig:
+    """Stages and their parameters (plain data; see :class:`OcclusionPipeline`).
+
+    Attributes:
+        gtao: keyword arguments of :func:`torchocc.gtao` (radius, slices, steps, noise, ...).
+        resolution: integer downsample factor for GTAO (1 = full resolution, 2 = the paper's half).
+        downsample: depth downsample mode (:data:`torchocc.resample.DOWNSAMPLE_MODES`).
+        spatial: run the 4x4 edge-aware filter over the noise tile.
+        spatial_depth_sigma, spatial_normal_power: its edge-stopping parameters.
+        temporal: accumulate over frames with reprojection (needs poses).
+        temporal_max_frames, temporal_depth_tolerance: the accumulator's parameters.
+        upsample_depth_sigma: depth similarity of the upsample.
+        multibounce: apply the multi-bounce fit when the G-buffer has albedo.
+        outputs: which of "visibility", "bent_normal", "multibounce" to return.
+        temporal_required: raise instead of skipping temporal when poses are missing.
+    """
+
+    gtao: dict = field(default_factory=lambda: dict(PRESETS["high"]))
+    resolution: int = 1
+    downsample: str = "nearest"
+    spatial: bool = False
+    spatial_depth_sigma: float = 0.02
+    spatial_normal_power: float = 8.0
+    temporal: bool = False
+    temporal_max_frames: int = 24
+    temporal_depth_tolerance: float = 0.02
+    upsample_depth_sigma: float = 0.05
+    multibounce: bool = True
+    outputs: tuple = ("visibility", "multibounce")
+    temporal_required: bool = False
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        import inspect
+
+        defaults = {name: p.default for name, p in inspect.signature(gtao).parameters.items()
+                    if p.kind is inspect.Parameter.KEYWORD_ONLY}
+        opts = {**defaults, **self.gtao}
+        unknown = set(self.gtao) - (set(defaults) - {"bent_normals", "clamp", "frame"})
+        if unknown:
+            raise InputError(f"PipelineConfig.gtao: unknown option(s) {sorted(unknown)}")
+        _validate_options(opts["slices"], opts["steps"], opts["radius"], opts["falloff"], opts["thickness"], opts["weighting"],
+                          opts["noise"], opts["max_radius_px"], opts["depth_sampling"], opts["step_power"],
+                          opts["radius_scale"], opts["falloff_shape"])
+        if not isinstance(self.resolution, int) or isinstance(self.resolution, bool) or self.resolution < 1:
+            raise InputError(f"PipelineConfig.resolution: expected an integer factor >= 1, got {self.resolution!r}")
+        if self.downsample not in DOWNSAMPLE_MODES:
+            raise InputError(f"PipelineConfig.downsample: expected one of {DOWNSAMPLE_MODES}, got {self.downsample!r}")
+        if not isinstance(self.temporal_max_frames, int) or self.temporal_max_frames < 1:
+            raise InputError(f"PipelineConfig.temporal_max_frames: expected an integer >= 1, got {self.temporal_max_frames!r}")
+        for name in ("spatial_depth_sigma", "temporal_depth_tolerance", "upsample_depth_sigma"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"PipelineConfig.{name}: expected > 0, got {getattr(self, name)!r}")
+        bad = [o for o in self.outputs if o not in _OUTPUTS]
+        if bad:
+            raise InputError(f"PipelineConfig.outputs: unknown {bad}; expected a subset of {_OUTPUTS}")
+
+    @classmethod
+    def paper(cls, **overrides) -> "PipelineConfig":
+        """The paper's production path: half resolution, 1 slice x 6 steps per side with the
+        spatio-temporal noise, the 4x4 spatial filter and temporal reprojection."""
+        base = dict(gtao=dict(PRESETS["paper"]), resolution=2, spatial=True, temporal=True)
+        return cls(**{**base, **overrides})
+
+    @classmethod
+    def quality(cls, **overrides) -> "PipelineConfig":
+        """Full resolution "high" preset, no denoising needed."""
+        return cls(**{**dict(gtao=dict(PRESETS["high"])), **overrides})
+
+    def replace(self, **changes) -> "PipelineConfig":
+        return dataclasses.replace(self, **changes)
+
+
+class OcclusionPipeline(nn.Module):
+    """``nn.Module`` running a :class:`PipelineConfig` over :class:`~torchocc.GBuffer` batches.
+
+    ``forward(gbuffer, frame=None)`` returns a dict of tensors: ``"visibility" (B,1,H,W)`` and,
+    when asked and supported, ``"bent_normal" (B,3,H,W)`` and ``"multibounce" (B,3,H,W)``.
+    ``frame`` indexes the noise (defaults to an internal counter, advanced every call); the
+    temporal state lives in ``self.temporal`` and is cleared by :meth:`reset`.
+    """
+
+    def __init__(self, config: Optional[PipelineConfig] = None) -> None:
+        super().__init__()
+        self.config = config or PipelineConfig()
+        self.config.validate()
+        self.temporal = TemporalAccumulator(self.config.temporal_max_frames, self.config.temporal_depth_tolerance) \
+            if self.config.temporal else None
+        self.multibounce_stage = MultiBounce() if self.config.multibounce else None
+        self.stages: list[str] = []
+        self._frame = 0
+
+    def reset(self) -> None:
+        """Forget temporal history and restart the frame counter."""
+        if self.temporal is not None:
+            self.temporal.reset()
+        self._frame = 0
+
+    def plan(self, gbuffer: GBuffer) -> list[str]:
+        """The stages this config runs on this G-buffer, in order."""
+        cfg = self.config
+        stages = []
+        if cfg.resolution > 1:
+            stages.append("downsample")
+        stages.append("gtao")
+        if cfg.spatial:
+            stages.append("spatial")
+        if cfg.temporal:
+            if gbuffer.has_pose:
+                stages.append("temporal")
+            elif cfg.temporal_required:
+                raise InputError("OcclusionPipeline: temporal filtering was asked for but the GBuffer has no world_from_view")
+        if cfg.resolution > 1:
+            stages.append("upsample")
+        if self.multibounce_stage is not None and gbuffer.has_albedo and "multibounce" in cfg.outputs:
+            stages.append("multibounce")
+        return stages
+
+    def forward(self, gbuffer: GBuffer, frame=None, reset: Optional[torch.Tensor] = None) -> dict:
+        cfg = self.config
+        stages = self.plan(gbuffer)
+        self.stages = stages
+        if frame is None:
+            frame = self._frame
+        self._frame = (frame if isinstance(frame, int) else 0) + 1
+        want_bent = "bent_normal" in cfg.outputs
+        depth, normal, k = gbuffer.depth, gbuffer.normal, gbuffer.intrinsics
+        if "downsample" in stages:
+            depth, normal, k = downsample_gbuffer_tensors(depth, normal, k, cfg.resolution, cfg.downsample)
+        result = gtao(depth, normal, k, frame=frame, bent_normals=want_bent, clamp=False, **cfg.gtao)
+        channels = [result.visibility] + ([result.bent_normal] if want_bent else [])
+        values = torch.cat(channels, dim=1)
+        if "spatial" in stages:
+            shift = (frame if isinstance(frame, int) else 0) % 2
+            values = tile_filter(values, depth, normal, size=4, depth_sigma=cfg.spatial_depth_sigma,
+                                 normal_power=cfg.spatial_normal_power, shift=shift)
+        if "temporal" in stages:
+            pose = gbuffer.world_from_view
+            values = self.temporal(values, depth, k, pose, reset=reset)
+        if "upsample" in stages:
+            values = depth_aware_upsample(values, depth, gbuffer.depth, cfg.resolution, depth_sigma=cfg.upsample_depth_sigma)
+        visibility = values[:, :1].clamp(0.0, 1.0)
+        out = {}
+        if "visibility" in cfg.outputs or "multibounce" in cfg.outputs:
+            out["visibility"] = visibility
+        if want_bent:
+            bent = values[:, 1:4]
+            bent = bent / bent.norm(dim=1, keepdim=True).clamp_min(1e-12)
+            out["bent_normal"] = torch.where(bent.norm(dim=1, keepdim=True) > 0.5, bent, gbuffer.normal)
+        if "multibounce" in stages:
+            out["multibounce"] = self.multibounce_stage(visibility, gbuffer.albedo)
+        return out

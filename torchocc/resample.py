@@ -1,0 +1,180 @@
+"""Resolution and spatial-filter stages of the production path (paper §6 / SPEC §2 "Production
+path"): depth-aware downsample, the 4x4 edge-aware filter over the noise tile, and the
+depth-aware upsample back to full resolution.
+
+Why custom kernels and not ``kornia.filters.joint_bilateral_blur``: kornia's bilateral filters
+require odd, centred kernels, and a 4x4 noise tile is gathered exactly once only by an even
+4x4 window (any 4x4 window holds each of the 16 tile positions once; a 5x5 window double-counts
+9 of them, biasing toward those directions). The weights are those of a joint bilateral
+filter: a spatial term and a depth (and normal) similarity term.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from ._checks import InputError
+from .camera import scale_intrinsics, valid_depth
+
+__all__ = ["DOWNSAMPLE_MODES", "downsample_gbuffer_tensors", "tile_filter", "depth_aware_upsample"]
+
+DOWNSAMPLE_MODES = ("nearest", "mean_inv", "min", "max")
+
+
+def _blocks(x: torch.Tensor, factor: int) -> torch.Tensor:
+    """(B,C,H,W) -> (B,C,h,w,factor*factor) blocks (cropping rows/columns that do not fill a block)."""
+    b, c, h, w = x.shape
+    hh, ww = h // factor, w // factor
+    x = x[:, :, : hh * factor, : ww * factor]
+    x = x.reshape(b, c, hh, factor, ww, factor).permute(0, 1, 2, 4, 3, 5)
+    return x.reshape(b, c, hh, ww, factor * factor)
+
+
+def downsample_gbuffer_tensors(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, factor: int, mode: str = "mean_inv"):
+    """Downsample depth, normals and intrinsics by an integer ``factor``.
+
+    Modes (compared against the mesh ground truth in ``scripts/pipeline_report.py``):
+
+    * ``nearest``: the texel nearest each low-resolution pixel centre (its top-left for even
+      factors); the intrinsics are shifted so that texel's position is exact.
+    * ``mean_inv``: the mean of ``1/z`` over the block's surface texels (planes stay exact at
+      the block centre) and the normalised mean normal; background only when the block has none.
+    * ``min`` / ``max``: the nearest / farthest texel of each block (and its normal), placed at
+      the block centre (an error of up to half a full-resolution pixel).
+
+    Returns ``(depth, normal, intrinsics)`` at ``(H // factor, W // factor)``.
+    """
+    if mode not in DOWNSAMPLE_MODES:
+        raise InputError(f"downsample: expected one of {DOWNSAMPLE_MODES}, got {mode!r}")
+    if not isinstance(factor, int) or factor < 1:
+        raise InputError(f"resolution factor: expected an integer >= 1, got {factor!r}")
+    if factor == 1:
+        return depth, normal, intrinsics
+    k_low = scale_intrinsics(intrinsics, factor)
+    if mode == "nearest":
+        o = (factor - 1) // 2  # texel index within the block nearest its centre
+        d = depth[:, :, o::factor, o::factor][:, :, : depth.shape[2] // factor, : depth.shape[3] // factor]
+        n = normal[:, :, o::factor, o::factor][:, :, : d.shape[2], : d.shape[3]]
+        # the chosen texel sits at u = j*factor + o (full res) = j + (o + 0.5)/factor - 0.5 (low res)
+        shift = (o + 0.5) / factor - 0.5
+        k_low = k_low.clone()
+        k_low[..., 0, 2] = k_low[..., 0, 2] - shift
+        k_low[..., 1, 2] = k_low[..., 1, 2] - shift
+        return d.contiguous(), n.contiguous(), k_low
+    valid = valid_depth(depth)
+    z = torch.where(valid, depth, torch.zeros_like(depth))
+    zb = _blocks(z, factor)
+    vb = _blocks(valid.to(depth.dtype), factor)
+    nb = _blocks(normal, factor)
+    any_valid = vb.sum(-1) > 0
+    if mode == "mean_inv":
+        inv = torch.where(vb > 0, 1.0 / torch.where(vb > 0, zb, torch.ones_like(zb)), torch.zeros_like(zb))
+        mean_inv = inv.sum(-1) / vb.sum(-1).clamp_min(1)
+        d = torch.where(any_valid, 1.0 / mean_inv.clamp_min(1e-30), torch.zeros_like(mean_inv))
+        n = (nb * vb).sum(-1)
+        n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        return d, n, k_low
+    big = torch.finfo(depth.dtype).max
+    key = torch.where(vb > 0, zb, torch.full_like(zb, big if mode == "min" else -1.0))
+    idx = key.argmin(-1, keepdim=True) if mode == "min" else key.argmax(-1, keepdim=True)
+    d = torch.gather(zb, -1, idx)[..., 0]
+    d = torch.where(any_valid, d, torch.zeros_like(d))
+    n = torch.gather(nb, -1, idx.expand(-1, 3, -1, -1, -1))[..., 0]
+    return d, n, k_low
+
+
+def tile_filter(
+    values: torch.Tensor,
+    depth: torch.Tensor,
+    normal: torch.Tensor | None = None,
+    *,
+    size: int = 4,
+    depth_sigma: float = 0.02,
+    normal_power: float = 8.0,
+    shift: int = 0,
+) -> torch.Tensor:
+    """Edge-aware ``size x size`` average (joint bilateral with depth and normal guidance).
+
+    Each output pixel averages the ``size x size`` window starting ``size//2 - shift`` pixels up
+    and left of it (``shift`` alternates the window's placement, as the paper does every other
+    frame). Weights: ``exp(-(Δz / (depth_sigma z))^2) * max(n·n', 0)^normal_power``; pixels off
+    the image or on background get weight 0. ``values`` is ``(B,C,H,W)``.
+    """
+    b, c, h, w = values.shape
+    valid = valid_depth(depth)
+    z = torch.where(valid, depth, torch.zeros_like(depth))
+    lo = size // 2 - shift
+    hi = size - 1 - lo
+    pad = (lo, hi, lo, hi)
+    vp = F.pad(values, pad)
+    zp = F.pad(z, pad)
+    okp = F.pad(valid.to(values.dtype), pad)
+    np_ = F.pad(normal, pad) if normal is not None else None
+    acc = torch.zeros_like(values)
+    wsum = torch.zeros_like(z)
+    inv_scale = 1.0 / (depth_sigma * z.clamp_min(1e-12))
+    for dy in range(size):
+        for dx in range(size):
+            zs = zp[:, :, dy : dy + h, dx : dx + w]
+            wgt = okp[:, :, dy : dy + h, dx : dx + w] * torch.exp(-((zs - z) * inv_scale) ** 2)
+            if np_ is not None:
+                ns = np_[:, :, dy : dy + h, dx : dx + w]
+                wgt = wgt * (normal * ns).sum(1, keepdim=True).clamp_min(0.0) ** normal_power
+            acc = acc + wgt * vp[:, :, dy : dy + h, dx : dx + w]
+            wsum = wsum + wgt
+    out = acc / wsum.clamp_min(1e-12)
+    return torch.where((wsum > 1e-12) & valid, out, values)
+
+
+def depth_aware_upsample(
+    values: torch.Tensor,
+    depth_low: torch.Tensor,
+    depth_full: torch.Tensor,
+    factor: int,
+    *,
+    depth_sigma: float = 0.05,
+) -> torch.Tensor:
+    """Upsample ``(B,C,h,w)`` low-resolution values to the full-resolution depth's size.
+
+    Each full-resolution pixel blends its 2x2 nearest low-resolution pixels with bilinear
+    weights times a depth similarity ``exp(-(Δz / (depth_sigma z))^2)``; where all four differ
+    in depth (a thin feature lost by the downsample) it takes the closest-depth one.
+    """
+    if factor == 1:
+        return values
+    b, c, h, w = values.shape
+    H, W = depth_full.shape[2], depth_full.shape[3]
+    dtype, device = values.dtype, values.device
+    # low-resolution coordinates of the full-resolution pixel centres
+    u = (torch.arange(W, device=device, dtype=dtype) + 0.5) / factor - 0.5
+    v = (torch.arange(H, device=device, dtype=dtype) + 0.5) / factor - 0.5
+    u = u.clamp(0, w - 1)
+    v = v.clamp(0, h - 1)
+    x0 = torch.floor(u).clamp(max=max(w - 2, 0)).long()
+    y0 = torch.floor(v).clamp(max=max(h - 2, 0)).long()
+    fx = (u - x0.to(dtype)).view(1, 1, 1, W)
+    fy = (v - y0.to(dtype)).view(1, 1, H, 1)
+    x1 = (x0 + 1).clamp(max=w - 1)
+    y1 = (y0 + 1).clamp(max=h - 1)
+    zf = torch.where(valid_depth(depth_full), depth_full, torch.zeros_like(depth_full))
+    zl = torch.where(valid_depth(depth_low), depth_low, torch.zeros_like(depth_low))
+    acc = torch.zeros(b, c, H, W, dtype=dtype, device=device)
+    wsum = torch.zeros(b, 1, H, W, dtype=dtype, device=device)
+    best = torch.zeros(b, c, H, W, dtype=dtype, device=device)
+    best_err = torch.full((b, 1, H, W), float("inf"), dtype=dtype, device=device)
+    for yi, wy in ((y0, 1 - fy), (y1, fy)):
+        for xi, wx in ((x0, 1 - fx), (x1, fx)):
+            vals = values[:, :, yi][:, :, :, xi]
+            zs = zl[:, :, yi][:, :, :, xi]
+            rel = (zs - zf).abs() / zf.clamp_min(1e-12)
+            wgt = wx * wy * torch.exp(-(rel / depth_sigma) ** 2) * (zs > 0).to(dtype)
+            acc = acc + wgt * vals
+            wsum = wsum + wgt
+            closer = (rel < best_err) & (zs > 0)
+            best = torch.where(closer, vals, best)
+            best_err = torch.where(closer, rel, best_err)
+    out = torch.where(wsum > 1e-6, acc / wsum.clamp_min(1e-12), best)
+    # background pixels: plain bilinear (their value is 1 for visibility anyway)
+    bilinear = F.interpolate(values, size=(H, W), mode="bilinear", align_corners=False)
+    return torch.where(zf > 0, out, bilinear)

@@ -1,0 +1,153 @@
+"""Temporal accumulation with reprojection (paper §6: 16 spatial x 6 temporal = 96 directions).
+
+The previous frame's accumulated visibility is reprojected into the current frame through the
+current depth, both poses and the intrinsics (kornia's ``transform_points`` and
+``project_points``), sampled with ``kornia.geometry.transform.remap``, and blended by a running
+average whose length is capped at ``max_frames``. kornia returns no validity mask for such
+warps (notes/ecosystem.md §1.7), so one is built here: the reprojected point must be in front
+of the previous camera, inside its image, on a surface there, and at a consistent depth;
+rejected pixels (disocclusions) restart their history instead of being smeared.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+import torch.nn as nn
+
+from ._checks import InputError
+from .camera import pixel_rays, valid_depth
+
+__all__ = ["TemporalAccumulator", "reproject"]
+
+
+def reproject(
+    depth: torch.Tensor,
+    intrinsics: torch.Tensor,
+    world_from_view: torch.Tensor,
+    prev_world_from_view: torch.Tensor,
+    prev_intrinsics: torch.Tensor,
+    prev_height: int,
+    prev_width: int,
+):
+    """Where each current pixel's surface point lands in the previous view.
+
+    Returns ``(u, v, z_prev, in_front)``, each ``(B,1,H,W)``: pixel coordinates in the previous
+    image, the point's depth in the previous view, and whether it is in front of that camera.
+    """
+    from kornia.geometry import project_points, transform_points
+
+    b, _, h, w = depth.shape
+    valid = valid_depth(depth)
+    z = torch.where(valid, depth, torch.ones_like(depth))
+    points = (pixel_rays(intrinsics, h, w) * z).permute(0, 2, 3, 1).reshape(b, h * w, 3)
+    prev_from_cur = torch.linalg.inv(prev_world_from_view) @ world_from_view
+    in_prev = transform_points(prev_from_cur, points)  # (B, HW, 3)
+    z_prev = in_prev[..., 2]
+    in_front = z_prev > 1e-6
+    safe = torch.where(in_front[..., None], in_prev, torch.ones_like(in_prev))
+    uv = project_points(safe, prev_intrinsics[:, None].expand(b, h * w, 3, 3))
+    u = uv[..., 0].reshape(b, 1, h, w)
+    v = uv[..., 1].reshape(b, 1, h, w)
+    return u, v, z_prev.reshape(b, 1, h, w), (in_front.reshape(b, 1, h, w) & valid)
+
+
+class TemporalAccumulator(nn.Module):
+    """Stateful running average of per-pixel visibility across frames, with reprojection.
+
+    State (buffers, so ``.to()`` moves it; ``reset()`` clears it): the accumulated
+    ``history (B,C,H,W)``, its ``depth (B,1,H,W)``, ``pose (B,4,4)``, ``intrinsics (B,3,3)`` and
+    per-pixel sample ``count (B,1,H,W)``. Each batch element is its own sequence.
+
+    Args:
+        max_frames: cap of the running average (24 = the paper's noise cycle).
+        depth_tolerance: relative depth difference above which a reprojected sample is rejected.
+        cut_translation: camera translation (scene units) between frames treated as a cut.
+        cut_rotation_deg: camera rotation between frames treated as a cut.
+    """
+
+    def __init__(self, max_frames: int = 24, depth_tolerance: float = 0.02, cut_translation: float = math.inf,
+                 cut_rotation_deg: float = 30.0) -> None:
+        super().__init__()
+        if not isinstance(max_frames, int) or max_frames < 1:
+            raise InputError(f"max_frames: expected an integer >= 1, got {max_frames!r}")
+        if not depth_tolerance > 0:
+            raise InputError(f"depth_tolerance: expected > 0, got {depth_tolerance!r}")
+        self.max_frames = max_frames
+        self.depth_tolerance = depth_tolerance
+        self.cut_translation = cut_translation
+        self.cut_rotation_deg = cut_rotation_deg
+        for name in ("history", "depth", "pose", "intrinsics", "count"):
+            self.register_buffer(name, None, persistent=False)
+
+    @property
+    def has_history(self) -> bool:
+        return self.history is not None
+
+    def reset(self) -> None:
+        """Forget all history."""
+        self.history = self.depth = self.pose = self.intrinsics = self.count = None
+
+    def extra_repr(self) -> str:
+        return f"max_frames={self.max_frames}, depth_tolerance={self.depth_tolerance}"
+
+    def _cuts(self, pose: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: elements whose camera jumped since the last frame."""
+        rel = torch.linalg.inv(self.pose) @ pose
+        trans = rel[:, :3, 3].norm(dim=1)
+        cos = ((rel[:, 0, 0] + rel[:, 1, 1] + rel[:, 2, 2] - 1) / 2).clamp(-1, 1)
+        angle = torch.rad2deg(torch.acos(cos))
+        return (trans > self.cut_translation) | (angle > self.cut_rotation_deg)
+
+    def forward(
+        self,
+        values: torch.Tensor,
+        depth: torch.Tensor,
+        intrinsics: torch.Tensor,
+        world_from_view: Optional[torch.Tensor],
+        reset: Optional[torch.Tensor] = None,
+    ) -> torch.Tensor:
+        """Blend ``values (B,C,H,W)`` into the history and return the accumulated values.
+
+        ``reset`` (``(B,)`` bool, optional) restarts the history of chosen batch elements (a
+        sequence whose previous frame was skipped, say).
+        """
+        if world_from_view is None:
+            raise InputError("TemporalAccumulator: world_from_view (camera poses) is required for temporal filtering")
+        b, c, h, w = values.shape
+        k = intrinsics if intrinsics.dim() == 3 else intrinsics.unsqueeze(0).expand(b, 3, 3)
+        pose = world_from_view.to(values.dtype)
+        k = k.to(values.dtype)
+        fresh = (
+            self.history is None
+            or self.history.shape != values.shape
+            or self.history.device != values.device
+        )
+        if fresh:
+            accumulated, count = values, torch.ones_like(depth, dtype=values.dtype)
+        else:
+            from kornia.geometry.transform import remap
+
+            u, v, z_pred, ok = reproject(depth.to(values.dtype), k, pose, self.pose, self.intrinsics, h, w)
+            hist = remap(self.history, u[:, 0], v[:, 0], mode="bilinear", padding_mode="border", align_corners=True)
+            hist_depth = remap(self.depth, u[:, 0], v[:, 0], mode="nearest", padding_mode="zeros", align_corners=True)
+            hist_count = remap(self.count, u[:, 0], v[:, 0], mode="nearest", padding_mode="zeros", align_corners=True)
+            inside = (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)
+            consistent = (hist_depth - z_pred).abs() <= self.depth_tolerance * z_pred.abs()
+            ok = ok & inside & (hist_depth > 0) & consistent
+            cut = self._cuts(pose)
+            if reset is not None:
+                cut = cut | reset.to(cut.device)
+            ok = ok & ~cut.view(b, 1, 1, 1)
+            count = torch.where(ok, (hist_count + 1).clamp(max=self.max_frames), torch.ones_like(hist_count))
+            prev = torch.where(ok, hist, values)
+            accumulated = prev + (values - prev) / count
+        valid = valid_depth(depth)
+        self.history = accumulated.detach()
+        self.depth = torch.where(valid, depth, torch.zeros_like(depth)).to(values.dtype).detach()
+        self.pose = pose.detach().clone()
+        self.intrinsics = k.detach().clone()
+        self.count = count.detach()
+        return accumulated
