@@ -61,7 +61,7 @@ def tune(frames, radii, base: dict, log) -> tuple[dict, list]:
     best_score = score(best)
     grids = [
         {"falloff": [0.0, 0.2, 0.4, 0.6, 0.8, 1.0], "radius_scale": [0.8, 1.0, 1.2, 1.457, 1.7, 2.0]},
-        {"thickness": [0.0, 0.05, 0.15, 0.3, 0.5]},
+        {"thickness": [0.0, 0.2, 0.5, 0.8, 0.95]},
         {"falloff_shape": ["linear", "smooth"]},
         {"depth_sampling": ["nearest", "bilinear", "bilinear_inv"]},
         {"step_power": [1.0, 1.5, 2.0, 2.5]},
@@ -98,7 +98,7 @@ def main() -> None:
     tuning = load_frames(scenes.procedural_names(), width, height, spp=args.spp, seed=5)
     held_out = load_frames([n for n in scenes.names() if n.startswith("mesh:")], width, height, spp=args.spp, seed=5)
     base = dict(PRESETS["high"], falloff=0.3, radius_scale=1.0, thickness=0.0, falloff_shape="linear",
-                depth_sampling="bilinear_inv", step_power=2.0)
+                depth_sampling="bilinear_inv", step_power=2.0)  # the starting point ("untuned" row)
     log("tuning on the procedural scenes (mean MAE over scenes and radii):")
     best, history = tune(tuning, radii, base, log)
     defaults = {k: best[k] for k in ("falloff", "radius_scale", "thickness", "falloff_shape", "depth_sampling", "step_power")}
@@ -116,7 +116,7 @@ def main() -> None:
         add(f"{preset}", **{**defaults, **popts})
     add("high, uniform weighting", **{**defaults, **PRESETS["high"], "weighting": "uniform"})
     add("high, thickness 0", **{**defaults, **PRESETS["high"], "thickness": 0.0})
-    add("high, thickness 0.3", **{**defaults, **PRESETS["high"], "thickness": 0.3})
+    add("high, thickness 0.8", **{**defaults, **PRESETS["high"], "thickness": 0.8})
     add("high, untuned (falloff 0.3, scale 1, thickness 0)", **base)
     add("high, XeGTAO defaults", **{**PRESETS["high"], "radius_scale": XEGTAO["radius_scale"], "falloff": XEGTAO["falloff"],
                                     "step_power": XEGTAO["step_power"], "final_power": XEGTAO["final_power"]})

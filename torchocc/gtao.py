@@ -64,6 +64,15 @@ class GTAOResult:
     bent_normal: Optional[torch.Tensor] = None
 
 
+# Defaults chosen by minimising the mean MAE against the Embree mesh ground truth over the six
+# procedural scenes at radii 0.5 and 1.0 (coordinate search, as XeGTAO auto-tuned; the meshes of
+# ../shared/meshes held out): `python scripts/gtao_vs_raytraced.py`, docs/results/gtao_vs_raytraced.md.
+# A short linear falloff (the last 20% of the radius) with a search radius 1.2x the AO radius,
+# evenly spaced steps (power 1 edged out XeGTAO's quadratic spacing) and no thickness heuristic
+# (its step-invariant form did not lower the mean error).
+DEFAULTS: dict = dict(falloff=0.2, thickness=0.0, radius_scale=1.2, step_power=1.0, depth_sampling="bilinear_inv",
+                      falloff_shape="linear")
+
 # Named presets: slices x steps per side. "paper" is the paper's production setting (1 slice,
 # 6 steps per side, spatio-temporal noise; meant for half resolution + denoising, XeGTAO README).
 PRESETS: dict[str, dict] = {
@@ -215,8 +224,8 @@ def _validate_options(slices, steps, radius, falloff, thickness, weighting, nois
         raise InputError(f"radius: expected a number >= 0 (math.inf allowed), got {radius!r}")
     if not (0.0 <= falloff <= 1.0):
         raise InputError(f"falloff: expected a fraction of the radius in [0, 1], got {falloff!r}")
-    if not (0.0 <= thickness <= 1.0):
-        raise InputError(f"thickness: expected a blend factor in [0, 1], got {thickness!r}")
+    if not (0.0 <= thickness < 1.0):
+        raise InputError(f"thickness: expected a blend factor in [0, 1), got {thickness!r}")
     if weighting not in WEIGHTING:
         raise InputError(f"weighting: expected one of {WEIGHTING}, got {weighting!r}")
     if noise not in NOISE:
@@ -241,16 +250,16 @@ def gtao(
     radius: float = 1.0,
     slices: int = 4,
     steps: Union[int, str] = 8,
-    falloff: float = 0.3,
-    thickness: float = 0.0,
+    falloff: float = DEFAULTS["falloff"],
+    thickness: float = DEFAULTS["thickness"],
     weighting: str = "cosine",
     noise: str = "none",
     frame: Union[int, torch.Tensor] = 0,
     max_radius_px: float = 256.0,
     bent_normals: bool = False,
-    depth_sampling: str = "bilinear_inv",
-    step_power: float = 2.0,
-    radius_scale: float = 1.0,
+    depth_sampling: str = DEFAULTS["depth_sampling"],
+    step_power: float = DEFAULTS["step_power"],
+    radius_scale: float = DEFAULTS["radius_scale"],
     falloff_shape: str = "linear",
     clamp: bool = True,
 ) -> GTAOResult:
@@ -266,8 +275,9 @@ def gtao(
         steps: samples per side of each slice, or ``"all"`` for every pixel along the slice.
         falloff: fraction of ``radius`` over which a sample's weight fades to 0 (0 = hard cut);
             faded samples blend toward the tangent-plane horizon (XeGTAO's choice).
-        thickness: paper §4.3 heuristic: 0 = pure heightfield; otherwise a horizon relaxes by
-            this blend factor toward each sample below it.
+        thickness: paper §4.3 heuristic: 0 = pure heightfield; otherwise a horizon relaxes
+            toward the samples below it, by this fraction of the gap per search radius of
+            samples (per screen distance, so the result does not depend on the step count).
         weighting: ``"cosine"`` (the paper) or ``"uniform"`` (HBAO-style baseline).
         noise: ``"none"``, ``"paper"`` (4x4 tile + temporal rotations/offsets by ``frame``) or
             ``"r2"`` (the same 16 strata filled by the R2 sequence over frames).
@@ -399,6 +409,13 @@ def _gtao_impl(
             low = low_pos if sign > 0 else low_neg
             horizon = low
             border = _border_distance(u_pix, v_pix, du, dv, w, h, tiny)
+            if thickness > 0:
+                # The horizon relaxes per screen distance, not per sample, so the heuristic means
+                # the same at any step count: over one full search radius of samples below it,
+                # the horizon closes `thickness` of its gap to them.
+                reach_px = border if infinite else (radius * px_per_unit / z_safe).clamp(min=1.0, max=max_radius_px)
+                log_keep = math.log1p(-thickness) / reach_px.clamp_min(1.0)
+                prev_px = torch.zeros_like(z)
             for j in range(step_count):
                 # ---- sample position (Algorithm 1, lines 12-16)
                 if steps == "all":
@@ -427,11 +444,14 @@ def _gtao_impl(
                     else:
                         weight = (delta_len <= reach_iz).to(dtype)
                     cos_s = low + weight * (cos_s - low)
+                    inside = inside & (weight > 0)  # beyond the radius: no occluder, no relaxation
                 inside = inside & hit
                 cos_s = torch.where(inside, cos_s, low)
                 # ---- horizon update (line 17) with the thickness heuristic of §4.3
                 if thickness > 0:
-                    relaxed = horizon + thickness * (cos_s - horizon)
+                    blend = 1.0 - torch.exp(log_keep * (dist_px - prev_px).clamp_min(0.0))
+                    prev_px = dist_px
+                    relaxed = horizon + blend * (cos_s - horizon)
                     updated = torch.where(cos_s > horizon, cos_s, relaxed)
                     horizon = torch.where(inside, torch.maximum(updated, low), horizon)
                 else:
@@ -496,15 +516,15 @@ class GTAO(nn.Module):
         radius: float = 1.0,
         slices: int = 4,
         steps: Union[int, str] = 8,
-        falloff: float = 0.3,
-        thickness: float = 0.0,
+        falloff: float = DEFAULTS["falloff"],
+        thickness: float = DEFAULTS["thickness"],
         weighting: str = "cosine",
         noise: str = "none",
         max_radius_px: float = 256.0,
         bent_normals: bool = False,
-        depth_sampling: str = "bilinear_inv",
-        step_power: float = 2.0,
-        radius_scale: float = 1.0,
+        depth_sampling: str = DEFAULTS["depth_sampling"],
+        step_power: float = DEFAULTS["step_power"],
+        radius_scale: float = DEFAULTS["radius_scale"],
         falloff_shape: str = "linear",
     ) -> None:
         super().__init__()

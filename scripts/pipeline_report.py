@@ -1,0 +1,194 @@
+"""What each stage of the paper's production path buys: error, flicker, ghosting and time.
+
+    python scripts/pipeline_report.py --out docs/results          # ~15 min on 2 cores
+    python scripts/pipeline_report.py --quick --out /tmp/pipe      # smoke run
+
+On each procedural scene's camera path (32 frames by default), against the Embree ground
+truth of every frame (radius 1, the default): the paper configuration (half resolution,
+1 slice x 6 steps, paper noise) with nothing / spatial only / temporal only / both, and the
+full-resolution "high" preset without temporal. Reports MAE after k frames, flicker (mean
+|V_t - V_{t-1}| on pixels that stay visible, after reprojection), ghosting (MAE on pixels
+disoccluded in that frame), the downsample modes, and time per frame at 1920x1080.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import torch
+
+from torchocc import OcclusionPipeline, PipelineConfig, scenes
+from torchocc.evaluation import load_frame
+from torchocc.metrics import error_metrics
+from torchocc.temporal import reproject
+
+RADIUS = 1.0
+
+
+def configs() -> dict:
+    paper = dict(gtao=dict(slices=1, steps=6, noise="paper", radius=RADIUS), resolution=2, outputs=("visibility",))
+    return {
+        "paper: nothing": PipelineConfig(**paper),
+        "paper: spatial": PipelineConfig(**paper, spatial=True),
+        "paper: temporal": PipelineConfig(**paper, temporal=True),
+        "paper: spatial + temporal": PipelineConfig(**paper, spatial=True, temporal=True),
+        "r2 noise: spatial + temporal": PipelineConfig(**{**paper, "gtao": dict(slices=1, steps=6, noise="r2", radius=RADIUS)},
+                                                       spatial=True, temporal=True),
+        "high, full resolution": PipelineConfig(gtao=dict(slices=4, steps=8, radius=RADIUS), outputs=("visibility",)),
+    }
+
+
+def warp_previous(prev_values, prev_frame, cur_frame, tolerance=0.02):
+    """Previous output reprojected into the current frame, and the mask of pixels that stayed visible."""
+    from kornia.geometry.transform import remap
+
+    g, p = cur_frame.gbuffer, prev_frame.gbuffer
+    u, v, z_pred, ok = reproject(g.depth, g.intrinsics, g.world_from_view, p.world_from_view, p.intrinsics, p.height, p.width)
+    warped = remap(prev_values, u[:, 0], v[:, 0], mode="bilinear", padding_mode="zeros", align_corners=True)
+    prev_depth = remap(p.depth, u[:, 0], v[:, 0], mode="nearest", padding_mode="zeros", align_corners=True)
+    inside = (u >= 0) & (u <= p.width - 1) & (v >= 0) & (v <= p.height - 1)
+    stayed = ok & inside & (prev_depth > 0) & ((prev_depth - z_pred).abs() <= tolerance * z_pred)
+    return warped, stayed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="docs/results")
+    parser.add_argument("--size", default="160x120")
+    parser.add_argument("--frames", type=int, default=32)
+    parser.add_argument("--spp", type=int, default=128)
+    parser.add_argument("--timing-size", default="1920x1080")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    if args.quick:
+        args.size, args.frames, args.spp, args.timing_size, args.repeats = "48x36", 8, 16, "128x96", 1
+    width, height = (int(v) for v in args.size.split("x"))
+    torch.set_grad_enabled(False)
+    checkpoints = [k for k in (1, 6, 24, 32) if k <= args.frames]
+    names = scenes.procedural_names()
+    sequences = {}
+    for name in names:
+        sequences[name] = [load_frame(name, width, height, f, spp=args.spp, seed=21) for f in range(args.frames)]
+        for fr in sequences[name]:
+            fr.reference(RADIUS)
+        print(f"ground truth {name}: {args.frames} frames", flush=True)
+
+    results = {}
+    for label, cfg in configs().items():
+        per_scene = {}
+        for name, frames in sequences.items():
+            pipe = OcclusionPipeline(cfg)
+            maes, flicker, ghost, prev = [], [], [], None
+            for t, fr in enumerate(frames):
+                vis = pipe(fr.gbuffer, frame=t)["visibility"]
+                maes.append(error_metrics(vis, fr.reference(RADIUS), fr.mask)["mae"])
+                if prev is not None:
+                    warped, stayed = warp_previous(prev[0], prev[1], fr)
+                    stay = stayed & fr.mask
+                    if stay.any():
+                        flicker.append(float((vis - warped)[stay].abs().mean()))
+                    new = fr.mask & ~stayed
+                    if new.sum() >= 10:
+                        ghost.append(error_metrics(vis, fr.reference(RADIUS), new)["mae"])
+                prev = (vis, fr)
+            per_scene[name] = {
+                "mae_at": {str(k): maes[k - 1] for k in checkpoints},
+                "mae_mean_from_6": statistics.mean(maes[5:]) if len(maes) > 5 else statistics.mean(maes),
+                "flicker": statistics.mean(flicker) if flicker else None,
+                "ghosting_mae": statistics.mean(ghost) if ghost else None,
+            }
+        results[label] = per_scene
+        print(f"{label}: done", flush=True)
+
+    # ground truth's own frame-to-frame change (Monte Carlo noise + real change): the flicker floor
+    floor = {}
+    for name, frames in sequences.items():
+        vals = []
+        for a, b in zip(frames[:-1], frames[1:]):
+            warped, stayed = warp_previous(a.reference(RADIUS), a, b)
+            stay = stayed & b.mask
+            vals.append(float((b.reference(RADIUS) - warped)[stay].abs().mean()))
+        floor[name] = statistics.mean(vals)
+
+    # downsample modes for the paper configuration (spatial + temporal), error after the last frame
+    downsample = {}
+    for mode in ("nearest", "mean_inv", "min", "max"):
+        cfg = configs()["paper: spatial + temporal"].replace(downsample=mode)
+        per = {}
+        for name, frames in sequences.items():
+            pipe = OcclusionPipeline(cfg)
+            for t, fr in enumerate(frames):
+                vis = pipe(fr.gbuffer, frame=t)["visibility"]
+            per[name] = error_metrics(vis, frames[-1].reference(RADIUS), frames[-1].mask)["mae"]
+        downsample[mode] = per
+        print(f"downsample {mode}: done", flush=True)
+
+    # time per frame
+    tw, th = (int(v) for v in args.timing_size.split("x"))
+    g, _ = scenes.render("spheres", tw, th)
+    timing = {}
+    for label, cfg in configs().items():
+        pipe = OcclusionPipeline(cfg)
+        pipe(g, frame=0)
+        times = []
+        for t in range(args.repeats):
+            start = time.perf_counter()
+            pipe(g, frame=t + 1)
+            times.append(time.perf_counter() - start)
+        timing[label] = {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times)}
+        print(f"timing {label}: {timing[label]['median_s'] * 1000:.0f} ms", flush=True)
+
+    report = {
+        "command": "python scripts/pipeline_report.py " + ("--quick " if args.quick else "") + f"--out {args.out}",
+        "machine": {"platform": platform.platform(), "threads": torch.get_num_threads(), "torch": torch.__version__},
+        "size": [width, height], "frames": args.frames, "spp": args.spp, "radius": RADIUS, "timing_size": [tw, th],
+        "results": results, "ground_truth_flicker": floor, "downsample": downsample, "timing": timing,
+    }
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "pipeline_report.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    md = markdown(report, names, checkpoints)
+    with open(os.path.join(args.out, "pipeline_report.md"), "w") as f:
+        f.write(md)
+    print(md)
+
+
+def _avg(values):
+    values = [v for v in values if v is not None]
+    return statistics.mean(values) if values else float("nan")
+
+
+def markdown(r: dict, names: list[str], checkpoints: list[int]) -> str:
+    lines = [f"Command: `{r['command']}`; {r['size'][0]}x{r['size'][1]}, {r['frames']} frames per camera path, ground truth "
+             f"{r['spp']} rays/px at radius {r['radius']}; machine {r['machine']['platform']}, {r['machine']['threads']} threads.", "",
+             "| configuration | " + " | ".join(f"MAE @{k}" for k in checkpoints) + " | flicker | ghosting MAE | time @"
+             + f"{r['timing_size'][0]}x{r['timing_size'][1]} |", "|---" * (len(checkpoints) + 4) + "|"]
+    for label, per in r["results"].items():
+        maes = [_avg([per[n]["mae_at"][str(k)] for n in names]) for k in checkpoints]
+        lines.append(f"| {label} | " + " | ".join(f"{m:.4f}" for m in maes)
+                     + f" | {_avg([per[n]['flicker'] for n in names]):.4f} | {_avg([per[n]['ghosting_mae'] for n in names]):.4f} | "
+                     + f"{r['timing'][label]['median_s'] * 1000:.0f} ms |")
+    lines += ["", f"Ground truth's own frame-to-frame change (Monte Carlo noise floor of the flicker measure): "
+              f"{_avg(list(r['ground_truth_flicker'].values())):.4f}.", "",
+              f"**MAE after {checkpoints[-1]} frames per scene**", "",
+              "| configuration | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    last = str(checkpoints[-1])
+    for label, per in r["results"].items():
+        lines.append(f"| {label} | " + " | ".join(f"{per[n]['mae_at'][last]:.4f}" for n in names) + " |")
+    lines += ["", "**Depth downsample** (paper, spatial + temporal, MAE after the last frame)", "",
+              "| mode | " + " | ".join(names) + " | mean |", "|---" * (len(names) + 2) + "|"]
+    for mode, per in r["downsample"].items():
+        lines.append(f"| {mode} | " + " | ".join(f"{per[n]:.4f}" for n in names) + f" | {_avg(list(per.values())):.4f} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
