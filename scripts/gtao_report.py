@@ -50,8 +50,8 @@ def time_call(fn, repeats: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="docs/results")
-    parser.add_argument("--size", default="160x120", help="size for the error runs")
-    parser.add_argument("--spp", type=int, default=512, help="reference rays per pixel")
+    parser.add_argument("--size", default="96x72", help="size for the error runs")
+    parser.add_argument("--spp", type=int, default=256, help="reference rays per pixel")
     parser.add_argument("--radius", type=float, default=math.inf, help="radius of the error runs")
     parser.add_argument("--timing-radius", type=float, default=1.0)
     parser.add_argument("--timing-sizes", default="640x480,1920x1080")

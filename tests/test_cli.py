@@ -1,6 +1,7 @@
 import json
 
 import pytest
+import torch
 
 from conftest import needs_exr, needs_render
 
@@ -19,15 +20,17 @@ def test_render_scenes_writes_exr_and_previews(tmp_path):
         assert (tmp_path / scene / "frame_0000_normal.png").stat().st_size > 0
 
 
-def test_demo_runs_gtao(tmp_path):
+def test_demo_runs_the_demo_config_and_writes_sheets(tmp_path):
     from torchocc import cli, io
 
-    assert cli.main(["demo", "--out", str(tmp_path), "--size", "32x24", "--scenes", "plane", "corner", "--preset", "low"]) == 0
+    assert cli.main(["demo", "--out", str(tmp_path), "--size", "32x24", "--scenes", "plane", "corner"]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["scenes"]["plane"]["mean_visibility"] == pytest.approx(1.0, abs=2e-3)
-    assert summary["scenes"]["corner"]["mean_visibility"] < 0.99
-    layers = io.read_layers(tmp_path / "corner.exr", ("visibility", "bent_normal"))
-    assert layers["visibility"].shape == (1, 1, 24, 32)
+    assert summary["done"] == 2 and not summary["failed"]
+    plane = io.read_layers(tmp_path / "plane" / "frame_0000.exr", ("visibility", "bent_normal", "multibounce"))
+    assert torch.allclose(plane["visibility"], torch.ones(1, 1, 24, 32), atol=2e-3)
+    corner = io.read_layers(tmp_path / "corner" / "frame_0000.exr", ("visibility",))
+    assert float(corner["visibility"].mean()) < 0.99
+    assert (tmp_path / "corner" / "frame_0000_sheet.png").stat().st_size > 0
 
 
 def test_bad_arguments():

@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import time
 from pathlib import Path
 
 
@@ -51,34 +49,135 @@ def cmd_render_scenes(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    """Render the built-in scenes, run GTAO on them and write EXRs plus previews."""
-    import torch
+def _config_path(name: str) -> Path | None:
+    """``configs/NAME.yaml`` of the checkout (editable installs), if present."""
+    p = Path(__file__).resolve().parent.parent / "configs" / f"{name}.yaml"
+    return p if p.is_file() else None
 
-    from . import io, scenes
-    from .gtao import GTAO
+
+# Used when the package is installed without the checkout's configs/ folder; mirrors configs/demo.yaml.
+_DEMO_FALLBACK = {"gtao": {"preset": "high", "radius": 1.0}, "outputs": ["visibility", "bent_normal", "multibounce"],
+                  "previews": True}
+
+
+def _distributed():
+    """(rank, world_size, initialised) under torchrun; (0, 1, False) otherwise."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world <= 1:
+        return 0, 1, False
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        backend = "nccl" if os.environ.get("TORCHOCC_DEVICE", "cpu").startswith("cuda") else "gloo"
+        dist.init_process_group(backend=backend)
+    return rank, world, True
+
+
+def _merge(summaries: list[dict]) -> dict:
+    merged = {"frames": 0, "done": 0, "skipped": 0, "failed": [], "compute_seconds": 0.0, "seconds": 0.0}
+    for s in summaries:
+        for k in ("frames", "done", "skipped"):
+            merged[k] += s[k]
+        merged["failed"].extend(s["failed"])
+        merged["compute_seconds"] += s["compute_seconds"]
+        merged["seconds"] = max(merged["seconds"], s["seconds"])
+    merged["seconds_per_frame"] = merged["compute_seconds"] / max(merged["done"], 1)
+    merged["config_hash"] = summaries[0]["config_hash"]
+    merged["ranks"] = [{k: s[k] for k in ("frames", "done", "skipped", "sequences")} for s in summaries]
+    return merged
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .batch import discover, run_batch, shard, write_summary
+    from .config import ConfigError, load_config
+
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"torchocc run: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    os.environ["TORCHOCC_DEVICE"] = args.device
+    rank, world, dist_on = _distributed()
+    if not args.input:
+        print("torchocc run: give at least one --input (a folder, a glob or scene:NAME)", file=sys.stderr)
+        return 2
+    try:
+        sequences = discover(args.input, out, scene_frames=args.scene_frames, scene_size=args.scene_size)
+    except ValueError as exc:
+        print(f"torchocc run: {exc}", file=sys.stderr)
+        return 2
+    mine = shard(sequences, rank, world)
+    if rank == 0:
+        import yaml
+
+        from .io import atomic_write_bytes
+
+        atomic_write_bytes(out / "config.resolved.yaml", yaml.safe_dump(
+            {"source": str(args.config), "config_hash": config.hash(), **config.resolved()}, sort_keys=False).encode())
+    summary = {}
+    interrupted = False
+    try:
+        summary = run_batch(config, mine, device=args.device, batch=args.batch, resume=args.resume,
+                            progress=None if args.progress is None else args.progress)
+    except KeyboardInterrupt:
+        interrupted = True
+        print("torchocc run: interrupted; finished frames are complete, rerun with --resume", file=sys.stderr)
+    summary.setdefault("frames", sum(len(s.frames) for s in mine))
+    summary["sequences"] = [s.name for s in mine]
+    summary["rank"], summary["world_size"] = rank, world
+    if interrupted:
+        summary["interrupted"] = True
+        return 130
+    if dist_on:
+        import torch.distributed as dist
+
+        gathered = [None] * world
+        dist.all_gather_object(gathered, summary)
+        write_summary(out / f"summary.rank{rank}.json", summary)
+        if rank == 0:
+            merged = _merge(gathered)
+            merged["world_size"] = world
+            write_summary(out / "summary.json", merged)
+        failed = sum(len(s["failed"]) for s in gathered)
+        dist.barrier()
+        dist.destroy_process_group()
+    else:
+        write_summary(out / "summary.json", summary)
+        failed = len(summary["failed"])
+    if rank == 0:
+        print(f"torchocc run: {summary['done']} done, {summary['skipped']} skipped, {len(summary['failed'])} failed"
+              + (f" on rank 0 of {world}" if world > 1 else "") + f"; outputs in {out}")
+        for f in summary["failed"]:
+            print(f"  failed: {f['source']} ({f['reason']})", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Render the built-in scenes, run configs/demo.yaml on them, write outputs and comparison sheets."""
+    from . import scenes
+    from .batch import FrameItem, Sequence, run_batch, write_summary
+    from .config import config_from_dict, load_config
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    path = _config_path("demo")
+    config = load_config(path) if path else config_from_dict(_DEMO_FALLBACK, "<built-in demo config>")
     width, height = args.size
-    module = GTAO.preset(args.preset, radius=args.radius, bent_normals=True)
-    summary = {"preset": args.preset, "radius": args.radius, "size": [width, height], "scenes": {}}
-    for name in _scene_list(args.scenes):
+    names = _scene_list(args.scenes)
+    sequences = [Sequence(n.replace(":", "_"), [FrameItem(n.replace(":", "_"), 0, f"scene:{n}", out / n.replace(":", "_") / "frame_0000.exr",
+                                                           (width, height))]) for n in names]
+    summary = run_batch(config, sequences, batch=1, progress=False)
+    write_summary(out / "summary.json", summary)
+    from .sheets import comparison_sheet
+
+    for name in names:
         tag = name.replace(":", "_")
-        gbuffer, _ = scenes.render(name, width, height)
-        start = time.perf_counter()
-        with torch.no_grad():
-            result = module(gbuffer.depth, gbuffer.normal, gbuffer.intrinsics)
-        seconds = time.perf_counter() - start
-        outputs = {"visibility": result.visibility, "bent_normal": result.bent_normal}
-        io.write_gbuffer(out / f"{tag}.exr", gbuffer, outputs=outputs)
-        io.write_previews(str(out / tag), gbuffer, outputs)
-        mean_vis = float(result.visibility[gbuffer.depth > 0].mean())
-        summary["scenes"][name] = {"seconds": round(seconds, 3), "mean_visibility": round(mean_vis, 4)}
-        print(f"{name:24s} GTAO {args.preset} {seconds * 1000:8.1f} ms   mean visibility {mean_vis:.3f}")
-    io.atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
-    print(f"outputs in {out}")
-    return 0
+        sheet = comparison_sheet(name, out / tag / "frame_0000.exr", width, height, ground_truth=not args.no_ground_truth)
+        print(f"{name:24s} {sheet}")
+    print(f"demo: {summary['done']} frames, {summary['seconds_per_frame'] * 1000:.0f} ms per frame; outputs in {out}")
+    return 1 if summary["failed"] else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -93,12 +192,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--previews-all", action="store_true", help="PNG previews for every frame, not only the first")
     p.set_defaults(func=cmd_render_scenes)
 
-    p = sub.add_parser("demo", help="render the built-in scenes and run GTAO on them")
+    p = sub.add_parser("run", help="run a YAML config over G-buffer EXR sequences or built-in scenes")
+    p.add_argument("config", help="YAML configuration (see configs/)")
+    p.add_argument("--input", action="append", default=[], help="folder, glob or scene:NAME (repeatable)")
+    p.add_argument("--out", default="out/run", help="output folder (default out/run)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
+    p.add_argument("--batch", type=int, default=1, help="sequences processed together on the device (default 1)")
+    p.add_argument("--resume", action="store_true", help="skip frames whose outputs exist and are complete")
+    p.add_argument("--scene-frames", type=int, default=8, help="frames rendered for each scene:NAME input (default 8)")
+    p.add_argument("--scene-size", type=_size, default=(320, 240), help="size of scene:NAME renders (default 320x240)")
+    p.add_argument("--progress", dest="progress", action="store_true", default=None, help="force the progress bar")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("demo", help="render the built-in scenes, run configs/demo.yaml, write comparison sheets")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--size", type=_size, default=(320, 240), help="WIDTHxHEIGHT (default 320x240)")
-    p.add_argument("--preset", default="high", help="GTAO preset (default high)")
-    p.add_argument("--radius", type=float, default=1.0, help="GTAO radius in scene units (default 1.0)")
     p.add_argument("--scenes", nargs="*", help="scene names (default: all)")
+    p.add_argument("--no-ground-truth", action="store_true", help="skip the Embree ground truth in the sheets")
     p.set_defaults(func=cmd_demo)
     return parser
 

@@ -413,6 +413,9 @@ def _pyrender_scene(name: str):
     return scene
 
 
+_GL_THREAD = None
+
+
 def render(
     name: str,
     width: int = 320,
@@ -425,8 +428,19 @@ def render(
     """Render scene ``name`` at ``frame`` of its camera path into a batch-1 G-buffer.
 
     Returns the G-buffer (depth, normals, albedo, roughness, intrinsics, ``world_from_view``) and
-    the scene's world-space :class:`SceneGeometry`.
+    the scene's world-space :class:`SceneGeometry`. Safe to call from any thread: an EGL context
+    and pyrender's GPU buffers belong to one thread, so all rendering runs on a dedicated one.
     """
+    global _GL_THREAD
+    _require("pyrender", "render")
+    if _GL_THREAD is None:
+        import concurrent.futures
+
+        _GL_THREAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="torchocc-gl")
+    return _GL_THREAD.submit(_render, name, width, height, frame, yfov_deg, dtype).result()
+
+
+def _render(name, width, height, frame, yfov_deg, dtype):
     pyrender = _require("pyrender", "render")
     d = _definition(name)
     yfov = math.radians(yfov_deg if yfov_deg is not None else d.camera.yfov_deg)

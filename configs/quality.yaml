@@ -1,0 +1,5 @@
+# Full resolution, "ultra" preset, no denoising needed.
+gtao:
+  preset: ultra
+  radius: 1.0
+outputs: [visibility, bent_normal, multibounce]

@@ -1,0 +1,6 @@
+# Highest quality (slow): 32 slices x 64 steps per side at full resolution.
+gtao:
+  preset: reference
+  radius: 1.0
+outputs: [visibility, bent_normal, multibounce]
+half_outputs: false

@@ -1,0 +1,195 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import ROOT, needs_exr, needs_render
+
+pytestmark = [needs_exr, needs_render]
+
+CONFIG = """
+gtao:
+  preset: low
+  radius: 1.0
+temporal: true
+outputs: [visibility, multibounce]
+"""
+
+
+@pytest.fixture()
+def inputs(tmp_path, scene_cache):
+    from torchocc import io
+
+    seq_a = tmp_path / "in" / "seqA"
+    seq_b = tmp_path / "in" / "seqB"
+    for f in range(3):
+        g, _ = scene_cache("corner", 32, 24, f)
+        io.write_gbuffer(seq_a / f"frame_{f:04d}.exr", g, frame=f)
+    (seq_a / "frame_0003.exr").write_bytes(b"\x76\x2f\x31\x01" + b"garbage" * 10)  # corrupt (EXR magic, no content)
+    g, _ = scene_cache("corner", 32, 24, 4)
+    io.write_gbuffer(seq_a / "frame_0004.exr", g, frame=4)
+    for f in range(2):
+        g, _ = scene_cache("box", 32, 24, f)
+        io.write_gbuffer(seq_b / f"frame_{f:04d}.exr", g.replace(world_from_view=None), frame=f)
+    # a frame missing a channel
+    g, _ = scene_cache("box", 32, 24, 2)
+    io.write_exr(seq_b / "frame_0002.exr", {"Z": g.depth[0], "N.x": g.normal[0, 0], "N.y": g.normal[0, 1]},
+                 {"torchocc.intrinsics": g.intrinsics[0].double().numpy()})
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text(CONFIG)
+    return tmp_path, cfg
+
+
+def _run(args, **kw):
+    env = {**os.environ, "PYOPENGL_PLATFORM": "egl"}
+    return subprocess.run([sys.executable, "-m", "torchocc.cli", *args], capture_output=True, text=True, env=env, **kw)
+
+
+def test_run_survives_bad_frames_and_outputs_are_correct(inputs):
+    from torchocc import OcclusionPipeline, io
+    from torchocc.config import load_config
+
+    tmp, cfg = inputs
+    out = tmp / "out"
+    res = _run(["run", str(cfg), "--input", str(tmp / "in"), "--out", str(out), "--batch", "2"])
+    assert res.returncode == 1, res.stdout + res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 8 and summary["done"] == 6 and len(summary["failed"]) == 2
+    reasons = {Path(f["source"]).name + "@" + f["sequence"]: f["reason"] for f in summary["failed"]}
+    assert "truncated" in reasons["frame_0003.exr@seqA"]
+    assert "missing channel 'N.z'" in reasons["frame_0002.exr@seqB"]
+    assert (out / "config.resolved.yaml").is_file()
+    # outputs equal the pipeline run directly on the same frames (history restarts after the bad frame)
+    config = load_config(cfg)
+    pipe = OcclusionPipeline(config.pipeline)
+    for f in (0, 1, 2):
+        g = io.read_gbuffer(tmp / "in" / "seqA" / f"frame_{f:04d}.exr")
+        expected = pipe(g, frame=f)
+        got = io.read_layers(out / "seqA" / f"frame_{f:04d}.exr", ("visibility", "multibounce"))
+        assert torch.allclose(got["visibility"], expected["visibility"], atol=1e-3)
+        assert torch.allclose(got["multibounce"], expected["multibounce"], atol=2e-3)
+    fresh = OcclusionPipeline(config.pipeline)
+    g4 = io.read_gbuffer(tmp / "in" / "seqA" / "frame_0004.exr")
+    got = io.read_layers(out / "seqA" / "frame_0004.exr", ("visibility",))
+    assert torch.allclose(got["visibility"], fresh(g4, frame=4)["visibility"], atol=1e-3)
+    assert not list(out.rglob("*.tmp*"))
+
+
+def test_resume_skips_complete_frames_and_redoes_incomplete(inputs):
+    tmp, cfg = inputs
+    out = tmp / "out"
+    good = ["--input", str(tmp / "in" / "seqA" / "frame_000[0-2].exr")]
+    assert _run(["run", str(cfg), *good, "--out", str(out)]).returncode == 0
+    done = sorted((out / "seqA").glob("*.exr"))
+    assert len(done) == 3
+    # simulate an interrupted run: one output lost, one truncated
+    done[1].unlink()
+    data = done[2].read_bytes()
+    done[2].write_bytes(data[: len(data) // 2])
+    before = done[0].stat().st_mtime_ns
+    time.sleep(0.01)
+    res = _run(["run", str(cfg), *good, "--out", str(out), "--resume"])
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["skipped"] == 1 and summary["done"] == 2
+    assert done[0].stat().st_mtime_ns == before  # not recomputed
+    from torchocc.batch import output_complete
+
+    assert all(output_complete(p, ("visibility", "multibounce")) for p in done)
+
+
+def test_ctrl_c_leaves_no_partial_file_and_resume_finishes(tmp_path):
+    cfg = tmp_path / "slow.yaml"
+    cfg.write_text("gtao:\n  preset: ultra\noutputs: [visibility]\n")
+    out = tmp_path / "out"
+    env = {**os.environ, "PYOPENGL_PLATFORM": "egl"}
+    args = [sys.executable, "-m", "torchocc.cli", "run", str(cfg), "--input", "scene:spheres", "--scene-frames", "40",
+            "--scene-size", "96x72", "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / "scene_spheres").glob("frame_*.exr"))) < 2:
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    partial = len(list((out / "scene_spheres").glob("frame_*.exr")))
+    assert 2 <= partial < 40
+    assert not [p for p in out.rglob("*") if ".tmp" in p.name]
+    res = subprocess.run(args + ["--resume"], env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["skipped"] >= partial and summary["skipped"] + summary["done"] == 40
+
+
+def test_two_rank_torchrun_covers_every_sequence_once(tmp_path):
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("gtao:\n  preset: low\noutputs: [visibility]\n")
+    out = tmp_path / "out"
+    env = {**os.environ, "PYOPENGL_PLATFORM": "egl", "OMP_NUM_THREADS": "1"}
+    scenes_in = ["scene:plane", "scene:corner", "scene:box", "scene:stairs", "scene:spheres"]
+    args = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517", "-m", "torchocc.cli",
+            "run", str(cfg), "--scene-frames", "2", "--scene-size", "32x24", "--out", str(out), "--no-progress"]
+    for s in scenes_in:
+        args += ["--input", s]
+    res = subprocess.run(args, env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    merged = json.loads((out / "summary.json").read_text())
+    assert merged["world_size"] == 2 and merged["frames"] == 10 and merged["done"] == 10
+    seen = [s for r in merged["ranks"] for s in r["sequences"]]
+    assert sorted(seen) == sorted(f"scene_{s.split(':')[1]}" for s in scenes_in)  # each exactly once
+    assert all(r["sequences"] for r in merged["ranks"])  # both ranks got work
+    assert len(list(out.rglob("frame_*.exr"))) == 10
+
+
+def test_every_config_in_configs_loads():
+    from torchocc.config import load_config
+
+    files = sorted((ROOT / "configs").glob("*.yaml"))
+    assert {f.stem for f in files} >= {"demo", "paper", "quality", "reference"}
+    for f in files:
+        cfg = load_config(f)
+        assert cfg.pipeline.gtao["slices"] >= 1
+    paper = load_config(ROOT / "configs" / "paper.yaml").pipeline
+    assert (paper.resolution, paper.spatial, paper.temporal, paper.gtao["noise"]) == (2, True, True, "paper")
+
+
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("gtao:\n  slises: 3\n", r"unknown key 'gtao.slises'; allowed keys: gtao.preset"),
+        ("resolutoin: 2\n", r"unknown key 'resolutoin'; allowed keys: gtao, resolution"),
+        ("resolution: two\n", r"key 'resolution' must be int, got str 'two'"),
+        ("spatial: 1\n", r"key 'spatial' must be bool, got int"),
+        ("resolution: 0\n", r"key 'resolution' = 0 is out of range; allowed 1 to 16"),
+        ("gtao:\n  falloff: 1.5\n", r"key 'gtao.falloff' = 1.5 is out of range; allowed 0.0 to 1.0"),
+        ("gtao:\n  noise: blue\n", r"key 'gtao.noise' has 'blue'; allowed values: none, paper, r2"),
+        ("gtao:\n  preset: fast\n", r"key 'gtao.preset' has 'fast'; allowed values: low, medium"),
+        ("outputs: [visibility, ssr]\n", r"key 'outputs' has 'ssr'; allowed values: visibility, bent_normal, multibounce"),
+        ("gtao:\n  steps: many\n", r"key 'gtao.steps' must be an integer >= 1 or 'all'"),
+        ("- a\n- b\n", r"must be a mapping"),
+    ],
+)
+def test_bad_config_values_name_key_file_and_allowed(tmp_path, text, match):
+    from torchocc.config import ConfigError, load_config
+
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=match) as info:
+        load_config(path)
+    assert str(path) in str(info.value)
+
+
+def test_cli_reports_bad_config_and_missing_input(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("resolution: -1\n")
+    res = _run(["run", str(bad), "--input", "scene:plane", "--out", str(tmp_path / "o")])
+    assert res.returncode == 2 and "resolution" in res.stderr and "bad.yaml" in res.stderr
+    res = _run(["run", str(ROOT / "configs" / "demo.yaml"), "--input", str(tmp_path / "nothing_here"), "--out", str(tmp_path / "o")])
+    assert res.returncode == 2 and "no such file or folder" in res.stderr

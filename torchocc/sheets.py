@@ -1,0 +1,58 @@
+"""Comparison sheets for people to look at: one PNG row per scene.
+
+Panels: normals, albedo, GTAO visibility, multi-bounce (sRGB), Embree ground-truth AO at the
+same radius, and the error map ``|GTAO - ground truth|`` (x4, black = 0, red = 0.25+).
+GTSO joins the sheet once the GTSO stage exists.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import io
+
+__all__ = ["comparison_sheet"]
+
+
+def _rgb(img: np.ndarray) -> np.ndarray:
+    return np.repeat(img[..., None], 3, axis=2) if img.ndim == 2 else img
+
+
+def _srgb(img: np.ndarray) -> np.ndarray:
+    img = np.clip(img, 0, 1)
+    return np.where(img <= 0.0031308, 12.92 * img, 1.055 * np.power(img, 1 / 2.4) - 0.055)
+
+
+def comparison_sheet(scene: str, exr_path, width: int, height: int, *, radius: float = 1.0, ground_truth: bool = True,
+                     spp: int = 128) -> Path:
+    from . import scenes
+
+    exr_path = Path(exr_path)
+    g, geometry = scenes.render(scene, width, height)
+    layers = io.read_layers(exr_path, tuple(n for n in ("visibility", "multibounce") if _has(exr_path, n)))
+    vis = layers["visibility"]
+    panels = [io.normal_preview(g.normal, g.depth), _srgb(io._as_hwc(g.albedo)), _rgb(io.visibility_preview(vis))]
+    if "multibounce" in layers:
+        panels.append(_srgb(io._as_hwc(layers["multibounce"] * g.albedo)))
+    if ground_truth:
+        try:
+            from .reference import raytraced_ao
+
+            ref = raytraced_ao(geometry, g, radius=radius, spp=spp, progress=False)
+            err = (vis - ref).abs()[0, 0].numpy()
+            heat = np.stack([np.clip(err * 4, 0, 1), np.clip(err * 4 - 1, 0, 1) * 0, np.zeros_like(err)], axis=-1)
+            panels += [_rgb(io.visibility_preview(ref)), heat]
+        except ImportError:
+            pass
+    sheet = np.concatenate(panels, axis=1)
+    out = exr_path.with_name(exr_path.stem + "_sheet.png")
+    io.write_png(out, sheet)
+    return out
+
+
+def _has(path: Path, layer: str) -> bool:
+    channels, _ = io.read_exr(path)
+    return all(c in channels for c in io.LAYER_CHANNELS[layer])
