@@ -57,6 +57,8 @@ def main() -> None:
     parser.add_argument("--timing-sizes", default="640x480,1920x1080")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--quick", action="store_true", help="tiny sizes, for a smoke run")
+    parser.add_argument("--timing-only", action="store_true",
+                        help="rerun only the timings (on a quiet machine), keeping the error tables of --out")
     args = parser.parse_args()
     if args.quick:
         args.size, args.spp, args.timing_sizes, args.repeats = "48x36", 64, "64x48", 1
@@ -70,6 +72,14 @@ def main() -> None:
         "depth_sampling": {}, "presets": {}, "noise": {}, "timing": {},
     }
     names = scenes.procedural_names()
+    if args.timing_only:
+        with open(os.path.join(args.out, "gtao_report.json")) as f:
+            previous = json.load(f)
+        for key in ("depth_sampling", "presets", "noise", "size", "spp", "radius"):
+            report[key] = previous[key]
+        report["timing"] = timings(args)
+        write(report, names, args.out)
+        return
     data = {}
     for name in names:
         g, _ = scenes.render(name, width, height)
@@ -120,7 +130,13 @@ def main() -> None:
         report["noise"][noise] = per_n
         print(f"noise {noise} done", flush=True)
 
-    # 4. eager time per frame
+    report["timing"] = timings(args)
+    write(report, names, args.out)
+
+
+def timings(args) -> dict:
+    """Eager time per frame of every preset (median of repeats, spheres scene)."""
+    out = {}
     for size in args.timing_sizes.split(","):
         tw, th = (int(v) for v in size.split("x"))
         g, _ = scenes.render("spheres", tw, th)
@@ -131,12 +147,15 @@ def main() -> None:
             module = torchocc.GTAO(radius=args.timing_radius, **opts)
             row[preset] = time_call(lambda: module(g.depth, g.normal, g.intrinsics), args.repeats)
             print(f"timing {size} {preset}: {row[preset]['median_s'] * 1000:.0f} ms", flush=True)
-        report["timing"][size] = row
+        out[size] = row
+    return out
 
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "gtao_report.json"), "w") as f:
+
+def write(report: dict, names: list, out_dir: str) -> None:
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "gtao_report.json"), "w") as f:
         json.dump(report, f, indent=2)
-    with open(os.path.join(args.out, "gtao_report.md"), "w") as f:
+    with open(os.path.join(out_dir, "gtao_report.md"), "w") as f:
         f.write(markdown(report, names))
     print(markdown(report, names))
 
