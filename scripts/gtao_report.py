@@ -142,10 +142,10 @@ def timings(args) -> dict:
         g, _ = scenes.render("spheres", tw, th)
         row = {}
         for preset, opts in PRESETS.items():
-            if preset == "reference" and tw * th > 640 * 480:
-                continue  # minutes per frame at 1080p on 2 cores; not a real-time setting
+            if preset == "reference" and tw * th > 64 * 48:
+                continue  # minutes per frame on 2 cores (4096 samples per pixel): not a real-time setting
             module = torchocc.GTAO(radius=args.timing_radius, **opts)
-            row[preset] = time_call(lambda: module(g.depth, g.normal, g.intrinsics), args.repeats)
+            row[preset] = time_call(lambda m=module, g=g: m(g.depth, g.normal, g.intrinsics), args.repeats)
             print(f"timing {size} {preset}: {row[preset]['median_s'] * 1000:.0f} ms", flush=True)
         out[size] = row
     return out

@@ -6,10 +6,8 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
-
 from conftest import ROOT, needs_exr, needs_render
 
 pytestmark = [needs_exr, needs_render]

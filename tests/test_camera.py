@@ -2,11 +2,10 @@ import math
 
 import pytest
 import torch
+from conftest import analytic_plane
 
 from torchocc import camera
 from torchocc._checks import InputError
-
-from conftest import analytic_plane
 
 
 def test_intrinsics_from_fov_matches_spec():

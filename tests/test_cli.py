@@ -2,7 +2,6 @@ import json
 
 import pytest
 import torch
-
 from conftest import needs_exr, needs_render
 
 pytestmark = [needs_render, needs_exr]

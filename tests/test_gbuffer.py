@@ -82,5 +82,7 @@ def test_to_stack_and_index():
 
 def test_frozen():
     g = make()
-    with pytest.raises(Exception):
+    import dataclasses
+
+    with pytest.raises(dataclasses.FrozenInstanceError):
         g.depth = torch.ones(1)

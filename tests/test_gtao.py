@@ -2,13 +2,12 @@ import math
 
 import pytest
 import torch
+from conftest import analytic_plane
 
 import torchocc
 from torchocc import GTAO, InputError, gtao
 from torchocc.gtao import PRESETS, _bent_slice, paper_noise, r2_noise
 from torchocc.reference import heightfield_ao
-
-from conftest import analytic_plane
 
 SCENES = ["plane", "corner", "spheres", "pillars", "stairs", "box"]
 

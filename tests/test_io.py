@@ -5,10 +5,9 @@ import zlib
 import numpy as np
 import pytest
 import torch
+from conftest import needs_exr
 
 from torchocc import GBuffer
-
-from conftest import needs_exr
 
 pytestmark = needs_exr
 

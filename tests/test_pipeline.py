@@ -2,12 +2,11 @@ import math
 
 import pytest
 import torch
+from conftest import analytic_plane
 
 import torchocc
 from torchocc import GBuffer, OcclusionPipeline, PipelineConfig, TemporalAccumulator, camera
 from torchocc.resample import depth_aware_upsample, downsample_gbuffer_tensors, tile_filter
-
-from conftest import analytic_plane
 
 
 def _plane_gbuffer(h=24, w=32, tilt=30, pose=None, albedo=True):

@@ -3,12 +3,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import needs_embree
 
 import torchocc
 from torchocc import GBuffer, camera
 from torchocc.multibounce import PAPER_COEFFICIENTS
-
-from conftest import needs_embree
 
 pytestmark = needs_embree
 

@@ -1,12 +1,10 @@
-import math
 
 import numpy as np
 import pytest
 import torch
+from conftest import needs_render
 
 from torchocc import camera
-
-from conftest import needs_render
 
 pytestmark = [needs_render, pytest.mark.render]
 

@@ -30,7 +30,15 @@ import torch
 
 from .config import RunConfig
 from .gbuffer import GBuffer
-from .io import LAYER_CHANNELS, EXRError, atomic_write_bytes, read_exr, read_gbuffer, write_exr, write_previews
+from .io import (
+    LAYER_CHANNELS,
+    EXRError,
+    atomic_write_bytes,
+    read_exr,
+    read_gbuffer,
+    write_exr,
+    write_previews,
+)
 from .pipeline import OcclusionPipeline
 
 __all__ = ["FrameItem", "Sequence", "discover", "shard", "run_batch", "output_complete"]
@@ -204,6 +212,14 @@ def run_batch(
         summary["failed"].append({"sequence": item.sequence, "frame": item.frame, "source": item.source, "reason": reason})
         tick()
 
+    def finish(item: FrameItem, fut) -> None:
+        exc = fut.exception()  # waits for the write
+        if exc is not None:
+            fail(item, f"write failed: {type(exc).__name__}: {exc}")
+        else:
+            summary["done"] += 1
+            tick()
+
     def load(item: FrameItem):
         try:
             return item.load(), None
@@ -272,26 +288,14 @@ def run_batch(
                     per = {k: v[idx : idx + 1] for k, v in outputs.items()}
                     pending_writes.append((item, writer.submit(_write_outputs, item, gbuffer, per, config)))
             # collect finished writes
-            still = []
-            for item, fut in pending_writes:
-                if fut.done():
-                    exc = fut.exception()
-                    if exc is not None:
-                        fail(item, f"write failed: {type(exc).__name__}: {exc}")
-                    else:
-                        summary["done"] += 1
-                        tick()
-                else:
-                    still.append((item, fut))
-            pending_writes = still
+            finished = [w[1].done() for w in pending_writes]  # one snapshot: a write may end meanwhile
+            for (item, fut), ended in zip(pending_writes, finished):
+                if ended:
+                    finish(item, fut)
+            pending_writes = [w for w, ended in zip(pending_writes, finished) if not ended]
             work, future = next_work, next_future
         for item, fut in pending_writes:
-            exc = fut.exception()
-            if exc is not None:
-                fail(item, f"write failed: {type(exc).__name__}: {exc}")
-            else:
-                summary["done"] += 1
-                tick()
+            finish(item, fut)
         pending_writes = []
     except KeyboardInterrupt:
         summary["interrupted"] = True

@@ -156,7 +156,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Render the built-in scenes, run configs/demo.yaml on them, write outputs and comparison sheets."""
-    from . import scenes
     from .batch import FrameItem, Sequence, run_batch, write_summary
     from .config import config_from_dict, load_config
 
