@@ -2,5 +2,5 @@
 gtao:
   preset: high
   radius: 1.0
-outputs: [visibility, bent_normal, multibounce]
+outputs: [visibility, bent_normal, multibounce, specular_occlusion]
 previews: true

@@ -9,4 +9,4 @@ downsample: nearest
 spatial: true
 temporal: true
 temporal_max_frames: 24
-outputs: [visibility, multibounce]
+outputs: [visibility, multibounce, specular_occlusion]

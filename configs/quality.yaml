@@ -2,4 +2,4 @@
 gtao:
   preset: ultra
   radius: 1.0
-outputs: [visibility, bent_normal, multibounce]
+outputs: [visibility, bent_normal, multibounce, specular_occlusion]

@@ -2,5 +2,5 @@
 gtao:
   preset: reference
   radius: 1.0
-outputs: [visibility, bent_normal, multibounce]
+outputs: [visibility, bent_normal, multibounce, specular_occlusion]
 half_outputs: false

@@ -10,6 +10,7 @@ from . import camera
 from ._checks import InputError, set_validation, validation
 from .gbuffer import GBuffer
 from .gtao import GTAO, GTAOResult, gtao
+from .gtso import GTSO, env_brdf, gtso
 from .multibounce import MultiBounce, multibounce
 from .pipeline import OcclusionPipeline, PipelineConfig
 from .temporal import TemporalAccumulator
@@ -25,6 +26,9 @@ __all__ = [
     "gtao",
     "GTAO",
     "GTAOResult",
+    "gtso",
+    "GTSO",
+    "env_brdf",
     "multibounce",
     "MultiBounce",
     "PipelineConfig",

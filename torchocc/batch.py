@@ -134,14 +134,17 @@ def _layer_names(outputs) -> list:
 
 
 def output_complete(path: Path, outputs) -> bool:
-    """True when ``path`` is a readable EXR holding every channel of the requested layers."""
+    """True when ``path`` is a readable EXR holding every channel of the layers it was written
+    with (its ``torchocc.layers`` header: the requested layers the frame supports)."""
     if not path.is_file():
         return False
     try:
-        channels, _ = read_exr(path)
+        channels, header = read_exr(path)
     except EXRError:
         return False
-    return all(name in channels for name in _layer_names(outputs))
+    written = str(header.get("torchocc.layers", "")).split(",")
+    layers = [w for w in written if w in LAYER_CHANNELS] or list(outputs)
+    return all(name in channels for name in _layer_names(layers))
 
 
 def _write_outputs(item: FrameItem, gbuffer: GBuffer, outputs: dict, config: RunConfig) -> None:
@@ -150,7 +153,7 @@ def _write_outputs(item: FrameItem, gbuffer: GBuffer, outputs: dict, config: Run
         if name in outputs:
             value = outputs[name][0].detach().float().cpu()
             layers[name] = value.half() if config.half_outputs else value
-    header = {"torchocc.layout": 1, "torchocc.frame": int(item.frame),
+    header = {"torchocc.layout": 1, "torchocc.frame": int(item.frame), "torchocc.layers": ",".join(layers),
               "torchocc.intrinsics": gbuffer.intrinsics[0].detach().cpu().double().numpy().copy()}
     write_exr(item.output, layers, header)
     if config.previews:

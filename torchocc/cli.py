@@ -56,7 +56,7 @@ def _config_path(name: str) -> Path | None:
 
 
 # Used when the package is installed without the checkout's configs/ folder; mirrors configs/demo.yaml.
-_DEMO_FALLBACK = {"gtao": {"preset": "high", "radius": 1.0}, "outputs": ["visibility", "bent_normal", "multibounce"],
+_DEMO_FALLBACK = {"gtao": {"preset": "high", "radius": 1.0}, "outputs": ["visibility", "bent_normal", "multibounce", "specular_occlusion"],
                   "previews": True}
 
 

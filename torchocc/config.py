@@ -13,7 +13,8 @@ Schema (every key optional; see ``configs/*.yaml``)::
     temporal: false       # reprojection (sequences with poses only)
     temporal_max_frames: 24
     multibounce: true     # when the G-buffer has albedo
-    outputs: [visibility, multibounce]    # also: bent_normal
+    gtso_method: cone_lobe  # cone_lobe | cone_cone | cone_cone_exact | lagarde | ao
+    outputs: [visibility, multibounce]    # also: bent_normal, specular_occlusion (needs roughness)
     previews: false       # PNG previews next to the EXRs
     half_outputs: true    # write output layers as half floats
 
@@ -33,6 +34,7 @@ from typing import Any
 
 from ._checks import InputError
 from .gtao import DEPTH_SAMPLING, FALLOFF_SHAPES, NOISE, PRESETS, WEIGHTING
+from .gtso import APERTURES, METHODS
 from .pipeline import PipelineConfig
 from .resample import DOWNSAMPLE_MODES
 
@@ -71,7 +73,9 @@ _TOP_SCHEMA: dict[str, tuple] = {
     "temporal_depth_tolerance": ((int, float), (1e-6, 10.0)),
     "upsample_depth_sigma": ((int, float), (1e-6, 10.0)),
     "multibounce": (bool, None),
-    "outputs": (list, ("visibility", "bent_normal", "multibounce")),
+    "gtso_method": (str, METHODS),
+    "gtso_cone_aperture": (str, APERTURES),
+    "outputs": (list, ("visibility", "bent_normal", "multibounce", "specular_occlusion")),
     "previews": (bool, None),
     "half_outputs": (bool, None),
 }

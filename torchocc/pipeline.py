@@ -1,6 +1,6 @@
 """The occlusion pipeline: the paper's production path as composable stages.
 
-``[downsample] -> gtao -> [spatial 4x4 filter] -> [temporal] -> [upsample] -> [multibounce]``
+``[downsample] -> gtao -> [spatial 4x4 filter] -> [temporal] -> [upsample] -> [multibounce] -> [gtso]``
 
 Multi-bounce runs last, at full resolution with the full-resolution albedo: the cubic is
 nonlinear, so applying it to single-slice noise before the filters average it would bias the
@@ -8,8 +8,9 @@ result (E[f(x)] != f(E[x])). GTAO runs unclamped inside the pipeline for the sam
 visibility is clamped to [0,1] at the end.
 
 Only the stages the config asks for and the scene supports are built and run:
-no albedo -> no multi-bounce; no poses -> no temporal (an error when the config requires it);
-bent normals are computed only when they are an output or a later stage consumes them.
+no albedo -> no multi-bounce; no roughness -> no specular occlusion; no poses -> no temporal (an
+error when the config requires it); bent normals are computed only when they are an output or
+the GTSO stage consumes them.
 ``pipe.stages`` names the stages of the last call.
 """
 
@@ -25,13 +26,14 @@ import torch.nn as nn
 from ._checks import InputError
 from .gbuffer import GBuffer
 from .gtao import PRESETS, _validate_options, gtao
+from .gtso import APERTURES, GTSO, METHODS
 from .multibounce import MultiBounce
 from .resample import DOWNSAMPLE_MODES, depth_aware_upsample, downsample_gbuffer_tensors, tile_filter
 from .temporal import TemporalAccumulator
 
 __all__ = ["PipelineConfig", "OcclusionPipeline"]
 
-_OUTPUTS = ("visibility", "bent_normal", "multibounce")
+_OUTPUTS = ("visibility", "bent_normal", "multibounce", "specular_occlusion")
 
 
 @dataclass
@@ -48,7 +50,8 @@ class PipelineConfig:
         temporal_max_frames, temporal_depth_tolerance: the accumulator's parameters.
         upsample_depth_sigma: depth similarity of the upsample.
         multibounce: apply the multi-bounce fit when the G-buffer has albedo.
-        outputs: which of "visibility", "bent_normal", "multibounce" to return.
+        gtso_method, gtso_cone_aperture: the GTSO stage's method and reflection-cone aperture.
+        outputs: which of "visibility", "bent_normal", "multibounce", "specular_occlusion" to return.
         temporal_required: raise instead of skipping temporal when poses are missing.
     """
 
@@ -63,6 +66,8 @@ class PipelineConfig:
     temporal_depth_tolerance: float = 0.02
     upsample_depth_sigma: float = 0.05
     multibounce: bool = True
+    gtso_method: str = "cone_lobe"
+    gtso_cone_aperture: str = "filament"
     outputs: tuple = ("visibility", "multibounce")
     temporal_required: bool = False
 
@@ -90,6 +95,10 @@ class PipelineConfig:
         for name in ("spatial_depth_sigma", "temporal_depth_tolerance", "upsample_depth_sigma"):
             if not getattr(self, name) > 0:
                 raise InputError(f"PipelineConfig.{name}: expected > 0, got {getattr(self, name)!r}")
+        if self.gtso_method not in METHODS:
+            raise InputError(f"PipelineConfig.gtso_method: expected one of {METHODS}, got {self.gtso_method!r}")
+        if self.gtso_cone_aperture not in APERTURES:
+            raise InputError(f"PipelineConfig.gtso_cone_aperture: expected one of {APERTURES}, got {self.gtso_cone_aperture!r}")
         bad = [o for o in self.outputs if o not in _OUTPUTS]
         if bad:
             raise InputError(f"PipelineConfig.outputs: unknown {bad}; expected a subset of {_OUTPUTS}")
@@ -126,6 +135,8 @@ class OcclusionPipeline(nn.Module):
         self.temporal = TemporalAccumulator(self.config.temporal_max_frames, self.config.temporal_depth_tolerance) \
             if self.config.temporal else None
         self.multibounce_stage = MultiBounce() if self.config.multibounce else None
+        self.gtso_stage = GTSO(self.config.gtso_method, self.config.gtso_cone_aperture) \
+            if "specular_occlusion" in self.config.outputs else None
         self.stages: list[str] = []
         self._frame = 0
 
@@ -153,6 +164,8 @@ class OcclusionPipeline(nn.Module):
             stages.append("upsample")
         if self.multibounce_stage is not None and gbuffer.has_albedo and "multibounce" in cfg.outputs:
             stages.append("multibounce")
+        if self.gtso_stage is not None and gbuffer.has_roughness:
+            stages.append("gtso")
         return stages
 
     def forward(self, gbuffer: GBuffer, frame=None, reset: Optional[torch.Tensor] = None) -> dict:
@@ -162,7 +175,7 @@ class OcclusionPipeline(nn.Module):
         if frame is None:
             frame = self._frame
         self._frame = (frame if isinstance(frame, int) else 0) + 1
-        want_bent = "bent_normal" in cfg.outputs
+        want_bent = "bent_normal" in cfg.outputs or "gtso" in stages
         depth, normal, k = gbuffer.depth, gbuffer.normal, gbuffer.intrinsics
         if "downsample" in stages:
             depth, normal, k = downsample_gbuffer_tensors(depth, normal, k, cfg.resolution, cfg.downsample)
@@ -185,7 +198,12 @@ class OcclusionPipeline(nn.Module):
         if want_bent:
             bent = values[:, 1:4]
             bent = bent / bent.norm(dim=1, keepdim=True).clamp_min(1e-12)
-            out["bent_normal"] = torch.where(bent.norm(dim=1, keepdim=True) > 0.5, bent, gbuffer.normal)
+            bent = torch.where(bent.norm(dim=1, keepdim=True) > 0.5, bent, gbuffer.normal)
+            if "bent_normal" in cfg.outputs:
+                out["bent_normal"] = bent
         if "multibounce" in stages:
             out["multibounce"] = self.multibounce_stage(visibility, gbuffer.albedo)
+        if "gtso" in stages:
+            out["specular_occlusion"] = self.gtso_stage(visibility, bent, gbuffer.normal, gbuffer.roughness, gbuffer.depth,
+                                                        gbuffer.intrinsics)
         return out

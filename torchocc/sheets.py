@@ -1,8 +1,8 @@
 """Comparison sheets for people to look at: one PNG row per scene.
 
-Panels: normals, albedo, GTAO visibility, multi-bounce (sRGB), Embree ground-truth AO at the
-same radius, and the error map ``|GTAO - ground truth|`` (x4, black = 0, red = 0.25+).
-GTSO joins the sheet once the GTSO stage exists.
+Panels: normals, albedo, GTAO visibility, multi-bounce (albedo x multi-bounce visibility,
+sRGB), GTSO specular occlusion, Embree ground-truth AO at the same radius, and the error map
+``|GTAO - ground truth|`` (x4, black = 0, red = 0.25+).
 """
 
 from __future__ import annotations
@@ -31,11 +31,13 @@ def comparison_sheet(scene: str, exr_path, width: int, height: int, *, radius: f
 
     exr_path = Path(exr_path)
     g, geometry = scenes.render(scene, width, height)
-    layers = io.read_layers(exr_path, tuple(n for n in ("visibility", "multibounce") if _has(exr_path, n)))
+    layers = io.read_layers(exr_path, tuple(n for n in ("visibility", "multibounce", "specular_occlusion") if _has(exr_path, n)))
     vis = layers["visibility"]
     panels = [io.normal_preview(g.normal, g.depth), _srgb(io._as_hwc(g.albedo)), _rgb(io.visibility_preview(vis))]
     if "multibounce" in layers:
         panels.append(_srgb(io._as_hwc(layers["multibounce"] * g.albedo)))
+    if "specular_occlusion" in layers:
+        panels.append(_rgb(io.visibility_preview(layers["specular_occlusion"])))
     if ground_truth:
         try:
             from .reference import raytraced_ao

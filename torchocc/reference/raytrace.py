@@ -28,7 +28,7 @@ from .._checks import InputError
 from ..camera import pixel_rays
 from .sampling import orthonormal_basis, sobol_uniforms
 
-__all__ = ["EmbreeTracer", "primary_hits", "raytraced_ao", "comparison_mask"]
+__all__ = ["EmbreeTracer", "primary_hits", "raytraced_ao", "raytraced_specular_occlusion", "comparison_mask"]
 
 _FAR = 1e30
 
@@ -290,3 +290,82 @@ def comparison_mask(geometry, gbuffer, rel_tol: float = 1e-3) -> torch.Tensor:
     depth = gbuffer.depth[:, 0].detach().double().cpu().numpy()
     same = prim["hit"] & (depth > 0) & (np.abs(prim["depth"] - depth) <= rel_tol * np.maximum(depth, 1e-12))
     return torch.from_numpy(same)[:, None].to(gbuffer.device)
+
+
+@torch.no_grad()
+def raytraced_specular_occlusion(
+    geometry,
+    gbuffer,
+    *,
+    spp: int = 256,
+    radius: float = math.inf,
+    seed: int = 0,
+    roughness: Optional[float] = None,
+    chunk_rays: int = 1 << 21,
+    return_integrals: bool = False,
+):
+    """Embree ground truth of the specular occlusion ``S = ∫ V f cos / ∫ f cos`` (SPEC §5.2).
+
+    Rays leave each pixel's primary-hit point along GGX visible-normal samples (Heitz 2018) for
+    the camera's view direction around the triangle's geometric normal, with weight
+    ``w = G2/G1`` (= ``f cos / pdf``, Fresnel 1): ``S = Σ V w / Σ w``. Roughness is the hit face's
+    (``geometry.face_roughness``) unless ``roughness`` overrides it for every face.
+
+    Returns ``(B,1,H,W)`` (1 where the primary ray misses); with ``return_integrals`` also
+    ``(mean(V w), mean(w))`` per pixel, the white-dome integral ``∫ V f cos`` and ``∫ f cos``.
+    """
+    from ..ggx import alpha_from_roughness, g1, g2, reflect, sample_vndf
+
+    if spp < 1:
+        raise InputError(f"spp: expected >= 1 rays per pixel, got {spp}")
+    tracer = _tracer(geometry)
+    prim = primary_hits(tracer, gbuffer)
+    b, h, w = prim["hit"].shape
+    idx = np.flatnonzero(prim["hit"].reshape(-1))
+    positions = prim["position"].reshape(-1, 3)[idx]
+    normals = prim["normal"].reshape(-1, 3)[idx]
+    faces = prim["face"].reshape(-1)[idx]
+    cams = np.repeat(gbuffer.world_from_view.double().cpu().numpy()[:, :3, 3], h * w, axis=0)[idx]
+    views = cams - positions
+    views /= np.maximum(np.linalg.norm(views, axis=1, keepdims=True), 1e-300)
+    rough = np.full(len(idx), float(roughness)) if roughness is not None else \
+        np.asarray(tracer.geometry.face_roughness, dtype=np.float64)[faces]
+    so = np.ones(b * h * w)
+    vw = np.zeros(b * h * w)
+    ww = np.zeros(b * h * w)
+    tfar_value = min(radius, _FAR)
+    pixels_per_chunk = max(1, chunk_rays // spp)
+    for start in range(0, len(idx), pixels_per_chunk):
+        stop = min(start + pixels_per_chunk, len(idx))
+        m = stop - start
+        n = torch.from_numpy(normals[start:stop])
+        t1, t2 = orthonormal_basis(n)
+        v_world = torch.from_numpy(views[start:stop])
+        v_local = torch.stack([(v_world * t1).sum(1), (v_world * t2).sum(1), (v_world * n).sum(1)], dim=1)
+        v_local[:, 2] = v_local[:, 2].clamp_min(1e-4)
+        v_local = v_local / v_local.norm(dim=1, keepdim=True)
+        alpha = alpha_from_roughness(torch.from_numpy(rough[start:stop]))
+        u1, u2 = sobol_uniforms(m, spp, seed + start, dims=2)
+        vs = v_local[:, None, :].expand(m, spp, 3)
+        hh = sample_vndf(vs, alpha[:, None], u1, u2)
+        l_local = reflect(vs, hh)
+        cos_l = l_local[..., 2]
+        weight = torch.where(cos_l > 0, g2(cos_l, vs[..., 2], alpha[:, None]) / g1(vs[..., 2], alpha[:, None]), 0.0)
+        l_world = l_local[..., 0:1] * t1[:, None] + l_local[..., 1:2] * t2[:, None] + l_local[..., 2:3] * n[:, None]
+        d = l_world.reshape(-1, 3).numpy()
+        p = np.repeat(positions[start:stop], spp, axis=0)
+        nn_ = np.repeat(normals[start:stop], spp, axis=0)
+        blocked = tracer.occluded(_offset(tracer, p, nn_), d, np.full(len(d), tfar_value)).reshape(m, spp)
+        wt = weight.numpy()
+        visible = (~blocked) & (wt > 0)
+        sum_w = wt.sum(axis=1)
+        sum_vw = (wt * visible).sum(axis=1)
+        so[idx[start:stop]] = np.where(sum_w > 0, sum_vw / np.maximum(sum_w, 1e-300), 1.0)
+        vw[idx[start:stop]] = sum_vw / spp
+        ww[idx[start:stop]] = sum_w / spp
+    device = gbuffer.device
+
+    def t(a):
+        return torch.from_numpy(a.reshape(b, 1, h, w)).float().to(device)
+
+    return (t(so), t(vw), t(ww)) if return_integrals else t(so)

@@ -1,0 +1,33 @@
+"""Bake the GTSO tables shipped in torchocc/data/gtso_tables.npz (deterministic, torch only).
+
+    python scripts/bake_gtso_lut.py            # ~1 min on 2 cores; prints the file's sha256
+
+Tables: the cone/lobe specular occlusion S(cos α_v, β, r) (32^3) and the split-sum environment
+BRDF (A, B)(n·v, r) (32^2), both float16. After a bake, copy the printed sha256 into
+torchocc/gtso.py (TABLE_SHA256); tests/test_gtso.py checks the shipped file against it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from torchocc.gtso import TABLE_FILE, bake_cone_lobe, bake_env_brdf, save_tables
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--size", type=int, default=32)
+    parser.add_argument("--lobe-samples", type=int, default=1 << 18)
+    parser.add_argument("--env-samples", type=int, default=1 << 14)
+    parser.add_argument("--out", default=str(TABLE_FILE))
+    args = parser.parse_args()
+    start = time.perf_counter()
+    lobe = bake_cone_lobe(args.size, args.lobe_samples)
+    env = bake_env_brdf(args.size, args.env_samples)
+    digest = save_tables(args.out, lobe, env)
+    print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s; sha256 {digest}")
+
+
+if __name__ == "__main__":
+    main()
