@@ -78,13 +78,13 @@ def _direct_integral(cos_av: float, beta: float, rough: float, n_theta: int = 15
     theta = (torch.arange(n_theta, dtype=torch.float64) + 0.5) * (math.pi / 2) / n_theta
     phi = (torch.arange(n_phi, dtype=torch.float64) + 0.5) * 2 * math.pi / n_phi
     th, ph = torch.meshgrid(theta, phi, indexing="ij")
-    l = torch.stack([torch.sin(th) * torch.cos(ph), torch.sin(th) * torch.sin(ph), torch.cos(th)], -1)
+    light = torch.stack([torch.sin(th) * torch.cos(ph), torch.sin(th) * torch.sin(ph), torch.cos(th)], -1)
     v = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
-    hv = (l + v) / (l + v).norm(dim=-1, keepdim=True)
-    f_cos = ggx_d(hv[..., 2], alpha) * g2(l[..., 2], torch.ones_like(th), alpha) / 4.0  # D G2 / (4 n.v), n.v = 1
+    hv = (light + v) / (light + v).norm(dim=-1, keepdim=True)
+    f_cos = ggx_d(hv[..., 2], alpha) * g2(light[..., 2], torch.ones_like(th), alpha) / 4.0  # D G2 / (4 n.v), n.v = 1
     wgt = f_cos * torch.sin(th)
     b = torch.tensor([math.sin(beta), 0.0, math.cos(beta)], dtype=torch.float64)
-    inside = (l @ b) >= cos_av
+    inside = (light @ b) >= cos_av
     return float((wgt * inside).sum() / wgt.sum())
 
 

@@ -81,12 +81,12 @@ def bake_cone_lobe(size: int = 32, samples: int = 1 << 18, seed: int = 1, rows=N
     for out_i, i in enumerate(rows):
         alpha = alpha_from_roughness(r_values[i])
         h = sample_vndf(v, alpha, u[:, 0], u[:, 1])
-        l = reflect(v, h)
-        cos_l = l[:, 2]
+        light = reflect(v, h)
+        cos_l = light[:, 2]
         w = torch.where(cos_l > 0, g2(cos_l, torch.ones_like(cos_l), alpha) / g1(one, alpha), 0.0)
         total = w.sum()
         for j in range(size):
-            dots = l @ axis[j]
+            dots = light @ axis[j]
             order = torch.argsort(dots, descending=True)
             sorted_dots = dots[order]
             cum = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(w[order], 0)])
@@ -108,8 +108,8 @@ def bake_env_brdf(size: int = 32, samples: int = 1 << 14, seed: int = 2) -> torc
             nv = nv.clamp_min(1e-4)
             v = torch.stack([torch.sqrt(1 - nv * nv), torch.zeros_like(nv), nv]).expand(samples, 3)
             h = sample_vndf(v, alpha, u[:, 0], u[:, 1])
-            l = reflect(v, h)
-            cos_l = l[:, 2]
+            light = reflect(v, h)
+            cos_l = light[:, 2]
             w = torch.where(cos_l > 0, g2(cos_l, nv.expand_as(cos_l), alpha) / g1(nv, alpha), 0.0)
             fc = (1.0 - (v * h).sum(-1).clamp(0, 1)) ** 5
             out[0, i, j] = (w * (1 - fc)).mean()
