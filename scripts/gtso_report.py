@@ -92,6 +92,13 @@ def markdown(r: dict, names: list) -> str:
             by_n = [statistics.mean(per[n].values()) for n in names]
             lines.append(f"| {label} | " + " | ".join(f"{v:.4f}" for v in by_r) + " | " + " | ".join(f"{v:.4f}" for v in by_n) + " |")
         lines.append("")
+    for feed in ("a", "b"):
+        lines += [f"**Every scene and roughness, {titles[feed]}**", "",
+                  "| scene | roughness | " + " | ".join(r["results"][feed]) + " |", "|---" * (2 + len(r["results"][feed])) + "|"]
+        for n in names:
+            for x in r["roughness"]:
+                lines.append(f"| {n} | {x} | " + " | ".join(f"{per[n][str(x)]:.4f}" for per in r["results"][feed].values()) + " |")
+        lines.append("")
     return "\n".join(lines)
 
 
