@@ -301,3 +301,14 @@ def test_bad_inputs_name_the_tensor():
         gtao(z, n[:, :2], k)
     with pytest.raises(InputError, match="unknown name"):
         GTAO.preset("fast")
+
+
+def test_row_chunking_does_not_change_the_result(scene_cache):
+    g, _ = scene_cache("stairs", 40, 32)
+    args = (g.depth, g.normal, g.intrinsics)
+    for opts in (dict(noise="paper", frame=3), dict(radius=math.inf, steps="all", slices=4), dict(thickness=0.4)):
+        whole = gtao(*args, bent_normals=True, chunk_pixels=0, **opts)
+        chunked = gtao(*args, bent_normals=True, chunk_pixels=40 * 3, **opts)  # 3 rows per chunk, a ragged last one
+        # equal up to float32 rounding (vectorised math kernels round a tensor's tail differently)
+        assert torch.allclose(whole.visibility, chunked.visibility, atol=1e-6, rtol=0)
+        assert torch.allclose(whole.bent_normal, chunked.bent_normal, atol=1e-6, rtol=0)

@@ -262,6 +262,7 @@ def gtao(
     radius_scale: float = DEFAULTS["radius_scale"],
     falloff_shape: str = "linear",
     clamp: bool = True,
+    chunk_pixels: int = 1 << 19,
 ) -> GTAOResult:
     """Ground-truth ambient occlusion from a depth buffer and normals.
 
@@ -291,6 +292,8 @@ def gtao(
             RadiusMultiplier): a heuristic that compensates the heightfield's missing geometry,
             tuned against the mesh ground truth (see the README).
         falloff_shape: ``"linear"`` ramp of the falloff weight (XeGTAO) or ``"smooth"`` (its smoothstep).
+        chunk_pixels: pixels per chunk of rows in the horizon search (0 = the whole image at
+            once): bounds the peak memory; results do not depend on it.
         clamp: clamp the visibility to [0,1] (default). The estimate never exceeds 1, but a few
             noisy slices of a heavily occluded pixel can fall below 0; denoisers that average
             noisy estimates (``clamp=False``) clamp after averaging to stay unbiased.
@@ -330,12 +333,13 @@ def gtao(
         thickness=float(thickness), weighting=weighting, noise=noise, frame=frame,
         max_radius_px=float(max_radius_px), bent_normals=bent_normals, depth_sampling=depth_sampling,
         step_power=float(step_power), falloff_shape=falloff_shape, clamp=bool(clamp), out_dtype=out_dtype,
+        chunk_pixels=int(chunk_pixels),
     )
 
 
 def _gtao_impl(
     z, normal, k, *, radius, slices, steps, falloff, thickness, weighting, noise, frame, max_radius_px,
-    bent_normals, depth_sampling, step_power, falloff_shape, clamp, out_dtype,
+    bent_normals, depth_sampling, step_power, falloff_shape, clamp, out_dtype, chunk_pixels,
 ) -> GTAOResult:
     b, _, h, w = z.shape
     dtype, device = z.dtype, z.device
@@ -378,118 +382,142 @@ def _gtao_impl(
     else:
         step_count = int(steps)
 
-    total = torch.zeros_like(z)
-    bent_sum = torch.zeros_like(normal) if bent_normals else None
-    for s_idx in range(slices):
-        # ---- slice geometry (Algorithm 1, lines 5-11, with psi-uniform directions)
-        psi = math.pi * (s_idx + dir_noise) / slices
-        tangent = torch.cos(psi) * e_x + torch.sin(psi) * e_y  # t ⟂ V, in the slice plane
-        # Direction in the image plane (z = 0) that spans the same slice plane with V.
-        d = tangent - (tangent[:, 2:3] / vz) * view
-        d = _safe_normalize(d)
-        su, sv = fx * d[:, 0:1], fy * d[:, 1:2]  # pixels per unit view length, times z
-        px_per_unit = torch.sqrt(su * su + sv * sv)
-        step_u, step_v = su / px_per_unit, sv / px_per_unit  # unit screen direction w
-        axis = _cross(tangent, view)  # slice normal a (unit: t ⟂ V, both unit)
-        n_proj = n - axis * _dot(n, axis)
-        n_len = torch.sqrt(_dot(n_proj, n_proj) + tiny)
-        x_g, y_g = _dot(n_proj, view), _dot(n_proj, tangent)
-        gamma = torch.atan2(y_g, torch.where((x_g.abs() + y_g.abs()) > 0, x_g, torch.ones_like(x_g)))
-        sin_g, cos_g = y_g / n_len, x_g / n_len
-        low_pos, low_neg = -sin_g, sin_g  # tangent-plane horizon cosines: the hemisphere clamp
+    # Rows are processed in chunks of about `chunk_pixels` pixels: the depth buffer is read whole,
+    # but every per-pixel temporary of the horizon search is chunk-sized, so peak memory stays
+    # bounded at any resolution and any step count.
+    rows_per_chunk = max(1, min(h, chunk_pixels // max(b * w, 1))) if chunk_pixels else h
 
-        # Projected radius in pixels along w: radius * |(fx d_x, fy d_y)| / z.
-        if infinite or steps == "all":
-            r_px = None
-        else:
-            r_px = (radius * px_per_unit / z_safe).clamp(max=max_radius_px)
-        sides = []
-        for sign in (1.0, -1.0):
-            du, dv = sign * step_u, sign * step_v
-            low = low_pos if sign > 0 else low_neg
-            horizon = low
-            border = _border_distance(u_pix, v_pix, du, dv, w, h, tiny)
-            if thickness > 0:
-                # The horizon relaxes per screen distance, not per sample, so the heuristic means
-                # the same at any step count: over one full search radius of samples below it,
-                # the horizon closes `thickness` of its gap to them.
-                reach_px = border if infinite else (radius * px_per_unit / z_safe).clamp(min=1.0, max=max_radius_px)
-                log_keep = math.log1p(-thickness) / reach_px.clamp_min(1.0)
-                prev_px = torch.zeros_like(z)
-            for j in range(step_count):
-                # ---- sample position (Algorithm 1, lines 12-16)
-                if steps == "all":
-                    dist_px = torch.full_like(z, float(j + 1))
-                else:
-                    frac = ((j + step_noise) / step_count) ** step_power
-                    dist_px = torch.clamp(frac * (border if infinite else r_px), min=1.0)
-                # steps="all" visits every pixel to the border: the 3-D distance test below is the
-                # radius (a point within the radius can project beyond radius*f/z when it is
-                # nearer the camera than P).
-                inside = dist_px <= border
-                us = u_pix + du * dist_px
-                vs = v_pix + dv * dist_px
-                iz_s, uq, vq, hit = reader.read(us, vs)
-                ray_q = torch.cat([(uq - cx) / fx, (vq - cy) / fy, torch.ones_like(uq)], dim=1)
-                delta = ray_q - iz_s * point  # ∝ S − P (times iz_s >= 0)
-                delta_len = torch.sqrt(_dot(delta, delta) + tiny)
-                cos_s = _dot(delta, view) / delta_len
-                if not infinite:
-                    # distance falloff: full weight to radius*(1-falloff), zero at radius
-                    reach_iz = radius * iz_s
-                    if falloff > 0:
-                        weight = ((reach_iz - delta_len) / (falloff * reach_iz).clamp_min(tiny)).clamp(0.0, 1.0)
-                        if falloff_shape == "smooth":
-                            weight = weight * weight * (3.0 - 2.0 * weight)
-                    else:
-                        weight = (delta_len <= reach_iz).to(dtype)
-                    cos_s = low + weight * (cos_s - low)
-                    inside = inside & (weight > 0)  # beyond the radius: no occluder, no relaxation
-                inside = inside & hit
-                cos_s = torch.where(inside, cos_s, low)
-                # ---- horizon update (line 17) with the thickness heuristic of §4.3
+    def chunk(r0: int, r1: int):
+        def rows(t):
+            return t[:, :, r0:r1] if t.dim() == 4 and t.shape[2] == h else t
+
+        z = rows(z_full)
+        z_safe, point, view, n, valid = rows(z_safe_full), rows(point_full), rows(view_full), rows(n_full), rows(valid_full)
+        u_pix, v_pix, e_x, e_y, vz = rows(u_pix_full), rows(v_pix_full), rows(e_x_full), rows(e_y_full), rows(vz_full)
+        dir_noise, step_noise = rows(dir_noise_full), rows(step_noise_full)
+        normal = n
+        total = torch.zeros_like(z)
+        bent_sum = torch.zeros_like(normal) if bent_normals else None
+        for s_idx in range(slices):
+            # ---- slice geometry (Algorithm 1, lines 5-11, with psi-uniform directions)
+            psi = math.pi * (s_idx + dir_noise) / slices
+            tangent = torch.cos(psi) * e_x + torch.sin(psi) * e_y  # t ⟂ V, in the slice plane
+            # Direction in the image plane (z = 0) that spans the same slice plane with V.
+            d = tangent - (tangent[:, 2:3] / vz) * view
+            d = _safe_normalize(d)
+            su, sv = fx * d[:, 0:1], fy * d[:, 1:2]  # pixels per unit view length, times z
+            px_per_unit = torch.sqrt(su * su + sv * sv)
+            step_u, step_v = su / px_per_unit, sv / px_per_unit  # unit screen direction w
+            axis = _cross(tangent, view)  # slice normal a (unit: t ⟂ V, both unit)
+            n_proj = n - axis * _dot(n, axis)
+            n_len = torch.sqrt(_dot(n_proj, n_proj) + tiny)
+            x_g, y_g = _dot(n_proj, view), _dot(n_proj, tangent)
+            gamma = torch.atan2(y_g, torch.where((x_g.abs() + y_g.abs()) > 0, x_g, torch.ones_like(x_g)))
+            sin_g, cos_g = y_g / n_len, x_g / n_len
+            low_pos, low_neg = -sin_g, sin_g  # tangent-plane horizon cosines: the hemisphere clamp
+
+            # Projected radius in pixels along w: radius * |(fx d_x, fy d_y)| / z.
+            if infinite or steps == "all":
+                r_px = None
+            else:
+                r_px = (radius * px_per_unit / z_safe).clamp(max=max_radius_px)
+            sides = []
+            for sign in (1.0, -1.0):
+                du, dv = sign * step_u, sign * step_v
+                low = low_pos if sign > 0 else low_neg
+                horizon = low
+                border = _border_distance(u_pix, v_pix, du, dv, w, h, tiny)
                 if thickness > 0:
-                    blend = 1.0 - torch.exp(log_keep * (dist_px - prev_px).clamp_min(0.0))
-                    prev_px = dist_px
-                    relaxed = horizon + blend * (cos_s - horizon)
-                    updated = torch.where(cos_s > horizon, cos_s, relaxed)
-                    horizon = torch.where(inside, torch.maximum(updated, low), horizon)
-                else:
-                    horizon = torch.maximum(horizon, cos_s)
-            sides.append(horizon)
-        c_pos, c_neg = sides
-        h_pos = torch.acos(c_pos.clamp(-1 + acos_eps, 1 - acos_eps))
-        h_neg = -torch.acos(c_neg.clamp(-1 + acos_eps, 1 - acos_eps))
-        # ---- inner integral (lines 18-26), as occlusion = open value - visible value: the open
-        # slice's value integrates to exactly 1 over the azimuth, so only the occluded part is
-        # estimated by quadrature (a control variate). An unoccluded pixel is exactly 1 for any
-        # slice count and any noise, and a single noisy slice is never above 1.
-        # Per side: occlusion = arc(open horizon) − arc(h), exactly 0 where no sample rose above
-        # the tangent plane. Open horizons: arc(γ ± π/2) = ¼(2 cos γ + (2γ ± π) sin γ).
-        raised_pos, raised_neg = c_pos > low_pos, c_neg > low_neg
-        if weighting == "cosine":
-            open_pos = 0.25 * (2.0 * cos_g + (2.0 * gamma + math.pi) * sin_g)
-            open_neg = 0.25 * (2.0 * cos_g + (2.0 * gamma - math.pi) * sin_g)
-            occ_pos = open_pos - _arc_cosine(h_pos, gamma, sin_g, cos_g)
-            occ_neg = open_neg - _arc_cosine(h_neg, gamma, sin_g, cos_g)
-            occluded = n_len * (torch.where(raised_pos, occ_pos, 0.0) + torch.where(raised_neg, occ_neg, 0.0))
-        else:
-            # uniform: ½(1 − cos h) per side, so the occluded part is ½(cos h − cos h_open)
-            occluded = 0.5 * (torch.where(raised_pos, c_pos - low_pos, 0.0) + torch.where(raised_neg, c_neg - low_neg, 0.0))
-        total = total + occluded
-        if bent_normals:
-            t0, t1 = _bent_slice(h_neg, h_pos, gamma)
-            bent_sum = bent_sum + n_len * (t0 * tangent + t1 * view)
+                    # The horizon relaxes per screen distance, not per sample, so the heuristic means
+                    # the same at any step count: over one full search radius of samples below it,
+                    # the horizon closes `thickness` of its gap to them.
+                    reach_px = border if infinite else (radius * px_per_unit / z_safe).clamp(min=1.0, max=max_radius_px)
+                    log_keep = math.log1p(-thickness) / reach_px.clamp_min(1.0)
+                    prev_px = torch.zeros_like(z)
+                for j in range(step_count):
+                    # ---- sample position (Algorithm 1, lines 12-16)
+                    if steps == "all":
+                        dist_px = torch.full_like(z, float(j + 1))
+                    else:
+                        frac = ((j + step_noise) / step_count) ** step_power
+                        dist_px = torch.clamp(frac * (border if infinite else r_px), min=1.0)
+                    # steps="all" visits every pixel to the border: the 3-D distance test below is the
+                    # radius (a point within the radius can project beyond radius*f/z when it is
+                    # nearer the camera than P).
+                    inside = dist_px <= border
+                    us = u_pix + du * dist_px
+                    vs = v_pix + dv * dist_px
+                    iz_s, uq, vq, hit = reader.read(us, vs)
+                    ray_q = torch.cat([(uq - cx) / fx, (vq - cy) / fy, torch.ones_like(uq)], dim=1)
+                    delta = ray_q - iz_s * point  # ∝ S − P (times iz_s >= 0)
+                    delta_len = torch.sqrt(_dot(delta, delta) + tiny)
+                    cos_s = _dot(delta, view) / delta_len
+                    if not infinite:
+                        # distance falloff: full weight to radius*(1-falloff), zero at radius
+                        reach_iz = radius * iz_s
+                        if falloff > 0:
+                            weight = ((reach_iz - delta_len) / (falloff * reach_iz).clamp_min(tiny)).clamp(0.0, 1.0)
+                            if falloff_shape == "smooth":
+                                weight = weight * weight * (3.0 - 2.0 * weight)
+                        else:
+                            weight = (delta_len <= reach_iz).to(dtype)
+                        cos_s = low + weight * (cos_s - low)
+                        inside = inside & (weight > 0)  # beyond the radius: no occluder, no relaxation
+                    inside = inside & hit
+                    cos_s = torch.where(inside, cos_s, low)
+                    # ---- horizon update (line 17) with the thickness heuristic of §4.3
+                    if thickness > 0:
+                        blend = 1.0 - torch.exp(log_keep * (dist_px - prev_px).clamp_min(0.0))
+                        prev_px = dist_px
+                        relaxed = horizon + blend * (cos_s - horizon)
+                        updated = torch.where(cos_s > horizon, cos_s, relaxed)
+                        horizon = torch.where(inside, torch.maximum(updated, low), horizon)
+                    else:
+                        horizon = torch.maximum(horizon, cos_s)
+                sides.append(horizon)
+            c_pos, c_neg = sides
+            h_pos = torch.acos(c_pos.clamp(-1 + acos_eps, 1 - acos_eps))
+            h_neg = -torch.acos(c_neg.clamp(-1 + acos_eps, 1 - acos_eps))
+            # ---- inner integral (lines 18-26), as occlusion = open value - visible value: the open
+            # slice's value integrates to exactly 1 over the azimuth, so only the occluded part is
+            # estimated by quadrature (a control variate). An unoccluded pixel is exactly 1 for any
+            # slice count and any noise, and a single noisy slice is never above 1.
+            # Per side: occlusion = arc(open horizon) − arc(h), exactly 0 where no sample rose above
+            # the tangent plane. Open horizons: arc(γ ± π/2) = ¼(2 cos γ + (2γ ± π) sin γ).
+            raised_pos, raised_neg = c_pos > low_pos, c_neg > low_neg
+            if weighting == "cosine":
+                open_pos = 0.25 * (2.0 * cos_g + (2.0 * gamma + math.pi) * sin_g)
+                open_neg = 0.25 * (2.0 * cos_g + (2.0 * gamma - math.pi) * sin_g)
+                occ_pos = open_pos - _arc_cosine(h_pos, gamma, sin_g, cos_g)
+                occ_neg = open_neg - _arc_cosine(h_neg, gamma, sin_g, cos_g)
+                occluded = n_len * (torch.where(raised_pos, occ_pos, 0.0) + torch.where(raised_neg, occ_neg, 0.0))
+            else:
+                # uniform: ½(1 − cos h) per side, so the occluded part is ½(cos h − cos h_open)
+                occluded = 0.5 * (torch.where(raised_pos, c_pos - low_pos, 0.0) + torch.where(raised_neg, c_neg - low_neg, 0.0))
+            total = total + occluded
+            if bent_normals:
+                t0, t1 = _bent_slice(h_neg, h_pos, gamma)
+                bent_sum = bent_sum + n_len * (t0 * tangent + t1 * view)
 
-    visibility = 1.0 - total / slices
-    if clamp:
-        visibility = visibility.clamp(0.0, 1.0)
-    visibility = torch.where(valid, visibility, torch.ones_like(visibility))
+        visibility = 1.0 - total / slices
+        if clamp:
+            visibility = visibility.clamp(0.0, 1.0)
+        visibility = torch.where(valid, visibility, torch.ones_like(visibility))
+        bent = None
+        if bent_normals:
+            bent = _safe_normalize(bent_sum)
+            bent_len = _dot(bent_sum, bent_sum)
+            bent = torch.where((bent_len > tiny) & valid, bent, n)
+        return visibility, bent
+
+    z_full, z_safe_full, point_full, view_full, n_full, valid_full = z, z_safe, point, view, n, valid
+    u_pix_full, v_pix_full, e_x_full, e_y_full, vz_full = u_pix, v_pix, e_x, e_y, vz
+    dir_noise_full, step_noise_full = dir_noise, step_noise
+    parts = [chunk(r0, min(r0 + rows_per_chunk, h)) for r0 in range(0, h, rows_per_chunk)]
+    visibility = torch.cat([p[0] for p in parts], dim=2) if len(parts) > 1 else parts[0][0]
     bent = None
     if bent_normals:
-        bent = _safe_normalize(bent_sum)
-        bent_len = _dot(bent_sum, bent_sum)
-        bent = torch.where((bent_len > tiny) & valid, bent, n)
+        bent = torch.cat([p[1] for p in parts], dim=2) if len(parts) > 1 else parts[0][1]
     return GTAOResult(visibility.to(out_dtype), None if bent is None else bent.to(out_dtype))
 
 
