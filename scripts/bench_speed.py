@@ -1,0 +1,206 @@
+"""GTAO throughput, against a bare-gather floor measured in the same process, and peak memory.
+
+    python scripts/bench_speed.py --out docs/results            # ~15 min on 2 cores
+    python scripts/bench_speed.py --quick --out /tmp/bench       # smoke run
+
+Throughput is in depth samples per second: B*H*W*slices*steps*2 (each sample is one depth read,
+bilinear in 1/z). The floor does the same number of reads with the same access pattern (each
+slice direction and step offset of the "high" preset, the index arithmetic included) and
+nothing else. Timing: torch.utils.benchmark (median of blocked_autorange). Peak memory: the
+resident-set growth of a fresh subprocess running one call (CPU), for two step counts.
+Writes bench_speed.json and bench_speed.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import torch
+import torch.utils.benchmark as tb
+
+import torchocc
+from torchocc.gtao import PRESETS
+
+
+def scene_inputs(width: int, height: int, batch: int, dtype):
+    """A plane with boxes in front (analytic, no renderer needed), ``batch`` copies."""
+    k = torchocc.camera.intrinsics_from_fov(math.radians(60), width, height)
+    rays = torchocc.camera.pixel_rays(k[None], height, width)
+    depth = 3.0 / (0.3 * rays[:, 1:2] + 1.0).clamp_min(0.05)
+    u = torch.arange(width).view(1, 1, 1, width)
+    v = torch.arange(height).view(1, 1, height, 1)
+    boxes = ((u // (width // 8)) % 2 == 0) & ((v // (height // 6)) % 2 == 0)
+    depth = torch.where(boxes, depth * 0.8, depth)
+    normal = torchocc.camera.normals_from_depth(depth, k[None])
+    return depth.expand(batch, 1, height, width).to(dtype).contiguous(), normal.expand(batch, 3, height, width).to(dtype).contiguous(), k.to(dtype)
+
+
+def gather_floor(depth: torch.Tensor, slices: int, steps: int) -> torch.Tensor:
+    """The same number of depth reads as GTAO, along each slice direction, and nothing else."""
+    b, _, h, w = depth.shape
+    flat = depth.reshape(b, h * w)
+    base = torch.arange(h * w, device=depth.device).view(1, -1).expand(b, -1)
+    acc = torch.zeros_like(flat)
+    for s in range(slices):
+        phi = math.pi * (s + 0.5) / slices
+        for j in range(steps):
+            for sign in (1, -1):
+                dist = (j + 0.5) / steps * 32.0
+                offset = sign * (round(dist * math.sin(phi)) * w + round(dist * math.cos(phi)))
+                idx = (base + offset).clamp(0, h * w - 1)
+                acc = acc + torch.gather(flat, 1, idx)
+    return acc  # returned, so a compiler cannot drop the reads
+
+
+def time_it(fn, min_run_time: float) -> dict:
+    m = tb.Timer(stmt="fn()", globals={"fn": fn}).blocked_autorange(min_run_time=min_run_time)
+    return {"median_s": m.median, "iqr_s": m.iqr, "runs": len(m.times)}
+
+
+def _status_kb(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def memory_probe(width: int, height: int, slices: int, steps: int, chunk: int) -> None:
+    """Peak resident-set growth of one GTAO call: the high-water mark is reset (Linux
+    /proc/self/clear_refs) after the inputs exist, so only the call's own allocations count."""
+    depth, normal, k = scene_inputs(width, height, 1, torch.float32)
+    torch.set_grad_enabled(False)
+    torchocc.gtao(depth[..., :8, :8], normal[..., :8, :8], k)  # warm up allocator and libraries
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # reset VmHWM to the current RSS
+    before = _status_kb("VmRSS")
+    torchocc.gtao(depth, normal, k, slices=slices, steps=steps, chunk_pixels=chunk)
+    peak = _status_kb("VmHWM")
+    print(json.dumps({"peak_extra_mb": (peak - before) / 1024.0}))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="docs/results")
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time torch.compile (on 2 CPU cores inductor needs more than 10 minutes for the "
+                             "unrolled 'high' preset as the estimator is written today)")
+    parser.add_argument("--memory-only", action="store_true", help="rerun only the memory probes, keeping the timings in --out")
+    parser.add_argument("--memory-probe", nargs=5, type=int, metavar=("W", "H", "SLICES", "STEPS", "CHUNK"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.memory_probe:
+        memory_probe(*args.memory_probe)
+        return
+    torch.set_grad_enabled(False)
+    high = PRESETS["high"]
+    sizes = [(640, 480), (1920, 1080), (3840, 2160)] if not args.quick else [(64, 48), (128, 96)]
+    if args.memory_only:
+        with open(os.path.join(args.out, "bench_speed.json")) as f:
+            report = json.load(f)
+        report["memory"] = memory_rows(sizes)
+        write(report, args.out)
+        return
+    min_time = 1.0 if not args.quick else 0.1
+    rows = []
+
+    def record(label, width, height, batch, dtype, mode, fn, samples):
+        t = time_it(fn, min_time)
+        row = {"label": label, "size": f"{width}x{height}", "batch": batch, "dtype": str(dtype).replace("torch.", ""),
+               "mode": mode, **t, "samples_per_s": samples / t["median_s"]}
+        rows.append(row)
+        print(f"{label:10s} {width}x{height} b{batch} {row['dtype']:8s} {mode:8s} {t['median_s'] * 1000:9.1f} ms "
+              f"{row['samples_per_s'] / 1e6:8.1f} Msamples/s", flush=True)
+        return row
+
+    for width, height in sizes:
+        big = width * height > 1920 * 1080
+        combos = [(1, torch.float32)] if big else [(1, torch.float32), (1, torch.float16), (4, torch.float32)]
+        for batch, dtype in combos:
+            depth, normal, k = scene_inputs(width, height, batch, dtype)
+            samples = batch * width * height * high["slices"] * high["steps"] * 2
+            module = torchocc.GTAO.preset("high")
+            floor = record("floor", width, height, batch, dtype, "eager", lambda: gather_floor(depth, high["slices"], high["steps"]), samples)
+            eager = record("gtao", width, height, batch, dtype, "eager", lambda: module(depth, normal, k), samples)
+            eager["fraction_of_floor"] = eager["samples_per_s"] / floor["samples_per_s"]
+            if args.compile and not big and batch == 1:
+                compiled_fn = torch.compile(module, fullgraph=True, dynamic=False)
+                compiled_floor = torch.compile(gather_floor, fullgraph=True, dynamic=False)
+                compiled_fn(depth, normal, k)
+                compiled_floor(depth, high["slices"], high["steps"])
+                cfloor = record("floor", width, height, batch, dtype, "compiled",
+                                lambda: compiled_floor(depth, high["slices"], high["steps"]), samples)
+                comp = record("gtao", width, height, batch, dtype, "compiled", lambda: compiled_fn(depth, normal, k), samples)
+                comp["fraction_of_floor"] = comp["samples_per_s"] / cfloor["samples_per_s"]
+                comp["fraction_of_eager_floor"] = comp["samples_per_s"] / floor["samples_per_s"]
+
+    # cost against slices x steps (640x480 or the smallest size)
+    width, height = sizes[0]
+    depth, normal, k = scene_inputs(width, height, 1, torch.float32)
+    scaling = []
+    for slices, steps in ((1, 4), (2, 4), (4, 4), (4, 8), (4, 16)):
+        t = time_it(lambda: torchocc.gtao(depth, normal, k, slices=slices, steps=steps), min_time)
+        scaling.append({"slices": slices, "steps": steps, "median_s": t["median_s"]})
+        print(f"scaling {slices}x{steps}: {t['median_s'] * 1000:.1f} ms", flush=True)
+
+    memory = memory_rows(sizes)
+
+    report = {
+        "command": "python scripts/bench_speed.py " + ("--quick " if args.quick else "") + f"--out {args.out}",
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
+                    "torch": torch.__version__, "device": args.device},
+        "preset": "high", "rows": rows, "scaling": scaling, "memory": memory,
+    }
+    write(report, args.out)
+
+
+def memory_rows(sizes) -> list:
+    rows = []
+    for width, height in sizes:
+        for steps in (4, 16):
+            for chunk in (1 << 19, 0):
+                out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), "1", str(steps), str(chunk)],
+                                     capture_output=True, text=True, check=True)
+                mb = json.loads(out.stdout.strip().splitlines()[-1])["peak_extra_mb"]
+                rows.append({"size": f"{width}x{height}", "slices": 1, "steps": steps, "chunk_pixels": chunk, "peak_extra_mb": mb})
+                print(f"memory {width}x{height} steps {steps} chunk {chunk}: {mb:.0f} MB", flush=True)
+    return rows
+
+
+def write(report: dict, out_dir: str) -> None:
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "bench_speed.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    md = markdown(report)
+    with open(os.path.join(out_dir, "bench_speed.md"), "w") as f:
+        f.write(md)
+    print(md)
+
+
+def markdown(r: dict) -> str:
+    lines = [f"Command: `{r['command']}`; machine {r['machine']['platform']}, {r['machine']['threads']} threads, "
+             f"torch {r['machine']['torch']}, device {r['machine']['device']}; GTAO preset \"high\" (4 slices x 8 steps).", "",
+             "| what | size | batch | dtype | mode | median | Msamples/s | fraction of floor |", "|---|---|---|---|---|---|---|---|"]
+    for row in r["rows"]:
+        frac = f"{row['fraction_of_floor']:.2f}" if "fraction_of_floor" in row else ""
+        lines.append(f"| {row['label']} | {row['size']} | {row['batch']} | {row['dtype']} | {row['mode']} | "
+                     f"{row['median_s'] * 1000:.1f} ms | {row['samples_per_s'] / 1e6:.1f} | {frac} |")
+    lines += ["", "| slices x steps | median |", "|---|---|"]
+    lines += [f"| {s['slices']} x {s['steps']} | {s['median_s'] * 1000:.1f} ms |" for s in r["scaling"]]
+    lines += ["", "| size | slices x steps | rows in chunks | peak extra memory |", "|---|---|---|---|"]
+    lines += [f"| {m['size']} | {m['slices']} x {m['steps']} | {'2^19 px' if m.get('chunk_pixels') else 'whole image'} | "
+              f"{m['peak_extra_mb']:.0f} MB |" for m in r["memory"]]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
