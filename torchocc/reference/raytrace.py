@@ -132,6 +132,17 @@ def primary_hits(geometry, gbuffer) -> dict:
     }
 
 
+def _surface_points(geometry, gbuffer, radius: float):
+    """Primary hits of every pixel: ``(tracer, (B,H,W), pixel indices, positions, normals, faces)``."""
+    if not radius >= 0:
+        raise InputError(f"radius: expected >= 0, got {radius}")
+    tracer = _tracer(geometry)
+    prim = primary_hits(tracer, gbuffer)
+    idx = np.flatnonzero(prim["hit"].reshape(-1))
+    return (tracer, prim["hit"].shape, idx, prim["position"].reshape(-1, 3)[idx], prim["normal"].reshape(-1, 3)[idx],
+            prim["face"].reshape(-1)[idx])
+
+
 def _cosine_world(normals: np.ndarray, u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
     n = torch.from_numpy(normals)
     t1, t2 = orthonormal_basis(n)
@@ -191,14 +202,7 @@ def raytraced_ao(
         raise InputError(f"spp: expected >= 1 paths per pixel, got {spp}")
     if not isinstance(bounces, int) or bounces < -1:
         raise InputError(f"bounces: expected an integer >= 0, or -1 for unbounded, got {bounces!r}")
-    if not radius >= 0:
-        raise InputError(f"radius: expected >= 0, got {radius}")
-    tracer = _tracer(geometry)
-    prim = primary_hits(tracer, gbuffer)
-    b, h, w = prim["hit"].shape
-    idx = np.flatnonzero(prim["hit"].reshape(-1))
-    positions = prim["position"].reshape(-1, 3)[idx]
-    normals = prim["normal"].reshape(-1, 3)[idx]
+    tracer, (b, h, w), idx, positions, normals, _ = _surface_points(geometry, gbuffer, radius)
     channels = 1 if bounces == 0 else 3
     out = np.ones((b * h * w, channels), dtype=np.float64)
     bent_acc = np.zeros((len(idx), 3), dtype=np.float64) if return_bent_normal and bounces == 0 else None
@@ -318,13 +322,7 @@ def raytraced_specular_occlusion(
 
     if spp < 1:
         raise InputError(f"spp: expected >= 1 rays per pixel, got {spp}")
-    tracer = _tracer(geometry)
-    prim = primary_hits(tracer, gbuffer)
-    b, h, w = prim["hit"].shape
-    idx = np.flatnonzero(prim["hit"].reshape(-1))
-    positions = prim["position"].reshape(-1, 3)[idx]
-    normals = prim["normal"].reshape(-1, 3)[idx]
-    faces = prim["face"].reshape(-1)[idx]
+    tracer, (b, h, w), idx, positions, normals, faces = _surface_points(geometry, gbuffer, radius)
     cams = np.repeat(gbuffer.world_from_view.double().cpu().numpy()[:, :3, 3], h * w, axis=0)[idx]
     views = cams - positions
     views /= np.maximum(np.linalg.norm(views, axis=1, keepdims=True), 1e-300)
