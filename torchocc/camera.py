@@ -106,12 +106,17 @@ def scale_intrinsics(intrinsics: torch.Tensor, factor: float) -> torch.Tensor:
     return k
 
 
-def pixel_rays(intrinsics: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """Rays through the pixel centres with unit z: ``((u-cx)/fx, (v-cy)/fy, 1)``, ``(B,3,H,W)``."""
+def pixel_rays(intrinsics: torch.Tensor, height: int, width: int, rows: tuple[int, int] | None = None) -> torch.Tensor:
+    """Rays through the pixel centres with unit z: ``((u-cx)/fx, (v-cy)/fy, 1)``, ``(B,3,H,W)``.
+
+    ``rows=(r0, r1)`` returns only image rows ``r0 <= v < r1`` (``(B,3,r1-r0,W)``).
+    """
     k = intrinsics if intrinsics.dim() == 3 else intrinsics.unsqueeze(0)
     dtype, device = k.dtype, k.device
+    r0, r1 = rows if rows is not None else (0, height)
+    height = r1 - r0
     u = torch.arange(width, dtype=dtype, device=device).view(1, 1, width)
-    v = torch.arange(height, dtype=dtype, device=device).view(1, height, 1)
+    v = torch.arange(r0, r1, dtype=dtype, device=device).view(1, height, 1)
     fx, fy = k[:, 0, 0].view(-1, 1, 1), k[:, 1, 1].view(-1, 1, 1)
     cx, cy = k[:, 0, 2].view(-1, 1, 1), k[:, 1, 2].view(-1, 1, 1)
     x = ((u - cx) / fx).expand(-1, height, width)

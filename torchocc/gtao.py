@@ -351,9 +351,6 @@ def _gtao_impl(
     valid = valid_depth(z)
     inv_depth = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)), torch.zeros_like(z))
     z_safe = torch.where(valid, z, torch.ones_like(z))
-    rays = pixel_rays(k, h, w)  # (B,3,H,W), unit z
-    point = rays * z_safe  # P (background pixels get a placeholder at z=1; masked at the end)
-    view = -_safe_normalize(rays, eps=0.0)  # V, independent of depth
     n = prepare_normals(normal, z, k)
 
     fx, fy = k[:, 0, 0].view(b, 1, 1, 1), k[:, 1, 1].view(b, 1, 1, 1)
@@ -361,20 +358,8 @@ def _gtao_impl(
     u_pix = torch.arange(w, dtype=dtype, device=device).view(1, 1, 1, w).expand(b, 1, h, w)
     v_pix = torch.arange(h, dtype=dtype, device=device).view(1, 1, h, 1).expand(b, 1, h, w)
 
-    # Azimuth frame around V, aligned with the normal: e_x is N made perpendicular to V (blended
-    # with the screen x axis where N ~ V), e_y = e_x × V. The slice integrand has a kink where
-    # |n_p| -> 0 (the slice plane perpendicular to the normal, at psi = pi/2 in this frame); with
-    # nodes at (k + 1/2)/S the quadrature brackets that kink symmetrically instead of sampling
-    # it, so an open surface seen at grazing angles stays within 2e-3 of 1 at 16 slices.
-    vx = view[:, 0:1]
-    screen_x = torch.cat([1.0 - vx * vx, -vx * view[:, 1:2], -vx * view[:, 2:3]], dim=1)
-    n_perp = n - view * _dot(n, view)
-    e_x = _safe_normalize(n_perp + 1e-3 * _safe_normalize(screen_x))
-    e_y = _cross(e_x, view)
-    vz = view[:, 2:3]
-
     dir_noise, step_noise = _noise(noise, h, w, frame, device, dtype)
-    reader = _DepthReader(inv_depth, z_safe * valid, depth_sampling)
+    reader = _DepthReader(inv_depth, z_safe * valid if depth_sampling == "bilinear" else None, depth_sampling)
 
     infinite = math.isinf(radius)
     if steps == "all":
@@ -392,9 +377,26 @@ def _gtao_impl(
             return t[:, :, r0:r1] if t.dim() == 4 and t.shape[2] == h else t
 
         z = rows(z_full)
-        z_safe, point, view, n, valid = rows(z_safe_full), rows(point_full), rows(view_full), rows(n_full), rows(valid_full)
-        u_pix, v_pix, e_x, e_y, vz = rows(u_pix_full), rows(v_pix_full), rows(e_x_full), rows(e_y_full), rows(vz_full)
+        z_safe, n, valid = rows(z_safe_full), rows(n_full), rows(valid_full)
+        u_pix, v_pix = rows(u_pix_full), rows(v_pix_full)
         dir_noise, step_noise = rows(dir_noise_full), rows(step_noise_full)
+        rays = pixel_rays(k, h, w, rows=(r0, r1))  # (B,3,rows,W), unit z
+        point = rays * z_safe  # P (background pixels get a placeholder at z=1; masked at the end)
+        view = -_safe_normalize(rays, eps=0.0)  # V, independent of depth
+
+        # Azimuth frame around V, aligned with the normal: e_x is N made perpendicular to V
+        # (blended with the screen x axis where N ~ V), e_y = e_x × V. The slice integrand has a
+        # kink where |n_p| -> 0 (the slice plane perpendicular to the normal, at psi = pi/2 in
+        # this frame); with nodes at (k + 1/2)/S the quadrature brackets that kink symmetrically
+        # instead of sampling it, so an open surface seen at grazing angles stays within 2e-3
+        # of 1 at 16 slices.
+        vx = view[:, 0:1]
+        screen_x = torch.cat([1.0 - vx * vx, -vx * view[:, 1:2], -vx * view[:, 2:3]], dim=1)
+        n_perp = n - view * _dot(n, view)
+        e_x = _safe_normalize(n_perp + 1e-3 * _safe_normalize(screen_x))
+        e_y = _cross(e_x, view)
+        vz = view[:, 2:3]
+        del screen_x, n_perp
         normal = n
         total = torch.zeros_like(z)
         bent_sum = torch.zeros_like(normal) if bent_normals else None
@@ -510,8 +512,8 @@ def _gtao_impl(
             bent = torch.where((bent_len > tiny) & valid, bent, n)
         return visibility, bent
 
-    z_full, z_safe_full, point_full, view_full, n_full, valid_full = z, z_safe, point, view, n, valid
-    u_pix_full, v_pix_full, e_x_full, e_y_full, vz_full = u_pix, v_pix, e_x, e_y, vz
+    z_full, z_safe_full, n_full, valid_full = z, z_safe, n, valid
+    u_pix_full, v_pix_full = u_pix, v_pix
     dir_noise_full, step_noise_full = dir_noise, step_noise
     parts = [chunk(r0, min(r0 + rows_per_chunk, h)) for r0 in range(0, h, rows_per_chunk)]
     visibility = torch.cat([p[0] for p in parts], dim=2) if len(parts) > 1 else parts[0][0]
