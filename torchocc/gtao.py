@@ -418,11 +418,10 @@ def _gtao_impl(
             sin_g, cos_g = y_g / n_len, x_g / n_len
             low_pos, low_neg = -sin_g, sin_g  # tangent-plane horizon cosines: the hemisphere clamp
 
-            # Projected radius in pixels along w: radius * |(fx d_x, fy d_y)| / z.
-            if infinite or steps == "all":
-                r_px = None
-            else:
-                r_px = (radius * px_per_unit / z_safe).clamp(max=max_radius_px)
+            # Projected radius in pixels along w: radius * |(fx d_x, fy d_y)| / z (clamped). It
+            # places the steps (steps="all" instead walks every pixel to the border) and scales
+            # the thickness relaxation.
+            r_px = None if infinite else (radius * px_per_unit / z_safe).clamp(max=max_radius_px)
             sides = []
             for sign in (1.0, -1.0):
                 du, dv = sign * step_u, sign * step_v
@@ -433,7 +432,7 @@ def _gtao_impl(
                     # The horizon relaxes per screen distance, not per sample, so the heuristic means
                     # the same at any step count: over one full search radius of samples below it,
                     # the horizon closes `thickness` of its gap to them.
-                    reach_px = border if infinite else (radius * px_per_unit / z_safe).clamp(min=1.0, max=max_radius_px)
+                    reach_px = border if infinite else r_px
                     log_keep = math.log1p(-thickness) / reach_px.clamp_min(1.0)
                     prev_px = torch.zeros_like(z)
                 for j in range(step_count):

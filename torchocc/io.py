@@ -46,6 +46,8 @@ __all__ = [
     "write_gbuffer",
     "read_gbuffer",
     "write_png",
+    "linear_to_srgb",
+    "read_layers",
     "normal_preview",
     "depth_preview",
     "visibility_preview",
@@ -296,11 +298,20 @@ def read_gbuffer(
         raise type(exc)(f"{path}: {exc}") from exc
 
 
-def read_layers(path: str | os.PathLike, layers: tuple[str, ...]) -> dict[str, torch.Tensor]:
-    """Read named layers (see :data:`LAYER_CHANNELS`) as ``(1,C,H,W)`` float32 tensors."""
+def read_layers(path: str | os.PathLike, layers: tuple[str, ...], *, missing_ok: bool = False) -> dict[str, torch.Tensor]:
+    """Read named layers (see :data:`LAYER_CHANNELS`) as ``(1,C,H,W)`` float32 tensors.
+
+    With ``missing_ok``, layers absent from the file are left out of the result (a layer with
+    only some of its channels still raises :class:`MissingChannelError`).
+    """
     path = Path(path)
     channels, _ = read_exr(path)
-    return {name: torch.from_numpy(_layer(channels, name, path, True))[None] for name in layers}
+    out = {}
+    for name in layers:
+        data = _layer(channels, name, path, not missing_ok)
+        if data is not None:
+            out[name] = torch.from_numpy(data)[None]
+    return out
 
 
 # ---------------------------------------------------------------------------- PNG previews
@@ -335,12 +346,18 @@ def _as_hwc(x) -> np.ndarray:
     return a
 
 
+def linear_to_srgb(a: np.ndarray) -> np.ndarray:
+    """The sRGB transfer curve of linear values in [0,1] (clipped)."""
+    a = np.clip(a, 0.0, 1.0)
+    return np.where(a <= 0.0031308, 12.92 * a, 1.055 * np.power(a, 1 / 2.4) - 0.055)
+
+
 def write_png(path: str | os.PathLike, image, *, srgb: bool = False) -> None:
     """Write a float image in [0,1] (``(H,W)``, ``(H,W,3)`` or a ``(1,C,H,W)``/``(C,H,W)`` tensor) as PNG."""
     a = np.nan_to_num(_as_hwc(image), nan=0.0)
     a = np.clip(a, 0.0, 1.0)
     if srgb:
-        a = np.where(a <= 0.0031308, 12.92 * a, 1.055 * np.power(a, 1 / 2.4) - 0.055)
+        a = linear_to_srgb(a)
     atomic_write_bytes(path, _png_bytes((a * 255.0 + 0.5).astype(np.uint8)))
 
 

@@ -20,22 +20,17 @@ def _rgb(img: np.ndarray) -> np.ndarray:
     return np.repeat(img[..., None], 3, axis=2) if img.ndim == 2 else img
 
 
-def _srgb(img: np.ndarray) -> np.ndarray:
-    img = np.clip(img, 0, 1)
-    return np.where(img <= 0.0031308, 12.92 * img, 1.055 * np.power(img, 1 / 2.4) - 0.055)
-
-
 def comparison_sheet(scene: str, exr_path, width: int, height: int, *, radius: float = 1.0, ground_truth: bool = True,
                      spp: int = 128) -> Path:
     from . import scenes
 
     exr_path = Path(exr_path)
     g, geometry = scenes.render(scene, width, height)
-    layers = io.read_layers(exr_path, tuple(n for n in ("visibility", "multibounce", "specular_occlusion") if _has(exr_path, n)))
+    layers = io.read_layers(exr_path, ("visibility", "multibounce", "specular_occlusion"), missing_ok=True)
     vis = layers["visibility"]
-    panels = [io.normal_preview(g.normal, g.depth), _srgb(io._as_hwc(g.albedo)), _rgb(io.visibility_preview(vis))]
+    panels = [io.normal_preview(g.normal, g.depth), io.linear_to_srgb(io._as_hwc(g.albedo)), _rgb(io.visibility_preview(vis))]
     if "multibounce" in layers:
-        panels.append(_srgb(io._as_hwc(layers["multibounce"] * g.albedo)))
+        panels.append(io.linear_to_srgb(io._as_hwc(layers["multibounce"] * g.albedo)))
     if "specular_occlusion" in layers:
         panels.append(_rgb(io.visibility_preview(layers["specular_occlusion"])))
     if ground_truth:
@@ -44,7 +39,7 @@ def comparison_sheet(scene: str, exr_path, width: int, height: int, *, radius: f
 
             ref = raytraced_ao(geometry, g, radius=radius, spp=spp, progress=False)
             err = (vis - ref).abs()[0, 0].numpy()
-            heat = np.stack([np.clip(err * 4, 0, 1), np.clip(err * 4 - 1, 0, 1) * 0, np.zeros_like(err)], axis=-1)
+            heat = np.stack([np.clip(err * 4, 0, 1), np.zeros_like(err), np.zeros_like(err)], axis=-1)
             panels += [_rgb(io.visibility_preview(ref)), heat]
         except ImportError:
             pass
@@ -52,8 +47,3 @@ def comparison_sheet(scene: str, exr_path, width: int, height: int, *, radius: f
     out = exr_path.with_name(exr_path.stem + "_sheet.png")
     io.write_png(out, sheet)
     return out
-
-
-def _has(path: Path, layer: str) -> bool:
-    channels, _ = io.read_exr(path)
-    return all(c in channels for c in io.LAYER_CHANNELS[layer])
