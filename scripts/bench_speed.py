@@ -27,7 +27,7 @@ import torch
 import torch.utils.benchmark as tb
 
 import torchocc
-from torchocc.gtao import PRESETS
+from torchocc.gtao import CHUNK_SAMPLES, PRESETS
 
 
 def scene_inputs(width: int, height: int, batch: int, dtype):
@@ -82,7 +82,7 @@ def memory_probe(width: int, height: int, slices: int, steps: int, chunk: int) -
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # reset VmHWM to the current RSS
     before = _status_kb("VmRSS")
-    torchocc.gtao(depth, normal, k, slices=slices, steps=steps, chunk_pixels=chunk)
+    torchocc.gtao(depth, normal, k, slices=slices, steps=steps, chunk_samples=chunk)
     peak = _status_kb("VmHWM")
     print(json.dumps({"peak_extra_mb": (peak - before) / 1024.0}))
 
@@ -164,15 +164,18 @@ def main() -> None:
 
 
 def memory_rows(sizes) -> list:
+    """Peak memory of the "high" preset's 4 slices at 8 and 32 steps, in the default blocks; the
+    whole image at once (chunk_samples=0) only at the smallest size, for contrast (at 4K it would
+    need tens of GB)."""
     rows = []
     for width, height in sizes:
-        for steps in (4, 16):
-            for chunk in (1 << 19, 0):
-                out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), "1", str(steps), str(chunk)],
+        for steps in (8, 32):
+            for chunk in (CHUNK_SAMPLES, 0) if (width, height) == sizes[0] else (CHUNK_SAMPLES,):
+                out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), "4", str(steps), str(chunk)],
                                      capture_output=True, text=True, check=True)
                 mb = json.loads(out.stdout.strip().splitlines()[-1])["peak_extra_mb"]
-                rows.append({"size": f"{width}x{height}", "slices": 1, "steps": steps, "chunk_pixels": chunk, "peak_extra_mb": mb})
-                print(f"memory {width}x{height} steps {steps} chunk {chunk}: {mb:.0f} MB", flush=True)
+                rows.append({"size": f"{width}x{height}", "slices": 4, "steps": steps, "chunk_samples": chunk, "peak_extra_mb": mb})
+                print(f"memory {width}x{height} 4x{steps} chunk {chunk}: {mb:.0f} MB", flush=True)
     return rows
 
 
@@ -197,7 +200,7 @@ def markdown(r: dict) -> str:
     lines += ["", "| slices x steps | median |", "|---|---|"]
     lines += [f"| {s['slices']} x {s['steps']} | {s['median_s'] * 1000:.1f} ms |" for s in r["scaling"]]
     lines += ["", "| size | slices x steps | rows in chunks | peak extra memory |", "|---|---|---|---|"]
-    lines += [f"| {m['size']} | {m['slices']} x {m['steps']} | {'2^19 px' if m.get('chunk_pixels') else 'whole image'} | "
+    lines += [f"| {m['size']} | {m['slices']} x {m['steps']} | {'blocks of ' + str(m['chunk_samples']) if m.get('chunk_samples') else 'whole image'} | "
               f"{m['peak_extra_mb']:.0f} MB |" for m in r["memory"]]
     return "\n".join(lines) + "\n"
 

@@ -306,9 +306,25 @@ def test_bad_inputs_name_the_tensor():
 def test_row_chunking_does_not_change_the_result(scene_cache):
     g, _ = scene_cache("stairs", 40, 32)
     args = (g.depth, g.normal, g.intrinsics)
-    for opts in (dict(noise="paper", frame=3), dict(radius=math.inf, steps="all", slices=4), dict(thickness=0.4)):
-        whole = gtao(*args, bent_normals=True, chunk_pixels=0, **opts)
-        chunked = gtao(*args, bent_normals=True, chunk_pixels=40 * 3, **opts)  # 3 rows per chunk, a ragged last one
+    for opts in (dict(noise="paper", frame=3), dict(radius=math.inf, steps="all", slices=4), dict(thickness=0.4),
+                 dict(thickness=0.4, steps="all", radius=0.5)):
+        whole = gtao(*args, bent_normals=True, chunk_samples=0, **opts)
+        chunked = gtao(*args, bent_normals=True, chunk_samples=40 * 3 * 4 * 2 * 8, **opts)  # 3 rows (8 steps) or 24-step blocks of one row ("all")
         # equal up to float32 rounding (vectorised math kernels round a tensor's tail differently)
         assert torch.allclose(whole.visibility, chunked.visibility, atol=1e-6, rtol=0)
         assert torch.allclose(whole.bent_normal, chunked.bent_normal, atol=1e-6, rtol=0)
+
+
+def test_in_place_fast_path_equals_the_autograd_path(scene_cache):
+    """Without gradients the search updates temporaries in place and builds its sample grid as
+    complex numbers; with gradients it does neither. Both give the same result."""
+    g, _ = scene_cache("pillars", 40, 32)
+    for opts in (dict(), dict(noise="r2", frame=5, bent_normals=True), dict(depth_sampling="nearest"), dict(thickness=0.3)):
+        with torch.no_grad():
+            fast = gtao(g.depth, g.normal, g.intrinsics, **opts)
+        depth = g.depth.clone().requires_grad_(True)
+        slow = gtao(depth, g.normal, g.intrinsics, **opts)
+        assert torch.allclose(fast.visibility, slow.visibility.detach(), atol=1e-6, rtol=0)
+        if fast.bent_normal is not None:
+            assert torch.allclose(fast.bent_normal, slow.bent_normal.detach(), atol=1e-6, rtol=0)
+        assert (fast.visibility < 0.99).any()  # the scene is occluded somewhere

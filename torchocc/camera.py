@@ -145,7 +145,8 @@ def view_vectors(intrinsics: torch.Tensor, height: int, width: int) -> torch.Ten
     ``V`` depends only on the pixel, not on its depth, so it is defined at background pixels too.
     """
     rays = pixel_rays(intrinsics, height, width)
-    return -rays / rays.norm(dim=1, keepdim=True)
+    # sqrt of the channel sum: torch.linalg.vector_norm over a strided channel dim is ~20x slower on CPU
+    return rays * -torch.rsqrt((rays * rays).sum(dim=1, keepdim=True))
 
 
 def project(points: torch.Tensor, intrinsics: torch.Tensor, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:

@@ -20,8 +20,11 @@ Where torchocc departs from the engines (each is measured, see the README):
   (default): a plane's ``1/z`` is affine in screen space, so bilinear ``1/z`` reconstructs planes
   exactly between texel centres.
 
-Memory: the horizon search loops over slices and steps, holding O(H*W) temporaries whatever the
-step count; nothing of size (slices x steps x H x W) is ever built.
+Speed and memory: all slices, both sides and the steps of a block of rows are evaluated as one
+batch of tensor ops (one ``grid_sample`` per block reads every sample of it), with the per-sample
+arithmetic reduced to a few multiply-adds and one ``rsqrt`` (see ``_gtao_impl``). Blocks hold about
+``chunk_samples`` samples, so the peak memory is bounded whatever the resolution and step count,
+and each block stays in cache across its passes; nothing of size (slices x steps x H x W) is built.
 """
 
 from __future__ import annotations
@@ -33,7 +36,15 @@ from typing import Optional, Union
 import torch
 import torch.nn as nn
 
-from ._checks import InputError, check_depth_values, check_same, check_shape, check_tensor, compute_dtype
+from ._checks import (
+    InputError,
+    _is_compiling,
+    check_depth_values,
+    check_same,
+    check_shape,
+    check_tensor,
+    compute_dtype,
+)
 from .camera import batch_intrinsics, pixel_rays, prepare_normals, valid_depth
 
 __all__ = ["GTAOResult", "gtao", "GTAO", "PRESETS", "paper_noise", "DEPTH_SAMPLING", "NOISE", "WEIGHTING"]
@@ -83,6 +94,9 @@ PRESETS: dict[str, dict] = {
     "paper": dict(slices=1, steps=6, noise="paper"),
     "reference": dict(slices=32, steps=64),
 }
+
+# Samples per block of the horizon search (bench_speed.py measured 2^18..2^22 on 2 cores).
+CHUNK_SAMPLES = 1 << 20
 
 
 def paper_noise(height: int, width: int, frame, device=None, dtype=torch.float32):
@@ -145,57 +159,24 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.cat([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], dim=1)
 
 
-class _DepthReader:
-    """Reads the inverse-depth buffer at fractional pixel positions (one of DEPTH_SAMPLING)."""
+def _depth_texture(z: torch.Tensor, valid: torch.Tensor, mode: str) -> torch.Tensor:
+    """The buffer the horizon search samples, ``(B,1,H+2,W+2)``: ``1/z`` (``bilinear_inv``,
+    ``nearest``) or ``z`` (``bilinear``) inside a one-texel frame.
 
-    def __init__(self, inv_depth: torch.Tensor, depth: torch.Tensor, mode: str):
-        b, _, h, w = inv_depth.shape
-        self.h, self.w, self.mode = h, w, mode
-        self.flat_iz = inv_depth.reshape(b, h * w)
-        self.flat_z = depth.reshape(b, h * w) if mode == "bilinear" else None
-
-    def _gather(self, flat: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        idx = (y * self.w + x).reshape(x.shape[0], -1)
-        return torch.gather(flat, 1, idx).reshape(x.shape)
-
-    def read(self, u: torch.Tensor, v: torch.Tensor):
-        """Return ``(iz, u_used, v_used, hit)`` at screen points inside ``[0,W-1] x [0,H-1]``.
-
-        ``hit`` is false where the sample reads no surface; such samples carry no occluder.
-        ``nearest`` reads the nearest texel (and returns that texel's own centre); the bilinear
-        modes interpolate inside quads whose four texels all hold a surface.
-        """
-        w, h = self.w, self.h
-        if self.mode == "nearest":
-            xn = torch.round(u).clamp(0, w - 1)
-            yn = torch.round(v).clamp(0, h - 1)
-            iz_near = self._gather(self.flat_iz, xn.long(), yn.long())
-            return iz_near, xn, yn, iz_near > 0
-        x0f = torch.floor(u).clamp(0, max(w - 2, 0))
-        y0f = torch.floor(v).clamp(0, max(h - 2, 0))
-        fx = (u - x0f).clamp(0.0, 1.0)
-        fy = (v - y0f).clamp(0.0, 1.0)
-        x0, y0 = x0f.long(), y0f.long()
-        x1 = (x0 + 1).clamp(max=w - 1)
-        y1 = (y0 + 1).clamp(max=h - 1)
-        taps = (
-            ((1 - fx) * (1 - fy), x0, y0),
-            (fx * (1 - fy), x1, y0),
-            ((1 - fx) * fy, x0, y1),
-            (fx * fy, x1, y1),
-        )
-        source = self.flat_iz if self.mode == "bilinear_inv" else self.flat_z
-        value = torch.zeros_like(u)
-        complete = torch.ones_like(u, dtype=torch.bool)
-        for wt, xi, yi in taps:
-            complete = complete & (self._gather(self.flat_iz, xi, yi) > 0)
-            value = value + wt * self._gather(source, xi, yi)
-        iz = value if self.mode == "bilinear_inv" else 1.0 / value.clamp_min(1e-30)
-        # The interpolated surface exists only inside quads whose four texels hold a surface: a
-        # sample in a quad with a background corner carries no occluder. (Reading the nearest
-        # texel there instead puts the sample off the slice plane, which occludes even an
-        # open plane along its silhouette; measured in tests/test_gtao.py.)
-        return iz, u, v, complete
+    Background texels and the frame hold a large negative value (``-1e8`` times the largest
+    valid value): a bilinear read in a quad with a background corner of non-negligible weight
+    comes out negative, so "the quad holds a surface" needs no separate test. Reads past the last
+    texel centres mix in the frame (negative) and, beyond it, ``grid_sample``'s zero padding
+    (inverse depth 0: no surface): they never hit. A quad corner of exactly zero weight is not
+    read, so a sample on the edge of a surface next to the background counts.
+    """
+    value = 1.0 / torch.where(valid, z, torch.ones_like(z)) if mode != "bilinear" else z
+    value = torch.where(valid, value, torch.zeros_like(value))
+    largest = value.detach().amax(dim=(1, 2, 3), keepdim=True).clamp_min(1.0 if mode == "bilinear" else 1e-30)
+    far_below = (-1e8 * largest).clamp_min(-torch.finfo(z.dtype).max / 64)
+    padded_valid = torch.nn.functional.pad(valid, (1, 1, 1, 1), value=False)
+    padded = torch.nn.functional.pad(value, (1, 1, 1, 1), value=0.0)
+    return torch.where(padded_valid, padded, far_below)
 
 
 def _arc_cosine(h: torch.Tensor, gamma: torch.Tensor, sin_g: torch.Tensor, cos_g: torch.Tensor) -> torch.Tensor:
@@ -262,7 +243,7 @@ def gtao(
     radius_scale: float = DEFAULTS["radius_scale"],
     falloff_shape: str = "linear",
     clamp: bool = True,
-    chunk_pixels: int = 1 << 19,
+    chunk_samples: int = CHUNK_SAMPLES,
 ) -> GTAOResult:
     """Ground-truth ambient occlusion from a depth buffer and normals.
 
@@ -292,8 +273,9 @@ def gtao(
             RadiusMultiplier): a heuristic that compensates the heightfield's missing geometry,
             tuned against the mesh ground truth (see the README).
         falloff_shape: ``"linear"`` ramp of the falloff weight (XeGTAO) or ``"smooth"`` (its smoothstep).
-        chunk_pixels: pixels per chunk of rows in the horizon search (0 = the whole image at
-            once): bounds the peak memory; results do not depend on it.
+        chunk_samples: depth samples evaluated at once (rows of pixels x slices x 2 sides x
+            steps; 0 = everything at once): bounds the peak memory at any resolution and step
+            count, and keeps each block in cache; results do not depend on it.
         clamp: clamp the visibility to [0,1] (default). The estimate never exceeds 1, but a few
             noisy slices of a heavily occluded pixel can fall below 0; denoisers that average
             noisy estimates (``clamp=False``) clamp after averaging to stay unbiased.
@@ -333,13 +315,24 @@ def gtao(
         thickness=float(thickness), weighting=weighting, noise=noise, frame=frame,
         max_radius_px=float(max_radius_px), bent_normals=bent_normals, depth_sampling=depth_sampling,
         step_power=float(step_power), falloff_shape=falloff_shape, clamp=bool(clamp), out_dtype=out_dtype,
-        chunk_pixels=int(chunk_pixels),
+        chunk_samples=int(chunk_samples),
     )
+
+
+def _blocks(b: int, h: int, w: int, per_pixel_step: int, step_count: int, chunk_samples: int) -> tuple[int, int]:
+    """Rows per chunk and steps per block so that one block holds about ``chunk_samples`` samples."""
+    if chunk_samples <= 0:
+        return h, step_count
+    row = b * w * per_pixel_step
+    rows = chunk_samples // max(row * step_count, 1)
+    if rows >= 1:
+        return min(rows, h), step_count
+    return 1, max(1, min(step_count, chunk_samples // max(row, 1)))
 
 
 def _gtao_impl(
     z, normal, k, *, radius, slices, steps, falloff, thickness, weighting, noise, frame, max_radius_px,
-    bent_normals, depth_sampling, step_power, falloff_shape, clamp, out_dtype, chunk_pixels,
+    bent_normals, depth_sampling, step_power, falloff_shape, clamp, out_dtype, chunk_samples,
 ) -> GTAOResult:
     b, _, h, w = z.shape
     dtype, device = z.dtype, z.device
@@ -349,40 +342,45 @@ def _gtao_impl(
     acos_eps = 1e-7 if dtype == torch.float64 else 1e-6
 
     valid = valid_depth(z)
-    inv_depth = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)), torch.zeros_like(z))
     z_safe = torch.where(valid, z, torch.ones_like(z))
     n = prepare_normals(normal, z, k)
-
-    fx, fy = k[:, 0, 0].view(b, 1, 1, 1), k[:, 1, 1].view(b, 1, 1, 1)
-    cx, cy = k[:, 0, 2].view(b, 1, 1, 1), k[:, 1, 2].view(b, 1, 1, 1)
-    u_pix = torch.arange(w, dtype=dtype, device=device).view(1, 1, 1, w).expand(b, 1, h, w)
-    v_pix = torch.arange(h, dtype=dtype, device=device).view(1, 1, h, 1).expand(b, 1, h, w)
-
+    # Per-sample temporaries are updated in place when no gradient flows through them.
+    in_place = not (torch.is_grad_enabled() and (z.requires_grad or normal.requires_grad or k.requires_grad))
+    complex_grid = in_place and not _is_compiling()
+    complex_dtype = torch.complex128 if dtype == torch.float64 else torch.complex64
+    texture = _depth_texture(z, valid, depth_sampling)
     dir_noise, step_noise = _noise(noise, h, w, frame, device, dtype)
-    reader = _DepthReader(inv_depth, z_safe * valid if depth_sampling == "bilinear" else None, depth_sampling)
 
     infinite = math.isinf(radius)
-    if steps == "all":
-        step_count = int(math.ceil(math.hypot(h, w)))
-    else:
-        step_count = int(steps)
+    step_count = int(math.ceil(math.hypot(h, w))) if steps == "all" else int(steps)
+    # The search runs over blocks of about `chunk_samples` samples (rows of pixels x slices x
+    # two sides x steps; a block holds fewer steps when one row alone is larger): every
+    # per-sample temporary is block-sized, so peak memory is bounded at any resolution and any
+    # step count, and a block stays in cache between the passes over it.
+    # Two levels: the per-pixel slice geometry is computed for chunks of rows holding about
+    # 8 x `chunk_samples` samples (fewer, larger tensor ops), the search itself in blocks.
+    rows_per_chunk, _ = _blocks(b, h, w, 2 * slices, step_count, 8 * chunk_samples)
+    inner_rows, step_block = _blocks(b, h, w, 2 * slices, step_count, chunk_samples)
+    fx, fy = k[:, 0, 0].view(b, 1, 1, 1), k[:, 1, 1].view(b, 1, 1, 1)
+    # grid_sample coordinates (align_corners=True) of the framed texture: texel i of the image
+    # sits at (i + 1) * 2 / (size + 1) - 1.
+    gsx, gsy = 2.0 / (w + 1), 2.0 / (h + 1)
+    slice_index = torch.arange(slices, dtype=dtype, device=device).view(1, slices, 1, 1)
+    side_sign = torch.tensor([1.0, -1.0], dtype=dtype, device=device).view(1, 1, 2, 1, 1)
 
-    # Rows are processed in chunks of about `chunk_pixels` pixels: the depth buffer is read whole,
-    # but every per-pixel temporary of the horizon search is chunk-sized, so peak memory stays
-    # bounded at any resolution and any step count.
-    rows_per_chunk = max(1, min(h, chunk_pixels // max(b * w, 1))) if chunk_pixels else h
+    def rows(t, r0, r1):
+        return t[:, :, r0:r1] if t.dim() == 4 and t.shape[2] == h else t
 
     def chunk(r0: int, r1: int):
-        def rows(t):
-            return t[:, :, r0:r1] if t.dim() == 4 and t.shape[2] == h else t
-
-        z = rows(z_full)
-        z_safe, n, valid = rows(z_safe_full), rows(n_full), rows(valid_full)
-        u_pix, v_pix = rows(u_pix_full), rows(v_pix_full)
-        dir_noise, step_noise = rows(dir_noise_full), rows(step_noise_full)
+        nr = r1 - r0
+        z_c, valid_c = z_safe[:, :, r0:r1], valid[:, :, r0:r1]
+        n_c = n[:, :, r0:r1]
         rays = pixel_rays(k, h, w, rows=(r0, r1))  # (B,3,rows,W), unit z
-        point = rays * z_safe  # P (background pixels get a placeholder at z=1; masked at the end)
-        view = -_safe_normalize(rays, eps=0.0)  # V, independent of depth
+        rx, ry = rays[:, 0:1], rays[:, 1:2]
+        ray_len = torch.sqrt(rx * rx + ry * ry + 1.0)  # |r|
+        view = -rays / ray_len  # V, independent of depth
+        vx, vy, vz = view[:, 0:1], view[:, 1:2], view[:, 2:3]
+        point_len = z_c * ray_len  # |P|
 
         # Azimuth frame around V, aligned with the normal: e_x is N made perpendicular to V
         # (blended with the screen x axis where N ~ V), e_y = e_x × V. The slice integrand has a
@@ -390,136 +388,215 @@ def _gtao_impl(
         # this frame); with nodes at (k + 1/2)/S the quadrature brackets that kink symmetrically
         # instead of sampling it, so an open surface seen at grazing angles stays within 2e-3
         # of 1 at 16 slices.
-        vx = view[:, 0:1]
-        screen_x = torch.cat([1.0 - vx * vx, -vx * view[:, 1:2], -vx * view[:, 2:3]], dim=1)
-        n_perp = n - view * _dot(n, view)
+        screen_x = torch.cat([1.0 - vx * vx, -vx * vy, -vx * vz], dim=1)
+        n_perp = n_c - view * _dot(n_c, view)
         e_x = _safe_normalize(n_perp + 1e-3 * _safe_normalize(screen_x))
         e_y = _cross(e_x, view)
-        vz = view[:, 2:3]
         del screen_x, n_perp
-        normal = n
-        total = torch.zeros_like(z)
-        bent_sum = torch.zeros_like(normal) if bent_normals else None
-        for s_idx in range(slices):
-            # ---- slice geometry (Algorithm 1, lines 5-11, with psi-uniform directions)
-            psi = math.pi * (s_idx + dir_noise) / slices
-            tangent = torch.cos(psi) * e_x + torch.sin(psi) * e_y  # t ⟂ V, in the slice plane
-            # Direction in the image plane (z = 0) that spans the same slice plane with V.
-            d = tangent - (tangent[:, 2:3] / vz) * view
-            d = _safe_normalize(d)
-            su, sv = fx * d[:, 0:1], fy * d[:, 1:2]  # pixels per unit view length, times z
-            px_per_unit = torch.sqrt(su * su + sv * sv)
-            step_u, step_v = su / px_per_unit, sv / px_per_unit  # unit screen direction w
-            axis = _cross(tangent, view)  # slice normal a (unit: t ⟂ V, both unit)
-            n_proj = n - axis * _dot(n, axis)
-            n_len = torch.sqrt(_dot(n_proj, n_proj) + tiny)
-            x_g, y_g = _dot(n_proj, view), _dot(n_proj, tangent)
-            gamma = torch.atan2(y_g, torch.where((x_g.abs() + y_g.abs()) > 0, x_g, torch.ones_like(x_g)))
-            sin_g, cos_g = y_g / n_len, x_g / n_len
-            low_pos, low_neg = -sin_g, sin_g  # tangent-plane horizon cosines: the hemisphere clamp
 
-            # Projected radius in pixels along w: radius * |(fx d_x, fy d_y)| / z (clamped). It
-            # places the steps (steps="all" instead walks every pixel to the border) and scales
-            # the thickness relaxation.
-            r_px = None if infinite else (radius * px_per_unit / z_safe).clamp(max=max_radius_px)
-            sides = []
-            for sign in (1.0, -1.0):
-                du, dv = sign * step_u, sign * step_v
-                low = low_pos if sign > 0 else low_neg
-                horizon = low
-                border = _border_distance(u_pix, v_pix, du, dv, w, h, tiny)
-                if thickness > 0:
-                    # The horizon relaxes per screen distance, not per sample, so the heuristic means
-                    # the same at any step count: over one full search radius of samples below it,
-                    # the horizon closes `thickness` of its gap to them.
-                    reach_px = border if infinite else r_px
-                    log_keep = math.log1p(-thickness) / reach_px.clamp_min(1.0)
-                    prev_px = torch.zeros_like(z)
-                for j in range(step_count):
-                    # ---- sample position (Algorithm 1, lines 12-16)
-                    if steps == "all":
-                        dist_px = torch.full_like(z, float(j + 1))
-                    else:
-                        frac = ((j + step_noise) / step_count) ** step_power
-                        dist_px = torch.clamp(frac * (border if infinite else r_px), min=1.0)
-                    # steps="all" visits every pixel to the border: the 3-D distance test below is the
-                    # radius (a point within the radius can project beyond radius*f/z when it is
-                    # nearer the camera than P).
-                    inside = dist_px <= border
-                    us = u_pix + du * dist_px
-                    vs = v_pix + dv * dist_px
-                    iz_s, uq, vq, hit = reader.read(us, vs)
-                    ray_q = torch.cat([(uq - cx) / fx, (vq - cy) / fy, torch.ones_like(uq)], dim=1)
-                    delta = ray_q - iz_s * point  # ∝ S − P (times iz_s >= 0)
-                    delta_len = torch.sqrt(_dot(delta, delta) + tiny)
-                    cos_s = _dot(delta, view) / delta_len
-                    if not infinite:
-                        # distance falloff: full weight to radius*(1-falloff), zero at radius
-                        reach_iz = radius * iz_s
-                        if falloff > 0:
-                            weight = ((reach_iz - delta_len) / (falloff * reach_iz).clamp_min(tiny)).clamp(0.0, 1.0)
-                            if falloff_shape == "smooth":
-                                weight = weight * weight * (3.0 - 2.0 * weight)
-                        else:
-                            weight = (delta_len <= reach_iz).to(dtype)
-                        cos_s = low + weight * (cos_s - low)
-                        inside = inside & (weight > 0)  # beyond the radius: no occluder, no relaxation
-                    inside = inside & hit
-                    cos_s = torch.where(inside, cos_s, low)
-                    # ---- horizon update (line 17) with the thickness heuristic of §4.3
-                    if thickness > 0:
-                        blend = 1.0 - torch.exp(log_keep * (dist_px - prev_px).clamp_min(0.0))
-                        prev_px = dist_px
-                        relaxed = horizon + blend * (cos_s - horizon)
-                        updated = torch.where(cos_s > horizon, cos_s, relaxed)
-                        horizon = torch.where(inside, torch.maximum(updated, low), horizon)
-                    else:
-                        horizon = torch.maximum(horizon, cos_s)
-                sides.append(horizon)
-            c_pos, c_neg = sides
-            h_pos = torch.acos(c_pos.clamp(-1 + acos_eps, 1 - acos_eps))
-            h_neg = -torch.acos(c_neg.clamp(-1 + acos_eps, 1 - acos_eps))
-            # ---- inner integral (lines 18-26), as occlusion = open value - visible value: the open
-            # slice's value integrates to exactly 1 over the azimuth, so only the occluded part is
-            # estimated by quadrature (a control variate). An unoccluded pixel is exactly 1 for any
-            # slice count and any noise, and a single noisy slice is never above 1.
-            # Per side: occlusion = arc(open horizon) − arc(h), exactly 0 where no sample rose above
-            # the tangent plane. Open horizons: arc(γ ± π/2) = ¼(2 cos γ + (2γ ± π) sin γ).
-            raised_pos, raised_neg = c_pos > low_pos, c_neg > low_neg
-            if weighting == "cosine":
-                open_pos = 0.25 * (2.0 * cos_g + (2.0 * gamma + math.pi) * sin_g)
-                open_neg = 0.25 * (2.0 * cos_g + (2.0 * gamma - math.pi) * sin_g)
-                occ_pos = open_pos - _arc_cosine(h_pos, gamma, sin_g, cos_g)
-                occ_neg = open_neg - _arc_cosine(h_neg, gamma, sin_g, cos_g)
-                occluded = n_len * (torch.where(raised_pos, occ_pos, 0.0) + torch.where(raised_neg, occ_neg, 0.0))
-            else:
-                # uniform: ½(1 − cos h) per side, so the occluded part is ½(cos h − cos h_open)
-                occluded = 0.5 * (torch.where(raised_pos, c_pos - low_pos, 0.0) + torch.where(raised_neg, c_neg - low_neg, 0.0))
-            total = total + occluded
-            if bent_normals:
-                t0, t1 = _bent_slice(h_neg, h_pos, gamma)
-                bent_sum = bent_sum + n_len * (t0 * tangent + t1 * view)
+        # ---- slice geometry for all slices at once, (B,S,rows,W) (Algorithm 1, lines 5-11)
+        psi = math.pi * (slice_index + rows(dir_noise, r0, r1)) / slices
+        cos_psi, sin_psi = torch.cos(psi), torch.sin(psi)
+        tangent = [cos_psi * e_x[:, i:i + 1] + sin_psi * e_y[:, i:i + 1] for i in range(3)]  # t ⟂ V, in the slice
+        # Direction in the image plane (z = 0) spanning the same slice plane with V: d = t - (t_z/V_z) V.
+        ratio = tangent[2] / vz
+        d_x, d_y = tangent[0] - ratio * vx, tangent[1] - ratio * vy
+        su, sv = fx * d_x, fy * d_y
+        screen_len = torch.sqrt(su * su + sv * sv + tiny)
+        step_u, step_v = su / screen_len, sv / screen_len  # unit screen direction w of the + side
+        # The normal projected into the slice has components (N·V, N·t) in its (V, t) basis.
+        x_g = _dot(n_c, view)
+        y_g = tangent[0] * n_c[:, 0:1] + tangent[1] * n_c[:, 1:2] + tangent[2] * n_c[:, 2:3]
+        n_len = torch.sqrt(x_g * x_g + y_g * y_g + tiny)
+        gamma = torch.atan2(y_g, torch.where((x_g.abs() + y_g.abs()) > 0, x_g, torch.ones_like(x_g)))
+        sin_g, cos_g = y_g / n_len, x_g / n_len
+        # Tangent-plane horizon cosines of the two sides, the hemisphere clamp: (B,S,2,rows,W).
+        low = torch.stack([-sin_g, sin_g], dim=2)
 
-        visibility = 1.0 - total / slices
+        # A sample at screen distance t (pixels) along ±w has the pixel ray r + t e with
+        # e = ±(w_u/fx, w_v/fy, 0); with a = 1 - iz z the vector S - P ∝ a r + t e, so
+        #   (S-P)·V ∝ iz |P| - |r| - t (e·r)/|r|,   |S-P|^2 ∝ that^2 + t^2 |e × r|^2 / |r|^2
+        # (times iz): two multiply-adds and a hypot per sample.
+        e_u, e_v = step_u / fx, step_v / fy
+        along = (e_u * rx + e_v * ry) / ray_len  # (e·r)/|r| of the + side
+        across2 = (e_u * e_u + e_v * e_v + (e_u * ry - e_v * rx) ** 2) / (ray_len * ray_len)  # |e × r|^2/|r|^2
+        slope = (-side_sign * along.unsqueeze(2)).unsqueeze(3)  # (B,S,2,1,rows,W)
+        across2 = across2.unsqueeze(2).unsqueeze(3)
+        neg_ray_len = (-ray_len).unsqueeze(2).unsqueeze(3)  # (B,1,1,1,rows,W)
+        point_len6 = point_len.unsqueeze(2).unsqueeze(3)
+
+        # Projected radius in pixels along w: radius * |(fx d_x, fy d_y)| / (|d| z) (clamped).
+        if infinite:
+            u_pix = torch.arange(w, dtype=dtype, device=device).view(1, 1, 1, w)
+            v_pix = torch.arange(r0, r1, dtype=dtype, device=device).view(1, 1, nr, 1)
+            reach = torch.stack([_border_distance(u_pix, v_pix, sgn * step_u, sgn * step_v, w, h, tiny) for sgn in (1.0, -1.0)], dim=2)
+        else:
+            d_len = torch.sqrt(d_x * d_x + d_y * d_y + tiny)
+            reach = (radius * screen_len / (d_len * z_c)).clamp(max=max_radius_px).unsqueeze(2)  # (B,S,1,rows,W)
+        reach = reach.unsqueeze(3)
+
+        base = _pixel_base(w, r0, r1, dtype, device) + 1.0
+        base = base * torch.tensor([gsx, gsy], dtype=dtype, device=device) - 1.0  # grid_sample coordinates of each pixel
+        grid_step = torch.stack([side_sign * (step_u * gsx).unsqueeze(2), side_sign * (step_v * gsy).unsqueeze(2)], dim=-1).unsqueeze(3)
+        if depth_sampling == "nearest":
+            pixel_base = _pixel_base(w, r0, r1, dtype, device)
+            pix_step = torch.stack([side_sign * step_u.unsqueeze(2), side_sign * step_v.unsqueeze(2)], dim=-1).unsqueeze(3)
+            rx6, ry6 = rx.unsqueeze(2).unsqueeze(3), ry.unsqueeze(2).unsqueeze(3)
+        step_offset = rows(step_noise, r0, r1).unsqueeze(2).unsqueeze(3)  # (B|1,1,1,1,rows|1,W|1)
+        low6 = low.unsqueeze(3)  # (B,S,2,1,rows,W)
+        neg_low6 = -low6
+        inv_falloff = torch.tensor(1.0 / falloff if falloff > 0 else 0.0, dtype=dtype, device=device)
+        fall_scale = 1.0 / (falloff * max(radius, 1e-12)) if (not infinite and falloff > 0) else 0.0
+        if thickness > 0:
+            log_keep = math.log1p(-thickness) / reach.clamp_min(1.0)
+
+        def search(q0: int, q1: int) -> torch.Tensor:
+            """Horizon cosines (B,S,2,rows,W) of chunk rows q0..q1, steps in blocks of `step_block`."""
+            def sub(t, grid_like=False):
+                dim = t.dim() - (3 if grid_like else 2)
+                return t.narrow(dim, q0, q1 - q0) if t.shape[dim] == nr else t
+
+            s_reach, s_base, s_step = sub(reach), sub(base, True), sub(grid_step, True)
+            s_slope, s_nrl, s_pl, s_across2 = sub(slope), sub(neg_ray_len), sub(point_len6), sub(across2)
+            s_low, s_neg_low, s_offset = sub(low6), sub(neg_low6), sub(step_offset)
+            best = None  # running max over steps of weight * (cos - low), thickness == 0
+            horizon = s_low if thickness > 0 else None
+            prev_t = None
+            for j0 in range(0, step_count, step_block):
+                j1 = min(j0 + step_block, step_count)
+                j = torch.arange(j0, j1, dtype=dtype, device=device).view(1, 1, 1, j1 - j0, 1, 1)
+                # ---- sample positions (Algorithm 1, lines 12-16), (B,S,2|1,J,rows,W)
+                if steps == "all":
+                    t = (j + 1.0).expand(1, 1, 1, j1 - j0, 1, 1)
+                else:
+                    frac = (j + s_offset) / step_count
+                    if step_power != 1.0:
+                        frac = frac ** step_power
+                    t = torch.mul(frac, s_reach).clamp_min_(1.0) if in_place else torch.clamp(frac * s_reach, min=1.0)
+                if depth_sampling == "nearest":
+                    # the nearest texel, and its own centre as the sample position (off the slice line)
+                    s_pix_base = sub(pixel_base, True)
+                    pix = torch.addcmul(s_pix_base, t.unsqueeze(-1), sub(pix_step, True))
+                    limit = torch.tensor([w - 1.0, h - 1.0], dtype=dtype, device=device)
+                    inside = ((pix >= 0) & (pix <= limit)).all(dim=-1, keepdim=True)
+                    pix = torch.where(inside, torch.round(pix), torch.full_like(pix, -1.0))
+                    grid = (pix + 1.0) * torch.tensor([gsx, gsy], dtype=dtype, device=device) - 1.0
+                elif complex_grid:
+                    # (u, v) pairs as complex numbers: one multiply-add with a vectorised inner loop,
+                    # where broadcasting t over the trailing pair dimension is ~5x slower on CPU
+                    grid = torch.view_as_real(torch.addcmul(torch.view_as_complex(s_base), t.to(complex_dtype),
+                                                            torch.view_as_complex(s_step)))
+                else:
+                    grid = torch.addcmul(s_base, t.unsqueeze(-1), s_step)
+                sampled = torch.nn.functional.grid_sample(
+                    texture, grid.reshape(b, -1, w, 2), mode="nearest" if depth_sampling == "nearest" else "bilinear",
+                    padding_mode="zeros", align_corners=True,
+                ).view(grid.shape[:-1])
+                del grid
+                if depth_sampling == "bilinear":
+                    iz = torch.where(sampled > 0, 1.0 / sampled.clamp_min(tiny), -torch.ones_like(sampled))
+                else:
+                    iz = sampled
+                hit = iz > tiny if (infinite or thickness > 0) else None
+                iz = iz.clamp_min_(tiny) if in_place else iz.clamp_min(tiny)  # misses: a point at depth 1/tiny, which the distance test drops
+                if depth_sampling == "nearest":
+                    off = pix - s_pix_base  # texel centre - pixel, in pixels
+                    o_x, o_y = off[..., 0] / fx.view(b, 1, 1, 1, 1, 1), off[..., 1] / fy.view(b, 1, 1, 1, 1, 1)
+                    xr, yr, rl = sub(rx6), sub(ry6), -s_nrl
+                    cos_num = iz * s_pl + s_nrl - (o_x * xr + o_y * yr) / rl
+                    side2 = (o_x * o_x + o_y * o_y + (o_x * yr - o_y * xr) ** 2) / (rl * rl)
+                else:
+                    cos_num = torch.addcmul(torch.addcmul(s_nrl, t, s_slope), iz, s_pl)
+                    side2 = (t * t) * s_across2
+                dist2 = torch.addcmul(side2, cos_num, cos_num)  # |S - P|^2 * iz^2
+                inv_dist = torch.rsqrt(dist2)
+                rise = torch.addcmul(s_neg_low, cos_num, inv_dist)  # cos of the sample minus the tangent-plane horizon
+                dist = dist2.mul_(inv_dist) if in_place else dist2 * inv_dist  # |S - P| * iz
+                del cos_num, side2, inv_dist
+                if infinite:
+                    weight = hit.to(dtype)
+                elif falloff > 0:
+                    # distance falloff: full weight to radius*(1-falloff), zero at radius (|S-P| = dist/iz)
+                    weight = torch.addcdiv(inv_falloff, dist, iz, value=-fall_scale)
+                    weight = weight.clamp_(0.0, 1.0) if in_place else weight.clamp(0.0, 1.0)
+                    if falloff_shape == "smooth":
+                        weight = weight * weight * (3.0 - 2.0 * weight)
+                else:
+                    weight = (dist <= radius * iz).to(dtype)
+                lift = rise.mul_(weight) if in_place else weight * rise  # the faded sample's cos, minus the tangent-plane horizon
+                if thickness == 0:
+                    top = lift.amax(dim=3)
+                    best = top if best is None else torch.maximum(best, top)
+                    continue
+                # ---- horizon update (line 17) with the thickness heuristic of §4.3: the horizon relaxes
+                # per screen distance, not per sample, so the heuristic means the same at any step count:
+                # over one full search radius of samples below it, the horizon closes `thickness` of its gap.
+                inside = (weight > 0) & hit
+                cand = s_low + lift
+                t_full = t.expand(cand.shape)
+                first = torch.zeros_like(t_full[:, :, :, :1]) if prev_t is None else prev_t
+                gap = torch.cat([t_full[:, :, :, :1] - first, t_full[:, :, :, 1:] - t_full[:, :, :, :-1]], dim=3)
+                blend = -torch.expm1(sub(log_keep) * gap.clamp_min(0.0))
+                prev_t = t_full[:, :, :, -1:]
+                for jj in range(j1 - j0):
+                    c = cand[:, :, :, jj:jj + 1]
+                    relaxed = horizon + blend[:, :, :, jj:jj + 1] * (c - horizon)
+                    updated = torch.where(c > horizon, c, relaxed)
+                    horizon = torch.where(inside[:, :, :, jj:jj + 1], torch.maximum(updated, s_low), horizon)
+            if thickness == 0:
+                return s_low.squeeze(3) + best.clamp_min(0.0)
+            return horizon.squeeze(3)
+
+        pieces = [search(q0, min(q0 + inner_rows, nr)) for q0 in range(0, nr, inner_rows)]
+        horizon = torch.cat(pieces, dim=3) if len(pieces) > 1 else pieces[0]
+        del pieces
+        c_pos, c_neg = horizon[:, :, 0], horizon[:, :, 1]
+        low_pos, low_neg = low[:, :, 0], low[:, :, 1]
+        h_pos = torch.acos(c_pos.clamp(-1 + acos_eps, 1 - acos_eps))
+        h_neg = -torch.acos(c_neg.clamp(-1 + acos_eps, 1 - acos_eps))
+        # ---- inner integral (lines 18-26), as occlusion = open value - visible value: the open
+        # slice's value integrates to exactly 1 over the azimuth, so only the occluded part is
+        # estimated by quadrature (a control variate). An unoccluded pixel is exactly 1 for any
+        # slice count and any noise, and a single noisy slice is never above 1.
+        # Per side: occlusion = arc(open horizon) − arc(h), exactly 0 where no sample rose above
+        # the tangent plane. Open horizons: arc(γ ± π/2) = ¼(2 cos γ + (2γ ± π) sin γ).
+        raised_pos, raised_neg = c_pos > low_pos, c_neg > low_neg
+        if weighting == "cosine":
+            open_pos = 0.25 * (2.0 * cos_g + (2.0 * gamma + math.pi) * sin_g)
+            open_neg = 0.25 * (2.0 * cos_g + (2.0 * gamma - math.pi) * sin_g)
+            occ_pos = open_pos - _arc_cosine(h_pos, gamma, sin_g, cos_g)
+            occ_neg = open_neg - _arc_cosine(h_neg, gamma, sin_g, cos_g)
+            occluded = n_len * (torch.where(raised_pos, occ_pos, 0.0) + torch.where(raised_neg, occ_neg, 0.0))
+        else:
+            # uniform: ½(1 − cos h) per side, so the occluded part is ½(cos h − cos h_open)
+            occluded = 0.5 * (torch.where(raised_pos, c_pos - low_pos, 0.0) + torch.where(raised_neg, c_neg - low_neg, 0.0))
+        visibility = 1.0 - occluded.sum(dim=1, keepdim=True) / slices
         if clamp:
             visibility = visibility.clamp(0.0, 1.0)
-        visibility = torch.where(valid, visibility, torch.ones_like(visibility))
+        visibility = torch.where(valid_c, visibility, torch.ones_like(visibility))
         bent = None
         if bent_normals:
+            t0, t1 = _bent_slice(h_neg, h_pos, gamma)
+            weight0, weight1 = n_len * t0, n_len * t1
+            bent_sum = torch.cat([(weight0 * tangent[i] + weight1 * view[:, i:i + 1]).sum(dim=1, keepdim=True) for i in range(3)], dim=1)
             bent = _safe_normalize(bent_sum)
             bent_len = _dot(bent_sum, bent_sum)
-            bent = torch.where((bent_len > tiny) & valid, bent, n)
+            bent = torch.where((bent_len > tiny) & valid_c, bent, n_c)
         return visibility, bent
 
-    z_full, z_safe_full, n_full, valid_full = z, z_safe, n, valid
-    u_pix_full, v_pix_full = u_pix, v_pix
-    dir_noise_full, step_noise_full = dir_noise, step_noise
     parts = [chunk(r0, min(r0 + rows_per_chunk, h)) for r0 in range(0, h, rows_per_chunk)]
     visibility = torch.cat([p[0] for p in parts], dim=2) if len(parts) > 1 else parts[0][0]
     bent = None
     if bent_normals:
         bent = torch.cat([p[1] for p in parts], dim=2) if len(parts) > 1 else parts[0][1]
     return GTAOResult(visibility.to(out_dtype), None if bent is None else bent.to(out_dtype))
+
+
+def _pixel_base(w: int, r0: int, r1: int, dtype, device) -> torch.Tensor:
+    """Pixel coordinates ``(u, v)`` of rows ``r0..r1``, ``(1,1,1,1,rows,W,2)``."""
+    u = torch.arange(w, dtype=dtype, device=device).view(1, w).expand(r1 - r0, w)
+    v = torch.arange(r0, r1, dtype=dtype, device=device).view(r1 - r0, 1).expand(r1 - r0, w)
+    return torch.stack([u, v], dim=-1).view(1, 1, 1, 1, r1 - r0, w, 2)
 
 
 def _border_distance(u, v, du, dv, w: int, h: int, tiny: float) -> torch.Tensor:
