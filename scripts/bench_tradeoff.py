@@ -1,0 +1,309 @@
+"""The speed/accuracy trade: GTAO presets and pipeline configs against Monte Carlo, on one figure.
+
+    python scripts/bench_tradeoff.py --out docs/results          # ~15 min on 2 cores
+    python scripts/bench_tradeoff.py --quick --out /tmp/trade    # smoke run (~1 min)
+
+On each built-in procedural scene (one frame, ``--size``, AO radius 1):
+
+* every GTAO preset, and pipeline configs over slices x steps x resolution factor x denoising
+  (none / the 4x4 spatial filter / spatial + temporal, the temporal ones after ``--frames``
+  frames of a static camera, the steady state a still shot converges to);
+* Monte Carlo: Embree ray tracing of the real scene at 1, 2, 4 ... ``--mc-spp`` rays per pixel
+  (seed 1), and Monte Carlo through the depth buffer (``heightfield_ao``, seed 1) at
+  1 ... ``--hf-spp`` (that marcher costs ~1.7 s per ray per pixel at 256x192 on 2 cores, so its
+  curve stops earlier).
+
+Errors (MAE, RMSE, PSNR, bias over the comparison mask) against the mesh ground truth: Embree at
+``--ref-spp`` rays per pixel (seed 0, cached under .cache/ground_truth), and against the
+heightfield reference: GTAO's exhaustive quadrature (32 slices, every pixel to the border,
+no radius heuristic or falloff), which agrees with the independent Monte Carlo marcher to MAE
+0.0045 (docs/results/gtao_report.md). Times per frame: ``torch.utils.benchmark`` (median and
+interquartile range of ``blocked_autorange``) for GTAO and the pipeline; one run each for
+Monte Carlo (its runs are long and their spread is small next to the differences measured).
+
+Headline: for each GTAO method, the Monte Carlo time that reaches the same mean MAE against
+the mesh ground truth (log-log interpolation between measured sample counts), divided by the
+method's time. Where Monte Carlo never gets as close at the largest sample count measured the
+ratio is a lower bound (">"); where one ray per pixel is already as accurate, an upper bound ("<").
+
+Writes bench_tradeoff.json, bench_tradeoff.md and bench_tradeoff.png to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import time
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import torch
+import torch.utils.benchmark as tb
+
+import torchocc
+from torchocc import OcclusionPipeline, PipelineConfig, scenes
+from torchocc.evaluation import load_frame
+from torchocc.gtao import PRESETS
+from torchocc.metrics import error_metrics
+from torchocc.reference import heightfield_ao, raytraced_ao
+
+RADIUS = 1.0
+PRESET_NAMES = ("low", "medium", "high", "ultra", "paper")
+
+
+def pipeline_configs() -> dict:
+    """slices x steps x resolution factor x denoising."""
+    out = {}
+    for slices, steps in ((1, 6), (2, 8), (4, 8)):
+        for resolution in (1, 2):
+            for denoise in ("none", "spatial", "spatial+temporal"):
+                noise = "none" if denoise == "none" else "paper"
+                cfg = PipelineConfig(gtao=dict(slices=slices, steps=steps, noise=noise, radius=RADIUS), resolution=resolution,
+                                     spatial=denoise != "none", temporal=denoise == "spatial+temporal", outputs=("visibility",))
+                out[f"{slices}x{steps} 1/{resolution} {denoise}"] = cfg
+    return out
+
+
+def timed(fn, min_run_time: float) -> dict:
+    m = tb.Timer(stmt="fn()", globals={"fn": fn}).blocked_autorange(min_run_time=min_run_time)
+    return {"median_s": m.median, "iqr_s": m.iqr}
+
+
+def once(fn):
+    start = time.perf_counter()
+    value = fn()
+    return value, time.perf_counter() - start
+
+
+def summarise(per_scene: dict) -> dict:
+    """Mean over scenes of each error metric and of the median time; time spread across scenes."""
+    out = {}
+    for ref in ("mesh", "heightfield"):
+        rows = [s[ref] for s in per_scene.values() if ref in s]
+        if rows:
+            out[ref] = {k: statistics.fmean(r[k] for r in rows) for k in ("mae", "rmse", "bias")}
+            # PSNR of the mean squared error over the scenes (a mean of per-scene PSNRs would be
+            # dominated by the near-exact open plane)
+            mse = statistics.fmean(r["rmse"] ** 2 for r in rows)
+            out[ref]["psnr"] = 10.0 * math.log10(1.0 / mse) if mse > 0 else math.inf
+    times = [s["time"]["median_s"] for s in per_scene.values()]
+    out["time_s"] = statistics.fmean(times)
+    out["time_min_s"], out["time_max_s"] = min(times), max(times)
+    out["time_iqr_s"] = statistics.fmean(s["time"].get("iqr_s", 0.0) for s in per_scene.values())
+    return out
+
+
+def equal_error_speedup(method_time: float, method_mae: float, curve: list) -> dict:
+    """Monte Carlo time at the method's MAE (log-log interpolation over the measured curve)."""
+    pts = sorted((c["spp"], c["time_s"], c["mesh"]["mae"]) for c in curve)
+    if method_mae >= pts[0][2]:
+        return {"bound": "<", "speedup": pts[0][1] / method_time, "mc_spp": pts[0][0]}
+    for (s0, t0, e0), (s1, t1, e1) in zip(pts, pts[1:]):
+        if e0 > method_mae >= e1:
+            a = (math.log(method_mae) - math.log(e0)) / (math.log(e1) - math.log(e0))
+            t = math.exp(math.log(t0) + a * (math.log(t1) - math.log(t0)))
+            spp = math.exp(math.log(s0) + a * (math.log(s1) - math.log(s0)))
+            return {"bound": "=", "speedup": t / method_time, "mc_spp": spp}
+    return {"bound": ">", "speedup": pts[-1][1] / method_time, "mc_spp": pts[-1][0]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="docs/results")
+    parser.add_argument("--size", default="256x192")
+    parser.add_argument("--ref-spp", type=int, default=1024, help="rays per pixel of the Embree mesh ground truth")
+    parser.add_argument("--mc-spp", type=int, default=256, help="largest Embree Monte Carlo sample count")
+    parser.add_argument("--hf-spp", type=int, default=8, help="largest depth-buffer Monte Carlo sample count")
+    parser.add_argument("--frames", type=int, default=8, help="frames accumulated by the temporal configs")
+    parser.add_argument("--min-run-time", type=float, default=0.3)
+    parser.add_argument("--scenes", default=",".join(scenes.procedural_names()))
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--replot", action="store_true", help="rewrite the summaries, table and figure from --out's JSON")
+    args = parser.parse_args()
+    if args.replot:
+        with open(os.path.join(args.out, "bench_tradeoff.json")) as f:
+            results = json.load(f)
+        for group in ("presets", "pipeline"):
+            for x in results[group].values():
+                x.update(summarise(x["per_scene"]))
+        for key in ("mc_embree", "mc_heightfield"):
+            for c in results[key]:
+                c.update(summarise(c["per_scene"]))
+        write(results, args.out)
+        return
+    if args.quick:
+        args.size, args.ref_spp, args.mc_spp, args.hf_spp, args.frames, args.min_run_time = "48x36", 64, 16, 2, 3, 0.05
+        args.scenes = "corner,pillars"
+    width, height = (int(v) for v in args.size.split("x"))
+    torch.set_grad_enabled(False)
+    names = args.scenes.split(",")
+
+    frames = {}
+    for name in names:
+        fr = load_frame(name, width, height, spp=args.ref_spp, seed=0)
+        g = fr.gbuffer
+        mesh = fr.reference(RADIUS)
+        height_ref = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=RADIUS, slices=32, steps="all", falloff=0.0,
+                                   radius_scale=1.0).visibility
+        frames[name] = (fr, mesh, height_ref)
+        print(f"references ready: {name}", flush=True)
+
+    def errors(est, name):
+        fr, mesh, height_ref = frames[name]
+        return {"mesh": error_metrics(est, mesh, fr.mask), "heightfield": error_metrics(est, height_ref, fr.mask)}
+
+    results = {"presets": {}, "pipeline": {}, "mc_embree": [], "mc_heightfield": []}
+
+    for preset in PRESET_NAMES:
+        module = torchocc.GTAO.preset(preset, radius=RADIUS)
+        per_scene = {}
+        for name in names:
+            g = frames[name][0].gbuffer
+            est = module(g.depth, g.normal, g.intrinsics).visibility
+            per_scene[name] = {**errors(est, name), "time": timed(lambda: module(g.depth, g.normal, g.intrinsics), args.min_run_time)}
+        results["presets"][preset] = {"per_scene": per_scene, **summarise(per_scene),
+                                      "options": {k: v for k, v in PRESETS[preset].items()}}
+        print(f"preset {preset}: MAE {results['presets'][preset]['mesh']['mae']:.4f}, "
+              f"{results['presets'][preset]['time_s'] * 1000:.1f} ms", flush=True)
+
+    for label, cfg in pipeline_configs().items():
+        per_scene = {}
+        for name in names:
+            g = frames[name][0].gbuffer
+            pipe = OcclusionPipeline(cfg)
+            count = args.frames if cfg.temporal else 1
+            for f in range(count):
+                est = pipe(g, frame=f)["visibility"]
+            per_scene[name] = {**errors(est, name), "time": timed(lambda: pipe(g), args.min_run_time)}
+        results["pipeline"][label] = {"per_scene": per_scene, **summarise(per_scene)}
+        print(f"pipeline {label}: MAE {results['pipeline'][label]['mesh']['mae']:.4f}, "
+              f"{results['pipeline'][label]['time_s'] * 1000:.1f} ms", flush=True)
+
+    def spp_counts(top):
+        return [1 << i for i in range(int(math.log2(top)) + 1)]
+
+    for spp in spp_counts(args.mc_spp):
+        per_scene = {}
+        for name in names:
+            fr = frames[name][0]
+            est, seconds = once(lambda: raytraced_ao(fr.geometry, fr.gbuffer, radius=RADIUS, spp=spp, seed=1, progress=False))
+            per_scene[name] = {**errors(est, name), "time": {"median_s": seconds}}
+        results["mc_embree"].append({"spp": spp, "per_scene": per_scene, **summarise(per_scene)})
+        print(f"Embree MC {spp} spp: MAE {results['mc_embree'][-1]['mesh']['mae']:.4f}, "
+              f"{results['mc_embree'][-1]['time_s'] * 1000:.1f} ms", flush=True)
+
+    for spp in spp_counts(args.hf_spp):
+        per_scene = {}
+        for name in names:
+            g = frames[name][0].gbuffer
+            est, seconds = once(lambda: heightfield_ao(g.depth, g.normal, g.intrinsics, radius=RADIUS, spp=spp, seed=1))
+            per_scene[name] = {**errors(est, name), "time": {"median_s": seconds}}
+        results["mc_heightfield"].append({"spp": spp, "per_scene": per_scene, **summarise(per_scene)})
+        print(f"depth-buffer MC {spp} spp: MAE {results['mc_heightfield'][-1]['mesh']['mae']:.4f}, "
+              f"{results['mc_heightfield'][-1]['time_s'] * 1000:.1f} ms", flush=True)
+
+    results["machine"] = {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
+                          "torch": torch.__version__, "device": "cpu"}
+    results["setup"] = {"size": args.size, "radius": RADIUS, "scenes": names, "ref_spp": args.ref_spp, "frames": args.frames,
+                        "command": "python scripts/bench_tradeoff.py " + ("--quick " if args.quick else "") + f"--out {args.out}"}
+    write(results, args.out)
+
+
+def write(results: dict, out_dir: str) -> None:
+    """Headline speedups, then the JSON, the markdown table and the figure."""
+    headline = {}
+    for group in ("presets", "pipeline"):
+        for label, r in results[group].items():
+            headline[label] = {curve: equal_error_speedup(r["time_s"], r["mesh"]["mae"], results[curve])
+                               for curve in ("mc_embree", "mc_heightfield")}
+    results["headline"] = headline
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "bench_tradeoff.json"), "w") as f:
+        json.dump(results, f, indent=2)
+    md = markdown(results)
+    with open(os.path.join(out_dir, "bench_tradeoff.md"), "w") as f:
+        f.write(md)
+    plot(results, os.path.join(out_dir, "bench_tradeoff.png"))
+    print(md)
+
+
+def _fmt_speedup(h: dict) -> str:
+    return f"{h['bound'] if h['bound'] != '=' else ''}{h['speedup']:.1f}x ({h['mc_spp']:.0f} spp)"
+
+
+def markdown(r: dict) -> str:
+    s, m = r["setup"], r["machine"]
+    lines = [f"Command: `{s['command']}`; {m['platform']}, {m['threads']} threads, torch {m['torch']}, CPU. "
+             f"{len(s['scenes'])} procedural scenes at {s['size']}, AO radius {s['radius']}; mesh ground truth: Embree "
+             f"{s['ref_spp']} spp. Errors are means over the scenes; time is the mean over scenes of the median time per "
+             "frame (IQR: mean interquartile range of the timing runs).", "",
+             "| method | time per frame | IQR | MAE (mesh) | RMSE | PSNR | bias | MAE (heightfield) | "
+             "equal-error speedup vs Embree MC | vs depth-buffer MC |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for group in ("presets", "pipeline"):
+        for label, x in r[group].items():
+            h = r["headline"][label]
+            name = f"preset {label}" if group == "presets" else label
+            lines.append(f"| {name} | {x['time_s'] * 1000:.1f} ms | {x['time_iqr_s'] * 1000:.1f} ms | {x['mesh']['mae']:.4f} | "
+                         f"{x['mesh']['rmse']:.4f} | {x['mesh']['psnr']:.1f} | {x['mesh']['bias']:+.4f} | "
+                         f"{x['heightfield']['mae']:.4f} | {_fmt_speedup(h['mc_embree'])} | {_fmt_speedup(h['mc_heightfield'])} |")
+    for key, title in (("mc_embree", "Embree MC (real scene)"), ("mc_heightfield", "depth-buffer MC (heightfield_ao)")):
+        lines += ["", f"{title}:", "", "| spp | time per frame | MAE (mesh) | RMSE | PSNR | bias | MAE (heightfield) |",
+                  "|---|---|---|---|---|---|---|"]
+        for c in r[key]:
+            lines.append(f"| {c['spp']} | {c['time_s'] * 1000:.1f} ms | {c['mesh']['mae']:.4f} | {c['mesh']['rmse']:.4f} | "
+                         f"{c['mesh']['psnr']:.1f} | {c['mesh']['bias']:+.4f} | {c['heightfield']['mae']:.4f} |")
+    lines += ["", "Speedup: Monte Carlo time at the method's mean MAE against the mesh ground truth (log-log interpolation; "
+              "in brackets the equivalent rays per pixel) over the method's time. `>`: Monte Carlo does not get that close "
+              "at its largest measured count (a lower bound); `<`: one ray per pixel is already as close (an upper bound)."]
+    return "\n".join(lines) + "\n"
+
+
+def plot(r: dict, path: str) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib not installed (extra 'plot'): no figure")
+        return
+    fig, ax = plt.subplots(figsize=(7.5, 5.0), dpi=110)
+    for key, label, style in (("mc_embree", "Embree MC (real scene)", "-o"), ("mc_heightfield", "depth-buffer MC", "-s")):
+        xs = [c["time_s"] * 1000 for c in r[key]]
+        ys = [c["mesh"]["mae"] for c in r[key]]
+        ax.plot(xs, ys, style, ms=4, label=label, color=None if key == "mc_heightfield" else "k")
+        for c, x, y in zip(r[key], xs, ys):
+            if c["spp"] in (1, 16, 256):
+                ax.annotate(f"{c['spp']} spp", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    pts = [(x["time_s"] * 1000, x["mesh"]["mae"]) for x in r["pipeline"].values()]
+    ax.scatter([p[0] for p in pts], [p[1] for p in pts], s=14, c="tab:green", alpha=0.6, label="pipeline configs")
+    for name, x in r["presets"].items():
+        ax.scatter([x["time_s"] * 1000], [x["mesh"]["mae"]], s=40, c="tab:red", marker="D")
+        ax.annotate(name, (x["time_s"] * 1000, x["mesh"]["mae"]), textcoords="offset points", xytext=(5, -10), fontsize=8, color="tab:red")
+    ax.scatter([], [], s=40, c="tab:red", marker="D", label="GTAO presets")
+    every = [(x["time_s"] * 1000, x["mesh"]["mae"]) for group in ("presets", "pipeline") for x in r[group].values()]
+    every += [(c["time_s"] * 1000, c["mesh"]["mae"]) for key in ("mc_embree", "mc_heightfield") for c in r[key]]
+    front, best = [], math.inf
+    for t, e in sorted(every):
+        if e < best:
+            front.append((t, e))
+            best = e
+    ax.step([p[0] for p in front], [p[1] for p in front], where="post", color="0.6", lw=1, ls="--", label="Pareto front")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("time per frame (ms, CPU, 2 cores)")
+    ax.set_ylabel("MAE vs Embree mesh ground truth")
+    ax.set_title(f"Speed vs accuracy, {r['setup']['size']}, mean of {len(r['setup']['scenes'])} scenes")
+    ax.grid(True, which="both", alpha=0.25)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
