@@ -1,6 +1,6 @@
 """GTAO throughput, against a bare-gather floor measured in the same process, and peak memory.
 
-    python scripts/bench_speed.py --out docs/results            # ~15 min on 2 cores
+    python scripts/bench_speed.py --compile --out docs/results  # ~15 min on 2 cores
     python scripts/bench_speed.py --quick --out /tmp/bench       # smoke run
 
 Throughput is in depth samples per second: B*H*W*slices*steps*2 (each sample is one depth read,
@@ -93,8 +93,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--compile", action="store_true",
-                        help="also time torch.compile (on 2 CPU cores inductor needs more than 10 minutes for the "
-                             "unrolled 'high' preset as the estimator is written today)")
+                        help="also time torch.compile(fullgraph=True) at 640x480 (compiling takes ~2 minutes on 2 cores: "
+                             "the loop over blocks of rows unrolls)")
     parser.add_argument("--memory-only", action="store_true", help="rerun only the memory probes, keeping the timings in --out")
     parser.add_argument("--memory-probe", nargs=5, type=int, metavar=("W", "H", "SLICES", "STEPS", "CHUNK"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -132,7 +132,7 @@ def main() -> None:
             floor = record("floor", width, height, batch, dtype, "eager", lambda: gather_floor(depth, high["slices"], high["steps"]), samples)
             eager = record("gtao", width, height, batch, dtype, "eager", lambda: module(depth, normal, k), samples)
             eager["fraction_of_floor"] = eager["samples_per_s"] / floor["samples_per_s"]
-            if args.compile and not big and batch == 1:
+            if args.compile and width * height <= 640 * 480 and batch == 1 and dtype == torch.float32:
                 compiled_fn = torch.compile(module, fullgraph=True, dynamic=False)
                 compiled_floor = torch.compile(gather_floor, fullgraph=True, dynamic=False)
                 compiled_fn(depth, normal, k)
@@ -192,11 +192,14 @@ def write(report: dict, out_dir: str) -> None:
 def markdown(r: dict) -> str:
     lines = [f"Command: `{r['command']}`; machine {r['machine']['platform']}, {r['machine']['threads']} threads, "
              f"torch {r['machine']['torch']}, device {r['machine']['device']}; GTAO preset \"high\" (4 slices x 8 steps).", "",
-             "| what | size | batch | dtype | mode | median | Msamples/s | fraction of floor |", "|---|---|---|---|---|---|---|---|"]
+             "| what | size | batch | dtype | mode | median | IQR | Msamples/s | fraction of floor (same mode) | "
+             "fraction of eager floor |", "|---|---|---|---|---|---|---|---|---|---|"]
     for row in r["rows"]:
-        frac = f"{row['fraction_of_floor']:.2f}" if "fraction_of_floor" in row else ""
+        frac = f"{row['fraction_of_floor']:.3f}" if "fraction_of_floor" in row else ""
+        eager_frac = f"{row['fraction_of_eager_floor']:.3f}" if "fraction_of_eager_floor" in row else frac
         lines.append(f"| {row['label']} | {row['size']} | {row['batch']} | {row['dtype']} | {row['mode']} | "
-                     f"{row['median_s'] * 1000:.1f} ms | {row['samples_per_s'] / 1e6:.1f} | {frac} |")
+                     f"{row['median_s'] * 1000:.1f} ms | {row['iqr_s'] * 1000:.1f} ms | {row['samples_per_s'] / 1e6:.1f} | "
+                     f"{frac} | {eager_frac} |")
     lines += ["", "| slices x steps | median |", "|---|---|"]
     lines += [f"| {s['slices']} x {s['steps']} | {s['median_s'] * 1000:.1f} ms |" for s in r["scaling"]]
     lines += ["", "| size | slices x steps | rows in chunks | peak extra memory |", "|---|---|---|---|"]

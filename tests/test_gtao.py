@@ -263,6 +263,21 @@ def test_compiled_equals_eager():
     assert torch.allclose(comp.bent_normal, eager.bent_normal, atol=1e-4)
 
 
+@pytest.mark.slow
+def test_compiled_gradients_equal_eager():
+    """Under torch.compile the texture reads run as the custom op torchocc::sample_texture, whose
+    backward is registered by hand: its gradients must match eager autograd."""
+    z, n, k = _scene()
+    module = GTAO(slices=2, steps=3)
+    grads = []
+    for fn in (module, torch.compile(module, fullgraph=True, dynamic=False)):
+        depth = z.clone().requires_grad_(True)
+        fn(depth, n, k).visibility.square().sum().backward()
+        grads.append(depth.grad)
+    assert grads[0].abs().max() > 0
+    assert torch.allclose(grads[1], grads[0], atol=1e-4, rtol=1e-3)
+
+
 # ---------------------------------------------------------------------------------- API
 def test_module_equals_function_and_presets():
     z, n, k = _scene()

@@ -179,6 +179,43 @@ def _depth_texture(z: torch.Tensor, valid: torch.Tensor, mode: str) -> torch.Ten
     return torch.where(padded_valid, padded, far_below)
 
 
+@torch.library.custom_op("torchocc::sample_texture", mutates_args=())
+def _sample_texture(texture: torch.Tensor, grid: torch.Tensor, nearest: bool) -> torch.Tensor:
+    """``grid_sample`` (zero padding, align_corners) as an opaque op for torch.compile: inductor
+    would otherwise decompose it into scalar gathers, materialise the samples at full size and
+    run ~4x slower than ATen's vectorised kernel on CPU (measured in bench_speed.py)."""
+    return torch.nn.functional.grid_sample(texture, grid, mode="nearest" if nearest else "bilinear",
+                                           padding_mode="zeros", align_corners=True)
+
+
+@_sample_texture.register_fake
+def _(texture, grid, nearest):
+    return texture.new_empty((grid.shape[0], texture.shape[1], grid.shape[1], grid.shape[2]))
+
+
+def _sample_texture_setup(ctx, inputs, output):
+    texture, grid, nearest = inputs
+    ctx.save_for_backward(texture, grid)
+    ctx.nearest = nearest
+
+
+def _sample_texture_backward(ctx, grad):
+    texture, grid = ctx.saved_tensors
+    grad_texture, grad_grid = torch.ops.aten.grid_sampler_2d_backward(
+        grad.contiguous(), texture, grid, 1 if ctx.nearest else 0, 0, True, [ctx.needs_input_grad[0], ctx.needs_input_grad[1]])
+    return grad_texture, grad_grid, None
+
+
+_sample_texture.register_autograd(_sample_texture_backward, setup_context=_sample_texture_setup)
+
+
+def _sample(texture: torch.Tensor, grid: torch.Tensor, nearest: bool) -> torch.Tensor:
+    if _is_compiling():
+        return _sample_texture(texture, grid, nearest)
+    return torch.nn.functional.grid_sample(texture, grid, mode="nearest" if nearest else "bilinear",
+                                           padding_mode="zeros", align_corners=True)
+
+
 def _arc_cosine(h: torch.Tensor, gamma: torch.Tensor, sin_g: torch.Tensor, cos_g: torch.Tensor) -> torch.Tensor:
     # Paper Eq. 7 (per side): ∫_0^h cos(θ-γ)|sin θ| dθ = ¼(−cos(2h−γ) + cos γ + 2h sin γ).
     return 0.25 * (-torch.cos(2.0 * h - gamma) + cos_g + 2.0 * h * sin_g)
@@ -359,6 +396,11 @@ def _gtao_impl(
     # step count, and a block stays in cache between the passes over it.
     # Two levels: the per-pixel slice geometry is computed for chunks of rows holding about
     # 8 x `chunk_samples` samples (fewer, larger tensor ops), the search itself in blocks.
+    # Under torch.compile the arithmetic of a block fuses into a few kernels (only the texture
+    # reads are materialised), so blocks 4x larger are faster there and unroll into fewer copies
+    # (compile time ~30 s at 640x480 for "high" on 2 cores; bench_speed.py).
+    if _is_compiling():
+        chunk_samples *= 4
     rows_per_chunk, _ = _blocks(b, h, w, 2 * slices, step_count, 8 * chunk_samples)
     inner_rows, step_block = _blocks(b, h, w, 2 * slices, step_count, chunk_samples)
     fx, fy = k[:, 0, 0].view(b, 1, 1, 1), k[:, 1, 1].view(b, 1, 1, 1)
@@ -488,10 +530,7 @@ def _gtao_impl(
                                                             torch.view_as_complex(s_step)))
                 else:
                     grid = torch.addcmul(s_base, t.unsqueeze(-1), s_step)
-                sampled = torch.nn.functional.grid_sample(
-                    texture, grid.reshape(b, -1, w, 2), mode="nearest" if depth_sampling == "nearest" else "bilinear",
-                    padding_mode="zeros", align_corners=True,
-                ).view(grid.shape[:-1])
+                sampled = _sample(texture, grid.reshape(b, -1, w, 2), depth_sampling == "nearest").view(grid.shape[:-1])
                 del grid
                 if depth_sampling == "bilinear":
                     iz = torch.where(sampled > 0, 1.0 / sampled.clamp_min(tiny), -torch.ones_like(sampled))
