@@ -1,6 +1,6 @@
 """GTAO throughput, against a bare-gather floor measured in the same process, and peak memory.
 
-    python scripts/bench_speed.py --compile --out docs/results  # ~15 min on 2 cores
+    python scripts/bench_speed.py --compile --out docs/results  # ~5 min on 2 cores
     python scripts/bench_speed.py --quick --out /tmp/bench       # smoke run
 
 Throughput is in depth samples per second: B*H*W*slices*steps*2 (each sample is one depth read,
@@ -20,6 +20,7 @@ import os
 import platform
 import subprocess
 import sys
+import time
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
@@ -30,8 +31,8 @@ import torchocc
 from torchocc.gtao import CHUNK_SAMPLES, PRESETS
 
 
-def scene_inputs(width: int, height: int, batch: int, dtype):
-    """A plane with boxes in front (analytic, no renderer needed), ``batch`` copies."""
+def scene_inputs(width: int, height: int, batch: int, dtype, device: str = "cpu"):
+    """A plane with boxes in front (analytic, no renderer needed), ``batch`` copies, on ``device``."""
     k = torchocc.camera.intrinsics_from_fov(math.radians(60), width, height)
     rays = torchocc.camera.pixel_rays(k[None], height, width)
     depth = 3.0 / (0.3 * rays[:, 1:2] + 1.0).clamp_min(0.05)
@@ -40,7 +41,9 @@ def scene_inputs(width: int, height: int, batch: int, dtype):
     boxes = ((u // (width // 8)) % 2 == 0) & ((v // (height // 6)) % 2 == 0)
     depth = torch.where(boxes, depth * 0.8, depth)
     normal = torchocc.camera.normals_from_depth(depth, k[None])
-    return depth.expand(batch, 1, height, width).to(dtype).contiguous(), normal.expand(batch, 3, height, width).to(dtype).contiguous(), k.to(dtype)
+    depth = depth.expand(batch, 1, height, width).to(device=device, dtype=dtype).contiguous()
+    normal = normal.expand(batch, 3, height, width).to(device=device, dtype=dtype).contiguous()
+    return depth, normal, k.to(device=device, dtype=dtype)
 
 
 def gather_floor(depth: torch.Tensor, slices: int, steps: int) -> torch.Tensor:
@@ -73,12 +76,21 @@ def _status_kb(field: str) -> int:
     raise RuntimeError(f"{field} not in /proc/self/status")
 
 
-def memory_probe(width: int, height: int, slices: int, steps: int, chunk: int) -> None:
-    """Peak resident-set growth of one GTAO call: the high-water mark is reset (Linux
-    /proc/self/clear_refs) after the inputs exist, so only the call's own allocations count."""
-    depth, normal, k = scene_inputs(width, height, 1, torch.float32)
+def memory_probe(width: int, height: int, slices: int, steps: int, chunk: int, device: str = "cpu") -> None:
+    """Peak memory growth of one GTAO call. CPU: the resident-set high-water mark, reset (Linux
+    /proc/self/clear_refs) after the inputs exist, so only the call's own allocations count.
+    CUDA: the caching allocator's peak above what was allocated before the call."""
+    depth, normal, k = scene_inputs(width, height, 1, torch.float32, device)
     torch.set_grad_enabled(False)
     torchocc.gtao(depth[..., :8, :8], normal[..., :8, :8], k)  # warm up allocator and libraries
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        before = torch.cuda.memory_allocated()
+        torchocc.gtao(depth, normal, k, slices=slices, steps=steps, chunk_samples=chunk)
+        torch.cuda.synchronize()
+        print(json.dumps({"peak_extra_mb": (torch.cuda.max_memory_allocated() - before) / 2**20}))
+        return
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # reset VmHWM to the current RSS
     before = _status_kb("VmRSS")
@@ -99,7 +111,7 @@ def main() -> None:
     parser.add_argument("--memory-probe", nargs=5, type=int, metavar=("W", "H", "SLICES", "STEPS", "CHUNK"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.memory_probe:
-        memory_probe(*args.memory_probe)
+        memory_probe(*args.memory_probe, device=args.device)
         return
     torch.set_grad_enabled(False)
     high = PRESETS["high"]
@@ -107,7 +119,7 @@ def main() -> None:
     if args.memory_only:
         with open(os.path.join(args.out, "bench_speed.json")) as f:
             report = json.load(f)
-        report["memory"] = memory_rows(sizes)
+        report["memory"] = memory_rows(sizes, args.device)
         write(report, args.out)
         return
     min_time = 1.0 if not args.quick else 0.1
@@ -126,7 +138,7 @@ def main() -> None:
         big = width * height > 1920 * 1080
         combos = [(1, torch.float32)] if big else [(1, torch.float32), (1, torch.float16), (4, torch.float32)]
         for batch, dtype in combos:
-            depth, normal, k = scene_inputs(width, height, batch, dtype)
+            depth, normal, k = scene_inputs(width, height, batch, dtype, args.device)
             samples = batch * width * height * high["slices"] * high["steps"] * 2
             module = torchocc.GTAO.preset("high")
             floor = record("floor", width, height, batch, dtype, "eager", lambda: gather_floor(depth, high["slices"], high["steps"]), samples)
@@ -135,27 +147,32 @@ def main() -> None:
             if args.compile and width * height <= 640 * 480 and batch == 1 and dtype == torch.float32:
                 compiled_fn = torch.compile(module, fullgraph=True, dynamic=False)
                 compiled_floor = torch.compile(gather_floor, fullgraph=True, dynamic=False)
+                start = time.perf_counter()
                 compiled_fn(depth, normal, k)
+                compile_s = time.perf_counter() - start
                 compiled_floor(depth, high["slices"], high["steps"])
                 cfloor = record("floor", width, height, batch, dtype, "compiled",
                                 lambda: compiled_floor(depth, high["slices"], high["steps"]), samples)
                 comp = record("gtao", width, height, batch, dtype, "compiled", lambda: compiled_fn(depth, normal, k), samples)
                 comp["fraction_of_floor"] = comp["samples_per_s"] / cfloor["samples_per_s"]
                 comp["fraction_of_eager_floor"] = comp["samples_per_s"] / floor["samples_per_s"]
+                comp["compile_s"] = compile_s
+                print(f"compiling took {compile_s:.1f} s", flush=True)
 
     # cost against slices x steps (640x480 or the smallest size)
     width, height = sizes[0]
-    depth, normal, k = scene_inputs(width, height, 1, torch.float32)
+    depth, normal, k = scene_inputs(width, height, 1, torch.float32, args.device)
     scaling = []
     for slices, steps in ((1, 4), (2, 4), (4, 4), (4, 8), (4, 16)):
         t = time_it(lambda: torchocc.gtao(depth, normal, k, slices=slices, steps=steps), min_time)
         scaling.append({"slices": slices, "steps": steps, "median_s": t["median_s"]})
         print(f"scaling {slices}x{steps}: {t['median_s'] * 1000:.1f} ms", flush=True)
 
-    memory = memory_rows(sizes)
+    memory = memory_rows(sizes, args.device)
 
     report = {
-        "command": "python scripts/bench_speed.py " + ("--quick " if args.quick else "") + f"--out {args.out}",
+        "command": "python scripts/bench_speed.py " + ("--quick " if args.quick else "") + ("--compile " if args.compile else "")
+                   + f"--out {args.out}",
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
                     "torch": torch.__version__, "device": args.device},
         "preset": "high", "rows": rows, "scaling": scaling, "memory": memory,
@@ -163,7 +180,7 @@ def main() -> None:
     write(report, args.out)
 
 
-def memory_rows(sizes) -> list:
+def memory_rows(sizes, device: str = "cpu") -> list:
     """Peak memory of the "high" preset's 4 slices at 8 and 32 steps, in the default blocks; the
     whole image at once (chunk_samples=0) only at the smallest size, for contrast (at 4K it would
     need tens of GB)."""
@@ -171,7 +188,8 @@ def memory_rows(sizes) -> list:
     for width, height in sizes:
         for steps in (8, 32):
             for chunk in (CHUNK_SAMPLES, 0) if (width, height) == sizes[0] else (CHUNK_SAMPLES,):
-                out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), "4", str(steps), str(chunk)],
+                out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), "4", str(steps), str(chunk),
+                                      "--device", device],
                                      capture_output=True, text=True, check=True)
                 mb = json.loads(out.stdout.strip().splitlines()[-1])["peak_extra_mb"]
                 rows.append({"size": f"{width}x{height}", "slices": 4, "steps": steps, "chunk_samples": chunk, "peak_extra_mb": mb})
@@ -200,6 +218,8 @@ def markdown(r: dict) -> str:
         lines.append(f"| {row['label']} | {row['size']} | {row['batch']} | {row['dtype']} | {row['mode']} | "
                      f"{row['median_s'] * 1000:.1f} ms | {row['iqr_s'] * 1000:.1f} ms | {row['samples_per_s'] / 1e6:.1f} | "
                      f"{frac} | {eager_frac} |")
+    lines += [f"\nCompiling (first call of torch.compile(fullgraph=True)) at {row['size']}: {row['compile_s']:.0f} s."
+              for row in r["rows"] if "compile_s" in row]
     lines += ["", "| slices x steps | median |", "|---|---|"]
     lines += [f"| {s['slices']} x {s['steps']} | {s['median_s'] * 1000:.1f} ms |" for s in r["scaling"]]
     lines += ["", "| size | slices x steps | rows in chunks | peak extra memory |", "|---|---|---|---|"]
