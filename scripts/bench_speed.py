@@ -20,6 +20,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -114,6 +115,9 @@ def main() -> None:
         memory_probe(*args.memory_probe, device=args.device)
         return
     torch.set_grad_enabled(False)
+    if args.compile:
+        # a fresh inductor cache, so the recorded compile time is a cold compile's
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="torchocc-inductor-")
     high = PRESETS["high"]
     sizes = [(640, 480), (1920, 1080), (3840, 2160)] if not args.quick else [(64, 48), (128, 96)]
     if args.memory_only:
@@ -218,7 +222,8 @@ def markdown(r: dict) -> str:
         lines.append(f"| {row['label']} | {row['size']} | {row['batch']} | {row['dtype']} | {row['mode']} | "
                      f"{row['median_s'] * 1000:.1f} ms | {row['iqr_s'] * 1000:.1f} ms | {row['samples_per_s'] / 1e6:.1f} | "
                      f"{frac} | {eager_frac} |")
-    lines += [f"\nCompiling (first call of torch.compile(fullgraph=True)) at {row['size']}: {row['compile_s']:.0f} s."
+    lines += [f"\nCompiling (first call of torch.compile(fullgraph=True), empty inductor cache) at {row['size']}: "
+              f"{row['compile_s']:.0f} s."
               for row in r["rows"] if "compile_s" in row]
     lines += ["", "| slices x steps | median |", "|---|---|"]
     lines += [f"| {s['slices']} x {s['steps']} | {s['median_s'] * 1000:.1f} ms |" for s in r["scaling"]]
