@@ -120,12 +120,13 @@ def main() -> None:
     parser.add_argument("--hf-spp", type=int, default=8, help="largest depth-buffer Monte Carlo sample count")
     parser.add_argument("--frames", type=int, default=8, help="frames accumulated by the temporal configs")
     parser.add_argument("--min-run-time", type=float, default=0.3)
-    parser.add_argument("--scenes", default=",".join(scenes.procedural_names()))
+    parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: the procedural ones)")
+    parser.add_argument("--tag", default="", help="suffix of the output files (e.g. _meshes for a run on --scenes mesh:...)")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--replot", action="store_true", help="rewrite the summaries, table and figure from --out's JSON")
     args = parser.parse_args()
     if args.replot:
-        with open(os.path.join(args.out, "bench_tradeoff.json")) as f:
+        with open(os.path.join(args.out, f"bench_tradeoff{args.tag}.json")) as f:
             results = json.load(f)
         for group in ("presets", "pipeline"):
             for x in results[group].values():
@@ -133,11 +134,12 @@ def main() -> None:
         for key in ("mc_embree", "mc_heightfield"):
             for c in results[key]:
                 c.update(summarise(c["per_scene"]))
-        write(results, args.out)
+        write(results, args.out, args.tag)
         return
     if args.quick:
         args.size, args.ref_spp, args.mc_spp, args.hf_spp, args.frames, args.min_run_time = "48x36", 64, 16, 2, 3, 0.05
-        args.scenes = "corner,pillars"
+        args.scenes = args.scenes or "corner,pillars"
+    args.scenes = args.scenes or ",".join(scenes.procedural_names())
     width, height = (int(v) for v in args.size.split("x"))
     torch.set_grad_enabled(False)
     names = args.scenes.split(",")
@@ -209,11 +211,13 @@ def main() -> None:
     results["machine"] = {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
                           "torch": torch.__version__, "device": "cpu"}
     results["setup"] = {"size": args.size, "radius": RADIUS, "scenes": names, "ref_spp": args.ref_spp, "frames": args.frames,
-                        "command": "python scripts/bench_tradeoff.py " + ("--quick " if args.quick else "") + f"--out {args.out}"}
-    write(results, args.out)
+                        "command": "python scripts/bench_tradeoff.py " + ("--quick " if args.quick else "")
+                                   + (f"--scenes {args.scenes} --tag {args.tag} " if args.tag else "")
+                                   + (f"--hf-spp {args.hf_spp} " if args.hf_spp != 8 and not args.quick else "") + f"--out {args.out}"}
+    write(results, args.out, args.tag)
 
 
-def write(results: dict, out_dir: str) -> None:
+def write(results: dict, out_dir: str, tag: str = "") -> None:
     """Headline speedups, then the JSON, the markdown table and the figure."""
     headline = {}
     for group in ("presets", "pipeline"):
@@ -222,12 +226,12 @@ def write(results: dict, out_dir: str) -> None:
                                for curve in ("mc_embree", "mc_heightfield")}
     results["headline"] = headline
     os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "bench_tradeoff.json"), "w") as f:
+    with open(os.path.join(out_dir, f"bench_tradeoff{tag}.json"), "w") as f:
         json.dump(results, f, indent=2)
     md = markdown(results)
-    with open(os.path.join(out_dir, "bench_tradeoff.md"), "w") as f:
+    with open(os.path.join(out_dir, f"bench_tradeoff{tag}.md"), "w") as f:
         f.write(md)
-    plot(results, os.path.join(out_dir, "bench_tradeoff.png"))
+    plot(results, os.path.join(out_dir, f"bench_tradeoff{tag}.png"))
     print(md)
 
 
@@ -238,7 +242,7 @@ def _fmt_speedup(h: dict) -> str:
 def markdown(r: dict) -> str:
     s, m = r["setup"], r["machine"]
     lines = [f"Command: `{s['command']}`; {m['platform']}, {m['threads']} threads, torch {m['torch']}, CPU. "
-             f"{len(s['scenes'])} procedural scenes at {s['size']}, AO radius {s['radius']}; mesh ground truth: Embree "
+             f"{len(s['scenes'])} scenes ({', '.join(s['scenes'])}) at {s['size']}, AO radius {s['radius']}; mesh ground truth: Embree "
              f"{s['ref_spp']} spp. Errors are means over the scenes; time is the mean over scenes of the median time per "
              "frame (IQR: mean interquartile range of the timing runs).", "",
              "| method | time per frame | IQR | MAE (mesh) | RMSE | PSNR | bias | MAE (heightfield) | "
@@ -297,7 +301,8 @@ def plot(r: dict, path: str) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("time per frame (ms, CPU, 2 cores)")
     ax.set_ylabel("MAE vs Embree mesh ground truth")
-    ax.set_title(f"Speed vs accuracy, {r['setup']['size']}, mean of {len(r['setup']['scenes'])} scenes")
+    ax.set_title(f"Speed vs accuracy, {r['setup']['size']}, mean of {len(r['setup']['scenes'])} scenes"
+                 + (" (meshes)" if all(n.startswith("mesh:") for n in r["setup"]["scenes"]) else ""))
     ax.grid(True, which="both", alpha=0.25)
     ax.legend(fontsize=8)
     fig.tight_layout()
