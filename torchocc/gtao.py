@@ -458,7 +458,7 @@ def _gtao_impl(
         # A sample at screen distance t (pixels) along ±w has the pixel ray r + t e with
         # e = ±(w_u/fx, w_v/fy, 0); with a = 1 - iz z the vector S - P ∝ a r + t e, so
         #   (S-P)·V ∝ iz |P| - |r| - t (e·r)/|r|,   |S-P|^2 ∝ that^2 + t^2 |e × r|^2 / |r|^2
-        # (times iz): two multiply-adds and a hypot per sample.
+        # (times iz): two multiply-adds for the first, one more and an rsqrt for the cosine.
         e_u, e_v = step_u / fx, step_v / fy
         along = (e_u * rx + e_v * ry) / ray_len  # (e·r)/|r| of the + side
         across2 = (e_u * e_u + e_v * e_v + (e_u * ry - e_v * rx) ** 2) / (ray_len * ray_len)  # |e × r|^2/|r|^2
