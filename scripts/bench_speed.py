@@ -104,10 +104,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="docs/results")
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", default="cpu", help="e.g. cuda: inputs, timing and peak memory on that device")
+    parser.add_argument("--sizes", default=None, help="comma-separated WxH list (default 640x480,1920x1080,3840x2160); "
+                        "--compile times the first one, e.g. --device cuda --sizes 1920x1080 --compile")
     parser.add_argument("--compile", action="store_true",
-                        help="also time torch.compile(fullgraph=True) at 640x480 (compiling takes ~2 minutes on 2 cores: "
-                             "the loop over blocks of rows unrolls)")
+                        help="also time torch.compile(fullgraph=True) at the first size (cold compile ~36 s at 640x480 "
+                             "on 2 cores: the loop over blocks of rows unrolls)")
     parser.add_argument("--memory-only", action="store_true", help="rerun only the memory probes, keeping the timings in --out")
     parser.add_argument("--memory-probe", nargs=5, type=int, metavar=("W", "H", "SLICES", "STEPS", "CHUNK"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -120,6 +122,8 @@ def main() -> None:
         os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="torchocc-inductor-")
     high = PRESETS["high"]
     sizes = [(640, 480), (1920, 1080), (3840, 2160)] if not args.quick else [(64, 48), (128, 96)]
+    if args.sizes:
+        sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     if args.memory_only:
         with open(os.path.join(args.out, "bench_speed.json")) as f:
             report = json.load(f)
@@ -148,7 +152,7 @@ def main() -> None:
             floor = record("floor", width, height, batch, dtype, "eager", lambda: gather_floor(depth, high["slices"], high["steps"]), samples)
             eager = record("gtao", width, height, batch, dtype, "eager", lambda: module(depth, normal, k), samples)
             eager["fraction_of_floor"] = eager["samples_per_s"] / floor["samples_per_s"]
-            if args.compile and width * height <= 640 * 480 and batch == 1 and dtype == torch.float32:
+            if args.compile and (width, height) == sizes[0] and batch == 1 and dtype == torch.float32:
                 compiled_fn = torch.compile(module, fullgraph=True, dynamic=False)
                 compiled_floor = torch.compile(gather_floor, fullgraph=True, dynamic=False)
                 start = time.perf_counter()
@@ -176,9 +180,11 @@ def main() -> None:
 
     report = {
         "command": "python scripts/bench_speed.py " + ("--quick " if args.quick else "") + ("--compile " if args.compile else "")
+                   + (f"--device {args.device} " if args.device != "cpu" else "") + (f"--sizes {args.sizes} " if args.sizes else "")
                    + f"--out {args.out}",
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
-                    "torch": torch.__version__, "device": args.device},
+                    "torch": torch.__version__,
+                    "device": args.device + (f" ({torch.cuda.get_device_name()})" if args.device.startswith("cuda") else "")},
         "preset": "high", "rows": rows, "scaling": scaling, "memory": memory,
     }
     write(report, args.out)

@@ -174,7 +174,7 @@ def _depth_texture(z: torch.Tensor, valid: torch.Tensor, mode: str) -> torch.Ten
     value = torch.where(valid, value, torch.zeros_like(value))
     largest = value.detach().amax(dim=(1, 2, 3), keepdim=True).clamp_min(1.0 if mode == "bilinear" else 1e-30)
     far_below = (-1e8 * largest).clamp_min(-torch.finfo(z.dtype).max / 64)
-    padded_valid = torch.nn.functional.pad(valid, (1, 1, 1, 1), value=False)
+    padded_valid = torch.nn.functional.pad(valid.to(value.dtype), (1, 1, 1, 1), value=0.0) > 0.5
     padded = torch.nn.functional.pad(value, (1, 1, 1, 1), value=0.0)
     return torch.where(padded_valid, padded, far_below)
 
@@ -383,7 +383,8 @@ def _gtao_impl(
     n = prepare_normals(normal, z, k)
     # Per-sample temporaries are updated in place when no gradient flows through them.
     in_place = not (torch.is_grad_enabled() and (z.requires_grad or normal.requires_grad or k.requires_grad))
-    complex_grid = in_place and not _is_compiling()
+    # (measured on CPU; other devices build the interleaved grid directly, and MPS lacks complex ops)
+    complex_grid = in_place and not _is_compiling() and device.type == "cpu"
     complex_dtype = torch.complex128 if dtype == torch.float64 else torch.complex64
     texture = _depth_texture(z, valid, depth_sampling)
     dir_noise, step_noise = _noise(noise, h, w, frame, device, dtype)
