@@ -344,3 +344,18 @@ def test_in_place_fast_path_equals_the_autograd_path(scene_cache):
         if fast.bent_normal is not None:
             assert torch.allclose(fast.bent_normal, slow.bent_normal.detach(), atol=2e-5, rtol=0)
         assert (fast.visibility < 0.99).any()  # the scene is occluded somewhere
+
+
+@pytest.mark.parametrize("opts", [dict(), dict(depth_sampling="bilinear", bent_normals=True), dict(thickness=0.5, noise="r2")],
+                         ids=["default", "bilinear_z", "thickness"])
+def test_scale_invariance_over_the_float32_range(scene_cache, opts):
+    """Scaling the scene and the radius together leaves the visibility unchanged, from micrometre
+    to astronomical depths (no absolute epsilon may decide what is a hit)."""
+    g, _ = scene_cache("stairs", 40, 32)
+    base = gtao(g.depth, g.normal, g.intrinsics, radius=1.0, **opts)
+    assert (base.visibility < 0.9).any()
+    for scale in (1e-6, 1e-3, 1e3, 1e8, 1e14):
+        scaled = gtao(g.depth * scale, g.normal, g.intrinsics, radius=scale, **opts)
+        assert torch.allclose(scaled.visibility, base.visibility, atol=2e-4, rtol=0), scale
+        if base.bent_normal is not None:
+            assert torch.allclose(scaled.bent_normal, base.bent_normal, atol=2e-3, rtol=0), scale

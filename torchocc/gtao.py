@@ -537,8 +537,9 @@ def _gtao_impl(
                     iz = torch.where(sampled > 0, 1.0 / sampled.clamp_min(tiny), -torch.ones_like(sampled))
                 else:
                     iz = sampled
-                hit = iz > tiny if (infinite or thickness > 0) else None
-                iz = iz.clamp_min_(tiny) if in_place else iz.clamp_min(tiny)  # misses: a point at depth 1/tiny, which the distance test drops
+                hit = iz > 0 if (infinite or thickness > 0 or not in_place) else None
+                # misses read <= 0: as iz = 0 they are points at infinity, which the distance test drops
+                iz = iz.clamp_min_(0.0) if in_place else iz.clamp_min(0.0)
                 if depth_sampling == "nearest":
                     off = pix - s_pix_base  # texel centre - pixel, in pixels
                     o_x, o_y = off[..., 0] / fx.view(b, 1, 1, 1, 1, 1), off[..., 1] / fy.view(b, 1, 1, 1, 1, 1)
@@ -557,8 +558,11 @@ def _gtao_impl(
                     weight = hit.to(dtype)
                 elif falloff > 0:
                     # distance falloff: full weight to radius*(1-falloff), zero at radius (|S-P| = dist/iz)
-                    weight = torch.addcdiv(inv_falloff, dist, iz, value=-fall_scale)
-                    weight = weight.clamp_(0.0, 1.0) if in_place else weight.clamp(0.0, 1.0)
+                    if in_place:  # a miss has dist / 0 = inf: weight 0
+                        weight = torch.addcdiv(inv_falloff, dist, iz, value=-fall_scale).clamp_(0.0, 1.0)
+                    else:  # the same without the infinity, which would turn into 0 * inf = NaN in the gradient
+                        iz_hit = torch.where(hit, iz, torch.ones_like(iz))
+                        weight = torch.addcdiv(inv_falloff, dist, iz_hit, value=-fall_scale).clamp(0.0, 1.0) * hit
                     if falloff_shape == "smooth":
                         weight = weight * weight * (3.0 - 2.0 * weight)
                 else:
