@@ -179,13 +179,18 @@ def _depth_texture(z: torch.Tensor, valid: torch.Tensor, mode: str) -> torch.Ten
     return torch.where(padded_valid, padded, far_below)
 
 
-@torch.library.custom_op("torchocc::sample_texture", mutates_args=())
-def _sample_texture(texture: torch.Tensor, grid: torch.Tensor, nearest: bool) -> torch.Tensor:
-    """``grid_sample`` (zero padding, align_corners) as an opaque op for torch.compile: inductor
-    would otherwise decompose it into scalar gathers, materialise the samples at full size and
-    run ~4x slower than ATen's vectorised kernel on CPU (measured in bench_speed.py)."""
+def _grid_sample(texture: torch.Tensor, grid: torch.Tensor, nearest: bool) -> torch.Tensor:
+    """The texture read: ``grid_sample`` with zero padding and ``align_corners``."""
     return torch.nn.functional.grid_sample(texture, grid, mode="nearest" if nearest else "bilinear",
                                            padding_mode="zeros", align_corners=True)
+
+
+@torch.library.custom_op("torchocc::sample_texture", mutates_args=())
+def _sample_texture(texture: torch.Tensor, grid: torch.Tensor, nearest: bool) -> torch.Tensor:
+    """:func:`_grid_sample` as an opaque op for torch.compile: inductor would otherwise decompose
+    it into scalar gathers, materialise the samples at full size and run ~4x slower than ATen's
+    vectorised kernel on CPU (measured in bench_speed.py)."""
+    return _grid_sample(texture, grid, nearest)
 
 
 @_sample_texture.register_fake
@@ -210,10 +215,7 @@ _sample_texture.register_autograd(_sample_texture_backward, setup_context=_sampl
 
 
 def _sample(texture: torch.Tensor, grid: torch.Tensor, nearest: bool) -> torch.Tensor:
-    if _is_compiling():
-        return _sample_texture(texture, grid, nearest)
-    return torch.nn.functional.grid_sample(texture, grid, mode="nearest" if nearest else "bilinear",
-                                           padding_mode="zeros", align_corners=True)
+    return _sample_texture(texture, grid, nearest) if _is_compiling() else _grid_sample(texture, grid, nearest)
 
 
 def _arc_cosine(h: torch.Tensor, gamma: torch.Tensor, sin_g: torch.Tensor, cos_g: torch.Tensor) -> torch.Tensor:
@@ -399,7 +401,7 @@ def _gtao_impl(
     # 8 x `chunk_samples` samples (fewer, larger tensor ops), the search itself in blocks.
     # Under torch.compile the arithmetic of a block fuses into a few kernels (only the texture
     # reads are materialised), so blocks 4x larger are faster there and unroll into fewer copies
-    # (compile time ~30 s at 640x480 for "high" on 2 cores; bench_speed.py).
+    # (cold compile 36 s at 640x480 for "high" on 2 cores; bench_speed.py --compile).
     if _is_compiling():
         chunk_samples *= 4
     rows_per_chunk, _ = _blocks(b, h, w, 2 * slices, step_count, 8 * chunk_samples)
@@ -408,6 +410,8 @@ def _gtao_impl(
     # grid_sample coordinates (align_corners=True) of the framed texture: texel i of the image
     # sits at (i + 1) * 2 / (size + 1) - 1.
     gsx, gsy = 2.0 / (w + 1), 2.0 / (h + 1)
+    grid_scale = torch.tensor([gsx, gsy], dtype=dtype, device=device)
+    pixel_limit = torch.tensor([w - 1.0, h - 1.0], dtype=dtype, device=device)
     slice_index = torch.arange(slices, dtype=dtype, device=device).view(1, slices, 1, 1)
     side_sign = torch.tensor([1.0, -1.0], dtype=dtype, device=device).view(1, 1, 2, 1, 1)
 
@@ -478,11 +482,10 @@ def _gtao_impl(
             reach = (radius * screen_len / (d_len * z_c)).clamp(max=max_radius_px).unsqueeze(2)  # (B,S,1,rows,W)
         reach = reach.unsqueeze(3)
 
-        base = _pixel_base(w, r0, r1, dtype, device) + 1.0
-        base = base * torch.tensor([gsx, gsy], dtype=dtype, device=device) - 1.0  # grid_sample coordinates of each pixel
+        pixel_base = _pixel_base(w, r0, r1, dtype, device)
+        base = (pixel_base + 1.0) * grid_scale - 1.0  # grid_sample coordinates of each pixel
         grid_step = torch.stack([side_sign * (step_u * gsx).unsqueeze(2), side_sign * (step_v * gsy).unsqueeze(2)], dim=-1).unsqueeze(3)
         if depth_sampling == "nearest":
-            pixel_base = _pixel_base(w, r0, r1, dtype, device)
             pix_step = torch.stack([side_sign * step_u.unsqueeze(2), side_sign * step_v.unsqueeze(2)], dim=-1).unsqueeze(3)
             rx6, ry6 = rx.unsqueeze(2).unsqueeze(3), ry.unsqueeze(2).unsqueeze(3)
         step_offset = rows(step_noise, r0, r1).unsqueeze(2).unsqueeze(3)  # (B|1,1,1,1,rows|1,W|1)
@@ -520,10 +523,9 @@ def _gtao_impl(
                     # the nearest texel, and its own centre as the sample position (off the slice line)
                     s_pix_base = sub(pixel_base, True)
                     pix = torch.addcmul(s_pix_base, t.unsqueeze(-1), sub(pix_step, True))
-                    limit = torch.tensor([w - 1.0, h - 1.0], dtype=dtype, device=device)
-                    inside = ((pix >= 0) & (pix <= limit)).all(dim=-1, keepdim=True)
+                    inside = ((pix >= 0) & (pix <= pixel_limit)).all(dim=-1, keepdim=True)
                     pix = torch.where(inside, torch.round(pix), torch.full_like(pix, -1.0))
-                    grid = (pix + 1.0) * torch.tensor([gsx, gsy], dtype=dtype, device=device) - 1.0
+                    grid = (pix + 1.0) * grid_scale - 1.0
                 elif complex_grid:
                     # (u, v) pairs as complex numbers: one multiply-add with a vectorised inner loop,
                     # where broadcasting t over the trailing pair dimension is ~5x slower on CPU
