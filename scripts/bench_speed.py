@@ -2,6 +2,7 @@
 
     python scripts/bench_speed.py --compile --out docs/results  # ~5 min on 2 cores
     python scripts/bench_speed.py --quick --out /tmp/bench       # smoke run
+    python scripts/bench_speed.py --profile --sizes 1920x1080    # where the time goes, by operator
 
 Throughput is in depth samples per second: B*H*W*slices*steps*2 (each sample is one depth read,
 bilinear in 1/z). The floor does the same number of reads with the same access pattern (each
@@ -110,6 +111,8 @@ def main() -> None:
     parser.add_argument("--compile", action="store_true",
                         help="also time torch.compile(fullgraph=True) at the first size (cold compile ~36 s at 640x480 "
                              "on 2 cores: the loop over blocks of rows unrolls)")
+    parser.add_argument("--profile", action="store_true",
+                        help="print torch.profiler's top operators of one 'high' call at the first size, and exit")
     parser.add_argument("--memory-only", action="store_true", help="rerun only the memory probes, keeping the timings in --out")
     parser.add_argument("--memory-probe", nargs=5, type=int, metavar=("W", "H", "SLICES", "STEPS", "CHUNK"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -124,6 +127,9 @@ def main() -> None:
     sizes = [(640, 480), (1920, 1080), (3840, 2160)] if not args.quick else [(64, 48), (128, 96)]
     if args.sizes:
         sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
+    if args.profile:
+        profile(sizes[0], args.device)
+        return
     if args.memory_only:
         with open(os.path.join(args.out, "bench_speed.json")) as f:
             report = json.load(f)
@@ -188,6 +194,19 @@ def main() -> None:
         "preset": "high", "rows": rows, "scaling": scaling, "memory": memory,
     }
     write(report, args.out)
+
+
+def profile(size, device: str) -> None:
+    """Where the time of one "high" call goes, by operator (self time; the setup of the per-pixel
+    slice geometry shows as the many small elementwise calls, the texture reads as grid_sampler_2d)."""
+    from torch.profiler import profile as run_profiler
+
+    depth, normal, k = scene_inputs(size[0], size[1], 1, torch.float32, device)
+    module = torchocc.GTAO.preset("high")
+    module(depth, normal, k)  # warm-up
+    with run_profiler() as prof:
+        module(depth, normal, k)
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20))
 
 
 def memory_rows(sizes, device: str = "cpu") -> list:
