@@ -6,7 +6,8 @@ from conftest import analytic_plane
 
 import torchocc
 from torchocc import GTAO, InputError, gtao
-from torchocc.gtao import PRESETS, _bent_slice, paper_noise, r2_noise
+from torchocc._scan import bent_slice as _bent_slice
+from torchocc.gtao import PRESETS, paper_noise, r2_noise
 from torchocc.reference import heightfield_ao
 
 SCENES = ["plane", "corner", "spheres", "pillars", "stairs", "box"]

@@ -80,12 +80,10 @@ class PipelineConfig:
         defaults = {name: p.default for name, p in inspect.signature(gtao).parameters.items()
                     if p.kind is inspect.Parameter.KEYWORD_ONLY}
         opts = {**defaults, **self.gtao}
-        unknown = set(self.gtao) - (set(defaults) - {"bent_normals", "clamp", "frame"})
+        unknown = set(self.gtao) - (set(defaults) - {"bent_normals", "clamp", "frame", "back_depth"})
         if unknown:
             raise InputError(f"PipelineConfig.gtao: unknown option(s) {sorted(unknown)}")
-        _validate_options(opts["slices"], opts["steps"], opts["radius"], opts["falloff"], opts["thickness"], opts["weighting"],
-                          opts["noise"], opts["max_radius_px"], opts["depth_sampling"], opts["step_power"],
-                          opts["radius_scale"], opts["falloff_shape"])
+        _validate_options(**opts)
         if not isinstance(self.resolution, int) or isinstance(self.resolution, bool) or self.resolution < 1:
             raise InputError(f"PipelineConfig.resolution: expected an integer factor >= 1, got {self.resolution!r}")
         if self.downsample not in DOWNSAMPLE_MODES:

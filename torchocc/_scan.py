@@ -1,0 +1,669 @@
+"""The GTAO estimator's core: one horizon scan per pixel, slice and side, and its two reductions.
+
+The scan is written as plain tensor functions over ``(B, S, 2, R, W)`` samples (batch, slices,
+the two sides of a slice, a chunk of image rows, the image width), one step at a time, in the order of the
+paper's Algorithm 1 (docs/gtao.md walks through each step next to its derivation):
+
+1. :func:`slice_frame`: per pixel and slice, the slice plane, its screen direction, the projected
+   normal's angle ``gamma`` and the per-pixel constants of the sample geometry.
+2. :func:`sample_distance` and :func:`read_texture`: where the samples of each side lie on screen
+   and the inverse depth each one reads (bilinear in ``1/z`` by default).
+3. :func:`sample_cosines`: the cosine of the angle between ``V`` and ``S - P`` from homogeneous
+   points, and the sample's distance falloff weight.
+4. One reduction over the steps per side: :func:`reduce_horizon` (the paper's running maximum),
+   :func:`reduce_horizon_thickness` (the paper's §4.3 heuristic, sequential over the steps) or
+   :func:`reduce_bitmask` (the visibility bitmask: each sample is a slab that occludes only the
+   sectors between its front and its back; docs/bitmask.md).
+5. :func:`integrate_horizon` / :func:`integrate_bitmask`: the cosine-weighted slice integral, as
+   occlusion subtracted from the open slice's exact value, and the bent normal.
+
+One arithmetic path serves eager mode, ``torch.compile`` and autograd. The texture reads are the one
+place where the two modes differ in how, not in what: eager mode reads with ``grid_sample`` (one
+vectorised kernel), and under ``torch.compile`` the same positions, unnormalised exactly as
+``grid_sample`` does, are read by four flat-index gathers, so inductor fuses "position -> read ->
+cosine -> reduction" of all the steps of a chunk into one loop with no per-sample intermediate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import NamedTuple, Optional
+
+import torch
+
+from .camera import pixel_rays
+
+__all__ = ["ScanOptions", "Texture", "build_texture", "run_chunk", "chunk_frame", "scan_chunk"]
+
+
+@dataclass(frozen=True)
+class ScanOptions:
+    """The estimator's settings as the scan uses them (validated by :func:`torchocc.gtao`).
+
+    ``radius`` is the search radius (the AO radius times ``radius_scale``); ``step_count`` the
+    samples per side (``steps`` or, for ``steps="all"``, one per pixel to the image corner).
+    """
+
+    slices: int
+    step_count: int
+    all_steps: bool
+    radius: float
+    falloff: float
+    falloff_shape: str
+    thickness: float
+    weighting: str
+    max_radius_px: float
+    depth_sampling: str
+    step_power: float
+    occlusion: str
+    object_thickness: float
+    sectors: int
+    bent_normals: bool
+    clamp: bool
+    flat_reads: bool  # flat-index gathers (compiled) instead of grid_sample (eager)
+
+
+class Texture(NamedTuple):
+    """A depth layer as the scan reads it: ``(B,1,H+2,W+2)``, framed by one texel on every side."""
+
+    image: torch.Tensor
+    height: int  # H + 2
+    width: int  # W + 2
+
+
+def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str) -> Texture:
+    """The buffer the horizon search samples: ``1/z`` (``bilinear_inv``, ``nearest``) or ``z``
+    (``bilinear``), inside a one-texel frame.
+
+    Background texels and the frame hold a large negative value (``-1e8`` times the largest valid
+    value): a bilinear read in a quad with a background corner of non-negligible weight comes out
+    negative, so "the quad holds a surface" needs no separate test, and reads that reach the frame
+    never hit. A quad corner of exactly zero weight is not read, so a sample on the edge of a
+    surface next to the background counts.
+    """
+    _, _, h, w = z.shape
+    value = 1.0 / torch.where(valid, z, torch.ones_like(z)) if mode != "bilinear" else z
+    value = torch.where(valid, value, torch.zeros_like(value))
+    largest = value.detach().amax(dim=(1, 2, 3), keepdim=True).clamp_min(1.0 if mode == "bilinear" else 1e-30)
+    far_below = (-1e8 * largest).clamp_min(-torch.finfo(z.dtype).max / 64)
+    framed_valid = torch.nn.functional.pad(valid.to(value.dtype), (1, 1, 1, 1), value=0.0) > 0.5
+    framed = torch.where(framed_valid, torch.nn.functional.pad(value, (1, 1, 1, 1), value=0.0), far_below)
+    return Texture(framed.contiguous(), h + 2, w + 2)
+
+
+class SliceFrame(NamedTuple):
+    """Per pixel and slice quantities of a chunk of rows. Shapes: ``(B,S,2,R,W)`` per side,
+    ``(B,S,1,R,W)`` shared by both sides, ``(B,1,1,R,W)`` per pixel.
+
+    A sample at screen distance ``t`` (pixels) along side ``±w`` has the pixel ray ``r + t e``
+    (``e = ±(w_u/fx, w_v/fy, 0)``); with ``iz`` its inverse depth, ``iz (S - P) = (1 - iz z) r + t e``,
+    so ``iz (S-P)·V = iz |P| - |r| + t slope`` and ``iz² |S-P|² = (iz (S-P)·V)² + t² across2``.
+    """
+
+    grid_x: torch.Tensor  # (B,S,2,R,W) screen step of each side in grid_sample units per pixel of t
+    grid_y: torch.Tensor
+    reach: torch.Tensor  # (B,S,1|2,R,W) screen distance of the search radius, pixels
+    slope: torch.Tensor  # (B,S,2,R,W) -(e·r)/|r| of each side
+    across2: torch.Tensor  # (B,S,1,R,W) |e × r|² / |r|²
+    low: torch.Tensor  # (B,S,2,R,W) cosine of the hemisphere's edge (tangent plane) on each side
+    neg_ray_len: torch.Tensor  # (B,1,1,R,W) -|r|
+    point_len: torch.Tensor  # (B,1,1,R,W) |P|
+    n_len: torch.Tensor  # (B,S,R,W) length of the normal projected into the slice
+    gamma: torch.Tensor  # (B,S,R,W) its signed angle from V
+    sin_g: torch.Tensor
+    cos_g: torch.Tensor
+    tangent: Optional[torch.Tensor]  # (B,S,3,R,W) slice tangent t (bent normals only)
+    view: torch.Tensor  # (B,3,R,W) V
+    rays: torch.Tensor  # (B,3,R,W) pixel rays, unit z
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a * b).sum(dim=1, keepdim=True)
+
+
+def _normalize(x: torch.Tensor, tiny: float) -> torch.Tensor:
+    return x * torch.rsqrt(_dot(x, x) + tiny)
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    ax, ay, az = a[:, 0:1], a[:, 1:2], a[:, 2:3]
+    bx, by, bz = b[:, 0:1], b[:, 1:2], b[:, 2:3]
+    return torch.cat([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], dim=1)
+
+
+def _tiny(dtype: torch.dtype) -> float:
+    # Floor for norms and divisions: invisible in the result, and its square stays finite in gradients.
+    return 1e-24 if dtype == torch.float64 else 1e-12
+
+
+def slice_frame(z, normal, rays, fx, fy, dir_noise, r0: int, height: int, opts: ScanOptions) -> SliceFrame:
+    """Slice geometry of rows ``r0..r0+R`` for all slices at once (Algorithm 1, lines 5-11).
+
+    ``z (B,1,R,W)`` (background replaced by 1), ``normal (B,3,R,W)`` unit and facing the camera,
+    ``rays (B,3,R,W)``, ``fx, fy (B,1,1,1)``, ``dir_noise`` the slice rotation in turns of pi.
+    """
+    b, _, rows, w = z.shape
+    dtype, device = z.dtype, z.device
+    tiny = _tiny(dtype)
+    slices = opts.slices
+    rx, ry = rays[:, 0:1], rays[:, 1:2]
+    ray_len = torch.sqrt(rx * rx + ry * ry + 1.0)
+    view = -rays / ray_len  # V: independent of the depth
+    vx, vy, vz = view[:, 0:1], view[:, 1:2], view[:, 2:3]
+
+    # Azimuth frame around V aligned with the normal: e_x is N made perpendicular to V (blended with
+    # the screen x axis where N ~ V), e_y = e_x × V. Slices sit at psi = pi (k + noise) / S; with the
+    # default noise 1/2 the quadrature brackets the kink of the integrand at psi = pi/2 (the slice
+    # perpendicular to the normal) symmetrically instead of sampling it (docs/gtao.md, "Azimuth").
+    screen_x = torch.cat([1.0 - vx * vx, -vx * vy, -vx * vz], dim=1)
+    e_x = _normalize(normal - view * _dot(normal, view) + 1e-3 * _normalize(screen_x, tiny), tiny)
+    e_y = _cross(e_x, view)
+    slice_index = torch.arange(slices, dtype=dtype, device=device).view(1, slices, 1, 1)
+    psi = math.pi * (slice_index + dir_noise) / slices  # (B|1,S,R|1,W|1)
+    cos_psi, sin_psi = torch.cos(psi), torch.sin(psi)
+    t_x = cos_psi * e_x[:, 0:1] + sin_psi * e_y[:, 0:1]  # slice tangent t ⟂ V, (B,S,R,W)
+    t_y = cos_psi * e_x[:, 1:2] + sin_psi * e_y[:, 1:2]
+    t_z = cos_psi * e_x[:, 2:3] + sin_psi * e_y[:, 2:3]
+
+    # The image-plane direction d spanning the slice plane with V: d = t - (t_z / V_z) V; on screen
+    # it moves by (fx d_x, fy d_y) pixels, normalised to the unit screen direction w of the + side.
+    ratio = t_z / vz
+    d_x, d_y = t_x - ratio * vx, t_y - ratio * vy
+    su, sv = fx * d_x, fy * d_y
+    screen_len = torch.sqrt(su * su + sv * sv + tiny)
+    w_u, w_v = su / screen_len, sv / screen_len
+
+    # The normal projected into the slice: components (N·V, N·t) in the (V, t) basis.
+    x_g = _dot(normal, view)
+    y_g = t_x * normal[:, 0:1] + t_y * normal[:, 1:2] + t_z * normal[:, 2:3]
+    n_len = torch.sqrt(x_g * x_g + y_g * y_g + tiny)
+    gamma = torch.atan2(y_g, torch.where((x_g.abs() + y_g.abs()) > 0, x_g, torch.ones_like(x_g)))
+    sin_g, cos_g = y_g / n_len, x_g / n_len
+
+    side = torch.tensor([1.0, -1.0], dtype=dtype, device=device).view(1, 1, 2, 1, 1)
+    e_u, e_v = w_u / fx, w_v / fy
+    along = (e_u * rx + e_v * ry) / ray_len  # (e·r)/|r| of the + side
+    across2 = (e_u * e_u + e_v * e_v + (e_u * ry - e_v * rx) ** 2) / (ray_len * ray_len)
+    if math.isinf(opts.radius):
+        u = torch.arange(w, dtype=dtype, device=device).view(1, 1, 1, w)
+        v = torch.arange(r0, r0 + rows, dtype=dtype, device=device).view(1, 1, rows, 1)
+        reach = torch.stack([_border_distance(u, v, w_u, w_v, w, height, tiny),
+                             _border_distance(u, v, -w_u, -w_v, w, height, tiny)], dim=2)
+    else:
+        # A world displacement of the radius along d at depth z spans radius |(fx d_x, fy d_y)| / (|d| z) pixels.
+        d_len = torch.sqrt(d_x * d_x + d_y * d_y + tiny)
+        reach = (opts.radius * screen_len / (d_len * z)).clamp(max=opts.max_radius_px).unsqueeze(2)
+    tangent = torch.stack([t_x, t_y, t_z], dim=2) if opts.bent_normals else None
+    return SliceFrame(
+        grid_x=side * (w_u * (2.0 / (w + 1))).unsqueeze(2), grid_y=side * (w_v * (2.0 / (height + 1))).unsqueeze(2),
+        reach=reach,
+        slope=-side * along.unsqueeze(2), across2=across2.unsqueeze(2),
+        low=torch.stack([-sin_g, sin_g], dim=2),
+        neg_ray_len=(-ray_len).unsqueeze(2), point_len=(z * ray_len).unsqueeze(2),
+        n_len=n_len, gamma=gamma, sin_g=sin_g, cos_g=cos_g, tangent=tangent, view=view, rays=rays,
+    )
+
+
+def _border_distance(u, v, du, dv, w: int, h: int, tiny: float) -> torch.Tensor:
+    """Screen distance (pixels) from (u, v) along the unit direction (du, dv) to the last texel centres."""
+    bu = torch.where(du > 0, (w - 1 - u) / du.clamp_min(tiny), u / (-du).clamp_min(tiny))
+    bv = torch.where(dv > 0, (h - 1 - v) / dv.clamp_min(tiny), v / (-dv).clamp_min(tiny))
+    return torch.minimum(bu, bv)
+
+
+def sample_distance(frame: SliceFrame, step_noise: torch.Tensor, j: int, opts: ScanOptions) -> torch.Tensor:
+    """Screen distance ``t`` (pixels) of step ``j`` on every side (Algorithm 1, lines 12-14).
+
+    Step ``j`` sits at ``((j + offset) / steps) ** step_power`` of the reach (at least one pixel);
+    ``steps="all"`` visits every pixel along the slice (``t = j + 1``).
+    """
+    if opts.all_steps:
+        return torch.full((), j + 1.0, dtype=frame.reach.dtype, device=frame.reach.device)
+    frac = (j + step_noise) / opts.step_count  # (B|1,1,1,R|1,W|1)
+    if opts.step_power != 1.0:
+        frac = frac ** opts.step_power
+    return (frac * frame.reach).clamp_min(1.0)
+
+
+def sample_grid(gx0, gy0, t, frame: SliceFrame, flat_reads: bool):
+    """``grid_sample`` coordinates ``gx = gx0 + t step_x``, ``gy = gy0 + t step_y`` of the samples,
+    and for eager reads the ``(..., 2)`` grid that holds them (``None`` for flat reads).
+
+    Without autograd the grid's two channels are written in place (``out=``: half the memory
+    traffic of stacking two tensors); ``out=`` does not support autograd, so there they are stacked.
+    """
+    step_x, step_y = frame.grid_x, frame.grid_y
+    tracked = torch.is_grad_enabled() and any(x.requires_grad for x in (t, step_x, step_y))
+    if flat_reads or tracked:
+        gx, gy = torch.addcmul(gx0, t, step_x), torch.addcmul(gy0, t, step_y)
+        return gx, gy, None if flat_reads else torch.stack([gx, gy], dim=-1)
+    shape = torch.broadcast_shapes(gx0.shape, gy0.shape, t.shape, step_x.shape)
+    grid = torch.empty(shape + (2,), dtype=t.dtype, device=t.device)
+    torch.addcmul(gx0, t, step_x, out=grid[..., 0])
+    torch.addcmul(gy0, t, step_y, out=grid[..., 1])
+    return grid[..., 0], grid[..., 1], grid
+
+
+def read_texture(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Optional[torch.Tensor], nearest: bool,
+                 flat_reads: bool) -> torch.Tensor:
+    """Texture values at ``grid_sample`` coordinates ``(gx, gy)`` (``align_corners=True``: -1 and 1
+    are the centres of the frame's texels), bilinear or nearest; ``grid`` holds both for eager
+    reads (see :func:`sample_grid`). Beyond the frame reads 0 (no surface).
+
+    Eager mode reads with ``grid_sample``. Under ``torch.compile`` (``flat_reads``) the same
+    positions are unnormalised exactly as ``grid_sample`` does, ``(g + 1) (size - 1) / 2``, and read
+    by flat-index gathers that inductor fuses with the arithmetic around them (``grid_sample`` is
+    lowered to materialised gathers); positions beyond the frame are clamped onto it (it reads
+    negative: no surface either).
+    """
+    b = gx.shape[0]
+    if not flat_reads:
+        value = torch.nn.functional.grid_sample(texture.image, grid.reshape(b, -1, grid.shape[-2], 2),
+                                                mode="nearest" if nearest else "bilinear", padding_mode="zeros",
+                                                align_corners=True)
+        return value.view(grid.shape[:-1])
+    tw, th = texture.width, texture.height
+    x = ((gx + 1.0) * ((tw - 1) / 2)).clamp(0.0, tw - 1.0)
+    y = ((gy + 1.0) * ((th - 1) / 2)).clamp(0.0, th - 1.0)
+    flat = texture.image.reshape(-1)
+    base = (torch.arange(b, device=gx.device) * (th * tw)).view((b,) + (1,) * (gx.dim() - 1))
+    if nearest:
+        xi = torch.round(x).to(torch.int64).clamp(0, tw - 1)
+        yi = torch.round(y).to(torch.int64).clamp(0, th - 1)
+        return flat[base + yi * tw + xi]
+    x0 = x.floor().clamp(max=tw - 2.0)
+    y0 = y.floor().clamp(max=th - 2.0)
+    fx, fy = x - x0, y - y0
+    i00 = base + y0.to(torch.int64).clamp(0, th - 2) * tw + x0.to(torch.int64).clamp(0, tw - 2)
+    t00, t01, t10, t11 = flat[i00], flat[i00 + 1], flat[i00 + tw], flat[i00 + tw + 1]
+    return (1.0 - fy) * ((1.0 - fx) * t00 + fx * t01) + fy * ((1.0 - fx) * t10 + fx * t11)
+
+
+def _grid_base(texture: Texture, rows: int, w: int, r0: int, dtype, device):
+    """``grid_sample`` coordinates of the chunk's pixels, ``(1,1,1,R,W)`` each:
+    image texel ``(i, j)`` is framed texel ``(i + 1, j + 1)``."""
+    u = torch.arange(1, w + 1, dtype=dtype, device=device).view(1, 1, 1, 1, w)
+    v = torch.arange(r0 + 1, r0 + rows + 1, dtype=dtype, device=device).view(1, 1, 1, rows, 1)
+    # materialised at the chunk's full (rows, W) size, so that every per-sample input has the same
+    # layout and a compiled scan runs as one flat loop over pixels
+    gx0 = (u * (2.0 / (texture.width - 1)) - 1.0).expand(1, 1, 1, rows, w).contiguous()
+    gy0 = (v * (2.0 / (texture.height - 1)) - 1.0).expand(1, 1, 1, rows, w).contiguous()
+    return gx0, gy0
+
+
+class Samples(NamedTuple):
+    """What the reductions need of the samples of one step, ``(B,S,2,R,W)``."""
+
+    t: torch.Tensor  # screen distance (pixels)
+    iz: torch.Tensor  # inverse depth, 0 for a miss (a point at infinity)
+    hit: torch.Tensor  # the read found a surface
+    cos_num: torch.Tensor  # iz (S-P)·V
+    across: torch.Tensor  # iz² |S-P|² - cos_num²
+    cosine: torch.Tensor  # cos of the angle between V and S - P
+    weight: torch.Tensor  # distance falloff in [0,1] (0 for a miss or beyond the radius)
+
+
+def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, r0: int, opts: ScanOptions) -> Samples:
+    """Read the samples at distance ``t`` and form their horizon cosines (Algorithm 1, lines 15-16)."""
+    dtype, device = t.dtype, t.device
+    rows, w = frame.reach.shape[-2:]
+    gx0, gy0 = _grid_base(texture, rows, w, r0, dtype, device)
+    gx, gy, grid = sample_grid(gx0, gy0, t, frame, opts.flat_reads)
+    nearest = opts.depth_sampling == "nearest"
+    value = read_texture(texture, gx, gy, grid, nearest, opts.flat_reads)
+    hit = value > 0  # a quad touching the background or the frame reads negative
+    if opts.depth_sampling == "bilinear":
+        iz = torch.where(hit, 1.0 / torch.where(hit, value, 1.0), 0.0)
+    else:
+        iz = value.clamp_min(0.0)
+    neg_ray_len, point_len = frame.neg_ray_len, frame.point_len
+    if nearest:
+        # the nearest texel's own centre is the sample (off the slice line): o = its offset on the
+        # image plane, iz (S - P) = (1 - iz z) r + o (docs/gtao.md, "Sample geometry")
+        fx, fy = fxy
+        half_w, half_h = (texture.width - 1) / 2, (texture.height - 1) / 2
+        o_x = (torch.round(((gx + 1.0) * half_w).clamp(0.0, texture.width - 1.0)) - (gx0 + 1.0) * half_w)
+        o_y = (torch.round(((gy + 1.0) * half_h).clamp(0.0, texture.height - 1.0)) - (gy0 + 1.0) * half_h)
+        o_x, o_y = o_x / fx.view(-1, 1, 1, 1, 1), o_y / fy.view(-1, 1, 1, 1, 1)
+        rx, ry = frame.rays[:, 0:1].unsqueeze(2), frame.rays[:, 1:2].unsqueeze(2)
+        cos_num = iz * point_len + neg_ray_len + (o_x * rx + o_y * ry) / neg_ray_len
+        across = (o_x * o_x + o_y * o_y + (o_x * ry - o_y * rx) ** 2) / (neg_ray_len * neg_ray_len)
+    else:
+        cos_num = torch.addcmul(torch.addcmul(neg_ray_len, t, frame.slope), iz, point_len)
+        across = (t * t) * frame.across2
+    dist2 = torch.addcmul(across, cos_num, cos_num)  # iz² |S-P|²
+    inv_dist = torch.rsqrt(dist2)
+    cosine = cos_num * inv_dist
+    return Samples(t, iz, hit, cos_num, across, cosine, falloff_weight(dist2 * inv_dist, iz, hit, opts))
+
+
+def falloff_weight(dist: torch.Tensor, iz: torch.Tensor, hit: torch.Tensor, opts: ScanOptions) -> torch.Tensor:
+    """Weight of a sample at ``|S-P| = dist / iz``: full to ``radius (1 - falloff)``, 0 at the radius."""
+    dtype = dist.dtype
+    if math.isinf(opts.radius):
+        return hit.to(dtype)
+    if opts.radius == 0:
+        return torch.zeros_like(dist)
+    if opts.falloff == 0:
+        return ((dist <= opts.radius * iz) & hit).to(dtype)
+    miss = (~hit).to(dtype)
+    # a miss divides by 1 instead of 0 (0 * inf would be a NaN in the gradient) and is masked out
+    weight = torch.add(1.0 / opts.falloff, dist / (iz + miss), alpha=-1.0 / (opts.falloff * opts.radius)).clamp(0.0, 1.0)
+    weight = weight * (1.0 - miss)
+    if opts.falloff_shape == "smooth":
+        weight = weight * weight * (3.0 - 2.0 * weight)
+    return weight
+
+
+# ---------------------------------------------------------------------------------------------- reductions
+def reduce_horizon(samples: Samples, low: torch.Tensor, best: Optional[torch.Tensor]) -> torch.Tensor:
+    """Running maximum over the steps of ``weight (cos - low)``: faded samples blend toward the
+    tangent-plane horizon (Algorithm 1, line 17; the falloff as XeGTAO applies it)."""
+    lift = samples.weight * (samples.cosine - low)
+    return lift if best is None else torch.maximum(best, lift)
+
+
+def reduce_horizon_thickness(samples: Samples, frame: SliceFrame, horizon: torch.Tensor, prev_t, opts: ScanOptions):
+    """The paper's §4.3 thickness heuristic: a sample below the running horizon relaxes it toward
+    itself instead of being ignored. The relaxation is per screen distance, not per sample, so the
+    heuristic means the same at any step count: over one search radius of samples below it, the
+    horizon closes ``thickness`` of its gap. Returns the new horizon and this step's ``t``."""
+    low = frame.low
+    log_keep = math.log1p(-opts.thickness) / frame.reach.clamp_min(1.0)
+    inside = (samples.weight > 0) & samples.hit
+    candidate = low + samples.weight * (samples.cosine - low)
+    gap = (samples.t - prev_t).clamp_min(0.0) if prev_t is not None else samples.t
+    blend = -torch.expm1(log_keep * gap)
+    updated = torch.where(candidate > horizon, candidate, horizon + blend * (candidate - horizon))
+    return torch.where(inside, torch.maximum(updated, low), horizon), samples.t
+
+
+def side_measure(c: torch.Tensor, frame: SliceFrame, opts: ScanOptions) -> torch.Tensor:
+    """The normalised cumulative measure ``u(c)`` in [0, 1] of the directions of a side between
+    ``V`` (``u = 0``) and the direction with cosine ``c`` to ``V`` (``u = 1`` at the tangent plane).
+
+    Cosine weighting (docs/bitmask.md): with ``theta = acos c`` and ``s = ±1`` the side,
+    ``A(theta) = ½ cos(gamma) sin²(theta) + ½ s sin(gamma) (theta - sin(theta) cos(theta))`` is the
+    paper's inner integral from ``V`` to ``theta`` and ``u = A(theta) / A(edge)``. Uniform weighting:
+    ``u = (1 - c) / (1 - low)``.
+    """
+    low = frame.low
+    if opts.weighting == "uniform":
+        return (1.0 - c) / (1.0 - low).clamp_min(_tiny(c.dtype))
+    side = torch.tensor([1.0, -1.0], dtype=c.dtype, device=c.device).view(1, 1, 2, 1, 1)
+    sin_g, cos_g, gamma = frame.sin_g.unsqueeze(2), frame.cos_g.unsqueeze(2), frame.gamma.unsqueeze(2)
+    # the open side's measure, A at the edge theta = pi/2 + s gamma: ¼ (2 cos g + (2 s gamma + pi) s sin g)
+    edge = 0.25 * (2.0 * cos_g + side * (2.0 * side * gamma + math.pi) * sin_g)
+    sin2 = (1.0 - c * c).clamp_min(0.0)
+    theta = torch.acos(c.clamp(-1.0, 1.0))
+    area = 0.5 * cos_g * sin2 + 0.5 * side * sin_g * (theta - c * torch.sqrt(sin2))
+    return (area / edge.clamp_min(_tiny(c.dtype))).clamp(0.0, 1.0)
+
+
+def back_inverse_depth(samples: Samples, back: Optional[torch.Tensor], opts: ScanOptions) -> torch.Tensor:
+    """Inverse depth of each sample's back point: the second depth layer where it has a surface
+    behind the front, else the front pushed ``object_thickness`` (view z) away from the camera."""
+    iz = samples.iz
+    if math.isinf(opts.object_thickness):
+        pushed = torch.zeros_like(iz)
+    else:
+        pushed = iz / (1.0 + opts.object_thickness * iz)
+    if back is None:
+        return pushed
+    return torch.where(back > 0, torch.minimum(back, iz), pushed)
+
+
+def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Tensor], mask: Optional[torch.Tensor],
+                   opts: ScanOptions) -> torch.Tensor:
+    """The running OR of the sectors the samples occlude, ``(B,S,2,R,W)`` int64 with ``sectors`` bits
+    per side.
+
+    A sample occludes the directions between its front (cosine ``c_f`` to ``V``) and its back
+    (``c_b <= c_f``), clipped to the hemisphere; its falloff weight shrinks the interval toward the
+    back (at infinite thickness that is the horizon model's blend toward the tangent plane). Sector
+    ``k`` covers ``u`` in ``[k/N, (k+1)/N]`` of the side's cosine-weighted measure, so every sector
+    weighs the same; a sector is set when the interval covers its centre.
+    """
+    low = frame.low
+    iz_back = back_inverse_depth(samples, back, opts)
+    cos_num_back = samples.cos_num + (iz_back - samples.iz) * frame.point_len
+    cos_back = cos_num_back * torch.rsqrt(samples.across + cos_num_back * cos_num_back)
+    front = torch.maximum(samples.cosine, low)
+    back_c = torch.minimum(torch.maximum(cos_back, low), front)
+    front = back_c + samples.weight * (front - back_c)
+    n = opts.sectors
+    first = torch.floor(side_measure(front, frame, opts) * n + 0.5).to(torch.int64)
+    last = torch.maximum(torch.floor(side_measure(back_c, frame, opts) * n + 0.5).to(torch.int64), first)
+    one = torch.ones((), dtype=torch.int64, device=first.device)
+    bits = torch.bitwise_left_shift(one, last) - torch.bitwise_left_shift(one, first)  # bits first..last-1
+    return bits if mask is None else mask | bits
+
+
+def popcount(x: torch.Tensor) -> torch.Tensor:
+    """Number of set bits of non-negative int64 values below 2^62 (SWAR, no multiplication)."""
+    x = x - ((x >> 1) & 0x5555555555555555)
+    x = (x & 0x3333333333333333) + ((x >> 2) & 0x3333333333333333)
+    x = (x + (x >> 4)) & 0x0F0F0F0F0F0F0F0F
+    x = x + (x >> 8)
+    x = x + (x >> 16)
+    x = x + (x >> 32)
+    return x & 0x7F
+
+
+# ---------------------------------------------------------------------------------------------- integrals
+def _arc(h: torch.Tensor, frame: SliceFrame) -> torch.Tensor:
+    # Paper Eq. 7 (per side): ∫_0^h cos(θ-γ)|sin θ| dθ = ¼(−cos(2h−γ) + cos γ + 2h sin γ).
+    return 0.25 * (-torch.cos(2.0 * h - frame.gamma) + frame.cos_g + 2.0 * h * frame.sin_g)
+
+
+def _open_sides(frame: SliceFrame):
+    # The unoccluded sides, arc(γ ± π/2) = ¼(2 cos γ + (2γ ± π) sin γ).
+    open_pos = 0.25 * (2.0 * frame.cos_g + (2.0 * frame.gamma + math.pi) * frame.sin_g)
+    open_neg = 0.25 * (2.0 * frame.cos_g + (2.0 * frame.gamma - math.pi) * frame.sin_g)
+    return open_pos, open_neg
+
+
+def bent_slice(h0: torch.Tensor, h1: torch.Tensor, n: torch.Tensor):
+    """Paper Algorithm 2 (as in XeGTAO): components of ∫ ω cos(θ−n)|sin θ| dθ over ``[h0, h1]``
+    (``h0 <= 0 <= h1``) along the slice tangent (t0) and along V (t1)."""
+    t0 = (
+        6 * torch.sin(h0 - n) - torch.sin(3 * h0 - n) + 6 * torch.sin(h1 - n) - torch.sin(3 * h1 - n)
+        + 16 * torch.sin(n) - 3 * (torch.sin(h0 + n) + torch.sin(h1 + n))
+    ) / 12
+    t1 = (-torch.cos(3 * h0 - n) - torch.cos(3 * h1 - n) + 8 * torch.cos(n) - 3 * (torch.cos(h0 + n) + torch.cos(h1 + n))) / 12
+    return t0, t1
+
+
+def _finish(occluded: torch.Tensor, bent_t: Optional[torch.Tensor], bent_v: Optional[torch.Tensor], frame: SliceFrame,
+            normal: torch.Tensor, valid: torch.Tensor, opts: ScanOptions):
+    """Average the slices: visibility = 1 - mean occlusion (the open slice integrates to exactly 1
+    over the azimuth, so an unoccluded pixel is exactly 1), and the normalised bent normal."""
+    visibility = 1.0 - occluded.sum(dim=1, keepdim=True) / opts.slices
+    if opts.clamp:
+        visibility = visibility.clamp(0.0, 1.0)
+    visibility = torch.where(valid, visibility, torch.ones_like(visibility))
+    if bent_t is None:
+        return visibility, None
+    total = (frame.n_len.unsqueeze(2) * (bent_t.unsqueeze(2) * frame.tangent)).sum(dim=1) \
+        + (frame.n_len * bent_v).sum(dim=1, keepdim=True) * frame.view
+    length2 = _dot(total, total)
+    bent = total * torch.rsqrt(length2 + _tiny(total.dtype))
+    return visibility, torch.where((length2 > _tiny(total.dtype)) & valid, bent, normal)
+
+
+def integrate_horizon(horizon: torch.Tensor, frame: SliceFrame, normal, valid, opts: ScanOptions):
+    """Slice integral of the horizon model (Algorithm 1, lines 18-26) as occlusion: per side,
+    ``arc(open) - arc(h)``, exactly 0 where no sample rose above the tangent plane."""
+    acos_eps = 1e-7 if horizon.dtype == torch.float64 else 1e-6
+    c_pos, c_neg = horizon[:, :, 0], horizon[:, :, 1]
+    low_pos, low_neg = frame.low[:, :, 0], frame.low[:, :, 1]
+    raised_pos, raised_neg = c_pos > low_pos, c_neg > low_neg
+    h_pos = torch.acos(c_pos.clamp(-1 + acos_eps, 1 - acos_eps))
+    h_neg = -torch.acos(c_neg.clamp(-1 + acos_eps, 1 - acos_eps))
+    if opts.weighting == "cosine":
+        open_pos, open_neg = _open_sides(frame)
+        occluded = frame.n_len * (torch.where(raised_pos, open_pos - _arc(h_pos, frame), 0.0)
+                                  + torch.where(raised_neg, open_neg - _arc(h_neg, frame), 0.0))
+    else:  # uniform: ½(1 − cos h) per side, so the occluded part is ½(cos h − cos h_open)
+        occluded = 0.5 * (torch.where(raised_pos, c_pos - low_pos, 0.0) + torch.where(raised_neg, c_neg - low_neg, 0.0))
+    bent_t = bent_v = None
+    if opts.bent_normals:
+        bent_t, bent_v = bent_slice(h_neg, h_pos, frame.gamma)
+    return _finish(occluded, bent_t, bent_v, frame, normal, valid, opts)
+
+
+def integrate_bitmask(mask: torch.Tensor, frame: SliceFrame, normal, valid, opts: ScanOptions):
+    """Slice integral of the bitmask model: every sector carries ``1/N`` of its side's open measure."""
+    count = popcount(mask).to(frame.n_len.dtype) / opts.sectors  # (B,S,2,R,W)
+    if opts.weighting == "cosine":
+        open_pos, open_neg = _open_sides(frame)
+        occluded = frame.n_len * (open_pos * count[:, :, 0] + open_neg * count[:, :, 1])
+    else:
+        occluded = 0.5 * ((1.0 - frame.low[:, :, 0]) * count[:, :, 0] + (1.0 - frame.low[:, :, 1]) * count[:, :, 1])
+    bent_t = bent_v = None
+    if opts.bent_normals:
+        bent_t, bent_v = _bitmask_bent(mask, frame, opts)
+    return _finish(occluded, bent_t, bent_v, frame, normal, valid, opts)
+
+
+_TABLE_GAMMAS = 1025
+
+
+@lru_cache(maxsize=16)
+def _sector_table_cpu(sectors: int, weighting: str) -> torch.Tensor:
+    """``(G, sectors, 2)`` float64: per sector of the + side, the integral of ``(sin θ, cos θ)`` times
+    the weight over the sector, for ``G`` values of gamma in ``[-π/2, π/2]`` (docs/bitmask.md).
+
+    Sector boundaries solve ``u(θ_k) = k / N`` by bisection; the integrals are closed forms:
+    ``∫ sin²θ cos(θ-γ) = cos γ sin³θ/3 + sin γ (cos³θ/3 - cos θ)``,
+    ``∫ sinθ cosθ cos(θ-γ) = -cos γ cos³θ/3 + sin γ sin³θ/3`` (cosine weighting), and
+    ``∫ sin²θ = (θ - sinθ cosθ)/2``, ``∫ sinθ cosθ = sin²θ/2`` (uniform weighting).
+    """
+    gamma = torch.linspace(-math.pi / 2, math.pi / 2, _TABLE_GAMMAS, dtype=torch.float64).view(-1, 1)
+    sin_g, cos_g = torch.sin(gamma), torch.cos(gamma)
+    edge = math.pi / 2 + gamma
+
+    def measure(theta):
+        if weighting == "uniform":
+            return 1.0 - torch.cos(theta)
+        return 0.5 * cos_g * torch.sin(theta) ** 2 + 0.5 * sin_g * (theta - torch.sin(theta) * torch.cos(theta))
+
+    target = measure(edge) * torch.arange(sectors + 1, dtype=torch.float64).view(1, -1) / sectors
+    lo, hi = torch.zeros_like(target), edge.expand_as(target).clone()
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        below = measure(mid) < target
+        lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
+    theta = 0.5 * (lo + hi)
+    s, c = torch.sin(theta), torch.cos(theta)
+    if weighting == "uniform":
+        g_t, g_v = 0.5 * (theta - s * c), 0.5 * s * s
+    else:
+        g_t = cos_g * s ** 3 / 3 + sin_g * (c ** 3 / 3 - c)
+        g_v = -cos_g * c ** 3 / 3 + sin_g * s ** 3 / 3
+    return torch.stack([g_t.diff(dim=1), g_v.diff(dim=1)], dim=-1)
+
+
+def _bitmask_bent(mask: torch.Tensor, frame: SliceFrame, opts: ScanOptions):
+    """Bent-normal components ``(t0, t1)`` of the free sectors, from the per-sector table: the
+    − side is the + side of ``-gamma`` mirrored in the tangent."""
+    table = _sector_table_cpu(opts.sectors, opts.weighting).to(device=mask.device, dtype=frame.gamma.dtype)
+    g = table.shape[0] - 1
+    k = torch.arange(opts.sectors, device=mask.device)
+    free = (((~mask).unsqueeze(-1) >> k) & 1).to(frame.gamma.dtype)  # (B,S,2,R,W,N)
+    parts = []
+    for s, sign in ((0, 1.0), (1, -1.0)):
+        pos = ((sign * frame.gamma) / math.pi + 0.5).clamp(0.0, 1.0) * g
+        i = pos.floor().clamp(max=g - 1)
+        f = (pos - i).unsqueeze(-1).unsqueeze(-1)
+        i = i.to(torch.int64)
+        rows = table[i] + f * (table[i + 1] - table[i])  # (B,S,R,W,N,2)
+        part = (free[:, :, s].unsqueeze(-1) * rows).sum(dim=-2)
+        parts.append((sign * part[..., 0], part[..., 1]))
+    return parts[0][0] + parts[1][0], parts[0][1] + parts[1][1]
+
+
+# ---------------------------------------------------------------------------------------------- one chunk
+def run_chunk(texture: Texture, back: Optional[Texture], z, normal, valid, k, dir_noise, step_noise, r0: int,
+              height: int, block_rows: Optional[int], opts: ScanOptions):
+    """Visibility ``(B,1,R,W)`` and bent normal (or ``None``) of rows ``r0..r0+R``:
+    :func:`chunk_frame` then :func:`scan_chunk`.
+
+    ``z, normal, valid`` are those rows; ``dir_noise, step_noise`` broadcast to them.
+    """
+    frame = chunk_frame(z, normal, k, dir_noise, r0, height, opts)
+    return scan_chunk(texture, back, frame, k, normal, valid, step_noise, r0, block_rows, opts)
+
+
+def chunk_frame(z, normal, k, dir_noise, r0: int, height: int, opts: ScanOptions) -> SliceFrame:
+    """The slice geometry of rows ``r0..r0+R`` (one pass over the chunk's pixels and slices)."""
+    b, _, rows, w = z.shape
+    fx, fy = k[:, 0, 0].view(b, 1, 1, 1), k[:, 1, 1].view(b, 1, 1, 1)
+    rays = pixel_rays(k, height, w, rows=(r0, r0 + rows))
+    return slice_frame(z, normal, rays, fx, fy, dir_noise, r0, height, opts)
+
+
+def scan_chunk(texture: Texture, back: Optional[Texture], frame: SliceFrame, k, normal, valid, step_noise, r0: int,
+               block_rows: Optional[int], opts: ScanOptions):
+    """The horizon search and the slice integral of a chunk. The scan runs over blocks of
+    ``block_rows`` rows (``None``: all at once), which bounds the size of every per-sample temporary
+    in eager mode."""
+    b, _, rows, _ = normal.shape
+    fxy = (k[:, 0, 0].view(b, 1, 1, 1), k[:, 1, 1].view(b, 1, 1, 1))
+    step_noise = step_noise.unsqueeze(2)  # (B|1,1,1,R|1,W|1)
+    if block_rows is None:  # (compiled: no Python control flow on the chunk's size)
+        state = scan_rows(texture, back, frame, step_noise, fxy, r0, opts)
+    else:
+        states = []
+        for q0 in range(0, rows, block_rows):
+            q1 = min(q0 + block_rows, rows)
+            states.append(scan_rows(texture, back, _narrow_rows(frame, q0, q1, rows), _narrow_rows(step_noise, q0, q1, rows),
+                                    fxy, r0 + q0, opts))
+        state = torch.cat(states, dim=-2) if len(states) > 1 else states[0]
+    if opts.occlusion == "bitmask":
+        return integrate_bitmask(state, frame, normal, valid, opts)
+    horizon = state if opts.thickness > 0 else frame.low + state.clamp_min(0.0)
+    return integrate_horizon(horizon, frame, normal, valid, opts)
+
+
+def _narrow_rows(x, q0: int, q1: int, rows: int):
+    """Rows ``q0..q1`` of every per-row tensor of a :class:`SliceFrame` (or of one tensor)."""
+    if isinstance(x, SliceFrame):
+        return SliceFrame(*(_narrow_rows(t, q0, q1, rows) for t in x))
+    if x is None or x.shape[-2] != rows or (q0 == 0 and q1 == rows):
+        return x
+    return x.narrow(-2, q0, q1 - q0)
+
+
+def scan_rows(texture: Texture, back: Optional[Texture], frame: SliceFrame, step_noise, fxy, r0: int,
+              opts: ScanOptions) -> torch.Tensor:
+    """The horizon search of the rows of ``frame`` (starting at image row ``r0``), one step at a time
+    on every pixel, slice and side (Algorithm 1, lines 12-17), reduced to the horizon model's
+    ``max weight (cos - low)`` (or its thickness-relaxed horizon), or to the bitmask."""
+    state, prev_t = None, None
+    if opts.occlusion == "horizon" and opts.thickness > 0:
+        state = frame.low
+    for j in range(opts.step_count):
+        t = sample_distance(frame, step_noise, j, opts)
+        samples = sample_cosines(frame, texture, t, fxy, r0, opts)
+        if opts.occlusion == "bitmask":
+            back_iz = _read_back(back, frame, t, r0, opts) if back is not None else None
+            state = reduce_bitmask(samples, frame, back_iz, state, opts)
+        elif opts.thickness > 0:
+            state, prev_t = reduce_horizon_thickness(samples, frame, state, prev_t, opts)
+        else:
+            state = reduce_horizon(samples, frame.low, state)
+    return state
+
+
+def _read_back(back: Texture, frame: SliceFrame, t, r0: int, opts: ScanOptions) -> torch.Tensor:
+    """The second layer's inverse depth at the samples (<= 0 where it has no surface)."""
+    rows, w = frame.reach.shape[-2:]
+    gx0, gy0 = _grid_base(back, rows, w, r0, t.dtype, t.device)
+    value = read_texture(back, *sample_grid(gx0, gy0, t, frame, opts.flat_reads), opts.depth_sampling == "nearest",
+                         opts.flat_reads)
+    if opts.depth_sampling == "bilinear":
+        return torch.where(value > 0, 1.0 / torch.where(value > 0, value, 1.0), -1.0)
+    return value
