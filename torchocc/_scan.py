@@ -35,7 +35,7 @@ import torch
 
 from .camera import pixel_rays
 
-__all__ = ["ScanOptions", "Texture", "build_texture", "run_chunk", "chunk_frame", "scan_chunk"]
+__all__ = ["ScanOptions", "Texture", "build_texture", "run_chunk", "chunk_frame", "scan_chunk", "sector_directions"]
 
 
 @dataclass(frozen=True)
@@ -66,14 +66,18 @@ class ScanOptions:
 
 
 class Texture(NamedTuple):
-    """A depth layer as the scan reads it: ``(B,1,H+2,W+2)``, framed by one texel on every side."""
+    """A depth layer as the scan reads it: ``(B,C,H+2,W+2)``, framed by one texel on every side.
+
+    Channel 0 is what the estimator interpolates (``1/z``, or ``z``); with ``C = 2``, channel 1
+    holds its reciprocal, so that a read can tell whether it blended different depths (see
+    :func:`blended`)."""
 
     image: torch.Tensor
     height: int  # H + 2
     width: int  # W + 2
 
 
-def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str) -> Texture:
+def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, reciprocal: bool = False) -> Texture:
     """The buffer the horizon search samples: ``1/z`` (``bilinear_inv``, ``nearest``) or ``z``
     (``bilinear``), inside a one-texel frame.
 
@@ -84,13 +88,23 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str) -> Texture:
     surface next to the background counts.
     """
     _, _, h, w = z.shape
-    value = 1.0 / torch.where(valid, z, torch.ones_like(z)) if mode != "bilinear" else z
+    z_safe = torch.where(valid, z, torch.ones_like(z))
+    value = 1.0 / z_safe if mode != "bilinear" else z
     value = torch.where(valid, value, torch.zeros_like(value))
     largest = value.detach().amax(dim=(1, 2, 3), keepdim=True).clamp_min(1.0 if mode == "bilinear" else 1e-30)
     far_below = (-1e8 * largest).clamp_min(-torch.finfo(z.dtype).max / 64)
     framed_valid = torch.nn.functional.pad(valid.to(value.dtype), (1, 1, 1, 1), value=0.0) > 0.5
     framed = torch.where(framed_valid, torch.nn.functional.pad(value, (1, 1, 1, 1), value=0.0), far_below)
+    if reciprocal:
+        other = torch.where(valid, z_safe if mode != "bilinear" else 1.0 / z_safe, torch.zeros_like(z))
+        framed = torch.cat([framed, torch.nn.functional.pad(other, (1, 1, 1, 1), value=0.0)], dim=1)
     return Texture(framed.contiguous(), h + 2, w + 2)
+
+
+# A read whose bilinear(v) * bilinear(1/v) exceeds 1 by more than this blended texels whose depths
+# differ by about 9% or more (a quad across a depth edge): for two texels of ratio r mixed half and
+# half the excess is (r - 1)^2 / (4 r), 2e-3 at r = 1.093 (docs/bitmask.md, "Depth edges").
+BLEND_LIMIT = 2e-3
 
 
 class SliceFrame(NamedTuple):
@@ -116,6 +130,8 @@ class SliceFrame(NamedTuple):
     cos_g: torch.Tensor
     tangent: Optional[torch.Tensor]  # (B,S,3,R,W) slice tangent t (bent normals only)
     view: torch.Tensor  # (B,3,R,W) V
+    measure_sin2: Optional[torch.Tensor]  # (B,S,2,R,W) the factors of side_measure (bitmask only)
+    measure_arc: Optional[torch.Tensor]
     rays: torch.Tensor  # (B,3,R,W) pixel rays, unit z
 
 
@@ -186,23 +202,30 @@ def slice_frame(z, normal, rays, fx, fy, dir_noise, r0: int, height: int, opts: 
     e_u, e_v = w_u / fx, w_v / fy
     along = (e_u * rx + e_v * ry) / ray_len  # (e·r)/|r| of the + side
     across2 = (e_u * e_u + e_v * e_v + (e_u * ry - e_v * rx) ** 2) / (ray_len * ray_len)
+    d_len = torch.sqrt(d_x * d_x + d_y * d_y + tiny)
+    # a world displacement of length l along d at depth z spans l |(fx d_x, fy d_y)| / (|d| z) pixels
+    unit_px = screen_len / (d_len * z)
     if math.isinf(opts.radius):
         u = torch.arange(w, dtype=dtype, device=device).view(1, 1, 1, w)
         v = torch.arange(r0, r0 + rows, dtype=dtype, device=device).view(1, 1, rows, 1)
         reach = torch.stack([_border_distance(u, v, w_u, w_v, w, height, tiny),
                              _border_distance(u, v, -w_u, -w_v, w, height, tiny)], dim=2)
     else:
-        # A world displacement of the radius along d at depth z spans radius |(fx d_x, fy d_y)| / (|d| z) pixels.
-        d_len = torch.sqrt(d_x * d_x + d_y * d_y + tiny)
-        reach = (opts.radius * screen_len / (d_len * z)).clamp(max=opts.max_radius_px).unsqueeze(2)
+        reach = (opts.radius * unit_px).clamp(max=opts.max_radius_px).unsqueeze(2)
     tangent = torch.stack([t_x, t_y, t_z], dim=2) if opts.bent_normals else None
+    low = torch.stack([-sin_g, sin_g], dim=2)  # cos of the hemisphere's edge on each side
+    if opts.occlusion == "bitmask":
+        measure_sin2, measure_arc = _measure_factors(gamma, sin_g, cos_g, low, opts.weighting, tiny)
+    else:
+        measure_sin2 = measure_arc = None
     return SliceFrame(
         grid_x=side * (w_u * (2.0 / (w + 1))).unsqueeze(2), grid_y=side * (w_v * (2.0 / (height + 1))).unsqueeze(2),
         reach=reach,
         slope=-side * along.unsqueeze(2), across2=across2.unsqueeze(2),
-        low=torch.stack([-sin_g, sin_g], dim=2),
+        low=low,
         neg_ray_len=(-ray_len).unsqueeze(2), point_len=(z * ray_len).unsqueeze(2),
         n_len=n_len, gamma=gamma, sin_g=sin_g, cos_g=cos_g, tangent=tangent, view=view, rays=rays,
+        measure_sin2=measure_sin2, measure_arc=measure_arc,
     )
 
 
@@ -213,15 +236,16 @@ def _border_distance(u, v, du, dv, w: int, h: int, tiny: float) -> torch.Tensor:
     return torch.minimum(bu, bv)
 
 
-def sample_distance(frame: SliceFrame, step_noise: torch.Tensor, j: int, opts: ScanOptions) -> torch.Tensor:
+def sample_distance(frame: SliceFrame, step_noise: torch.Tensor, j: float, opts: ScanOptions) -> torch.Tensor:
     """Screen distance ``t`` (pixels) of step ``j`` on every side (Algorithm 1, lines 12-14).
 
     Step ``j`` sits at ``((j + offset) / steps) ** step_power`` of the reach (at least one pixel);
-    ``steps="all"`` visits every pixel along the slice (``t = j + 1``).
+    ``steps="all"`` visits every pixel along the slice (``t = j + 1``). ``j`` may be fractional (the
+    midpoints between steps).
     """
     if opts.all_steps:
         return torch.full((), j + 1.0, dtype=frame.reach.dtype, device=frame.reach.device)
-    frac = (j + step_noise) / opts.step_count  # (B|1,1,1,R|1,W|1)
+    frac = ((j + step_noise) / opts.step_count).clamp_min(0.0)  # (B|1,1,1,R|1,W|1)
     if opts.step_power != 1.0:
         frac = frac ** opts.step_power
     return (frac * frame.reach).clamp_min(1.0)
@@ -258,27 +282,35 @@ def read_texture(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Opt
     lowered to materialised gathers); positions beyond the frame are clamped onto it (it reads
     negative: no surface either).
     """
-    b = gx.shape[0]
+    b, channels = gx.shape[0], texture.image.shape[1]
     if not flat_reads:
         value = torch.nn.functional.grid_sample(texture.image, grid.reshape(b, -1, grid.shape[-2], 2),
                                                 mode="nearest" if nearest else "bilinear", padding_mode="zeros",
                                                 align_corners=True)
-        return value.view(grid.shape[:-1])
+        if channels == 1:
+            return value.view(grid.shape[:-1])
+        return tuple(value[:, c].reshape(grid.shape[:-1]) for c in range(channels))
     tw, th = texture.width, texture.height
     x = ((gx + 1.0) * ((tw - 1) / 2)).clamp(0.0, tw - 1.0)
     y = ((gy + 1.0) * ((th - 1) / 2)).clamp(0.0, th - 1.0)
     flat = texture.image.reshape(-1)
-    base = (torch.arange(b, device=gx.device) * (th * tw)).view((b,) + (1,) * (gx.dim() - 1))
+    base = (torch.arange(b, device=gx.device) * (channels * th * tw)).view((b,) + (1,) * (gx.dim() - 1))
     if nearest:
         xi = torch.round(x).to(torch.int64).clamp(0, tw - 1)
         yi = torch.round(y).to(torch.int64).clamp(0, th - 1)
-        return flat[base + yi * tw + xi]
-    x0 = x.floor().clamp(max=tw - 2.0)
-    y0 = y.floor().clamp(max=th - 2.0)
-    fx, fy = x - x0, y - y0
-    i00 = base + y0.to(torch.int64).clamp(0, th - 2) * tw + x0.to(torch.int64).clamp(0, tw - 2)
-    t00, t01, t10, t11 = flat[i00], flat[i00 + 1], flat[i00 + tw], flat[i00 + tw + 1]
-    return (1.0 - fy) * ((1.0 - fx) * t00 + fx * t01) + fy * ((1.0 - fx) * t10 + fx * t11)
+        values = tuple(flat[base + c * th * tw + yi * tw + xi] for c in range(channels))
+    else:
+        x0 = x.floor().clamp(max=tw - 2.0)
+        y0 = y.floor().clamp(max=th - 2.0)
+        fx, fy = x - x0, y - y0
+        i00 = base + y0.to(torch.int64).clamp(0, th - 2) * tw + x0.to(torch.int64).clamp(0, tw - 2)
+        values = []
+        for c in range(channels):
+            i = i00 + c * th * tw
+            t00, t01, t10, t11 = flat[i], flat[i + 1], flat[i + tw], flat[i + tw + 1]
+            values.append((1.0 - fy) * ((1.0 - fx) * t00 + fx * t01) + fy * ((1.0 - fx) * t10 + fx * t11))
+        values = tuple(values)
+    return values[0] if channels == 1 else values
 
 
 def _grid_base(texture: Texture, rows: int, w: int, r0: int, dtype, device):
@@ -303,6 +335,7 @@ class Samples(NamedTuple):
     across: torch.Tensor  # iz² |S-P|² - cos_num²
     cosine: torch.Tensor  # cos of the angle between V and S - P
     weight: torch.Tensor  # distance falloff in [0,1] (0 for a miss or beyond the radius)
+    blended: Optional[torch.Tensor]  # the read mixed texels across a depth edge (two-channel textures)
 
 
 def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, r0: int, opts: ScanOptions) -> Samples:
@@ -313,6 +346,10 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, r0
     gx, gy, grid = sample_grid(gx0, gy0, t, frame, opts.flat_reads)
     nearest = opts.depth_sampling == "nearest"
     value = read_texture(texture, gx, gy, grid, nearest, opts.flat_reads)
+    blend = None
+    if isinstance(value, tuple):
+        value, reciprocal = value
+        blend = value * reciprocal > 1.0 + BLEND_LIMIT
     hit = value > 0  # a quad touching the background or the frame reads negative
     if opts.depth_sampling == "bilinear":
         iz = torch.where(hit, 1.0 / torch.where(hit, value, 1.0), 0.0)
@@ -336,7 +373,7 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, r0
     dist2 = torch.addcmul(across, cos_num, cos_num)  # iz² |S-P|²
     inv_dist = torch.rsqrt(dist2)
     cosine = cos_num * inv_dist
-    return Samples(t, iz, hit, cos_num, across, cosine, falloff_weight(dist2 * inv_dist, iz, hit, opts))
+    return Samples(t, iz, hit, cos_num, across, cosine, falloff_weight(dist2 * inv_dist, iz, hit, opts), blend)
 
 
 def falloff_weight(dist: torch.Tensor, iz: torch.Tensor, hit: torch.Tensor, opts: ScanOptions) -> torch.Tensor:
@@ -386,26 +423,32 @@ def side_measure(c: torch.Tensor, frame: SliceFrame, opts: ScanOptions) -> torch
 
     Cosine weighting (docs/bitmask.md): with ``theta = acos c`` and ``s = ±1`` the side,
     ``A(theta) = ½ cos(gamma) sin²(theta) + ½ s sin(gamma) (theta - sin(theta) cos(theta))`` is the
-    paper's inner integral from ``V`` to ``theta`` and ``u = A(theta) / A(edge)``. Uniform weighting:
-    ``u = (1 - c) / (1 - low)``.
+    paper's inner integral from ``V`` to ``theta`` and ``u = A(theta) / A(edge)``, i.e.
+    ``u = measure_sin2 sin²θ + measure_arc (θ - sinθ cosθ)`` with both factors per pixel and side
+    in the frame. Uniform weighting: ``u = (1 - c) / (1 - low)``.
     """
-    low = frame.low
     if opts.weighting == "uniform":
-        return (1.0 - c) / (1.0 - low).clamp_min(_tiny(c.dtype))
-    side = torch.tensor([1.0, -1.0], dtype=c.dtype, device=c.device).view(1, 1, 2, 1, 1)
-    sin_g, cos_g, gamma = frame.sin_g.unsqueeze(2), frame.cos_g.unsqueeze(2), frame.gamma.unsqueeze(2)
-    # the open side's measure, A at the edge theta = pi/2 + s gamma: ¼ (2 cos g + (2 s gamma + pi) s sin g)
-    edge = 0.25 * (2.0 * cos_g + side * (2.0 * side * gamma + math.pi) * sin_g)
+        return (1.0 - c) * frame.measure_sin2
     sin2 = (1.0 - c * c).clamp_min(0.0)
-    theta = torch.acos(c.clamp(-1.0, 1.0))
-    area = 0.5 * cos_g * sin2 + 0.5 * side * sin_g * (theta - c * torch.sqrt(sin2))
-    return (area / edge.clamp_min(_tiny(c.dtype))).clamp(0.0, 1.0)
+    arc = torch.acos(c.clamp(-1.0, 1.0)) - c * torch.sqrt(sin2)
+    return torch.addcmul(frame.measure_sin2 * sin2, frame.measure_arc, arc).clamp(0.0, 1.0)
 
 
-def back_inverse_depth(samples: Samples, back: Optional[torch.Tensor], opts: ScanOptions) -> torch.Tensor:
-    """Inverse depth of each sample's back point: the second depth layer where it has a surface
-    behind the front, else the front pushed ``object_thickness`` (view z) away from the camera."""
-    iz = samples.iz
+def _measure_factors(gamma, sin_g, cos_g, low, weighting: str, tiny: float):
+    """The per-side factors of :func:`side_measure`, ``(B,S,2,R,W)`` each."""
+    if weighting == "uniform":
+        return 1.0 / (1.0 - low).clamp_min(tiny), torch.zeros_like(low)
+    side = torch.tensor([1.0, -1.0], dtype=low.dtype, device=low.device).view(1, 1, 2, 1, 1)
+    sin_g, cos_g, gamma = sin_g.unsqueeze(2), cos_g.unsqueeze(2), gamma.unsqueeze(2)
+    # the open side's measure, A at the edge theta = pi/2 + s gamma: ¼ (2 cos g + (2 s gamma + pi) s sin g)
+    inv_edge = 1.0 / (0.25 * (2.0 * cos_g + side * (2.0 * side * gamma + math.pi) * sin_g)).clamp_min(tiny)
+    return 0.5 * cos_g * inv_edge, 0.5 * side * sin_g * inv_edge
+
+
+def back_inverse_depth(iz: torch.Tensor, back: Optional[torch.Tensor], opts: ScanOptions) -> torch.Tensor:
+    """Inverse depth of the back point of a front at inverse depth ``iz``: the second depth layer
+    where it has a surface behind the front, else the front pushed ``object_thickness`` (view z)
+    away from the camera."""
     if math.isinf(opts.object_thickness):
         pushed = torch.zeros_like(iz)
     else:
@@ -415,30 +458,90 @@ def back_inverse_depth(samples: Samples, back: Optional[torch.Tensor], opts: Sca
     return torch.where(back > 0, torch.minimum(back, iz), pushed)
 
 
-def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Tensor], mask: Optional[torch.Tensor],
-                   opts: ScanOptions) -> torch.Tensor:
-    """The running OR of the sectors the samples occlude, ``(B,S,2,R,W)`` int64 with ``sectors`` bits
-    per side.
+class BitmaskState(NamedTuple):
+    """The bitmask model's running state per side, ``(B,S,2,R,W)``."""
 
-    A sample occludes the directions between its front (cosine ``c_f`` to ``V``) and its back
-    (``c_b <= c_f``), clipped to the hemisphere; its falloff weight shrinks the interval toward the
-    back (at infinite thickness that is the horizon model's blend toward the tangent plane). Sector
-    ``k`` covers ``u`` in ``[k/N, (k+1)/N]`` of the side's cosine-weighted measure, so every sector
-    weighs the same; a sector is set when the interval covers its centre.
+    lift: torch.Tensor  # max weight (cos - low) of the samples whose slab reaches the tangent plane
+    sectors: torch.Tensor  # int64: OR of the sectors occluded by the thinner slabs
+    front: torch.Tensor  # the previous step's front cosine and inverse depth
+    front_iz: torch.Tensor
+
+
+def _line_cosine(frame: SliceFrame, t: torch.Tensor, iz: torch.Tensor) -> torch.Tensor:
+    """Cosine to ``V`` of the point at screen distance ``t`` along the slice with inverse depth ``iz``."""
+    cos_num = torch.addcmul(torch.addcmul(frame.neg_ray_len, t, frame.slope), iz, frame.point_len)
+    return cos_num * torch.rsqrt(torch.addcmul((t * t) * frame.across2, cos_num, cos_num))
+
+
+def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Tensor], state: BitmaskState,
+                   span: tuple, opts: ScanOptions) -> BitmaskState:
+    """Add one step's samples to the bitmask state (docs/bitmask.md).
+
+    A sample is a slab that occludes the directions between its front (cosine ``c_f`` to ``V``) and
+    its back (``c_b <= c_f``), clipped to the hemisphere. Where the fronts of two consecutive steps
+    lie within ``object_thickness`` of each other in depth they belong to one surface, and the
+    surface between them occludes too: the slab is extended to the previous step's front (without
+    this, a wall sampled at a few steps would let light through between its samples).
+
+    A slab whose back reaches the tangent plane occludes everything from its front down, exactly as
+    in the horizon model: it lowers the running horizon (held as the horizon model's lift
+    ``weight (c_f - low)``, so there is no quantisation, and an infinitely thick scene gives the
+    horizon model). A thinner slab stands for the screen interval ``span = (t_lo, t_hi)`` between
+    the midpoints to its neighbouring steps (its footprint: a thin object hit by one sample in
+    ``k`` spans about ``k`` times the object, so the occluded measure is right on average instead
+    of shrinking with the sample spacing); it sets the sectors that the footprint's front-to-back
+    parallelogram covers: sector ``k`` spans ``u`` in ``[k/N, (k+1)/N]`` of the side's
+    cosine-weighted measure (every sector weighs the same), set when the slab covers its centre.
+    The falloff weight shrinks a slab toward its back, as it blends a horizon toward the tangent plane.
     """
     low = frame.low
-    iz_back = back_inverse_depth(samples, back, opts)
+    # A read that blended a near and a far texel is no surface: it neither occludes nor joins (the
+    # previous sample stays the one the next may join).
+    solid = samples.hit if samples.blended is None else samples.hit & ~samples.blended
+    weight = samples.weight * solid
+    iz_back = back_inverse_depth(samples.iz, back, opts)
     cos_num_back = samples.cos_num + (iz_back - samples.iz) * frame.point_len
     cos_back = cos_num_back * torch.rsqrt(samples.across + cos_num_back * cos_num_back)
-    front = torch.maximum(samples.cosine, low)
-    back_c = torch.minimum(torch.maximum(cos_back, low), front)
-    front = back_c + samples.weight * (front - back_c)
+    # One surface: this and the previous front lie within object_thickness of each other in depth
+    # (compared in inverse depth); the surface between them then extends this slab to the previous
+    # front.
+    if math.isinf(opts.object_thickness):
+        joined = solid & (state.front_iz > 0)
+    else:
+        tol = opts.object_thickness
+        joined = solid & (state.front_iz > 0) & (samples.iz * (1.0 + tol * state.front_iz) >= state.front_iz) \
+            & (state.front_iz * (1.0 + tol * samples.iz) >= samples.iz)
+    back_c = torch.where(joined, torch.minimum(cos_back, state.front), cos_back)
+    reaches = back_c <= low
+    lift = weight * (torch.maximum(samples.cosine, low) - low) * reaches
+    # the thin slab over its footprint: the extreme cosines of the parallelogram's corners
+    t_lo, t_hi = span
+    front = torch.maximum(samples.cosine, torch.maximum(_line_cosine(frame, t_lo, samples.iz),
+                                                        _line_cosine(frame, t_hi, samples.iz)))
+    back_c = torch.minimum(back_c, torch.minimum(_line_cosine(frame, t_lo, iz_back), _line_cosine(frame, t_hi, iz_back)))
+    front = torch.maximum(front, low)
+    back_c = torch.minimum(torch.maximum(back_c, low), front)
+    front = back_c + weight * (front - back_c)
     n = opts.sectors
     first = torch.floor(side_measure(front, frame, opts) * n + 0.5).to(torch.int64)
     last = torch.maximum(torch.floor(side_measure(back_c, frame, opts) * n + 0.5).to(torch.int64), first)
     one = torch.ones((), dtype=torch.int64, device=first.device)
-    bits = torch.bitwise_left_shift(one, last) - torch.bitwise_left_shift(one, first)  # bits first..last-1
-    return bits if mask is None else mask | bits
+    bits = (torch.bitwise_left_shift(one, last) - torch.bitwise_left_shift(one, first)) * (solid & ~reaches)  # first..last-1
+    if samples.blended is None:
+        return BitmaskState(torch.maximum(state.lift, lift), state.sectors | bits, samples.cosine, samples.iz)
+    keep = samples.blended
+    return BitmaskState(torch.maximum(state.lift, lift), state.sectors | bits, torch.where(keep, state.front, samples.cosine),
+                        torch.where(keep, state.front_iz, samples.iz))
+
+
+def bitmask_start(frame: SliceFrame, opts: ScanOptions) -> BitmaskState:
+    """The state before the first step: nothing occluded, and the pixel itself as the "previous
+    sample", at the tangent plane: a first sample on the pixel's own surface (within
+    ``object_thickness`` in depth) occludes down to the tangent plane, as the heightfield does
+    (contact occlusion)."""
+    iz_pixel = (-frame.neg_ray_len / frame.point_len).expand_as(frame.low)  # 1/z
+    return BitmaskState(torch.zeros_like(frame.low), torch.zeros(frame.low.shape, dtype=torch.int64, device=frame.low.device),
+                        frame.low, iz_pixel)
 
 
 def popcount(x: torch.Tensor) -> torch.Tensor:
@@ -493,9 +596,11 @@ def _finish(occluded: torch.Tensor, bent_t: Optional[torch.Tensor], bent_v: Opti
     return visibility, torch.where((length2 > _tiny(total.dtype)) & valid, bent, normal)
 
 
-def integrate_horizon(horizon: torch.Tensor, frame: SliceFrame, normal, valid, opts: ScanOptions):
+def integrate_horizon(horizon: torch.Tensor, frame: SliceFrame, normal, valid, opts: ScanOptions,
+                      extra: Optional[torch.Tensor] = None, bent_extra=None):
     """Slice integral of the horizon model (Algorithm 1, lines 18-26) as occlusion: per side,
-    ``arc(open) - arc(h)``, exactly 0 where no sample rose above the tangent plane."""
+    ``arc(open) - arc(h)``, exactly 0 where no sample rose above the tangent plane. ``extra``: more
+    occlusion per slice (the bitmask's thin slabs) and ``bent_extra`` its sectors."""
     acos_eps = 1e-7 if horizon.dtype == torch.float64 else 1e-6
     c_pos, c_neg = horizon[:, :, 0], horizon[:, :, 1]
     low_pos, low_neg = frame.low[:, :, 0], frame.low[:, :, 1]
@@ -508,39 +613,47 @@ def integrate_horizon(horizon: torch.Tensor, frame: SliceFrame, normal, valid, o
                                   + torch.where(raised_neg, open_neg - _arc(h_neg, frame), 0.0))
     else:  # uniform: ½(1 − cos h) per side, so the occluded part is ½(cos h − cos h_open)
         occluded = 0.5 * (torch.where(raised_pos, c_pos - low_pos, 0.0) + torch.where(raised_neg, c_neg - low_neg, 0.0))
+    if extra is not None:
+        occluded = occluded + extra
     bent_t = bent_v = None
     if opts.bent_normals:
         bent_t, bent_v = bent_slice(h_neg, h_pos, frame.gamma)
+        if bent_extra is not None:  # the bitmask's occluded sectors above the horizon
+            bent_t, bent_v = bent_t - bent_extra[0], bent_v - bent_extra[1]
     return _finish(occluded, bent_t, bent_v, frame, normal, valid, opts)
 
 
-def integrate_bitmask(mask: torch.Tensor, frame: SliceFrame, normal, valid, opts: ScanOptions):
-    """Slice integral of the bitmask model: every sector carries ``1/N`` of its side's open measure."""
-    count = popcount(mask).to(frame.n_len.dtype) / opts.sectors  # (B,S,2,R,W)
+def integrate_bitmask(state: BitmaskState, frame: SliceFrame, normal, valid, opts: ScanOptions,
+                      directions: Optional[torch.Tensor] = None):
+    """Slice integral of the bitmask model: the horizon model's closed form for the horizon that the
+    reaching slabs left, plus the sectors the thin slabs set in the visible part above it. Every
+    sector carries ``1/N`` of its side's open measure; the sector the horizon cuts counts with its
+    part above the horizon. ``directions``: :func:`sector_directions`, for the bent normal."""
+    low = frame.low
+    horizon = low + state.lift
+    edge = side_measure(horizon, frame, opts)  # u of the horizon: the sectors below it are visible
+    n = opts.sectors
+    cut = torch.floor(edge * n).to(torch.int64).clamp(max=n)
+    one = torch.ones((), dtype=torch.int64, device=cut.device)
+    below = state.sectors & (torch.bitwise_left_shift(one, cut) - 1)
+    straddle = ((state.sectors >> cut) & 1).to(edge.dtype) * (edge - cut.to(edge.dtype) / n)
+    extra = popcount(below).to(edge.dtype) / n + straddle  # occluded measure above the horizon, in u
     if opts.weighting == "cosine":
         open_pos, open_neg = _open_sides(frame)
-        occluded = frame.n_len * (open_pos * count[:, :, 0] + open_neg * count[:, :, 1])
+        extra = frame.n_len * (open_pos * extra[:, :, 0] + open_neg * extra[:, :, 1])
     else:
-        occluded = 0.5 * ((1.0 - frame.low[:, :, 0]) * count[:, :, 0] + (1.0 - frame.low[:, :, 1]) * count[:, :, 1])
-    bent_t = bent_v = None
+        extra = 0.5 * ((1.0 - low[:, :, 0]) * extra[:, :, 0] + (1.0 - low[:, :, 1]) * extra[:, :, 1])
+    bent_extra = None
     if opts.bent_normals:
-        bent_t, bent_v = _bitmask_bent(mask, frame, opts)
-    return _finish(occluded, bent_t, bent_v, frame, normal, valid, opts)
+        bent_extra = _sectors_bent(below, cut, straddle * n, frame, directions, opts)
+    return integrate_horizon(horizon, frame, normal, valid, opts, extra=extra, bent_extra=bent_extra)
 
 
 _TABLE_GAMMAS = 1025
 
 
 @lru_cache(maxsize=16)
-def _sector_table_cpu(sectors: int, weighting: str) -> torch.Tensor:
-    """``(G, sectors, 2)`` float64: per sector of the + side, the integral of ``(sin θ, cos θ)`` times
-    the weight over the sector, for ``G`` values of gamma in ``[-π/2, π/2]`` (docs/bitmask.md).
-
-    Sector boundaries solve ``u(θ_k) = k / N`` by bisection; the integrals are closed forms:
-    ``∫ sin²θ cos(θ-γ) = cos γ sin³θ/3 + sin γ (cos³θ/3 - cos θ)``,
-    ``∫ sinθ cosθ cos(θ-γ) = -cos γ cos³θ/3 + sin γ sin³θ/3`` (cosine weighting), and
-    ``∫ sin²θ = (θ - sinθ cosθ)/2``, ``∫ sinθ cosθ = sin²θ/2`` (uniform weighting).
-    """
+def _sector_directions_cpu(sectors: int, weighting: str) -> torch.Tensor:
     gamma = torch.linspace(-math.pi / 2, math.pi / 2, _TABLE_GAMMAS, dtype=torch.float64).view(-1, 1)
     sin_g, cos_g = torch.sin(gamma), torch.cos(gamma)
     edge = math.pi / 2 + gamma
@@ -558,43 +671,59 @@ def _sector_table_cpu(sectors: int, weighting: str) -> torch.Tensor:
         lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
     theta = 0.5 * (lo + hi)
     s, c = torch.sin(theta), torch.cos(theta)
-    if weighting == "uniform":
-        g_t, g_v = 0.5 * (theta - s * c), 0.5 * s * s
-    else:
-        g_t = cos_g * s ** 3 / 3 + sin_g * (c ** 3 / 3 - c)
-        g_v = -cos_g * c ** 3 / 3 + sin_g * s ** 3 / 3
+    g_t = cos_g * s ** 3 / 3 + sin_g * (c ** 3 / 3 - c)
+    g_v = -cos_g * c ** 3 / 3 + sin_g * s ** 3 / 3
     return torch.stack([g_t.diff(dim=1), g_v.diff(dim=1)], dim=-1)
 
 
-def _bitmask_bent(mask: torch.Tensor, frame: SliceFrame, opts: ScanOptions):
-    """Bent-normal components ``(t0, t1)`` of the free sectors, from the per-sector table: the
-    − side is the + side of ``-gamma`` mirrored in the tangent."""
-    table = _sector_table_cpu(opts.sectors, opts.weighting).to(device=mask.device, dtype=frame.gamma.dtype)
+def sector_directions(sectors: int, weighting: str, dtype, device) -> torch.Tensor:
+    """``(G, sectors, 2)``: per sector of the + side, the integral of ``(sin θ, cos θ) cos(θ-γ) sin θ``
+    (the bent normal's integrand, as in Algorithm 2) over the sector, for ``G`` values of gamma in
+    ``[-π/2, π/2]`` (docs/bitmask.md); the − side is the + side of ``-gamma``, mirrored.
+
+    Sector boundaries solve ``u(θ_k) = k / N`` (the weighting's measure) by bisection, in float64,
+    once per process and sector count; the integrals are closed forms:
+    ``∫ sin²θ cos(θ-γ) = cos γ sin³θ/3 + sin γ (cos³θ/3 - cos θ)`` and
+    ``∫ sinθ cosθ cos(θ-γ) = -cos γ cos³θ/3 + sin γ sin³θ/3``.
+    """
+    return _sector_directions_cpu(sectors, weighting).to(device=device, dtype=dtype)
+
+
+def _sectors_bent(below: torch.Tensor, cut: torch.Tensor, straddle: torch.Tensor, frame: SliceFrame,
+                  table: torch.Tensor, opts: ScanOptions):
+    """Bent-normal components ``(t0, t1)`` of the occluded sectors above the horizon (the sector the
+    horizon cuts counts with the fraction ``straddle`` of its integral)."""
+    dtype = frame.gamma.dtype
+    table = torch.cat([table, torch.zeros_like(table[:, :1])], dim=1)  # a zero sector N (no cut)
     g = table.shape[0] - 1
-    k = torch.arange(opts.sectors, device=mask.device)
-    free = (((~mask).unsqueeze(-1) >> k) & 1).to(frame.gamma.dtype)  # (B,S,2,R,W,N)
-    parts = []
+    k = torch.arange(opts.sectors, device=below.device)
+    bits = ((below.unsqueeze(-1) >> k) & 1).to(dtype)  # (B,S,2,R,W,N)
+    t0 = t1 = 0.0
     for s, sign in ((0, 1.0), (1, -1.0)):
         pos = ((sign * frame.gamma) / math.pi + 0.5).clamp(0.0, 1.0) * g
         i = pos.floor().clamp(max=g - 1)
         f = (pos - i).unsqueeze(-1).unsqueeze(-1)
         i = i.to(torch.int64)
-        rows = table[i] + f * (table[i + 1] - table[i])  # (B,S,R,W,N,2)
-        part = (free[:, :, s].unsqueeze(-1) * rows).sum(dim=-2)
-        parts.append((sign * part[..., 0], part[..., 1]))
-    return parts[0][0] + parts[1][0], parts[0][1] + parts[1][1]
+        rows = table[i] + f * (table[i + 1] - table[i])  # (B,S,R,W,N+1,2)
+        part = (bits[:, :, s].unsqueeze(-1) * rows[..., :-1, :]).sum(dim=-2)
+        cut_row = rows.gather(-2, cut[:, :, s].unsqueeze(-1).unsqueeze(-1).expand(*cut[:, :, s].shape, 1, 2)).squeeze(-2)
+        part = part + straddle[:, :, s].unsqueeze(-1) * cut_row
+        t0 = t0 + sign * part[..., 0]
+        t1 = t1 + part[..., 1]
+    return t0, t1
 
 
 # ---------------------------------------------------------------------------------------------- one chunk
 def run_chunk(texture: Texture, back: Optional[Texture], z, normal, valid, k, dir_noise, step_noise, r0: int,
-              height: int, block_rows: Optional[int], opts: ScanOptions):
+              height: int, block_rows: Optional[int], opts: ScanOptions, directions: Optional[torch.Tensor] = None):
     """Visibility ``(B,1,R,W)`` and bent normal (or ``None``) of rows ``r0..r0+R``:
     :func:`chunk_frame` then :func:`scan_chunk`.
 
-    ``z, normal, valid`` are those rows; ``dir_noise, step_noise`` broadcast to them.
+    ``z, normal, valid`` are those rows; ``dir_noise, step_noise`` broadcast to them;
+    ``directions`` is :func:`sector_directions` (the bitmask's bent normal).
     """
     frame = chunk_frame(z, normal, k, dir_noise, r0, height, opts)
-    return scan_chunk(texture, back, frame, k, normal, valid, step_noise, r0, block_rows, opts)
+    return scan_chunk(texture, back, frame, k, normal, valid, step_noise, r0, block_rows, opts, directions)
 
 
 def chunk_frame(z, normal, k, dir_noise, r0: int, height: int, opts: ScanOptions) -> SliceFrame:
@@ -606,7 +735,7 @@ def chunk_frame(z, normal, k, dir_noise, r0: int, height: int, opts: ScanOptions
 
 
 def scan_chunk(texture: Texture, back: Optional[Texture], frame: SliceFrame, k, normal, valid, step_noise, r0: int,
-               block_rows: Optional[int], opts: ScanOptions):
+               block_rows: Optional[int], opts: ScanOptions, directions: Optional[torch.Tensor] = None):
     """The horizon search and the slice integral of a chunk. The scan runs over blocks of
     ``block_rows`` rows (``None``: all at once), which bounds the size of every per-sample temporary
     in eager mode."""
@@ -621,11 +750,18 @@ def scan_chunk(texture: Texture, back: Optional[Texture], frame: SliceFrame, k, 
             q1 = min(q0 + block_rows, rows)
             states.append(scan_rows(texture, back, _narrow_rows(frame, q0, q1, rows), _narrow_rows(step_noise, q0, q1, rows),
                                     fxy, r0 + q0, opts))
-        state = torch.cat(states, dim=-2) if len(states) > 1 else states[0]
+        state = states[0] if len(states) == 1 else _cat_rows(states)
     if opts.occlusion == "bitmask":
-        return integrate_bitmask(state, frame, normal, valid, opts)
+        return integrate_bitmask(state, frame, normal, valid, opts, directions)
     horizon = state if opts.thickness > 0 else frame.low + state.clamp_min(0.0)
     return integrate_horizon(horizon, frame, normal, valid, opts)
+
+
+def _cat_rows(states: list):
+    """Concatenate per-block scan states (tensors or :class:`BitmaskState`) along the rows."""
+    if isinstance(states[0], BitmaskState):
+        return BitmaskState(*(torch.cat(parts, dim=-2) for parts in zip(*states)))
+    return torch.cat(states, dim=-2)
 
 
 def _narrow_rows(x, q0: int, q1: int, rows: int):
@@ -645,12 +781,19 @@ def scan_rows(texture: Texture, back: Optional[Texture], frame: SliceFrame, step
     state, prev_t = None, None
     if opts.occlusion == "horizon" and opts.thickness > 0:
         state = frame.low
+    if opts.occlusion == "bitmask":
+        state = bitmask_start(frame, opts)
     for j in range(opts.step_count):
         t = sample_distance(frame, step_noise, j, opts)
         samples = sample_cosines(frame, texture, t, fxy, r0, opts)
         if opts.occlusion == "bitmask":
             back_iz = _read_back(back, frame, t, r0, opts) if back is not None else None
-            state = reduce_bitmask(samples, frame, back_iz, state, opts)
+            # the sample's footprint: from the midpoint to the previous step (at least one pixel
+            # out, never back over the pixel itself) to the midpoint to the next
+            t_lo = torch.minimum(sample_distance(frame, step_noise, j - 0.5, opts), t)
+            t_lo = torch.maximum(t_lo, torch.minimum(t, torch.ones_like(t)))
+            span = (t_lo, sample_distance(frame, step_noise, j + 0.5, opts))
+            state = reduce_bitmask(samples, frame, back_iz, state, span, opts)
         elif opts.thickness > 0:
             state, prev_t = reduce_horizon_thickness(samples, frame, state, prev_t, opts)
         else:

@@ -21,7 +21,7 @@ from .camera import batch_intrinsics
 
 __all__ = ["GBuffer"]
 
-_OPTIONAL = ("albedo", "roughness", "world_from_view")
+_OPTIONAL = ("albedo", "roughness", "world_from_view", "back_depth")
 
 
 @dataclass(frozen=True)
@@ -35,6 +35,9 @@ class GBuffer:
         albedo: optional ``(B,3,H,W)`` linear albedo in [0,1].
         roughness: optional ``(B,1,H,W)`` perceptual roughness in [0,1] (GGX alpha = r**2).
         world_from_view: optional ``(B,4,4)`` camera-to-world pose (OpenCV frame).
+        back_depth: optional ``(B,1,H,W)`` view-space z of the second surface along each pixel ray
+            (a closed object's back face: the layer behind ``depth``); 0 or +inf where there is
+            none. GTAO's bitmask model uses it as the back of each depth sample.
 
     Construction validates shapes, dtypes (floating point), devices, and the depth policy (NaN
     or negative depth raise); every error names the field, the expected and the actual value.
@@ -46,6 +49,7 @@ class GBuffer:
     albedo: Optional[torch.Tensor] = None
     roughness: Optional[torch.Tensor] = None
     world_from_view: Optional[torch.Tensor] = None
+    back_depth: Optional[torch.Tensor] = None
 
     def __post_init__(self) -> None:
         depth = check_tensor(self.depth, "GBuffer.depth")
@@ -84,6 +88,11 @@ class GBuffer:
             check_finite(p, "GBuffer.world_from_view")
             object.__setattr__(self, "world_from_view", p)
         check_depth_values(depth, "GBuffer.depth")
+        if self.back_depth is not None:
+            d2 = check_tensor(self.back_depth, "GBuffer.back_depth")
+            check_same(sizes, check_shape(d2, ["B", "1", "H", "W"], "GBuffer.back_depth"), "GBuffer.back_depth", "depth")
+            check_device(d2, device, "GBuffer.back_depth", "depth")
+            check_depth_values(d2, "GBuffer.back_depth")
 
     # ------------------------------------------------------------------ properties
     @property
@@ -117,6 +126,10 @@ class GBuffer:
     @property
     def has_pose(self) -> bool:
         return self.world_from_view is not None
+
+    @property
+    def has_back_depth(self) -> bool:
+        return self.back_depth is not None
 
     # ------------------------------------------------------------------ transforms
     def _map(self, fn) -> "GBuffer":

@@ -50,7 +50,7 @@ from ._checks import (
     check_tensor,
     compute_dtype,
 )
-from ._scan import ScanOptions, build_texture, chunk_frame, run_chunk, scan_chunk
+from ._scan import ScanOptions, build_texture, chunk_frame, run_chunk, scan_chunk, sector_directions
 from .camera import batch_intrinsics, prepare_normals, valid_depth
 
 __all__ = ["GTAOResult", "gtao", "GTAO", "PRESETS", "paper_noise", "r2_noise", "DEPTH_SAMPLING", "NOISE", "WEIGHTING", "OCCLUSION"]
@@ -329,7 +329,10 @@ def gtao(
     )
     z = depth.to(work)
     valid = valid_depth(z)
-    texture = build_texture(z, valid, depth_sampling)
+    # Finite slabs also read the reciprocal channel, to drop reads that blend across depth edges (an
+    # infinitely thick scene is the heightfield, where such reads are part of the surface).
+    finite_slabs = occlusion == "bitmask" and (back_depth is not None or math.isfinite(object_thickness))
+    texture = build_texture(z, valid, depth_sampling, reciprocal=finite_slabs and depth_sampling != "nearest")
     back = None
     if back_depth is not None:
         zb = back_depth.to(work)
@@ -339,6 +342,7 @@ def gtao(
     n = prepare_normals(normal.to(work), z, k)
     z_safe = torch.where(valid, z, torch.ones_like(z))
     dir_noise, step_noise = _noise(noise, h, w, frame, depth.device, work)
+    directions = sector_directions(sectors, weighting, work, depth.device) if occlusion == "bitmask" and bent_normals else None
     run = _chunk_runner(opts, bool(compile) and not _is_compiling())
     # Every per-sample temporary holds one step of a block of rows (about `chunk_samples` / 8 pixel-
     # slice sides: a few of them fit in the L2 cache), so the peak memory is bounded at any
@@ -355,7 +359,7 @@ def gtao(
     for r0 in range(0, h, rows):
         r1 = min(r0 + rows, h)
         parts.append(run(texture, back, z_safe[:, :, r0:r1], n[:, :, r0:r1], valid[:, :, r0:r1], k,
-                         _rows(dir_noise, r0, r1, h), _rows(step_noise, r0, r1, h), r0, h, block_rows, opts))
+                         _rows(dir_noise, r0, r1, h), _rows(step_noise, r0, r1, h), r0, h, block_rows, opts, directions))
     visibility = torch.cat([p[0] for p in parts], dim=2) if len(parts) > 1 else parts[0][0]
     bent = None
     if bent_normals:
@@ -385,7 +389,7 @@ def _chunk_runner(opts: ScanOptions, compiled: bool):
         _COMPILED["frame"] = torch.compile(chunk_frame, dynamic=True, fullgraph=True, options=options)
         _COMPILED["scan"] = torch.compile(scan_chunk, dynamic=True, fullgraph=True, options=options)
 
-    def run(texture, back, z, normal, valid, k, dir_noise, step_noise, r0, height, block_rows, opts):
+    def run(texture, back, z, normal, valid, k, dir_noise, step_noise, r0, height, block_rows, opts, directions):
         if not _COMPILED["failed"]:
             # Fresh contiguous tensors: the compiled code guards on memory layout and on the bases
             # of views, which would recompile it for another caller's layout or chunking.
@@ -395,12 +399,13 @@ def _chunk_runner(opts: ScanOptions, compiled: bool):
                 # the options' floats are constants of the compiled code (they choose its branches)
                 with torch._dynamo.config.patch(specialize_float=True):
                     frame = _COMPILED["frame"](z, normal, k, dir_noise, r0, height, opts)
-                    return _COMPILED["scan"](texture, back, frame, k, normal, valid, step_noise, r0, block_rows, opts)
+                    return _COMPILED["scan"](texture, back, frame, k, normal, valid, step_noise, r0, block_rows, opts,
+                                             directions)
             except Exception as exc:  # no C++ compiler, unsupported device, ...: stay correct, warn once
                 _COMPILED["failed"] = True
                 warnings.warn(f"torchocc.gtao(compile=True): torch.compile failed ({type(exc).__name__}: {exc}); "
                               "running in eager mode", RuntimeWarning, stacklevel=3)
-        return run_chunk(texture, back, z, normal, valid, k, dir_noise, step_noise, r0, height, block_rows, opts)
+        return run_chunk(texture, back, z, normal, valid, k, dir_noise, step_noise, r0, height, block_rows, opts, directions)
 
     return run
 

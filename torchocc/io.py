@@ -5,8 +5,9 @@ Channel layout of a torchocc G-buffer EXR (one frame per file, scanline, ZIP):
 ==================  =======  =====================================================
 channel             type     meaning
 ==================  =======  =====================================================
-``Z``               float32  view-space depth; 0 = background (SPEC §1)
+``Z``               float32  view-space depth; 0 = background (docs/conventions.md)
 ``N.x N.y N.z``     float32  view-space normal, OpenCV frame
+``Z.back``          float32  view-space depth of the second surface (optional; 0 = none)
 ``albedo.R/G/B``    half     linear albedo (optional)
 ``roughness``       half     perceptual roughness (optional)
 ==================  =======  =====================================================
@@ -61,6 +62,7 @@ LAYOUT_VERSION = 1
 LAYER_CHANNELS: dict[str, tuple[str, ...]] = {
     "depth": ("Z",),
     "normal": ("N.x", "N.y", "N.z"),
+    "back_depth": ("Z.back",),
     "albedo": ("albedo.R", "albedo.G", "albedo.B"),
     "roughness": ("roughness",),
     "visibility": ("visibility",),
@@ -245,6 +247,8 @@ def write_gbuffer(
         channels["albedo"] = gbuffer.albedo[0].to(mat_dtype)
     if gbuffer.roughness is not None:
         channels["roughness"] = gbuffer.roughness[0].to(mat_dtype)
+    if gbuffer.back_depth is not None:
+        channels["back_depth"] = gbuffer.back_depth[0].float()
     for name, value in (outputs or {}).items():
         if value.dim() == 4:
             value = value[0]
@@ -252,8 +256,10 @@ def write_gbuffer(
             value = value.float()
         channels[name] = value
     # Background depth is stored as 0 (inf also round-trips, but 0 previews better).
-    depth = channels["depth"]
-    channels["depth"] = torch.where(torch.isfinite(depth), depth, torch.zeros_like(depth))
+    for name in ("depth", "back_depth"):
+        if name in channels:
+            depth = channels[name]
+            channels[name] = torch.where(torch.isfinite(depth), depth, torch.zeros_like(depth))
     header: dict[str, object] = {
         "torchocc.layout": LAYOUT_VERSION,
         "torchocc.intrinsics": gbuffer.intrinsics[0].detach().cpu().double().numpy().copy(),
@@ -275,6 +281,7 @@ def read_gbuffer(
     normal = _layer(channels, "normal", path, True)
     albedo = _layer(channels, "albedo", path, False)
     rough = _layer(channels, "roughness", path, False)
+    back = _layer(channels, "back_depth", path, False)
     if "torchocc.intrinsics" not in header:
         raise MissingChannelError(f"{path}: missing header attribute 'torchocc.intrinsics'")
     k = np.asarray(header["torchocc.intrinsics"], dtype=np.float64)
@@ -293,6 +300,7 @@ def read_gbuffer(
             albedo=t(albedo),
             roughness=t(rough),
             world_from_view=None if pose is None else t(np.asarray(pose, dtype=np.float64)),
+            back_depth=t(back),
         )
     except ValueError as exc:
         raise type(exc)(f"{path}: {exc}") from exc

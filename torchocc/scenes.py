@@ -10,6 +10,9 @@ How the G-buffer is made (see ``notes/deps.md`` §3 for the pyrender findings th
   the view-space normal and the view-space z in one float pass and (albedo, roughness) in a
   second pass. Depth therefore comes straight from the interpolated view-space position in
   float32, not from the 24-bit depth buffer.
+* A third pass keeps only back-facing fragments: the nearest back face along each pixel ray,
+  which for the closed, outward-wound objects of these scenes is where the ray leaves the first
+  object it enters (``GBuffer.back_depth``; 0 where the first surface has no back, e.g. the floor).
 * Faceted objects (planes, boxes, stairs) carry their face normals; spheres and scanned meshes
   carry smooth vertex normals. Normals are oriented toward the camera.
 
@@ -222,6 +225,33 @@ def _scene_box() -> _SceneDef:
     return _SceneDef(objs, cam, "open-topped box")
 
 
+def _scene_table() -> _SceneDef:
+    # A thin table top on thin legs over a floor, a thin shelf board below it: floating geometry
+    # whose floor below is lit from the sides (the heightfield fills the space under the boards).
+    wood, legs = (0.7, 0.5, 0.35), (0.75, 0.75, 0.75)
+    objs = [_Object(_floor(30.0), (0.7, 0.7, 0.7), 0.6),
+            _Object(_box((1.4, 0.04, 0.8), (0.0, 0.72, 0.0)), wood, 0.4),
+            _Object(_box((1.2, 0.03, 0.6), (0.0, 0.3, 0.0)), wood, 0.4)]
+    for x in (-0.65, 0.65):
+        for z in (-0.35, 0.35):
+            objs.append(_Object(_box((0.04, 0.70, 0.04), (x, 0.35, z)), legs, 0.3))
+    cam = CameraPath(target=(0.0, 0.3, 0.0), distance=2.3, azimuth=35.0, elevation=24.0)
+    return _SceneDef(objs, cam, "a thin table top and shelf on thin legs (floating geometry)")
+
+
+def _scene_slats() -> _SceneDef:
+    # Horizontal slats held in front of a wall with gaps between them (a louvre, a bench back):
+    # light reaches the wall between and behind the slats.
+    objs = [_Object(_floor(30.0), (0.7, 0.7, 0.7), 0.6),
+            _Object(_box((4.0, 2.4, 0.2), (0.0, 1.2, -0.6)), (0.6, 0.65, 0.7), 0.5)]
+    for i in range(6):
+        objs.append(_Object(_box((2.2, 0.05, 0.14), (0.0, 0.35 + 0.24 * i, -0.15)), (0.8, 0.6, 0.4), 0.4))
+    for x in (-1.12, 1.12):
+        objs.append(_Object(_box((0.05, 1.7, 0.05), (x, 0.85, -0.15)), (0.8, 0.6, 0.4), 0.4))
+    cam = CameraPath(target=(0.0, 0.9, -0.3), distance=3.0, azimuth=-30.0, elevation=12.0)
+    return _SceneDef(objs, cam, "slats in front of a wall (thin occluders with gaps)")
+
+
 _PROCEDURAL: dict[str, Callable[[], _SceneDef]] = {
     "plane": _scene_plane,
     "corner": _scene_corner,
@@ -229,6 +259,8 @@ _PROCEDURAL: dict[str, Callable[[], _SceneDef]] = {
     "pillars": _scene_pillars,
     "stairs": _scene_stairs,
     "box": _scene_box,
+    "table": _scene_table,
+    "slats": _scene_slats,
 }
 
 # Up axis of the shared test meshes whose files are not y-up (checked by rendering them).
@@ -268,6 +300,8 @@ def _scene_mesh(path: Path) -> _SceneDef:
     trimesh = _require("trimesh", "render")
     m = trimesh.load(str(path), force="mesh")
     m = trimesh.Trimesh(np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces), process=True)
+    if m.volume < 0:  # wound inward: the back-face pass needs outward-facing triangles
+        m.invert()
     if _MESH_UP.get(path.stem) == "z":
         m.apply_transform(trimesh.transformations.rotation_matrix(-math.pi / 2, [1, 0, 0]))
     lo, hi = m.bounds
@@ -330,13 +364,15 @@ class _Renderer:
         base = pyrender.shader_program.ShaderProgramCache
 
         class _GBufferCache(base):
-            material_pass = False
+            pass_name = "geometry"  # or "material", "back"
 
             def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
                 if vertex_shader in ("mesh.vert", "flat.vert"):
                     d = dict(defines or {})
-                    if self.material_pass:
+                    if self.pass_name == "material":
                         d["TORCHOCC_MATERIAL_PASS"] = 1
+                    elif self.pass_name == "back":
+                        d["TORCHOCC_BACK_PASS"] = 1
                     return super().get_program("gbuffer.vert", "gbuffer.frag", None, d)
                 return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
 
@@ -370,21 +406,20 @@ class _Renderer:
         img = np.frombuffer(buf, dtype=np.float32).reshape(self.height, self.width, 4)
         return np.flip(img, axis=0).copy()
 
-    def render(self, scene) -> tuple[np.ndarray, np.ndarray]:
-        flags = self.pyrender.RenderFlags.FLAT
+    def render(self, scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        flags = self.pyrender.RenderFlags.FLAT | self.pyrender.RenderFlags.SKIP_CULL_FACES
         inner = self.renderer._renderer
         default = inner._program_cache
         inner._program_cache = self.cache
+        images = []
         try:
-            self.cache.material_pass = False
-            self.renderer.render(scene, flags=flags)
-            geom = self._read_float()
-            self.cache.material_pass = True
-            self.renderer.render(scene, flags=flags)
-            mat = self._read_float()
+            for name in ("geometry", "material", "back"):
+                self.cache.pass_name = name
+                self.renderer.render(scene, flags=flags)
+                images.append(self._read_float())
         finally:
             inner._program_cache = default
-        return geom, mat
+        return tuple(images)
 
 
 _RENDERERS: dict[tuple[int, int], _Renderer] = {}
@@ -449,7 +484,7 @@ def _render(name, width, height, frame, yfov_deg, dtype):
     cam = pyrender.PerspectiveCamera(yfov=yfov, aspectRatio=width / height, znear=0.01, zfar=1000.0)
     node = scene.add(cam, pose=pose_gl)
     try:
-        geom, mat = _renderer(width, height).render(scene)
+        geom, mat, back = _renderer(width, height).render(scene)
     finally:
         scene.remove_node(node)
     z = geom[..., 3]
@@ -458,6 +493,8 @@ def _render(name, width, height, frame, yfov_deg, dtype):
     n = geom[..., :3] * np.array([1.0, -1.0, -1.0], dtype=np.float32)
     n = np.where(valid[..., None], n, 0.0).astype(np.float32)
     depth = np.where(valid, z, 0.0).astype(np.float32)
+    back_z = back[..., 3]
+    back_depth = np.where(valid & (back_z > z), back_z, 0.0).astype(np.float32)
     k = intrinsics_from_fov(yfov, width, height, dtype=torch.float64)
     # Orient toward the camera (double-sided faces seen from behind carry the far side's normal).
     rays = np.stack(np.meshgrid((np.arange(width) - k[0, 2].item()) / k[0, 0].item(),
@@ -479,5 +516,6 @@ def _render(name, width, height, frame, yfov_deg, dtype):
         albedo=t(albedo).permute(2, 0, 1)[None].contiguous(),
         roughness=t(rough)[None, None],
         world_from_view=pose_cv.to(dtype)[None],
+        back_depth=t(back_depth)[None, None],
     )
     return gbuffer, geometry(name)
