@@ -77,7 +77,7 @@ class Texture(NamedTuple):
     width: int  # W + 2
 
 
-def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, reciprocal: bool = False) -> Texture:
+def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool = False) -> Texture:
     """The buffer the horizon search samples: ``1/z`` (``bilinear_inv``, ``nearest``) or ``z``
     (``bilinear``), inside a one-texel frame.
 
@@ -86,6 +86,11 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, reciprocal: b
     negative, so "the quad holds a surface" needs no separate test, and reads that reach the frame
     never hit. A quad corner of exactly zero weight is not read, so a sample on the edge of a
     surface next to the background counts.
+
+    ``surface``: three more channels for the bitmask's surface tests: the reciprocal of channel 0
+    (:func:`blended` reads) and the screen gradient of ``1/z`` (``d/du``, ``d/dv`` per pixel; the
+    one-sided difference of smaller magnitude, so it is the gradient of the surface on one side of
+    a depth edge, never across it; 0 where the texel has no surface neighbour).
     """
     _, _, h, w = z.shape
     z_safe = torch.where(valid, z, torch.ones_like(z))
@@ -95,16 +100,39 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, reciprocal: b
     far_below = (-1e8 * largest).clamp_min(-torch.finfo(z.dtype).max / 64)
     framed_valid = torch.nn.functional.pad(valid.to(value.dtype), (1, 1, 1, 1), value=0.0) > 0.5
     framed = torch.where(framed_valid, torch.nn.functional.pad(value, (1, 1, 1, 1), value=0.0), far_below)
-    if reciprocal:
+    if surface:
         other = torch.where(valid, z_safe if mode != "bilinear" else 1.0 / z_safe, torch.zeros_like(z))
-        framed = torch.cat([framed, torch.nn.functional.pad(other, (1, 1, 1, 1), value=0.0)], dim=1)
+        iz = torch.where(valid, 1.0 / z_safe, torch.zeros_like(z))
+        extra = [other, _surface_gradient(iz, valid, 3), _surface_gradient(iz, valid, 2)]
+        framed = torch.cat([framed] + [torch.nn.functional.pad(e, (1, 1, 1, 1), value=0.0) for e in extra], dim=1)
     return Texture(framed.contiguous(), h + 2, w + 2)
+
+
+def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
+    """Per-pixel derivative of ``iz`` along image dimension ``dim`` (3: u, 2: v): of the two one-sided
+    differences to surface neighbours, the one of smaller magnitude."""
+    n = iz.shape[dim]
+    if n < 2:
+        return torch.zeros_like(iz)
+    fwd = iz.narrow(dim, 1, n - 1) - iz.narrow(dim, 0, n - 1)
+    ok = valid.narrow(dim, 1, n - 1) & valid.narrow(dim, 0, n - 1)
+    big = torch.full_like(fwd, torch.finfo(iz.dtype).max)
+    fwd = torch.where(ok, fwd, big)
+    pad_shape = list(iz.shape)
+    pad_shape[dim] = 1
+    pad = torch.full(pad_shape, torch.finfo(iz.dtype).max, dtype=iz.dtype, device=iz.device)
+    ahead, behind = torch.cat([fwd, pad], dim=dim), torch.cat([pad, fwd], dim=dim)
+    best = torch.where(ahead.abs() <= behind.abs(), ahead, behind)
+    return torch.where(best.abs() < torch.finfo(iz.dtype).max / 2, best, torch.zeros_like(best))
 
 
 # A read whose bilinear(v) * bilinear(1/v) exceeds 1 by more than this blended texels whose depths
 # differ by about 9% or more (a quad across a depth edge): for two texels of ratio r mixed half and
 # half the excess is (r - 1)^2 / (4 r), 2e-3 at r = 1.093 (docs/bitmask.md, "Depth edges").
 BLEND_LIMIT = 2e-3
+# Consecutive samples lie on one surface where the surface's slope predicts the next one's 1/z to
+# within this fraction (docs/bitmask.md, "Joining samples").
+SURFACE_LIMIT = 0.02
 
 
 class SliceFrame(NamedTuple):
@@ -335,7 +363,8 @@ class Samples(NamedTuple):
     across: torch.Tensor  # iz² |S-P|² - cos_num²
     cosine: torch.Tensor  # cos of the angle between V and S - P
     weight: torch.Tensor  # distance falloff in [0,1] (0 for a miss or beyond the radius)
-    blended: Optional[torch.Tensor]  # the read mixed texels across a depth edge (two-channel textures)
+    blended: Optional[torch.Tensor]  # the read mixed texels across a depth edge (surface textures)
+    iz_slope: Optional[torch.Tensor]  # d(iz)/dt of the surface under the sample, along the slice
 
 
 def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, r0: int, opts: ScanOptions) -> Samples:
@@ -346,10 +375,11 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, r0
     gx, gy, grid = sample_grid(gx0, gy0, t, frame, opts.flat_reads)
     nearest = opts.depth_sampling == "nearest"
     value = read_texture(texture, gx, gy, grid, nearest, opts.flat_reads)
-    blend = None
+    blend = iz_slope = None
     if isinstance(value, tuple):
-        value, reciprocal = value
+        value, reciprocal, d_u, d_v = value
         blend = value * reciprocal > 1.0 + BLEND_LIMIT
+        iz_slope = _along_slice(d_u, d_v, frame, texture)
     hit = value > 0  # a quad touching the background or the frame reads negative
     if opts.depth_sampling == "bilinear":
         iz = torch.where(hit, 1.0 / torch.where(hit, value, 1.0), 0.0)
@@ -373,7 +403,12 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, r0
     dist2 = torch.addcmul(across, cos_num, cos_num)  # iz² |S-P|²
     inv_dist = torch.rsqrt(dist2)
     cosine = cos_num * inv_dist
-    return Samples(t, iz, hit, cos_num, across, cosine, falloff_weight(dist2 * inv_dist, iz, hit, opts), blend)
+    return Samples(t, iz, hit, cos_num, across, cosine, falloff_weight(dist2 * inv_dist, iz, hit, opts), blend, iz_slope)
+
+
+def _along_slice(d_u: torch.Tensor, d_v: torch.Tensor, frame: SliceFrame, texture: Texture) -> torch.Tensor:
+    """The derivative of ``iz`` per pixel of ``t`` along each side's screen direction."""
+    return d_u * (frame.grid_x * ((texture.width - 1) / 2)) + d_v * (frame.grid_y * ((texture.height - 1) / 2))
 
 
 def falloff_weight(dist: torch.Tensor, iz: torch.Tensor, hit: torch.Tensor, opts: ScanOptions) -> torch.Tensor:
@@ -463,8 +498,10 @@ class BitmaskState(NamedTuple):
 
     lift: torch.Tensor  # max weight (cos - low) of the samples whose slab reaches the tangent plane
     sectors: torch.Tensor  # int64: OR of the sectors occluded by the thinner slabs
-    front: torch.Tensor  # the previous step's front cosine and inverse depth
+    front: torch.Tensor  # the previous step's front cosine, inverse depth, its slope d(iz)/dt and t
     front_iz: torch.Tensor
+    iz_slope: Optional[torch.Tensor]
+    t: Optional[torch.Tensor]
 
 
 def _line_cosine(frame: SliceFrame, t: torch.Tensor, iz: torch.Tensor) -> torch.Tensor:
@@ -502,22 +539,28 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
     iz_back = back_inverse_depth(samples.iz, back, opts)
     cos_num_back = samples.cos_num + (iz_back - samples.iz) * frame.point_len
     cos_back = cos_num_back * torch.rsqrt(samples.across + cos_num_back * cos_num_back)
-    # One surface: this and the previous front lie within object_thickness of each other in depth
-    # (compared in inverse depth); the surface between them then extends this slab to the previous
-    # front.
+    # One surface: this and the previous front lie within object_thickness of each other in depth,
+    # or the surface's own slope carries one onto the other (1/z is affine in screen space on a
+    # plane, so this joins a plane seen at any angle and never a depth edge); the surface between
+    # them then extends this slab to the previous front, on either side of it.
     if math.isinf(opts.object_thickness):
         joined = solid & (state.front_iz > 0)
     else:
         tol = opts.object_thickness
         joined = solid & (state.front_iz > 0) & (samples.iz * (1.0 + tol * state.front_iz) >= state.front_iz) \
             & (state.front_iz * (1.0 + tol * samples.iz) >= samples.iz)
+    if samples.iz_slope is not None:
+        step = samples.t - state.t
+        predicted = state.front_iz + 0.5 * (state.iz_slope + samples.iz_slope) * step
+        along = (samples.iz - predicted).abs() <= SURFACE_LIMIT * torch.maximum(samples.iz, state.front_iz)
+        joined = joined | (solid & (state.front_iz > 0) & along)
     back_c = torch.where(joined, torch.minimum(cos_back, state.front), cos_back)
     reaches = back_c <= low
     lift = weight * (torch.maximum(samples.cosine, low) - low) * reaches
     # the thin slab over its footprint: the extreme cosines of the parallelogram's corners
     t_lo, t_hi = span
-    front = torch.maximum(samples.cosine, torch.maximum(_line_cosine(frame, t_lo, samples.iz),
-                                                        _line_cosine(frame, t_hi, samples.iz)))
+    front = torch.where(joined, torch.maximum(samples.cosine, state.front), samples.cosine)
+    front = torch.maximum(front, torch.maximum(_line_cosine(frame, t_lo, samples.iz), _line_cosine(frame, t_hi, samples.iz)))
     back_c = torch.minimum(back_c, torch.minimum(_line_cosine(frame, t_lo, iz_back), _line_cosine(frame, t_hi, iz_back)))
     front = torch.maximum(front, low)
     back_c = torch.minimum(torch.maximum(back_c, low), front)
@@ -528,20 +571,27 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
     one = torch.ones((), dtype=torch.int64, device=first.device)
     bits = (torch.bitwise_left_shift(one, last) - torch.bitwise_left_shift(one, first)) * (solid & ~reaches)  # first..last-1
     if samples.blended is None:
-        return BitmaskState(torch.maximum(state.lift, lift), state.sectors | bits, samples.cosine, samples.iz)
+        return BitmaskState(torch.maximum(state.lift, lift), state.sectors | bits, samples.cosine, samples.iz, None, None)
     keep = samples.blended
     return BitmaskState(torch.maximum(state.lift, lift), state.sectors | bits, torch.where(keep, state.front, samples.cosine),
-                        torch.where(keep, state.front_iz, samples.iz))
+                        torch.where(keep, state.front_iz, samples.iz), torch.where(keep, state.iz_slope, samples.iz_slope),
+                        torch.where(keep, state.t, samples.t.expand_as(samples.iz)))
 
 
-def bitmask_start(frame: SliceFrame, opts: ScanOptions) -> BitmaskState:
+def bitmask_start(frame: SliceFrame, texture: Texture, r0: int, opts: ScanOptions) -> BitmaskState:
     """The state before the first step: nothing occluded, and the pixel itself as the "previous
-    sample", at the tangent plane: a first sample on the pixel's own surface (within
-    ``object_thickness`` in depth) occludes down to the tangent plane, as the heightfield does
-    (contact occlusion)."""
+    sample", at the tangent plane: a first sample on the pixel's own surface occludes down to the
+    tangent plane, as the heightfield does (contact occlusion)."""
     iz_pixel = (-frame.neg_ray_len / frame.point_len).expand_as(frame.low)  # 1/z
+    slope = t = None
+    if texture.image.shape[1] > 1:  # the surface channels, read at the pixel's own texel
+        zero = torch.zeros((), dtype=iz_pixel.dtype, device=iz_pixel.device)
+        rows, w = frame.reach.shape[-2:]
+        gx0, gy0 = _grid_base(texture, rows, w, r0, zero.dtype, zero.device)
+        _, _, d_u, d_v = read_texture(texture, *sample_grid(gx0, gy0, zero, frame, opts.flat_reads), False, opts.flat_reads)
+        slope, t = _along_slice(d_u, d_v, frame, texture), torch.zeros_like(frame.low)
     return BitmaskState(torch.zeros_like(frame.low), torch.zeros(frame.low.shape, dtype=torch.int64, device=frame.low.device),
-                        frame.low, iz_pixel)
+                        frame.low, iz_pixel, slope, t)
 
 
 def popcount(x: torch.Tensor) -> torch.Tensor:
@@ -760,7 +810,7 @@ def scan_chunk(texture: Texture, back: Optional[Texture], frame: SliceFrame, k, 
 def _cat_rows(states: list):
     """Concatenate per-block scan states (tensors or :class:`BitmaskState`) along the rows."""
     if isinstance(states[0], BitmaskState):
-        return BitmaskState(*(torch.cat(parts, dim=-2) for parts in zip(*states)))
+        return BitmaskState(*(None if parts[0] is None else torch.cat(parts, dim=-2) for parts in zip(*states)))
     return torch.cat(states, dim=-2)
 
 
@@ -782,7 +832,7 @@ def scan_rows(texture: Texture, back: Optional[Texture], frame: SliceFrame, step
     if opts.occlusion == "horizon" and opts.thickness > 0:
         state = frame.low
     if opts.occlusion == "bitmask":
-        state = bitmask_start(frame, opts)
+        state = bitmask_start(frame, texture, r0, opts)
     for j in range(opts.step_count):
         t = sample_distance(frame, step_noise, j, opts)
         samples = sample_cosines(frame, texture, t, fxy, r0, opts)

@@ -6,6 +6,9 @@ Schema (every key optional; see ``configs/*.yaml``)::
       preset: high        # low | medium | high | ultra | paper | reference
       radius: 1.0
       slices: 4
+      occlusion: bitmask  # horizon (default) | bitmask (uses the files' Z.back layer when present)
+      object_thickness: 0.2
+      compile: false      # torch.compile the estimator (once per process)
       ...
     resolution: 1         # integer downsample factor for GTAO
     downsample: nearest   # nearest | mean_inv | min | max
@@ -33,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from ._checks import InputError
-from .gtao import DEPTH_SAMPLING, FALLOFF_SHAPES, NOISE, PRESETS, WEIGHTING
+from .gtao import DEPTH_SAMPLING, FALLOFF_SHAPES, MAX_SECTORS, NOISE, OCCLUSION, PRESETS, WEIGHTING
 from .gtso import APERTURES, METHODS
 from .pipeline import PipelineConfig
 from .resample import DOWNSAMPLE_MODES
@@ -60,6 +63,10 @@ _GTAO_SCHEMA: dict[str, tuple] = {
     "step_power": ((int, float), (1.0, 16.0)),
     "radius_scale": ((int, float), (1e-6, 100.0)),
     "falloff_shape": (str, FALLOFF_SHAPES),
+    "occlusion": (str, OCCLUSION),
+    "object_thickness": ((int, float), (1e-12, float("inf"))),
+    "sectors": (int, (1, MAX_SECTORS)),
+    "compile": (bool, None),
 }
 _TOP_SCHEMA: dict[str, tuple] = {
     "gtao": (dict, None),

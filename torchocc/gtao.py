@@ -83,14 +83,19 @@ class GTAOResult:
     bent_normal: Optional[torch.Tensor] = None
 
 
-# Defaults chosen by minimising the mean MAE against the Embree mesh ground truth over the six
-# procedural scenes at radii 0.5 and 1.0 (coordinate search, as XeGTAO auto-tuned; the meshes of
-# ../shared/meshes held out): `python scripts/gtao_vs_raytraced.py`, docs/results/gtao_vs_raytraced.md.
+# Defaults chosen by minimising the mean MAE against the Embree mesh ground truth over the
+# procedural scenes at radii 0.5 and 1.0 (coordinate search, as XeGTAO auto-tuned; the test
+# meshes held out): `python scripts/gtao_vs_raytraced.py`, docs/results/gtao_vs_raytraced.md.
 # A short linear falloff (the last 20% of the radius) with a search radius 1.2x the AO radius,
 # evenly spaced steps (power 1 edged out XeGTAO's quadratic spacing) and no thickness heuristic
 # (its step-invariant form did not lower the mean error).
 DEFAULTS: dict = dict(falloff=0.2, thickness=0.0, radius_scale=1.2, step_power=1.0, depth_sampling="bilinear_inv",
-                      falloff_shape="linear", object_thickness=0.3)
+                      falloff_shape="linear")
+# The bitmask model's default object thickness, as a fraction of the radius (scale-free: a scene
+# and its radius scaled together keep their occlusion). Tuned like the defaults above
+# (`python scripts/gtao_vs_raytraced.py --thickness`, docs/results/gtao_thickness.md): the best
+# constant thickness was about 0.2 at radius 1 and 0.1 at radius 0.5.
+THICKNESS_PER_RADIUS = 0.2
 
 # Named presets: slices x steps per side. "paper" is the paper's production setting (1 slice,
 # 6 steps per side, spatio-temporal noise; meant for half resolution + denoising, XeGTAO README).
@@ -159,7 +164,7 @@ def _number(value) -> bool:
 
 def _validate_options(*, slices, steps, radius, falloff, thickness, weighting, noise, max_radius_px, depth_sampling,
                       step_power, radius_scale=1.0, falloff_shape="linear", occlusion="horizon",
-                      object_thickness=DEFAULTS["object_thickness"], sectors=32, **_ignored) -> None:
+                      object_thickness=None, sectors=32, **_ignored) -> None:
     """Raise :class:`InputError` naming the first option outside its range."""
     if not isinstance(slices, int) or isinstance(slices, bool) or slices < 1:
         raise InputError(f"slices: expected an integer >= 1, got {slices!r}")
@@ -187,8 +192,9 @@ def _validate_options(*, slices, steps, radius, falloff, thickness, weighting, n
         raise InputError(f"falloff_shape: expected one of {FALLOFF_SHAPES}, got {falloff_shape!r}")
     if occlusion not in OCCLUSION:
         raise InputError(f"occlusion: expected one of {OCCLUSION}, got {occlusion!r}")
-    if not (_number(object_thickness) and object_thickness > 0):
-        raise InputError(f"object_thickness: expected a positive view-z thickness (math.inf allowed), got {object_thickness!r}")
+    if object_thickness is not None and not (_number(object_thickness) and object_thickness > 0):
+        raise InputError("object_thickness: expected a positive view-z thickness in world units (math.inf allowed) "
+                         f"or None ({THICKNESS_PER_RADIUS} x radius), got {object_thickness!r}")
     if not (isinstance(sectors, int) and not isinstance(sectors, bool) and 1 <= sectors <= MAX_SECTORS):
         raise InputError(f"sectors: expected an integer in [1, {MAX_SECTORS}] (bits of one int64 per side), got {sectors!r}")
     if occlusion == "bitmask" and thickness > 0:
@@ -216,7 +222,7 @@ def gtao(
     radius_scale: float = DEFAULTS["radius_scale"],
     falloff_shape: str = "linear",
     occlusion: str = "horizon",
-    object_thickness: float = DEFAULTS["object_thickness"],
+    object_thickness: Optional[float] = None,
     back_depth: Optional[torch.Tensor] = None,
     sectors: int = 32,
     clamp: bool = True,
@@ -260,7 +266,9 @@ def gtao(
             ``"bitmask"`` (visibility bitmask, Therrien et al. 2023: each sample is a slab from its
             front to its back that occludes only the directions between them; docs/bitmask.md).
         object_thickness: bitmask only: view-z distance from a sample's front to its back where no
-            second layer is given (world units; ``math.inf`` reproduces the horizon model).
+            second layer is given, and the largest depth step between two samples of one surface
+            (world units; ``math.inf`` reproduces the horizon model). ``None``: ``0.2 * radius``
+            (tuned against the mesh ground truth; infinite for an infinite radius).
         back_depth: bitmask only: optional ``(B,1,H,W)`` view z of the second surface along each
             pixel ray (a closed object's back face); 0 or +inf where there is none (there,
             ``object_thickness`` applies).
@@ -314,6 +322,8 @@ def gtao(
         if back_depth.device != depth.device:
             raise InputError(f"back_depth: on device {back_depth.device}, but depth is on {depth.device}")
         check_depth_values(back_depth, "back_depth")
+    if object_thickness is None:
+        object_thickness = THICKNESS_PER_RADIUS * float(radius) if math.isfinite(radius) else math.inf
     out_dtype = depth.dtype
     work = compute_dtype(out_dtype)
     b, _, h, w = depth.shape
@@ -332,7 +342,7 @@ def gtao(
     # Finite slabs also read the reciprocal channel, to drop reads that blend across depth edges (an
     # infinitely thick scene is the heightfield, where such reads are part of the surface).
     finite_slabs = occlusion == "bitmask" and (back_depth is not None or math.isfinite(object_thickness))
-    texture = build_texture(z, valid, depth_sampling, reciprocal=finite_slabs and depth_sampling != "nearest")
+    texture = build_texture(z, valid, depth_sampling, surface=finite_slabs and depth_sampling != "nearest")
     back = None
     if back_depth is not None:
         zb = back_depth.to(work)
@@ -441,7 +451,7 @@ class GTAO(nn.Module):
         radius_scale: float = DEFAULTS["radius_scale"],
         falloff_shape: str = "linear",
         occlusion: str = "horizon",
-        object_thickness: float = DEFAULTS["object_thickness"],
+        object_thickness: Optional[float] = None,
         sectors: int = 32,
         compile: bool = False,
     ) -> None:

@@ -28,7 +28,7 @@ from .gbuffer import GBuffer
 from .gtao import PRESETS, _validate_options, gtao
 from .gtso import APERTURES, GTSO, METHODS
 from .multibounce import MultiBounce
-from .resample import DOWNSAMPLE_MODES, depth_aware_upsample, downsample_gbuffer_tensors, tile_filter
+from .resample import DOWNSAMPLE_MODES, depth_aware_upsample, downsample_back_depth, downsample_gbuffer_tensors, tile_filter
 from .temporal import TemporalAccumulator
 
 __all__ = ["PipelineConfig", "OcclusionPipeline"]
@@ -175,9 +175,13 @@ class OcclusionPipeline(nn.Module):
         self._frame = (frame if isinstance(frame, int) else 0) + 1
         want_bent = "bent_normal" in cfg.outputs or "gtso" in stages
         depth, normal, k = gbuffer.depth, gbuffer.normal, gbuffer.intrinsics
+        # the bitmask model takes the second depth layer where the G-buffer has one
+        back = gbuffer.back_depth if cfg.gtao.get("occlusion", "horizon") == "bitmask" else None
         if "downsample" in stages:
             depth, normal, k = downsample_gbuffer_tensors(depth, normal, k, cfg.resolution, cfg.downsample)
-        result = gtao(depth, normal, k, frame=frame, bent_normals=want_bent, clamp=False, **cfg.gtao)
+            if back is not None:
+                back = downsample_back_depth(back, cfg.resolution, cfg.downsample)
+        result = gtao(depth, normal, k, frame=frame, bent_normals=want_bent, clamp=False, back_depth=back, **cfg.gtao)
         channels = [result.visibility] + ([result.bent_normal] if want_bent else [])
         values = torch.cat(channels, dim=1)
         if "spatial" in stages:

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from ._checks import InputError
 from .camera import scale_intrinsics, valid_depth
 
-__all__ = ["DOWNSAMPLE_MODES", "downsample_gbuffer_tensors", "tile_filter", "depth_aware_upsample"]
+__all__ = ["DOWNSAMPLE_MODES", "downsample_gbuffer_tensors", "downsample_back_depth", "tile_filter", "depth_aware_upsample"]
 
 DOWNSAMPLE_MODES = ("nearest", "mean_inv", "min", "max")
 
@@ -82,6 +82,23 @@ def downsample_gbuffer_tensors(depth: torch.Tensor, normal: torch.Tensor, intrin
     d = torch.where(any_valid, d, torch.zeros_like(d))
     n = torch.gather(nb, -1, idx.expand(-1, 3, -1, -1, -1))[..., 0]
     return d, n, k_low
+
+
+def downsample_back_depth(back_depth: torch.Tensor, factor: int, mode: str = "mean_inv") -> torch.Tensor:
+    """Downsample a second depth layer (``GBuffer.back_depth``) like :func:`downsample_gbuffer_tensors`
+    does the first: the same texel for ``nearest``; otherwise the mean of ``1/z`` over the block's
+    texels that have a second surface (0 where none has). GTAO keeps a second layer only where it
+    lies behind the first, so a block whose layers disagree falls back to the object thickness."""
+    if factor == 1:
+        return back_depth
+    if mode == "nearest":
+        o = (factor - 1) // 2
+        return back_depth[:, :, o::factor, o::factor][:, :, : back_depth.shape[2] // factor, : back_depth.shape[3] // factor].contiguous()
+    valid = valid_depth(back_depth)
+    zb = _blocks(torch.where(valid, back_depth, torch.ones_like(back_depth)), factor)
+    vb = _blocks(valid.to(back_depth.dtype), factor)
+    mean_inv = (vb / zb).sum(-1) / vb.sum(-1).clamp_min(1)
+    return torch.where(vb.sum(-1) > 0, 1.0 / mean_inv.clamp_min(1e-30), torch.zeros_like(mean_inv))
 
 
 def tile_filter(
