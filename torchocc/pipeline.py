@@ -28,7 +28,13 @@ from .gbuffer import GBuffer
 from .gtao import PRESETS, _validate_options, gtao
 from .gtso import APERTURES, GTSO, METHODS
 from .multibounce import MultiBounce
-from .resample import DOWNSAMPLE_MODES, depth_aware_upsample, downsample_back_depth, downsample_gbuffer_tensors, tile_filter
+from .resample import (
+    DOWNSAMPLE_MODES,
+    depth_aware_upsample,
+    downsample_back_depth,
+    downsample_gbuffer_tensors,
+    tile_filter,
+)
 from .temporal import TemporalAccumulator
 
 __all__ = ["PipelineConfig", "OcclusionPipeline"]
