@@ -86,3 +86,59 @@ def analytic_plane(height: int, width: int, yfov_deg: float, tilt_deg: float, ro
     z = torch.where(z > 0, z, torch.zeros_like(z))
     normal = n.view(1, 3, 1, 1).expand(1, 3, height, width).contiguous()
     return z, normal, k
+
+
+def analytic_slab(height: int = 96, width: int = 128, fov_deg: float = 70.0, slab_height: float = 0.5, half: float = 0.5,
+                  thickness: float = 0.02, eye=(0.0, 1.4, -1.6), target=(0.0, 0.0, 0.0)):
+    """A floor (y = 0, world y up) under a thin square slab ``[-half, half] x [slab_height,
+    slab_height + thickness] x [-half, half]``, ray cast exactly (float64) from a camera at ``eye``.
+
+    Returns ``(depth, normal, K, back_depth, floor_points)``: view z and view-space (OpenCV frame)
+    normals of the first surface, the view z where each ray leaves the slab (0 off it), and the
+    world position of every floor pixel ``(1,3,H,W)`` (NaN elsewhere).
+    """
+    from torchocc import camera
+
+    dt = torch.float64
+    k = camera.intrinsics_from_fov(math.radians(fov_deg), width, height, dtype=dt)[None]
+    eye_t, target_t = torch.tensor(eye, dtype=dt), torch.tensor(target, dtype=dt)
+    forward = (target_t - eye_t) / (target_t - eye_t).norm()
+    right = torch.linalg.cross(torch.tensor([0.0, 1.0, 0.0], dtype=dt), forward)
+    right = right / right.norm()
+    down = torch.linalg.cross(forward, right)
+    view_from_world = torch.stack([right, down, forward])  # rows: the view axes (x right, y down, z forward)
+    rays = torch.einsum("ij,ihw->jhw", view_from_world, camera.pixel_rays(k, height, width)[0])  # world, unit view z
+    origin = eye_t.view(3, 1, 1)
+    inf = torch.full((height, width), math.inf, dtype=dt)
+    t_floor = torch.where(rays[1] < 0, -origin[1] / rays[1], inf)
+    lo = torch.tensor([-half, slab_height, -half], dtype=dt).view(3, 1, 1)
+    hi = torch.tensor([half, slab_height + thickness, half], dtype=dt).view(3, 1, 1)
+    step = torch.where(rays.abs() > 1e-15, rays, torch.full_like(rays, 1e-15))
+    t1, t2 = (lo - origin) / step, (hi - origin) / step
+    t_near, t_far = torch.minimum(t1, t2), torch.maximum(t1, t2)
+    t_in, t_out = t_near.amax(0), t_far.amin(0)
+    on_slab = (t_out >= t_in) & (t_out > 0) & (t_in < t_floor)
+    entry_axis = t_near.argmax(0)
+    n_slab = torch.stack([torch.where(entry_axis == a, -torch.sign(rays[a]), torch.zeros_like(rays[a])) for a in range(3)])
+    n_world = torch.where(on_slab.unsqueeze(0), n_slab, torch.tensor([0.0, 1.0, 0.0], dtype=dt).view(3, 1, 1))
+    t = torch.where(on_slab, t_in, t_floor)
+    valid = torch.isfinite(t)
+    depth = torch.where(valid, t, torch.zeros_like(t))  # the rays have unit view z
+    back = torch.where(on_slab, t_out, torch.zeros_like(t))
+    point = origin + rays * t.unsqueeze(0)
+    floor = torch.where((valid & ~on_slab).unsqueeze(0), point, torch.full_like(point, math.nan))
+    normal = torch.einsum("ij,jhw->ihw", view_from_world, n_world)
+    return depth[None, None], normal[None], k, back[None, None], floor[None]
+
+
+def slab_blocked_fraction(px, pz, height, x0, x1, z0, z1):
+    """Cosine-weighted fraction of a floor point's hemisphere blocked by the parallel rectangle
+    ``[x0, x1] x [z0, z1]`` at ``height`` above it (unbounded radius): the point-to-rectangle form
+    factor, summed over the rectangle's four corners (Howell, A Catalog of Radiation Heat Transfer
+    Configuration Factors, B-3: a differential area below the corner of a parallel rectangle)."""
+    def corner(a, b):
+        x, y = a / height, b / height
+        sx, sy = torch.sqrt(1 + x * x), torch.sqrt(1 + y * y)
+        return (x / sx * torch.atan(y / sx) + y / sy * torch.atan(x / sy)) / (2 * math.pi)
+
+    return corner(x1 - px, z1 - pz) - corner(x0 - px, z1 - pz) - corner(x1 - px, z0 - pz) + corner(x0 - px, z0 - pz)

@@ -1,0 +1,211 @@
+"""The visibility-bitmask model (occlusion="bitmask"): analytic cases, the horizon model as its
+infinitely thick limit, the mesh ground truth, the second depth layer and its plumbing."""
+
+import math
+
+import pytest
+import torch
+from conftest import HAS_EMBREE, analytic_plane, analytic_slab, needs_render, slab_blocked_fraction
+
+import torchocc
+from torchocc import InputError, gtao
+from torchocc._scan import BLEND_LIMIT, Texture, _sector_directions_cpu, bent_slice, build_texture, read_texture
+
+THIN = ["corner", "spheres", "pillars", "stairs", "box", "table", "slats"]
+
+
+# ---------------------------------------------------------------------------------- analytic
+@pytest.mark.parametrize("tilt", [5, 55, 85])
+@pytest.mark.parametrize("roll", [0, 130])
+def test_open_plane_is_one_with_slabs_and_a_second_layer(tilt, roll):
+    # 120 degree fov, as for the horizon model; a slab model must not darken an open plane either,
+    # whatever its thickness or second layer. Measured: exactly 1 (up to 1e-16).
+    z, n, k = analytic_plane(24, 32, 120.0, tilt, roll)
+    valid = z > 0
+    back = torch.where(valid, z + 0.1, z)
+    for opts in (dict(object_thickness=0.05), dict(back_depth=back), dict(radius=0.8, back_depth=back)):
+        opts = {"radius": math.inf, **opts}
+        v = gtao(z, n, k, slices=16, steps=8, occlusion="bitmask", **opts).visibility
+        assert float((1 - v[valid]).abs().max()) <= 1e-6, opts
+
+
+def test_floating_slab_matches_the_form_factor():
+    """A floor under a thin square slab, seen from above with the floor visible under the slab's
+    near half: the closed-form point-to-rectangle form factor against GTAO at unbounded radius.
+    Measured (16 slices, 64 steps): bitmask + second layer MAE 0.0114, thickness 0.02 without the
+    layer 0.0193, the horizon model 0.2113 (the heightfield fills the space under the slab)."""
+    depth, normal, k, back, floor = analytic_slab()
+    truth = 1 - slab_blocked_fraction(floor[0, 0], floor[0, 2], 0.5, -0.5, 0.5, -0.5, 0.5)
+    under = torch.isfinite(truth) & (floor[0, 0].abs() < 0.6) & (floor[0, 2].abs() < 0.6) & (truth < 0.95)
+    assert int(under.sum()) > 500
+
+    def mae(**opts):
+        v = gtao(depth, normal, k, radius=math.inf, slices=16, steps=64, **opts).visibility[0, 0]
+        return float((v - truth)[under].abs().mean())
+
+    layered = mae(occlusion="bitmask", back_depth=back, object_thickness=0.2)
+    slab = mae(occlusion="bitmask", object_thickness=0.02)
+    assert layered <= 0.017, layered  # 1.5 x 0.0114
+    assert slab <= 0.029, slab  # 1.5 x 0.0193
+    assert mae() > 10 * layered  # the case discriminates: the horizon model is far off
+
+
+def test_infinite_thickness_is_the_horizon_model(scene_cache):
+    """A slab whose back reaches the tangent plane is the horizon model, without quantisation; at
+    infinite thickness only slabs whose camera ray passes above the tangent plane differ (there the
+    slab is the more faithful heightfield). Measured at 80x60: mean |difference| 0 (corner, stairs)
+    to 1.0e-4 (box), at most 0.63% of the pixels above 1e-4 (box); bent normals within 0.015 deg."""
+    for name in THIN:
+        g, _ = scene_cache(name, 80, 60)
+        horizon = gtao(g.depth, g.normal, g.intrinsics, bent_normals=True)
+        bitmask = gtao(g.depth, g.normal, g.intrinsics, occlusion="bitmask", object_thickness=math.inf, bent_normals=True)
+        diff = (bitmask.visibility - horizon.visibility).abs()
+        assert float(diff.mean()) <= 1.5e-4, name
+        assert float((diff > 1e-4).float().mean()) <= 0.0095, name
+        angle = torch.rad2deg(torch.acos((bitmask.bent_normal * horizon.bent_normal).sum(1).clamp(-1, 1)))
+        assert float(angle.mean()) <= 0.025, name
+
+
+def test_thinner_slabs_let_more_light_through(scene_cache):
+    g, _ = scene_cache("pillars", 80, 60)
+    means = [float(gtao(g.depth, g.normal, g.intrinsics, occlusion="bitmask", object_thickness=t).visibility.mean())
+             for t in (0.05, 0.2, 1.0, math.inf)]
+    assert means[0] > means[1] > means[2] >= means[3] - 1e-6
+
+
+# ---------------------------------------------------------------------------------- mesh ground truth
+@pytest.mark.skipif(not HAS_EMBREE, reason="needs the 'reference' extra (embreex)")
+@needs_render
+def test_bitmask_beats_the_horizon_model_on_floating_geometry():
+    """Against the Embree ground truth (R = 1, 64x48, 128 rays/px). Measured MAE: pillars horizon
+    0.0680, bitmask 0.0232, bitmask + second layer 0.0217; table 0.0528 / 0.0371 / 0.0462."""
+    from torchocc.evaluation import load_frames
+
+    for frame in load_frames(["pillars", "table"], 64, 48, spp=128, seed=3):
+        g, ref, mask = frame.gbuffer, frame.reference(1.0), frame.mask
+        err = {label: float((gtao(g.depth, g.normal, g.intrinsics, radius=1.0, **opts).visibility - ref).abs()[mask].mean())
+               for label, opts in (("horizon", {}), ("bitmask", dict(occlusion="bitmask")),
+                                   ("layered", dict(occlusion="bitmask", back_depth=g.back_depth)))}
+        assert err["bitmask"] < 0.75 * err["horizon"], (frame.name, err)
+        assert err["layered"] < 0.9 * err["horizon"], (frame.name, err)
+        assert err["bitmask"] <= {"pillars": 0.035, "table": 0.056}[frame.name], (frame.name, err)
+
+
+# ---------------------------------------------------------------------------------- pieces
+def test_blended_reads_are_flagged_at_depth_edges_only():
+    """The surface texture's reciprocal channel: bilinear(1/z) * bilinear(z) - 1 stays near 0 on a
+    tilted plane and exceeds BLEND_LIMIT halfway across a 20% depth step (a plane steep enough
+    that neighbouring texels differ by more than ~9% in depth reads as blended too: such samples
+    are dropped, and the joins bridge over them)."""
+    rows = torch.arange(6, dtype=torch.float64).view(1, 1, 6, 1).expand(1, 1, 6, 8)
+    tilted = 1.0 / (0.5 - 0.02 * rows)  # 1/z affine in the image: a plane, neighbours 4-5% apart in z
+    step = torch.where(torch.arange(8).view(1, 1, 1, 8) < 4, torch.tensor(2.0, dtype=torch.float64),
+                       torch.tensor(2.4, dtype=torch.float64)).expand(1, 1, 6, 8)
+    for z, at, flagged in ((tilted, (4.0, 3.5), False), (step, (4.5, 3.0), True), (step, (2.5, 3.0), False)):
+        tex = build_texture(z, z > 0, "bilinear_inv", surface=True)
+        gx = torch.tensor([[at[0] * 2.0 / (tex.width - 1) - 1.0]], dtype=torch.float64).view(1, 1, 1)
+        gy = torch.tensor([[at[1] * 2.0 / (tex.height - 1) - 1.0]], dtype=torch.float64).view(1, 1, 1)
+        for flat in (False, True):
+            value, reciprocal, _, _ = read_texture(tex, gx, gy, torch.stack([gx, gy], -1), False, flat)
+            assert bool(value * reciprocal > 1 + BLEND_LIMIT) == flagged, (at, flat)
+
+
+def test_surface_gradient_is_exact_on_a_plane_and_one_sided_at_edges():
+    u = torch.arange(8, dtype=torch.float64).view(1, 1, 1, 8)
+    v = torch.arange(5, dtype=torch.float64).view(1, 1, 5, 1)
+    iz = 0.4 + 0.01 * u - 0.02 * v
+    z = (1.0 / iz).expand(1, 1, 5, 8).clone()
+    z[..., 6:] = 10.0  # a far wall to the right: the gradient left of it must stay the plane's
+    tex = build_texture(z, z > 0, "bilinear_inv", surface=True)
+    d_u, d_v = tex.image[0, 2, 1:-1, 1:-1], tex.image[0, 3, 1:-1, 1:-1]
+    assert torch.allclose(d_u[:, :6], torch.full_like(d_u[:, :6], 0.01), atol=1e-12)
+    assert torch.allclose(d_v[:, :6], torch.full_like(d_v[:, :6], -0.02), atol=1e-12)
+
+
+def test_sector_direction_table_sums_to_the_open_side():
+    """The per-sector bent-normal integrals (bisection boundaries, closed-form antiderivatives)
+    sum over a side to Algorithm 2's closed form over the open side (an independent formula)."""
+    table = _sector_directions_cpu(32, "cosine")  # (G, 32, 2), + side
+    gamma = torch.linspace(-math.pi / 2, math.pi / 2, table.shape[0], dtype=torch.float64)[1:-1]
+    total = table[1:-1].sum(dim=1)
+    # bent_slice over [h0, h1] = [0, gamma + pi/2] is the + side alone
+    t0, t1 = bent_slice(torch.zeros_like(gamma), gamma + math.pi / 2, gamma)
+    # bent_slice integrates with |sin| from h0 = 0, where the - side contributes nothing
+    assert torch.allclose(total[:, 0], t0 - bent_slice(torch.zeros_like(gamma), torch.zeros_like(gamma), gamma)[0], atol=1e-9)
+    assert torch.allclose(total[:, 1], t1 - bent_slice(torch.zeros_like(gamma), torch.zeros_like(gamma), gamma)[1], atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------- robustness
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_inputs(dtype):
+    z, n, k = analytic_plane(12, 16, 70.0, 35, 0, dtype=torch.float64)
+    z = z.clone()
+    z[:, :, 4:6, 4:8] *= 0.6
+    back = torch.where(z > 0, z * 1.05, z)
+    ref = gtao(z.float(), n.float(), k.float(), occlusion="bitmask", back_depth=back.float(), slices=3, steps=4)
+    out = gtao(z.to(dtype), n.to(dtype), k.to(dtype), occlusion="bitmask", back_depth=back.to(dtype), slices=3, steps=4)
+    assert out.visibility.dtype == dtype and torch.isfinite(out.visibility).all()
+    # half inputs round depth to 11 (8) bits: measured mean difference 2e-3 (1e-2) on this scene
+    assert float((out.visibility.double() - ref.visibility.double()).abs().mean()) < {torch.float16: 5e-3, torch.bfloat16: 3e-2}[dtype]
+
+
+def test_gradients_are_finite():
+    z, n, k = analytic_plane(12, 16, 70.0, 35, 0, dtype=torch.float64)
+    z = z.clone()
+    z[:, :, 4:6, 4:8] *= 0.6
+    depth = z.clone().requires_grad_(True)
+    normal = n.clone().requires_grad_(True)
+    back = torch.where(z > 0, z + 0.05, z)
+    r = gtao(depth, normal, k, occlusion="bitmask", back_depth=back, bent_normals=True, slices=3, steps=4)
+    (r.visibility.sum() + r.bent_normal.sum()).backward()
+    assert torch.isfinite(depth.grad).all() and torch.isfinite(normal.grad).all()
+    assert float(normal.grad.abs().max()) > 0  # the slice integral depends on the normal
+
+
+def test_bad_bitmask_options_name_the_option():
+    z, n, k = analytic_plane(8, 8, 60.0, 20, 0)
+    with pytest.raises(InputError, match="occlusion"):
+        gtao(z, n, k, occlusion="slabs")
+    with pytest.raises(InputError, match="object_thickness"):
+        gtao(z, n, k, occlusion="bitmask", object_thickness=-1.0)
+    with pytest.raises(InputError, match="sectors"):
+        gtao(z, n, k, occlusion="bitmask", sectors=63)
+    with pytest.raises(InputError, match="thickness"):
+        gtao(z, n, k, occlusion="bitmask", thickness=0.5)
+    with pytest.raises(InputError, match="back_depth"):
+        gtao(z, n, k, back_depth=z)  # the horizon model has no use for it
+    with pytest.raises(InputError, match="back_depth"):
+        gtao(z, n, k, occlusion="bitmask", back_depth=z[..., :4])
+    bad = z.clone()
+    bad[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="back_depth: 1 NaN"):
+        gtao(z, n, k, occlusion="bitmask", back_depth=bad)
+
+
+def test_scale_invariance_with_the_default_thickness(scene_cache):
+    """The default thickness is a fraction of the radius: scaling a scene and its radius together
+    keeps the bitmask's occlusion (a thickness in fixed world units would not). The model's sector
+    and surface decisions are thresholds, so float rounding flips a few of them: a relative
+    perturbation of the depths by 1e-7 already changes 1.8% of this image's pixels by more than
+    1e-3 (at most 0.012) and the mean by 9e-5, the same figures as the scalings measured here."""
+    g, _ = scene_cache("table", 40, 32)
+    base = gtao(g.depth, g.normal, g.intrinsics, radius=1.0, occlusion="bitmask", back_depth=g.back_depth).visibility
+    assert (base < 0.9).any()
+    for scale in (1e-4, 1e6):
+        scaled = gtao(g.depth * scale, g.normal, g.intrinsics, radius=scale, occlusion="bitmask",
+                      back_depth=g.back_depth * scale).visibility
+        diff = (scaled - base).abs()
+        assert float(diff.mean()) <= 1.4e-4, scale
+        assert float((diff > 1e-3).float().mean()) <= 0.027, scale
+        # a thickness fixed in world units breaks it: the same scene at 1e-4 with 0.2 units is heightfield-thin
+    fixed = gtao(g.depth * 1e-4, g.normal, g.intrinsics, radius=1e-4, occlusion="bitmask", object_thickness=0.2,
+                 back_depth=g.back_depth * 1e-4).visibility
+    assert float((fixed - base).abs().mean()) > 10 * 1.4e-4
+
+
+def test_texture_framing_reads_the_frame_beyond_the_image():
+    # the surface texture's extra channels keep the framing semantics of channel 0
+    z = torch.full((1, 1, 4, 4), 2.0)
+    tex = build_texture(z, z > 0, "bilinear_inv", surface=True)
+    assert isinstance(tex, Texture) and tex.image.shape == (1, 4, 6, 6)
+    assert float(tex.image[0, 0, 0, 0]) < 0 and float(tex.image[0, 0, 1, 1]) == pytest.approx(0.5)
