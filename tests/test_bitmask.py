@@ -7,9 +7,15 @@ import pytest
 import torch
 from conftest import HAS_EMBREE, analytic_plane, analytic_slab, needs_render, slab_blocked_fraction
 
-import torchocc
 from torchocc import InputError, gtao
-from torchocc._scan import BLEND_LIMIT, Texture, _sector_directions_cpu, bent_slice, build_texture, read_texture
+from torchocc._scan import (
+    BLEND_LIMIT,
+    Texture,
+    _sector_directions_cpu,
+    bent_slice,
+    build_texture,
+    read_texture,
+)
 
 THIN = ["corner", "spheres", "pillars", "stairs", "box", "table", "slats"]
 
