@@ -331,20 +331,66 @@ def test_row_chunking_does_not_change_the_result(scene_cache):
         assert torch.allclose(whole.bent_normal, chunked.bent_normal, atol=1e-6, rtol=0)
 
 
-def test_in_place_fast_path_equals_the_autograd_path(scene_cache):
-    """Without gradients the search updates temporaries in place and builds its sample grid as
-    complex numbers; with gradients it does neither. Both give the same result."""
+def test_grid_written_in_place_equals_the_autograd_path(scene_cache):
+    """Without gradients the sample grid's two channels are written in place (out=); with gradients
+    they are stacked. Both must give the same result, bit for bit (the same arithmetic)."""
     g, _ = scene_cache("pillars", 40, 32)
-    for opts in (dict(), dict(noise="r2", frame=5, bent_normals=True), dict(depth_sampling="nearest"), dict(thickness=0.3)):
+    for opts in (dict(), dict(noise="r2", frame=5, bent_normals=True), dict(depth_sampling="nearest"), dict(thickness=0.3),
+                 dict(occlusion="bitmask", bent_normals=True)):
         with torch.no_grad():
             fast = gtao(g.depth, g.normal, g.intrinsics, **opts)
         depth = g.depth.clone().requires_grad_(True)
         slow = gtao(depth, g.normal, g.intrinsics, **opts)
-        # equal up to float32 rounding (the complex multiply-add rounds the grid differently)
-        assert torch.allclose(fast.visibility, slow.visibility.detach(), atol=2e-5, rtol=0)
+        assert torch.equal(fast.visibility, slow.visibility.detach()), opts
         if fast.bent_normal is not None:
-            assert torch.allclose(fast.bent_normal, slow.bent_normal.detach(), atol=2e-5, rtol=0)
+            assert torch.equal(fast.bent_normal, slow.bent_normal.detach()), opts
         assert (fast.visibility < 0.99).any()  # the scene is occluded somewhere
+
+
+@pytest.mark.slow
+def test_compile_option_equals_eager_and_does_not_recompile(scene_cache):
+    """gtao(compile=True): the compiled chunks (flat-index reads fused by inductor) against eager
+    mode (grid_sample reads) on three scenes at two resolutions, horizon and bitmask models.
+
+    Both read the same positions; the bilinear weights round differently by about one ulp of 1/z,
+    and near-horizon samples amplify that through 1/z - 1/z_P (float32 cancellation). Measured at
+    80x60 and 128x96, horizon model: mean |difference| <= 3e-8, max 9.6e-5 (stairs), more than
+    1e-5 at <= 11 pixels of 12288 (pillars). The bitmask's sector and surface decisions are
+    thresholds that such ulps flip at about 1% of the pixels (as a 1e-7 perturbation of the depth
+    does in eager mode): mean <= 7.1e-5, max 0.034, more than 1e-3 at <= 0.87% of the pixels, bent
+    normals max 0.045. The second resolution and scene must reuse the compiled code."""
+    import torch._dynamo
+
+    limits = {"horizon": dict(mean=5e-7, max=3e-4, share=0.002, bent=3e-4, level=1e-5),
+              "bitmask": dict(mean=1.1e-4, max=0.05, share=0.013, bent=0.07, level=1e-3)}
+    for opts in (dict(bent_normals=True, noise="r2", frame=3), dict(occlusion="bitmask", bent_normals=True)):
+        limit = limits[opts.get("occlusion", "horizon")]
+        compiles = None
+        for name, size in (("stairs", (80, 60)), ("pillars", (128, 96)), ("table", (128, 96))):
+            g, _ = scene_cache(name, *size)
+            eager = gtao(g.depth, g.normal, g.intrinsics, **opts)
+            fast = gtao(g.depth, g.normal, g.intrinsics, compile=True, **opts)
+            diff = (fast.visibility - eager.visibility).abs()
+            assert float(diff.mean()) <= limit["mean"], (name, opts)
+            assert float(diff.max()) <= limit["max"], (name, opts)
+            assert float((diff > limit["level"]).float().mean()) <= limit["share"], (name, opts)
+            assert float((fast.bent_normal - eager.bent_normal).abs().max()) <= limit["bent"], (name, opts)
+            frames = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+            if compiles is None:
+                compiles = frames
+            assert frames == compiles, f"recompiled for {name} {size}"
+
+
+@pytest.mark.slow
+def test_compile_option_gradients_equal_eager():
+    z, n, k = _scene()
+    grads = []
+    for compiled in (False, True):
+        depth = z.clone().requires_grad_(True)
+        gtao(depth, n, k, slices=2, steps=3, compile=compiled).visibility.square().sum().backward()
+        grads.append(depth.grad)
+    assert grads[0].abs().max() > 0
+    assert torch.allclose(grads[1], grads[0], atol=1e-4, rtol=1e-3)
 
 
 @pytest.mark.parametrize("opts", [dict(), dict(depth_sampling="bilinear", bent_normals=True), dict(thickness=0.5, noise="r2")],
