@@ -128,10 +128,10 @@ def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.
 
 # A read whose bilinear(v) * bilinear(1/v) exceeds 1 by more than this blended texels whose depths
 # differ by about 9% or more (a quad across a depth edge): for two texels of ratio r mixed half and
-# half the excess is (r - 1)^2 / (4 r), 2e-3 at r = 1.093 (docs/bitmask.md, "Depth edges").
+# half the excess is (r - 1)^2 / (4 r), 2e-3 at r = 1.093 (docs/bitmask.md, "Surfaces and depth edges").
 BLEND_LIMIT = 2e-3
 # Consecutive samples lie on one surface where the surface's slope predicts the next one's 1/z to
-# within this fraction (docs/bitmask.md, "Joining samples").
+# within this fraction (docs/bitmask.md, "Joining samples of one surface").
 SURFACE_LIMIT = 0.02
 
 
