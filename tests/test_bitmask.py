@@ -14,6 +14,7 @@ from torchocc._scan import (
     _sector_directions_cpu,
     bent_slice,
     build_texture,
+    blended_read,
     read_texture,
 )
 
@@ -99,21 +100,26 @@ def test_bitmask_beats_the_horizon_model_on_floating_geometry():
 
 # ---------------------------------------------------------------------------------- pieces
 def test_blended_reads_are_flagged_at_depth_edges_only():
-    """The surface texture's reciprocal channel: bilinear(1/z) * bilinear(z) - 1 stays near 0 on a
-    tilted plane and exceeds BLEND_LIMIT halfway across a 20% depth step (a plane steep enough
-    that neighbouring texels differ by more than ~9% in depth reads as blended too: such samples
-    are dropped, and the joins bridge over them)."""
+    """A bilinear 1/z read is flagged as blended where it leaves the nearest texel's plane by more than
+    BLEND_LIMIT: 40% of the way across a 20% depth step (off by 6.7% of itself), but never on a plane,
+    however steep (here neighbouring rows differ by up to 30% in z), nor beside the step. A bug in
+    the gradient's one-sidedness or in the texel offsets flags the plane; a missing test flags
+    nothing."""
     rows = torch.arange(6, dtype=torch.float64).view(1, 1, 6, 1).expand(1, 1, 6, 8)
-    tilted = 1.0 / (0.5 - 0.02 * rows)  # 1/z affine in the image: a plane, neighbours 4-5% apart in z
+    steep = 1.0 / (0.5 - 0.06 * rows)
     step = torch.where(torch.arange(8).view(1, 1, 1, 8) < 4, torch.tensor(2.0, dtype=torch.float64),
                        torch.tensor(2.4, dtype=torch.float64)).expand(1, 1, 6, 8)
-    for z, at, flagged in ((tilted, (4.0, 3.5), False), (step, (4.5, 3.0), True), (step, (2.5, 3.0), False)):
+    cases = ((steep, (4.0, 3.4), False), (steep, (2.3, 5.6), False), (step, (4.4, 3.0), True),
+             (step, (4.6, 3.0), True), (step, (2.5, 3.0), False), (step, (6.3, 2.2), False))
+    for z, at, flagged in cases:
         tex = build_texture(z, z > 0, "bilinear_inv", surface=True)
         gx = torch.tensor([[at[0] * 2.0 / (tex.width - 1) - 1.0]], dtype=torch.float64).view(1, 1, 1)
         gy = torch.tensor([[at[1] * 2.0 / (tex.height - 1) - 1.0]], dtype=torch.float64).view(1, 1, 1)
         for flat in (False, True):
-            value, reciprocal, _, _ = read_texture(tex, gx, gy, torch.stack([gx, gy], -1), False, flat)
-            assert bool(value * reciprocal > 1 + BLEND_LIMIT) == flagged, (at, flat)
+            grid = torch.stack([gx, gy], -1)
+            iz = read_texture(tex, gx, gy, grid, False, flat)
+            blend, _, _ = blended_read(tex, iz, gx, gy, grid, flat)
+            assert bool(blend) == flagged, (at, flat)
 
 
 def test_surface_gradient_is_exact_on_a_plane_and_one_sided_at_edges():
@@ -123,7 +129,7 @@ def test_surface_gradient_is_exact_on_a_plane_and_one_sided_at_edges():
     z = (1.0 / iz).expand(1, 1, 5, 8).clone()
     z[..., 6:] = 10.0  # a far wall to the right: the gradient left of it must stay the plane's
     tex = build_texture(z, z > 0, "bilinear_inv", surface=True)
-    d_u, d_v = tex.image[0, 2, 1:-1, 1:-1], tex.image[0, 3, 1:-1, 1:-1]
+    d_u, d_v = tex.surface[0, 1, 1:-1, 1:-1], tex.surface[0, 2, 1:-1, 1:-1]
     assert torch.allclose(d_u[:, :6], torch.full_like(d_u[:, :6], 0.01), atol=1e-12)
     assert torch.allclose(d_v[:, :6], torch.full_like(d_v[:, :6], -0.02), atol=1e-12)
 
@@ -210,8 +216,10 @@ def test_scale_invariance_with_the_default_thickness(scene_cache):
 
 
 def test_texture_framing_reads_the_frame_beyond_the_image():
-    # the surface texture's extra channels keep the framing semantics of channel 0
+    # the interpolated image reads far negative in its frame (no surface); the surface texture is
+    # framed alike, with 1/z = 0 (a point at infinity) and no gradient there
     z = torch.full((1, 1, 4, 4), 2.0)
     tex = build_texture(z, z > 0, "bilinear_inv", surface=True)
-    assert isinstance(tex, Texture) and tex.image.shape == (1, 4, 6, 6)
+    assert isinstance(tex, Texture) and tex.image.shape == (1, 1, 6, 6) and tex.surface.shape == (1, 3, 6, 6)
     assert float(tex.image[0, 0, 0, 0]) < 0 and float(tex.image[0, 0, 1, 1]) == pytest.approx(0.5)
+    assert float(tex.surface[:, :, 0].abs().max()) == 0.0 and float(tex.surface[0, 0, 1, 1]) == pytest.approx(0.5)

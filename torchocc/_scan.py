@@ -66,15 +66,14 @@ class ScanOptions:
 
 
 class Texture(NamedTuple):
-    """A depth layer as the scan reads it: ``(B,C,H+2,W+2)``, framed by one texel on every side.
-
-    Channel 0 is what the estimator interpolates (``1/z``, or ``z``); with ``C = 2``, channel 1
-    holds its reciprocal, so that a read can tell whether it blended different depths (see
-    :func:`blended`)."""
+    """A depth layer as the scan reads it, framed by one texel on every side: ``image (B,1,H+2,W+2)``,
+    what the estimator interpolates (``1/z``, or ``z``), and optionally ``surface (B,3,H+2,W+2)``,
+    read at the nearest texel: ``1/z`` and its screen gradient (see :func:`build_texture`)."""
 
     image: torch.Tensor
     height: int  # H + 2
     width: int  # W + 2
+    surface: Optional[torch.Tensor] = None
 
 
 def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool = False) -> Texture:
@@ -87,10 +86,11 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     never hit. A quad corner of exactly zero weight is not read, so a sample on the edge of a
     surface next to the background counts.
 
-    ``surface``: three more channels for the bitmask's surface tests: the reciprocal of channel 0
-    (:func:`blended` reads) and the screen gradient of ``1/z`` (``d/du``, ``d/dv`` per pixel; the
-    one-sided difference of smaller magnitude, so it is the gradient of the surface on one side of
-    a depth edge, never across it; 0 where the texel has no surface neighbour).
+    ``surface``: also the bitmask's surface texture, ``1/z`` and its screen gradient (``d/du``,
+    ``d/dv`` per pixel; the one-sided difference of smaller magnitude, so that it is the gradient of
+    the texel's own surface on one side of a depth edge, never across it; 0 where the texel has no
+    surface neighbour). On a plane ``1/z`` is affine in screen space, so the nearest texel and its
+    gradient predict a bilinear read exactly, and a read that mixes two surfaces does not match.
     """
     _, _, h, w = z.shape
     z_safe = torch.where(valid, z, torch.ones_like(z))
@@ -100,12 +100,12 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     far_below = (-1e8 * largest).clamp_min(-torch.finfo(z.dtype).max / 64)
     framed_valid = torch.nn.functional.pad(valid.to(value.dtype), (1, 1, 1, 1), value=0.0) > 0.5
     framed = torch.where(framed_valid, torch.nn.functional.pad(value, (1, 1, 1, 1), value=0.0), far_below)
+    planes = None
     if surface:
-        other = torch.where(valid, z_safe if mode != "bilinear" else 1.0 / z_safe, torch.zeros_like(z))
         iz = torch.where(valid, 1.0 / z_safe, torch.zeros_like(z))
-        extra = [other, _surface_gradient(iz, valid, 3), _surface_gradient(iz, valid, 2)]
-        framed = torch.cat([framed] + [torch.nn.functional.pad(e, (1, 1, 1, 1), value=0.0) for e in extra], dim=1)
-    return Texture(framed.contiguous(), h + 2, w + 2)
+        planes = torch.cat([iz, _surface_gradient(iz, valid, 3), _surface_gradient(iz, valid, 2)], dim=1)
+        planes = torch.nn.functional.pad(planes, (1, 1, 1, 1), value=0.0).contiguous()
+    return Texture(framed.contiguous(), h + 2, w + 2, planes)
 
 
 def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
@@ -126,12 +126,11 @@ def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.
     return torch.where(best.abs() < torch.finfo(iz.dtype).max / 2, best, torch.zeros_like(best))
 
 
-# A read whose bilinear(v) * bilinear(1/v) exceeds 1 by more than this blended texels whose depths
-# differ by about 9% or more (a quad across a depth edge): for two texels of ratio r mixed half and
-# half the excess is (r - 1)^2 / (4 r), 2e-3 at r = 1.093 (docs/bitmask.md, "Surfaces and depth edges").
-BLEND_LIMIT = 2e-3
-# Consecutive samples lie on one surface where the surface's slope predicts the next one's 1/z to
+# A bilinear read mixes two surfaces (a quad across a depth edge) where its 1/z is off the nearest
+# texel's plane by more than this fraction (docs/bitmask.md, "Surfaces and depth edges"); and
+# consecutive samples lie on one surface where the surface's slope predicts the next one's 1/z to
 # within this fraction (docs/bitmask.md, "Joining samples of one surface").
+BLEND_LIMIT = 0.03
 SURFACE_LIMIT = 0.02
 
 
@@ -341,6 +340,27 @@ def read_texture(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Opt
     return values[0] if channels == 1 else values
 
 
+def read_surface(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Optional[torch.Tensor], flat_reads: bool):
+    """The nearest texel's ``1/z`` and gradient at the read positions, and the offsets (pixels)
+    from that texel's centre to them: ``(iz, d_u, d_v, off_u, off_v)``."""
+    planes = Texture(texture.surface, texture.height, texture.width)
+    iz, d_u, d_v = read_texture(planes, gx, gy, grid, True, flat_reads)
+    x = (gx + 1.0) * ((texture.width - 1) / 2)
+    y = (gy + 1.0) * ((texture.height - 1) / 2)
+    return iz, d_u, d_v, x - torch.round(x), y - torch.round(y)
+
+
+def blended_read(texture: Texture, iz_read: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor,
+                 grid: Optional[torch.Tensor], flat_reads: bool):
+    """Whether a read's ``1/z`` mixes two surfaces: it is off the plane of the nearest texel (its
+    ``1/z`` extended by its gradient to the read position) by more than ``BLEND_LIMIT`` of itself.
+    Exact on any plane however steep, since ``1/z`` is affine on screen there. Returns
+    ``(blended, d_u, d_v)``, the gradient being that of the surface under the read."""
+    iz_near, d_u, d_v, off_u, off_v = read_surface(texture, gx, gy, grid, flat_reads)
+    predicted = torch.addcmul(torch.addcmul(iz_near, d_u, off_u), d_v, off_v)
+    return (iz_read - predicted).abs() > BLEND_LIMIT * iz_read.abs(), d_u, d_v
+
+
 def _grid_base(texture: Texture, rows: int, w: int, r0: int, dtype, device):
     """``grid_sample`` coordinates of the chunk's pixels, ``(1,1,1,R,W)`` each:
     image texel ``(i, j)`` is framed texel ``(i + 1, j + 1)``."""
@@ -362,6 +382,7 @@ class Samples(NamedTuple):
     cos_num: torch.Tensor  # iz (S-P)·V
     across: torch.Tensor  # iz² |S-P|² - cos_num²
     cosine: torch.Tensor  # cos of the angle between V and S - P
+    inv_dist: torch.Tensor  # 1 / (iz |S-P|)
     weight: torch.Tensor  # distance falloff in [0,1] (0 for a miss or beyond the radius)
     blended: Optional[torch.Tensor]  # the read mixed texels across a depth edge (surface textures)
     iz_slope: Optional[torch.Tensor]  # d(iz)/dt of the surface under the sample, along the slice
@@ -376,9 +397,9 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, r0
     nearest = opts.depth_sampling == "nearest"
     value = read_texture(texture, gx, gy, grid, nearest, opts.flat_reads)
     blend = iz_slope = None
-    if isinstance(value, tuple):
-        value, reciprocal, d_u, d_v = value
-        blend = value * reciprocal > 1.0 + BLEND_LIMIT
+    if texture.surface is not None:
+        iz_read = value if opts.depth_sampling != "bilinear" else 1.0 / torch.where(value > 0, value, torch.ones_like(value))
+        blend, d_u, d_v = blended_read(texture, iz_read, gx, gy, grid, opts.flat_reads)
         iz_slope = _along_slice(d_u, d_v, frame, texture)
     hit = value > 0  # a quad touching the background or the frame reads negative
     if opts.depth_sampling == "bilinear":
@@ -403,7 +424,8 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, r0
     dist2 = torch.addcmul(across, cos_num, cos_num)  # iz² |S-P|²
     inv_dist = torch.rsqrt(dist2)
     cosine = cos_num * inv_dist
-    return Samples(t, iz, hit, cos_num, across, cosine, falloff_weight(dist2 * inv_dist, iz, hit, opts), blend, iz_slope)
+    return Samples(t, iz, hit, cos_num, across, cosine, inv_dist, falloff_weight(dist2 * inv_dist, iz, hit, opts), blend,
+                   iz_slope)
 
 
 def _along_slice(d_u: torch.Tensor, d_v: torch.Tensor, frame: SliceFrame, texture: Texture) -> torch.Tensor:
@@ -504,10 +526,12 @@ class BitmaskState(NamedTuple):
     t: Optional[torch.Tensor]
 
 
-def _line_cosine(frame: SliceFrame, t: torch.Tensor, iz: torch.Tensor) -> torch.Tensor:
-    """Cosine to ``V`` of the point at screen distance ``t`` along the slice with inverse depth ``iz``."""
-    cos_num = torch.addcmul(torch.addcmul(frame.neg_ray_len, t, frame.slope), iz, frame.point_len)
-    return cos_num * torch.rsqrt(torch.addcmul((t * t) * frame.across2, cos_num, cos_num))
+def _cosine_rate(frame: SliceFrame, t: torch.Tensor, cos_num: torch.Tensor, inv_dist: torch.Tensor) -> torch.Tensor:
+    """``d cos / dt`` of the point at screen distance ``t`` along the slice at constant inverse depth:
+    with ``c = n / D``, ``n = cos_num`` linear in ``t`` (slope ``s``) and ``D² = n² + t² a``
+    (``a = across2``), ``dc/dt = t a (s t - n) / D³``."""
+    inv3 = inv_dist * inv_dist * inv_dist
+    return t * frame.across2 * torch.addcmul(-cos_num, frame.slope, t) * inv3
 
 
 def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Tensor], state: BitmaskState,
@@ -523,8 +547,8 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
     A slab whose back reaches the tangent plane occludes everything from its front down, exactly as
     in the horizon model: it lowers the running horizon (held as the horizon model's lift
     ``weight (c_f - low)``, so there is no quantisation, and an infinitely thick scene gives the
-    horizon model). A thinner slab stands for the screen interval ``span = (t_lo, t_hi)`` between
-    the midpoints to its neighbouring steps (its footprint: a thin object hit by one sample in
+    horizon model). A thinner slab stands for the screen interval ``span = (below, above)`` pixels
+    around it, to the midpoints to its neighbouring steps (its footprint: a thin object hit by one sample in
     ``k`` spans about ``k`` times the object, so the occluded measure is right on average instead
     of shrinking with the sample spacing); it sets the sectors that the footprint's front-to-back
     parallelogram covers: sector ``k`` spans ``u`` in ``[k/N, (k+1)/N]`` of the side's
@@ -538,7 +562,8 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
     weight = samples.weight * solid
     iz_back = back_inverse_depth(samples.iz, back, opts)
     cos_num_back = samples.cos_num + (iz_back - samples.iz) * frame.point_len
-    cos_back = cos_num_back * torch.rsqrt(samples.across + cos_num_back * cos_num_back)
+    inv_back = torch.rsqrt(samples.across + cos_num_back * cos_num_back)
+    cos_back = cos_num_back * inv_back
     # One surface: this and the previous front lie within object_thickness of each other in depth,
     # or the surface's own slope carries one onto the other (1/z is affine in screen space on a
     # plane, so this joins a plane seen at any angle and never a depth edge); the surface between
@@ -557,11 +582,14 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
     back_c = torch.where(joined, torch.minimum(cos_back, state.front), cos_back)
     reaches = back_c <= low
     lift = weight * (torch.maximum(samples.cosine, low) - low) * reaches
-    # the thin slab over its footprint: the extreme cosines of the parallelogram's corners
-    t_lo, t_hi = span
+    # the thin slab over its footprint [t - below, t + above]: the cosine along a line of constant
+    # depth is monotone in t, so its extremes are at the ends, here to first order
+    below, above = span
     front = torch.where(joined, torch.maximum(samples.cosine, state.front), samples.cosine)
-    front = torch.maximum(front, torch.maximum(_line_cosine(frame, t_lo, samples.iz), _line_cosine(frame, t_hi, samples.iz)))
-    back_c = torch.minimum(back_c, torch.minimum(_line_cosine(frame, t_lo, iz_back), _line_cosine(frame, t_hi, iz_back)))
+    rate = _cosine_rate(frame, samples.t, samples.cos_num, samples.inv_dist)
+    front = front + torch.maximum(rate * above, -rate * below)
+    rate = _cosine_rate(frame, samples.t, cos_num_back, inv_back)
+    back_c = torch.minimum(back_c, cos_back + torch.minimum(rate * above, -rate * below))
     front = torch.maximum(front, low)
     back_c = torch.minimum(torch.maximum(back_c, low), front)
     front = back_c + weight * (front - back_c)
@@ -584,11 +612,11 @@ def bitmask_start(frame: SliceFrame, texture: Texture, r0: int, opts: ScanOption
     tangent plane, as the heightfield does (contact occlusion)."""
     iz_pixel = (-frame.neg_ray_len / frame.point_len).expand_as(frame.low)  # 1/z
     slope = t = None
-    if texture.image.shape[1] > 1:  # the surface channels, read at the pixel's own texel
+    if texture.surface is not None:  # the pixel's own gradient, at its texel
         zero = torch.zeros((), dtype=iz_pixel.dtype, device=iz_pixel.device)
         rows, w = frame.reach.shape[-2:]
         gx0, gy0 = _grid_base(texture, rows, w, r0, zero.dtype, zero.device)
-        _, _, d_u, d_v = read_texture(texture, *sample_grid(gx0, gy0, zero, frame, opts.flat_reads), False, opts.flat_reads)
+        _, d_u, d_v, _, _ = read_surface(texture, *sample_grid(gx0, gy0, zero, frame, opts.flat_reads), opts.flat_reads)
         slope, t = _along_slice(d_u, d_v, frame, texture), torch.zeros_like(frame.low)
     return BitmaskState(torch.zeros_like(frame.low), torch.zeros(frame.low.shape, dtype=torch.int64, device=frame.low.device),
                         frame.low, iz_pixel, slope, t)
@@ -838,11 +866,10 @@ def scan_rows(texture: Texture, back: Optional[Texture], frame: SliceFrame, step
         samples = sample_cosines(frame, texture, t, fxy, r0, opts)
         if opts.occlusion == "bitmask":
             back_iz = _read_back(back, frame, t, r0, opts) if back is not None else None
-            # the sample's footprint: from the midpoint to the previous step (at least one pixel
-            # out, never back over the pixel itself) to the midpoint to the next
-            t_lo = torch.minimum(sample_distance(frame, step_noise, j - 0.5, opts), t)
-            t_lo = torch.maximum(t_lo, torch.minimum(t, torch.ones_like(t)))
-            span = (t_lo, sample_distance(frame, step_noise, j + 0.5, opts))
+            # the sample's footprint: from the midpoint to the previous step (never back over the
+            # pixel itself) to the midpoint to the next
+            below = (t - sample_distance(frame, step_noise, j - 0.5, opts)).clamp(0.0, None).minimum(t - 1.0).clamp_min(0.0)
+            span = (below, sample_distance(frame, step_noise, j + 0.5, opts) - t)
             state = reduce_bitmask(samples, frame, back_iz, state, span, opts)
         elif opts.thickness > 0:
             state, prev_t = reduce_horizon_thickness(samples, frame, state, prev_t, opts)
