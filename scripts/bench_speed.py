@@ -1,14 +1,24 @@
-"""GTAO throughput, against a bare-gather floor measured in the same process, and peak memory.
+"""GTAO throughput against gather floors measured in the same process, compile time, and memory.
 
-    python scripts/bench_speed.py --compile --out docs/results  # ~5 min on 2 cores
+    python scripts/bench_speed.py --out docs/results            # ~10 min on 2 cores
     python scripts/bench_speed.py --quick --out /tmp/bench       # smoke run
+    python scripts/bench_speed.py --device cuda --out docs/results/cuda   # on a GPU
     python scripts/bench_speed.py --profile --sizes 1920x1080    # where the time goes, by operator
 
 Throughput is in depth samples per second: B*H*W*slices*steps*2 (each sample is one depth read,
-bilinear in 1/z). The floor does the same number of reads with the same access pattern (each
-slice direction and step offset of the "high" preset, the index arithmetic included) and
-nothing else. Timing: torch.utils.benchmark (median of blocked_autorange). Peak memory: the
-resident-set growth of a fresh subprocess running one call (CPU), for two step counts.
+bilinear in 1/z). Rows, for the "high" preset (4 slices x 8 steps):
+
+* ``gtao`` eager, and ``gtao`` with ``compile=True`` (the fast path: the chunk setup and the scan
+  through torch.compile, dynamic shapes), for the horizon and the bitmask model;
+* two floors of the same sample count: ``floor`` does the same reads along each slice direction
+  and step offset (the index arithmetic included) and nothing else; ``sequential gather`` reads
+  that many values at consecutive addresses (the memory system's best case). Both eager and
+  compiled, in the same process.
+
+The first compile=True call runs in a fresh inductor cache (a cold compile); a second resolution
+is then timed from its first call, and the number of compiled graphs is checked not to grow.
+Timing: torch.utils.benchmark (median of blocked_autorange). Peak memory: the resident-set
+growth of a fresh subprocess running one call (CPU), or the caching allocator's peak (CUDA).
 Writes bench_speed.json and bench_speed.md.
 """
 
@@ -30,22 +40,14 @@ import torch
 import torch.utils.benchmark as tb
 
 import torchocc
+from torchocc.evaluation import synthetic_inputs
 from torchocc.gtao import CHUNK_SAMPLES, PRESETS
 
 
 def scene_inputs(width: int, height: int, batch: int, dtype, device: str = "cpu"):
     """A plane with boxes in front (analytic, no renderer needed), ``batch`` copies, on ``device``."""
-    k = torchocc.camera.intrinsics_from_fov(math.radians(60), width, height)
-    rays = torchocc.camera.pixel_rays(k[None], height, width)
-    depth = 3.0 / (0.3 * rays[:, 1:2] + 1.0).clamp_min(0.05)
-    u = torch.arange(width).view(1, 1, 1, width)
-    v = torch.arange(height).view(1, 1, height, 1)
-    boxes = ((u // (width // 8)) % 2 == 0) & ((v // (height // 6)) % 2 == 0)
-    depth = torch.where(boxes, depth * 0.8, depth)
-    normal = torchocc.camera.normals_from_depth(depth, k[None])
-    depth = depth.expand(batch, 1, height, width).to(device=device, dtype=dtype).contiguous()
-    normal = normal.expand(batch, 3, height, width).to(device=device, dtype=dtype).contiguous()
-    return depth, normal, k.to(device=device, dtype=dtype)
+    depth, normal, k, _ = synthetic_inputs(width, height, batch, dtype, device)
+    return depth, normal, k
 
 
 def gather_floor(depth: torch.Tensor, slices: int, steps: int) -> torch.Tensor:
@@ -65,6 +67,13 @@ def gather_floor(depth: torch.Tensor, slices: int, steps: int) -> torch.Tensor:
     return acc  # returned, so a compiler cannot drop the reads
 
 
+def sequential_gather(depth: torch.Tensor, count: int) -> torch.Tensor:
+    """``count`` reads of the depth at consecutive addresses (wrapping), gathered and summed."""
+    flat = depth.reshape(-1)
+    idx = torch.arange(count, device=depth.device) % flat.numel()
+    return flat[idx].sum()
+
+
 def time_it(fn, min_run_time: float) -> dict:
     m = tb.Timer(stmt="fn()", globals={"fn": fn}).blocked_autorange(min_run_time=min_run_time)
     return {"median_s": m.median, "iqr_s": m.iqr, "runs": len(m.times)}
@@ -78,25 +87,33 @@ def _status_kb(field: str) -> int:
     raise RuntimeError(f"{field} not in /proc/self/status")
 
 
-def memory_probe(width: int, height: int, slices: int, steps: int, chunk: int, device: str = "cpu") -> None:
+def memory_probe(width: int, height: int, slices: int, steps: int, chunk: int, occlusion: str, compiled: bool,
+                 device: str = "cpu") -> None:
     """Peak memory growth of one GTAO call. CPU: the resident-set high-water mark, reset (Linux
-    /proc/self/clear_refs) after the inputs exist, so only the call's own allocations count.
-    CUDA: the caching allocator's peak above what was allocated before the call."""
-    depth, normal, k = scene_inputs(width, height, 1, torch.float32, device)
+    /proc/self/clear_refs) after the inputs exist (and, compiled, after a first call that
+    compiles), so only the call's own allocations count. CUDA: the caching allocator's peak above
+    what was allocated before the call."""
+    depth, normal, k, _ = synthetic_inputs(width, height, 1, torch.float32, device)
     torch.set_grad_enabled(False)
-    torchocc.gtao(depth[..., :8, :8], normal[..., :8, :8], k)  # warm up allocator and libraries
+
+    def call():
+        torchocc.gtao(depth, normal, k, slices=slices, steps=steps, chunk_samples=chunk, occlusion=occlusion, compile=compiled)
+
+    torchocc.gtao(depth[..., :8, :8], normal[..., :8, :8], k, occlusion=occlusion, compile=compiled)  # warm up
+    if compiled:
+        call()
     if device.startswith("cuda"):
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
         before = torch.cuda.memory_allocated()
-        torchocc.gtao(depth, normal, k, slices=slices, steps=steps, chunk_samples=chunk)
+        call()
         torch.cuda.synchronize()
         print(json.dumps({"peak_extra_mb": (torch.cuda.max_memory_allocated() - before) / 2**20}))
         return
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # reset VmHWM to the current RSS
     before = _status_kb("VmRSS")
-    torchocc.gtao(depth, normal, k, slices=slices, steps=steps, chunk_samples=chunk)
+    call()
     peak = _status_kb("VmHWM")
     print(json.dumps({"peak_extra_mb": (peak - before) / 1024.0}))
 
@@ -106,25 +123,24 @@ def main() -> None:
     parser.add_argument("--out", default="docs/results")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--device", default="cpu", help="e.g. cuda: inputs, timing and peak memory on that device")
-    parser.add_argument("--sizes", default=None, help="comma-separated WxH list (default 640x480,1920x1080,3840x2160); "
-                        "--compile times the first one, e.g. --device cuda --sizes 1920x1080 --compile")
-    parser.add_argument("--compile", action="store_true",
-                        help="also time torch.compile(fullgraph=True) at the first size (cold compile ~36 s at 640x480 "
-                             "on 2 cores: the loop over blocks of rows unrolls)")
+    parser.add_argument("--sizes", default=None, help="comma-separated WxH list (default 1920x1080,640x480,3840x2160; "
+                        "the first is where the compile time and the bitmask are measured)")
+    parser.add_argument("--no-compile", action="store_true", help="skip the compile=True rows")
     parser.add_argument("--profile", action="store_true",
                         help="print torch.profiler's top operators of one 'high' call at the first size, and exit")
     parser.add_argument("--memory-only", action="store_true", help="rerun only the memory probes, keeping the timings in --out")
-    parser.add_argument("--memory-probe", nargs=5, type=int, metavar=("W", "H", "SLICES", "STEPS", "CHUNK"), help=argparse.SUPPRESS)
+    parser.add_argument("--memory-probe", nargs=7, metavar=("W", "H", "SLICES", "STEPS", "CHUNK", "OCCLUSION", "COMPILE"),
+                        help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.memory_probe:
-        memory_probe(*args.memory_probe, device=args.device)
+        w, h, sl, st, chunk, occlusion, compiled = args.memory_probe
+        memory_probe(int(w), int(h), int(sl), int(st), int(chunk), occlusion, compiled == "1", device=args.device)
         return
     torch.set_grad_enabled(False)
-    if args.compile:
-        # a fresh inductor cache, so the recorded compile time is a cold compile's
-        os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="torchocc-inductor-")
+    # a fresh inductor cache, so the recorded compile time is a cold compile's
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="torchocc-inductor-")
     high = PRESETS["high"]
-    sizes = [(640, 480), (1920, 1080), (3840, 2160)] if not args.quick else [(64, 48), (128, 96)]
+    sizes = [(1920, 1080), (640, 480), (3840, 2160)] if not args.quick else [(128, 96), (64, 48)]
     if args.sizes:
         sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     if args.profile:
@@ -137,63 +153,120 @@ def main() -> None:
         write(report, args.out)
         return
     min_time = 1.0 if not args.quick else 0.1
-    rows = []
+    compiled = not args.no_compile
+    rows, compile_info = [], {}
 
     def record(label, width, height, batch, dtype, mode, fn, samples):
         t = time_it(fn, min_time)
         row = {"label": label, "size": f"{width}x{height}", "batch": batch, "dtype": str(dtype).replace("torch.", ""),
                "mode": mode, **t, "samples_per_s": samples / t["median_s"]}
         rows.append(row)
-        print(f"{label:10s} {width}x{height} b{batch} {row['dtype']:8s} {mode:8s} {t['median_s'] * 1000:9.1f} ms "
+        print(f"{label:18s} {width}x{height} b{batch} {row['dtype']:8s} {mode:8s} {t['median_s'] * 1000:9.1f} ms "
               f"{row['samples_per_s'] / 1e6:8.1f} Msamples/s", flush=True)
         return row
 
-    for width, height in sizes:
+    def graphs() -> int:
+        import torch._dynamo
+
+        return int(torch._dynamo.utils.counters["stats"]["unique_graphs"])
+
+    for index, (width, height) in enumerate(sizes):
         big = width * height > 1920 * 1080
         combos = [(1, torch.float32)] if big else [(1, torch.float32), (1, torch.float16), (4, torch.float32)]
         for batch, dtype in combos:
-            depth, normal, k = scene_inputs(width, height, batch, dtype, args.device)
+            depth, normal, k, back = synthetic_inputs(width, height, batch, dtype, args.device)
             samples = batch * width * height * high["slices"] * high["steps"] * 2
-            module = torchocc.GTAO.preset("high")
+            first = index == 0 and batch == 1 and dtype == torch.float32
             floor = record("floor", width, height, batch, dtype, "eager", lambda: gather_floor(depth, high["slices"], high["steps"]), samples)
-            eager = record("gtao", width, height, batch, dtype, "eager", lambda: module(depth, normal, k), samples)
+            sequential = record("sequential gather", width, height, batch, dtype, "eager", lambda: sequential_gather(depth, samples), samples)
+            eager = record("gtao", width, height, batch, dtype, "eager",
+                           lambda: torchocc.gtao(depth, normal, k, **high), samples)
             eager["fraction_of_floor"] = eager["samples_per_s"] / floor["samples_per_s"]
-            if args.compile and (width, height) == sizes[0] and batch == 1 and dtype == torch.float32:
-                compiled_fn = torch.compile(module, fullgraph=True, dynamic=False)
-                compiled_floor = torch.compile(gather_floor, fullgraph=True, dynamic=False)
+            eager["fraction_of_sequential"] = eager["samples_per_s"] / sequential["samples_per_s"]
+            if compiled and batch == 1 and dtype == torch.float32:
+                before = graphs()
                 start = time.perf_counter()
-                compiled_fn(depth, normal, k)
-                compile_s = time.perf_counter() - start
-                compiled_floor(depth, high["slices"], high["steps"])
-                cfloor = record("floor", width, height, batch, dtype, "compiled",
-                                lambda: compiled_floor(depth, high["slices"], high["steps"]), samples)
-                comp = record("gtao", width, height, batch, dtype, "compiled", lambda: compiled_fn(depth, normal, k), samples)
-                comp["fraction_of_floor"] = comp["samples_per_s"] / cfloor["samples_per_s"]
-                comp["fraction_of_eager_floor"] = comp["samples_per_s"] / floor["samples_per_s"]
-                comp["compile_s"] = compile_s
-                print(f"compiling took {compile_s:.1f} s", flush=True)
+                torchocc.gtao(depth, normal, k, compile=True, **high)
+                first_call_s = time.perf_counter() - start
+                if index == 0:
+                    compile_info["cold_compile_s"] = first_call_s
+                    compile_info["graphs_after_first_size"] = graphs()
+                else:
+                    compile_info.setdefault("first_call_s_other_sizes", {})[f"{width}x{height}"] = first_call_s
+                    compile_info.setdefault("new_graphs_other_sizes", {})[f"{width}x{height}"] = graphs() - before
+                print(f"compile=True first call at {width}x{height}: {first_call_s:.1f} s", flush=True)
+                fast = record("gtao", width, height, batch, dtype, "compile=True",
+                              lambda: torchocc.gtao(depth, normal, k, compile=True, **high), samples)
+                if first:
+                    cfloor_fn = torch.compile(gather_floor, fullgraph=True, dynamic=False)
+                    cseq_fn = torch.compile(sequential_gather, fullgraph=True, dynamic=False)
+                    cfloor_fn(depth, high["slices"], high["steps"])
+                    cseq_fn(depth, samples)
+                    cfloor = record("floor", width, height, batch, dtype, "compiled",
+                                    lambda: cfloor_fn(depth, high["slices"], high["steps"]), samples)
+                    cseq = record("sequential gather", width, height, batch, dtype, "compiled", lambda: cseq_fn(depth, samples), samples)
+                    fast["fraction_of_floor"] = fast["samples_per_s"] / cfloor["samples_per_s"]
+                    fast["fraction_of_sequential"] = fast["samples_per_s"] / cseq["samples_per_s"]
+                    fast["speedup_over_eager"] = eager["median_s"] / fast["median_s"]
+            if first:
+                paper_rows(record, width, height, args.device, compiled)
+                for label, opts in (("gtao bitmask", dict(occlusion="bitmask")),
+                                    ("gtao bitmask+layer", dict(occlusion="bitmask", back_depth=back))):
+                    record(label, width, height, batch, dtype, "eager", lambda: torchocc.gtao(depth, normal, k, **high, **opts), samples)
+                    if compiled:
+                        torchocc.gtao(depth, normal, k, compile=True, **high, **opts)
+                        record(label, width, height, batch, dtype, "compile=True",
+                               lambda: torchocc.gtao(depth, normal, k, compile=True, **high, **opts), samples)
 
-    # cost against slices x steps (640x480 or the smallest size)
-    width, height = sizes[0]
-    depth, normal, k = scene_inputs(width, height, 1, torch.float32, args.device)
+    # cost against slices x steps (640x480 or the second size)
+    width, height = sizes[1] if len(sizes) > 1 else sizes[0]
+    depth, normal, k, _ = synthetic_inputs(width, height, 1, torch.float32, args.device)
     scaling = []
     for slices, steps in ((1, 4), (2, 4), (4, 4), (4, 8), (4, 16)):
         t = time_it(lambda: torchocc.gtao(depth, normal, k, slices=slices, steps=steps), min_time)
-        scaling.append({"slices": slices, "steps": steps, "median_s": t["median_s"]})
+        scaling.append({"slices": slices, "steps": steps, "median_s": t["median_s"], "size": f"{width}x{height}"})
         print(f"scaling {slices}x{steps}: {t['median_s'] * 1000:.1f} ms", flush=True)
 
-    memory = memory_rows(sizes, args.device)
+    memory = memory_rows(sizes, args.device, compiled)
 
     report = {
-        "command": "python scripts/bench_speed.py " + ("--quick " if args.quick else "") + ("--compile " if args.compile else "")
+        "command": "python scripts/bench_speed.py " + ("--quick " if args.quick else "") + ("--no-compile " if args.no_compile else "")
                    + (f"--device {args.device} " if args.device != "cpu" else "") + (f"--sizes {args.sizes} " if args.sizes else "")
                    + f"--out {args.out}",
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
                     "torch": torch.__version__,
                     "device": args.device + (f" ({torch.cuda.get_device_name()})" if args.device.startswith("cuda") else "")},
-        "preset": "high", "rows": rows, "scaling": scaling, "memory": memory,
+        "preset": "high", "rows": rows, "compile": compile_info, "scaling": scaling, "memory": memory,
     }
     write(report, args.out)
+
+
+def paper_rows(record, width: int, height: int, device: str, compiled: bool) -> None:
+    """The paper's production path at ``width x height``: its GTAO pass (1 slice x 6 steps per
+    side with the paper's noise, at half resolution), and the whole pipeline (half resolution,
+    4x4 filter, temporal reprojection, upsample), eager and with compile=True (GTAO compiled)."""
+    from torchocc import GBuffer, OcclusionPipeline, PipelineConfig
+
+    paper = PRESETS["paper"]
+    half = synthetic_inputs(width // 2, height // 2, 1, torch.float32, device)
+    samples = (width // 2) * (height // 2) * paper["slices"] * paper["steps"] * 2
+    for mode in ("eager", "compile=True") if compiled else ("eager",):
+        fn = lambda: torchocc.gtao(*half[:3], compile=mode != "eager", **paper)  # noqa: E731
+        fn()
+        record("paper gtao (1/2 res)", width, height, 1, torch.float32, mode, fn, samples)
+    try:
+        import kornia  # noqa: F401  (the temporal stage reprojects with kornia)
+    except ImportError:
+        print("kornia not installed: the paper pipeline is not timed", flush=True)
+        return
+    depth, normal, k, _ = synthetic_inputs(width, height, 1, torch.float32, device)
+    pose = torch.eye(4, device=device).unsqueeze(0)
+    gbuffer = GBuffer(depth=depth, normal=normal, intrinsics=k, world_from_view=pose)
+    for mode in ("eager", "compile=True") if compiled else ("eager",):
+        cfg = PipelineConfig.paper(gtao=dict(paper, compile=mode != "eager"), outputs=("visibility",))
+        pipe = OcclusionPipeline(cfg)
+        pipe(gbuffer)
+        record("paper pipeline", width, height, 1, torch.float32, mode, lambda: pipe(gbuffer), samples)
 
 
 def profile(size, device: str) -> None:
@@ -209,20 +282,23 @@ def profile(size, device: str) -> None:
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20))
 
 
-def memory_rows(sizes, device: str = "cpu") -> list:
-    """Peak memory of the "high" preset's 4 slices at 8 and 32 steps, in the default blocks; the
-    whole image at once (chunk_samples=0) only at the smallest size, for contrast (at 4K it would
-    need tens of GB)."""
+def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:
+    """Peak memory of the "high" preset's 4 slices at 8 and 32 steps, in the default blocks, at the
+    largest size, for each model and mode; the whole image at once (chunk_samples=0) at the
+    smallest size, for contrast (at 4K it would need tens of GB)."""
     rows = []
-    for width, height in sizes:
-        for steps in (8, 32):
-            for chunk in (CHUNK_SAMPLES, 0) if (width, height) == sizes[0] else (CHUNK_SAMPLES,):
-                out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), "4", str(steps), str(chunk),
-                                      "--device", device],
-                                     capture_output=True, text=True, check=True)
-                mb = json.loads(out.stdout.strip().splitlines()[-1])["peak_extra_mb"]
-                rows.append({"size": f"{width}x{height}", "slices": 4, "steps": steps, "chunk_samples": chunk, "peak_extra_mb": mb})
-                print(f"memory {width}x{height} 4x{steps} chunk {chunk}: {mb:.0f} MB", flush=True)
+    largest = max(sizes, key=lambda s: s[0] * s[1])
+    smallest = min(sizes, key=lambda s: s[0] * s[1])
+    runs = [(largest, steps, CHUNK_SAMPLES, occlusion, mode) for steps in (8, 32) for occlusion in ("horizon", "bitmask")
+            for mode in ((0, 1) if compiled else (0,))]
+    runs += [(smallest, 8, 0, "horizon", 0), (smallest, 8, CHUNK_SAMPLES, "horizon", 0)]
+    for (width, height), steps, chunk, occlusion, mode in runs:
+        out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), "4", str(steps), str(chunk),
+                              occlusion, str(mode), "--device", device], capture_output=True, text=True, check=True)
+        mb = json.loads(out.stdout.strip().splitlines()[-1])["peak_extra_mb"]
+        rows.append({"size": f"{width}x{height}", "slices": 4, "steps": steps, "chunk_samples": chunk, "occlusion": occlusion,
+                     "mode": "compile=True" if mode else "eager", "peak_extra_mb": mb})
+        print(f"memory {width}x{height} 4x{steps} {occlusion} {'compiled' if mode else 'eager'} chunk {chunk}: {mb:.0f} MB", flush=True)
     return rows
 
 
@@ -240,21 +316,25 @@ def markdown(r: dict) -> str:
     lines = [f"Command: `{r['command']}`; machine {r['machine']['platform']}, {r['machine']['threads']} threads, "
              f"torch {r['machine']['torch']}, device {r['machine']['device']}; GTAO preset \"high\" (4 slices x 8 steps).", "",
              "| what | size | batch | dtype | mode | median | IQR | Msamples/s | fraction of floor (same mode) | "
-             "fraction of eager floor |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "fraction of sequential gather (same mode) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for row in r["rows"]:
         frac = f"{row['fraction_of_floor']:.3f}" if "fraction_of_floor" in row else ""
-        eager_frac = f"{row['fraction_of_eager_floor']:.3f}" if "fraction_of_eager_floor" in row else frac
+        seq = f"{row['fraction_of_sequential']:.3f}" if "fraction_of_sequential" in row else ""
         lines.append(f"| {row['label']} | {row['size']} | {row['batch']} | {row['dtype']} | {row['mode']} | "
                      f"{row['median_s'] * 1000:.1f} ms | {row['iqr_s'] * 1000:.1f} ms | {row['samples_per_s'] / 1e6:.1f} | "
-                     f"{frac} | {eager_frac} |")
-    lines += [f"\nCompiling (first call of torch.compile(fullgraph=True), empty inductor cache) at {row['size']}: "
-              f"{row['compile_s']:.0f} s."
-              for row in r["rows"] if "compile_s" in row]
-    lines += ["", "| slices x steps | median |", "|---|---|"]
-    lines += [f"| {s['slices']} x {s['steps']} | {s['median_s'] * 1000:.1f} ms |" for s in r["scaling"]]
-    lines += ["", "| size | slices x steps | rows in chunks | peak extra memory |", "|---|---|---|---|"]
-    lines += [f"| {m['size']} | {m['slices']} x {m['steps']} | {'blocks of ' + str(m['chunk_samples']) if m.get('chunk_samples') else 'whole image'} | "
-              f"{m['peak_extra_mb']:.0f} MB |" for m in r["memory"]]
+                     f"{frac} | {seq} |")
+    c = r.get("compile") or {}
+    if c:
+        lines += ["", f"compile=True: cold compile (first call, fresh inductor cache) {c['cold_compile_s']:.0f} s at "
+                  f"{r['rows'][0]['size']}; graphs compiled then: {c['graphs_after_first_size']}."]
+        for size, seconds in c.get("first_call_s_other_sizes", {}).items():
+            lines.append(f"First call at {size}: {seconds:.1f} s, new graphs: {c['new_graphs_other_sizes'][size]}.")
+    lines += ["", "| slices x steps | median (eager) |", "|---|---|"]
+    lines += [f"| {s['slices']} x {s['steps']} ({s.get('size', '')}) | {s['median_s'] * 1000:.1f} ms |" for s in r["scaling"]]
+    lines += ["", "| size | model | mode | slices x steps | rows in chunks | peak extra memory |", "|---|---|---|---|---|---|"]
+    lines += [f"| {m['size']} | {m.get('occlusion', 'horizon')} | {m.get('mode', 'eager')} | {m['slices']} x {m['steps']} | "
+              f"{'blocks of ' + str(m['chunk_samples']) if m.get('chunk_samples') else 'whole image'} | {m['peak_extra_mb']:.0f} MB |"
+              for m in r["memory"]]
     return "\n".join(lines) + "\n"
 
 

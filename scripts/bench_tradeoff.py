@@ -5,7 +5,8 @@
 
 On each built-in procedural scene (one frame, ``--size``, AO radius 1):
 
-* every GTAO preset, and pipeline configs over slices x steps x resolution factor x denoising
+* every GTAO preset, the bitmask model at "high" and "ultra" (with a constant thickness and with
+  the scene's second depth layer), and pipeline configs over slices x steps x resolution factor x denoising
   (none / the 4x4 spatial filter / spatial + temporal, the temporal ones after ``--frames``
   frames of a static camera, the steady state a still shot converges to);
 * Monte Carlo: Embree ray tracing of the real scene at 1, 2, 4 ... ``--mc-spp`` rays per pixel
@@ -18,8 +19,10 @@ Errors (MAE, RMSE, PSNR, bias over the comparison mask) against the mesh ground 
 heightfield reference: GTAO's exhaustive quadrature (32 slices, every pixel to the border,
 no radius heuristic or falloff), which agrees with the independent Monte Carlo marcher to MAE
 0.0045 (docs/results/gtao_report.md). Times per frame: ``torch.utils.benchmark`` (median and
-interquartile range of ``blocked_autorange``) for GTAO and the pipeline; one run each for
-Monte Carlo (its runs are long and their spread is small next to the differences measured).
+interquartile range of ``blocked_autorange``) for GTAO and the pipeline, with ``compile=True``
+(the fast path; ``--eager`` times eager mode instead, and the eager times are recorded beside
+them); one run each for Monte Carlo (its runs are long and their spread is small next to the
+differences measured).
 
 Headline: for each GTAO method, the Monte Carlo time that reaches the same mean MAE against
 the mesh ground truth (log-log interpolation between measured sample counts), divided by the
@@ -52,17 +55,26 @@ from torchocc.metrics import error_metrics
 from torchocc.reference import heightfield_ao, raytraced_ao
 
 RADIUS = 1.0
-PRESET_NAMES = ("low", "medium", "high", "ultra", "paper")
+# label -> (preset, extra options, pass the second depth layer)
+METHODS = {
+    "low": ("low", {}, False), "medium": ("medium", {}, False), "high": ("high", {}, False), "ultra": ("ultra", {}, False),
+    "paper": ("paper", {}, False),
+    "high bitmask": ("high", dict(occlusion="bitmask"), False),
+    "high bitmask + layer": ("high", dict(occlusion="bitmask"), True),
+    "ultra bitmask": ("ultra", dict(occlusion="bitmask"), False),
+    "ultra bitmask + layer": ("ultra", dict(occlusion="bitmask"), True),
+}
 
 
-def pipeline_configs() -> dict:
+def pipeline_configs(compiled: bool = False) -> dict:
     """slices x steps x resolution factor x denoising."""
     out = {}
     for slices, steps in ((1, 6), (2, 8), (4, 8)):
         for resolution in (1, 2):
             for denoise in ("none", "spatial", "spatial+temporal"):
                 noise = "none" if denoise == "none" else "paper"
-                cfg = PipelineConfig(gtao=dict(slices=slices, steps=steps, noise=noise, radius=RADIUS), resolution=resolution,
+                cfg = PipelineConfig(gtao=dict(slices=slices, steps=steps, noise=noise, radius=RADIUS, compile=compiled),
+                                     resolution=resolution,
                                      spatial=denoise != "none", temporal=denoise == "spatial+temporal", outputs=("visibility",))
                 out[f"{slices}x{steps} 1/{resolution} {denoise}"] = cfg
     return out
@@ -92,6 +104,9 @@ def summarise(per_scene: dict) -> dict:
             out[ref]["psnr"] = 10.0 * math.log10(1.0 / mse) if mse > 0 else math.inf
     times = [s["time"]["median_s"] for s in per_scene.values()]
     out["time_s"] = statistics.fmean(times)
+    eager = [s["time_eager"]["median_s"] for s in per_scene.values() if s.get("time_eager")]
+    if eager:
+        out["time_eager_s"] = statistics.fmean(eager)
     out["time_min_s"], out["time_max_s"] = min(times), max(times)
     out["time_iqr_s"] = statistics.fmean(s["time"].get("iqr_s", 0.0) for s in per_scene.values())
     return out
@@ -123,6 +138,7 @@ def main() -> None:
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: the procedural ones)")
     parser.add_argument("--tag", default="", help="suffix of the output files (e.g. _meshes for a run on --scenes mesh:...)")
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--eager", action="store_true", help="time GTAO and the pipeline in eager mode (default: compile=True)")
     parser.add_argument("--replot", action="store_true", help="rewrite the summaries, table and figure from --out's JSON")
     args = parser.parse_args()
     if args.replot:
@@ -160,19 +176,25 @@ def main() -> None:
 
     results = {"presets": {}, "pipeline": {}, "mc_embree": [], "mc_heightfield": []}
 
-    for preset in PRESET_NAMES:
-        module = torchocc.GTAO.preset(preset, radius=RADIUS)
+    compiled = not args.eager
+    for label, (preset, extra, layered) in METHODS.items():
+        module = torchocc.GTAO.preset(preset, radius=RADIUS, compile=compiled, **extra)
+        eager_module = torchocc.GTAO.preset(preset, radius=RADIUS, **extra)
         per_scene = {}
         for name in names:
             g = frames[name][0].gbuffer
-            est = module(g.depth, g.normal, g.intrinsics).visibility
-            per_scene[name] = {**errors(est, name), "time": timed(lambda: module(g.depth, g.normal, g.intrinsics), args.min_run_time)}
-        results["presets"][preset] = {"per_scene": per_scene, **summarise(per_scene),
-                                      "options": {k: v for k, v in PRESETS[preset].items()}}
-        print(f"preset {preset}: MAE {results['presets'][preset]['mesh']['mae']:.4f}, "
-              f"{results['presets'][preset]['time_s'] * 1000:.1f} ms", flush=True)
+            back = g.back_depth if layered else None
+            est = module(g.depth, g.normal, g.intrinsics, back_depth=back).visibility
+            per_scene[name] = {**errors(est, name),
+                               "time": timed(lambda: module(g.depth, g.normal, g.intrinsics, back_depth=back), args.min_run_time),
+                               "time_eager": timed(lambda: eager_module(g.depth, g.normal, g.intrinsics, back_depth=back),
+                                                   args.min_run_time) if compiled else None}
+        results["presets"][label] = {"per_scene": per_scene, **summarise(per_scene),
+                                     "options": {**PRESETS[preset], **extra, "second_layer": layered}}
+        print(f"preset {label}: MAE {results['presets'][label]['mesh']['mae']:.4f}, "
+              f"{results['presets'][label]['time_s'] * 1000:.1f} ms", flush=True)
 
-    for label, cfg in pipeline_configs().items():
+    for label, cfg in pipeline_configs(compiled).items():
         per_scene = {}
         for name in names:
             g = frames[name][0].gbuffer
@@ -211,7 +233,8 @@ def main() -> None:
     results["machine"] = {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
                           "torch": torch.__version__, "device": "cpu"}
     results["setup"] = {"size": args.size, "radius": RADIUS, "scenes": names, "ref_spp": args.ref_spp, "frames": args.frames,
-                        "command": "python scripts/bench_tradeoff.py " + ("--quick " if args.quick else "")
+                        "timing": "eager" if args.eager else "compile=True",
+                        "command": "python scripts/bench_tradeoff.py " + ("--quick " if args.quick else "") + ("--eager " if args.eager else "")
                                    + (f"--scenes {args.scenes} --tag {args.tag} " if args.tag else "")
                                    + (f"--hf-spp {args.hf_spp} " if args.hf_spp != 8 and not args.quick else "") + f"--out {args.out}"}
     write(results, args.out, args.tag)
@@ -244,14 +267,16 @@ def markdown(r: dict) -> str:
     lines = [f"Command: `{s['command']}`; {m['platform']}, {m['threads']} threads, torch {m['torch']}, CPU. "
              f"{len(s['scenes'])} scenes ({', '.join(s['scenes'])}) at {s['size']}, AO radius {s['radius']}; mesh ground truth: Embree "
              f"{s['ref_spp']} spp. Errors are means over the scenes; time is the mean over scenes of the median time per "
-             "frame (IQR: mean interquartile range of the timing runs).", "",
-             "| method | time per frame | IQR | MAE (mesh) | RMSE | PSNR | bias | MAE (heightfield) | "
-             "equal-error speedup vs Embree MC | vs depth-buffer MC |", "|---|---|---|---|---|---|---|---|---|---|"]
+             f"frame, GTAO timed {s.get('timing', 'eager')} (IQR: mean interquartile range of the timing runs; eager: the same "
+             "method in eager mode).", "",
+             "| method | time per frame | IQR | eager | MAE (mesh) | RMSE | PSNR | bias | MAE (heightfield) | "
+             "equal-error speedup vs Embree MC | vs depth-buffer MC |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for group in ("presets", "pipeline"):
         for label, x in r[group].items():
             h = r["headline"][label]
             name = f"preset {label}" if group == "presets" else label
-            lines.append(f"| {name} | {x['time_s'] * 1000:.1f} ms | {x['time_iqr_s'] * 1000:.1f} ms | {x['mesh']['mae']:.4f} | "
+            eager = f"{x['time_eager_s'] * 1000:.1f} ms" if "time_eager_s" in x else ""
+            lines.append(f"| {name} | {x['time_s'] * 1000:.1f} ms | {x['time_iqr_s'] * 1000:.1f} ms | {eager} | {x['mesh']['mae']:.4f} | "
                          f"{x['mesh']['rmse']:.4f} | {x['mesh']['psnr']:.1f} | {x['mesh']['bias']:+.4f} | "
                          f"{x['heightfield']['mae']:.4f} | {_fmt_speedup(h['mc_embree'])} | {_fmt_speedup(h['mc_heightfield'])} |")
     for key, title in (("mc_embree", "Embree MC (real scene)"), ("mc_heightfield", "depth-buffer MC (heightfield_ao)")):
@@ -286,9 +311,12 @@ def plot(r: dict, path: str) -> None:
     pts = [(x["time_s"] * 1000, x["mesh"]["mae"]) for x in r["pipeline"].values()]
     ax.scatter([p[0] for p in pts], [p[1] for p in pts], s=14, c="tab:green", alpha=0.6, label="pipeline configs")
     for name, x in r["presets"].items():
-        ax.scatter([x["time_s"] * 1000], [x["mesh"]["mae"]], s=40, c="tab:red", marker="D")
-        ax.annotate(name, (x["time_s"] * 1000, x["mesh"]["mae"]), textcoords="offset points", xytext=(5, -10), fontsize=8, color="tab:red")
-    ax.scatter([], [], s=40, c="tab:red", marker="D", label="GTAO presets")
+        bitmask = "bitmask" in name
+        color = "tab:purple" if bitmask else "tab:red"
+        ax.scatter([x["time_s"] * 1000], [x["mesh"]["mae"]], s=40, c=color, marker="s" if bitmask else "D")
+        ax.annotate(name, (x["time_s"] * 1000, x["mesh"]["mae"]), textcoords="offset points", xytext=(5, -10), fontsize=7, color=color)
+    ax.scatter([], [], s=40, c="tab:red", marker="D", label="GTAO presets (horizon)")
+    ax.scatter([], [], s=40, c="tab:purple", marker="s", label="GTAO bitmask")
     every = [(x["time_s"] * 1000, x["mesh"]["mae"]) for group in ("presets", "pipeline") for x in r[group].values()]
     every += [(c["time_s"] * 1000, c["mesh"]["mae"]) for key in ("mc_embree", "mc_heightfield") for c in r[key]]
     front, best = [], math.inf
@@ -299,7 +327,7 @@ def plot(r: dict, path: str) -> None:
     ax.step([p[0] for p in front], [p[1] for p in front], where="post", color="0.6", lw=1, ls="--", label="Pareto front")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("time per frame (ms, CPU, 2 cores)")
+    ax.set_xlabel(f"time per frame (ms, CPU, 2 cores; GTAO {r['setup'].get('timing', 'eager')})")
     ax.set_ylabel("MAE vs Embree mesh ground truth")
     ax.set_title(f"Speed vs accuracy, {r['setup']['size']}, mean of {len(r['setup']['scenes'])} scenes"
                  + (" (meshes)" if all(n.startswith("mesh:") for n in r["setup"]["scenes"]) else ""))

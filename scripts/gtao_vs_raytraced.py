@@ -2,6 +2,16 @@
 
     python scripts/gtao_vs_raytraced.py --out docs/results              # ~15 min on 2 cores
     python scripts/gtao_vs_raytraced.py --quick --out /tmp/gt            # smoke run
+    python scripts/gtao_vs_raytraced.py --thickness --out docs/results  # thin and floating geometry, ~25 min
+
+``--thickness``: the occlusion models on every built-in scene and mesh at radii 0.5 and 1 (at
+``--size``, 256x192 by default): the horizon model (the default), with the paper's thickness
+heuristic, the visibility bitmask with a constant thickness (a sweep) and with the tuned default
+(a fraction of the radius, tuned by search on the procedural scenes only; the meshes held out),
+and the bitmask with the second depth layer, at the "high" preset and with more slices and
+steps. MAE, RMSE, bias, and the MAE inside the halo mask (pixels whose true AO is above 0.9
+while the default horizon model says below 0.8), per scene; and the time of each model at
+1920x1080 (eager and ``compile=True``, synthetic inputs). Writes gtao_thickness.json/.md.
 
 1. Tunes falloff range and shape, radius scale, thickness and depth sampling for the "high"
    preset by coordinate search, minimising the mean MAE over the six procedural scenes at two
@@ -20,6 +30,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 import os
 import platform
 
@@ -31,6 +42,7 @@ import torchocc
 from torchocc import scenes
 from torchocc.evaluation import evaluate, load_frames, mean_metric
 from torchocc.gtao import PRESETS
+from torchocc.metrics import error_metrics
 
 # XeGTAO v1.30 defaults (GameTechDev/XeGTAO XeGTAO.h, via notes/anchors-gtao.md §2).
 XEGTAO = dict(radius_scale=1.457, falloff=0.615, step_power=2.0, final_power=2.2)
@@ -87,7 +99,25 @@ def main() -> None:
     parser.add_argument("--spp", type=int, default=256)
     parser.add_argument("--radii", default="0.5,1.0")
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--thickness", action="store_true", help="the thin-geometry study (see above)")
+    parser.add_argument("--timings-only", action="store_true", help="with --thickness: rerun only the 1080p timings of --out's JSON")
     args = parser.parse_args()
+    if args.thickness and args.timings_only:
+        path = os.path.join(args.out, "gtao_thickness.json")
+        with open(path) as f:
+            result = json.load(f)
+        torch.set_grad_enabled(False)
+        result["timings_1080p"] = _study_timings(1.0)
+        with open(path, "w") as f:
+            json.dump(result, f, indent=2)
+        md = thickness_markdown(result)
+        with open(os.path.join(args.out, "gtao_thickness.md"), "w") as f:
+            f.write(md)
+        print(md)
+        return
+    if args.thickness:
+        thickness_study(args)
+        return
     if args.quick:
         args.size, args.spp = "48x36", 32
     width, height = (int(v) for v in args.size.split("x"))
@@ -135,6 +165,163 @@ def main() -> None:
     with open(os.path.join(args.out, "gtao_vs_raytraced.md"), "w") as f:
         f.write(md)
     print(md)
+
+
+# ------------------------------------------------------------------------------------ thickness study
+STUDY_MODELS = {
+    "horizon (default)": {},
+    "horizon + thickness heuristic 0.5": dict(thickness=0.5),
+    "bitmask, thickness 0.05": dict(occlusion="bitmask", object_thickness=0.05),
+    "bitmask, thickness 0.1": dict(occlusion="bitmask", object_thickness=0.1),
+    "bitmask, thickness 0.2": dict(occlusion="bitmask", object_thickness=0.2),
+    "bitmask, thickness 0.3": dict(occlusion="bitmask", object_thickness=0.3),
+    "bitmask, thickness 0.5": dict(occlusion="bitmask", object_thickness=0.5),
+}
+
+
+def _study_run(frames, radius: float, opts: dict, halo: dict) -> dict:
+    """Metrics per scene of one option set; ``opts["back"]`` passes the second depth layer and
+    ``opts["per_radius"]`` sets the thickness to that fraction of the radius."""
+    opts = dict(opts)
+    back, per_radius = opts.pop("back", False), opts.pop("per_radius", None)
+    if per_radius is not None:
+        opts["object_thickness"] = per_radius * radius
+    out = {}
+    for fr in frames:
+        g = fr.gbuffer
+        est = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=radius, back_depth=g.back_depth if back else None,
+                            **opts).visibility
+        ref = fr.reference(radius)
+        metrics = error_metrics(est, ref, fr.mask)
+        halo_mask = fr.mask & halo[(fr.name, radius)]
+        metrics["halo_mae"] = error_metrics(est, ref, halo_mask)["mae"] if bool(halo_mask.any()) else math.nan
+        metrics["halo_pixels"] = int(halo_mask.sum())
+        out[fr.name] = metrics
+    return out
+
+
+def _study_mean(per: dict, names: list, key: str = "mae") -> float:
+    values = [per[n][key] for n in names if not math.isnan(per[n][key])]
+    return sum(values) / max(len(values), 1)
+
+
+def _study_timings(min_time: float) -> dict:
+    """Median time of each model at 1920x1080 ("high", synthetic inputs), eager and compiled."""
+    import torch.utils.benchmark as tb
+
+    from torchocc.evaluation import synthetic_inputs
+
+    depth, normal, k, back = synthetic_inputs(1920, 1080)
+    models = {"horizon": {}, "bitmask": dict(occlusion="bitmask"), "bitmask + second layer": dict(occlusion="bitmask", back=True)}
+    out = {}
+    for label, opts in models.items():
+        opts = dict(opts)
+        layer = back if opts.pop("back", False) else None
+        for mode in ("eager", "compiled"):
+            def fn(layer=layer, compiled=mode == "compiled", opts=opts):
+                return torchocc.gtao(depth, normal, k, slices=4, steps=8, back_depth=layer, compile=compiled, **opts)
+            fn()  # warm up (and compile)
+            m = tb.Timer(stmt="fn()", globals={"fn": fn}).blocked_autorange(min_run_time=min_time)
+            out[f"{label}, {mode}"] = m.median
+            print(f"time {label} {mode}: {m.median * 1000:.0f} ms", flush=True)
+    return out
+
+
+def thickness_study(args) -> None:
+    width, height = (int(v) for v in (args.size if args.size != "128x96" else "256x192").split("x"))
+    if args.quick:
+        width, height, args.spp = 64, 48, 32
+    radii = [float(r) for r in args.radii.split(",")]
+    torch.set_grad_enabled(False)
+    log = lambda m: print(m, flush=True)  # noqa: E731
+    proc = scenes.procedural_names()
+    meshes = [n for n in scenes.names() if n.startswith("mesh:")]
+    frames = load_frames(proc + meshes, width, height, spp=args.spp, seed=5)
+    # the halo mask: true AO above 0.9 where the default horizon model says below 0.8
+    halo = {}
+    for fr in frames:
+        g = fr.gbuffer
+        for r in radii:
+            horizon = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=r).visibility
+            halo[(fr.name, r)] = (fr.reference(r) > 0.9) & (horizon < 0.8)
+
+    def score(opts):
+        return sum(_study_mean(_study_run([f for f in frames if f.name in proc], r, opts, halo), proc) for r in radii) / len(radii)
+
+    # tune the bitmask's thickness as a fraction of the radius (and its radius scale and falloff)
+    # on the procedural scenes only, by coordinate search
+    best = dict(occlusion="bitmask", per_radius=0.2, radius_scale=1.2, falloff=0.2)
+    best_score, history = score(best), []
+    for key, values in (("per_radius", (0.1, 0.15, 0.2, 0.3, 0.5)), ("radius_scale", (1.0, 1.1, 1.2, 1.35)),
+                        ("falloff", (0.0, 0.1, 0.2, 0.4)), ("per_radius", (0.1, 0.15, 0.2, 0.3, 0.5))):
+        for v in values:
+            cand = {**best, key: v}
+            if cand == best:
+                continue
+            value = score(cand)
+            history.append({"options": {k: cand[k] for k in ("per_radius", "radius_scale", "falloff")}, "mean_mae": value})
+            log(f"  {value:.5f} {history[-1]['options']}")
+            if value < best_score - 1e-6:
+                best, best_score = cand, value
+    chosen = {k: best[k] for k in ("per_radius", "radius_scale", "falloff")}
+    log(f"chosen: {chosen} (mean MAE over the procedural scenes and radii {best_score:.5f})")
+
+    tuned = {k: best[k] for k in ("per_radius", "radius_scale", "falloff")}
+    models = dict(STUDY_MODELS)
+    models[f"bitmask, thickness {tuned['per_radius']} x radius (default)"] = dict(occlusion="bitmask", **tuned)
+    models["bitmask + second layer"] = dict(occlusion="bitmask", back=True, **tuned)
+    for slices, steps in ((8, 16), (8, 32)):
+        models[f"horizon, {slices}x{steps}"] = dict(slices=slices, steps=steps)
+        models[f"bitmask, {slices}x{steps}"] = dict(occlusion="bitmask", slices=slices, steps=steps, **tuned)
+        models[f"bitmask + second layer, {slices}x{steps}"] = dict(occlusion="bitmask", back=True, slices=slices, steps=steps, **tuned)
+    rows = {}
+    for label, opts in models.items():
+        rows[label] = {str(r): _study_run(frames, r, {**PRESETS["high"], **opts}, halo) for r in radii}
+        log(f"{label}: " + ", ".join(f"R={r}: {_study_mean(rows[label][str(r)], proc):.4f} / "
+                                     f"{_study_mean(rows[label][str(r)], meshes):.4f}" for r in radii))
+    result = {
+        "command": "python scripts/gtao_vs_raytraced.py --thickness " + ("--quick " if args.quick else "") + f"--out {args.out}",
+        "machine": {"platform": platform.platform(), "threads": torch.get_num_threads(), "torch": torch.__version__},
+        "size": [width, height], "spp": args.spp, "radii": radii, "tuning_scenes": proc, "held_out_scenes": meshes,
+        "chosen": chosen, "tuning_history": history, "rows": rows, "models": {k: {kk: vv for kk, vv in v.items()} for k, v in models.items()},
+        "timings_1080p": {} if args.quick else _study_timings(1.0),
+    }
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "gtao_thickness.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    md = thickness_markdown(result)
+    with open(os.path.join(args.out, "gtao_thickness.md"), "w") as f:
+        f.write(md)
+    print(md)
+
+
+def thickness_markdown(r: dict) -> str:
+    proc, meshes = r["tuning_scenes"], r["held_out_scenes"]
+    names = proc + meshes
+    short = [n.replace("mesh:", "") for n in names]
+    lines = [f"Command: `{r['command']}`; {r['size'][0]}x{r['size'][1]}, ground truth {r['spp']} rays/px; machine "
+             f"{r['machine']['platform']}, {r['machine']['threads']} threads. Every row is the \"high\" preset (4 slices x 8 "
+             "steps) unless it says otherwise.", "",
+             f"Bitmask defaults tuned on the procedural scenes ({', '.join(proc)}; meshes held out): `{r['chosen']}` "
+             "(`per_radius`: object thickness as a fraction of the radius).", ""]
+    for radius in r["radii"]:
+        for key, title in (("mae", "MAE"), ("bias", "bias (+ = too bright)"), ("halo_mae", "MAE inside the halo mask")):
+            lines += [f"**{title} at radius {radius}** (procedural | held-out meshes)", "",
+                      "| model | " + " | ".join(short) + " | mean (procedural) | mean (meshes) | max |", "|---" * (len(short) + 4) + "|"]
+            for label, per_r in r["rows"].items():
+                per = per_r[str(radius)]
+                cells = " | ".join("-" if math.isnan(per[n][key]) else (f"{per[n][key]:+.4f}" if key == "bias" else f"{per[n][key]:.4f}")
+                                   for n in names)
+                worst = max((abs(per[n][key]) for n in names if not math.isnan(per[n][key])), default=math.nan)
+                fmt = "{:+.4f}" if key == "bias" else "{:.4f}"
+                lines.append(f"| {label} | {cells} | {fmt.format(_study_mean(per, proc, key))} | "
+                             f"{fmt.format(_study_mean(per, meshes, key))} | {worst:.4f} |")
+            lines.append("")
+    if r.get("timings_1080p"):
+        lines += ["**Time at 1920x1080** (\"high\", synthetic scene with boxes, median of torch.utils.benchmark)", "",
+                  "| model | time |", "|---|---|"]
+        lines += [f"| {k} | {v * 1000:.0f} ms |" for k, v in r["timings_1080p"].items()]
+    return "\n".join(lines) + "\n"
 
 
 def markdown(r: dict) -> str:

@@ -62,3 +62,12 @@ def test_gather_floor_reads_one_sample_per_step_and_side():
     depth = torch.ones(1, 1, 5, 7)
     # every read of an all-ones buffer adds 1: slices x steps x 2 sides reads per pixel
     assert torch.equal(speed.gather_floor(depth, 3, 4), torch.full((1, 35), 24.0))
+
+
+def test_sequential_gather_reads_the_requested_count_wrapping():
+    speed = _load("bench_speed")
+    import torch
+
+    depth = torch.arange(6.0).view(1, 1, 2, 3)
+    # 8 reads at consecutive addresses wrap after the 6 values: 0+1+2+3+4+5 + 0+1
+    assert float(speed.sequential_gather(depth, 8)) == 16.0

@@ -9,12 +9,11 @@ from conftest import HAS_EMBREE, analytic_plane, analytic_slab, needs_render, sl
 
 from torchocc import InputError, gtao
 from torchocc._scan import (
-    BLEND_LIMIT,
     Texture,
     _sector_directions_cpu,
     bent_slice,
-    build_texture,
     blended_read,
+    build_texture,
     read_texture,
 )
 

@@ -19,7 +19,7 @@ import torch
 
 from .metrics import error_metrics
 
-__all__ = ["EvalFrame", "cache_dir", "load_frame", "load_frames", "ground_truth", "evaluate"]
+__all__ = ["EvalFrame", "cache_dir", "load_frame", "load_frames", "ground_truth", "evaluate", "synthetic_inputs"]
 
 
 def cache_dir() -> Path:
@@ -103,3 +103,26 @@ def evaluate(frames: list[EvalFrame], radius: float, estimate_fn) -> dict:
 def mean_metric(per_scene: dict, key: str = "mae") -> float:
     values = [v[key] for v in per_scene.values() if not math.isnan(v[key])]
     return sum(values) / max(len(values), 1)
+
+
+def synthetic_inputs(width: int, height: int, batch: int = 1, dtype=torch.float32, device: str = "cpu"):
+    """A benchmark G-buffer that needs no renderer (nor kornia): the plane ``0.3 y + z = 3`` seen
+    by a 60-degree camera with boxes in front of it (every other of 8 column bands and 6 row
+    bands, at 0.8 of its depth: parallel planes), ``batch`` copies, on ``device``. Returns
+    ``(depth, normal, K, back_depth)``; the boxes are 0.1 of their depth thick."""
+    from .camera import intrinsics_from_fov, pixel_rays
+
+    k = intrinsics_from_fov(math.radians(60), width, height)
+    rays = pixel_rays(k[None], height, width)
+    depth = 3.0 / (0.3 * rays[:, 1:2] + 1.0).clamp_min(0.05)
+    u = torch.arange(width).view(1, 1, 1, width)
+    v = torch.arange(height).view(1, 1, height, 1)
+    boxes = ((u // max(width // 8, 1)) % 2 == 0) & ((v // max(height // 6, 1)) % 2 == 0)
+    depth = torch.where(boxes, depth * 0.8, depth)
+    back = torch.where(boxes, depth * 1.1, torch.zeros_like(depth))
+    normal = (-torch.tensor([0.0, 0.3, 1.0]) / math.sqrt(1.09)).view(1, 3, 1, 1).expand(1, 3, height, width)
+
+    def out(x, channels):
+        return x.expand(batch, channels, height, width).to(device=device, dtype=dtype).contiguous()
+
+    return out(depth, 1), out(normal, 3), k.to(device=device, dtype=dtype), out(back, 1)
