@@ -20,7 +20,7 @@ while the default horizon model says below 0.8), per scene; and the time of each
 2. Reports MAE / RMSE / PSNR / bias per scene for each preset with the chosen defaults, cosine
    vs uniform weighting, with and without the thickness heuristic, and a row with XeGTAO's
    published defaults (radius multiplier 1.457, falloff range 0.615, sample distribution
-   power 2, final power 2.2; notes/anchors-gtao.md §2).
+   power 2, final power 2.2; XeGTAO.h of GameTechDev/XeGTAO v1.30).
 
 Writes gtao_vs_raytraced.json and gtao_vs_raytraced.md.
 """
@@ -44,7 +44,7 @@ from torchocc.evaluation import evaluate, load_frames, mean_metric
 from torchocc.gtao import PRESETS
 from torchocc.metrics import error_metrics
 
-# XeGTAO v1.30 defaults (GameTechDev/XeGTAO XeGTAO.h, via notes/anchors-gtao.md §2).
+# XeGTAO v1.30 defaults (GameTechDev/XeGTAO, XeGTAO.h).
 XEGTAO = dict(radius_scale=1.457, falloff=0.615, step_power=2.0, final_power=2.2)
 
 

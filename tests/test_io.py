@@ -44,7 +44,7 @@ def test_exr_round_trip_bit_exact(tmp_path, io, dtype):
 
 
 def test_strided_input_written_correctly(tmp_path, io):
-    # OpenEXR silently mis-writes strided arrays (notes/deps.md §2): write_exr must copy them.
+    # OpenEXR silently mis-writes strided arrays: write_exr must copy them.
     base = np.arange(3 * 4 * 5, dtype=np.float32).reshape(4, 5, 3)
     io.write_exr(tmp_path / "s.exr", {"C": base[..., 1]})
     back, _ = io.read_exr(tmp_path / "s.exr")

@@ -1,7 +1,7 @@
 """torchocc: accurate indirect occlusion (GTAO, GTSO) as batched PyTorch modules.
 
 Implements Jimenez, Wu, Pesce, Jarabo, *Practical Realtime Strategies for Accurate Indirect
-Occlusion* (ATVI-TR-16-01, 2016) over G-buffers in the conventions of SPEC §1, measured against
+Occlusion* (ATVI-TR-16-01, 2016) over G-buffers in the conventions of docs/conventions.md, measured against
 Monte Carlo ground truth. ``import torchocc`` loads only torch, kornia and numpy; the OpenEXR,
 pyrender and Embree parts import their dependency when first used.
 """

@@ -99,7 +99,7 @@ def check_device(x: torch.Tensor, device: torch.device, name: str, ref_name: str
 
 
 def check_depth_values(depth: torch.Tensor, name: str = "depth") -> None:
-    """SPEC §1: NaN or negative depth is invalid input (0 and +inf mean background)."""
+    """docs/conventions.md: NaN or negative depth is invalid input (0 and +inf mean background)."""
     if not validation_enabled():
         return
     bad_nan = int(torch.isnan(depth).sum())
@@ -125,5 +125,5 @@ def check_finite(x: torch.Tensor, name: str) -> None:
 
 
 def compute_dtype(dtype: torch.dtype) -> torch.dtype:
-    """SPEC §1: half types are computed in float32 inside, float32/float64 as they are."""
+    """docs/conventions.md: half types are computed in float32 inside, float32/float64 as they are."""
     return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype

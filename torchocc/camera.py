@@ -1,4 +1,4 @@
-"""Camera conventions of SPEC §1: the one place that defines them.
+"""Camera conventions (docs/conventions.md): the one place that defines them.
 
 Convention:
     * View space is the OpenCV / kornia frame: x right, y down, z forward (into the screen).
@@ -55,7 +55,7 @@ def intrinsics_from_fov(
     """Intrinsics ``(3,3)`` of a pinhole camera with vertical field of view ``yfov`` (radians).
 
     ``aspect_ratio`` (width/height of the frustum, pyrender's ``aspectRatio``) defaults to
-    ``width/height``, which gives square pixels (``fx == fy``). SPEC §1 fixes the principal point
+    ``width/height``, which gives square pixels (``fx == fy``). docs/conventions.md fixes the principal point
     at ``(W/2 - 0.5, H/2 - 0.5)``.
     """
     if not (0.0 < yfov < math.pi):
@@ -223,7 +223,7 @@ def orient_normals(normal: torch.Tensor, view: torch.Tensor) -> torch.Tensor:
 def prepare_normals(
     normal: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor, eps: float = 1e-12
 ) -> torch.Tensor:
-    """SPEC §1 normal policy: normalise, flip back-facing, and reconstruct zero-length ones from depth.
+    """The normal policy of docs/conventions.md: normalise, flip back-facing, and reconstruct zero-length ones from depth.
 
     Computes in the normal's dtype (call with float32/float64). Background pixels keep whatever the
     policy produces; callers mask them by depth.

@@ -26,7 +26,7 @@ _OPTIONAL = ("albedo", "roughness", "world_from_view", "back_depth")
 
 @dataclass(frozen=True)
 class GBuffer:
-    """Per-pixel inputs in the conventions of SPEC §1.
+    """Per-pixel inputs in the conventions of docs/conventions.md.
 
     Fields:
         depth: ``(B,1,H,W)`` view-space z > 0; 0 or +inf for background.

@@ -1,6 +1,6 @@
 """GGX microfacet helpers shared by the GTSO bake, the runtime and the specular ground truth.
 
-Conventions (SPEC §1, notes/anchors-gtso.md §1): perceptual roughness ``r``, GGX ``alpha = r**2``
+Conventions (docs/conventions.md; as in Karis 2013 and the paper §7): perceptual roughness ``r``, GGX ``alpha = r**2``
 everywhere; height-correlated Smith masking-shadowing; Fresnel 1 in the occlusion integrals.
 Directions are in a local frame with the normal at +z unless stated otherwise.
 """

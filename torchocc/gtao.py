@@ -62,7 +62,7 @@ FALLOFF_SHAPES = ("linear", "smooth")
 OCCLUSION = ("horizon", "bitmask")
 MAX_SECTORS = 62  # bits of one int64 per side, below its sign bit
 
-# Paper §5 / slides, as read in HDRP and the notes (notes/anchors-gtao.md §1, "Noise"):
+# Paper §5 and its slides (as HDRP reads them):
 # temporal rotations in turns of pi, indexed frame % 6, and offsets indexed (frame // 6) % 4.
 _PAPER_ROTATIONS = (60.0 / 360.0, 300.0 / 360.0, 180.0 / 360.0, 240.0 / 360.0, 120.0 / 360.0, 0.0)
 _PAPER_OFFSETS = (0.0, 0.5, 0.25, 0.75)

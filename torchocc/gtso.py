@@ -1,5 +1,5 @@
 """GTSO: specular occlusion from the bent visibility cone and the reflection lobe
-(Jimenez et al. 2016, §7; SPEC §4; notes/anchors-gtso.md).
+(Jimenez et al. 2016, §7).
 
 ``S = ∫ V f_r cos / ∫ f_r cos``: the BRDF-weighted visibility, exact for a white dome when ``V``
 is the true visibility (the paper's final form: the whole BRDF, D·G·cosines, inside the

@@ -134,7 +134,7 @@ def _to_numpy(x, name: str) -> np.ndarray:
             a = a.astype(np.float32)
         else:
             raise EXRError(f"layer {name!r}: expected float16/float32 data, got {a.dtype}")
-    # OpenEXR ignores strides: a strided view would be written wrongly with no error (notes/deps.md §2).
+    # OpenEXR ignores strides: a strided view would be written wrongly with no error.
     return np.ascontiguousarray(a)
 
 

@@ -1,4 +1,4 @@
-"""Error metrics between an estimate and a reference, over a mask (SPEC §5)."""
+"""Error metrics between an estimate and a reference, over a mask (docs/ground_truth.md)."""
 
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 ``V_multi = max(x, ((a x + b) x + c) x)`` per RGB channel of the albedo, with
 ``a = 2.0404 ρ − 0.3324``, ``b = −4.7951 ρ + 0.6417``, ``c = 2.7552 ρ + 0.6903``
-(constants as in the paper and in UE, HDRP, Filament and Blender; SPEC §3). Outgoing radiance
+(constants as in the paper and in UE, HDRP, Filament and Blender). Outgoing radiance
 under a white dome is then ``albedo * V_multi``. ``scripts/fit_multibounce.py`` refits the
 coefficients from our own Monte Carlo renders.
 """
@@ -18,7 +18,7 @@ from ._checks import InputError, check_shape, check_tensor, compute_dtype
 
 __all__ = ["PAPER_COEFFICIENTS", "multibounce", "MultiBounce"]
 
-# (slope, intercept) in albedo for a, b, c of the cubic: paper §5 / SPEC §3.
+# (slope, intercept) in albedo for a, b, c of the cubic: paper §5.
 PAPER_COEFFICIENTS = ((2.0404, -0.3324), (-4.7951, 0.6417), (2.7552, 0.6903))
 
 

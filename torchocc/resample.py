@@ -1,6 +1,6 @@
-"""Resolution and spatial-filter stages of the production path (paper §6 / SPEC §2 "Production
-path"): depth-aware downsample, the 4x4 edge-aware filter over the noise tile, and the
-depth-aware upsample back to full resolution.
+"""Resolution and spatial-filter stages of the production path (paper §6): depth-aware
+downsample, the 4x4 edge-aware filter over the noise tile, and the depth-aware upsample back to
+full resolution.
 
 Why custom kernels and not ``kornia.filters.joint_bilateral_blur``: kornia's bilateral filters
 require odd, centred kernels, and a 4x4 noise tile is gathered exactly once only by an even

@@ -1,9 +1,10 @@
 """Procedural test scenes, rendered headless with pyrender on EGL into exact G-buffers.
 
 ``render(name, width, height, frame=0)`` returns ``(GBuffer, SceneGeometry)``: the G-buffer in
-SPEC §1 conventions and the same triangles in world space for a ray tracer.
+the conventions of docs/conventions.md and the same triangles in world space for a ray tracer.
 
-How the G-buffer is made (see ``notes/deps.md`` §3 for the pyrender findings this relies on):
+How the G-buffer is made (pyrender by default renders into RGBA8 buffers with 4x MSAA, which would
+quantise and blend the values; both are replaced):
 
 * MSAA is disabled and the colour buffer is RGBA32F, so every value is the pixel centre's.
 * A custom shader (``shaders/gbuffer.*``), swapped in through pyrender's shader cache, writes
@@ -380,7 +381,7 @@ class _Renderer:
 
     @classmethod
     def _patch_framebuffers(cls) -> None:
-        # notes/deps.md §3: RGBA32F colour renderbuffers and no MSAA, so depth, normals and
+        # RGBA32F colour renderbuffers and no MSAA, so depth, normals and
         # albedo are the pixel centre's exact float values. Applied once, process-wide.
         if cls._patched:
             return

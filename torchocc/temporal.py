@@ -4,7 +4,7 @@ The previous frame's accumulated visibility is reprojected into the current fram
 current depth, both poses and the intrinsics (kornia's ``transform_points`` and
 ``project_points``), sampled with ``kornia.geometry.transform.remap``, and blended by a running
 average whose length is capped at ``max_frames``. kornia returns no validity mask for such
-warps (notes/ecosystem.md §1.7), so one is built here: the reprojected point must be in front
+warps, so one is built here: the reprojected point must be in front
 of the previous camera, inside its image, on a surface there, and at a consistent depth;
 rejected pixels (disocclusions) restart their history instead of being smeared.
 """

@@ -4,7 +4,7 @@ An independent code path (it shares only the camera conventions with the estimat
 samples the hemisphere around each pixel's normal with rays and marches each one in screen
 space, so it checks the horizon estimator without sharing any of its logic.
 
-The depth buffer as a surface (the "heightfield"), SPEC §5:
+The depth buffer as a surface (the "heightfield"; docs/ground_truth.md):
 
 * Inside a quad of four texel centres that all hold a surface, the surface's inverse depth is
   the bilinear interpolant of the four texels' ``1/z`` (exact for planes, whose ``1/z`` is
@@ -69,7 +69,7 @@ def heightfield_ao(
     """Monte Carlo ambient occlusion of the depth buffer's heightfield, ``(B,1,H,W)`` in [0,1].
 
     Args:
-        depth, normal, intrinsics: as for :func:`torchocc.gtao` (SPEC §1).
+        depth, normal, intrinsics: as for :func:`torchocc.gtao` (docs/conventions.md).
         radius: only surface points within this distance of the pixel's point occlude
             (see the module notes); ``math.inf`` for no bound.
         spp: rays per pixel (cosine-weighted around the normal, scrambled Sobol).

@@ -2,7 +2,7 @@
 
 Mitsuba's ``path`` integrator under a ``constant`` emitter of radiance 1 with diffuse BSDFs
 renders ``albedo * AO`` (unbounded radius) at ``max_depth=2`` and the multi-bounce radiance
-``albedo * V_multi`` at ``max_depth=-1`` (notes/deps.md §4b). Mitsuba integrates over each
+``albedo * V_multi`` at ``max_depth=-1``. Mitsuba integrates over each
 pixel's area (box filter), torchocc's references sample the pixel centre, so comparisons are
 made on pixels away from silhouettes and on block means.
 

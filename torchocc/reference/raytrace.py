@@ -1,7 +1,7 @@
 """Mesh ground truth with Embree (embreex): ambient occlusion and multi-bounce visibility.
 
 This measures the whole error of a screen-space method, the heightfield assumption included
-(SPEC §5.2): rays start on the real triangles, from the point a primary ray through each pixel
+(docs/ground_truth.md): rays start on the real triangles, from the point a primary ray through each pixel
 centre hits, around that triangle's geometric normal (so positions and normals are the
 mesh's own, as XeGTAO's reference does), and are traced against the whole scene.
 
@@ -308,7 +308,7 @@ def raytraced_specular_occlusion(
     chunk_rays: int = 1 << 21,
     return_integrals: bool = False,
 ):
-    """Embree ground truth of the specular occlusion ``S = ∫ V f cos / ∫ f cos`` (SPEC §5.2).
+    """Embree ground truth of the specular occlusion ``S = ∫ V f cos / ∫ f cos`` (docs/ground_truth.md).
 
     Rays leave each pixel's primary-hit point along GGX visible-normal samples (Heitz 2018) for
     the camera's view direction around the triangle's geometric normal, with weight

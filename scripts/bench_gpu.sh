@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# GTAO on a CUDA machine in one call, from a checkout, with nothing to install: the machine's own
+# python with a CUDA build of torch (Triton for compile=True) runs the scripts from the source tree.
+#
+#   bash scripts/bench_gpu.sh [OUT]        # writes OUT/bench_speed.{json,md} (default out/gpu)
+#
+# What it measures (scripts/bench_speed.py --device cuda): 1920x1080 and 3840x2160, "high" eager and
+# compile=True, the bitmask model, the paper's half-resolution slice (1 x 6 steps at 960x540), the
+# gather floors, the cold compile and the peak memory. Expect 3-5 minutes, most of it compiling.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT_DIR=${1:-${OUT:-out/gpu}}
+PY=${PYTHON:-python3}
+export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
+"$PY" - <<'PYEOF'
+import torch
+assert torch.cuda.is_available(), "bench_gpu.sh: torch sees no CUDA device"
+print("torch", torch.__version__, "on", torch.cuda.get_device_name())
+PYEOF
+"$PY" scripts/bench_speed.py --device cuda --sizes 1920x1080,960x540,3840x2160 --out "$OUT_DIR"
