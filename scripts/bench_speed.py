@@ -33,6 +33,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Optional
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
@@ -67,11 +68,23 @@ def gather_floor(depth: torch.Tensor, slices: int, steps: int) -> torch.Tensor:
     return acc  # returned, so a compiler cannot drop the reads
 
 
-def sequential_gather(depth: torch.Tensor, count: int) -> torch.Tensor:
-    """``count`` reads of the depth at consecutive addresses (wrapping), gathered and summed."""
+def sequential_gather(depth: torch.Tensor, count: int, index: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """``count`` reads of the depth at consecutive addresses (wrapping at its end), gathered by index
+    and summed. Eager: in passes over the buffer with a precomputed ``index`` (``arange`` of its size,
+    built once outside the timed call), so the reads, not the index arithmetic, are measured."""
     flat = depth.reshape(-1)
-    idx = torch.arange(count, device=depth.device) % flat.numel()
-    return flat[idx].sum()
+    n = flat.numel()
+    index = torch.arange(n, device=depth.device) if index is None else index
+    total = flat.new_zeros((), dtype=torch.float64)
+    for start in range(0, count, n):
+        total = total + flat[index[: min(n, count - start)]].sum(dtype=torch.float64)
+    return total
+
+
+def sequential_gather_fused(depth: torch.Tensor, count: int) -> torch.Tensor:
+    """The same reads written for ``torch.compile``, which fuses the index into the gather loop."""
+    flat = depth.reshape(-1)
+    return flat[torch.arange(count, device=depth.device) % flat.numel()].sum(dtype=torch.float64)
 
 
 def time_it(fn, min_run_time: float) -> dict:
@@ -178,7 +191,9 @@ def main() -> None:
             samples = batch * width * height * high["slices"] * high["steps"] * 2
             first = index == 0 and batch == 1 and dtype == torch.float32
             floor = record("floor", width, height, batch, dtype, "eager", lambda: gather_floor(depth, high["slices"], high["steps"]), samples)
-            sequential = record("sequential gather", width, height, batch, dtype, "eager", lambda: sequential_gather(depth, samples), samples)
+            index = torch.arange(depth.numel(), device=depth.device)
+            sequential = record("sequential gather", width, height, batch, dtype, "eager",
+                                lambda: sequential_gather(depth, samples, index), samples)
             eager = record("gtao", width, height, batch, dtype, "eager",
                            lambda: torchocc.gtao(depth, normal, k, **high), samples)
             eager["fraction_of_floor"] = eager["samples_per_s"] / floor["samples_per_s"]
@@ -199,7 +214,7 @@ def main() -> None:
                               lambda: torchocc.gtao(depth, normal, k, compile=True, **high), samples)
                 if first:
                     cfloor_fn = torch.compile(gather_floor, fullgraph=True, dynamic=False)
-                    cseq_fn = torch.compile(sequential_gather, fullgraph=True, dynamic=False)
+                    cseq_fn = torch.compile(sequential_gather_fused, fullgraph=True, dynamic=False)
                     cfloor_fn(depth, high["slices"], high["steps"])
                     cseq_fn(depth, samples)
                     cfloor = record("floor", width, height, batch, dtype, "compiled",

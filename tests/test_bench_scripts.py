@@ -71,3 +71,6 @@ def test_sequential_gather_reads_the_requested_count_wrapping():
     depth = torch.arange(6.0).view(1, 1, 2, 3)
     # 8 reads at consecutive addresses wrap after the 6 values: 0+1+2+3+4+5 + 0+1
     assert float(speed.sequential_gather(depth, 8)) == 16.0
+    assert float(speed.sequential_gather(depth, 8, torch.arange(6))) == 16.0
+    assert float(speed.sequential_gather_fused(depth, 8)) == 16.0
+    assert float(speed.sequential_gather(depth, 3)) == 3.0
