@@ -191,9 +191,9 @@ def main() -> None:
             samples = batch * width * height * high["slices"] * high["steps"] * 2
             first = index == 0 and batch == 1 and dtype == torch.float32
             floor = record("floor", width, height, batch, dtype, "eager", lambda: gather_floor(depth, high["slices"], high["steps"]), samples)
-            index = torch.arange(depth.numel(), device=depth.device)
+            seq_index = torch.arange(depth.numel(), device=depth.device)
             sequential = record("sequential gather", width, height, batch, dtype, "eager",
-                                lambda: sequential_gather(depth, samples, index), samples)
+                                lambda: sequential_gather(depth, samples, seq_index), samples)
             eager = record("gtao", width, height, batch, dtype, "eager",
                            lambda: torchocc.gtao(depth, normal, k, **high), samples)
             eager["fraction_of_floor"] = eager["samples_per_s"] / floor["samples_per_s"]
