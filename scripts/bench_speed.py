@@ -298,14 +298,16 @@ def profile(size, device: str) -> None:
 
 
 def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:
-    """Peak memory of the "high" preset's 4 slices at 8 and 32 steps, in the default blocks, at the
-    largest size, for each model and mode; the whole image at once (chunk_samples=0) at the
+    """Peak memory of the "high" preset's 4 slices at 8 and 32 steps (compiled: 8), in the default
+    blocks, at the largest size, for each model and mode; the whole image at once (chunk_samples=0) at the
     smallest size, for contrast (at 4K it would need tens of GB)."""
     rows = []
     largest = max(sizes, key=lambda s: s[0] * s[1])
     smallest = min(sizes, key=lambda s: s[0] * s[1])
+    # compiled at 8 steps only: the compiled scan unrolls its steps, so 32 steps would be a new
+    # graph that takes minutes to compile (the memory does not depend on it: no per-step buffers)
     runs = [(largest, steps, CHUNK_SAMPLES, occlusion, mode) for steps in (8, 32) for occlusion in ("horizon", "bitmask")
-            for mode in ((0, 1) if compiled else (0,))]
+            for mode in ((0, 1) if compiled and steps == 8 else (0,))]
     runs += [(smallest, 8, 0, "horizon", 0), (smallest, 8, CHUNK_SAMPLES, "horizon", 0)]
     for (width, height), steps, chunk, occlusion, mode in runs:
         out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), "4", str(steps), str(chunk),
