@@ -305,7 +305,7 @@ def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:
     largest = max(sizes, key=lambda s: s[0] * s[1])
     smallest = min(sizes, key=lambda s: s[0] * s[1])
     # compiled at 8 steps only: the compiled scan unrolls its steps, so 32 steps would be a new
-    # graph that takes minutes to compile (the memory does not depend on it: no per-step buffers)
+    # graph that takes minutes to compile (the eager rows show what the step count does)
     runs = [(largest, steps, CHUNK_SAMPLES, occlusion, mode) for steps in (8, 32) for occlusion in ("horizon", "bitmask")
             for mode in ((0, 1) if compiled and steps == 8 else (0,))]
     runs += [(smallest, 8, 0, "horizon", 0), (smallest, 8, CHUNK_SAMPLES, "horizon", 0)]
