@@ -88,7 +88,7 @@ def sequential_gather_fused(depth: torch.Tensor, count: int) -> torch.Tensor:
 
 
 def time_it(fn, min_run_time: float) -> dict:
-    m = tb.Timer(stmt="fn()", globals={"fn": fn}).blocked_autorange(min_run_time=min_run_time)
+    m = tb.Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads()).blocked_autorange(min_run_time=min_run_time)
     return {"median_s": m.median, "iqr_s": m.iqr, "runs": len(m.times)}
 
 

@@ -81,7 +81,7 @@ def pipeline_configs(compiled: bool = False) -> dict:
 
 
 def timed(fn, min_run_time: float) -> dict:
-    m = tb.Timer(stmt="fn()", globals={"fn": fn}).blocked_autorange(min_run_time=min_run_time)
+    m = tb.Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads()).blocked_autorange(min_run_time=min_run_time)
     return {"median_s": m.median, "iqr_s": m.iqr}
 
 

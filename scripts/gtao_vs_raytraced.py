@@ -221,7 +221,7 @@ def _study_timings(min_time: float) -> dict:
             def fn(layer=layer, compiled=mode == "compiled", opts=opts):
                 return torchocc.gtao(depth, normal, k, slices=4, steps=8, back_depth=layer, compile=compiled, **opts)
             fn()  # warm up (and compile)
-            m = tb.Timer(stmt="fn()", globals={"fn": fn}).blocked_autorange(min_run_time=min_time)
+            m = tb.Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads()).blocked_autorange(min_run_time=min_time)
             out[f"{label}, {mode}"] = m.median
             print(f"time {label} {mode}: {m.median * 1000:.0f} ms", flush=True)
     return out

@@ -382,6 +382,7 @@ def _rows(t: torch.Tensor, r0: int, r1: int, h: int) -> torch.Tensor:
 
 
 _COMPILED: dict = {"frame": None, "scan": None, "failed": False}
+_RECOMPILE_LIMIT = 64  # compiled option sets per process (each GTAO configuration is one)
 
 
 def _chunk_runner(opts: ScanOptions, compiled: bool):
@@ -406,8 +407,11 @@ def _chunk_runner(opts: ScanOptions, compiled: bool):
             z, normal, valid, k, dir_noise, step_noise = (
                 x.clone(memory_format=torch.contiguous_format) for x in (z, normal, valid, k, dir_noise, step_noise))
             try:
-                # the options' floats are constants of the compiled code (they choose its branches)
-                with torch._dynamo.config.patch(specialize_float=True):
+                # the options' floats are constants of the compiled code (they choose its branches);
+                # every option set is a graph of its own, so dynamo's default limit of 8 graphs per
+                # function would be reached by a sweep over presets (and then fail under fullgraph)
+                limit = max(int(torch._dynamo.config.recompile_limit), _RECOMPILE_LIMIT)
+                with torch._dynamo.config.patch(specialize_float=True, recompile_limit=limit):
                     frame = _COMPILED["frame"](z, normal, k, dir_noise, r0, height, opts)
                     return _COMPILED["scan"](texture, back, frame, k, normal, valid, step_noise, r0, block_rows, opts,
                                              directions)
