@@ -101,6 +101,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--thickness", action="store_true", help="the thin-geometry study (see above)")
     parser.add_argument("--timings-only", action="store_true", help="with --thickness: rerun only the 1080p timings of --out's JSON")
+    parser.add_argument("--no-timings", action="store_true",
+                        help="with --thickness: skip the 1080p timings (add them later with --timings-only on a quiet machine)")
     args = parser.parse_args()
     if args.thickness and args.timings_only:
         path = os.path.join(args.out, "gtao_thickness.json")
@@ -284,7 +286,7 @@ def thickness_study(args) -> None:
         "machine": {"platform": platform.platform(), "threads": torch.get_num_threads(), "torch": torch.__version__},
         "size": [width, height], "spp": args.spp, "radii": radii, "tuning_scenes": proc, "held_out_scenes": meshes,
         "chosen": chosen, "tuning_history": history, "rows": rows, "models": {k: {kk: vv for kk, vv in v.items()} for k, v in models.items()},
-        "timings_1080p": {} if args.quick else _study_timings(1.0),
+        "timings_1080p": {} if args.quick or args.no_timings else _study_timings(1.0),
     }
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "gtao_thickness.json"), "w") as f:
