@@ -282,7 +282,7 @@ def thickness_study(args) -> None:
         log(f"{label}: " + ", ".join(f"R={r}: {_study_mean(rows[label][str(r)], proc):.4f} / "
                                      f"{_study_mean(rows[label][str(r)], meshes):.4f}" for r in radii))
     result = {
-        "command": "python scripts/gtao_vs_raytraced.py --thickness " + ("--quick " if args.quick else "") + f"--out {args.out}",
+        "command": "python scripts/gtao_vs_raytraced.py --thickness " + ("--quick " if args.quick else "") + ("--no-timings " if args.no_timings else "") + f"--out {args.out}",
         "machine": {"platform": platform.platform(), "threads": torch.get_num_threads(), "torch": torch.__version__},
         "size": [width, height], "spp": args.spp, "radii": radii, "tuning_scenes": proc, "held_out_scenes": meshes,
         "chosen": chosen, "tuning_history": history, "rows": rows, "models": {k: {kk: vv for kk, vv in v.items()} for k, v in models.items()},
