@@ -110,7 +110,10 @@ def test_ctrl_c_leaves_no_partial_file_and_resume_finishes(tmp_path):
     env = {**os.environ, "PYOPENGL_PLATFORM": "egl"}
     args = [sys.executable, "-m", "torchocc.cli", "run", str(cfg), "--input", "scene:spheres", "--scene-frames", "40",
             "--scene-size", "96x72", "--out", str(out), "--no-progress"]
-    proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # A shell starts background jobs with SIGINT ignored, and Python then installs no handler for it:
+    # restore the default in the child so that the interrupt is delivered however pytest was started.
+    proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while time.time() < deadline and len(list((out / "scene_spheres").glob("frame_*.exr"))) < 2:
         time.sleep(0.1)
