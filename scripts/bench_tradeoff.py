@@ -310,11 +310,28 @@ def plot(r: dict, path: str) -> None:
                 ax.annotate(f"{c['spp']} spp", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
     pts = [(x["time_s"] * 1000, x["mesh"]["mae"]) for x in r["pipeline"].values()]
     ax.scatter([p[0] for p in pts], [p[1] for p in pts], s=14, c="tab:green", alpha=0.6, label="pipeline configs")
-    for name, x in r["presets"].items():
+    # a label goes to the first side (right below, right above, left below, left above) whose
+    # strip next to its marker holds no other preset's marker nor a label placed before it
+    marks = [(math.log10(x["time_s"] * 1000), math.log10(x["mesh"]["mae"])) for x in r["presets"].values()]
+    sides = (((5, -10), "left", 1, -1), ((5, 6), "left", 1, 1), ((-6, -10), "right", -1, -1), ((-6, 6), "right", -1, 1))
+    taken = []
+    for index, (name, x) in enumerate(r["presets"].items()):
         bitmask = "bitmask" in name
         color = "tab:purple" if bitmask else "tab:red"
-        ax.scatter([x["time_s"] * 1000], [x["mesh"]["mae"]], s=40, c=color, marker="s" if bitmask else "D")
-        ax.annotate(name, (x["time_s"] * 1000, x["mesh"]["mae"]), textcoords="offset points", xytext=(5, -10), fontsize=7, color=color)
+        t, e = x["time_s"] * 1000, x["mesh"]["mae"]
+        ax.scatter([t], [e], s=40, c=color, marker="s" if bitmask else "D")
+        lt, le = marks[index]
+
+        def clear(side):
+            _, _, dx, dy = side
+            box = (lt, lt + dx * 0.45) if dx > 0 else (lt - 0.45, lt)
+            ys = (le, le + dy * 0.07) if dy > 0 else (le - 0.07, le)
+            others = [m for k, m in enumerate(marks) if k != index] + taken
+            return not any(min(box) <= mt <= max(box) and min(ys) <= me <= max(ys) for mt, me in others)
+
+        side = next((sd for sd in sides if clear(sd)), sides[0])
+        ax.annotate(name, (t, e), textcoords="offset points", xytext=side[0], fontsize=7, color=color, ha=side[1])
+        taken.append((lt + side[2] * 0.2, le + side[3] * 0.035))
     ax.scatter([], [], s=40, c="tab:red", marker="D", label="GTAO presets (horizon)")
     ax.scatter([], [], s=40, c="tab:purple", marker="s", label="GTAO bitmask")
     every = [(x["time_s"] * 1000, x["mesh"]["mae"]) for group in ("presets", "pipeline") for x in r[group].values()]
