@@ -388,12 +388,12 @@ class Samples(NamedTuple):
     iz_slope: Optional[torch.Tensor]  # d(iz)/dt of the surface under the sample, along the slice
 
 
-def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, r0: int, opts: ScanOptions) -> Samples:
-    """Read the samples at distance ``t`` and form their horizon cosines (Algorithm 1, lines 15-16)."""
-    dtype, device = t.dtype, t.device
-    rows, w = frame.reach.shape[-2:]
-    gx0, gy0 = _grid_base(texture, rows, w, r0, dtype, device)
-    gx, gy, grid = sample_grid(gx0, gy0, t, frame, opts.flat_reads)
+def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, base, positions, opts: ScanOptions) -> Samples:
+    """Read the samples at distance ``t`` and form their horizon cosines (Algorithm 1, lines 15-16).
+    ``base``: the pixels' own coordinates (:func:`_grid_base`); ``positions``: the samples'
+    (:func:`sample_grid` at ``t``)."""
+    gx0, gy0 = base
+    gx, gy, grid = positions
     nearest = opts.depth_sampling == "nearest"
     value = read_texture(texture, gx, gy, grid, nearest, opts.flat_reads)
     blend = iz_slope = None
@@ -606,7 +606,7 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
                         torch.where(keep, state.t, samples.t.expand_as(samples.iz)))
 
 
-def bitmask_start(frame: SliceFrame, texture: Texture, r0: int, opts: ScanOptions) -> BitmaskState:
+def bitmask_start(frame: SliceFrame, texture: Texture, base, opts: ScanOptions) -> BitmaskState:
     """The state before the first step: nothing occluded, and the pixel itself as the "previous
     sample", at the tangent plane: a first sample on the pixel's own surface occludes down to the
     tangent plane, as the heightfield does (contact occlusion)."""
@@ -614,9 +614,7 @@ def bitmask_start(frame: SliceFrame, texture: Texture, r0: int, opts: ScanOption
     slope = t = None
     if texture.surface is not None:  # the pixel's own gradient, at its texel
         zero = torch.zeros((), dtype=iz_pixel.dtype, device=iz_pixel.device)
-        rows, w = frame.reach.shape[-2:]
-        gx0, gy0 = _grid_base(texture, rows, w, r0, zero.dtype, zero.device)
-        _, d_u, d_v, _, _ = read_surface(texture, *sample_grid(gx0, gy0, zero, frame, opts.flat_reads), opts.flat_reads)
+        _, d_u, d_v, _, _ = read_surface(texture, *sample_grid(*base, zero, frame, opts.flat_reads), opts.flat_reads)
         slope, t = _along_slice(d_u, d_v, frame, texture), torch.zeros_like(frame.low)
     return BitmaskState(torch.zeros_like(frame.low), torch.zeros(frame.low.shape, dtype=torch.int64, device=frame.low.device),
                         frame.low, iz_pixel, slope, t)
@@ -857,15 +855,19 @@ def scan_rows(texture: Texture, back: Optional[Texture], frame: SliceFrame, step
     on every pixel, slice and side (Algorithm 1, lines 12-17), reduced to the horizon model's
     ``max weight (cos - low)`` (or its thickness-relaxed horizon), or to the bitmask."""
     state, prev_t = None, None
+    rows, w = frame.reach.shape[-2:]
+    # the pixels' coordinates, shared by every step and by both layers (framed alike)
+    base = _grid_base(texture, rows, w, r0, frame.reach.dtype, frame.reach.device)
     if opts.occlusion == "horizon" and opts.thickness > 0:
         state = frame.low
     if opts.occlusion == "bitmask":
-        state = bitmask_start(frame, texture, r0, opts)
+        state = bitmask_start(frame, texture, base, opts)
     for j in range(opts.step_count):
         t = sample_distance(frame, step_noise, j, opts)
-        samples = sample_cosines(frame, texture, t, fxy, r0, opts)
+        positions = sample_grid(*base, t, frame, opts.flat_reads)
+        samples = sample_cosines(frame, texture, t, fxy, base, positions, opts)
         if opts.occlusion == "bitmask":
-            back_iz = _read_back(back, frame, t, r0, opts) if back is not None else None
+            back_iz = _read_back(back, positions, opts) if back is not None else None
             # the sample's footprint: from the midpoint to the previous step (never back over the
             # pixel itself) to the midpoint to the next
             below = (t - sample_distance(frame, step_noise, j - 0.5, opts)).clamp(0.0, None).minimum(t - 1.0).clamp_min(0.0)
@@ -878,12 +880,10 @@ def scan_rows(texture: Texture, back: Optional[Texture], frame: SliceFrame, step
     return state
 
 
-def _read_back(back: Texture, frame: SliceFrame, t, r0: int, opts: ScanOptions) -> torch.Tensor:
-    """The second layer's inverse depth at the samples (<= 0 where it has no surface)."""
-    rows, w = frame.reach.shape[-2:]
-    gx0, gy0 = _grid_base(back, rows, w, r0, t.dtype, t.device)
-    value = read_texture(back, *sample_grid(gx0, gy0, t, frame, opts.flat_reads), opts.depth_sampling == "nearest",
-                         opts.flat_reads)
+def _read_back(back: Texture, positions, opts: ScanOptions) -> torch.Tensor:
+    """The second layer's inverse depth at the samples' ``positions`` (:func:`sample_grid`; the two
+    layers are framed alike), <= 0 where it has no surface."""
+    value = read_texture(back, *positions, opts.depth_sampling == "nearest", opts.flat_reads)
     if opts.depth_sampling == "bilinear":
         return torch.where(value > 0, 1.0 / torch.where(value > 0, value, 1.0), -1.0)
     return value
