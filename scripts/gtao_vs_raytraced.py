@@ -110,12 +110,7 @@ def main() -> None:
             result = json.load(f)
         torch.set_grad_enabled(False)
         result["timings_1080p"] = _study_timings(1.0)
-        with open(path, "w") as f:
-            json.dump(result, f, indent=2)
-        md = thickness_markdown(result)
-        with open(os.path.join(args.out, "gtao_thickness.md"), "w") as f:
-            f.write(md)
-        print(md)
+        _write(result, thickness_markdown(result), args.out, "gtao_thickness")
         return
     if args.thickness:
         thickness_study(args)
@@ -160,11 +155,15 @@ def main() -> None:
         "tuning_scenes": [f.name for f in tuning], "held_out_scenes": [f.name for f in held_out],
         "chosen_defaults": defaults, "tuning_history": history, "rows": rows,
     }
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "gtao_vs_raytraced.json"), "w") as f:
+    _write(result, markdown(result), args.out, "gtao_vs_raytraced")
+
+
+def _write(result: dict, md: str, out_dir: str, stem: str) -> None:
+    """``<stem>.json`` and ``<stem>.md`` in ``out_dir``; the markdown is also printed."""
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, stem + ".json"), "w") as f:
         json.dump(result, f, indent=2)
-    md = markdown(result)
-    with open(os.path.join(args.out, "gtao_vs_raytraced.md"), "w") as f:
+    with open(os.path.join(out_dir, stem + ".md"), "w") as f:
         f.write(md)
     print(md)
 
@@ -285,16 +284,10 @@ def thickness_study(args) -> None:
         "command": "python scripts/gtao_vs_raytraced.py --thickness " + ("--quick " if args.quick else "") + ("--no-timings " if args.no_timings else "") + f"--out {args.out}",
         "machine": {"platform": platform.platform(), "threads": torch.get_num_threads(), "torch": torch.__version__},
         "size": [width, height], "spp": args.spp, "radii": radii, "tuning_scenes": proc, "held_out_scenes": meshes,
-        "chosen": chosen, "tuning_history": history, "rows": rows, "models": {k: {kk: vv for kk, vv in v.items()} for k, v in models.items()},
+        "chosen": chosen, "tuning_history": history, "rows": rows, "models": models,
         "timings_1080p": {} if args.quick or args.no_timings else _study_timings(1.0),
     }
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "gtao_thickness.json"), "w") as f:
-        json.dump(result, f, indent=2)
-    md = thickness_markdown(result)
-    with open(os.path.join(args.out, "gtao_thickness.md"), "w") as f:
-        f.write(md)
-    print(md)
+    _write(result, thickness_markdown(result), args.out, "gtao_thickness")
 
 
 def thickness_markdown(r: dict) -> str:
