@@ -53,15 +53,13 @@ def downsample_gbuffer_tensors(depth: torch.Tensor, normal: torch.Tensor, intrin
         return depth, normal, intrinsics
     k_low = scale_intrinsics(intrinsics, factor)
     if mode == "nearest":
-        o = (factor - 1) // 2  # texel index within the block nearest its centre
-        d = depth[:, :, o::factor, o::factor][:, :, : depth.shape[2] // factor, : depth.shape[3] // factor]
-        n = normal[:, :, o::factor, o::factor][:, :, : d.shape[2], : d.shape[3]]
+        o = (factor - 1) // 2
         # the chosen texel sits at u = j*factor + o (full res) = j + (o + 0.5)/factor - 0.5 (low res)
         shift = (o + 0.5) / factor - 0.5
         k_low = k_low.clone()
         k_low[..., 0, 2] = k_low[..., 0, 2] - shift
         k_low[..., 1, 2] = k_low[..., 1, 2] - shift
-        return d.contiguous(), n.contiguous(), k_low
+        return _centre_texels(depth, factor), _centre_texels(normal, factor), k_low
     valid = valid_depth(depth)
     z = torch.where(valid, depth, torch.zeros_like(depth))
     zb = _blocks(z, factor)
@@ -69,9 +67,7 @@ def downsample_gbuffer_tensors(depth: torch.Tensor, normal: torch.Tensor, intrin
     nb = _blocks(normal, factor)
     any_valid = vb.sum(-1) > 0
     if mode == "mean_inv":
-        inv = torch.where(vb > 0, 1.0 / torch.where(vb > 0, zb, torch.ones_like(zb)), torch.zeros_like(zb))
-        mean_inv = inv.sum(-1) / vb.sum(-1).clamp_min(1)
-        d = torch.where(any_valid, 1.0 / mean_inv.clamp_min(1e-30), torch.zeros_like(mean_inv))
+        d = _mean_inverse_depth(zb, vb)
         n = (nb * vb).sum(-1)
         n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
         return d, n, k_low
@@ -92,12 +88,23 @@ def downsample_back_depth(back_depth: torch.Tensor, factor: int, mode: str = "me
     if factor == 1:
         return back_depth
     if mode == "nearest":
-        o = (factor - 1) // 2
-        return back_depth[:, :, o::factor, o::factor][:, :, : back_depth.shape[2] // factor, : back_depth.shape[3] // factor].contiguous()
+        return _centre_texels(back_depth, factor)
     valid = valid_depth(back_depth)
-    zb = _blocks(torch.where(valid, back_depth, torch.ones_like(back_depth)), factor)
-    vb = _blocks(valid.to(back_depth.dtype), factor)
-    mean_inv = (vb / zb).sum(-1) / vb.sum(-1).clamp_min(1)
+    zb = _blocks(torch.where(valid, back_depth, torch.zeros_like(back_depth)), factor)
+    return _mean_inverse_depth(zb, _blocks(valid.to(back_depth.dtype), factor))
+
+
+def _centre_texels(x: torch.Tensor, factor: int) -> torch.Tensor:
+    """Per block of ``factor x factor`` texels, the one nearest its centre (index ``(factor-1)//2``)."""
+    o = (factor - 1) // 2
+    return x[:, :, o::factor, o::factor][:, :, : x.shape[2] // factor, : x.shape[3] // factor].contiguous()
+
+
+def _mean_inverse_depth(zb: torch.Tensor, vb: torch.Tensor) -> torch.Tensor:
+    """Depth of the mean ``1/z`` over each block's surface texels (``zb`` depths and ``vb`` 0/1
+    surface flags per block, :func:`_blocks`); 0 (background) where the block has none."""
+    inv = torch.where(vb > 0, 1.0 / torch.where(vb > 0, zb, torch.ones_like(zb)), torch.zeros_like(zb))
+    mean_inv = inv.sum(-1) / vb.sum(-1).clamp_min(1)
     return torch.where(vb.sum(-1) > 0, 1.0 / mean_inv.clamp_min(1e-30), torch.zeros_like(mean_inv))
 
 
