@@ -339,8 +339,9 @@ def gtao(
     )
     z = depth.to(work)
     valid = valid_depth(z)
-    # Finite slabs also read the reciprocal channel, to drop reads that blend across depth edges (an
-    # infinitely thick scene is the heightfield, where such reads are part of the surface).
+    # Finite slabs also read the surface texture (1/z and its gradient at the nearest texel), to drop
+    # reads that blend across depth edges and to join samples of one surface (an infinitely thick
+    # scene is the heightfield, where such reads are part of the surface).
     finite_slabs = occlusion == "bitmask" and (back_depth is not None or math.isfinite(object_thickness))
     texture = build_texture(z, valid, depth_sampling, surface=finite_slabs and depth_sampling != "nearest")
     back = None
