@@ -80,6 +80,41 @@ def test_run_survives_bad_frames_and_outputs_are_correct(inputs):
     assert not list(out.rglob("*.tmp*"))
 
 
+def test_paper_config_in_batch_equals_the_pipeline_frame_by_frame(tmp_path, scene_cache):
+    """configs/paper.yaml through ``torchocc run`` (two sequences in one batch, one starting at an odd
+    frame, so the lanes' 4x4 windows alternate out of step) against OcclusionPipeline called frame by
+    frame with int frames. Catches the window not alternating for the batch's tensor of frames (that
+    bug gave a max difference of 0.56); float outputs, and the batch of two lanes computes what the
+    pipeline computes on one (measured max difference 0.0; 1e-5 leaves room for float32 reordering)."""
+    from torchocc import OcclusionPipeline, io
+    from torchocc.config import load_config
+
+    seqs = {"seqA": ("corner", range(0, 4)), "seqB": ("box", range(1, 5))}
+    for seq, (scene, frames) in seqs.items():
+        for f in frames:
+            g, _ = scene_cache(scene, 48, 32, f)
+            io.write_gbuffer(tmp_path / "in" / seq / f"frame_{f:04d}.exr", g, frame=f)
+    cfg = tmp_path / "paper.yaml"
+    cfg.write_text((ROOT / "configs" / "paper.yaml").read_text() + "\nhalf_outputs: false\n")
+    out = tmp_path / "out"
+    res = _run(["run", str(cfg), "--input", str(tmp_path / "in"), "--out", str(out), "--batch", "2", "--no-progress"])
+    assert res.returncode == 0, res.stdout + res.stderr
+    config = load_config(cfg)
+    layers = config.outputs
+    assert set(layers) == {"visibility", "multibounce", "specular_occlusion"}
+    worst = 0.0
+    for seq, (_, frames) in seqs.items():
+        pipe = OcclusionPipeline(config.pipeline)
+        for f in frames:
+            g = io.read_gbuffer(tmp_path / "in" / seq / f"frame_{f:04d}.exr")
+            expected = pipe(g, frame=f)
+            assert pipe.stages == ["downsample", "gtao", "spatial", "temporal", "upsample", "multibounce", "gtso"]
+            got = io.read_layers(out / seq / f"frame_{f:04d}.exr", layers)
+            for name in layers:
+                worst = max(worst, float((got[name] - expected[name]).abs().max()))
+    assert worst <= 1e-5, worst
+
+
 def test_resume_skips_complete_frames_and_redoes_incomplete(inputs):
     tmp, cfg = inputs
     out = tmp / "out"
@@ -164,16 +199,19 @@ def test_every_config_in_configs_loads():
 @pytest.mark.parametrize(
     "text,match",
     [
-        ("gtao:\n  slises: 3\n", r"unknown key 'gtao.slises'; allowed keys: gtao.preset"),
-        ("resolutoin: 2\n", r"unknown key 'resolutoin'; allowed keys: gtao, resolution"),
-        ("resolution: two\n", r"key 'resolution' must be int, got str 'two'"),
-        ("spatial: 1\n", r"key 'spatial' must be bool, got int"),
-        ("resolution: 0\n", r"key 'resolution' = 0 is out of range; allowed 1 to 16"),
-        ("gtao:\n  falloff: 1.5\n", r"key 'gtao.falloff' = 1.5 is out of range; allowed 0.0 to 1.0"),
-        ("gtao:\n  noise: blue\n", r"key 'gtao.noise' has 'blue'; allowed values: none, paper, r2"),
-        ("gtao:\n  preset: fast\n", r"key 'gtao.preset' has 'fast'; allowed values: low, medium"),
-        ("outputs: [visibility, ssr]\n", r"key 'outputs' has 'ssr'; allowed values: visibility, bent_normal, multibounce"),
-        ("gtao:\n  steps: many\n", r"key 'gtao.steps' must be an integer >= 1 or 'all'"),
+        ("gtao:\n  slises: 3\n", r"unknown key 'gtao.slises' \(did you mean 'gtao.slices'\?\); allowed keys: gtao.preset"),
+        ("resolutoin: 2\n", r"unknown key 'resolutoin' \(did you mean 'resolution'\?\); allowed keys: gtao, resolution"),
+        ("resolution: two\n", r"key 'resolution' = 'two': expected an integer in \[1, 16\]"),
+        ("spatial: 1\n", r"key 'spatial' = 1: expected true or false"),
+        ("resolution: 0\n", r"key 'resolution' = 0: expected an integer in \[1, 16\]"),
+        ("gtao:\n  falloff: 1.5\n", r"key 'gtao.falloff' = 1.5: expected a number in \[0, 1\]"),
+        ("gtao:\n  noise: blue\n", r"key 'gtao.noise' = 'blue': expected one of 'none', 'paper', 'r2'"),
+        ("gtao:\n  preset: fast\n", r"key 'gtao.preset' = 'fast': expected one of 'low', 'medium'"),
+        ("outputs: [visibility, ssr]\n", r"key 'outputs' = \['visibility', 'ssr'\]: expected a list of 'visibility'"),
+        ("gtao:\n  steps: many\n", r"key 'gtao.steps' = 'many': expected an integer in \[1, 4096\] or 'all'"),
+        ("gtao:\n  clamp: false\n", r"unknown key 'gtao.clamp'"),
+        ("gtao:\n  occlusion: bitmask\n  thickness: 0.3\n", r"gtao.thickness = 0.3: the horizon model's heuristic"),
+        ("gtao: 3\n", r"key 'gtao' = 3: expected a mapping"),
         ("- a\n- b\n", r"must be a mapping"),
     ],
 )

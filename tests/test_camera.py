@@ -33,12 +33,14 @@ def test_unproject_project_round_trip(dtype):
     depth = torch.rand(2, 1, 12, 16, dtype=dtype) * 5 + 0.5
     pts = camera.unproject(depth, k)
     assert torch.allclose(pts[:, 2:3], depth)
-    uv, valid = camera.project(pts, k)
-    assert bool(valid.all())
+    # projected back by kornia (an independent pinhole model), each point lands on its own pixel centre
+    from kornia.geometry.camera import project_points
+
+    uv = project_points(pts.permute(0, 2, 3, 1).reshape(2, -1, 3), k.expand(2, 3, 3)[:, None]).reshape(2, 12, 16, 2)
     u = torch.arange(16, dtype=dtype).view(1, 1, 16).expand(2, 12, 16)
     v = torch.arange(12, dtype=dtype).view(1, 12, 1).expand(2, 12, 16)
     tol = 1e-4 if dtype == torch.float32 else 1e-10
-    assert torch.allclose(uv[:, 0], u, atol=tol) and torch.allclose(uv[:, 1], v, atol=tol)
+    assert torch.allclose(uv[..., 0], u, atol=tol) and torch.allclose(uv[..., 1], v, atol=tol)
 
 
 def test_background_conventions():
@@ -50,9 +52,6 @@ def test_background_conventions():
     assert torch.equal(camera.valid_depth(depth)[0, 0, 0], torch.tensor([False, False, True, True]))
     view = camera.view_vectors(k, 3, 4)
     assert torch.allclose(view.norm(dim=1), torch.ones(1, 3, 4))
-    # behind/at the camera: reported invalid, finite output
-    uv, valid = camera.project(torch.tensor([[[0.0], [0.0], [0.0]], [[1.0], [1.0], [-1.0]]]).view(2, 3, 1), k)
-    assert not bool(valid.any()) and torch.isfinite(uv).all()
 
 
 def test_view_vector_points_to_camera():
@@ -63,18 +62,17 @@ def test_view_vector_points_to_camera():
     assert torch.allclose(v, -p / p.norm(dim=1, keepdim=True))
 
 
-def test_transform_and_relative_pose():
+def test_gl_from_cv_flips_y_and_z_of_the_camera_axes():
+    """A camera-to-world pose's columns are its axes in the world: OpenGL's y (up) and z (backward)
+    are OpenCV's -y (down) and -z (forward); the position stays."""
     torch.manual_seed(0)
     q, _ = torch.linalg.qr(torch.randn(3, 3, dtype=torch.float64))
-    a = torch.eye(4, dtype=torch.float64)
-    a[:3, :3], a[:3, 3] = q, torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
-    b = torch.eye(4, dtype=torch.float64)
-    b[:3, 3] = torch.tensor([0.5, -1.0, 0.0], dtype=torch.float64)
-    pts = torch.randn(1, 3, 5, 5, dtype=torch.float64)
-    world = camera.transform_points(a[None], pts)
-    in_b = camera.transform_points(camera.relative_pose(a[None], b[None]), pts)
-    assert torch.allclose(camera.transform_points(b[None], in_b), world)
-    assert torch.allclose(camera.gl_from_cv(camera.gl_from_cv(a)), a)
+    cv = torch.eye(4, dtype=torch.float64)
+    cv[:3, :3], cv[:3, 3] = q, torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    gl = camera.gl_from_cv(cv)
+    assert torch.equal(gl[:, 0], cv[:, 0]) and torch.equal(gl[:, 1], -cv[:, 1]) and torch.equal(gl[:, 2], -cv[:, 2])
+    assert torch.equal(gl[:, 3], cv[:, 3])
+    assert torch.equal(camera.gl_from_cv(gl), cv)
 
 
 def test_normals_from_depth_plane_faces_camera():

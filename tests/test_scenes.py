@@ -68,9 +68,12 @@ def test_scene_depth_matches_geometry_vertices():
     view_from_world = torch.linalg.inv(g.world_from_view[0].double())
     pts = torch.from_numpy(geo.vertices).double().T
     view = view_from_world[:3, :3] @ pts + view_from_world[:3, 3:4]
-    uv, ok = camera.project(view[None], g.intrinsics.double())
-    u, v = uv[0, 0], uv[0, 1]
-    near_centre = ok[0, 0] & ((u - u.round()).abs() < 0.02) & ((v - v.round()).abs() < 0.02)
+    from kornia.geometry.camera import project_points
+
+    ok = view[2] > 1e-6
+    uv = project_points(view.T, g.intrinsics[0].double()[None].expand(view.shape[1], 3, 3))
+    u, v = uv[:, 0], uv[:, 1]
+    near_centre = ok & ((u - u.round()).abs() < 0.02) & ((v - v.round()).abs() < 0.02)
     near_centre &= (u >= 1) & (u <= 94) & (v >= 1) & (v <= 70)
     idx = near_centre.nonzero()[:, 0]
     d = g.depth[0, 0, v[idx].round().long(), u[idx].round().long()].double()

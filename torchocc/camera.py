@@ -30,9 +30,6 @@ __all__ = [
     "valid_depth",
     "unproject",
     "view_vectors",
-    "project",
-    "transform_points",
-    "relative_pose",
     "gl_from_cv",
     "normals_from_depth",
     "orient_normals",
@@ -147,39 +144,6 @@ def view_vectors(intrinsics: torch.Tensor, height: int, width: int) -> torch.Ten
     rays = pixel_rays(intrinsics, height, width)
     # sqrt of the channel sum: torch.linalg.vector_norm over a strided channel dim is ~20x slower on CPU
     return rays * -torch.rsqrt((rays * rays).sum(dim=1, keepdim=True))
-
-
-def project(points: torch.Tensor, intrinsics: torch.Tensor, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
-    """Project view-space points ``(B,3,...)`` to pixel coordinates.
-
-    Returns ``(uv (B,2,...), valid (B,1,...))``; ``valid`` is false where ``z <= eps`` (behind or at
-    the camera) or a coordinate is not finite; there ``uv`` holds a finite but meaningless value.
-    """
-    b = points.shape[0]
-    k = batch_intrinsics(intrinsics, b).to(points.dtype)
-    shape = (b,) + (1,) * (points.dim() - 2)
-    fx, fy = k[:, 0, 0].view(shape), k[:, 1, 1].view(shape)
-    cx, cy = k[:, 0, 2].view(shape), k[:, 1, 2].view(shape)
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    valid = (z > eps) & torch.isfinite(x) & torch.isfinite(y) & torch.isfinite(z)
-    z_safe = torch.where(valid, z, torch.ones_like(z))
-    u = torch.where(valid, fx * x / z_safe + cx, torch.zeros_like(x))
-    v = torch.where(valid, fy * y / z_safe + cy, torch.zeros_like(y))
-    return torch.stack([u, v], dim=1), valid.unsqueeze(1)
-
-
-def transform_points(transform: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """Apply ``transform (B,4,4)`` to points ``(B,3,...)`` (channel-first)."""
-    b = points.shape[0]
-    t = transform.to(points.dtype)
-    flat = points.reshape(b, 3, -1)
-    out = t[:, :3, :3] @ flat + t[:, :3, 3:4]
-    return out.reshape(points.shape)
-
-
-def relative_pose(world_from_a: torch.Tensor, world_from_b: torch.Tensor) -> torch.Tensor:
-    """``b_from_a``: maps points in view ``a`` to view ``b`` (both poses camera-to-world)."""
-    return torch.linalg.inv(world_from_b) @ world_from_a
 
 
 def gl_from_cv(pose: torch.Tensor) -> torch.Tensor:

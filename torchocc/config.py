@@ -1,25 +1,17 @@
 """Typed run configuration loaded from YAML, mapped onto :class:`~torchocc.PipelineConfig`.
 
-Schema (every key optional; see ``configs/*.yaml``)::
+Every key is optional; docs/options.md lists them all, with their defaults and ranges (generated
+from torchocc/options.py, the declaration that the library validates with too). For example::
 
-    gtao:                 # torchocc.gtao keyword arguments, on top of an optional preset
+    gtao:                 # torchocc.gtao options, on top of an optional preset
       preset: high        # low | medium | high | ultra | paper | reference
       radius: 1.0
-      slices: 4
-      occlusion: bitmask  # horizon (default) | bitmask (uses the files' Z.back layer when present)
-      object_thickness: 0.2
-      compile: false      # torch.compile the estimator (once per process)
-      ...
-    resolution: 1         # integer downsample factor for GTAO
-    downsample: nearest   # nearest | mean_inv | min | max
-    spatial: false        # 4x4 edge-aware filter
-    temporal: false       # reprojection (sequences with poses only)
-    temporal_max_frames: 24
-    multibounce: true     # when the G-buffer has albedo
-    gtso_method: cone_lobe  # cone_lobe | cone_cone | cone_cone_exact | lagarde | ao
-    outputs: [visibility, multibounce]    # also: bent_normal, specular_occlusion (needs roughness)
+      occlusion: bitmask  # uses the files' Z.back layer when present
+    resolution: 2         # integer downsample factor for GTAO
+    spatial: true         # 4x4 edge-aware filter
+    temporal: true        # reprojection (sequences with poses only)
+    outputs: [visibility, multibounce, specular_occlusion]
     previews: false       # PNG previews next to the EXRs
-    half_outputs: true    # write output layers as half floats
 
 An unknown key, a wrong type or an out-of-range value raises :class:`ConfigError` naming the
 key, the file and the allowed values.
@@ -33,13 +25,11 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from ._checks import InputError
-from .gtao import DEPTH_SAMPLING, FALLOFF_SHAPES, MAX_SECTORS, NOISE, OCCLUSION, PRESETS, WEIGHTING
-from .gtso import APERTURES, METHODS
+from .gtao import PRESETS
+from .options import GTAO_OPTIONS, PER_CALL, PIPELINE_OPTIONS, RUN_OPTIONS, Option, check_gtao_options
 from .pipeline import PipelineConfig
-from .resample import DOWNSAMPLE_MODES
 
 __all__ = ["ConfigError", "RunConfig", "load_config", "config_from_dict"]
 
@@ -48,44 +38,20 @@ class ConfigError(InputError):
     """A configuration value is invalid: the message names the key, the file and what is allowed."""
 
 
-# key -> (type(s), allowed values or (min, max) range or None)
-_GTAO_SCHEMA: dict[str, tuple] = {
-    "preset": (str, tuple(PRESETS)),
-    "radius": ((int, float), (0.0, float("inf"))),
-    "slices": (int, (1, 1024)),
-    "steps": ((int, str), None),
-    "falloff": ((int, float), (0.0, 1.0)),
-    "thickness": ((int, float), (0.0, 0.999999)),
-    "weighting": (str, WEIGHTING),
-    "noise": (str, NOISE),
-    "max_radius_px": ((int, float), (1e-6, float("inf"))),
-    "depth_sampling": (str, DEPTH_SAMPLING),
-    "step_power": ((int, float), (1.0, 16.0)),
-    "radius_scale": ((int, float), (1e-6, 100.0)),
-    "falloff_shape": (str, FALLOFF_SHAPES),
-    "occlusion": (str, OCCLUSION),
-    "object_thickness": ((int, float), (1e-12, float("inf"))),
-    "sectors": (int, (1, MAX_SECTORS)),
-    "compile": (bool, None),
-}
-_TOP_SCHEMA: dict[str, tuple] = {
-    "gtao": (dict, None),
-    "resolution": (int, (1, 16)),
-    "downsample": (str, DOWNSAMPLE_MODES),
-    "spatial": (bool, None),
-    "spatial_depth_sigma": ((int, float), (1e-6, 10.0)),
-    "spatial_normal_power": ((int, float), (0.0, 1000.0)),
-    "temporal": (bool, None),
-    "temporal_max_frames": (int, (1, 100000)),
-    "temporal_depth_tolerance": ((int, float), (1e-6, 10.0)),
-    "upsample_depth_sigma": ((int, float), (1e-6, 10.0)),
-    "multibounce": (bool, None),
-    "gtso_method": (str, METHODS),
-    "gtso_cone_aperture": (str, APERTURES),
-    "outputs": (list, ("visibility", "bent_normal", "multibounce", "specular_occlusion")),
-    "previews": (bool, None),
-    "half_outputs": (bool, None),
-}
+# The keys of a config file: every option of torchocc/options.py (the estimator's under ``gtao:``,
+# less those the pipeline sets per call), and the config-only ``gtao.preset``.
+_PRESET = Option("preset", "choice", None, choices=tuple(PRESETS), doc="named slices x steps, applied first.")
+_GTAO_KEYS: dict[str, Option] = {"preset": _PRESET, **{k: o for k, o in GTAO_OPTIONS.items() if k not in PER_CALL}}
+_TOP_KEYS: dict[str, Option | None] = {"gtao": None, **PIPELINE_OPTIONS, **RUN_OPTIONS}
+
+
+def _unknown(source: str, key: str, allowed: list) -> ConfigError:
+    import difflib
+
+    name = key.rsplit(".", 1)[-1]
+    close = difflib.get_close_matches(name, [a.rsplit(".", 1)[-1] for a in allowed], n=1)
+    hint = f" (did you mean '{key[: len(key) - len(name)]}{close[0]}'?)" if close else ""
+    return ConfigError(f"{source}: unknown key '{key}'{hint}; allowed keys: {', '.join(allowed)}")
 
 
 @dataclass
@@ -93,8 +59,8 @@ class RunConfig:
     """What ``torchocc run`` does: the pipeline plus the output options."""
 
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
-    previews: bool = False
-    half_outputs: bool = True
+    previews: bool = RUN_OPTIONS["previews"].default
+    half_outputs: bool = RUN_OPTIONS["half_outputs"].default
     source: str = "<defaults>"
     raw: dict = field(default_factory=dict)
 
@@ -112,59 +78,43 @@ class RunConfig:
         return hashlib.sha256(json.dumps(self.resolved(), sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _type_name(t) -> str:
-    if isinstance(t, tuple):
-        return " or ".join(x.__name__ for x in t)
-    return t.__name__
-
-
-def _check(key: str, value: Any, spec: tuple, source: str) -> None:
-    types, allowed = spec
-    ok_type = isinstance(value, types) and not (isinstance(value, bool) and bool not in (types if isinstance(types, tuple) else (types,)))
-    if not ok_type:
-        raise ConfigError(f"{source}: key '{key}' must be {_type_name(types)}, got {type(value).__name__} {value!r}")
-    if allowed is None:
-        if key == "gtao.steps" and isinstance(value, str) and value != "all":
-            raise ConfigError(f"{source}: key '{key}' must be an integer >= 1 or 'all', got {value!r}")
-        if key == "gtao.steps" and isinstance(value, int) and value < 1:
-            raise ConfigError(f"{source}: key '{key}' must be an integer >= 1 or 'all', got {value!r}")
-        return
-    if isinstance(allowed, tuple) and len(allowed) == 2 and all(isinstance(a, (int, float)) for a in allowed):
-        lo, hi = allowed
-        if not (lo <= value <= hi):
-            raise ConfigError(f"{source}: key '{key}' = {value!r} is out of range; allowed {lo} to {hi}")
-        return
-    values = value if isinstance(value, list) else [value]
-    bad = [v for v in values if v not in allowed]
-    if bad:
-        raise ConfigError(f"{source}: key '{key}' has {bad[0]!r}; allowed values: {', '.join(map(str, allowed))}")
-
-
 def config_from_dict(data: dict | None, source: str = "<dict>") -> RunConfig:
     """Validate a configuration mapping and build the :class:`RunConfig`."""
-    data = dict(data or {})
+    if data is None:
+        data = {}
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: the configuration must be a mapping of keys, got {type(data).__name__}")
-    for key, value in data.items():
-        if key not in _TOP_SCHEMA:
-            raise ConfigError(f"{source}: unknown key '{key}'; allowed keys: {', '.join(_TOP_SCHEMA)}")
-        _check(key, value, _TOP_SCHEMA[key], source)
-    gtao_in = dict(data.get("gtao") or {})
-    for key, value in gtao_in.items():
-        if key not in _GTAO_SCHEMA:
-            raise ConfigError(f"{source}: unknown key 'gtao.{key}'; allowed keys: {', '.join('gtao.' + k for k in _GTAO_SCHEMA)}")
-        _check(f"gtao.{key}", value, _GTAO_SCHEMA[key], source)
-    preset = gtao_in.pop("preset", None)
-    gtao_opts = {**(PRESETS[preset] if preset else {}), **gtao_in}
-    pipe_kwargs = {k: v for k, v in data.items() if k not in ("gtao", "previews", "half_outputs")}
+    data = dict(data)
+    try:
+        for key, value in data.items():
+            if key not in _TOP_KEYS:
+                raise _unknown(source, key, list(_TOP_KEYS))
+            if key != "gtao":
+                _TOP_KEYS[key].check(value, f"key '{key}'", f"{source}: ")
+        gtao_in = data.get("gtao") or {}
+        if not isinstance(gtao_in, dict):
+            raise ConfigError(f"{source}: key 'gtao' = {gtao_in!r}: expected a mapping of estimator options")
+        gtao_in = dict(gtao_in)
+        for key, value in gtao_in.items():
+            if key not in _GTAO_KEYS:
+                raise _unknown(source, f"gtao.{key}", [f"gtao.{k}" for k in _GTAO_KEYS])
+            _GTAO_KEYS[key].check(value, f"key 'gtao.{key}'", f"{source}: ")
+        preset = gtao_in.pop("preset", None)
+        gtao_opts = {**(PRESETS[preset] if preset else {}), **gtao_in}
+        check_gtao_options(gtao_opts, f"{source}: ", "gtao.")
+    except ConfigError:
+        raise
+    except InputError as exc:
+        raise ConfigError(str(exc)) from exc
+    pipe_kwargs = {k: v for k, v in data.items() if k in PIPELINE_OPTIONS}
     if "outputs" in pipe_kwargs:
         pipe_kwargs["outputs"] = tuple(pipe_kwargs["outputs"])
     try:
         pipeline = PipelineConfig(gtao=gtao_opts, **pipe_kwargs)
     except InputError as exc:
         raise ConfigError(f"{source}: {exc}") from exc
-    return RunConfig(pipeline=pipeline, previews=bool(data.get("previews", False)),
-                     half_outputs=bool(data.get("half_outputs", True)), source=source, raw=data)
+    run = {k: data.get(k, o.default) for k, o in RUN_OPTIONS.items()}
+    return RunConfig(pipeline=pipeline, source=source, raw=data, **run)
 
 
 def load_config(path: str | os.PathLike) -> RunConfig:

@@ -52,15 +52,22 @@ from ._checks import (
 )
 from ._scan import ScanOptions, build_texture, chunk_frame, run_chunk, scan_chunk, sector_directions
 from .camera import batch_intrinsics, prepare_normals, valid_depth
+from .options import (  # noqa: F401  (re-exported: the option values are part of this module's API)
+    CHUNK_SAMPLES,
+    DEPTH_SAMPLING,
+    FALLOFF_SHAPES,
+    GTAO_OPTIONS,
+    MAX_SECTORS,
+    NOISE,
+    OCCLUSION,
+    THICKNESS_PER_RADIUS,
+    WEIGHTING,
+    check_gtao_options,
+    defaults,
+    option_docs,
+)
 
 __all__ = ["GTAOResult", "gtao", "GTAO", "PRESETS", "paper_noise", "r2_noise", "DEPTH_SAMPLING", "NOISE", "WEIGHTING", "OCCLUSION"]
-
-DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv")
-NOISE = ("none", "paper", "r2")
-WEIGHTING = ("cosine", "uniform")
-FALLOFF_SHAPES = ("linear", "smooth")
-OCCLUSION = ("horizon", "bitmask")
-MAX_SECTORS = 62  # bits of one int64 per side, below its sign bit
 
 # Paper §5 and its slides (as HDRP reads them):
 # temporal rotations in turns of pi, indexed frame % 6, and offsets indexed (frame // 6) % 4.
@@ -83,19 +90,13 @@ class GTAOResult:
     bent_normal: Optional[torch.Tensor] = None
 
 
-# Defaults chosen by minimising the mean MAE against the Embree mesh ground truth over the
-# procedural scenes at radii 0.5 and 1.0 (coordinate search, as XeGTAO auto-tuned; the test
-# meshes held out): `python scripts/gtao_vs_raytraced.py`, docs/results/gtao_vs_raytraced.md.
-# A short linear falloff (the last 20% of the radius) with a search radius 1.2x the AO radius,
-# evenly spaced steps (power 1 edged out XeGTAO's quadratic spacing) and no thickness heuristic
-# (its step-invariant form did not lower the mean error).
-DEFAULTS: dict = dict(falloff=0.2, thickness=0.0, radius_scale=1.2, step_power=1.0, depth_sampling="bilinear_inv",
-                      falloff_shape="linear")
-# The bitmask model's default object thickness, as a fraction of the radius (scale-free: a scene
-# and its radius scaled together keep their occlusion). Tuned like the defaults above
-# (`python scripts/gtao_vs_raytraced.py --thickness`, docs/results/gtao_thickness.md): the best
-# constant thickness was about 0.2 at radius 1 and 0.1 at radius 0.5.
-THICKNESS_PER_RADIUS = 0.2
+# The defaults (torchocc/options.py) were chosen by minimising the mean MAE against the Embree mesh
+# ground truth over the procedural scenes at radii 0.5 and 1.0 (coordinate search, as XeGTAO
+# auto-tuned; the test meshes held out): `python scripts/gtao_vs_raytraced.py`,
+# docs/results/gtao_vs_raytraced.md. A short linear falloff (the last 20% of the radius) with a
+# search radius 1.2x the AO radius, evenly spaced steps (power 1 edged out XeGTAO's quadratic
+# spacing) and no thickness heuristic (its step-invariant form did not lower the mean error).
+_D = defaults(GTAO_OPTIONS)
 
 # Named presets: slices x steps per side. "paper" is the paper's production setting (1 slice,
 # 6 steps per side, spatio-temporal noise; meant for half resolution + denoising, XeGTAO README).
@@ -107,10 +108,6 @@ PRESETS: dict[str, dict] = {
     "paper": dict(slices=1, steps=6, noise="paper"),
     "reference": dict(slices=32, steps=64),
 }
-
-# Samples per block of the horizon search (bench_speed.py measured 2^18..2^22 on 2 cores).
-CHUNK_SAMPLES = 1 << 20
-
 
 def paper_noise(height: int, width: int, frame, device=None, dtype=torch.float32):
     """The paper's spatio-temporal noise: ``(direction, offset)`` in [0,1), each ``(B|1,1,H,W)``.
@@ -158,76 +155,32 @@ def _noise(kind: str, height: int, width: int, frame, device, dtype):
     return r2_noise(height, width, frame, device, dtype)
 
 
-def _number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _validate_options(*, slices, steps, radius, falloff, thickness, weighting, noise, max_radius_px, depth_sampling,
-                      step_power, radius_scale=1.0, falloff_shape="linear", occlusion="horizon",
-                      object_thickness=None, sectors=32, **_ignored) -> None:
-    """Raise :class:`InputError` naming the first option outside its range."""
-    if not isinstance(slices, int) or isinstance(slices, bool) or slices < 1:
-        raise InputError(f"slices: expected an integer >= 1, got {slices!r}")
-    if not (steps == "all" or (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1)):
-        raise InputError(f"steps: expected an integer >= 1 or 'all', got {steps!r}")
-    if not (_number(radius) and radius >= 0 and not math.isnan(radius)):
-        raise InputError(f"radius: expected a number >= 0 (math.inf allowed), got {radius!r}")
-    if not (_number(falloff) and 0.0 <= falloff <= 1.0):
-        raise InputError(f"falloff: expected a fraction of the radius in [0, 1], got {falloff!r}")
-    if not (_number(thickness) and 0.0 <= thickness < 1.0):
-        raise InputError(f"thickness: expected a blend factor in [0, 1), got {thickness!r}")
-    if weighting not in WEIGHTING:
-        raise InputError(f"weighting: expected one of {WEIGHTING}, got {weighting!r}")
-    if noise not in NOISE:
-        raise InputError(f"noise: expected one of {NOISE}, got {noise!r}")
-    if not (_number(max_radius_px) and max_radius_px > 0):
-        raise InputError(f"max_radius_px: expected a positive number of pixels, got {max_radius_px!r}")
-    if depth_sampling not in DEPTH_SAMPLING:
-        raise InputError(f"depth_sampling: expected one of {DEPTH_SAMPLING}, got {depth_sampling!r}")
-    if not (_number(step_power) and step_power >= 1.0):
-        raise InputError(f"step_power: expected a number >= 1, got {step_power!r}")
-    if not (_number(radius_scale) and radius_scale > 0 and math.isfinite(radius_scale)):
-        raise InputError(f"radius_scale: expected a positive finite number, got {radius_scale!r}")
-    if falloff_shape not in FALLOFF_SHAPES:
-        raise InputError(f"falloff_shape: expected one of {FALLOFF_SHAPES}, got {falloff_shape!r}")
-    if occlusion not in OCCLUSION:
-        raise InputError(f"occlusion: expected one of {OCCLUSION}, got {occlusion!r}")
-    if object_thickness is not None and not (_number(object_thickness) and object_thickness > 0):
-        raise InputError("object_thickness: expected a positive view-z thickness in world units (math.inf allowed) "
-                         f"or None ({THICKNESS_PER_RADIUS} x radius), got {object_thickness!r}")
-    if not (isinstance(sectors, int) and not isinstance(sectors, bool) and 1 <= sectors <= MAX_SECTORS):
-        raise InputError(f"sectors: expected an integer in [1, {MAX_SECTORS}] (bits of one int64 per side), got {sectors!r}")
-    if occlusion == "bitmask" and thickness > 0:
-        raise InputError("thickness: the horizon model's heuristic; occlusion='bitmask' takes object_thickness instead "
-                         f"(got thickness={thickness!r})")
-
-
 def gtao(
     depth: torch.Tensor,
     normal: torch.Tensor,
     intrinsics: torch.Tensor,
     *,
-    radius: float = 1.0,
-    slices: int = 4,
-    steps: Union[int, str] = 8,
-    falloff: float = DEFAULTS["falloff"],
-    thickness: float = DEFAULTS["thickness"],
-    weighting: str = "cosine",
-    noise: str = "none",
+    radius: float = _D["radius"],
+    slices: int = _D["slices"],
+    steps: Union[int, str] = _D["steps"],
+    falloff: float = _D["falloff"],
+    thickness: float = _D["thickness"],
+    weighting: str = _D["weighting"],
+    noise: str = _D["noise"],
     frame: Union[int, torch.Tensor] = 0,
-    max_radius_px: float = 256.0,
-    bent_normals: bool = False,
-    depth_sampling: str = DEFAULTS["depth_sampling"],
-    step_power: float = DEFAULTS["step_power"],
-    radius_scale: float = DEFAULTS["radius_scale"],
-    falloff_shape: str = "linear",
-    occlusion: str = "horizon",
-    object_thickness: Optional[float] = None,
+    max_radius_px: float = _D["max_radius_px"],
+    bent_normals: bool = _D["bent_normals"],
+    depth_sampling: str = _D["depth_sampling"],
+    step_power: float = _D["step_power"],
+    radius_scale: float = _D["radius_scale"],
+    falloff_shape: str = _D["falloff_shape"],
+    occlusion: str = _D["occlusion"],
+    object_thickness: Optional[float] = _D["object_thickness"],
     back_depth: Optional[torch.Tensor] = None,
-    sectors: int = 32,
-    clamp: bool = True,
-    compile: bool = False,
-    chunk_samples: int = CHUNK_SAMPLES,
+    sectors: int = _D["sectors"],
+    clamp: bool = _D["clamp"],
+    compile: bool = _D["compile"],
+    chunk_samples: int = _D["chunk_samples"],
 ) -> GTAOResult:
     """Ground-truth ambient occlusion from a depth buffer and normals.
 
@@ -236,54 +189,11 @@ def gtao(
         normal: ``(B,3,H,W)`` view-space normals (normalised; back-facing ones flipped;
             zero-length ones rebuilt from depth).
         intrinsics: ``(B,3,3)`` or ``(3,3)``.
-        radius: the ambient-occlusion radius (world units): occluders farther than this from the
-            point do not count. The horizon search reaches ``radius * radius_scale`` (default
-            1.2x, a tuned compensation, see ``radius_scale``) and fades samples out over the last
-            ``falloff`` of that reach; ``math.inf`` searches each slice to the image border with
-            no falloff.
-        slices: slices per pixel, spaced uniformly in azimuth around ``V``.
-        steps: samples per side of each slice, or ``"all"`` for every pixel along the slice.
-        falloff: fraction of the search reach over which a sample's weight fades to 0 (0 = hard
-            cut); faded samples blend toward the tangent-plane horizon (XeGTAO's choice).
-        thickness: horizon model only, paper §4.3 heuristic: 0 = pure heightfield; otherwise a
-            horizon relaxes toward the samples below it, by this fraction of the gap per search
-            radius of samples (per screen distance, so the result does not depend on the step count).
-        weighting: ``"cosine"`` (the paper) or ``"uniform"`` (HBAO-style baseline).
-        noise: ``"none"``, ``"paper"`` (4x4 tile + temporal rotations/offsets by ``frame``) or
-            ``"r2"`` (the same 16 strata filled by the R2 sequence over frames).
         frame: frame index for temporal noise (int or ``(B,)`` tensor).
-        max_radius_px: clamp of the projected radius in pixels (ignored for ``radius=inf``).
-        bent_normals: also return the bent normal (paper Algorithm 2; from the free sectors for
-            the bitmask).
-        depth_sampling: ``"nearest"``, ``"bilinear"`` (in z) or ``"bilinear_inv"`` (in 1/z).
-        step_power: sample distribution exponent: step k sits at ``((k+offset)/steps)**power``
-            of the reach (XeGTAO's SampleDistributionPower); unused for ``steps="all"``.
-        radius_scale: the horizon search reaches ``radius * radius_scale`` (XeGTAO's
-            RadiusMultiplier): a heuristic that compensates the heightfield's missing geometry,
-            tuned against the mesh ground truth (see the README).
-        falloff_shape: ``"linear"`` ramp of the falloff weight (XeGTAO) or ``"smooth"`` (its smoothstep).
-        occlusion: ``"horizon"`` (the paper: everything behind the depth buffer is solid) or
-            ``"bitmask"`` (visibility bitmask, Therrien et al. 2023: each sample is a slab from its
-            front to its back that occludes only the directions between them; docs/bitmask.md).
-        object_thickness: bitmask only: view-z distance from a sample's front to its back where no
-            second layer is given, and the largest depth step between two samples of one surface
-            (world units; ``math.inf`` reproduces the horizon model). ``None``: ``0.2 * radius``
-            (tuned against the mesh ground truth; infinite for an infinite radius).
         back_depth: bitmask only: optional ``(B,1,H,W)`` view z of the second surface along each
             pixel ray (a closed object's back face); 0 or +inf where there is none (there,
             ``object_thickness`` applies).
-        sectors: bitmask only: sectors per side of a slice (1..62), each carrying the same
-            cosine-weighted measure.
-        clamp: clamp the visibility to [0,1] (default). The estimate never exceeds 1, but a few
-            noisy slices of a heavily occluded pixel can fall below 0; denoisers that average
-            noisy estimates (``clamp=False``) clamp after averaging to stay unbiased.
-        compile: run each chunk through ``torch.compile`` (compiled once per process and option
-            set, for any resolution): the texture reads and the arithmetic of a pass fuse into one
-            loop. Falls back to eager mode, with a warning, where compiling fails.
-        chunk_samples: depth samples evaluated at once in eager mode (rows of pixels x slices x 2
-            sides x steps; 0 = everything at once; compiled chunks hold this many pixel-slice
-            sides): bounds the peak memory at any resolution and step count; results do not
-            depend on it.
+{options}
 
     Returns:
         :class:`GTAOResult` with ``visibility (B,1,H,W)`` and optionally ``bent_normal (B,3,H,W)``,
@@ -300,13 +210,14 @@ def gtao(
         >>> K = torchocc.camera.intrinsics_from_fov(1.0, 8, 8)
         >>> torchocc.gtao(depth, normal, K).visibility.shape
         torch.Size([1, 1, 8, 8])
-        >>> float(torchocc.gtao(depth, normal, K, occlusion="bitmask").visibility.min())  # an open plane
+        >>> round(float(torchocc.gtao(depth, normal, K, occlusion="bitmask").visibility.min()), 6)  # an open plane
         1.0
     """
-    _validate_options(slices=slices, steps=steps, radius=radius, falloff=falloff, thickness=thickness, weighting=weighting,
-                      noise=noise, max_radius_px=max_radius_px, depth_sampling=depth_sampling, step_power=step_power,
-                      radius_scale=radius_scale, falloff_shape=falloff_shape, occlusion=occlusion,
-                      object_thickness=object_thickness, sectors=sectors)
+    check_gtao_options(dict(
+        radius=radius, slices=slices, steps=steps, falloff=falloff, thickness=thickness, weighting=weighting, noise=noise,
+        max_radius_px=max_radius_px, bent_normals=bent_normals, depth_sampling=depth_sampling, step_power=step_power,
+        radius_scale=radius_scale, falloff_shape=falloff_shape, occlusion=occlusion, object_thickness=object_thickness,
+        sectors=sectors, clamp=clamp, compile=compile, chunk_samples=chunk_samples))
     check_tensor(depth, "depth")
     check_tensor(normal, "normal")
     sizes = check_shape(depth, ["B", "1", "H", "W"], "depth")
@@ -378,6 +289,10 @@ def gtao(
     return GTAOResult(visibility.to(out_dtype), None if bent is None else bent.to(out_dtype))
 
 
+if gtao.__doc__:  # the options' docs come from their one declaration (torchocc/options.py)
+    gtao.__doc__ = gtao.__doc__.replace("{options}", option_docs(GTAO_OPTIONS))
+
+
 def _rows(t: torch.Tensor, r0: int, r1: int, h: int) -> torch.Tensor:
     return t[:, :, r0:r1] if t.shape[2] == h else t
 
@@ -442,32 +357,35 @@ class GTAO(nn.Module):
     def __init__(
         self,
         *,
-        radius: float = 1.0,
-        slices: int = 4,
-        steps: Union[int, str] = 8,
-        falloff: float = DEFAULTS["falloff"],
-        thickness: float = DEFAULTS["thickness"],
-        weighting: str = "cosine",
-        noise: str = "none",
-        max_radius_px: float = 256.0,
-        bent_normals: bool = False,
-        depth_sampling: str = DEFAULTS["depth_sampling"],
-        step_power: float = DEFAULTS["step_power"],
-        radius_scale: float = DEFAULTS["radius_scale"],
-        falloff_shape: str = "linear",
-        occlusion: str = "horizon",
-        object_thickness: Optional[float] = None,
-        sectors: int = 32,
-        compile: bool = False,
+        radius: float = _D["radius"],
+        slices: int = _D["slices"],
+        steps: Union[int, str] = _D["steps"],
+        falloff: float = _D["falloff"],
+        thickness: float = _D["thickness"],
+        weighting: str = _D["weighting"],
+        noise: str = _D["noise"],
+        max_radius_px: float = _D["max_radius_px"],
+        bent_normals: bool = _D["bent_normals"],
+        depth_sampling: str = _D["depth_sampling"],
+        step_power: float = _D["step_power"],
+        radius_scale: float = _D["radius_scale"],
+        falloff_shape: str = _D["falloff_shape"],
+        occlusion: str = _D["occlusion"],
+        object_thickness: Optional[float] = _D["object_thickness"],
+        sectors: int = _D["sectors"],
+        clamp: bool = _D["clamp"],
+        compile: bool = _D["compile"],
+        chunk_samples: int = _D["chunk_samples"],
     ) -> None:
         super().__init__()
         self._options = dict(
             radius=radius, slices=slices, steps=steps, falloff=falloff, thickness=thickness, weighting=weighting,
             noise=noise, max_radius_px=max_radius_px, bent_normals=bent_normals, depth_sampling=depth_sampling,
             step_power=step_power, radius_scale=radius_scale, falloff_shape=falloff_shape, occlusion=occlusion,
-            object_thickness=object_thickness, sectors=sectors, compile=compile,
+            object_thickness=object_thickness, sectors=sectors, clamp=clamp, compile=compile,
+            chunk_samples=chunk_samples,
         )
-        _validate_options(**self._options)
+        check_gtao_options(self._options, where="GTAO: ")
 
     def __getattr__(self, name: str):
         options = self.__dict__.get("_options")
@@ -491,4 +409,5 @@ class GTAO(nn.Module):
         return gtao(depth, normal, intrinsics, frame=frame, back_depth=back_depth, **self._options)
 
     def extra_repr(self) -> str:
-        return ", ".join(f"{k}={v!r}" for k, v in self._options.items())
+        shown = ("radius", "slices", "steps")  # and whatever differs from its default
+        return ", ".join(f"{k}={v!r}" for k, v in self._options.items() if k in shown or v != _D[k])

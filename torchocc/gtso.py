@@ -38,15 +38,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ._checks import InputError, check_same, check_shape, check_tensor, compute_dtype
+from ._checks import check_same, check_shape, check_tensor, compute_dtype
 from .camera import batch_intrinsics, prepare_normals, valid_depth, view_vectors
 from .ggx import alpha_from_roughness, g1, g2, reflect, sample_vndf
+from .options import APERTURES, METHODS, PIPELINE_OPTIONS
 
 __all__ = ["METHODS", "APERTURES", "gtso", "GTSO", "env_brdf", "bake_cone_lobe", "bake_env_brdf", "load_tables",
            "cap_intersection", "cap_intersection_oat_sander", "reflection_cone_cos", "TABLE_FILE", "TABLE_SHA256"]
 
-METHODS = ("cone_lobe", "cone_cone", "cone_cone_exact", "lagarde", "ao")
-APERTURES = ("filament", "uludag")
 
 TABLE_FILE = Path(__file__).resolve().parent / "data" / "gtso_tables.npz"
 # sha256 of the shipped tables; scripts/bake_gtso_lut.py prints it after a bake.
@@ -244,10 +243,8 @@ def gtso(
             part below the horizon is then not counted as occluded, and an unoccluded pixel
             (AO = 1, bent normal = normal) is exactly 1.
     """
-    if method not in METHODS:
-        raise InputError(f"method: expected one of {METHODS}, got {method!r}")
-    if cone_aperture not in APERTURES:
-        raise InputError(f"cone_aperture: expected one of {APERTURES}, got {cone_aperture!r}")
+    PIPELINE_OPTIONS["gtso_method"].check(method, "method", "gtso: ")
+    PIPELINE_OPTIONS["gtso_cone_aperture"].check(cone_aperture, "cone_aperture", "gtso: ")
     for t, name in ((visibility, "visibility"), (bent_normal, "bent_normal"), (normal, "normal"), (roughness, "roughness"),
                     (depth, "depth")):
         check_tensor(t, name)
@@ -302,10 +299,8 @@ class GTSO(nn.Module):
 
     def __init__(self, method: str = "cone_lobe", cone_aperture: str = "filament", normalize: bool = True) -> None:
         super().__init__()
-        if method not in METHODS:
-            raise InputError(f"method: expected one of {METHODS}, got {method!r}")
-        if cone_aperture not in APERTURES:
-            raise InputError(f"cone_aperture: expected one of {APERTURES}, got {cone_aperture!r}")
+        PIPELINE_OPTIONS["gtso_method"].check(method, "method", "GTSO: ")
+        PIPELINE_OPTIONS["gtso_cone_aperture"].check(cone_aperture, "cone_aperture", "GTSO: ")
         self.method, self.cone_aperture, self.normalize = method, cone_aperture, normalize
 
     def forward(self, visibility, bent_normal, normal, roughness, depth, intrinsics) -> torch.Tensor:

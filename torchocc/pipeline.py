@@ -25,11 +25,11 @@ import torch.nn as nn
 
 from ._checks import InputError
 from .gbuffer import GBuffer
-from .gtao import PRESETS, _validate_options, gtao
-from .gtso import APERTURES, GTSO, METHODS
+from .gtao import PRESETS, gtao
+from .gtso import GTSO
 from .multibounce import MultiBounce
+from .options import PER_CALL, PIPELINE_OPTIONS, check_gtao_options, defaults
 from .resample import (
-    DOWNSAMPLE_MODES,
     depth_aware_upsample,
     downsample_back_depth,
     downsample_gbuffer_tensors,
@@ -39,7 +39,7 @@ from .temporal import TemporalAccumulator
 
 __all__ = ["PipelineConfig", "OcclusionPipeline"]
 
-_OUTPUTS = ("visibility", "bent_normal", "multibounce", "specular_occlusion")
+_P = defaults(PIPELINE_OPTIONS)
 
 
 @dataclass
@@ -62,50 +62,35 @@ class PipelineConfig:
     """
 
     gtao: dict = field(default_factory=lambda: dict(PRESETS["high"]))
-    resolution: int = 1
-    downsample: str = "nearest"
-    spatial: bool = False
-    spatial_depth_sigma: float = 0.02
-    spatial_normal_power: float = 8.0
-    temporal: bool = False
-    temporal_max_frames: int = 24
-    temporal_depth_tolerance: float = 0.02
-    upsample_depth_sigma: float = 0.05
-    multibounce: bool = True
-    gtso_method: str = "cone_lobe"
-    gtso_cone_aperture: str = "filament"
-    outputs: tuple = ("visibility", "multibounce")
-    temporal_required: bool = False
+    resolution: int = _P["resolution"]
+    downsample: str = _P["downsample"]
+    spatial: bool = _P["spatial"]
+    spatial_depth_sigma: float = _P["spatial_depth_sigma"]
+    spatial_normal_power: float = _P["spatial_normal_power"]
+    temporal: bool = _P["temporal"]
+    temporal_max_frames: int = _P["temporal_max_frames"]
+    temporal_depth_tolerance: float = _P["temporal_depth_tolerance"]
+    upsample_depth_sigma: float = _P["upsample_depth_sigma"]
+    multibounce: bool = _P["multibounce"]
+    gtso_method: str = _P["gtso_method"]
+    gtso_cone_aperture: str = _P["gtso_cone_aperture"]
+    outputs: tuple = _P["outputs"]
+    temporal_required: bool = _P["temporal_required"]
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> None:
-        import inspect
-
-        defaults = {name: p.default for name, p in inspect.signature(gtao).parameters.items()
-                    if p.kind is inspect.Parameter.KEYWORD_ONLY}
-        opts = {**defaults, **self.gtao}
-        unknown = set(self.gtao) - (set(defaults) - {"bent_normals", "clamp", "frame", "back_depth"})
-        if unknown:
-            raise InputError(f"PipelineConfig.gtao: unknown option(s) {sorted(unknown)}")
-        _validate_options(**opts)
-        if not isinstance(self.resolution, int) or isinstance(self.resolution, bool) or self.resolution < 1:
-            raise InputError(f"PipelineConfig.resolution: expected an integer factor >= 1, got {self.resolution!r}")
-        if self.downsample not in DOWNSAMPLE_MODES:
-            raise InputError(f"PipelineConfig.downsample: expected one of {DOWNSAMPLE_MODES}, got {self.downsample!r}")
-        if not isinstance(self.temporal_max_frames, int) or self.temporal_max_frames < 1:
-            raise InputError(f"PipelineConfig.temporal_max_frames: expected an integer >= 1, got {self.temporal_max_frames!r}")
-        for name in ("spatial_depth_sigma", "temporal_depth_tolerance", "upsample_depth_sigma"):
-            if not getattr(self, name) > 0:
-                raise InputError(f"PipelineConfig.{name}: expected > 0, got {getattr(self, name)!r}")
-        if self.gtso_method not in METHODS:
-            raise InputError(f"PipelineConfig.gtso_method: expected one of {METHODS}, got {self.gtso_method!r}")
-        if self.gtso_cone_aperture not in APERTURES:
-            raise InputError(f"PipelineConfig.gtso_cone_aperture: expected one of {APERTURES}, got {self.gtso_cone_aperture!r}")
-        bad = [o for o in self.outputs if o not in _OUTPUTS]
-        if bad:
-            raise InputError(f"PipelineConfig.outputs: unknown {bad}; expected a subset of {_OUTPUTS}")
+        """Check every field against its declaration (torchocc/options.py); raise
+        :class:`~torchocc.InputError` naming the first bad one."""
+        if not isinstance(self.gtao, dict):
+            raise InputError(f"PipelineConfig.gtao = {self.gtao!r}: expected a dict of torchocc.gtao options")
+        per_call = [k for k in self.gtao if k in PER_CALL]
+        if per_call:
+            raise InputError(f"PipelineConfig.gtao: {per_call} are set by the pipeline (from its outputs), not by the config")
+        check_gtao_options(self.gtao, where="PipelineConfig.", prefix="gtao.")
+        for name, option in PIPELINE_OPTIONS.items():
+            option.check(getattr(self, name), name, "PipelineConfig.")
 
     @classmethod
     def paper(cls, **overrides) -> "PipelineConfig":
@@ -178,7 +163,7 @@ class OcclusionPipeline(nn.Module):
         self.stages = stages
         if frame is None:
             frame = self._frame
-        self._frame = (frame if isinstance(frame, int) else 0) + 1
+        self._frame = (frame if isinstance(frame, int) else int(torch.as_tensor(frame).max())) + 1
         want_bent = "bent_normal" in cfg.outputs or "gtso" in stages
         depth, normal, k = gbuffer.depth, gbuffer.normal, gbuffer.intrinsics
         # the bitmask model takes the second depth layer where the G-buffer has one
@@ -191,7 +176,8 @@ class OcclusionPipeline(nn.Module):
         channels = [result.visibility] + ([result.bent_normal] if want_bent else [])
         values = torch.cat(channels, dim=1)
         if "spatial" in stages:
-            shift = (frame if isinstance(frame, int) else 0) % 2
+            # the window alternates every other frame, per batch element
+            shift = frame % 2 if isinstance(frame, int) else torch.as_tensor(frame, device=values.device).reshape(-1) % 2
             values = tile_filter(values, depth, normal, size=4, depth_sigma=cfg.spatial_depth_sigma,
                                  normal_power=cfg.spatial_normal_power, shift=shift)
         if "temporal" in stages:

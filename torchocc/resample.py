@@ -16,10 +16,10 @@ import torch.nn.functional as F
 
 from ._checks import InputError
 from .camera import scale_intrinsics, valid_depth
+from .options import DOWNSAMPLE_MODES, PIPELINE_OPTIONS
 
 __all__ = ["DOWNSAMPLE_MODES", "downsample_gbuffer_tensors", "downsample_back_depth", "tile_filter", "depth_aware_upsample"]
 
-DOWNSAMPLE_MODES = ("nearest", "mean_inv", "min", "max")
 
 
 def _blocks(x: torch.Tensor, factor: int) -> torch.Tensor:
@@ -45,10 +45,8 @@ def downsample_gbuffer_tensors(depth: torch.Tensor, normal: torch.Tensor, intrin
 
     Returns ``(depth, normal, intrinsics)`` at ``(H // factor, W // factor)``.
     """
-    if mode not in DOWNSAMPLE_MODES:
-        raise InputError(f"downsample: expected one of {DOWNSAMPLE_MODES}, got {mode!r}")
-    if not isinstance(factor, int) or factor < 1:
-        raise InputError(f"resolution factor: expected an integer >= 1, got {factor!r}")
+    PIPELINE_OPTIONS["downsample"].check(mode, "downsample")
+    PIPELINE_OPTIONS["resolution"].check(factor, "resolution")
     if factor == 1:
         return depth, normal, intrinsics
     k_low = scale_intrinsics(intrinsics, factor)
@@ -116,15 +114,29 @@ def tile_filter(
     size: int = 4,
     depth_sigma: float = 0.02,
     normal_power: float = 8.0,
-    shift: int = 0,
+    shift: int | torch.Tensor = 0,
 ) -> torch.Tensor:
     """Edge-aware ``size x size`` average (joint bilateral with depth and normal guidance).
 
     Each output pixel averages the ``size x size`` window starting ``size//2 - shift`` pixels up
     and left of it (``shift`` alternates the window's placement, as the paper does every other
-    frame). Weights: ``exp(-(Δz / (depth_sigma z))^2) * max(n·n', 0)^normal_power``; pixels off
-    the image or on background get weight 0. ``values`` is ``(B,C,H,W)``.
+    frame; an int, or a ``(B,)`` tensor with one shift per batch element). Weights:
+    ``exp(-(Δz / (depth_sigma z))^2) * max(n·n', 0)^normal_power``; pixels off the image or on
+    background get weight 0. ``values`` is ``(B,C,H,W)``.
     """
+    if isinstance(shift, torch.Tensor):
+        shifts = shift.reshape(-1).long().tolist()
+        if len(shifts) not in (1, values.shape[0]):
+            raise InputError(f"tile_filter: shift has {len(shifts)} values for a batch of {values.shape[0]}")
+        if len(set(shifts)) == 1:
+            shift = shifts[0]
+        else:  # one filter per distinct shift, each batch element taking its own
+            out = values.clone()
+            for s in sorted(set(shifts)):
+                idx = torch.tensor([i for i, v in enumerate(shifts) if v == s], device=values.device)
+                out[idx] = tile_filter(values[idx], depth[idx], None if normal is None else normal[idx], size=size,
+                                       depth_sigma=depth_sigma, normal_power=normal_power, shift=s)
+            return out
     b, c, h, w = values.shape
     valid = valid_depth(depth)
     z = torch.where(valid, depth, torch.zeros_like(depth))

@@ -19,6 +19,7 @@ import torch.nn as nn
 
 from ._checks import InputError
 from .camera import pixel_rays, valid_depth
+from .options import PIPELINE_OPTIONS
 
 __all__ = ["TemporalAccumulator", "reproject"]
 
@@ -71,10 +72,8 @@ class TemporalAccumulator(nn.Module):
     def __init__(self, max_frames: int = 24, depth_tolerance: float = 0.02, cut_translation: float = math.inf,
                  cut_rotation_deg: float = 30.0) -> None:
         super().__init__()
-        if not isinstance(max_frames, int) or max_frames < 1:
-            raise InputError(f"max_frames: expected an integer >= 1, got {max_frames!r}")
-        if not depth_tolerance > 0:
-            raise InputError(f"depth_tolerance: expected > 0, got {depth_tolerance!r}")
+        PIPELINE_OPTIONS["temporal_max_frames"].check(max_frames, "max_frames", "TemporalAccumulator: ")
+        PIPELINE_OPTIONS["temporal_depth_tolerance"].check(depth_tolerance, "depth_tolerance", "TemporalAccumulator: ")
         self.max_frames = max_frames
         self.depth_tolerance = depth_tolerance
         self.cut_translation = cut_translation

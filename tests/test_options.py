@@ -1,0 +1,116 @@
+"""The option tables (torchocc/options.py) are the one declaration: every entry point takes its
+defaults from them and rejects the same values with the same message."""
+
+import dataclasses
+import inspect
+import math
+
+import pytest
+import torch
+from conftest import ROOT
+
+import torchocc
+from torchocc import GTAO, InputError, PipelineConfig, gtao
+from torchocc.config import ConfigError, RunConfig, config_from_dict
+from torchocc.options import GTAO_OPTIONS, PER_CALL, PIPELINE_OPTIONS, RUN_OPTIONS, markdown
+
+_INPUTS = ("frame", "back_depth")  # per-frame inputs of gtao(), not options
+
+
+def _keyword_defaults(fn) -> dict:
+    return {n: p.default for n, p in inspect.signature(fn).parameters.items() if p.kind is inspect.Parameter.KEYWORD_ONLY}
+
+
+@pytest.mark.parametrize("entry", ["gtao", "GTAO"])
+def test_estimator_signatures_are_the_table(entry):
+    """An option added to gtao() or GTAO without a declaration would go unvalidated and undocumented."""
+    params = _keyword_defaults(gtao if entry == "gtao" else GTAO.__init__)
+    for name in _INPUTS:
+        params.pop(name, None)
+    assert list(params) == list(GTAO_OPTIONS)
+    assert params == {n: o.default for n, o in GTAO_OPTIONS.items()}
+
+
+def test_pipeline_and_run_configs_are_the_table():
+    fields = {f.name: f.default for f in dataclasses.fields(PipelineConfig) if f.name != "gtao"}
+    assert fields == {n: o.default for n, o in PIPELINE_OPTIONS.items()}
+    run = {f.name: f.default for f in dataclasses.fields(RunConfig) if f.name in RUN_OPTIONS}
+    assert run == {n: o.default for n, o in RUN_OPTIONS.items()}
+
+
+def _bad_values(option) -> list:
+    """Values just outside what the declaration accepts."""
+    if option.kind == "bool":
+        return [1, "yes"]
+    if option.kind == "choice":
+        return ["nope", 3]
+    if option.kind == "subset":
+        return [["nope"], "visibility"]
+    bad = ["3", float("nan"), True]
+    if option.low is not None:
+        bad.append(option.low if option.low_open else option.low - (1 if option.kind == "int" else 1e-9))
+    if option.high is not None and math.isfinite(option.high):
+        bad.append(option.high if option.high_open else option.high + (1 if option.kind == "int" else 1e-6))
+    if option.kind == "int":
+        bad.append(2.5)
+    return bad
+
+
+_Z = torch.full((1, 1, 4, 4), 2.0)
+_N = torch.tensor([0.0, 0.0, -1.0]).view(1, 3, 1, 1).expand(1, 3, 4, 4)
+_K = torchocc.camera.intrinsics_from_fov(1.0, 4, 4)
+
+
+@pytest.mark.parametrize("name", list(GTAO_OPTIONS))
+def test_every_estimator_option_is_checked_by_every_entry_point(name):
+    option = GTAO_OPTIONS[name]
+    assert option.ok(option.default)
+    for value in _bad_values(option):
+        expected = f"{name} = {value!r}: expected {option.expected()}"
+        with pytest.raises(InputError) as info:
+            gtao(_Z, _N, _K, **{name: value})
+        assert str(info.value) == expected
+        with pytest.raises(InputError) as info:
+            GTAO(**{name: value})
+        assert str(info.value) == "GTAO: " + expected
+        if name in PER_CALL:  # set by the pipeline: a config that sets them is refused
+            with pytest.raises(InputError, match="set by the pipeline"):
+                PipelineConfig(gtao={name: option.default})
+            continue
+        with pytest.raises(InputError) as info:
+            PipelineConfig(gtao={name: value})
+        assert str(info.value) == "PipelineConfig.gtao." + expected
+        with pytest.raises(ConfigError) as info:
+            config_from_dict({"gtao": {name: value}}, "c.yaml")
+        assert str(info.value) == f"c.yaml: key 'gtao.{name}' = {value!r}: expected {option.expected()}"
+
+
+@pytest.mark.parametrize("name", list(PIPELINE_OPTIONS))
+def test_every_pipeline_option_is_checked_by_every_entry_point(name):
+    option = PIPELINE_OPTIONS[name]
+    for value in _bad_values(option):
+        expected = f"{name} = {value!r}: expected {option.expected()}"
+        with pytest.raises(InputError) as info:
+            PipelineConfig(**{name: value})
+        assert str(info.value) == "PipelineConfig." + expected
+        with pytest.raises(ConfigError) as info:
+            config_from_dict({name: value}, "c.yaml")
+        assert str(info.value) == f"c.yaml: key '{name}' = {value!r}: expected {option.expected()}"
+
+
+def test_bounds_are_accepted_where_closed():
+    """The ends of each range: a closed end is a valid value, an open end is not (the bad values above)."""
+    for option in (*GTAO_OPTIONS.values(), *PIPELINE_OPTIONS.values()):
+        for end, is_open in ((option.low, option.low_open), (option.high, option.high_open)):
+            if end is not None and not is_open:
+                assert option.ok(int(end) if option.kind == "int" and math.isfinite(end) else end), (option.name, end)
+
+
+def test_the_rule_between_options():
+    with pytest.raises(InputError, match=r"thickness = 0.3: the horizon model's heuristic; occlusion='bitmask'"):
+        gtao(_Z, _N, _K, occlusion="bitmask", thickness=0.3)
+
+
+def test_docs_options_md_is_current():
+    """docs/options.md is generated from the tables: regenerate with `python scripts/make_options_md.py`."""
+    assert (ROOT / "docs" / "options.md").read_text() == markdown()

@@ -1,0 +1,261 @@
+"""Every option of the estimator and the pipeline, declared once: name, type, range, default, doc.
+
+:func:`torchocc.gtao`, :class:`torchocc.GTAO`, :class:`torchocc.PipelineConfig` and the YAML
+loader of ``torchocc run`` take their defaults from these tables and validate through
+:meth:`Option.check`, so a range is written in one place and an error names the key the same
+way everywhere. ``python scripts/make_options_md.py`` writes them as markdown to docs/options.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Optional
+
+from ._checks import InputError
+
+__all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "check_gtao_options", "defaults",
+           "DEPTH_SAMPLING", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "OUTPUTS", "MAX_SECTORS",
+           "THICKNESS_PER_RADIUS", "CHUNK_SAMPLES"]
+
+DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv")
+NOISE = ("none", "paper", "r2")
+WEIGHTING = ("cosine", "uniform")
+FALLOFF_SHAPES = ("linear", "smooth")
+OCCLUSION = ("horizon", "bitmask")
+DOWNSAMPLE_MODES = ("nearest", "mean_inv", "min", "max")
+METHODS = ("cone_lobe", "cone_cone", "cone_cone_exact", "lagarde", "ao")  # GTSO's methods (torchocc.gtso)
+APERTURES = ("filament", "uludag")  # the reflection cone's aperture models (torchocc.gtso)
+OUTPUTS = ("visibility", "bent_normal", "multibounce", "specular_occlusion")
+MAX_SECTORS = 62  # bits of one int64 per side, below its sign bit
+# The bitmask model's default object thickness, as a fraction of the radius (scale-free: a scene
+# and its radius scaled together keep their occlusion). Tuned against the mesh ground truth
+# (`python scripts/gtao_vs_raytraced.py --thickness`, docs/results/gtao_thickness.md): the best
+# constant thickness was about 0.2 at radius 1 and 0.1 at radius 0.5.
+THICKNESS_PER_RADIUS = 0.2
+# Samples per block of the horizon search (bench_speed.py measured 2^18..2^22 on 2 cores).
+CHUNK_SAMPLES = 1 << 20
+
+
+@dataclass(frozen=True)
+class Option:
+    """One option: ``kind`` is ``"int"``, ``"float"``, ``"bool"``, ``"choice"`` (one of
+    ``choices``) or ``"subset"`` (a list of ``choices``); numbers lie in ``[low, high]``, each end
+    open where ``low_open`` / ``high_open``; ``extra`` holds further accepted values (``"all"``
+    steps, ``None`` thickness)."""
+
+    name: str
+    kind: str
+    default: Any
+    doc: str
+    low: Optional[float] = None
+    high: Optional[float] = None
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple = ()
+    extra: tuple = ()
+
+    def expected(self) -> str:
+        """What the option accepts, in words (used by every error message)."""
+        if self.kind == "bool":
+            text = "true or false"
+        elif self.kind == "choice":
+            text = "one of " + ", ".join(repr(c) for c in self.choices)
+        elif self.kind == "subset":
+            text = "a list of " + ", ".join(repr(c) for c in self.choices)
+        else:
+            noun = "an integer" if self.kind == "int" else "a number"
+            low = "-inf" if self.low is None else _fmt(self.low)
+            high = "inf" if self.high is None else _fmt(self.high)
+            text = f"{noun} in {'(' if self.low_open else '['}{low}, {high}{')' if self.high_open else ']'}"
+        for value in self.extra:
+            text += f" or {value!r}"
+        return text
+
+    def ok(self, value) -> bool:
+        if any(value is e or (isinstance(e, str) and value == e) for e in self.extra):
+            return True
+        if self.kind == "bool":
+            return isinstance(value, bool)
+        if self.kind == "choice":
+            return isinstance(value, str) and value in self.choices
+        if self.kind == "subset":
+            return isinstance(value, (list, tuple)) and all(isinstance(v, str) and v in self.choices for v in value)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return False
+        if self.kind == "int" and not isinstance(value, int):
+            return False
+        if math.isnan(value):
+            return False
+        if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
+            return False
+        if self.high is not None and (value > self.high or (self.high_open and value == self.high)):
+            return False
+        return True
+
+    def check(self, value, key: Optional[str] = None, where: str = "") -> None:
+        """Raise :class:`~torchocc.InputError` ``"{where}{key} = {value!r}: expected ..."`` unless valid."""
+        if not self.ok(value):
+            raise InputError(f"{where}{key or self.name} = {value!r}: expected {self.expected()}")
+
+
+def _fmt(x: float) -> str:
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return str(int(x)) if float(x).is_integer() else repr(float(x))
+
+
+def _table(*options: Option) -> dict:
+    return {o.name: o for o in options}
+
+
+INF = math.inf
+
+# The estimator (torchocc.gtao / torchocc.GTAO; the ``gtao:`` block of a config, where ``per_call``
+# options are set by the pipeline instead).
+GTAO_OPTIONS: dict[str, Option] = _table(
+    Option("radius", "float", 1.0, low=0.0, high=INF, doc=(
+        "the ambient-occlusion radius (world units): occluders farther than this from the point do not "
+        "count. The horizon search reaches ``radius * radius_scale`` (default 1.2x, a tuned compensation, see "
+        "``radius_scale``) and fades samples out over the last ``falloff`` of that reach; ``math.inf`` "
+        "searches each slice to the image border with no falloff.")),
+    Option("slices", "int", 4, low=1, high=1024, doc="slices per pixel, spaced uniformly in azimuth around ``V``."),
+    Option("steps", "int", 8, low=1, high=4096, extra=("all",), doc=(
+        "samples per side of each slice, or ``\"all\"`` for every pixel along the slice.")),
+    Option("falloff", "float", 0.2, low=0.0, high=1.0, doc=(
+        "fraction of the search reach over which a sample's weight fades to 0 (0 = hard cut); faded samples "
+        "blend toward the tangent-plane horizon (XeGTAO's choice).")),
+    Option("thickness", "float", 0.0, low=0.0, high=1.0, high_open=True, doc=(
+        "horizon model only, the paper's thickness heuristic (§4.3): 0 = pure heightfield; otherwise a "
+        "horizon relaxes toward the samples below it, by this fraction of the gap per search radius of "
+        "samples (per screen distance, so the result does not depend on the step count).")),
+    Option("weighting", "choice", "cosine", choices=WEIGHTING, doc=(
+        "``\"cosine\"`` (the paper) or ``\"uniform\"`` (HBAO-style baseline).")),
+    Option("noise", "choice", "none", choices=NOISE, doc=(
+        "``\"none\"``, ``\"paper\"`` (4x4 tile + temporal rotations/offsets by ``frame``) or ``\"r2\"`` "
+        "(the same 16 strata filled by the R2 sequence over frames).")),
+    Option("max_radius_px", "float", 256.0, low=0.0, low_open=True, high=INF, doc=(
+        "clamp of the projected radius in pixels (ignored for ``radius=inf``).")),
+    Option("bent_normals", "bool", False, doc=(
+        "also return the bent normal (the paper's Algorithm 2; from the free sectors for the bitmask). "
+        "Set by the pipeline from its outputs.")),
+    Option("depth_sampling", "choice", "bilinear_inv", choices=DEPTH_SAMPLING, doc=(
+        "``\"nearest\"``, ``\"bilinear\"`` (in z) or ``\"bilinear_inv\"`` (in 1/z: exact for planes).")),
+    Option("step_power", "float", 1.0, low=1.0, high=16.0, doc=(
+        "sample distribution exponent: step k sits at ``((k+offset)/steps)**power`` of the reach "
+        "(XeGTAO's SampleDistributionPower); unused for ``steps=\"all\"``.")),
+    Option("radius_scale", "float", 1.2, low=0.0, low_open=True, high=100.0, doc=(
+        "the horizon search reaches ``radius * radius_scale`` (XeGTAO's RadiusMultiplier): a heuristic that "
+        "compensates the heightfield's missing geometry, tuned against the mesh ground truth (README).")),
+    Option("falloff_shape", "choice", "linear", choices=FALLOFF_SHAPES, doc=(
+        "``\"linear\"`` ramp of the falloff weight (XeGTAO) or ``\"smooth\"`` (its smoothstep).")),
+    Option("occlusion", "choice", "horizon", choices=OCCLUSION, doc=(
+        "``\"horizon\"`` (the paper: everything behind the depth buffer is solid) or ``\"bitmask\"`` "
+        "(visibility bitmask, Therrien et al. 2023: each sample is a slab from its front to its back that "
+        "occludes only the directions between them; docs/bitmask.md).")),
+    Option("object_thickness", "float", None, low=0.0, low_open=True, high=INF, extra=(None,), doc=(
+        "bitmask only: view-z distance from a sample's front to its back where no second layer is given, and "
+        "the largest depth step between two samples of one surface (world units; ``math.inf`` reproduces "
+        f"the horizon model). ``None``: ``{THICKNESS_PER_RADIUS} * radius`` (tuned against the mesh ground "
+        "truth; infinite for an infinite radius).")),
+    Option("sectors", "int", 32, low=1, high=MAX_SECTORS, doc=(
+        "bitmask only: sectors per side of a slice, each carrying the same cosine-weighted measure "
+        "(at most the bits of one int64 below its sign bit).")),
+    Option("clamp", "bool", True, doc=(
+        "clamp the visibility to [0,1]. The estimate never exceeds 1, but a few noisy slices of a heavily "
+        "occluded pixel can fall below 0; denoisers that average noisy estimates (``clamp=False``) clamp "
+        "after averaging to stay unbiased. Set by the pipeline.")),
+    Option("compile", "bool", False, doc=(
+        "run each chunk through ``torch.compile`` (compiled once per process and option set, for any "
+        "resolution): the texture reads and the arithmetic of a pass fuse into one loop. Falls back to eager "
+        "mode, with a warning, where compiling fails.")),
+    Option("chunk_samples", "int", CHUNK_SAMPLES, low=0, high=1 << 40, doc=(
+        "depth samples evaluated at once in eager mode (rows of pixels x slices x 2 sides x steps; 0 = "
+        "everything at once; compiled chunks hold this many pixel-slice sides): bounds the peak memory at any "
+        "resolution and step count; results do not depend on it.")),
+)
+# set by OcclusionPipeline per call, not by a config
+PER_CALL = ("bent_normals", "clamp")
+
+# The pipeline's stages (PipelineConfig and the top level of a config; ``gtao`` is the dict above).
+PIPELINE_OPTIONS: dict[str, Option] = _table(
+    Option("resolution", "int", 1, low=1, high=16, doc="integer downsample factor for GTAO (1 = full, 2 = the paper's half)."),
+    Option("downsample", "choice", "nearest", choices=DOWNSAMPLE_MODES, doc="depth downsample mode."),
+    Option("spatial", "bool", False, doc="run the 4x4 edge-aware filter over the noise tile (its window alternates every frame)."),
+    Option("spatial_depth_sigma", "float", 0.02, low=0.0, low_open=True, high=10.0, doc=(
+        "the spatial filter's relative depth tolerance: weight ``exp(-(dz / (sigma z))^2)``.")),
+    Option("spatial_normal_power", "float", 8.0, low=0.0, high=1000.0, doc=(
+        "the spatial filter's normal weight ``max(n.n', 0)^power``.")),
+    Option("temporal", "bool", False, doc="accumulate over frames with reprojection (needs poses)."),
+    Option("temporal_max_frames", "int", 24, low=1, high=100000, doc="frames of history at most (the exponential average's 1/alpha)."),
+    Option("temporal_depth_tolerance", "float", 0.02, low=0.0, low_open=True, high=10.0, doc=(
+        "relative depth difference beyond which reprojected history is rejected.")),
+    Option("upsample_depth_sigma", "float", 0.05, low=0.0, low_open=True, high=10.0, doc=(
+        "relative depth tolerance of the depth-aware upsample.")),
+    Option("multibounce", "bool", True, doc="apply the multi-bounce fit when the G-buffer has albedo."),
+    Option("gtso_method", "choice", "cone_lobe", choices=METHODS, doc="the specular occlusion stage's method."),
+    Option("gtso_cone_aperture", "choice", "filament", choices=APERTURES, doc="the reflection cone's aperture model."),
+    Option("outputs", "subset", ("visibility", "multibounce"), choices=OUTPUTS, doc=(
+        "what to return / write (``specular_occlusion`` needs roughness, ``multibounce`` albedo).")),
+    Option("temporal_required", "bool", False, doc="raise instead of skipping temporal when a G-buffer has no pose."),
+)
+
+# ``torchocc run`` only (written files).
+RUN_OPTIONS: dict[str, Option] = _table(
+    Option("previews", "bool", False, doc="PNG previews next to the EXRs."),
+    Option("half_outputs", "bool", True, doc="write output layers as half floats."),
+)
+
+
+def defaults(table: dict) -> dict:
+    """``{name: default}`` of an option table."""
+    return {name: o.default for name, o in table.items()}
+
+
+def check_gtao_options(options: dict, where: str = "", prefix: str = "") -> None:
+    """Validate estimator options (every value, then the rules between them); raise
+    :class:`~torchocc.InputError` naming the first bad key as ``{where}{prefix}{key}``."""
+    for key, value in options.items():
+        if key not in GTAO_OPTIONS:
+            raise InputError(f"{where}unknown option '{prefix}{key}'; expected one of {', '.join(GTAO_OPTIONS)}")
+        GTAO_OPTIONS[key].check(value, prefix + key, where)
+    if options.get("occlusion", "horizon") == "bitmask" and options.get("thickness", 0.0) > 0:
+        raise InputError(f"{where}{prefix}thickness = {options['thickness']!r}: the horizon model's heuristic; "
+                         "occlusion='bitmask' takes object_thickness instead")
+
+
+def option_docs(table: dict, indent: str = "        ") -> str:
+    """The table as the ``Args:`` lines of a docstring."""
+    import textwrap
+
+    lines = []
+    for o in table.values():
+        body = f"{o.name}: {o.doc} Default ``{o.default!r}``; {o.expected()}."
+        lines += textwrap.wrap(body, 100, initial_indent=indent, subsequent_indent=indent + "    ",
+                               break_on_hyphens=False)
+    return "\n".join(lines)
+
+
+def markdown() -> str:
+    """docs/options.md: every table as markdown."""
+    out = ["# Options", "",
+           "Generated by `python scripts/make_options_md.py` from `torchocc/options.py`, the one",
+           "declaration that `torchocc.gtao`, `torchocc.GTAO`, `PipelineConfig` and `torchocc run`'s YAML",
+           "loader all use (a test checks that this file is current).", ""]
+    sections = (("Estimator: `gtao(...)`, `GTAO(...)`, the `gtao:` block of a config", GTAO_OPTIONS,
+                 f"`{'`, `'.join(PER_CALL)}` are set by the pipeline from its outputs, not by a config. "
+                 "A config's `gtao:` block also takes `preset:` (the named slices x steps of `torchocc.gtao.PRESETS`), "
+                 "applied before the other keys."),
+                ("Pipeline: `PipelineConfig(...)`, the top level of a config", PIPELINE_OPTIONS, ""),
+                ("`torchocc run` only", RUN_OPTIONS, ""))
+    for title, table, note in sections:
+        out += [f"## {title}", ""]
+        if note:
+            out += [note, ""]
+        out += ["| option | default | accepts | meaning |", "|---|---|---|---|"]
+        for o in table.values():
+            doc = o.doc.replace("|", "\\|")
+            out.append(f"| `{o.name}` | `{o.default!r}` | {o.expected()} | {doc} |")
+        out.append("")
+    return "\n".join(out)
+
