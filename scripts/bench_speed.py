@@ -28,7 +28,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -41,7 +40,7 @@ import torch
 import torch.utils.benchmark as tb
 
 import torchocc
-from torchocc.evaluation import synthetic_inputs
+from torchocc.evaluation import machine, synthetic_inputs, write_report
 from torchocc.gtao import CHUNK_SAMPLES, PRESETS
 
 
@@ -248,9 +247,7 @@ def main() -> None:
         "command": "python scripts/bench_speed.py " + ("--quick " if args.quick else "") + ("--no-compile " if args.no_compile else "")
                    + (f"--device {args.device} " if args.device != "cpu" else "") + (f"--sizes {args.sizes} " if args.sizes else "")
                    + f"--out {args.out}",
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
-                    "torch": torch.__version__,
-                    "device": args.device + (f" ({torch.cuda.get_device_name()})" if args.device.startswith("cuda") else "")},
+        "machine": machine(args.device),
         "preset": "high", "rows": rows, "compile": compile_info, "scaling": scaling, "memory": memory,
     }
     write(report, args.out)
@@ -320,13 +317,7 @@ def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:
 
 
 def write(report: dict, out_dir: str) -> None:
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "bench_speed.json"), "w") as f:
-        json.dump(report, f, indent=2)
-    md = markdown(report)
-    with open(os.path.join(out_dir, "bench_speed.md"), "w") as f:
-        f.write(md)
-    print(md)
+    write_report(out_dir, "bench_speed", report, markdown(report))
 
 
 def markdown(r: dict) -> str:

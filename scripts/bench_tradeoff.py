@@ -38,7 +38,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import statistics
 import time
 
@@ -49,7 +48,7 @@ import torch.utils.benchmark as tb
 
 import torchocc
 from torchocc import OcclusionPipeline, PipelineConfig, scenes
-from torchocc.evaluation import load_frame
+from torchocc.evaluation import load_frame, machine, write_report
 from torchocc.gtao import PRESETS
 from torchocc.metrics import error_metrics
 from torchocc.reference import heightfield_ao, raytraced_ao
@@ -230,8 +229,7 @@ def main() -> None:
         print(f"depth-buffer MC {spp} spp: MAE {results['mc_heightfield'][-1]['mesh']['mae']:.4f}, "
               f"{results['mc_heightfield'][-1]['time_s'] * 1000:.1f} ms", flush=True)
 
-    results["machine"] = {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
-                          "torch": torch.__version__, "device": "cpu"}
+    results["machine"] = machine()
     results["setup"] = {"size": args.size, "radius": RADIUS, "scenes": names, "ref_spp": args.ref_spp, "frames": args.frames,
                         "timing": "eager" if args.eager else "compile=True",
                         "command": "python scripts/bench_tradeoff.py " + ("--quick " if args.quick else "") + ("--eager " if args.eager else "")
@@ -248,14 +246,9 @@ def write(results: dict, out_dir: str, tag: str = "") -> None:
             headline[label] = {curve: equal_error_speedup(r["time_s"], r["mesh"]["mae"], results[curve])
                                for curve in ("mc_embree", "mc_heightfield")}
     results["headline"] = headline
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, f"bench_tradeoff{tag}.json"), "w") as f:
-        json.dump(results, f, indent=2)
-    md = markdown(results)
-    with open(os.path.join(out_dir, f"bench_tradeoff{tag}.md"), "w") as f:
-        f.write(md)
+    write_report(out_dir, f"bench_tradeoff{tag}", results, markdown(results), echo=False)
     plot(results, os.path.join(out_dir, f"bench_tradeoff{tag}.png"))
-    print(md)
+    print(markdown(results))
 
 
 def _fmt_speedup(h: dict) -> str:

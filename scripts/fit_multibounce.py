@@ -14,15 +14,14 @@ Writes multibounce_fit.json, multibounce_fit.md and multibounce_fit.png.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import torch
 
 from torchocc import scenes
+from torchocc.evaluation import machine, write_report
 from torchocc.multibounce import PAPER_COEFFICIENTS, fit_cubic, fit_linear_in_albedo, multibounce
 from torchocc.reference import raytraced_ao
 
@@ -92,19 +91,15 @@ def main() -> None:
         "command": "python scripts/fit_multibounce.py " + ("--quick " if args.quick else "")
         + (f"--bounces {args.bounces} --tag {args.tag} " if args.bounces != -1 else "") + f"--out {args.out}",
         "bounces": args.bounces,
-        "machine": {"platform": platform.platform(), "threads": torch.get_num_threads()},
+        "machine": machine(),
         "size": [width, height], "spp": args.spp, "scenes": names, "albedos": albedos,
         "per_albedo": {str(r): dict(zip("abc", table[r])) for r in albedos},
         "linear": {"ours": ours, "paper": PAPER_COEFFICIENTS},
         "max_abs_difference_curves": max_diff,
         "mae_of_multibounce_of_mc_ao": {k: {str(r): v for r, v in d.items()} for k, d in errors.items()},
     }
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, f"multibounce_fit{args.tag}.json"), "w") as f:
-        json.dump(result, f, indent=2)
     md = markdown(result)
-    with open(os.path.join(args.out, f"multibounce_fit{args.tag}.md"), "w") as f:
-        f.write(md)
+    write_report(args.out, f"multibounce_fit{args.tag}", result, md, echo=False)
     plot(ours, table, albedos, os.path.join(args.out, f"multibounce_fit{args.tag}.png"))
     print(md)
 

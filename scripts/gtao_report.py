@@ -18,7 +18,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import statistics
 import time
 
@@ -28,6 +27,7 @@ import torch
 
 import torchocc
 from torchocc import scenes
+from torchocc.evaluation import machine, write_report
 from torchocc.gtao import DEPTH_SAMPLING, PRESETS
 from torchocc.reference import heightfield_ao
 
@@ -65,8 +65,7 @@ def main() -> None:
     width, height = (int(v) for v in args.size.split("x"))
     torch.set_grad_enabled(False)
     report = {
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
-                    "torch": torch.__version__},
+        "machine": machine(),
         "command": "python scripts/gtao_report.py " + ("--quick " if args.quick else "") + f"--out {args.out}",
         "size": [width, height], "spp": args.spp, "radius": args.radius,
         "depth_sampling": {}, "presets": {}, "noise": {}, "timing": {},
@@ -152,12 +151,7 @@ def timings(args) -> dict:
 
 
 def write(report: dict, names: list, out_dir: str) -> None:
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "gtao_report.json"), "w") as f:
-        json.dump(report, f, indent=2)
-    with open(os.path.join(out_dir, "gtao_report.md"), "w") as f:
-        f.write(markdown(report, names))
-    print(markdown(report, names))
+    write_report(out_dir, "gtao_report", report, markdown(report, names))
 
 
 def _mean(per_scene: dict, key: str = "mae") -> float:

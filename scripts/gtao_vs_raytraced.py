@@ -32,7 +32,6 @@ import itertools
 import json
 import math
 import os
-import platform
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
@@ -40,7 +39,7 @@ import torch
 
 import torchocc
 from torchocc import scenes
-from torchocc.evaluation import evaluate, load_frames, mean_metric
+from torchocc.evaluation import evaluate, load_frames, machine, mean_metric, write_report
 from torchocc.gtao import PRESETS
 from torchocc.metrics import error_metrics
 
@@ -150,7 +149,7 @@ def main() -> None:
 
     result = {
         "command": "python scripts/gtao_vs_raytraced.py " + ("--quick " if args.quick else "") + f"--out {args.out}",
-        "machine": {"platform": platform.platform(), "threads": torch.get_num_threads(), "torch": torch.__version__},
+        "machine": machine(),
         "size": [width, height], "spp": args.spp, "radii": radii,
         "tuning_scenes": [f.name for f in tuning], "held_out_scenes": [f.name for f in held_out],
         "chosen_defaults": defaults, "tuning_history": history, "rows": rows,
@@ -160,12 +159,7 @@ def main() -> None:
 
 def _write(result: dict, md: str, out_dir: str, stem: str) -> None:
     """``<stem>.json`` and ``<stem>.md`` in ``out_dir``; the markdown is also printed."""
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, stem + ".json"), "w") as f:
-        json.dump(result, f, indent=2)
-    with open(os.path.join(out_dir, stem + ".md"), "w") as f:
-        f.write(md)
-    print(md)
+    write_report(out_dir, stem, result, md)
 
 
 # ------------------------------------------------------------------------------------ thickness study
@@ -282,7 +276,7 @@ def thickness_study(args) -> None:
                                      f"{_study_mean(rows[label][str(r)], meshes):.4f}" for r in radii))
     result = {
         "command": "python scripts/gtao_vs_raytraced.py --thickness " + ("--quick " if args.quick else "") + ("--no-timings " if args.no_timings else "") + f"--out {args.out}",
-        "machine": {"platform": platform.platform(), "threads": torch.get_num_threads(), "torch": torch.__version__},
+        "machine": machine(),
         "size": [width, height], "spp": args.spp, "radii": radii, "tuning_scenes": proc, "held_out_scenes": meshes,
         "chosen": chosen, "tuning_history": history, "rows": rows, "models": models,
         "timings_1080p": {} if args.quick or args.no_timings else _study_timings(1.0),

@@ -12,9 +12,7 @@ Writes gtso_report.json and gtso_report.md.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import statistics
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -23,6 +21,7 @@ import torch
 
 import torchocc
 from torchocc import scenes
+from torchocc.evaluation import machine, write_report
 from torchocc.reference import comparison_mask, raytraced_ao, raytraced_specular_occlusion
 
 RADIUS = 1.0
@@ -67,16 +66,10 @@ def main() -> None:
         print(f"{name}: done", flush=True)
     report = {
         "command": "python scripts/gtso_report.py " + ("--quick " if args.quick else "") + f"--out {args.out}",
-        "machine": {"platform": platform.platform(), "threads": torch.get_num_threads(), "torch": torch.__version__},
+        "machine": machine(),
         "size": [width, height], "spp": args.spp, "radius": RADIUS, "roughness": ROUGHNESS, "results": results,
     }
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "gtso_report.json"), "w") as f:
-        json.dump(report, f, indent=2)
-    md = markdown(report, names)
-    with open(os.path.join(args.out, "gtso_report.md"), "w") as f:
-        f.write(md)
-    print(md)
+    write_report(args.out, "gtso_report", report, markdown(report, names))
 
 
 def markdown(r: dict, names: list) -> str:

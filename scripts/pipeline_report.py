@@ -14,9 +14,7 @@ disoccluded in that frame), the downsample modes, and time per frame at 1920x108
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import statistics
 import time
 
@@ -24,10 +22,9 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import torch
 
-from torchocc import OcclusionPipeline, PipelineConfig, scenes
-from torchocc.evaluation import load_frame
+from torchocc import OcclusionPipeline, PipelineConfig, scenes, temporal
+from torchocc.evaluation import load_frame, machine, write_report
 from torchocc.metrics import error_metrics
-from torchocc.temporal import reproject
 
 RADIUS = 1.0
 
@@ -46,15 +43,11 @@ def configs() -> dict:
 
 
 def warp_previous(prev_values, prev_frame, cur_frame, tolerance=0.02):
-    """Previous output reprojected into the current frame, and the mask of pixels that stayed visible."""
-    from kornia.geometry.transform import remap
-
+    """Previous output reprojected into the current frame, and the mask of pixels that stayed visible
+    (the temporal accumulator's own test: torchocc.temporal.warp_previous)."""
     g, p = cur_frame.gbuffer, prev_frame.gbuffer
-    u, v, z_pred, ok = reproject(g.depth, g.intrinsics, g.world_from_view, p.world_from_view, p.intrinsics, p.height, p.width)
-    warped = remap(prev_values, u[:, 0], v[:, 0], mode="bilinear", padding_mode="zeros", align_corners=True)
-    prev_depth = remap(p.depth, u[:, 0], v[:, 0], mode="nearest", padding_mode="zeros", align_corners=True)
-    inside = (u >= 0) & (u <= p.width - 1) & (v >= 0) & (v <= p.height - 1)
-    stayed = ok & inside & (prev_depth > 0) & ((prev_depth - z_pred).abs() <= tolerance * z_pred)
+    warped, stayed, _ = temporal.warp_previous(prev_values, p.depth, p.world_from_view, p.intrinsics, g.depth,
+                                               g.intrinsics, g.world_from_view, tolerance)
     return warped, stayed
 
 
@@ -148,17 +141,11 @@ def main() -> None:
 
     report = {
         "command": "python scripts/pipeline_report.py " + ("--quick " if args.quick else "") + f"--out {args.out}",
-        "machine": {"platform": platform.platform(), "threads": torch.get_num_threads(), "torch": torch.__version__},
+        "machine": machine(),
         "size": [width, height], "frames": args.frames, "spp": args.spp, "radius": RADIUS, "timing_size": [tw, th],
         "results": results, "ground_truth_flicker": floor, "downsample": downsample, "timing": timing,
     }
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "pipeline_report.json"), "w") as f:
-        json.dump(report, f, indent=2)
-    md = markdown(report, names, checkpoints)
-    with open(os.path.join(args.out, "pipeline_report.md"), "w") as f:
-        f.write(md)
-    print(md)
+    write_report(args.out, "pipeline_report", report, markdown(report, names, checkpoints))
 
 
 def _avg(values):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import math
 import os
@@ -26,11 +25,9 @@ needs_embree = pytest.mark.skipif(not HAS_EMBREE, reason="needs the 'reference' 
 
 
 def _scene_code_hash() -> str:
-    h = hashlib.sha256()
-    pkg = ROOT / "torchocc"
-    for p in [pkg / "scenes.py", pkg / "camera.py", *sorted((pkg / "shaders").glob("*"))]:
-        h.update(p.read_bytes())
-    return h.hexdigest()[:12]
+    from torchocc.evaluation import scene_code_hash
+
+    return scene_code_hash()
 
 
 _MEMO: dict = {}

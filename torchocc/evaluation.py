@@ -19,7 +19,8 @@ import torch
 
 from .metrics import error_metrics
 
-__all__ = ["EvalFrame", "cache_dir", "load_frame", "load_frames", "ground_truth", "evaluate", "synthetic_inputs"]
+__all__ = ["EvalFrame", "cache_dir", "load_frame", "load_frames", "ground_truth", "evaluate", "synthetic_inputs",
+           "code_hash", "scene_code_hash", "machine", "write_report"]
 
 
 def cache_dir() -> Path:
@@ -29,13 +30,53 @@ def cache_dir() -> Path:
     return Path(__file__).resolve().parent.parent / ".cache"
 
 
-def _code_hash() -> str:
-    pkg = Path(__file__).resolve().parent
+_PKG = Path(__file__).resolve().parent
+
+
+def code_hash(paths: Iterable[Path]) -> str:
+    """12 hex digits of the SHA-256 of the files' bytes, in order: a cache key that changes with the code."""
     h = hashlib.sha256()
-    for p in [pkg / "scenes.py", pkg / "camera.py", pkg / "reference" / "raytrace.py", pkg / "reference" / "sampling.py",
-              *sorted((pkg / "shaders").glob("*"))]:
-        h.update(p.read_bytes())
+    for p in paths:
+        h.update(Path(p).read_bytes())
     return h.hexdigest()[:12]
+
+
+def scene_code_hash() -> str:
+    """The hash of the code that renders the built-in scenes (a cache key of rendered G-buffers)."""
+    return code_hash([_PKG / "scenes.py", _PKG / "camera.py", *sorted((_PKG / "shaders").glob("*"))])
+
+
+def _code_hash() -> str:
+    """The hash of the scenes and the ray tracer (a cache key of ground truth)."""
+    return code_hash([_PKG / "scenes.py", _PKG / "camera.py", _PKG / "reference" / "raytrace.py",
+                      _PKG / "reference" / "sampling.py", *sorted((_PKG / "shaders").glob("*"))])
+
+
+def machine(device: str = "cpu") -> dict:
+    """What a measurement ran on: platform, processor, threads, torch and the device."""
+    import platform
+
+    if device.startswith("cuda") and torch.cuda.is_available():
+        device = f"{device} ({torch.cuda.get_device_name(device)})"
+    return {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
+            "torch": torch.__version__, "device": device}
+
+
+def write_report(out_dir, stem: str, result: dict, markdown: Optional[str] = None, echo: bool = True) -> None:
+    """``<stem>.json`` (and ``<stem>.md``) in ``out_dir``, each written atomically; the markdown is printed."""
+    import json
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    items = [(out / f"{stem}.json", json.dumps(result, indent=2, default=str))]
+    if markdown is not None:
+        items.append((out / f"{stem}.md", markdown))
+    for path, text in items:
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    if echo and markdown is not None:
+        print(markdown)
 
 
 @dataclass

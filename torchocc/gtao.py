@@ -109,6 +109,15 @@ PRESETS: dict[str, dict] = {
     "reference": dict(slices=32, steps=64),
 }
 
+def _noise_tile(height: int, width: int, device, dtype):
+    """The paper's 4x4 spatial tile (slides; HDRP's reading with ``y & 3``), each ``(1,1,H,W)``:
+    direction ``(4*((x+y)&3) + (y&3))/16`` (16 distinct values per tile) and step offset
+    ``0.25*((y-x)&3)``."""
+    x = torch.arange(width, device=device).view(1, 1, 1, width)
+    y = torch.arange(height, device=device).view(1, 1, height, 1)
+    return (4 * ((x + y) & 3) + (y & 3)).to(dtype) / 16.0, 0.25 * ((y - x) & 3).to(dtype)
+
+
 def paper_noise(height: int, width: int, frame, device=None, dtype=torch.float32):
     """The paper's spatio-temporal noise: ``(direction, offset)`` in [0,1), each ``(B|1,1,H,W)``.
 
@@ -117,10 +126,7 @@ def paper_noise(height: int, width: int, frame, device=None, dtype=torch.float32
     rotated by ``{60,300,180,240,120,0}/360`` turns (``frame % 6``) and the offset shifted by
     ``{0,0.5,0.25,0.75}`` (``(frame // 6) % 4``): a 24-frame cycle.
     """
-    x = torch.arange(width, device=device).view(1, 1, 1, width)
-    y = torch.arange(height, device=device).view(1, 1, height, 1)
-    spatial_dir = (4 * ((x + y) & 3) + (y & 3)).to(dtype) / 16.0
-    spatial_off = 0.25 * ((y - x) & 3).to(dtype)
+    spatial_dir, spatial_off = _noise_tile(height, width, device, dtype)
     f = torch.as_tensor(frame, device=device).reshape(-1, 1, 1, 1).long()
     rot = torch.tensor(_PAPER_ROTATIONS, dtype=dtype, device=device)[f % 6]
     off = torch.tensor(_PAPER_OFFSETS, dtype=dtype, device=device)[(f // 6) % 4]
@@ -136,10 +142,7 @@ def r2_noise(height: int, width: int, frame, device=None, dtype=torch.float32):
     frames never repeat and any number of accumulated frames is well spread (the paper's
     table gives 48 distinct directions over its 24 frames, each twice).
     """
-    x = torch.arange(width, device=device).view(1, 1, 1, width)
-    y = torch.arange(height, device=device).view(1, 1, height, 1)
-    spatial_dir = (4 * ((x + y) & 3) + (y & 3)).to(dtype) / 16.0
-    spatial_off = 0.25 * ((y - x) & 3).to(dtype)
+    spatial_dir, spatial_off = _noise_tile(height, width, device, dtype)
     f = torch.as_tensor(frame, device=device).reshape(-1, 1, 1, 1).to(torch.float64)
     rotation = torch.frac(0.5 + f * _R2[0]).to(dtype)
     offset = torch.frac(0.5 + f * _R2[1]).to(dtype)

@@ -21,7 +21,7 @@ from ._checks import InputError
 from .camera import pixel_rays, valid_depth
 from .options import PIPELINE_OPTIONS
 
-__all__ = ["TemporalAccumulator", "reproject"]
+__all__ = ["TemporalAccumulator", "reproject", "warp_previous"]
 
 
 def reproject(
@@ -53,6 +53,28 @@ def reproject(
     u = uv[..., 0].reshape(b, 1, h, w)
     v = uv[..., 1].reshape(b, 1, h, w)
     return u, v, z_prev.reshape(b, 1, h, w), (in_front.reshape(b, 1, h, w) & valid)
+
+
+def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics, depth, intrinsics, world_from_view,
+                  depth_tolerance: float = 0.02, padding_mode: str = "border"):
+    """The previous frame's ``values (B,C,h,w)`` warped into the current frame, and where they are valid.
+
+    A current pixel takes the previous frame's value where its surface point lands inside the
+    previous image (within half a pixel of its border), in front of that camera, on a surface
+    (previous depth > 0) and at the depth the previous frame saw there, within
+    ``depth_tolerance`` relative (else it was hidden: a disocclusion). Values are read bilinearly,
+    depths at the nearest texel. Returns ``(warped (B,C,H,W), valid (B,1,H,W), (u, v))`` with
+    ``u, v`` the previous-image coordinates.
+    """
+    from kornia.geometry.transform import remap
+
+    ph, pw = prev_depth.shape[-2:]
+    u, v, z_pred, ok = reproject(depth, intrinsics, world_from_view, prev_world_from_view, prev_intrinsics, ph, pw)
+    warped = remap(prev_values, u[:, 0], v[:, 0], mode="bilinear", padding_mode=padding_mode, align_corners=True)
+    seen = remap(prev_depth, u[:, 0], v[:, 0], mode="nearest", padding_mode="zeros", align_corners=True)
+    inside = (u >= -0.5) & (u <= pw - 0.5) & (v >= -0.5) & (v <= ph - 0.5)
+    consistent = (seen - z_pred).abs() <= depth_tolerance * z_pred.abs()
+    return warped, ok & inside & (seen > 0) & consistent, (u, v)
 
 
 class TemporalAccumulator(nn.Module):
@@ -129,13 +151,9 @@ class TemporalAccumulator(nn.Module):
         else:
             from kornia.geometry.transform import remap
 
-            u, v, z_pred, ok = reproject(depth.to(values.dtype), k, pose, self.pose, self.intrinsics, h, w)
-            hist = remap(self.history, u[:, 0], v[:, 0], mode="bilinear", padding_mode="border", align_corners=True)
-            hist_depth = remap(self.depth, u[:, 0], v[:, 0], mode="nearest", padding_mode="zeros", align_corners=True)
+            hist, ok, (u, v) = warp_previous(self.history, self.depth, self.pose, self.intrinsics, depth.to(values.dtype), k,
+                                             pose, self.depth_tolerance)
             hist_count = remap(self.count, u[:, 0], v[:, 0], mode="nearest", padding_mode="zeros", align_corners=True)
-            inside = (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)
-            consistent = (hist_depth - z_pred).abs() <= self.depth_tolerance * z_pred.abs()
-            ok = ok & inside & (hist_depth > 0) & consistent
             cut = self._cuts(pose)
             if reset is not None:
                 cut = cut | reset.to(cut.device)

@@ -36,22 +36,6 @@ from .sampling import cosine_directions, sobol_uniforms
 __all__ = ["heightfield_ao"]
 
 
-def _surface_inverse_depth(iz: torch.Tensor, u: torch.Tensor, v: torch.Tensor, batch: torch.Tensor):
-    """Interpolated inverse depth and a 'surface present' mask at screen points ``(u, v)``."""
-    _, h, w = iz.shape
-    x0 = torch.floor(u).clamp(0, max(w - 2, 0))
-    y0 = torch.floor(v).clamp(0, max(h - 2, 0))
-    ax = (u - x0).clamp(0, 1)
-    ay = (v - y0).clamp(0, 1)
-    xi, yi = x0.long(), y0.long()
-    xj, yj = (xi + 1).clamp(max=w - 1), (yi + 1).clamp(max=h - 1)
-    c00, c10 = iz[batch, yi, xi], iz[batch, yi, xj]
-    c01, c11 = iz[batch, yj, xi], iz[batch, yj, xj]
-    present = (c00 > 0) & (c10 > 0) & (c01 > 0) & (c11 > 0)
-    value = (1 - ay) * ((1 - ax) * c00 + ax * c10) + ay * ((1 - ax) * c01 + ax * c11)
-    return value, present
-
-
 @torch.no_grad()
 def heightfield_ao(
     depth: torch.Tensor,
@@ -152,9 +136,41 @@ def heightfield_ao(
     return vis, bent_out.permute(0, 3, 1, 2).contiguous().to(out_dtype)
 
 
+# The march visits the ray's samples in segments of 16 steps, and those in sub-segments of 4. A
+# (sub-)segment is sampled only where it may hit: every surface texel that its samples can read lies
+# in a window around its midpoint, and a ray that stays nearer the camera than the nearest surface
+# of that window (1/z above the window's largest 1/z) cannot be behind the surface anywhere along
+# it. So the result is the same as marching every step, at a fraction of the cost
+# (docs/ground_truth.md).
+_LEVELS = (16, 4)
+
+
+def _window_max(iz_buffer: torch.Tensor, steps: int, step_px: float) -> torch.Tensor:
+    """Flat ``(B*H*W,)`` largest 1/z within the reach of a ``steps``-sample stretch centred on each texel."""
+    import torch.nn.functional as F
+
+    reach = int(math.ceil((steps - 1) * step_px / 2)) + 1  # the stretch's half-length, and the bilinear quad
+    return F.max_pool2d(iz_buffer[:, None], 2 * reach + 1, stride=1, padding=reach).reshape(-1)
+
+
+def _may_hit(rows, first: int, steps: int, window_max, h: int, w: int, step_px: float) -> torch.Tensor:
+    """Per ray of ``rows``: whether samples ``first .. first + steps - 1`` can be blocked (False also
+    where the ray has ended before them)."""
+    u0, v0, wu, wv, iz0, diz, s_max, jit, base = rows[:9].unbind(0)
+    s_first = step_px * (jit + first)
+    length = (steps - 1) * step_px
+    mid = s_first + 0.5 * length
+    mu = (u0 + mid * wu).round().clamp(0, w - 1)
+    mv = (v0 + mid * wv).round().clamp(0, h - 1)
+    nearest_surface = window_max[(base + mv * w + mu).long()]
+    ray_far = torch.minimum(iz0 + s_first * diz, iz0 + (s_first + length) * diz)  # 1/z is affine in s
+    return (s_first < s_max) & (ray_far < nearest_surface)
+
+
 def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter) -> torch.Tensor:
     """March rays ``p + t d`` through the heightfield; return a bool 'escaped' per ray."""
-    _, h, w = iz_buffer.shape
+
+    b, h, w = iz_buffer.shape
     pz = p[:, 2]
     u0 = fx * p[:, 0] / pz + cx
     v0 = fy * p[:, 1] / pz + cy
@@ -174,28 +190,90 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter) -> t
     s_max = torch.minimum(bu, bv)
     s_vanish = torch.where(diz < 0, iz0 / -diz, inf)
     s_max = torch.minimum(s_max, s_vanish)
+    if math.isfinite(radius):
+        s_max = torch.minimum(s_max, _radius_limit(p, u0, v0, wu, wv, fx, fy, cx, cy, radius, step_px))
     # a ray along the pixel's own view ray: toward the camera it escapes, away it is blocked
     blocked = still & (d[:, 2] > 0)
-    active = ~still
     n_steps = int(math.ceil(math.hypot(w, h) / step_px)) + 2
-    s = step_px * jitter
-    for i in range(n_steps):
-        live = active & (s < s_max)
-        if i % 16 == 0 and not bool(live.any()):
+    windows = [_window_max(iz_buffer, n, step_px) for n in _LEVELS]
+    iz_flat = iz_buffer.reshape(-1)
+    base = batch.to(torch.float64) * (h * w)
+    # the rays still marching, one column each (compacted after every segment; each quantity is a
+    # contiguous row, which the elementwise ops below run on much faster than on strided columns)
+    rows = torch.stack([u0, v0, wu, wv, iz0, diz, s_max, jitter, base, fx, fy, cx, cy,
+                        p[:, 0], p[:, 1], p[:, 2]], dim=0)
+    ids = (~still).nonzero()[:, 0]
+    rows = rows[:, ids]
+    alive = torch.ones_like(ids, dtype=torch.bool)
+    coarse, fine = _LEVELS
+    for first in range(0, n_steps, coarse):
+        if ids.numel() == 0:
             break
+        going = alive & (step_px * (rows[7] + first) < rows[6])
+        hit = torch.zeros_like(going)
+        sel = (alive & _may_hit(rows, first, coarse, windows[0], h, w, step_px)).nonzero()[:, 0]
+        if sel.numel():
+            part = rows[:, sel]
+            part_hit = torch.zeros(sel.numel(), dtype=torch.bool, device=rows.device)
+            for sub in range(first, first + coarse, fine):
+                todo = (~part_hit & _may_hit(part, sub, fine, windows[1], h, w, step_px)).nonzero()[:, 0]
+                if todo.numel():
+                    part_hit[todo] = _march_steps(part[:, todo], sub, fine, iz_flat, h, w, radius, step_px)
+            hit[sel] = part_hit
+        blocked[ids[hit]] = True
+        alive = going & ~hit
+        if int(alive.sum()) < 0.75 * alive.numel():  # compact (16 gathers) once enough rays have ended
+            ids, rows = ids[alive], rows[:, alive]
+            alive = torch.ones_like(ids, dtype=torch.bool)
+    return ~blocked
+
+
+def _march_steps(rows, first, steps, iz_flat, h, w, radius, step_px) -> torch.Tensor:
+    """Samples ``first .. first + steps - 1`` of the rays ``rows``; True where one is blocked."""
+    u0, v0, wu, wv, iz0, diz, s_max, jit, base, fx, fy, cx, cy, px, py, pz = rows.unbind(0)
+    dx = 1 if w > 1 else 0
+    dy = w if h > 1 else 0
+    hit = torch.zeros(rows.shape[1], dtype=torch.bool, device=rows.device)
+    for i in range(first, first + steps):
+        s = step_px * (jit + i)
+        live = s < s_max
         u = u0 + s * wu
         v = v0 + s * wv
         iz_ray = iz0 + s * diz
-        iz_surf, present = _surface_inverse_depth(iz_buffer, u, v, batch)
+        # the surface's inverse depth: bilinear in the quad of texel centres around (u, v)
+        x0 = torch.floor(u).clamp(0, max(w - 2, 0))
+        y0 = torch.floor(v).clamp(0, max(h - 2, 0))
+        ax = (u - x0).clamp(0, 1)
+        ay = (v - y0).clamp(0, 1)
+        corner = (base + y0 * w + x0).long()
+        c00, c10 = iz_flat[corner], iz_flat[corner + dx]
+        c01, c11 = iz_flat[corner + dy], iz_flat[corner + dy + dx]
+        present = (c00 > 0) & (c10 > 0) & (c01 > 0) & (c11 > 0)
+        iz_surf = (1 - ay) * ((1 - ax) * c00 + ax * c10) + ay * ((1 - ax) * c01 + ax * c11)
         if math.isfinite(radius):
             # surface point S at (u, v): S - P ∝ r_q - iz P (times iz), so |S-P| <= R without dividing
-            qx = (u - cx) / fx - iz_surf * p[:, 0]
-            qy = (v - cy) / fy - iz_surf * p[:, 1]
-            qz = 1.0 - iz_surf * p[:, 2]
+            qx = (u - cx) / fx - iz_surf * px
+            qy = (v - cy) / fy - iz_surf * py
+            qz = 1.0 - iz_surf * pz
             present = present & (qx * qx + qy * qy + qz * qz <= (radius * iz_surf) ** 2)
         # behind the surface (farther from the camera), with a relative tolerance for round-off
-        hit = live & present & (iz_ray < iz_surf * (1.0 - 1e-7))
-        blocked = blocked | hit
-        active = active & ~hit
-        s = s + step_px
-    return ~blocked
+        hit = hit | (live & present & (iz_ray < iz_surf * (1.0 - 1e-7)))
+    return hit
+
+
+def _radius_limit(p, u0, v0, wu, wv, fx, fy, cx, cy, radius, step_px) -> torch.Tensor:
+    """Screen distance along each ray beyond which no surface point within ``radius`` of ``p`` can
+    lie: such a point projects inside the screen box of the cube ``p ± radius`` (where that cube is
+    in front of the camera; elsewhere there is no limit). One step of margin against round-off."""
+    inf = torch.full_like(u0, math.inf)
+    near = p[:, 2] - radius
+    ok = near > 0
+    zs = (p[:, 2] - radius, p[:, 2] + radius)
+    safe = [torch.where(ok, z, torch.ones_like(z)) for z in zs]
+    xs = torch.stack([(p[:, 0] + sx * radius) / z for sx in (-1, 1) for z in safe], dim=1)
+    ys = torch.stack([(p[:, 1] + sy * radius) / z for sy in (-1, 1) for z in safe], dim=1)
+    u_lo, u_hi = fx * xs.min(1).values + cx, fx * xs.max(1).values + cx
+    v_lo, v_hi = fy * ys.min(1).values + cy, fy * ys.max(1).values + cy
+    su = torch.where(wu > 0, (u_hi - u0) / wu, torch.where(wu < 0, (u_lo - u0) / wu, inf))
+    sv = torch.where(wv > 0, (v_hi - v0) / wv, torch.where(wv < 0, (v_lo - v0) / wv, inf))
+    return torch.where(ok, torch.minimum(su, sv) + step_px, inf)
