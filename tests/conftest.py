@@ -19,9 +19,26 @@ HAS_RENDER = importlib.util.find_spec("pyrender") is not None
 HAS_EXR = importlib.util.find_spec("OpenEXR") is not None
 HAS_EMBREE = importlib.util.find_spec("embreex") is not None
 
-needs_render = pytest.mark.skipif(not HAS_RENDER, reason="needs the 'render' extra (pyrender on EGL)")
-needs_exr = pytest.mark.skipif(not HAS_EXR, reason="needs the 'exr' extra (OpenEXR)")
-needs_embree = pytest.mark.skipif(not HAS_EMBREE, reason="needs the 'reference' extra (embreex)")
+# A test that needs an optional extra carries its marker (declared in pyproject.toml); it is skipped
+# where the extra is missing, and `-m "not render"` etc. deselects them. Tests that take the
+# `scene_cache` fixture are marked `render` automatically.
+needs_render = pytest.mark.render
+needs_exr = pytest.mark.exr
+needs_embree = pytest.mark.embree
+_EXTRAS = {"render": (HAS_RENDER, "the 'render' extra (pyrender on EGL)"), "exr": (HAS_EXR, "the 'exr' extra (OpenEXR)"),
+           "embree": (HAS_EMBREE, "the 'reference' extra (embreex)")}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if "scene_cache" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.render)
+
+
+def pytest_runtest_setup(item):
+    for name, (present, what) in _EXTRAS.items():
+        if not present and item.get_closest_marker(name) is not None:
+            pytest.skip(f"needs {what}")
 
 
 def _scene_code_hash() -> str:
@@ -62,8 +79,6 @@ def render_cached(name: str, width: int, height: int, frame: int = 0):
 
 @pytest.fixture(scope="session")
 def scene_cache():
-    if not HAS_RENDER:
-        pytest.skip("needs the 'render' extra (pyrender on EGL)")
     return render_cached
 
 

@@ -5,7 +5,7 @@ import math
 
 import pytest
 import torch
-from conftest import HAS_EMBREE, analytic_plane, analytic_slab, needs_render, slab_blocked_fraction
+from conftest import analytic_plane, analytic_slab, needs_embree, needs_render, slab_blocked_fraction
 
 from torchocc import InputError, gtao
 from torchocc._scan import (
@@ -80,7 +80,7 @@ def test_thinner_slabs_let_more_light_through(scene_cache):
 
 
 # ---------------------------------------------------------------------------------- mesh ground truth
-@pytest.mark.skipif(not HAS_EMBREE, reason="needs the 'reference' extra (embreex)")
+@needs_embree
 @needs_render
 def test_bitmask_beats_the_horizon_model_on_floating_geometry():
     """Against the Embree ground truth (R = 1, 64x48, 128 rays/px). Measured MAE: pillars horizon
@@ -156,8 +156,13 @@ def test_half_inputs(dtype):
     ref = gtao(z.float(), n.float(), k.float(), occlusion="bitmask", back_depth=back.float(), slices=3, steps=4)
     out = gtao(z.to(dtype), n.to(dtype), k.to(dtype), occlusion="bitmask", back_depth=back.to(dtype), slices=3, steps=4)
     assert out.visibility.dtype == dtype and torch.isfinite(out.visibility).all()
-    # half inputs round depth to 11 (8) bits: measured mean difference 2e-3 (1e-2) on this scene
-    assert float((out.visibility.double() - ref.visibility.double()).abs().mean()) < {torch.float16: 5e-3, torch.bfloat16: 3e-2}[dtype]
+    # computed in float32 on the rounded inputs and rounded once: bit-equal to doing that by hand
+    by_hand = gtao(z.to(dtype).float(), n.to(dtype).float(), k.to(dtype).float(), occlusion="bitmask",
+                   back_depth=back.to(dtype).float(), slices=3, steps=4)
+    assert torch.equal(out.visibility, by_hand.visibility.to(dtype))
+    # against the unrounded inputs (depth rounded to 11 / 8 bits moves the slabs): measured mean
+    # differences 1.6e-5 (float16) and 1.3e-4 (bfloat16), tolerances 1.5x those
+    assert float((out.visibility.double() - ref.visibility.double()).abs().mean()) < {torch.float16: 2.3e-5, torch.bfloat16: 1.9e-4}[dtype]
 
 
 def test_gradients_are_finite():

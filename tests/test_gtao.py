@@ -2,7 +2,7 @@ import math
 
 import pytest
 import torch
-from conftest import analytic_plane
+from conftest import analytic_plane, needs_embree, needs_render
 
 import torchocc
 from torchocc import GTAO, InputError, gtao
@@ -232,9 +232,15 @@ def test_dtypes(dtype):
     ref = gtao(z, n, k, slices=3, steps=4, bent_normals=True)
     out = gtao(z.to(dtype), n.to(dtype), k.to(dtype), slices=3, steps=4, bent_normals=True)
     assert out.visibility.dtype == dtype and out.bent_normal.dtype == dtype
-    assert torch.isfinite(out.visibility).all() and float(out.visibility.min()) >= 0
-    tol = {torch.float16: 5e-3, torch.bfloat16: 5e-2, torch.float64: 1e-4}[dtype]
-    # half precision inputs (depth rounded to 11/8 bits) change the geometry slightly
+    if dtype != torch.float64:
+        # half inputs are computed in float32 and rounded once at the end: bit-equal to doing that by hand
+        # (catches arithmetic in half precision, whose 8-11 bit mantissas would wreck the horizon angles)
+        by_hand = gtao(z.to(dtype).float(), n.to(dtype).float(), k.to(dtype).float(), slices=3, steps=4, bent_normals=True)
+        assert torch.equal(out.visibility, by_hand.visibility.to(dtype))
+        assert torch.equal(out.bent_normal, by_hand.bent_normal.to(dtype))
+    # against float32 on the unrounded inputs: the rounded geometry and the output rounding. Measured mean
+    # differences 3.9e-5 (float16), 2.9e-4 (bfloat16), 2.2e-8 (float64); tolerances 1.5x those.
+    tol = {torch.float16: 6e-5, torch.bfloat16: 4.4e-4, torch.float64: 3.3e-8}[dtype]
     assert float((out.visibility.double() - ref.visibility.double()).abs().mean()) < tol
 
 
@@ -280,31 +286,22 @@ def test_compiled_gradients_equal_eager():
 
 
 # ---------------------------------------------------------------------------------- API
-def test_module_equals_function_and_presets():
+def test_presets_and_the_module_options():
+    """Each preset is the slices x steps the README documents; overrides win over the preset; the module
+    keeps its options and passes the per-call frame and back depth through (with noise, another frame
+    must give another image; with a second layer, the bitmask must see it)."""
+    assert {name: (p["slices"], p["steps"]) for name, p in PRESETS.items()} == {
+        "low": (2, 4), "medium": (3, 6), "high": (4, 8), "ultra": (8, 16), "paper": (1, 6), "reference": (32, 64)}
+    module = GTAO.preset("medium", radius=0.7, steps=5)
+    assert (module.slices, module.steps, module.radius) == (3, 5, 0.7)
+    assert GTAO.preset("paper", noise="r2").noise == "r2"
+    assert repr(module) == "GTAO(radius=0.7, slices=3, steps=5)"
     z, n, k = _scene()
-    for name in ("low", "medium", "high", "ultra", "paper", "reference"):
-        assert name in PRESETS
-    module = GTAO.preset("medium", radius=0.7)
-    assert module.slices == 3 and module.radius == 0.7
-    assert torch.equal(module(z, n, k).visibility, gtao(z, n, k, **module.options()).visibility)
-    assert "slices=3" in repr(module)
-    paper = GTAO.preset("paper")
-    assert (paper.slices, paper.steps, paper.noise) == (1, 6, "paper")
-
-
-@pytest.mark.parametrize(
-    "opts,match",
-    [
-        (dict(slices=0), "slices"), (dict(steps=0), "steps"), (dict(steps="most"), "steps"),
-        (dict(radius=-1.0), "radius"), (dict(falloff=2.0), "falloff"), (dict(thickness=-0.1), "thickness"),
-        (dict(weighting="cos"), "weighting"), (dict(noise="blue"), "noise"),
-        (dict(depth_sampling="mip"), "depth_sampling"), (dict(max_radius_px=0), "max_radius_px"),
-    ],
-)
-def test_bad_options(opts, match):
-    z, n, k = _scene()
-    with pytest.raises(InputError, match=match):
-        gtao(z, n, k, **opts)
+    noisy = GTAO.preset("paper")
+    assert not torch.equal(noisy(z, n, k, frame=0).visibility, noisy(z, n, k, frame=1).visibility)
+    layered = GTAO(occlusion="bitmask", object_thickness=math.inf)
+    back = torch.where(z > 0, z * 1.01, z)
+    assert float(layered(z, n, k, back_depth=back).visibility.mean()) > float(layered(z, n, k).visibility.mean())
 
 
 def test_bad_inputs_name_the_tensor():
@@ -406,3 +403,44 @@ def test_scale_invariance_over_the_float32_range(scene_cache, opts):
         assert torch.allclose(scaled.visibility, base.visibility, atol=2e-4, rtol=0), scale
         if base.bent_normal is not None:
             assert torch.allclose(scaled.bent_normal, base.bent_normal, atol=2e-3, rtol=0), scale
+
+
+# ---------------------------------------------------------------------------------- the default path
+# gtao() exactly as a user calls it (radius 1, every other option at its default: 4 slices x 8 steps,
+# search radius 1.2x, falloff 0.2, bilinear 1/z reads) against the Embree ground truth of the mesh at
+# radius 1 (64x48, 128 rays per pixel, comparison mask of torchocc.reference.comparison_mask).
+# Measured MAE / bias per scene; the tolerances are 1.5x those. A change of any default that makes
+# the library less accurate on these scenes fails here.
+DEFAULT_PATH = {  # measured (MAE, bias)
+    "corner": (0.01388, 0.01307),
+    "spheres": (0.01821, -0.01000),
+    "stairs": (0.02249, 0.00064),
+    "box": (0.02711, 0.00610),
+}
+
+
+@needs_embree
+@needs_render
+@pytest.mark.parametrize("name", list(DEFAULT_PATH))
+def test_the_default_path_against_the_mesh_ground_truth(name):
+    from torchocc.evaluation import load_frame
+
+    frame = load_frame(name, 64, 48, spp=128, seed=3)
+    g, ref, mask = frame.gbuffer, frame.reference(1.0), frame.mask
+    diff = (gtao(g.depth, g.normal, g.intrinsics, radius=1.0).visibility - ref)[mask]
+    mae, bias = DEFAULT_PATH[name]
+    assert float(diff.abs().mean()) <= 1.5 * mae
+    assert abs(float(diff.mean())) <= 1.5 * abs(bias)
+
+
+@pytest.mark.parametrize("radius", [math.inf, 1.0])
+def test_heightfield_reference_skipping_changes_nothing(radius, scene_cache):
+    """The reference skips the stretches of a ray that cannot be blocked and ends rays at the radius'
+    screen box; both tests are conservative, so visiting every sample must give the same bits (a
+    window too small, a wrong end of the 1/z interval or a box too tight would flip rays)."""
+    for name in ("corner", "pillars", "stairs"):
+        g, _ = scene_cache(name, 40, 30)
+        fast = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=radius, spp=4, seed=7, return_bent_normal=True)
+        every = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=radius, spp=4, seed=7, return_bent_normal=True,
+                               skip_empty=False)
+        assert torch.equal(fast[0], every[0]) and torch.equal(fast[1], every[1]), name

@@ -113,11 +113,22 @@ def test_env_brdf_limits():
     assert bool((rough[:, 0] + rough[:, 1] < 0.9).all())  # multiple scattering lost by single-scattering GGX
 
 
-def test_module_and_bad_method():
-    ao, bent, n, r, z, k = _inputs()
-    assert torch.equal(torchocc.GTSO("cone_cone")(ao, bent, n, r, z, k), torchocc.gtso(ao, bent, n, r, z, k, method="cone_cone"))
+def test_module_keeps_its_method_and_bad_method():
+    """GTSO("ao") is AO used as specular occlusion: exactly the visibility; GTSO("lagarde") at normal
+    incidence with AO 0.5 and roughness 0.4 is (1 + 0.5)^(2^(-16*0.16 - 1)) - 1 + 0.5 (Lagarde & de
+    Rousiers 2014, with alpha = roughness^2): a module that ignored its method would return cone_lobe."""
+    ao, bent, n, r, z, k = _inputs(tilt=0)
+    ao = ao * torch.linspace(0.2, 1.0, 8).view(1, 1, 1, 8)
+    assert torch.equal(torchocc.GTSO("ao")(ao, bent, n, r, z, k), ao)
+    centre = torchocc.GTSO("lagarde")(torch.full_like(ao, 0.5), bent, n, r, z, k)[0, 0, 3, 4]
+    v = camera.view_vectors(k, 6, 8)[0, :, 3, 4]
+    n_dot_v = float((v * n[0, :, 3, 4]).sum())
+    expected = (n_dot_v + 0.5) ** (2.0 ** (-16 * 0.4**2 - 1)) - 1 + 0.5
+    assert float(centre) == pytest.approx(expected, abs=1e-5)
     with pytest.raises(ValueError, match="method"):
         torchocc.gtso(ao, bent, n, r, z, k, method="ssr")
+    with pytest.raises(ValueError, match="method"):
+        torchocc.GTSO("ssr")
 
 
 @needs_embree

@@ -35,8 +35,15 @@ def test_missing_extra_names_the_extra(module, call, extra):
     assert f"'{extra}' extra" in out.stdout
 
 
-def test_public_surface():
-    import torchocc
+@pytest.mark.parametrize("module", ["torchocc", "torchocc.camera", "torchocc.gtao", "torchocc.gtso", "torchocc.options",
+                                    "torchocc.pipeline", "torchocc.resample", "torchocc.temporal", "torchocc.multibounce",
+                                    "torchocc.config", "torchocc.evaluation", "torchocc.reference"])
+def test_every_name_in_all_exists(module):
+    """``from module import *`` fails on a name that ``__all__`` lists but the module lost (a removed helper
+    left in the list, a typo)."""
+    import importlib
 
-    for name in ("gtao", "GTAO", "GBuffer", "camera", "io", "scenes", "reference"):
-        assert getattr(torchocc, name) is not None
+    mod = importlib.import_module(module)
+    missing = [name for name in mod.__all__ if not hasattr(mod, name)]
+    assert not missing
+    assert len(set(mod.__all__)) == len(mod.__all__)

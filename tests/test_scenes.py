@@ -6,7 +6,7 @@ from conftest import needs_render
 
 from torchocc import camera
 
-pytestmark = [needs_render, pytest.mark.render]
+pytestmark = needs_render
 
 
 def _plane_truth(g):

@@ -79,7 +79,17 @@ class RunConfig:
 
 
 def config_from_dict(data: dict | None, source: str = "<dict>") -> RunConfig:
-    """Validate a configuration mapping and build the :class:`RunConfig`."""
+    """Validate a configuration mapping and build the :class:`RunConfig`.
+
+    Example:
+        >>> cfg = config_from_dict({"gtao": {"preset": "paper", "radius": 0.5}, "resolution": 2}, "my.yaml")
+        >>> cfg.pipeline.gtao == {"slices": 1, "steps": 6, "noise": "paper", "radius": 0.5}
+        True
+        >>> config_from_dict({"gtao": {"slises": 2}}, "my.yaml")
+        Traceback (most recent call last):
+        ...
+        torchocc.config.ConfigError: my.yaml: unknown key 'gtao.slises' (did you mean 'gtao.slices'?); allowed keys: ...
+    """
     if data is None:
         data = {}
     if not isinstance(data, dict):

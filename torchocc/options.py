@@ -42,7 +42,16 @@ class Option:
     """One option: ``kind`` is ``"int"``, ``"float"``, ``"bool"``, ``"choice"`` (one of
     ``choices``) or ``"subset"`` (a list of ``choices``); numbers lie in ``[low, high]``, each end
     open where ``low_open`` / ``high_open``; ``extra`` holds further accepted values (``"all"``
-    steps, ``None`` thickness)."""
+    steps, ``None`` thickness).
+
+    Example:
+        >>> GTAO_OPTIONS["steps"].expected()
+        "an integer in [1, 4096] or 'all'"
+        >>> GTAO_OPTIONS["falloff"].check(1.5)
+        Traceback (most recent call last):
+        ...
+        torchocc._checks.InputError: falloff = 1.5: expected a number in [0, 1]
+    """
 
     name: str
     kind: str

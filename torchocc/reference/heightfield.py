@@ -26,12 +26,13 @@ marched in equal screen steps of ``step_px`` with its inverse depth updated exac
 from __future__ import annotations
 
 import math
+from typing import Optional
 
 import torch
 
 from .._checks import InputError, check_depth_values, check_shape, check_tensor
 from ..camera import batch_intrinsics, pixel_rays, prepare_normals, valid_depth
-from .sampling import cosine_directions, sobol_uniforms
+from .sampling import cosine_directions, progress_bar, sobol_uniforms
 
 __all__ = ["heightfield_ao"]
 
@@ -49,6 +50,8 @@ def heightfield_ao(
     chunk_rays: int = 1 << 18,
     weighting: str = "cosine",
     return_bent_normal: bool = False,
+    progress: Optional[bool] = None,
+    skip_empty: bool = True,
 ):
     """Monte Carlo ambient occlusion of the depth buffer's heightfield, ``(B,1,H,W)`` in [0,1].
 
@@ -64,6 +67,9 @@ def heightfield_ao(
         return_bent_normal: also return the bent normal ``(B,3,H,W)``: the normalised mean of the
             escaped cosine-distributed directions, i.e. of ``∫ V(ω) ω (n·ω) dω`` (the normal where
             nothing escapes or at background).
+        progress: show a tqdm bar over the pixels (default: when stderr is a terminal).
+        skip_empty: skip the stretches of a ray that cannot be blocked (docs/ground_truth.md);
+            ``False`` visits every sample, for checking that the skipping changes nothing.
 
     Returns:
         visibility ``(B,1,H,W)``, or ``(visibility, bent_normal)``. Background pixels are 1.
@@ -109,6 +115,7 @@ def heightfield_ao(
     pixels_per_chunk = max(1, chunk_rays // spp)
     visible = torch.empty(len(idx), dtype=f64, device=device)
     bent = torch.empty(len(idx), 3, dtype=f64, device=device)
+    bar = progress_bar(len(idx), progress, "heightfield_ao")
     for start in range(0, len(idx), pixels_per_chunk):
         sl = slice(start, start + pixels_per_chunk)
         dirs = cosine_directions(n_all[sl], u1[sl], u2[sl])  # (m,S,3)
@@ -120,11 +127,15 @@ def heightfield_ao(
             p.reshape(-1, 3), dirs.reshape(-1, 3),
             fx.expand(m, spp).reshape(-1), fy.expand(m, spp).reshape(-1),
             cx.expand(m, spp).reshape(-1), cy.expand(m, spp).reshape(-1),
-            bi[sl, None].expand(m, spp).reshape(-1), iz_buffer, radius, step_px, u3[sl].reshape(-1),
+            bi[sl, None].expand(m, spp).reshape(-1), iz_buffer, radius, step_px, u3[sl].reshape(-1), skip_empty,
         )
         escaped = escaped.reshape(m, spp).to(f64)
         visible[sl] = escaped.mean(dim=1)
         bent[sl] = (escaped[..., None] * dirs).sum(dim=1)
+        if bar is not None:
+            bar.update(m)
+    if bar is not None:
+        bar.close()
     result[bi, yi, xi] = visible
     vis = result[:, None].to(out_dtype)
     if not return_bent_normal:
@@ -143,6 +154,7 @@ def heightfield_ao(
 # it. So the result is the same as marching every step, at a fraction of the cost
 # (docs/ground_truth.md).
 _LEVELS = (16, 4)
+_GATHER_BELOW = 0.75  # gather the rays of a stretch when fewer than this fraction of them work on it
 
 
 def _window_max(iz_buffer: torch.Tensor, steps: int, step_px: float) -> torch.Tensor:
@@ -156,18 +168,18 @@ def _window_max(iz_buffer: torch.Tensor, steps: int, step_px: float) -> torch.Te
 def _may_hit(rows, first: int, steps: int, window_max, h: int, w: int, step_px: float) -> torch.Tensor:
     """Per ray of ``rows``: whether samples ``first .. first + steps - 1`` can be blocked (False also
     where the ray has ended before them)."""
-    u0, v0, wu, wv, iz0, diz, s_max, jit, base = rows[:9].unbind(0)
+    u0, v0, wu, wv, iz0, diz, s_max, jit, base = rows[:9]
     s_first = step_px * (jit + first)
     length = (steps - 1) * step_px
     mid = s_first + 0.5 * length
     mu = (u0 + mid * wu).round().clamp(0, w - 1)
     mv = (v0 + mid * wv).round().clamp(0, h - 1)
-    nearest_surface = window_max[(base + mv * w + mu).long()]
+    nearest_surface = window_max.index_select(0, (base + mv * w + mu).long())
     ray_far = torch.minimum(iz0 + s_first * diz, iz0 + (s_first + length) * diz)  # 1/z is affine in s
     return (s_first < s_max) & (ray_far < nearest_surface)
 
 
-def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter) -> torch.Tensor:
+def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter, skip: bool = True) -> torch.Tensor:
     """March rays ``p + t d`` through the heightfield; return a bool 'escaped' per ray."""
 
     b, h, w = iz_buffer.shape
@@ -190,20 +202,23 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter) -> t
     s_max = torch.minimum(bu, bv)
     s_vanish = torch.where(diz < 0, iz0 / -diz, inf)
     s_max = torch.minimum(s_max, s_vanish)
-    if math.isfinite(radius):
+    if math.isfinite(radius) and skip:
         s_max = torch.minimum(s_max, _radius_limit(p, u0, v0, wu, wv, fx, fy, cx, cy, radius, step_px))
     # a ray along the pixel's own view ray: toward the camera it escapes, away it is blocked
     blocked = still & (d[:, 2] > 0)
     n_steps = int(math.ceil(math.hypot(w, h) / step_px)) + 2
-    windows = [_window_max(iz_buffer, n, step_px) for n in _LEVELS]
-    iz_flat = iz_buffer.reshape(-1)
+    if skip:
+        windows = [_window_max(iz_buffer, n, step_px) for n in _LEVELS]
+    else:  # every stretch may hit: every sample is visited
+        windows = [torch.full((iz_buffer.numel(),), math.inf, dtype=iz_buffer.dtype, device=iz_buffer.device)] * 2
+    quads = _quads(iz_buffer)
     base = batch.to(torch.float64) * (h * w)
-    # the rays still marching, one column each (compacted after every segment; each quantity is a
-    # contiguous row, which the elementwise ops below run on much faster than on strided columns)
-    rows = torch.stack([u0, v0, wu, wv, iz0, diz, s_max, jitter, base, fx, fy, cx, cy,
-                        p[:, 0], p[:, 1], p[:, 2]], dim=0)
+    # the rays still marching: a list of per-ray quantities, each a contiguous 1-D tensor (compacted as
+    # rays end; gathering 1-D tensors one by one is several times faster than the columns of a 2-D one,
+    # and the elementwise ops run much faster on contiguous rows than on strided columns)
+    rows = [u0, v0, wu, wv, iz0, diz, s_max, jitter, base, fx, fy, cx, cy, p[:, 0], p[:, 1], p[:, 2]]
     ids = (~still).nonzero()[:, 0]
-    rows = rows[:, ids]
+    rows = _gather(rows, ids)
     alive = torch.ones_like(ids, dtype=torch.bool)
     coarse, fine = _LEVELS
     for first in range(0, n_steps, coarse):
@@ -211,29 +226,67 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter) -> t
             break
         going = alive & (step_px * (rows[7] + first) < rows[6])
         hit = torch.zeros_like(going)
-        sel = (alive & _may_hit(rows, first, coarse, windows[0], h, w, step_px)).nonzero()[:, 0]
-        if sel.numel():
-            part = rows[:, sel]
-            part_hit = torch.zeros(sel.numel(), dtype=torch.bool, device=rows.device)
+        maybe = alive & _may_hit(rows, first, coarse, windows[0], h, w, step_px)
+        part, part_of = _subset(rows, maybe)
+        if part is not None:
+            part_hit = torch.zeros(part[0].shape[0], dtype=torch.bool, device=ids.device)
             for sub in range(first, first + coarse, fine):
-                todo = (~part_hit & _may_hit(part, sub, fine, windows[1], h, w, step_px)).nonzero()[:, 0]
-                if todo.numel():
-                    part_hit[todo] = _march_steps(part[:, todo], sub, fine, iz_flat, h, w, radius, step_px)
-            hit[sel] = part_hit
+                todo = (~part_hit & _may_hit(part, sub, fine, windows[1], h, w, step_px))
+                if part_of is None:
+                    todo = todo & maybe
+                steps, steps_of = _subset(part, todo)
+                if steps is not None:
+                    blocked_here = _march_steps(steps, sub, fine, quads, h, w, radius, step_px)
+                    if steps_of is None:
+                        part_hit |= blocked_here & todo
+                    else:
+                        part_hit[steps_of] = blocked_here
+            if part_of is None:
+                hit = part_hit & maybe
+            else:
+                hit[part_of] = part_hit
         blocked[ids[hit]] = True
         alive = going & ~hit
         if int(alive.sum()) < 0.75 * alive.numel():  # compact (16 gathers) once enough rays have ended
-            ids, rows = ids[alive], rows[:, alive]
+            keep = alive.nonzero()[:, 0]
+            ids, rows = ids[keep], _gather(rows, keep)
             alive = torch.ones_like(ids, dtype=torch.bool)
     return ~blocked
 
 
-def _march_steps(rows, first, steps, iz_flat, h, w, radius, step_px) -> torch.Tensor:
+def _gather(rows: list, index: torch.Tensor) -> list:
+    return [r.index_select(0, index) for r in rows]
+
+
+def _subset(rows: list, mask: torch.Tensor):
+    """The rays of ``mask`` for a stretch of work: ``(None, None)`` when there are none; all of
+    ``rows`` and ``None`` when most are in it (the work is then masked, which costs less than
+    gathering 16 rows); else the gathered columns and their indices."""
+    count = int(mask.sum())
+    if count == 0:
+        return None, None
+    if count > _GATHER_BELOW * mask.numel():
+        return rows, None
+    index = mask.nonzero()[:, 0]
+    return _gather(rows, index), index
+
+
+def _quads(iz_buffer: torch.Tensor) -> torch.Tensor:
+    """``(4, B*H*W)``: the 1/z of the quad of texel centres whose top-left texel is each texel (its right,
+    lower and lower-right neighbours, clamped at the image's edge), and -1 at all four corners of a
+    quad with a background corner (no surface there: -1 is below any ray's 1/z, so nothing is hit)."""
+    _, h, w = iz_buffer.shape
+    right = (torch.arange(w, device=iz_buffer.device) + 1).clamp(max=w - 1)
+    down = (torch.arange(h, device=iz_buffer.device) + 1).clamp(max=h - 1)
+    below = iz_buffer[:, down]
+    quad = torch.stack([iz_buffer, iz_buffer[:, :, right], below, below[:, :, right]]).reshape(4, -1)
+    return torch.where((quad > 0).all(0), quad, torch.full_like(quad, -1.0)).T.contiguous()
+
+
+def _march_steps(rows, first, steps, quads, h, w, radius, step_px) -> torch.Tensor:
     """Samples ``first .. first + steps - 1`` of the rays ``rows``; True where one is blocked."""
-    u0, v0, wu, wv, iz0, diz, s_max, jit, base, fx, fy, cx, cy, px, py, pz = rows.unbind(0)
-    dx = 1 if w > 1 else 0
-    dy = w if h > 1 else 0
-    hit = torch.zeros(rows.shape[1], dtype=torch.bool, device=rows.device)
+    u0, v0, wu, wv, iz0, diz, s_max, jit, base, fx, fy, cx, cy, px, py, pz = rows
+    hit = torch.zeros(u0.shape[0], dtype=torch.bool, device=u0.device)
     for i in range(first, first + steps):
         s = step_px * (jit + i)
         live = s < s_max
@@ -245,19 +298,18 @@ def _march_steps(rows, first, steps, iz_flat, h, w, radius, step_px) -> torch.Te
         y0 = torch.floor(v).clamp(0, max(h - 2, 0))
         ax = (u - x0).clamp(0, 1)
         ay = (v - y0).clamp(0, 1)
-        corner = (base + y0 * w + x0).long()
-        c00, c10 = iz_flat[corner], iz_flat[corner + dx]
-        c01, c11 = iz_flat[corner + dy], iz_flat[corner + dy + dx]
-        present = (c00 > 0) & (c10 > 0) & (c01 > 0) & (c11 > 0)
+        c00, c10, c01, c11 = quads.index_select(0, (base + y0 * w + x0).long()).unbind(1)
         iz_surf = (1 - ay) * ((1 - ax) * c00 + ax * c10) + ay * ((1 - ax) * c01 + ax * c11)
+        # behind the surface (farther from the camera), with a relative tolerance for round-off; a
+        # quad without a surface reads -1, below every ray
+        blocked = live & (iz_ray < iz_surf * (1.0 - 1e-7))
         if math.isfinite(radius):
             # surface point S at (u, v): S - P ∝ r_q - iz P (times iz), so |S-P| <= R without dividing
             qx = (u - cx) / fx - iz_surf * px
             qy = (v - cy) / fy - iz_surf * py
             qz = 1.0 - iz_surf * pz
-            present = present & (qx * qx + qy * qy + qz * qz <= (radius * iz_surf) ** 2)
-        # behind the surface (farther from the camera), with a relative tolerance for round-off
-        hit = hit | (live & present & (iz_ray < iz_surf * (1.0 - 1e-7)))
+            blocked = blocked & (qx * qx + qy * qy + qz * qz <= (radius * iz_surf) ** 2)
+        hit = hit | blocked
     return hit
 
 

@@ -26,7 +26,7 @@ import torch
 
 from .._checks import InputError
 from ..camera import pixel_rays
-from .sampling import orthonormal_basis, sobol_uniforms
+from .sampling import orthonormal_basis, progress_bar, sobol_uniforms
 
 __all__ = ["EmbreeTracer", "primary_hits", "raytraced_ao", "raytraced_specular_occlusion", "comparison_mask"]
 
@@ -152,20 +152,6 @@ def _cosine_world(normals: np.ndarray, u1: np.ndarray, u2: np.ndarray) -> np.nda
     return (r * np.cos(phi))[:, None] * t1.numpy() + (r * np.sin(phi))[:, None] * t2.numpy() + lz[:, None] * normals
 
 
-def _progress(total: int, enabled: Optional[bool], desc: str):
-    if enabled is False:
-        return None
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:
-        return None
-    import sys
-
-    if enabled is None and not sys.stderr.isatty():
-        return None
-    return tqdm(total=total, desc=desc, unit="px", leave=False)
-
-
 @torch.no_grad()
 def raytraced_ao(
     geometry,
@@ -209,7 +195,7 @@ def raytraced_ao(
     tfar_value = min(radius, _FAR)
     rng = np.random.default_rng(seed + 7)
     pixels_per_chunk = max(1, chunk_rays // spp)
-    bar = _progress(len(idx), progress, "raytraced_ao" if bounces == 0 else "path tracing")
+    bar = progress_bar(len(idx), progress, "raytraced_ao" if bounces == 0 else "path tracing")
     face_albedo = np.asarray(tracer.geometry.face_albedo, dtype=np.float64)
     for start in range(0, len(idx), pixels_per_chunk):
         stop = min(start + pixels_per_chunk, len(idx))

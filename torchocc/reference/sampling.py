@@ -6,7 +6,7 @@ import math
 
 import torch
 
-__all__ = ["orthonormal_basis", "cosine_directions", "sobol_uniforms"]
+__all__ = ["orthonormal_basis", "cosine_directions", "sobol_uniforms", "progress_bar"]
 
 
 def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -40,3 +40,19 @@ def sobol_uniforms(count: int, spp: int, seed: int, *, dims: int = 2, dtype=torc
     shift = torch.rand(count, 1, dims, generator=gen, dtype=torch.float64)
     u = torch.frac(pts[None] + shift)
     return u.to(device=device, dtype=dtype).unbind(-1)
+
+
+def progress_bar(total: int, enabled, desc: str):
+    """A tqdm bar over ``total`` pixels, or None: off when ``enabled`` is False, on when True, and by
+    default when stderr is a terminal (and tqdm is installed)."""
+    if enabled is False:
+        return None
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:
+        return None
+    import sys
+
+    if enabled is None and not sys.stderr.isatty():
+        return None
+    return tqdm(total=total, desc=desc, unit="px", leave=False)
