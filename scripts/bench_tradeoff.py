@@ -139,6 +139,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--eager", action="store_true", help="time GTAO and the pipeline in eager mode (default: compile=True)")
     parser.add_argument("--replot", action="store_true", help="rewrite the summaries, table and figure from --out's JSON")
+    parser.add_argument("--only-heightfield", action="store_true",
+                        help="rerun only the depth-buffer Monte Carlo curve (up to --hf-spp) into --out's JSON")
     args = parser.parse_args()
     if args.replot:
         with open(os.path.join(args.out, f"bench_tradeoff{args.tag}.json")) as f:
@@ -151,6 +153,12 @@ def main() -> None:
                 c.update(summarise(c["per_scene"]))
         write(results, args.out, args.tag)
         return
+    previous = None
+    if args.only_heightfield:
+        with open(os.path.join(args.out, f"bench_tradeoff{args.tag}.json")) as f:
+            previous = json.load(f)
+        setup = previous["setup"]
+        args.size, args.ref_spp, args.scenes = setup["size"], setup["ref_spp"], ",".join(setup["scenes"])
     if args.quick:
         args.size, args.ref_spp, args.mc_spp, args.hf_spp, args.frames, args.min_run_time = "48x36", 64, 16, 2, 3, 0.05
         args.scenes = args.scenes or "corner,pillars"
@@ -172,6 +180,31 @@ def main() -> None:
     def errors(est, name):
         fr, mesh, height_ref = frames[name]
         return {"mesh": error_metrics(est, mesh, fr.mask), "heightfield": error_metrics(est, height_ref, fr.mask)}
+
+    def spp_counts(top):
+        return [1 << i for i in range(int(math.log2(top)) + 1)]
+
+    def heightfield_curve():
+        curve = []
+        for spp in spp_counts(args.hf_spp):
+            per_scene = {}
+            for name in names:
+                g = frames[name][0].gbuffer
+                est, seconds = once(lambda: heightfield_ao(g.depth, g.normal, g.intrinsics, radius=RADIUS, spp=spp, seed=1,
+                                                           progress=False))
+                per_scene[name] = {**errors(est, name), "time": {"median_s": seconds}}
+            curve.append({"spp": spp, "per_scene": per_scene, **summarise(per_scene)})
+            print(f"depth-buffer MC {spp} spp: MAE {curve[-1]['mesh']['mae']:.4f}, {curve[-1]['time_s'] * 1000:.1f} ms",
+                  flush=True)
+        return curve
+
+    if previous is not None:
+        previous["mc_heightfield"] = heightfield_curve()
+        previous["setup"]["heightfield_command"] = (f"python scripts/bench_tradeoff.py --only-heightfield --hf-spp {args.hf_spp} "
+                                                    + (f"--tag {args.tag} " if args.tag else "") + f"--out {args.out}")
+        previous["setup"]["heightfield_machine"] = machine()
+        write(previous, args.out, args.tag)
+        return
 
     results = {"presets": {}, "pipeline": {}, "mc_embree": [], "mc_heightfield": []}
 
@@ -206,9 +239,6 @@ def main() -> None:
         print(f"pipeline {label}: MAE {results['pipeline'][label]['mesh']['mae']:.4f}, "
               f"{results['pipeline'][label]['time_s'] * 1000:.1f} ms", flush=True)
 
-    def spp_counts(top):
-        return [1 << i for i in range(int(math.log2(top)) + 1)]
-
     for spp in spp_counts(args.mc_spp):
         per_scene = {}
         for name in names:
@@ -219,15 +249,7 @@ def main() -> None:
         print(f"Embree MC {spp} spp: MAE {results['mc_embree'][-1]['mesh']['mae']:.4f}, "
               f"{results['mc_embree'][-1]['time_s'] * 1000:.1f} ms", flush=True)
 
-    for spp in spp_counts(args.hf_spp):
-        per_scene = {}
-        for name in names:
-            g = frames[name][0].gbuffer
-            est, seconds = once(lambda: heightfield_ao(g.depth, g.normal, g.intrinsics, radius=RADIUS, spp=spp, seed=1))
-            per_scene[name] = {**errors(est, name), "time": {"median_s": seconds}}
-        results["mc_heightfield"].append({"spp": spp, "per_scene": per_scene, **summarise(per_scene)})
-        print(f"depth-buffer MC {spp} spp: MAE {results['mc_heightfield'][-1]['mesh']['mae']:.4f}, "
-              f"{results['mc_heightfield'][-1]['time_s'] * 1000:.1f} ms", flush=True)
+    results["mc_heightfield"] = heightfield_curve()
 
     results["machine"] = machine()
     results["setup"] = {"size": args.size, "radius": RADIUS, "scenes": names, "ref_spp": args.ref_spp, "frames": args.frames,
@@ -261,7 +283,8 @@ def markdown(r: dict) -> str:
              f"{len(s['scenes'])} scenes ({', '.join(s['scenes'])}) at {s['size']}, AO radius {s['radius']}; mesh ground truth: Embree "
              f"{s['ref_spp']} spp. Errors are means over the scenes; time is the mean over scenes of the median time per "
              f"frame, GTAO timed {s.get('timing', 'eager')} (IQR: mean interquartile range of the timing runs; eager: the same "
-             "method in eager mode).", "",
+             "method in eager mode)." + (f" The depth-buffer MC curve was rerun by `{s['heightfield_command']}`."
+                                         if "heightfield_command" in s else ""), "",
              "| method | time per frame | IQR | eager | MAE (mesh) | RMSE | PSNR | bias | MAE (heightfield) | "
              "equal-error speedup vs Embree MC | vs depth-buffer MC |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for group in ("presets", "pipeline"):

@@ -1,6 +1,6 @@
 """Reproduce the paper's multi-bounce fit (Jimenez et al. 2016, §5) from our own Monte Carlo.
 
-For 7 uniform albedos 0.1..0.9 over the built-in scenes (and ../shared/meshes when present):
+For 7 uniform albedos 0.1..0.9 over the built-in scenes (and the test meshes of scenes.mesh_dir() when present):
 single-bounce AO and multi-bounce visibility from the Embree path tracer (unbounded radius,
 unbounded bounces with Russian roulette); per albedo a cubic without constant term maps the
 first to the second; then a, b, c are fit linearly in albedo, as the paper did.

@@ -14,8 +14,8 @@ while the default horizon model says below 0.8), per scene; and the time of each
 1920x1080 (eager and ``compile=True``, synthetic inputs). Writes gtao_thickness.json/.md.
 
 1. Tunes falloff range and shape, radius scale, thickness and depth sampling for the "high"
-   preset by coordinate search, minimising the mean MAE over the six procedural scenes at two
-   radii (as XeGTAO auto-tuned against its ray tracer). The meshes of ../shared/meshes, when
+   preset by coordinate search, minimising the mean MAE over the procedural scenes at two
+   radii (as XeGTAO auto-tuned against its ray tracer). The test meshes (scenes.mesh_dir()), when
    present, are held out: they are only evaluated, never tuned on.
 2. Reports MAE / RMSE / PSNR / bias per scene for each preset with the chosen defaults, cosine
    vs uniform weighting, with and without the thickness heuristic, and a row with XeGTAO's

@@ -96,7 +96,7 @@ def test_mesh_scenes_listed_when_present():
 
     folder = scenes.mesh_dir()
     if folder is None:
-        pytest.skip("no test meshes folder (../shared/meshes)")
+        pytest.skip("no test meshes folder (set TORCHOCC_MESH_DIR)")
     names = scenes.names()
     assert "mesh:suzanne" in names
     g, geo = scenes.render("mesh:suzanne", 48, 36)
