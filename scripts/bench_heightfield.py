@@ -103,8 +103,11 @@ def main() -> None:
             cases[key] = dict(depth=g.depth, normal=g.normal, k=g.intrinsics, radius=radius, spp=args.spp, seed=5,
                               repeats=args.repeats)
             heightfield_ao(g.depth, g.normal, g.intrinsics, radius=radius, spp=1, seed=5)  # warm-up
-            seconds, (vis, bent) = _time(lambda: heightfield_ao(g.depth, g.normal, g.intrinsics, radius=radius, spp=args.spp,
-                                                                seed=5, return_bent_normal=True), args.repeats)
+            def run(g=g, radius=radius):
+                return heightfield_ao(g.depth, g.normal, g.intrinsics, radius=radius, spp=args.spp, seed=5,
+                                      return_bent_normal=True)
+
+            seconds, (vis, bent) = _time(run, args.repeats)
             rows[key] = {"seconds": seconds, "seconds_per_spp": seconds / args.spp,
                          "mrays_per_s": pixels * args.spp / seconds / 1e6, "visibility": vis, "bent_normal": bent}
             print(f"{key}: {seconds:.2f} s ({seconds / args.spp * 1000:.0f} ms per ray per pixel)", flush=True)
