@@ -45,13 +45,23 @@ setup() {
   if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
     return 0
   fi
-  echo "[setup] creating virtual environment in $VENV"
-  [ -x "$VENV/bin/python" ] || python3 -m venv "$VENV"
-  "$VENV/bin/pip" install -q -U pip
+  # pip's own progress on a terminal; quiet in logs (CI)
+  local quiet=""; [ -t 1 ] || quiet="-q"
+  if [ -x "$VENV/bin/python" ]; then
+    echo "[setup] updating the virtual environment in $VENV (pyproject.toml or this script changed)"
+  else
+    echo "[setup] creating the virtual environment in $VENV"
+    python3 -m venv "$VENV"
+  fi
+  echo "[setup] upgrading pip"
+  "$VENV/bin/pip" install $quiet -U pip
   # torch first and pinned: a bare 'torch' requirement would pull a multi-GB CUDA build.
-  "$VENV/bin/pip" install -q "$TORCH_PIN"
-  "$VENV/bin/pip" install -q -e ".[exr,render,reference,mitsuba,dev]" "$TORCH_PIN"
+  echo "[setup] installing $TORCH_PIN (CPU build unless TORCHOCC_TORCH says otherwise)"
+  "$VENV/bin/pip" install $quiet "$TORCH_PIN"
+  echo "[setup] installing torchocc with the exr, render, reference, mitsuba and dev extras"
+  "$VENV/bin/pip" install $quiet -e ".[exr,render,reference,mitsuba,dev]" "$TORCH_PIN"
   echo "$want" > "$stamp"
+  echo "[setup] done"
 }
 
 cmd=${1:-}

@@ -191,3 +191,10 @@ def test_cli_reports_bad_config_and_missing_input(tmp_path):
     assert res.returncode == 2 and "resolution" in res.stderr and "bad.yaml" in res.stderr
     res = _run(["run", str(ROOT / "configs" / "demo.yaml"), "--input", str(tmp_path / "nothing_here"), "--out", str(tmp_path / "o")])
     assert res.returncode == 2 and "no such file or folder" in res.stderr
+    # an empty folder and a pattern that matches nothing are errors too, not "0 done"
+    (tmp_path / "empty").mkdir()
+    res = _run(["run", str(ROOT / "configs" / "demo.yaml"), "--input", str(tmp_path / "empty"), "--out", str(tmp_path / "o")])
+    assert res.returncode == 2 and "empty: the folder holds no G-buffer frames (looked for *.exr" in res.stderr
+    res = _run(["run", str(ROOT / "configs" / "demo.yaml"), "--input", str(tmp_path / "empty" / "*.exr"), "--out",
+                str(tmp_path / "o")])
+    assert res.returncode == 2 and "the pattern matches no .exr file" in res.stderr

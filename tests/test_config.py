@@ -55,3 +55,16 @@ def test_bad_config_values_name_key_file_and_allowed(tmp_path, text, match):
     with pytest.raises(ConfigError, match=match) as info:
         load_config(path)
     assert str(path) in str(info.value)
+
+
+def test_every_error_of_a_file_is_reported_at_once(tmp_path):
+    from torchocc.config import ConfigError, load_config
+
+    path = tmp_path / "two.yaml"
+    path.write_text("resolution: 0\ngtao:\n  slises: 3\n  noise: blue\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    lines = str(info.value).splitlines()
+    assert len(lines) == 3 and all(line.startswith(f"{path}: ") for line in lines)
+    assert "key 'resolution' = 0" in lines[0] and "'gtao.slises' (did you mean 'gtao.slices'?)" in lines[1]
+    assert "key 'gtao.noise' = 'blue'" in lines[2]

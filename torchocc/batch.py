@@ -100,10 +100,15 @@ def discover(inputs: list, out_dir: str | os.PathLike, *, scene_frames: int = 8,
         path = Path(item)
         if path.is_dir():
             files = sorted(p for p in path.rglob("*.exr") if not p.name.startswith("."))
+            if not files:
+                raise ValueError(f"--input {item}: the folder holds no G-buffer frames (looked for *.exr in it and "
+                                 "its subfolders)")
         else:
             files = sorted(Path(p) for p in glob(item, recursive=True) if p.endswith(".exr"))
             if not files and not any(ch in item for ch in "*?["):
                 raise ValueError(f"--input {item}: no such file or folder")
+            if not files:
+                raise ValueError(f"--input {item}: the pattern matches no .exr file")
         for f in files:
             by_folder.setdefault(f.parent.resolve(), []).append(f)
     common = os.path.commonpath([str(p) for p in by_folder]) if by_folder else ""

@@ -95,25 +95,35 @@ def config_from_dict(data: dict | None, source: str = "<dict>") -> RunConfig:
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: the configuration must be a mapping of keys, got {type(data).__name__}")
     data = dict(data)
+    errors: list[str] = []  # every bad key of the file, reported together
+
+    def check(option, value, key):
+        try:
+            option.check(value, f"key '{key}'", f"{source}: ")
+        except InputError as exc:
+            errors.append(str(exc))
+
+    for key, value in data.items():
+        if key not in _TOP_KEYS:
+            errors.append(str(_unknown(source, key, list(_TOP_KEYS))))
+        elif key != "gtao":
+            check(_TOP_KEYS[key], value, key)
+    gtao_in = data.get("gtao") or {}
+    if not isinstance(gtao_in, dict):
+        errors.append(f"{source}: key 'gtao' = {gtao_in!r}: expected a mapping of estimator options")
+        gtao_in = {}
+    gtao_in = dict(gtao_in)
+    for key, value in gtao_in.items():
+        if key not in _GTAO_KEYS:
+            errors.append(str(_unknown(source, f"gtao.{key}", [f"gtao.{k}" for k in _GTAO_KEYS])))
+        else:
+            check(_GTAO_KEYS[key], value, f"gtao.{key}")
+    if errors:
+        raise ConfigError("\n".join(errors))
+    preset = gtao_in.pop("preset", None)
+    gtao_opts = {**(PRESETS[preset] if preset else {}), **gtao_in}
     try:
-        for key, value in data.items():
-            if key not in _TOP_KEYS:
-                raise _unknown(source, key, list(_TOP_KEYS))
-            if key != "gtao":
-                _TOP_KEYS[key].check(value, f"key '{key}'", f"{source}: ")
-        gtao_in = data.get("gtao") or {}
-        if not isinstance(gtao_in, dict):
-            raise ConfigError(f"{source}: key 'gtao' = {gtao_in!r}: expected a mapping of estimator options")
-        gtao_in = dict(gtao_in)
-        for key, value in gtao_in.items():
-            if key not in _GTAO_KEYS:
-                raise _unknown(source, f"gtao.{key}", [f"gtao.{k}" for k in _GTAO_KEYS])
-            _GTAO_KEYS[key].check(value, f"key 'gtao.{key}'", f"{source}: ")
-        preset = gtao_in.pop("preset", None)
-        gtao_opts = {**(PRESETS[preset] if preset else {}), **gtao_in}
         check_gtao_options(gtao_opts, f"{source}: ", "gtao.")
-    except ConfigError:
-        raise
     except InputError as exc:
         raise ConfigError(str(exc)) from exc
     pipe_kwargs = {k: v for k, v in data.items() if k in PIPELINE_OPTIONS}
