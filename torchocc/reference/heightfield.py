@@ -210,7 +210,7 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter, skip
     if skip:
         windows = [_window_max(iz_buffer, n, step_px) for n in _LEVELS]
     else:  # every stretch may hit: every sample is visited
-        windows = [torch.full((iz_buffer.numel(),), math.inf, dtype=iz_buffer.dtype, device=iz_buffer.device)] * 2
+        windows = [torch.full((iz_buffer.numel(),), math.inf, dtype=iz_buffer.dtype, device=iz_buffer.device)] * len(_LEVELS)
     quads = _quads(iz_buffer)
     base = batch.to(torch.float64) * (h * w)
     # the rays still marching: a list of per-ray quantities, each a contiguous 1-D tensor (compacted as
@@ -220,31 +220,13 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter, skip
     ids = (~still).nonzero()[:, 0]
     rows = _gather(rows, ids)
     alive = torch.ones_like(ids, dtype=torch.bool)
-    coarse, fine = _LEVELS
+    coarse = _LEVELS[0]
     for first in range(0, n_steps, coarse):
         if ids.numel() == 0:
             break
         going = alive & (step_px * (rows[7] + first) < rows[6])
-        hit = torch.zeros_like(going)
         maybe = alive & _may_hit(rows, first, coarse, windows[0], h, w, step_px)
-        part, part_of = _subset(rows, maybe)
-        if part is not None:
-            part_hit = torch.zeros(part[0].shape[0], dtype=torch.bool, device=ids.device)
-            for sub in range(first, first + coarse, fine):
-                todo = (~part_hit & _may_hit(part, sub, fine, windows[1], h, w, step_px))
-                if part_of is None:
-                    todo = todo & maybe
-                steps, steps_of = _subset(part, todo)
-                if steps is not None:
-                    blocked_here = _march_steps(steps, sub, fine, quads, h, w, radius, step_px)
-                    if steps_of is None:
-                        part_hit |= blocked_here & todo
-                    else:
-                        part_hit[steps_of] = blocked_here
-            if part_of is None:
-                hit = part_hit & maybe
-            else:
-                hit[part_of] = part_hit
+        hit = _descend(rows, maybe, first, 0, windows, quads, h, w, radius, step_px)
         blocked[ids[hit]] = True
         alive = going & ~hit
         if int(alive.sum()) < 0.75 * alive.numel():  # compact (16 gathers) once enough rays have ended
@@ -252,6 +234,31 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter, skip
             ids, rows = ids[keep], _gather(rows, keep)
             alive = torch.ones_like(ids, dtype=torch.bool)
     return ~blocked
+
+
+def _descend(rows, maybe, first, level, windows, quads, h, w, radius, step_px) -> torch.Tensor:
+    """Per ray of ``rows``: blocked within the ``_LEVELS[level]`` samples from ``first``, given that
+    only the rays of ``maybe`` can be; each stretch is split into the next level's and those that
+    may hit are descended into, down to the samples."""
+    hit = torch.zeros_like(maybe)
+    part, part_of = _subset(rows, maybe)
+    if part is None:
+        return hit
+    steps = _LEVELS[level]
+    if level == len(_LEVELS) - 1:
+        part_hit = _march_steps(part, first, steps, quads, h, w, radius, step_px)
+    else:
+        sub = _LEVELS[level + 1]
+        part_hit = torch.zeros(part[0].shape[0], dtype=torch.bool, device=maybe.device)
+        for start in range(first, first + steps, sub):
+            todo = ~part_hit & _may_hit(part, start, sub, windows[level + 1], h, w, step_px)
+            if part_of is None:
+                todo = todo & maybe
+            part_hit |= _descend(part, todo, start, level + 1, windows, quads, h, w, radius, step_px)
+    if part_of is None:
+        return part_hit & maybe
+    hit[part_of] = part_hit
+    return hit
 
 
 def _gather(rows: list, index: torch.Tensor) -> list:
