@@ -7,7 +7,7 @@ import pytest
 def test_import_is_light():
     code = (
         "import sys, torchocc\n"
-        "heavy = [m for m in ('pyrender', 'OpenGL', 'OpenEXR', 'embreex', 'trimesh', 'mitsuba') if m in sys.modules]\n"
+        "heavy = [m for m in ('pyrender', 'OpenGL', 'OpenEXR', 'embreex', 'trimesh', 'mitsuba', 'flip_evaluator', 'matplotlib') if m in sys.modules]\n"
         "print(','.join(heavy))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -46,19 +46,9 @@ _P = defaults(PIPELINE_OPTIONS)
 class PipelineConfig:
     """Stages and their parameters (plain data; see :class:`OcclusionPipeline`).
 
-    Attributes:
-        gtao: keyword arguments of :func:`torchocc.gtao` (radius, slices, steps, noise, ...).
-        resolution: integer downsample factor for GTAO (1 = full resolution, 2 = the paper's half).
-        downsample: depth downsample mode (:data:`torchocc.resample.DOWNSAMPLE_MODES`).
-        spatial: run the 4x4 edge-aware filter over the noise tile.
-        spatial_depth_sigma, spatial_normal_power: its edge-stopping parameters.
-        temporal: accumulate over frames with reprojection (needs poses).
-        temporal_max_frames, temporal_depth_tolerance: the accumulator's parameters.
-        upsample_depth_sigma: depth similarity of the upsample.
-        multibounce: apply the multi-bounce fit when the G-buffer has albedo.
-        gtso_method, gtso_cone_aperture: the GTSO stage's method and reflection-cone aperture.
-        outputs: which of "visibility", "bent_normal", "multibounce", "specular_occlusion" to return.
-        temporal_required: raise instead of skipping temporal when poses are missing.
+    ``gtao`` holds :func:`torchocc.gtao` options (default: the "high" preset); every other field is
+    declared, with its type, range, default and meaning, in ``torchocc.options.PIPELINE_OPTIONS``
+    (docs/options.md), and checked against it on construction and by :meth:`validate`.
     """
 
     gtao: dict = field(default_factory=lambda: dict(PRESETS["high"]))
