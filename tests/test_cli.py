@@ -2,7 +2,7 @@ import json
 
 import pytest
 import torch
-from conftest import needs_exr, needs_render
+from conftest import HAS_EMBREE, needs_exr, needs_render
 
 pytestmark = [needs_render, needs_exr]
 
@@ -29,7 +29,12 @@ def test_demo_runs_the_demo_config_and_writes_sheets(tmp_path):
     assert torch.allclose(plane["visibility"], torch.ones(1, 1, 24, 32), atol=2e-3)
     corner = io.read_layers(tmp_path / "corner" / "frame_0000.exr", ("visibility",))
     assert float(corner["visibility"].mean()) < 0.99
-    assert (tmp_path / "corner" / "frame_0000_sheet.png").stat().st_size > 0
+    # the labelled sheet: 320 pixels of width per panel whatever the render size (normals, albedo, GTAO,
+    # multi-bounce, GTSO, ground truth, error map with its colour bar)
+    from PIL import Image
+
+    with Image.open(tmp_path / "corner" / "frame_0000_sheet.png") as sheet:
+        assert sheet.size[0] == (7 if HAS_EMBREE else 5) * 320 and sheet.size[1] > 240
 
 
 def test_bad_arguments():

@@ -171,9 +171,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     write_summary(out / "summary.json", summary)
     from .sheets import comparison_sheet
 
+    g_opts = config.pipeline.gtao
+    label = (f"{Path(config.source).name}: GTAO {g_opts.get('slices')}x{g_opts.get('steps')}, "
+             f"{g_opts.get('occlusion', 'horizon')}, noise {g_opts.get('noise', 'none')}")
+
     for name in names:
         tag = name.replace(":", "_")
-        sheet = comparison_sheet(name, out / tag / "frame_0000.exr", width, height, ground_truth=not args.no_ground_truth)
+        sheet = comparison_sheet(name, out / tag / "frame_0000.exr", width, height, ground_truth=not args.no_ground_truth,
+                                 radius=float(config.pipeline.gtao.get("radius", 1.0)), config=label)
         print(f"{name:24s} {sheet}")
     print(f"demo: {summary['done']} frames, {summary['seconds_per_frame'] * 1000:.0f} ms per frame; outputs in {out}")
     return 1 if summary["failed"] else 0
