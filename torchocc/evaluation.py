@@ -66,15 +66,12 @@ def write_report(out_dir, stem: str, result: dict, markdown: Optional[str] = Non
     """``<stem>.json`` (and ``<stem>.md``) in ``out_dir``, each written atomically; the markdown is printed."""
     import json
 
+    from .io import atomic_write_bytes
+
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    items = [(out / f"{stem}.json", json.dumps(result, indent=2, default=str))]
+    atomic_write_bytes(out / f"{stem}.json", json.dumps(result, indent=2, default=str).encode())
     if markdown is not None:
-        items.append((out / f"{stem}.md", markdown))
-    for path, text in items:
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+        atomic_write_bytes(out / f"{stem}.md", markdown.encode())
     if echo and markdown is not None:
         print(markdown)
 

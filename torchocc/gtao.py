@@ -216,11 +216,8 @@ def gtao(
         >>> round(float(torchocc.gtao(depth, normal, K, occlusion="bitmask").visibility.min()), 6)  # an open plane
         1.0
     """
-    check_gtao_options(dict(
-        radius=radius, slices=slices, steps=steps, falloff=falloff, thickness=thickness, weighting=weighting, noise=noise,
-        max_radius_px=max_radius_px, bent_normals=bent_normals, depth_sampling=depth_sampling, step_power=step_power,
-        radius_scale=radius_scale, falloff_shape=falloff_shape, occlusion=occlusion, object_thickness=object_thickness,
-        sectors=sectors, clamp=clamp, compile=compile, chunk_samples=chunk_samples))
+    # the keyword options, as declared in torchocc/options.py (first statement: locals() holds the arguments only)
+    check_gtao_options({k: v for k, v in locals().items() if k in GTAO_OPTIONS})
     check_tensor(depth, "depth")
     check_tensor(normal, "normal")
     sizes = check_shape(depth, ["B", "1", "H", "W"], "depth")
@@ -381,13 +378,8 @@ class GTAO(nn.Module):
         chunk_samples: int = _D["chunk_samples"],
     ) -> None:
         super().__init__()
-        self._options = dict(
-            radius=radius, slices=slices, steps=steps, falloff=falloff, thickness=thickness, weighting=weighting,
-            noise=noise, max_radius_px=max_radius_px, bent_normals=bent_normals, depth_sampling=depth_sampling,
-            step_power=step_power, radius_scale=radius_scale, falloff_shape=falloff_shape, occlusion=occlusion,
-            object_thickness=object_thickness, sectors=sectors, clamp=clamp, compile=compile,
-            chunk_samples=chunk_samples,
-        )
+        # every keyword is an option of torchocc/options.py (a test pins the signature to the table)
+        self._options = {k: v for k, v in locals().items() if k in GTAO_OPTIONS}
         check_gtao_options(self._options, where="GTAO: ")
 
     def __getattr__(self, name: str):

@@ -29,6 +29,7 @@ import math
 from typing import Optional
 
 import torch
+import torch.nn.functional as F
 
 from .._checks import InputError, check_depth_values, check_shape, check_tensor
 from ..camera import batch_intrinsics, pixel_rays, prepare_normals, valid_depth
@@ -159,8 +160,6 @@ _GATHER_BELOW = 0.75  # gather the rays of a stretch when fewer than this fracti
 
 def _window_max(iz_buffer: torch.Tensor, steps: int, step_px: float) -> torch.Tensor:
     """Flat ``(B*H*W,)`` largest 1/z within the reach of a ``steps``-sample stretch centred on each texel."""
-    import torch.nn.functional as F
-
     reach = int(math.ceil((steps - 1) * step_px / 2)) + 1  # the stretch's half-length, and the bilinear quad
     return F.max_pool2d(iz_buffer[:, None], 2 * reach + 1, stride=1, padding=reach).reshape(-1)
 
@@ -181,8 +180,7 @@ def _may_hit(rows, first: int, steps: int, window_max, h: int, w: int, step_px: 
 
 def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter, skip: bool = True) -> torch.Tensor:
     """March rays ``p + t d`` through the heightfield; return a bool 'escaped' per ray."""
-
-    b, h, w = iz_buffer.shape
+    _, h, w = iz_buffer.shape
     pz = p[:, 2]
     u0 = fx * p[:, 0] / pz + cx
     v0 = fy * p[:, 1] / pz + cy
@@ -197,9 +195,7 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter, skip
     diz = (-d[:, 2] / (pz * pz)) / speed  # d(1/z)/ds
     # limits along the screen line: border of texel centres, vanishing point, radius
     inf = torch.full_like(u0, math.inf)
-    bu = torch.where(wu > 0, (w - 1 - u0) / wu, torch.where(wu < 0, u0 / -wu, inf))
-    bv = torch.where(wv > 0, (h - 1 - v0) / wv, torch.where(wv < 0, v0 / -wv, inf))
-    s_max = torch.minimum(bu, bv)
+    s_max = _box_exit(u0, v0, wu, wv, 0.0, w - 1.0, 0.0, h - 1.0)
     s_vanish = torch.where(diz < 0, iz0 / -diz, inf)
     s_max = torch.minimum(s_max, s_vanish)
     if math.isfinite(radius) and skip:
@@ -279,15 +275,16 @@ def _subset(rows: list, mask: torch.Tensor):
 
 
 def _quads(iz_buffer: torch.Tensor) -> torch.Tensor:
-    """``(4, B*H*W)``: the 1/z of the quad of texel centres whose top-left texel is each texel (its right,
+    """``(B*H*W, 4)``: the 1/z of the quad of texel centres whose top-left texel is each texel (its right,
     lower and lower-right neighbours, clamped at the image's edge), and -1 at all four corners of a
-    quad with a background corner (no surface there: -1 is below any ray's 1/z, so nothing is hit)."""
+    quad with a background corner (no surface there: -1 is below any ray's 1/z, so nothing is hit).
+    One row per texel, so a sample reads its quad in one gather."""
     _, h, w = iz_buffer.shape
     right = (torch.arange(w, device=iz_buffer.device) + 1).clamp(max=w - 1)
     down = (torch.arange(h, device=iz_buffer.device) + 1).clamp(max=h - 1)
     below = iz_buffer[:, down]
-    quad = torch.stack([iz_buffer, iz_buffer[:, :, right], below, below[:, :, right]]).reshape(4, -1)
-    return torch.where((quad > 0).all(0), quad, torch.full_like(quad, -1.0)).T.contiguous()
+    quad = torch.stack([iz_buffer, iz_buffer[:, :, right], below, below[:, :, right]], dim=-1).reshape(-1, 4)
+    return torch.where((quad > 0).all(1, keepdim=True), quad, torch.full_like(quad, -1.0))
 
 
 def _march_steps(rows, first, steps, quads, h, w, radius, step_px) -> torch.Tensor:
@@ -325,14 +322,20 @@ def _radius_limit(p, u0, v0, wu, wv, fx, fy, cx, cy, radius, step_px) -> torch.T
     lie: such a point projects inside the screen box of the cube ``p ± radius`` (where that cube is
     in front of the camera; elsewhere there is no limit). One step of margin against round-off."""
     inf = torch.full_like(u0, math.inf)
-    near = p[:, 2] - radius
-    ok = near > 0
     zs = (p[:, 2] - radius, p[:, 2] + radius)
+    ok = zs[0] > 0
     safe = [torch.where(ok, z, torch.ones_like(z)) for z in zs]
     xs = torch.stack([(p[:, 0] + sx * radius) / z for sx in (-1, 1) for z in safe], dim=1)
     ys = torch.stack([(p[:, 1] + sy * radius) / z for sy in (-1, 1) for z in safe], dim=1)
     u_lo, u_hi = fx * xs.min(1).values + cx, fx * xs.max(1).values + cx
     v_lo, v_hi = fy * ys.min(1).values + cy, fy * ys.max(1).values + cy
+    return torch.where(ok, _box_exit(u0, v0, wu, wv, u_lo, u_hi, v_lo, v_hi) + step_px, inf)
+
+
+def _box_exit(u0, v0, wu, wv, u_lo, u_hi, v_lo, v_hi) -> torch.Tensor:
+    """Screen distance from ``(u0, v0)`` along the unit direction ``(wu, wv)`` to where the line
+    leaves the box ``[u_lo, u_hi] x [v_lo, v_hi]`` (inf along an axis it does not move on)."""
+    inf = torch.full_like(u0, math.inf)
     su = torch.where(wu > 0, (u_hi - u0) / wu, torch.where(wu < 0, (u_lo - u0) / wu, inf))
     sv = torch.where(wv > 0, (v_hi - v0) / wv, torch.where(wv < 0, (v_lo - v0) / wv, inf))
-    return torch.where(ok, torch.minimum(su, sv) + step_px, inf)
+    return torch.minimum(su, sv)
