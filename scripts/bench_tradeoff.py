@@ -14,7 +14,7 @@ On each built-in procedural scene (one frame, ``--size``, AO radius 1):
   1 ... ``--hf-spp`` (that marcher costs ~1.7 s per ray per pixel at 256x192 on 2 cores, so its
   curve stops earlier).
 
-Errors (MAE, RMSE, PSNR, bias over the comparison mask) against the mesh ground truth: Embree at
+Errors (MAE, RMSE, PSNR, bias, and SSIM and FLIP against the mesh, over the comparison mask) against the mesh ground truth: Embree at
 ``--ref-spp`` rays per pixel (seed 0, cached under .cache/ground_truth), and against the
 heightfield reference: GTAO's exhaustive quadrature (32 slices, every pixel to the border,
 no radius heuristic or falloff), which agrees with the independent Monte Carlo marcher to MAE
@@ -58,6 +58,7 @@ RADIUS = 1.0
 METHODS = {
     "low": ("low", {}, False), "medium": ("medium", {}, False), "high": ("high", {}, False), "ultra": ("ultra", {}, False),
     "paper": ("paper", {}, False),
+    "high, noise none": ("high", dict(noise="none", spatial_filter=False), False),
     "high bitmask": ("high", dict(occlusion="bitmask"), False),
     "high bitmask + layer": ("high", dict(occlusion="bitmask"), True),
     "ultra bitmask": ("ultra", dict(occlusion="bitmask"), False),
@@ -96,7 +97,8 @@ def summarise(per_scene: dict) -> dict:
     for ref in ("mesh", "heightfield"):
         rows = [s[ref] for s in per_scene.values() if ref in s]
         if rows:
-            out[ref] = {k: statistics.fmean(r[k] for r in rows) for k in ("mae", "rmse", "bias")}
+            out[ref] = {k: statistics.fmean(r[k] for r in rows) for k in ("mae", "rmse", "bias", "ssim", "flip")
+                        if all(k in r for r in rows)}
             # PSNR of the mean squared error over the scenes (a mean of per-scene PSNRs would be
             # dominated by the near-exact open plane)
             mse = statistics.fmean(r["rmse"] ** 2 for r in rows)
@@ -179,7 +181,7 @@ def main() -> None:
 
     def errors(est, name):
         fr, mesh, height_ref = frames[name]
-        return {"mesh": error_metrics(est, mesh, fr.mask), "heightfield": error_metrics(est, height_ref, fr.mask)}
+        return {"mesh": error_metrics(est, mesh, fr.mask, perceptual=True), "heightfield": error_metrics(est, height_ref, fr.mask)}
 
     def spp_counts(top):
         return [1 << i for i in range(int(math.log2(top)) + 1)]
@@ -273,6 +275,11 @@ def write(results: dict, out_dir: str, tag: str = "") -> None:
     print(markdown(results))
 
 
+def _perc(x: dict, key: str) -> str:
+    """A perceptual metric against the mesh, or "-" in a JSON from before they were measured."""
+    return f"{x['mesh'][key]:.4f}" if key in x["mesh"] else "-"
+
+
 def _fmt_speedup(h: dict) -> str:
     return f"{h['bound'] if h['bound'] != '=' else ''}{h['speedup']:.1f}x ({h['mc_spp']:.0f} spp)"
 
@@ -285,22 +292,23 @@ def markdown(r: dict) -> str:
              f"frame, GTAO timed {s.get('timing', 'eager')} (IQR: mean interquartile range of the timing runs; eager: the same "
              "method in eager mode)." + (f" The depth-buffer MC curve was rerun by `{s['heightfield_command']}`."
                                          if "heightfield_command" in s else ""), "",
-             "| method | time per frame | IQR | eager | MAE (mesh) | RMSE | PSNR | bias | MAE (heightfield) | "
-             "equal-error speedup vs Embree MC | vs depth-buffer MC |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| method | time per frame | IQR | eager | MAE (mesh) | RMSE | PSNR | bias | SSIM | FLIP | MAE (heightfield) | "
+             "equal-error speedup vs Embree MC | vs depth-buffer MC |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for group in ("presets", "pipeline"):
         for label, x in r[group].items():
             h = r["headline"][label]
             name = f"preset {label}" if group == "presets" else label
             eager = f"{x['time_eager_s'] * 1000:.1f} ms" if "time_eager_s" in x else ""
             lines.append(f"| {name} | {x['time_s'] * 1000:.1f} ms | {x['time_iqr_s'] * 1000:.1f} ms | {eager} | {x['mesh']['mae']:.4f} | "
-                         f"{x['mesh']['rmse']:.4f} | {x['mesh']['psnr']:.1f} | {x['mesh']['bias']:+.4f} | "
-                         f"{x['heightfield']['mae']:.4f} | {_fmt_speedup(h['mc_embree'])} | {_fmt_speedup(h['mc_heightfield'])} |")
+                         f"{x['mesh']['rmse']:.4f} | {x['mesh']['psnr']:.1f} | {x['mesh']['bias']:+.4f} | {_perc(x, 'ssim')} | "
+                         f"{_perc(x, 'flip')} | {x['heightfield']['mae']:.4f} | {_fmt_speedup(h['mc_embree'])} | {_fmt_speedup(h['mc_heightfield'])} |")
     for key, title in (("mc_embree", "Embree MC (real scene)"), ("mc_heightfield", "depth-buffer MC (heightfield_ao)")):
-        lines += ["", f"{title}:", "", "| spp | time per frame | MAE (mesh) | RMSE | PSNR | bias | MAE (heightfield) |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += ["", f"{title}:", "", "| spp | time per frame | MAE (mesh) | RMSE | PSNR | bias | SSIM | FLIP | MAE (heightfield) |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for c in r[key]:
             lines.append(f"| {c['spp']} | {c['time_s'] * 1000:.1f} ms | {c['mesh']['mae']:.4f} | {c['mesh']['rmse']:.4f} | "
-                         f"{c['mesh']['psnr']:.1f} | {c['mesh']['bias']:+.4f} | {c['heightfield']['mae']:.4f} |")
+                         f"{c['mesh']['psnr']:.1f} | {c['mesh']['bias']:+.4f} | {_perc(c, 'ssim')} | {_perc(c, 'flip')} | "
+                         f"{c['heightfield']['mae']:.4f} |")
     lines += ["", "Speedup: Monte Carlo time at the method's mean MAE against the mesh ground truth (log-log interpolation; "
               "in brackets the equivalent rays per pixel) over the method's time. `>`: Monte Carlo does not get that close "
               "at its largest measured count (a lower bound); `<`: one ray per pixel is already as close (an upper bound)."]

@@ -29,12 +29,13 @@ import torchocc
 from torchocc import scenes
 from torchocc.evaluation import machine, write_report
 from torchocc.gtao import DEPTH_SAMPLING, PRESETS
+from torchocc.metrics import error_metrics
 from torchocc.reference import heightfield_ao
 
 
 def errors(estimate: torch.Tensor, reference: torch.Tensor, valid: torch.Tensor) -> dict:
-    diff = (estimate.double() - reference.double())[valid]
-    return {"mae": float(diff.abs().mean()), "bias": float(diff.mean()), "rmse": float(diff.pow(2).mean().sqrt())}
+    m = error_metrics(estimate, reference, valid, perceptual=True)
+    return {k: m[k] for k in ("mae", "bias", "rmse", "ssim", "flip")}
 
 
 def time_call(fn, repeats: int) -> dict:
@@ -89,7 +90,7 @@ def main() -> None:
     # 1. depth-sampling options, at an exhaustive setting and at "high"
     for mode in DEPTH_SAMPLING:
         rows = {}
-        for setting, opts in (("exhaustive", dict(slices=32, steps="all")), ("high", PRESETS["high"])):
+        for setting, opts in (("exhaustive", dict(slices=32, steps="all")), ("high", dict(slices=4, steps=8))):
             per_scene = {}
             for name, (g, ref, valid) in data.items():
                 v = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=args.radius, falloff=0.0,
@@ -99,8 +100,9 @@ def main() -> None:
         report["depth_sampling"][mode] = rows
         print(f"depth sampling {mode} done", flush=True)
 
-    # 2. presets (default depth sampling), single frame, no denoising
-    for preset, opts in PRESETS.items():
+    # 2. presets (default depth sampling), single frame, as the presets run (noise and the 4x4
+    # filter where they have them), and "high" with fixed slice directions for comparison
+    for preset, opts in [*PRESETS.items(), ("high, noise none", dict(PRESETS["high"], noise="none", spatial_filter=False))]:
         per_scene = {}
         for name, (g, ref, valid) in data.items():
             v = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=args.radius, falloff=0.0, **opts).visibility
@@ -169,11 +171,16 @@ def markdown(report: dict, names: list[str]) -> str:
     for mode, rows in report["depth_sampling"].items():
         for setting, per in rows.items():
             lines.append(f"| {mode} | {setting} | " + " | ".join(f"{per[n]['mae']:.4f}" for n in names) + f" | {_mean(per):.4f} |")
-    lines += ["", "**Presets** (MAE / bias against the heightfield reference, one frame, no denoising)", "",
+    lines += ["", "**Presets** (MAE / bias against the heightfield reference, one frame, each preset's noise and filter)", "",
               "| preset " + head, sep]
     for preset, per in report["presets"].items():
         lines.append(f"| {preset} | " + " | ".join(f"{per[n]['mae']:.4f} / {per[n]['bias']:+.4f}" for n in names)
                      + f" | {_mean(per):.4f} |")
+    if all("flip" in v for per in report["presets"].values() for v in per.values()):
+        lines += ["", "**Presets, perceptual** (mean over the scenes; SSIM: higher is better, FLIP: lower is better)", "",
+                  "| preset | MAE | SSIM | FLIP |", "|---|---|---|---|"]
+        for preset, per in report["presets"].items():
+            lines.append(f"| {preset} | {_mean(per):.4f} | {_mean(per, 'ssim'):.4f} | {_mean(per, 'flip'):.4f} |")
     lines += ["", "**Noise** (1 slice x 6 steps, mean of N frames then a 4x4 box, MAE against 32 slices x 6 steps)", "",
               "| noise | frames " + head, "|---" + sep]
     for noise, per_n in report["noise"].items():

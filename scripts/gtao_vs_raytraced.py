@@ -47,12 +47,12 @@ from torchocc.metrics import error_metrics
 XEGTAO = dict(radius_scale=1.457, falloff=0.615, step_power=2.0, final_power=2.2)
 
 
-def run(frames, radius, final_power=1.0, **opts):
+def run(frames, radius, final_power=1.0, perceptual=False, **opts):
     def fn(g):
         v = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=radius, **opts).visibility
         return v.pow(final_power) if final_power != 1.0 else v
 
-    return evaluate(frames, radius, fn)
+    return evaluate(frames, radius, fn, perceptual=perceptual)
 
 
 def objective(frames, radii, opts) -> float:
@@ -123,7 +123,9 @@ def main() -> None:
 
     tuning = load_frames(scenes.procedural_names(), width, height, spp=args.spp, seed=5)
     held_out = load_frames([n for n in scenes.names() if n.startswith("mesh:")], width, height, spp=args.spp, seed=5)
-    base = dict(PRESETS["high"], falloff=0.3, radius_scale=1.0, thickness=0.0, falloff_shape="linear",
+    # tuned on the noise-free estimate (fixed slice directions, no filter): the presets' noise and
+    # filter come on top of these defaults
+    base = dict(slices=4, steps=8, noise="none", spatial_filter=False, falloff=0.3, radius_scale=1.0, thickness=0.0, falloff_shape="linear",
                 depth_sampling="bilinear_inv", step_power=2.0)  # the starting point ("untuned" row)
     log("tuning on the procedural scenes (mean MAE over scenes and radii):")
     best, history = tune(tuning, radii, base, log)
@@ -133,13 +135,14 @@ def main() -> None:
     all_frames = tuning + held_out
 
     def add(label, frames=all_frames, **opts):
-        rows[label] = {str(r): run(frames, r, **opts) for r in radii}
+        rows[label] = {str(r): run(frames, r, perceptual=True, **opts) for r in radii}
         log(f"{label}: " + ", ".join(f"R={r}: {mean_metric(rows[label][str(r)]):.4f}" for r in radii))
 
     for preset, popts in PRESETS.items():
         if preset == "reference":
             continue
         add(f"{preset}", **{**defaults, **popts})
+    add("high, noise none (fixed slices, no filter)", **{**defaults, **PRESETS["high"], "noise": "none", "spatial_filter": False})
     add("high, uniform weighting", **{**defaults, **PRESETS["high"], "weighting": "uniform"})
     add("high, thickness 0", **{**defaults, **PRESETS["high"], "thickness": 0.0})
     add("high, thickness 0.8", **{**defaults, **PRESETS["high"], "thickness": 0.8})
@@ -187,7 +190,7 @@ def _study_run(frames, radius: float, opts: dict, halo: dict) -> dict:
         est = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=radius, back_depth=g.back_depth if back else None,
                             **opts).visibility
         ref = fr.reference(radius)
-        metrics = error_metrics(est, ref, fr.mask)
+        metrics = error_metrics(est, ref, fr.mask, perceptual=True)
         halo_mask = fr.mask & halo[(fr.name, radius)]
         metrics["halo_mae"] = error_metrics(est, ref, halo_mask)["mae"] if bool(halo_mask.any()) else math.nan
         metrics["halo_pixels"] = int(halo_mask.sum())
@@ -294,7 +297,10 @@ def thickness_markdown(r: dict) -> str:
              f"Bitmask defaults tuned on the procedural scenes ({', '.join(proc)}; meshes held out): `{r['chosen']}` "
              "(`per_radius`: object thickness as a fraction of the radius).", ""]
     for radius in r["radii"]:
-        for key, title in (("mae", "MAE"), ("bias", "bias (+ = too bright)"), ("halo_mae", "MAE inside the halo mask")):
+        for key, title in (("mae", "MAE"), ("bias", "bias (+ = too bright)"), ("halo_mae", "MAE inside the halo mask"),
+                           ("ssim", "SSIM (higher is better)"), ("flip", "FLIP (lower is better)")):
+            if not all(key in per_r[str(radius)][n] for per_r in r["rows"].values() for n in names):
+                continue  # a run from before the perceptual metrics
             lines += [f"**{title} at radius {radius}** (procedural | held-out meshes)", "",
                       "| model | " + " | ".join(short) + " | mean (procedural) | mean (meshes) | max |", "|---" * (len(short) + 4) + "|"]
             for label, per_r in r["rows"].items():
@@ -331,12 +337,27 @@ def markdown(r: dict) -> str:
             lines.append(f"| {label} | " + " | ".join(f"{per[s]['mae']:.4f}" for s in scenes_all)
                          + f" | {sum(tune_vals) / len(tune_vals):.4f} | {held} |")
         lines.append("")
+        lines += [f"**Means at radius {radius}**: MAE, SSIM (higher is better) and FLIP (lower is better; the AO as a "
+                  "grey image), over the tuning scenes | the held-out meshes", "",
+                  "| configuration | MAE | SSIM | FLIP | MAE (held out) | SSIM (held out) | FLIP (held out) |",
+                  "|---|---|---|---|---|---|---|"]
+        for label, per_r in r["rows"].items():
+            per = per_r[str(radius)]
+            cells = []
+            for group in (r["tuning_scenes"], r["held_out_scenes"]):
+                for key, fmt in (("mae", ".4f"), ("ssim", ".4f"), ("flip", ".4f")):
+                    vals = [per[s][key] for s in group if key in per[s]]
+                    cells.append(format(sum(vals) / len(vals), fmt) if vals else "-")
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines.append("")
     radius = r["radii"][-1]
-    lines += [f"**All metrics of the default (\"high\") at radius {radius}**", "", "| scene | MAE | RMSE | PSNR | bias |", "|---|---|---|---|---|"]
+    lines += [f"**All metrics of the default (\"high\") at radius {radius}**", "",
+              "| scene | MAE | RMSE | PSNR | bias | SSIM | FLIP |", "|---|---|---|---|---|---|---|"]
     per = r["rows"]["high"][str(radius)]
     for s in scenes_all:
         m = per[s]
-        lines.append(f"| {s} | {m['mae']:.4f} | {m['rmse']:.4f} | {m['psnr']:.1f} | {m['bias']:+.4f} |")
+        lines.append(f"| {s} | {m['mae']:.4f} | {m['rmse']:.4f} | {m['psnr']:.1f} | {m['bias']:+.4f} | "
+                     f"{m.get('ssim', float('nan')):.4f} | {m.get('flip', float('nan')):.4f} |")
     return "\n".join(lines) + "\n"
 
 

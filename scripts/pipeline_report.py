@@ -5,8 +5,10 @@
 
 On each procedural scene's camera path (32 frames by default), against the Embree ground
 truth of every frame (radius 1, the default): the paper configuration (half resolution,
-1 slice x 6 steps, paper noise) with nothing / spatial only / temporal only / both, and the
-full-resolution "high" preset without temporal. Reports MAE after k frames, flicker (mean
+1 slice x 6 steps, paper noise) with nothing / spatial only / temporal only / both, and at full
+resolution 4 slices x 8 steps with fixed directions (noise none), the "high" preset (noise and
+the 4x4 filter) and the preset with temporal accumulation. Reports MAE after k frames, SSIM and
+FLIP at the first and last frame, flicker (mean
 |V_t - V_{t-1}| on pixels that stay visible, after reprojection), ghosting (MAE on pixels
 disoccluded in that frame), the downsample modes, and time per frame at 1920x1080.
 """
@@ -24,6 +26,7 @@ import torch
 
 from torchocc import OcclusionPipeline, PipelineConfig, scenes, temporal
 from torchocc.evaluation import load_frame, machine, write_report
+from torchocc.gtao import PRESETS
 from torchocc.metrics import error_metrics
 
 RADIUS = 1.0
@@ -38,7 +41,12 @@ def configs() -> dict:
         "paper: spatial + temporal": PipelineConfig(**paper, spatial=True, temporal=True),
         "r2 noise: spatial + temporal": PipelineConfig(**{**paper, "gtao": dict(slices=1, steps=6, noise="r2", radius=RADIUS)},
                                                        spatial=True, temporal=True),
-        "high, full resolution": PipelineConfig(gtao=dict(slices=4, steps=8, radius=RADIUS), outputs=("visibility",)),
+        "high, noise none, full resolution": PipelineConfig(gtao=dict(slices=4, steps=8, radius=RADIUS),
+                                                           outputs=("visibility",)),
+        "high preset (noise + 4x4 filter), full resolution": PipelineConfig(gtao=dict(PRESETS["high"], radius=RADIUS),
+                                                                            outputs=("visibility",)),
+        "high preset + temporal, full resolution": PipelineConfig(gtao=dict(PRESETS["high"], radius=RADIUS), temporal=True,
+                                                                  outputs=("visibility",)),
     }
 
 
@@ -79,10 +87,13 @@ def main() -> None:
         per_scene = {}
         for name, frames in sequences.items():
             pipe = OcclusionPipeline(cfg)
-            maes, flicker, ghost, prev = [], [], [], None
+            maes, flicker, ghost, prev, perceptual = [], [], [], None, {}
             for t, fr in enumerate(frames):
                 vis = pipe(fr.gbuffer, frame=t)["visibility"]
-                maes.append(error_metrics(vis, fr.reference(RADIUS), fr.mask)["mae"])
+                m = error_metrics(vis, fr.reference(RADIUS), fr.mask, perceptual=t + 1 in checkpoints)
+                maes.append(m["mae"])
+                if t + 1 in checkpoints:
+                    perceptual[str(t + 1)] = {"ssim": m["ssim"], "flip": m["flip"]}
                 if prev is not None:
                     warped, stayed = warp_previous(prev[0], prev[1], fr)
                     stay = stayed & fr.mask
@@ -94,6 +105,8 @@ def main() -> None:
                 prev = (vis, fr)
             per_scene[name] = {
                 "mae_at": {str(k): maes[k - 1] for k in checkpoints},
+                "ssim_at": {k: v["ssim"] for k, v in perceptual.items()},
+                "flip_at": {k: v["flip"] for k, v in perceptual.items()},
                 "mae_mean_from_6": statistics.mean(maes[5:]) if len(maes) > 5 else statistics.mean(maes),
                 "flicker": statistics.mean(flicker) if flicker else None,
                 "ghosting_mae": statistics.mean(ghost) if ghost else None,
@@ -154,20 +167,23 @@ def _avg(values):
 
 
 def markdown(r: dict, names: list[str], checkpoints: list[int]) -> str:
+    last = str(checkpoints[-1])
     lines = [f"Command: `{r['command']}`; {r['size'][0]}x{r['size'][1]}, {r['frames']} frames per camera path, ground truth "
              f"{r['spp']} rays/px at radius {r['radius']}; machine {r['machine']['platform']}, {r['machine']['threads']} threads.", "",
-             "| configuration | " + " | ".join(f"MAE @{k}" for k in checkpoints) + " | flicker | ghosting MAE | time @"
-             + f"{r['timing_size'][0]}x{r['timing_size'][1]} |", "|---" * (len(checkpoints) + 4) + "|"]
+             "| configuration | " + " | ".join(f"MAE @{k}" for k in checkpoints) + f" | SSIM @{last} | FLIP @1 | FLIP @{last} "
+             f"| flicker | ghosting MAE | time @{r['timing_size'][0]}x{r['timing_size'][1]} |",
+             "|---" * (len(checkpoints) + 7) + "|"]
     for label, per in r["results"].items():
         maes = [_avg([per[n]["mae_at"][str(k)] for n in names]) for k in checkpoints]
-        lines.append(f"| {label} | " + " | ".join(f"{m:.4f}" for m in maes)
+        ssim_last = _avg([per[n]["ssim_at"][last] for n in names])
+        flips = [_avg([per[n]["flip_at"][k] for n in names]) for k in ("1", last)]
+        lines.append(f"| {label} | " + " | ".join(f"{m:.4f}" for m in maes) + f" | {ssim_last:.4f} | {flips[0]:.4f} | {flips[1]:.4f}"
                      + f" | {_avg([per[n]['flicker'] for n in names]):.4f} | {_avg([per[n]['ghosting_mae'] for n in names]):.4f} | "
                      + f"{r['timing'][label]['median_s'] * 1000:.0f} ms |")
     lines += ["", f"Ground truth's own frame-to-frame change (Monte Carlo noise floor of the flicker measure): "
               f"{_avg(list(r['ground_truth_flicker'].values())):.4f}.", "",
               f"**MAE after {checkpoints[-1]} frames per scene**", "",
               "| configuration | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
-    last = str(checkpoints[-1])
     for label, per in r["results"].items():
         lines.append(f"| {label} | " + " | ".join(f"{per[n]['mae_at'][last]:.4f}" for n in names) + " |")
     lines += ["", "**Depth downsample** (paper, spatial + temporal, MAE after the last frame)", "",

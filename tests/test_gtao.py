@@ -295,7 +295,7 @@ def test_presets_and_the_module_options():
     module = GTAO.preset("medium", radius=0.7, steps=5)
     assert (module.slices, module.steps, module.radius) == (3, 5, 0.7)
     assert GTAO.preset("paper", noise="r2").noise == "r2"
-    assert repr(module) == "GTAO(radius=0.7, slices=3, steps=5)"
+    assert repr(module) == "GTAO(radius=0.7, slices=3, steps=5, noise='r2', spatial_filter=True)"
     z, n, k = _scene()
     noisy = GTAO.preset("paper")
     assert not torch.equal(noisy(z, n, k, frame=0).visibility, noisy(z, n, k, frame=1).visibility)
@@ -444,3 +444,57 @@ def test_heightfield_reference_skipping_changes_nothing(radius, scene_cache):
         every = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=radius, spp=4, seed=7, return_bent_normal=True,
                                skip_empty=False)
         assert torch.equal(fast[0], every[0]) and torch.equal(fast[1], every[1]), name
+
+
+def test_the_presets_spatial_filter_keeps_an_open_plane_at_one_and_runs_once_in_a_pipeline(scene_cache):
+    """A filtered preset leaves an open plane at 1 (a filter that weighted off-image or background
+    texels would darken its border); the pipeline runs a preset's filter as its own spatial stage,
+    once: its output equals the module's (a pipeline that also filtered inside gtao, or dropped the
+    preset's filter, would differ); the filtered bent normals stay unit length."""
+    from torchocc import OcclusionPipeline, PipelineConfig
+
+    z, n, k = analytic_plane(48, 64, 60.0, 50.0, 20.0)
+    for name in ("low", "high", "paper"):
+        v = GTAO.preset(name)(z, n, k, frame=3).visibility
+        assert float((v[z > 0] - 1).abs().max()) < 1e-6, name
+    g, _ = scene_cache("spheres", 64, 48)
+    for frame in (0, 1):  # both placements of the 4x4 window
+        module = GTAO.preset("high", radius=1.0, bent_normals=True)(g.depth, g.normal, g.intrinsics, frame=frame)
+        pipe = OcclusionPipeline(PipelineConfig(gtao=dict(PRESETS["high"], radius=1.0), outputs=("visibility", "bent_normal")))
+        out = pipe(g, frame=frame)
+        assert pipe.stages == ["gtao", "spatial"]
+        assert torch.allclose(out["visibility"], module.visibility, atol=1e-6)
+        assert torch.allclose(out["bent_normal"], module.bent_normal, atol=1e-5)
+    valid = g.depth[:, 0] > 0
+    assert torch.allclose(module.bent_normal.norm(dim=1)[valid], torch.ones(()), atol=1e-5)
+    unfiltered = GTAO.preset("high", radius=1.0, spatial_filter=False)(g.depth, g.normal, g.intrinsics).visibility
+    assert not torch.allclose(unfiltered, module.visibility, atol=1e-3)
+
+
+PRESET_VS_FIXED = {  # measured (MAE, FLIP) of noise="none" and of the "high" preset, 128x96, 256 rays/px
+    "spheres": ((0.0154, 0.0611), (0.0119, 0.0507)),
+    "box": ((0.0256, 0.1188), (0.0209, 0.1024)),
+    "table": ((0.0480, 0.1555), (0.0421, 0.1414)),
+}
+
+
+@needs_embree
+@needs_render
+@pytest.mark.parametrize("name", ["spheres", "box", "table"])
+def test_the_high_preset_beats_fixed_slice_directions_against_the_mesh(name):
+    """The preset's rotated slices + 4x4 filter against the same 4 x 8 with fixed directions, on the
+    mesh ground truth: lower MAE and lower FLIP (the wedges of fixed directions are what FLIP sees),
+    and both within 1.5x of the measured values."""
+    pytest.importorskip("flip_evaluator")
+    from torchocc.evaluation import load_frame
+    from torchocc.metrics import error_metrics
+
+    frame = load_frame(name, 128, 96, spp=256, seed=3)
+    g, ref, mask = frame.gbuffer, frame.reference(1.0), frame.mask
+    fixed = error_metrics(gtao(g.depth, g.normal, g.intrinsics, radius=1.0, slices=4, steps=8).visibility, ref, mask,
+                          perceptual=True)
+    preset = error_metrics(GTAO.preset("high", radius=1.0)(g.depth, g.normal, g.intrinsics).visibility, ref, mask,
+                           perceptual=True)
+    assert preset["mae"] < fixed["mae"] and preset["flip"] < fixed["flip"]
+    (fixed_mae, fixed_flip), (preset_mae, preset_flip) = PRESET_VS_FIXED[name]
+    assert preset["mae"] <= 1.5 * preset_mae and preset["flip"] <= 1.5 * preset_flip

@@ -151,7 +151,7 @@ def test_pipeline_gtso_stage(scene_cache):
     g, _ = scene_cache("spheres", 40, 30)
     pipe = torchocc.OcclusionPipeline(torchocc.PipelineConfig(outputs=("visibility", "specular_occlusion")))
     out = pipe(g)
-    assert pipe.stages == ["gtao", "gtso"] and set(out) == {"visibility", "specular_occlusion"}
+    assert pipe.stages == ["gtao", "spatial", "gtso"] and set(out) == {"visibility", "specular_occlusion"}
     assert float(out["specular_occlusion"].min()) >= 0 and float(out["specular_occlusion"].max()) <= 1
     pipe(g.replace(roughness=None))
-    assert pipe.stages == ["gtao"]
+    assert pipe.stages == ["gtao", "spatial"]

@@ -136,7 +136,7 @@ def test_stages_follow_config_and_scene():
         OcclusionPipeline(PipelineConfig.paper(temporal_required=True))(g.replace(world_from_view=None))
     pipe = OcclusionPipeline(PipelineConfig(outputs=("visibility", "bent_normal")))
     out = pipe(g)
-    assert pipe.stages == ["gtao"] and out["bent_normal"].shape == (1, 3, 24, 32)
+    assert pipe.stages == ["gtao", "spatial"] and out["bent_normal"].shape == (1, 3, 24, 32)
     assert torch.allclose(out["bent_normal"].norm(dim=1), torch.ones(1, 24, 32), atol=1e-5)
 
 

@@ -83,7 +83,7 @@ def config_from_dict(data: dict | None, source: str = "<dict>") -> RunConfig:
 
     Example:
         >>> cfg = config_from_dict({"gtao": {"preset": "paper", "radius": 0.5}, "resolution": 2}, "my.yaml")
-        >>> cfg.pipeline.gtao == {"slices": 1, "steps": 6, "noise": "paper", "radius": 0.5}
+        >>> cfg.pipeline.gtao == {"slices": 1, "steps": 6, "noise": "paper", "spatial_filter": True, "radius": 0.5}
         True
         >>> config_from_dict({"gtao": {"slises": 2}}, "my.yaml")
         Traceback (most recent call last):

@@ -129,12 +129,14 @@ def load_frames(names: Iterable[str], width: int, height: int, frames: Iterable[
     return [load_frame(n, width, height, f, **kwargs) for n in names for f in frames]
 
 
-def evaluate(frames: list[EvalFrame], radius: float, estimate_fn) -> dict:
-    """Metrics per frame name of ``estimate_fn(gbuffer) -> (B,1,H,W)`` against the radius-``radius`` AO."""
+def evaluate(frames: list[EvalFrame], radius: float, estimate_fn, perceptual: bool = False) -> dict:
+    """Metrics per frame name of ``estimate_fn(gbuffer) -> (B,1,H,W)`` against the radius-``radius`` AO
+    (``perceptual``: with SSIM and FLIP, :func:`torchocc.metrics.error_metrics`)."""
     out = {}
     for fr in frames:
         est = estimate_fn(fr.gbuffer)
-        out[f"{fr.name}" if fr.frame == 0 else f"{fr.name}@{fr.frame}"] = error_metrics(est, fr.reference(radius), fr.mask)
+        out[f"{fr.name}" if fr.frame == 0 else f"{fr.name}@{fr.frame}"] = error_metrics(est, fr.reference(radius), fr.mask,
+                                                                                       perceptual=perceptual)
     return out
 
 

@@ -66,6 +66,7 @@ from .options import (  # noqa: F401  (re-exported: the option values are part o
     defaults,
     option_docs,
 )
+from .resample import tile_filter
 
 __all__ = ["GTAOResult", "gtao", "GTAO", "PRESETS", "paper_noise", "r2_noise", "DEPTH_SAMPLING", "NOISE", "WEIGHTING", "OCCLUSION"]
 
@@ -98,14 +99,20 @@ class GTAOResult:
 # spacing) and no thickness heuristic (its step-invariant form did not lower the mean error).
 _D = defaults(GTAO_OPTIONS)
 
-# Named presets: slices x steps per side. "paper" is the paper's production setting (1 slice,
-# 6 steps per side, spatio-temporal noise; meant for half resolution + denoising, XeGTAO README).
+# Named presets: slices x steps per side, each slice rotated per pixel (R2 noise in the paper's
+# 4x4 strata) and the 4x4 tile averaged by the edge-aware filter, so that no preset shows the
+# wedges of a few fixed slice directions. Measured on every built-in scene against the mesh
+# ground truth (`python scripts/preset_study.py`, docs/results/preset_study.md): at "high" the
+# mean MAE drops from 0.031 to 0.027 and FLIP from 0.112 to 0.096 against noise="none".
+# "paper" is the paper's production setting (1 slice, 6 steps per side, its spatio-temporal
+# noise; meant for half resolution + temporal accumulation, XeGTAO README). "reference" keeps
+# 32 fixed directions and no filter: an exhaustive quadrature for studies, not for pictures.
 PRESETS: dict[str, dict] = {
-    "low": dict(slices=2, steps=4),
-    "medium": dict(slices=3, steps=6),
-    "high": dict(slices=4, steps=8),
-    "ultra": dict(slices=8, steps=16),
-    "paper": dict(slices=1, steps=6, noise="paper"),
+    "low": dict(slices=2, steps=4, noise="r2", spatial_filter=True),
+    "medium": dict(slices=3, steps=6, noise="r2", spatial_filter=True),
+    "high": dict(slices=4, steps=8, noise="r2", spatial_filter=True),
+    "ultra": dict(slices=8, steps=16, noise="r2", spatial_filter=True),
+    "paper": dict(slices=1, steps=6, noise="paper", spatial_filter=True),
     "reference": dict(slices=32, steps=64),
 }
 
@@ -170,6 +177,7 @@ def gtao(
     thickness: float = _D["thickness"],
     weighting: str = _D["weighting"],
     noise: str = _D["noise"],
+    spatial_filter: bool = _D["spatial_filter"],
     frame: Union[int, torch.Tensor] = 0,
     max_radius_px: float = _D["max_radius_px"],
     bent_normals: bool = _D["bent_normals"],
@@ -246,7 +254,7 @@ def gtao(
         falloff_shape=falloff_shape, thickness=float(thickness), weighting=weighting,
         max_radius_px=float(max_radius_px), depth_sampling=depth_sampling, step_power=float(step_power),
         occlusion=occlusion, object_thickness=float(object_thickness), sectors=int(sectors),
-        bent_normals=bool(bent_normals), clamp=bool(clamp), flat_reads=flat_reads,
+        bent_normals=bool(bent_normals), clamp=bool(clamp) and not spatial_filter, flat_reads=flat_reads,
     )
     z = depth.to(work)
     valid = valid_depth(z)
@@ -286,11 +294,28 @@ def gtao(
     bent = None
     if bent_normals:
         bent = torch.cat([p[1] for p in parts], dim=2) if len(parts) > 1 else parts[0][1]
+    if spatial_filter:
+        visibility, bent = _spatial_filter(visibility, bent, z, n, frame, bool(clamp))
     return GTAOResult(visibility.to(out_dtype), None if bent is None else bent.to(out_dtype))
 
 
 if gtao.__doc__:  # the options' docs come from their one declaration (torchocc/options.py)
     gtao.__doc__ = gtao.__doc__.replace("{options}", option_docs(GTAO_OPTIONS))
+
+
+def _spatial_filter(visibility, bent, z, n, frame, clamp: bool):
+    """The 4x4 edge-aware average of the unclamped estimate (and the bent normal, renormalised;
+    the shading normal where the average cancels out), clamped after averaging so that it stays
+    unbiased. The window alternates every other frame, per batch element."""
+    values = visibility if bent is None else torch.cat([visibility, bent], dim=1)
+    shift = frame % 2 if isinstance(frame, int) else torch.as_tensor(frame, device=z.device).reshape(-1) % 2
+    values = tile_filter(values, z, n, size=4, shift=shift)
+    visibility = values[:, :1].clamp(0.0, 1.0) if clamp else values[:, :1]
+    if bent is not None:
+        bent = values[:, 1:4]
+        length = bent.norm(dim=1, keepdim=True)
+        bent = torch.where(length > 0.5, bent / length.clamp_min(1e-12), n)
+    return visibility, bent
 
 
 def _rows(t: torch.Tensor, r0: int, r1: int, h: int) -> torch.Tensor:
@@ -364,6 +389,7 @@ class GTAO(nn.Module):
         thickness: float = _D["thickness"],
         weighting: str = _D["weighting"],
         noise: str = _D["noise"],
+        spatial_filter: bool = _D["spatial_filter"],
         max_radius_px: float = _D["max_radius_px"],
         bent_normals: bool = _D["bent_normals"],
         depth_sampling: str = _D["depth_sampling"],

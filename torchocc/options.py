@@ -143,6 +143,12 @@ GTAO_OPTIONS: dict[str, Option] = _table(
     Option("noise", "choice", "none", choices=NOISE, doc=(
         "``\"none\"``, ``\"paper\"`` (4x4 tile + temporal rotations/offsets by ``frame``) or ``\"r2\"`` "
         "(the same 16 strata filled by the R2 sequence over frames).")),
+    Option("spatial_filter", "bool", False, doc=(
+        "average each pixel's 4x4 window after estimation, edge-aware (depth tolerance 0.02 z, normal weight "
+        "``max(n.n', 0)^8``; the window alternates with ``frame``): with ``noise`` on, a window holds 16 slice "
+        "rotations, so the fixed-direction wedges of ``noise=\"none\"`` become 16x more directions "
+        "(the presets' choice, docs/gtao.md). In a pipeline the filter runs as its ``spatial`` stage, with "
+        "``spatial_depth_sigma`` and ``spatial_normal_power``.")),
     Option("max_radius_px", "float", 256.0, low=0.0, low_open=True, high=INF, doc=(
         "clamp of the projected radius in pixels (ignored for ``radius=inf``).")),
     Option("bent_normals", "bool", False, doc=(
@@ -190,7 +196,9 @@ PER_CALL = ("bent_normals", "clamp")
 PIPELINE_OPTIONS: dict[str, Option] = _table(
     Option("resolution", "int", 1, low=1, high=16, doc="integer downsample factor for GTAO (1 = full, 2 = the paper's half)."),
     Option("downsample", "choice", "nearest", choices=DOWNSAMPLE_MODES, doc="depth downsample mode."),
-    Option("spatial", "bool", False, doc="run the 4x4 edge-aware filter over the noise tile (its window alternates every frame)."),
+    Option("spatial", "bool", False, doc=(
+        "run the 4x4 edge-aware filter over the noise tile (its window alternates every frame); it also runs "
+        "where the estimator options set ``spatial_filter`` (the presets do).")),
     Option("spatial_depth_sigma", "float", 0.02, low=0.0, low_open=True, high=10.0, doc=(
         "the spatial filter's relative depth tolerance: weight ``exp(-(dz / (sigma z))^2)``.")),
     Option("spatial_normal_power", "float", 8.0, low=0.0, high=1000.0, doc=(

@@ -91,7 +91,7 @@ class PipelineConfig:
 
     @classmethod
     def quality(cls, **overrides) -> "PipelineConfig":
-        """Full resolution "high" preset, no denoising needed."""
+        """Full resolution, the "high" preset (its noise and 4x4 filter), no temporal accumulation."""
         return cls(**{**dict(gtao=dict(PRESETS["high"])), **overrides})
 
     def replace(self, **changes) -> "PipelineConfig":
@@ -119,6 +119,12 @@ class OcclusionPipeline(nn.Module):
         self.stages: list[str] = []
         self._frame = 0
 
+    @property
+    def spatial(self) -> bool:
+        """Whether the 4x4 spatial filter runs: asked for by ``spatial`` or by the estimator
+        options' ``spatial_filter`` (set by the presets)."""
+        return bool(self.config.spatial or self.config.gtao.get("spatial_filter", False))
+
     def reset(self) -> None:
         """Forget temporal history and restart the frame counter."""
         if self.temporal is not None:
@@ -132,7 +138,7 @@ class OcclusionPipeline(nn.Module):
         if cfg.resolution > 1:
             stages.append("downsample")
         stages.append("gtao")
-        if cfg.spatial:
+        if self.spatial:
             stages.append("spatial")
         if cfg.temporal:
             if gbuffer.has_pose:
@@ -162,7 +168,9 @@ class OcclusionPipeline(nn.Module):
             depth, normal, k = downsample_gbuffer_tensors(depth, normal, k, cfg.resolution, cfg.downsample)
             if back is not None:
                 back = downsample_back_depth(back, cfg.resolution, cfg.downsample)
-        result = gtao(depth, normal, k, frame=frame, bent_normals=want_bent, clamp=False, back_depth=back, **cfg.gtao)
+        # a preset's `spatial_filter` runs as this pipeline's spatial stage (with its sigma and power)
+        options = {**cfg.gtao, "spatial_filter": False}
+        result = gtao(depth, normal, k, frame=frame, bent_normals=want_bent, clamp=False, back_depth=back, **options)
         channels = [result.visibility] + ([result.bent_normal] if want_bent else [])
         values = torch.cat(channels, dim=1)
         if "spatial" in stages:
