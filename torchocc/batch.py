@@ -55,6 +55,7 @@ class FrameItem:
     source: str  # file path, or "scene:NAME"
     output: Path
     size: Optional[tuple] = None  # (width, height) for scene frames
+    layout: Optional[object] = None  # torchocc.layouts.Layout of the files; None: torchocc EXRs as they are
 
     def load(self) -> GBuffer:
         if self.source.startswith("scene:"):
@@ -62,6 +63,10 @@ class FrameItem:
 
             gbuffer, _ = scenes.render(self.source[len("scene:"):], self.size[0], self.size[1], frame=self.frame)
             return gbuffer
+        if self.layout is not None:
+            from .layouts import read_source
+
+            return read_source(self.source, self.layout)
         return read_gbuffer(self.source)
 
 
@@ -80,8 +85,32 @@ def _safe_name(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "sequence"
 
 
-def discover(inputs: list, out_dir: str | os.PathLike, *, scene_frames: int = 8, scene_size=(320, 240)) -> list:
-    """Turn inputs (folders, globs, ``scene:NAME``) into sequences ordered by name and frame."""
+def _frame_sources(path: Path, layout) -> list:
+    """A folder's frames in ``layout`` (multi-file frames grouped into one source each)."""
+    from .layouts import frame_files
+
+    return frame_files(path, layout)
+
+
+def _output_stem(source: str, layout) -> str:
+    """The output file name of a frame: a V-Ray frame's base name, a nerf frame's index."""
+    if "#" in source and source.rsplit("#", 1)[0].lower().endswith(".json"):
+        return f"frame_{int(source.rsplit('#', 1)[1]):04d}"
+    stem = Path(source).stem
+    if layout is not None and layout.layout == "vray":
+        from .layouts import _vray_base
+
+        return _vray_base(stem)
+    return stem
+
+
+def discover(inputs: list, out_dir: str | os.PathLike, *, scene_frames: int = 8, scene_size=(320, 240),
+             layout=None) -> list:
+    """Turn inputs (folders, globs, ``scene:NAME``) into sequences ordered by name and frame.
+
+    ``layout`` (a :class:`torchocc.layouts.Layout`, from a config's ``input:`` block) says how the
+    files are read and grouped into frames: a V-Ray frame is one source (its position pass), a
+    nerf input is a folder holding ``transforms.json`` (or the file itself), one frame per entry."""
     out_dir = Path(out_dir)
     by_folder: dict[Path, list[Path]] = {}
     sequences: list[Sequence] = []
@@ -98,6 +127,27 @@ def discover(inputs: list, out_dir: str | os.PathLike, *, scene_frames: int = 8,
             sequences.append(seq)
             continue
         path = Path(item)
+        if layout is not None and layout.layout == "nerf":
+            if not (path.is_dir() or path.suffix.lower() == ".json"):
+                raise ValueError(f"--input {item}: the nerf layout reads a folder holding transforms.json, or the file")
+            try:
+                sources = _frame_sources(path, layout)
+            except ValueError as exc:
+                raise ValueError(f"--input {item}: {exc}") from exc
+            if not sources:
+                raise ValueError(f"--input {item}: transforms.json lists no frames")
+            folder = (path if path.is_dir() else path.parent).resolve()
+            by_folder.setdefault(folder, []).extend(sources)
+            continue
+        if path.is_dir() and layout is not None:
+            files = _frame_sources(path, layout)
+            if not files:
+                raise ValueError(f"--input {item}: the folder holds no {layout.layout} frames"
+                                 + (" (looked for *_Position.exr / *_VRaySamplerInfo.exr)" if layout.layout == "vray" else
+                                    " (looked for *.exr in it and its subfolders)"))
+            for f in files:
+                by_folder.setdefault(Path(f).parent.resolve(), []).append(f)
+            continue
         if path.is_dir():
             files = sorted(p for p in path.rglob("*.exr") if not p.name.startswith("."))
             if not files:
@@ -109,15 +159,31 @@ def discover(inputs: list, out_dir: str | os.PathLike, *, scene_frames: int = 8,
                 raise ValueError(f"--input {item}: no such file or folder")
             if not files:
                 raise ValueError(f"--input {item}: the pattern matches no .exr file")
+            if layout is not None:  # one source per frame (a V-Ray frame by its position pass)
+                from .layouts import _VRAY_POSITION
+
+                files = [str(f) for f in files
+                         if layout.layout != "vray" or any(f.stem.lower().endswith(x) for x in _VRAY_POSITION)]
+                if not files:
+                    raise ValueError(f"--input {item}: the pattern matches no V-Ray position pass (*_Position.exr)")
+                for f in files:
+                    by_folder.setdefault(Path(f).parent.resolve(), []).append(f)
+                continue
         for f in files:
             by_folder.setdefault(f.parent.resolve(), []).append(f)
     common = os.path.commonpath([str(p) for p in by_folder]) if by_folder else ""
     for folder, files in sorted(by_folder.items()):
         rel = os.path.relpath(folder, common) if common else folder.name
         seq_name = _safe_name(folder.name if rel == "." else rel)
-        ordered = sorted(files, key=lambda p: (_frame_number(p, 0), p.name))
-        seq = Sequence(seq_name, [FrameItem(seq_name, _frame_number(p, i), str(p), out_dir / seq_name / (p.stem + ".exr"))
-                                  for i, p in enumerate(ordered)])
+        if files and isinstance(files[0], str):  # sources of a layout
+            ordered = sorted(files, key=lambda s: (_frame_number(Path(_output_stem(s, layout)), 0), s))
+            seq = Sequence(seq_name, [FrameItem(seq_name, _frame_number(Path(_output_stem(s, layout)), i), s,
+                                                out_dir / seq_name / (_output_stem(s, layout) + ".exr"), layout=layout)
+                                      for i, s in enumerate(ordered)])
+        else:
+            ordered = sorted(files, key=lambda p: (_frame_number(p, 0), p.name))
+            seq = Sequence(seq_name, [FrameItem(seq_name, _frame_number(p, i), str(p), out_dir / seq_name / (p.stem + ".exr"),
+                                                layout=layout) for i, p in enumerate(ordered)])
         sequences.append(seq)
     names = [s.name for s in sequences]
     dupes = {n for n in names if names.count(n) > 1}
@@ -163,6 +229,13 @@ def _write_outputs(item: FrameItem, gbuffer: GBuffer, outputs: dict, config: Run
     write_exr(item.output, layers, header)
     if config.previews:
         write_previews(str(item.output.with_suffix("")), gbuffer, {k: outputs[k][:1].float().cpu() for k in layers})
+    if config.sheets:
+        from .sheets import output_sheet
+
+        g = gbuffer[:1].to("cpu")
+        output_sheet(g, {k: outputs[k][:1].float().cpu() for k in layers},
+                     item.output.with_name(item.output.stem + "_sheet.png"),
+                     f"{item.sequence} frame {item.frame}, {g.width}x{g.height}  |  {Path(config.source).name}")
 
 
 def _signature(g: GBuffer) -> tuple:

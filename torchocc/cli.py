@@ -7,6 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+from .options import LAYOUTS
+
 
 def _size(text: str) -> tuple[int, int]:
     try:
@@ -104,7 +106,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         print("torchocc run: give at least one --input (a folder, a glob or scene:NAME)", file=sys.stderr)
         return 2
     try:
-        sequences = discover(args.input, out, scene_frames=args.scene_frames, scene_size=args.scene_size)
+        sequences = discover(args.input, out, scene_frames=args.scene_frames, scene_size=args.scene_size,
+                             layout=config.input)
     except ValueError as exc:
         print(f"torchocc run: {exc}", file=sys.stderr)
         return 2
@@ -173,7 +176,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     g_opts = config.pipeline.gtao
     label = (f"{Path(config.source).name}: GTAO {g_opts.get('slices')}x{g_opts.get('steps')}, "
-             f"{g_opts.get('occlusion', 'horizon')}, noise {g_opts.get('noise', 'none')}")
+             f"{g_opts.get('occlusion', 'horizon')}, noise {g_opts.get('noise', 'none')}"
+             f"{', 4x4 filter' if config.pipeline.spatial or g_opts.get('spatial_filter') else ''}")
 
     for name in names:
         tag = name.replace(":", "_")
@@ -182,6 +186,38 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"{name:24s} {sheet}")
     print(f"demo: {summary['done']} frames, {summary['seconds_per_frame'] * 1000:.0f} ms per frame; outputs in {out}")
     return 1 if summary["failed"] else 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    """Channels, header, the guessed layout and the consistency checks of G-buffer files."""
+    from .layouts import Layout, describe
+
+    layout = None
+    if args.layout or args.option:
+        options = {"layout": args.layout} if args.layout else {}
+        for item in args.option:
+            key, _, value = item.partition("=")
+            try:
+                import yaml
+
+                options[key.strip()] = yaml.safe_load(value)
+            except Exception:  # noqa: BLE001  (a plain string)
+                options[key.strip()] = value
+        try:
+            layout = Layout.of(options) if "layout" in options else Layout.of({"layout": "torchocc", **options})
+        except ValueError as exc:
+            print(f"torchocc inspect: {exc}", file=sys.stderr)
+            return 2
+    status = 0
+    for path in args.files:
+        try:
+            text = describe(path, layout, checks=not args.no_checks)
+        except (OSError, ValueError) as exc:
+            text, status = f"{path}\n  unreadable: {exc}", 1
+        if "\n  refused:" in text:
+            status = 1
+        print(text)
+    return status
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -208,6 +244,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--progress", dest="progress", action="store_true", default=None, help="force the progress bar")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("inspect", help="channels, header, guessed layout and consistency checks of G-buffer files")
+    p.add_argument("files", nargs="+", help="EXR files (any pass file of a frame) or a transforms.json")
+    p.add_argument("--layout", choices=LAYOUTS, help="read as this layout (default: the guessed one)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="an input option (docs/options.md), e.g. normal_frame=view_opengl (repeatable)")
+    p.add_argument("--no-checks", action="store_true", help="show the figures' inputs without refusing the file")
+    p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("demo", help="render the built-in scenes, run configs/demo.yaml, write comparison sheets")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")

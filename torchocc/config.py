@@ -12,6 +12,8 @@ from torchocc/options.py, the declaration that the library validates with too). 
     temporal: true        # reprojection (sequences with poses only)
     outputs: [visibility, multibounce, specular_occlusion]
     previews: false       # PNG previews next to the EXRs
+    input:                # how the input files are read (docs/gbuffers.md); absent: torchocc EXRs
+      layout: vray        # torchocc | vray | blender | opengl | nerf, plus convention overrides
 
 An unknown key, a wrong type or an out-of-range value raises :class:`ConfigError` naming the
 key, the file and the allowed values.
@@ -25,10 +27,20 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 from ._checks import InputError
 from .gtao import PRESETS
-from .options import GTAO_OPTIONS, PER_CALL, PIPELINE_OPTIONS, RUN_OPTIONS, Option, check_gtao_options
+from .layouts import Layout
+from .options import (
+    GTAO_OPTIONS,
+    INPUT_OPTIONS,
+    PER_CALL,
+    PIPELINE_OPTIONS,
+    RUN_OPTIONS,
+    Option,
+    check_gtao_options,
+)
 from .pipeline import PipelineConfig
 
 __all__ = ["ConfigError", "RunConfig", "load_config", "config_from_dict"]
@@ -42,7 +54,7 @@ class ConfigError(InputError):
 # less those the pipeline sets per call), and the config-only ``gtao.preset``.
 _PRESET = Option("preset", "choice", None, choices=tuple(PRESETS), doc="named slices x steps, applied first.")
 _GTAO_KEYS: dict[str, Option] = {"preset": _PRESET, **{k: o for k, o in GTAO_OPTIONS.items() if k not in PER_CALL}}
-_TOP_KEYS: dict[str, Option | None] = {"gtao": None, **PIPELINE_OPTIONS, **RUN_OPTIONS}
+_TOP_KEYS: dict[str, Option | None] = {"gtao": None, **PIPELINE_OPTIONS, **RUN_OPTIONS, "input": None}
 
 
 def _unknown(source: str, key: str, allowed: list) -> ConfigError:
@@ -61,8 +73,10 @@ class RunConfig:
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     previews: bool = RUN_OPTIONS["previews"].default
     half_outputs: bool = RUN_OPTIONS["half_outputs"].default
+    sheets: bool = RUN_OPTIONS["sheets"].default
     source: str = "<defaults>"
     raw: dict = field(default_factory=dict)
+    input: Optional[Layout] = None  # how input files are read (the `input:` block); None: torchocc EXRs as they are
 
     @property
     def outputs(self) -> tuple:
@@ -72,7 +86,11 @@ class RunConfig:
         """The fully resolved configuration (every value explicit), as plain data."""
         p = dataclasses.asdict(self.pipeline)
         p["outputs"] = list(p["outputs"])
-        return {**p, "previews": self.previews, "half_outputs": self.half_outputs}
+        out = {**p, "previews": self.previews, "half_outputs": self.half_outputs, "sheets": self.sheets}
+        if self.input is not None:
+            out["input"] = {k: (list(map(list, v)) if k == "intrinsics" and v is not None else v)
+                            for k, v in dataclasses.asdict(self.input).items()}
+        return out
 
     def hash(self) -> str:
         return hashlib.sha256(json.dumps(self.resolved(), sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -106,8 +124,17 @@ def config_from_dict(data: dict | None, source: str = "<dict>") -> RunConfig:
     for key, value in data.items():
         if key not in _TOP_KEYS:
             errors.append(str(_unknown(source, key, list(_TOP_KEYS))))
-        elif key != "gtao":
+        elif key not in ("gtao", "input"):
             check(_TOP_KEYS[key], value, key)
+    input_in = data.get("input")
+    if input_in is not None and not isinstance(input_in, dict):
+        errors.append(f"{source}: key 'input' = {input_in!r}: expected a mapping of input options")
+        input_in = None
+    for key, value in (input_in or {}).items():
+        if key not in INPUT_OPTIONS:
+            errors.append(str(_unknown(source, f"input.{key}", [f"input.{k}" for k in INPUT_OPTIONS])))
+        else:
+            check(INPUT_OPTIONS[key], value, f"input.{key}")
     gtao_in = data.get("gtao") or {}
     if not isinstance(gtao_in, dict):
         errors.append(f"{source}: key 'gtao' = {gtao_in!r}: expected a mapping of estimator options")
@@ -134,7 +161,8 @@ def config_from_dict(data: dict | None, source: str = "<dict>") -> RunConfig:
     except InputError as exc:
         raise ConfigError(f"{source}: {exc}") from exc
     run = {k: data.get(k, o.default) for k, o in RUN_OPTIONS.items()}
-    return RunConfig(pipeline=pipeline, source=source, raw=data, **run)
+    layout = None if input_in is None else Layout(**input_in)
+    return RunConfig(pipeline=pipeline, source=source, raw=data, input=layout, **run)
 
 
 def load_config(path: str | os.PathLike) -> RunConfig:

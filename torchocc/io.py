@@ -272,9 +272,21 @@ def write_gbuffer(
 
 
 def read_gbuffer(
-    path: str | os.PathLike, *, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
+    path: str | os.PathLike, *, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None,
+    layout=None, checks: bool | None = None, frame: int | None = None,
 ) -> GBuffer:
-    """Read a G-buffer EXR written by :func:`write_gbuffer` into a batch-1 :class:`GBuffer`."""
+    """Read a G-buffer into a batch-1 :class:`GBuffer`.
+
+    Without ``layout``: a torchocc EXR written by :func:`write_gbuffer`, as it is. With ``layout``
+    (a name of ``torchocc.options.LAYOUTS``, a mapping of input options or a
+    :class:`torchocc.layouts.Layout`): the files of one frame in that renderer's convention,
+    converted and checked for consistency unless ``checks=False`` (docs/gbuffers.md); ``path``
+    names any pass file of the frame (nerf: a depth image, or the transforms.json with ``frame``).
+    """
+    if layout is not None:
+        from .layouts import read_frame
+
+        return read_frame(path, layout, frame=frame, dtype=dtype, device=device, checks=checks)
     path = Path(path)
     channels, header = read_exr(path)
     depth = _layer(channels, "depth", path, True)

@@ -14,7 +14,8 @@ from typing import Any, Optional
 
 from ._checks import InputError
 
-__all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "check_gtao_options", "defaults",
+__all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "INPUT_OPTIONS", "check_gtao_options", "defaults",
+           "LAYOUTS", "DEPTH_KINDS", "NORMAL_FRAMES", "NORMAL_ENCODINGS", "VIEW_FRAMES", "FOV_AXES",
            "DEPTH_SAMPLING", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "OUTPUTS", "MAX_SECTORS",
            "THICKNESS_PER_RADIUS", "CHUNK_SAMPLES"]
 
@@ -27,6 +28,13 @@ DOWNSAMPLE_MODES = ("nearest", "mean_inv", "min", "max")
 METHODS = ("cone_lobe", "cone_cone", "cone_cone_exact", "lagarde", "ao")  # GTSO's methods (torchocc.gtso)
 APERTURES = ("filament", "uludag")  # the reflection cone's aperture models (torchocc.gtso)
 OUTPUTS = ("visibility", "bent_normal", "multibounce", "specular_occlusion")
+# G-buffer layouts and conventions (torchocc.layouts, docs/gbuffers.md)
+LAYOUTS = ("torchocc", "vray", "blender", "opengl", "nerf")
+DEPTH_KINDS = ("z", "ray_distance", "position", "ndc")
+NORMAL_FRAMES = ("view_opencv", "view_opengl", "world")
+NORMAL_ENCODINGS = ("signed", "unit")
+VIEW_FRAMES = ("view_opencv", "view_opengl")
+FOV_AXES = ("x", "y")
 MAX_SECTORS = 62  # bits of one int64 per side, below its sign bit
 # The bitmask model's default object thickness, as a fraction of the radius (scale-free: a scene
 # and its radius scaled together keep their occlusion). Tuned against the mesh ground truth
@@ -39,8 +47,8 @@ CHUNK_SAMPLES = 1 << 20
 
 @dataclass(frozen=True)
 class Option:
-    """One option: ``kind`` is ``"int"``, ``"float"``, ``"bool"``, ``"choice"`` (one of
-    ``choices``) or ``"subset"`` (a list of ``choices``); numbers lie in ``[low, high]``, each end
+    """One option: ``kind`` is ``"int"``, ``"float"``, ``"bool"``, ``"str"``, ``"matrix"`` (3x3),
+    ``"choice"`` (one of ``choices``) or ``"subset"`` (a list of ``choices``); numbers lie in ``[low, high]``, each end
     open where ``low_open`` / ``high_open``; ``extra`` holds further accepted values (``"all"``
     steps, ``None`` thickness).
 
@@ -68,6 +76,10 @@ class Option:
         """What the option accepts, in words (used by every error message)."""
         if self.kind == "bool":
             text = "true or false"
+        elif self.kind == "str":
+            text = "a non-empty string"
+        elif self.kind == "matrix":
+            text = "a 3x3 matrix (three rows of three numbers)"
         elif self.kind == "choice":
             text = "one of " + ", ".join(repr(c) for c in self.choices)
         elif self.kind == "subset":
@@ -86,6 +98,13 @@ class Option:
             return True
         if self.kind == "bool":
             return isinstance(value, bool)
+        if self.kind == "str":
+            return isinstance(value, str) and bool(value)
+        if self.kind == "matrix":
+            return (isinstance(value, (list, tuple)) and len(value) == 3
+                    and all(isinstance(r, (list, tuple)) and len(r) == 3 for r in value)
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                            for r in value for x in r))
         if self.kind == "choice":
             return isinstance(value, str) and value in self.choices
         if self.kind == "subset":
@@ -221,6 +240,49 @@ PIPELINE_OPTIONS: dict[str, Option] = _table(
 RUN_OPTIONS: dict[str, Option] = _table(
     Option("previews", "bool", False, doc="PNG previews next to the EXRs."),
     Option("half_outputs", "bool", True, doc="write output layers as half floats."),
+    Option("sheets", "bool", False, doc=(
+        "a labelled PNG sheet per frame next to its EXR (normals, albedo and the outputs; no ground truth: "
+        "the mesh is not known for files). Needs matplotlib (the ``plot`` extra).")),
+)
+
+
+# How input G-buffers are read (the ``input:`` block of a config; torchocc.layouts.Layout). ``None``
+# leaves a convention to the layout (docs/gbuffers.md lists each layout's).
+INPUT_OPTIONS: dict[str, Option] = _table(
+    Option("layout", "choice", "torchocc", choices=LAYOUTS, doc=(
+        "the files' convention: ``torchocc`` (this library's EXR), ``vray`` (one EXR per pass), ``blender`` "
+        "(multilayer EXR + camera JSON), ``opengl`` (one EXR, OpenGL camera frame), ``nerf`` (transforms.json + "
+        "depth images).")),
+    Option("depth_kind", "choice", None, choices=DEPTH_KINDS, extra=(None,), doc=(
+        "what the depth holds: view ``z``, ``ray_distance`` (to the camera centre), a ``position`` pass (view-space "
+        "points) or an ``ndc`` depth buffer in [0,1] (needs ``near`` and ``far``).")),
+    Option("normal_frame", "choice", None, choices=NORMAL_FRAMES, extra=(None,), doc=(
+        "the normals' frame: ``view_opencv`` (x right, y down, z forward), ``view_opengl`` (y up, looking down -z) "
+        "or ``world`` (needs the camera pose).")),
+    Option("normal_encoding", "choice", None, choices=NORMAL_ENCODINGS, extra=(None,), doc=(
+        "``signed`` components in [-1,1] or ``unit``: stored as ``n*0.5+0.5``.")),
+    Option("position_frame", "choice", None, choices=VIEW_FRAMES, extra=(None,), doc=(
+        "the frame of a position pass (``depth_kind: position``).")),
+    Option("intrinsics", "matrix", None, extra=(None,), doc=(
+        "the 3x3 camera matrix in pixels (pixel centres at integer coordinates, docs/conventions.md); overrides "
+        "the files'.")),
+    Option("fov", "float", None, low=0.0, high=180.0, low_open=True, high_open=True, extra=(None,), doc=(
+        "field of view in degrees along ``fov_axis`` (square pixels, centred principal point); overrides the files'.")),
+    Option("fov_axis", "choice", "x", choices=FOV_AXES, doc="the image axis ``fov`` spans (``x``: horizontal)."),
+    Option("near", "float", None, low=0.0, low_open=True, high=INF, extra=(None,), doc="near plane (``ndc`` depth)."),
+    Option("far", "float", None, low=0.0, low_open=True, high=INF, extra=(None,), doc="far plane (``ndc`` depth)."),
+    Option("depth_scale", "float", None, low=0.0, low_open=True, high=INF, extra=(None,), doc=(
+        "world units per stored unit of an integer (PNG) depth image (nerf; default: the transforms.json "
+        "``depth_unit_scale_factor``).")),
+    Option("max_depth", "float", 1e9, low=0.0, low_open=True, high=INF, doc=(
+        "depths at or beyond this are background (renderers write 1e10 or the half-float maximum there).")),
+    Option("camera", "str", None, extra=(None,), doc=(
+        "blender: the camera JSON (default: ``<file stem>.json`` or ``camera.json`` beside the EXR); nerf: the "
+        "transforms.json (default: found beside the depth image or one or two folders up).")),
+    Option("view_layer", "str", None, extra=(None,), doc="blender: the view layer whose passes to read (default: the only one)."),
+    Option("checks", "bool", True, doc=(
+        "run the consistency checks on load (normals facing the camera, unit normals, depth against normals, "
+        "a position pass against the intrinsics) and refuse a G-buffer that fails one.")),
 )
 
 
@@ -264,7 +326,9 @@ def markdown() -> str:
                  "A config's `gtao:` block also takes `preset:` (the named slices x steps of `torchocc.gtao.PRESETS`), "
                  "applied before the other keys."),
                 ("Pipeline: `PipelineConfig(...)`, the top level of a config", PIPELINE_OPTIONS, ""),
-                ("`torchocc run` only", RUN_OPTIONS, ""))
+                ("`torchocc run` only", RUN_OPTIONS, ""),
+                ("Input G-buffers: `read_gbuffer(path, layout=...)`, the `input:` block of a config", INPUT_OPTIONS,
+                 "`None` leaves a convention to the layout; docs/gbuffers.md gives each layout's."))
     for title, table, note in sections:
         out += [f"## {title}", ""]
         if note:

@@ -19,7 +19,7 @@ import numpy as np
 
 from . import io
 
-__all__ = ["comparison_sheet", "comparison_grid", "PANELS"]
+__all__ = ["comparison_sheet", "comparison_grid", "output_sheet", "PANELS"]
 
 ERROR_SCALE = 0.25  # the error map's colour bar spans |error| 0 .. 0.25
 
@@ -28,29 +28,31 @@ def _rgb(img: np.ndarray) -> np.ndarray:
     return np.repeat(img[..., None], 3, axis=2) if img.ndim == 2 else img
 
 
-PANELS = ("normals", "albedo", "gtao", "multibounce", "gtso", "ground_truth", "error")
+PANELS = ("normals", "albedo", "gtao", "bent_normal", "multibounce", "gtso", "ground_truth", "error")
 
 
 def _row(scene: str, g, geometry, layers: dict, *, radius: float, spp: int, ground_truth: bool, panels=PANELS,
          label_scene: bool = False):
     """``(panels, error, scores)`` of one scene: the chosen panels as ``(title, HxWx3 image)``, the
     error map (or ``None``) and the MAE / FLIP text of the GTAO panel."""
-    vis = layers["visibility"]
+    vis = layers.get("visibility")
     gtao_title = f"{scene}: GTAO visibility" if label_scene else "GTAO visibility"
     shown = []
     if "normals" in panels:
         shown.append(("normals (view space)", io.normal_preview(g.normal, g.depth)))
-    if "albedo" in panels:
+    if "albedo" in panels and g.albedo is not None:
         shown.append(("albedo", io.linear_to_srgb(io._as_hwc(g.albedo))))
-    if "gtao" in panels:
+    if "gtao" in panels and vis is not None:
         shown.append((gtao_title, _rgb(io.visibility_preview(vis))))
-    if "multibounce" in panels and "multibounce" in layers:
+    if "bent_normal" in panels and "bent_normal" in layers:
+        shown.append(("bent normal (view space)", io.normal_preview(layers["bent_normal"], g.depth)))
+    if "multibounce" in panels and "multibounce" in layers and g.albedo is not None:
         shown.append(("multi-bounce x albedo", io.linear_to_srgb(io._as_hwc(layers["multibounce"] * g.albedo))))
     if "gtso" in panels and "specular_occlusion" in layers:
         shown.append(("GTSO specular occlusion", _rgb(io.visibility_preview(layers["specular_occlusion"]))))
     error = None
     scores = ""
-    if ground_truth and ("ground_truth" in panels or "error" in panels):
+    if ground_truth and vis is not None and ("ground_truth" in panels or "error" in panels):
         try:
             from .metrics import error_metrics
             from .reference import comparison_mask, raytraced_ao
@@ -84,6 +86,15 @@ def comparison_sheet(scene: str, exr_path, width: int, height: int, *, radius: f
     out = exr_path.with_name(exr_path.stem + "_sheet.png")
     title = f"{scene}, {width}x{height}, AO radius {radius:g}" + (f"  |  {config}" if config else "")
     _write(out, [row], title, width, height)
+    return out
+
+
+def output_sheet(gbuffer, outputs: dict, out, title: str) -> Path:
+    """A labelled sheet of one frame of any G-buffer and its outputs (``{"visibility": (1,1,H,W),
+    ...}``), without ground truth: for files, whose mesh is not known."""
+    row = _row("", gbuffer, None, outputs, radius=0.0, spp=0, ground_truth=False)
+    out = Path(out)
+    _write(out, [row], title, gbuffer.width, gbuffer.height)
     return out
 
 

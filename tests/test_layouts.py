@@ -1,0 +1,339 @@
+"""G-buffer layouts: built-in scenes written in each renderer's convention, read back, checked.
+
+The writers below are independent of the readers: they take the native G-buffer (OpenCV view
+frame, view z, torchocc's K) and apply each convention's definition (OpenGL frame = y and z
+negated, ray distance = z |r|, NDC from near/far, world normals = R n, unit encoding n/2 + 1/2,
+fov from K), so a reader that inverts a convention wrongly fails the round trip.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import needs_render
+
+import torchocc
+from torchocc import io
+from torchocc.gtao import PRESETS
+from torchocc.layouts import Layout, LayoutError, check_gbuffer, guess_layout, read_raw
+
+pytestmark = [pytest.mark.exr, needs_render]
+
+SCENES = ("spheres", "box")
+GL = np.diag([1.0, -1.0, -1.0])
+
+
+def _native(scene_cache, name):
+    g, _ = scene_cache(name, 64, 48)
+    z = g.depth[0, 0].double().numpy()
+    n = g.normal[0].double().numpy()
+    k = g.intrinsics[0].double().numpy()
+    pose = g.world_from_view[0].double().numpy()
+    return g, z, n, k, pose
+
+
+def _hfov(k, w):
+    return math.degrees(2 * math.atan(w / 2 / k[0, 0]))
+
+
+def _points(z, k):
+    h, w = z.shape
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    return np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z])
+
+
+def _f32(a):
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def write_vray(folder, z, n, k, name="shot_0007", fov=None, position_suffix="_Position", normal_suffix="_normal",
+               signed_normals=False):
+    p_gl = np.einsum("ij,jhw->ihw", GL, _points(z, k)) * (z > 0)
+    n_gl = np.einsum("ij,jhw->ihw", GL, n)
+    enc = n_gl if signed_normals else n_gl * 0.5 + 0.5
+    header = {"cameraFov": float(fov if fov is not None else _hfov(k, z.shape[1])), "cameraAperture": 36.0}
+    io.write_exr(folder / f"{name}{position_suffix}.exr", {c: _f32(p_gl[i]) for i, c in enumerate("RGB")}, header)
+    io.write_exr(folder / f"{name}{normal_suffix}.exr", {c: _f32(enc[i]) for i, c in enumerate("RGB")})
+    io.write_exr(folder / f"{name}.exr", {c: _f32(np.full_like(z, 0.5)) for c in "RGBA"}, header)
+    return folder / f"{name}{position_suffix}.exr"
+
+
+def write_blender(folder, z, n, k, pose, name="render_0001", layer="ViewLayer"):
+    n_world = np.einsum("ij,jhw->ihw", pose[:3, :3], n)
+    depth = np.where(z > 0, z, 1e10)
+    channels = {f"{layer}.Depth.Z": _f32(depth)}
+    channels.update({f"{layer}.Normal.{c}": _f32(n_world[i]) for i, c in enumerate("XYZ")})
+    channels.update({f"{layer}.DiffCol.{c}": _f32(np.full_like(z, 0.8)) for c in "RGB"})
+    io.write_exr(folder / f"{name}.exr", channels)
+    h, w = z.shape
+    c2w_gl = pose @ np.diag([1.0, -1.0, -1.0, 1.0])
+    (folder / "camera.json").write_text(json.dumps({
+        "format": "torchocc.camera/1", "width": w, "height": h, "fx": k[0, 0], "fy": k[1, 1], "cx": k[0, 2],
+        "cy": k[1, 2], "frames": {"1": c2w_gl.tolist()}}))
+    return folder / f"{name}.exr"
+
+
+def write_opengl(folder, z, n, name="frame_0003", depth=None):
+    n_gl = np.einsum("ij,jhw->ihw", GL, n)
+    channels = {"Z": _f32(z if depth is None else depth)}
+    channels.update({f"N.{c}": _f32(n_gl[i]) for i, c in enumerate("xyz")})
+    io.write_exr(folder / f"{name}.exr", channels)
+    return folder / f"{name}.exr"
+
+
+def write_nerf(folder, z, n, k, pose, png_scale=None):
+    h, w = z.shape
+    c2w_gl = pose @ np.diag([1.0, -1.0, -1.0, 1.0])
+    n_world = np.einsum("ij,jhw->ihw", pose[:3, :3], n)
+    if png_scale is None:
+        io.write_exr(folder / "depth_0000.exr", {"Z": _f32(z)})
+        depth_name = "depth_0000.exr"
+    else:
+        from PIL import Image
+
+        Image.fromarray(np.round(z / png_scale).astype(np.uint16)).save(folder / "depth_0000.png")
+        depth_name = "depth_0000.png"
+    io.write_exr(folder / "normal_0000.exr", {c: _f32(n_world[i]) for i, c in enumerate("RGB")})
+    meta = {"fl_x": k[0, 0], "fl_y": k[1, 1], "cx": k[0, 2] + 0.5, "cy": k[1, 2] + 0.5, "w": w, "h": h,
+            "frames": [{"file_path": "images/0000.png", "depth_file_path": depth_name, "normal_file_path": "normal_0000.exr",
+                        "transform_matrix": c2w_gl.tolist()}]}
+    if png_scale is not None:
+        meta["depth_unit_scale_factor"] = png_scale
+    (folder / "transforms.json").write_text(json.dumps(meta))
+    return folder / depth_name
+
+
+def _assert_matches(g, native, depth_tol=1e-5):
+    valid = native.depth > 0
+    assert torch.equal(g.depth > 0, valid)
+    rel = ((g.depth - native.depth).abs() / native.depth.clamp_min(1e-6))[valid]
+    assert float(rel.max()) <= depth_tol
+    assert float((g.normal - native.normal).abs().expand_as(native.normal)[valid.expand_as(native.normal)].max()) <= 1e-5
+    assert torch.allclose(g.intrinsics, native.intrinsics, rtol=1e-5, atol=1e-4)
+    ours = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=1.0).visibility
+    theirs = torchocc.gtao(native.depth, native.normal, native.intrinsics, radius=1.0).visibility
+    assert float((ours - theirs).abs().max()) <= 1e-4
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_every_layout_round_trips_a_built_in_scene(tmp_path, scene_cache, name):
+    """Depth (1e-5 relative), normals (1e-5), K (1e-5 relative) and GTAO (1e-4: float32 of the same
+    inputs) as the native G-buffer, from files in each layout's convention; and the checks pass."""
+    native, z, n, k, pose = _native(scene_cache, name)
+    cases = {
+        "torchocc": (lambda d: (io.write_gbuffer(d / "f.exr", native), d / "f.exr")[1], "torchocc"),
+        "vray": (lambda d: write_vray(d, z, n, k), "vray"),
+        "vray (VRaySamplerInfo, any case)": (lambda d: write_vray(d, z, n, k, position_suffix="_vraySamplerInfo",
+                                                                  normal_suffix="_Normal"), "vray"),
+        "blender": (lambda d: write_blender(d, z, n, k, pose), "blender"),
+        "opengl": (lambda d: write_opengl(d, z, n), {"layout": "opengl", "fov": _hfov(k, 64)}),
+        "opengl, ndc": (lambda d: write_opengl(d, z, n, depth=np.where(
+            z > 0, (((100.0 + 0.1) - 2 * 100.0 * 0.1 / np.where(z > 0, z, 1)) / (100.0 - 0.1) + 1) / 2, 1.0)),
+            {"layout": "opengl", "fov": _hfov(k, 64), "depth_kind": "ndc", "near": 0.1, "far": 100.0}),
+        "nerf": (lambda d: write_nerf(d, z, n, k, pose), {"layout": "nerf", "normal_frame": "world"}),
+    }
+    for label, (write, layout) in cases.items():
+        folder = tmp_path / label.replace(" ", "_").replace(",", "").replace("(", "").replace(")", "")
+        folder.mkdir()
+        path = write(folder)
+        g = io.read_gbuffer(path, layout=layout)
+        # the NDC buffer is stored as float32 in [0,1]: its relative depth precision is ~1e-7 * far / near
+        _assert_matches(g, native, depth_tol=2e-4 if "ndc" in label else 1e-5)
+        raw = read_raw(path, Layout.of(layout))
+        figures = check_gbuffer(raw, Layout.of(layout))
+        assert figures["facing_fraction"] >= 0.999 and figures["unit_deviation"] <= 1e-5, (label, figures)
+        # measured <= 5e-5 degrees (see CHECK_LIMITS); 4.7e-4 through the float32 NDC buffer's depth precision
+        assert figures["normal_angle_deg"] <= (7e-4 if "ndc" in label else 1e-4), (label, figures)
+        if "reprojection_px" in figures:
+            assert figures["reprojection_px"] <= 1e-3, (label, figures)
+    # every pass file of a V-Ray frame names the frame
+    vray = tmp_path / "vray"
+    for f in sorted(vray.glob("*.exr")):
+        assert torch.equal(io.read_gbuffer(f, layout="vray").depth, io.read_gbuffer(vray / "shot_0007_Position.exr",
+                                                                                  layout="vray").depth)
+    assert guess_layout(vray / "shot_0007_normal.exr") == "vray"
+    assert guess_layout(tmp_path / "blender" / "render_0001.exr") == "blender"
+    assert guess_layout(tmp_path / "torchocc" / "f.exr") == "torchocc"
+
+
+def test_a_16_bit_png_depth_with_its_scale(tmp_path, scene_cache):
+    pytest.importorskip("PIL")
+    native, z, n, k, pose = _native(scene_cache, "spheres")
+    path = write_nerf(tmp_path, z, n, k, pose, png_scale=1e-3)
+    g = io.read_gbuffer(path, layout={"layout": "nerf", "normal_frame": "world"})
+    valid = native.depth > 0
+    assert float((g.depth - native.depth).abs()[valid].max()) <= 0.5e-3 + 1e-6  # half a stored unit (1 mm)
+    with pytest.raises(LayoutError, match="normal_frame"):
+        io.read_gbuffer(path, layout="nerf")  # normal images of an unstated frame
+
+
+def _refused(path, layout, *patterns):
+    with pytest.raises(LayoutError) as info:
+        io.read_gbuffer(path, layout=layout)
+    message = str(info.value)
+    assert str(path.parent) in message or str(path) in message, message
+    for p in patterns:
+        assert p in message, message
+    io.read_gbuffer(path, layout=layout, checks=False)  # the escape hatch reads it as it is
+    return message
+
+
+def test_each_wrong_convention_is_caught_with_the_fix(tmp_path, scene_cache):
+    native, z, n, k, pose = _native(scene_cache, "box")
+    hfov = _hfov(k, 64)
+    # OpenGL-frame normals read as OpenCV's
+    path = write_opengl(tmp_path, z, n, name="gl")
+    _refused(path, {"layout": "opengl", "fov": hfov, "normal_frame": "view_opencv"}, "face the camera",
+             "`normal_frame: view_opengl`")
+    # ray distance stored where view z is expected
+    ray = z * np.sqrt(((_points(np.ones_like(z), k)) ** 2).sum(0))
+    path = write_opengl(tmp_path, z, n, name="ray", depth=np.where(z > 0, ray, 0))
+    _refused(path, {"layout": "opengl", "fov": hfov}, "disagree", "`depth_kind: ray_distance`")
+    # a field of view 25% too narrow: the message names the right one (within 1 degree)
+    path = write_opengl(tmp_path, z, n, name="fov")
+    message = _refused(path, {"layout": "opengl", "fov": hfov * 0.75}, "disagree", "`fov: ")
+    suggested = float(message.split("`fov: ")[1].split("`")[0])
+    assert abs(suggested - hfov) < 1.0, (suggested, hfov)
+    # signed normals stored where the layout expects n*0.5+0.5
+    folder = tmp_path / "signed"
+    folder.mkdir()
+    path = write_vray(folder, z, n, k, signed_normals=True)
+    _refused(path, "vray", "not unit length", "`normal_encoding: signed`")
+    # a V-Ray header whose fov does not match the position pass: the reprojection residual
+    folder = tmp_path / "badfov"
+    folder.mkdir()
+    path = write_vray(folder, z, n, k, fov=hfov * 1.2)
+    message = _refused(path, "vray", "reprojects", "`fov: ")
+    suggested = float(message.split("`fov: ")[1].split("`")[0])
+    assert abs(suggested - hfov) < 0.05, (suggested, hfov)
+    # world normals with the wrong pose (an identity camera) are caught too
+    folder = tmp_path / "pose"
+    folder.mkdir()
+    path = write_blender(folder, z, n, k, pose)
+    cam = json.loads((folder / "camera.json").read_text())
+    cam["frames"]["1"] = np.eye(4).tolist()
+    (folder / "camera.json").write_text(json.dumps(cam))
+    with pytest.raises(LayoutError):
+        io.read_gbuffer(path, layout="blender")
+
+
+def test_missing_passes_and_cameras_are_named(tmp_path, scene_cache):
+    native, z, n, k, pose = _native(scene_cache, "spheres")
+    path = write_opengl(tmp_path, z, n)
+    with pytest.raises(LayoutError, match="no camera intrinsics.*`fov`"):
+        io.read_gbuffer(path, layout="opengl")
+    with pytest.raises(LayoutError, match="needs `near` and `far`"):
+        io.read_gbuffer(path, layout={"layout": "opengl", "fov": 60.0, "depth_kind": "ndc"})
+    with pytest.raises(LayoutError, match="no position pass"):
+        io.read_gbuffer(path, layout="vray")
+    with pytest.raises(LayoutError, match=r"Depth\.Z"):
+        io.read_gbuffer(path, layout="blender")
+    folder = tmp_path / "b"
+    folder.mkdir()
+    bpath = write_blender(folder, z, n, k, pose)
+    (folder / "camera.json").unlink()
+    with pytest.raises(LayoutError, match="no camera JSON"):
+        io.read_gbuffer(bpath, layout="blender")
+    with pytest.raises(ValueError, match="normal_frame = 'gl'"):
+        Layout(layout="opengl", normal_frame="gl")
+
+
+def test_run_and_inspect_read_a_vray_folder(tmp_path, scene_cache):
+    """`torchocc run` with `input.layout: vray` groups each frame's pass files into one frame and
+    writes one output per frame (named by its base name); `torchocc inspect` shows the checks."""
+    from torchocc.cli import main
+
+    native, z, n, k, pose = _native(scene_cache, "spheres")
+    frames = tmp_path / "renders"
+    frames.mkdir()
+    write_vray(frames, z, n, k, name="shot_0001")
+    write_vray(frames, z, n, k, name="shot_0002")
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("gtao:\n  preset: low\n  radius: 1.0\noutputs: [visibility, bent_normal]\nsheets: true\n"
+                   "input:\n  layout: vray\n")
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--input", str(frames), "--out", str(out), "--no-progress"]) == 0
+    written = sorted(p.name for p in (out / "renders").glob("*.exr"))
+    assert written == ["shot_0001.exr", "shot_0002.exr"]
+    if __import__("importlib").util.find_spec("matplotlib"):  # the ground-truth-free sheet: normals, GTAO, bent normal
+        png = (out / "renders" / "shot_0001_sheet.png").read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and int.from_bytes(png[16:20], "big") == 3 * 320
+    vis = io.read_layers(out / "renders" / "shot_0001.exr", ("visibility",))["visibility"]
+    cfg_low = torchocc.PipelineConfig(gtao=dict(PRESETS["low"], radius=1.0), outputs=("visibility",))
+    expected = torchocc.OcclusionPipeline(cfg_low)(native, frame=1)["visibility"]
+    assert float((vis - expected).abs().max()) <= 1e-3  # half-float outputs
+    assert main(["inspect", str(frames / "shot_0001_normal.exr")]) == 0
+    assert main(["inspect", str(frames / "shot_0001_normal.exr"), "--option", "normal_encoding=signed"]) == 1
+
+
+def test_the_blender_camera_export_matches_the_field_of_view():
+    """The export script's K (run without Blender on stand-in objects) against the pinhole relation
+    fx = (W/2) / tan(hfov/2) with hfov = 2 atan(sensor / (2 lens)), the sensor fit and the shift."""
+    import importlib.util
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    spec = importlib.util.spec_from_file_location("bexp", Path(__file__).parents[1] / "scripts" / "blender_export_camera.py")
+    bexp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bexp)
+
+    def scene(w, h, fit="AUTO", shift=(0.0, 0.0), aspect=(1.0, 1.0)):
+        render = SimpleNamespace(resolution_x=w, resolution_y=h, resolution_percentage=100, pixel_aspect_x=aspect[0],
+                                 pixel_aspect_y=aspect[1])
+        data = SimpleNamespace(type="PERSP", lens=50.0, sensor_width=36.0, sensor_height=24.0, sensor_fit=fit,
+                               shift_x=shift[0], shift_y=shift[1], clip_start=0.1, clip_end=100.0)
+        return SimpleNamespace(render=render), SimpleNamespace(data=data, name="Camera")
+
+    hfov = 2 * math.atan(18.0 / 50.0)
+    k = bexp.intrinsics(*scene(1920, 1080))
+    assert math.isclose(k["fx"], 960 / math.tan(hfov / 2), rel_tol=1e-12) and k["fx"] == k["fy"]
+    assert (k["cx"], k["cy"]) == (959.5, 539.5)
+    # a portrait image under AUTO fits the sensor width to its height
+    k = bexp.intrinsics(*scene(1080, 1920))
+    assert math.isclose(k["fy"], 960 / math.tan(hfov / 2), rel_tol=1e-12)
+    # VERTICAL fit measures the sensor height along the image height
+    k = bexp.intrinsics(*scene(1920, 1080, fit="VERTICAL"))
+    assert math.isclose(k["fy"], 540 / (12.0 / 50.0), rel_tol=1e-12)
+    # a shift of 0.1 moves the principal point by a tenth of the fitted side (x left, y down)
+    k = bexp.intrinsics(*scene(1920, 1080, shift=(0.1, 0.1)))
+    assert math.isclose(k["cx"], 959.5 - 192.0) and math.isclose(k["cy"], 539.5 + 192.0)
+
+
+def test_run_reads_every_frame_of_a_transforms_json(tmp_path, scene_cache):
+    from torchocc.cli import main
+
+    native, z, n, k, pose = _native(scene_cache, "box")
+    data = tmp_path / "dataset"
+    data.mkdir()
+    write_nerf(data, z, n, k, pose)
+    meta = json.loads((data / "transforms.json").read_text())
+    meta["frames"].append(dict(meta["frames"][0]))  # a second frame with the same files
+    (data / "transforms.json").write_text(json.dumps(meta))
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("gtao:\n  preset: low\noutputs: [visibility]\ninput:\n  layout: nerf\n  normal_frame: world\n")
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--input", str(data), "--out", str(out), "--no-progress"]) == 0
+    assert sorted(p.name for p in (out / "dataset").glob("*.exr")) == ["frame_0000.exr", "frame_0001.exr"]
+    cfg.write_text("input:\n  layout: nerf\n  normal_frame: wrold\n")
+    assert main(["run", str(cfg), "--input", str(data), "--out", str(out)]) == 2  # a bad input key is a config error
+
+
+def test_vray_passes_tiled_half_rgba(tmp_path, scene_cache):
+    """A tiled, half-float RGBA normal pass next to a float position pass: read the same (the
+    normals within the half precision of n*0.5+0.5 decoded: 2 x 2^-12 = 4.9e-4)."""
+    import OpenEXR
+
+    native, z, n, k, pose = _native(scene_cache, "spheres")
+    path = write_vray(tmp_path, z, n, k)
+    enc = np.einsum("ij,jhw->ihw", GL, n) * 0.5 + 0.5
+    tiles = OpenEXR.TileDescription()
+    tiles.xSize, tiles.ySize, tiles.mode = 16, 16, OpenEXR.LevelMode.ONE_LEVEL
+    channels = {c: enc[i].astype(np.float16) for i, c in enumerate("RGB")}
+    channels["A"] = np.ones_like(z, dtype=np.float16)
+    io.write_exr(tmp_path / "shot_0007_normal.exr", channels, {"type": OpenEXR.tiledimage, "tiles": tiles})
+    g = io.read_gbuffer(path, layout="vray")
+    valid = (native.depth > 0).expand_as(native.normal)
+    assert torch.equal(g.depth, native.depth.to(g.depth.dtype)) or float((g.depth - native.depth).abs().max()) <= 1e-5
+    assert float((g.normal - native.normal).abs()[valid].max()) <= 4.9e-4 * 1.5
