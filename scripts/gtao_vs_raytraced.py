@@ -14,9 +14,11 @@ while the default horizon model says below 0.8), per scene; and the time of each
 1920x1080 (eager and ``compile=True``, synthetic inputs). Writes gtao_thickness.json/.md.
 
 1. Tunes falloff range and shape, radius scale, thickness and depth sampling for the "high"
-   preset by coordinate search, minimising the mean MAE over the procedural scenes at two
-   radii (as XeGTAO auto-tuned against its ray tracer). The test meshes (scenes.mesh_dir()), when
-   present, are held out: they are only evaluated, never tuned on.
+   preset by coordinate search, minimising the mean MAE over six procedural scenes (plane,
+   corner, spheres, pillars, stairs, box) at two radii (as XeGTAO auto-tuned against its ray
+   tracer), on the noise-free estimate (fixed slice directions, no filter). The scenes added
+   later for thin geometry (table, slats) and the test meshes (scenes.mesh_dir()), when present,
+   are held out: they are only evaluated, never tuned on.
 2. Reports MAE / RMSE / PSNR / bias per scene for each preset with the chosen defaults, cosine
    vs uniform weighting, with and without the thickness heuristic, and a row with XeGTAO's
    published defaults (radius multiplier 1.457, falloff range 0.615, sample distribution
@@ -42,6 +44,8 @@ from torchocc import scenes
 from torchocc.evaluation import evaluate, load_frames, machine, mean_metric, write_report
 from torchocc.gtao import PRESETS
 from torchocc.metrics import error_metrics
+
+TUNING_SCENES = ("plane", "corner", "spheres", "pillars", "stairs", "box")
 
 # XeGTAO v1.30 defaults (GameTechDev/XeGTAO, XeGTAO.h).
 XEGTAO = dict(radius_scale=1.457, falloff=0.615, step_power=2.0, final_power=2.2)
@@ -121,8 +125,10 @@ def main() -> None:
     torch.set_grad_enabled(False)
     log = lambda m: print(m, flush=True)  # noqa: E731
 
-    tuning = load_frames(scenes.procedural_names(), width, height, spp=args.spp, seed=5)
-    held_out = load_frames([n for n in scenes.names() if n.startswith("mesh:")], width, height, spp=args.spp, seed=5)
+    # The defaults were tuned on the six procedural scenes that existed then; the scenes added
+    # since for thin and floating geometry (table, slats) are held out with the meshes.
+    tuning = load_frames(TUNING_SCENES, width, height, spp=args.spp, seed=5)
+    held_out = load_frames([n for n in scenes.names() if n not in TUNING_SCENES], width, height, spp=args.spp, seed=5)
     # tuned on the noise-free estimate (fixed slice directions, no filter): the presets' noise and
     # filter come on top of these defaults
     base = dict(slices=4, steps=8, noise="none", spatial_filter=False, falloff=0.3, radius_scale=1.0, thickness=0.0, falloff_shape="linear",
@@ -324,9 +330,9 @@ def markdown(r: dict) -> str:
     short = [s.replace("mesh:", "") for s in scenes_all]
     lines = [f"Command: `{r['command']}`; {r['size'][0]}x{r['size'][1]}, ground truth {r['spp']} rays/px; "
              f"machine {r['machine']['platform']}, {r['machine']['threads']} threads.", "",
-             f"Chosen defaults (tuned on {', '.join(r['tuning_scenes'])}; meshes held out): `{r['chosen_defaults']}`.", ""]
+             f"Chosen defaults (tuned on {', '.join(r['tuning_scenes'])}; {', '.join(r['held_out_scenes'])} held out): `{r['chosen_defaults']}`.", ""]
     for radius in r["radii"]:
-        lines += [f"**MAE at radius {radius}** (tuning scenes | held-out meshes)", "",
+        lines += [f"**MAE at radius {radius}** (tuning scenes | held-out scenes)", "",
                   "| configuration | " + " | ".join(short) + " | mean (tuning) | mean (held out) |",
                   "|---" * (len(short) + 3) + "|"]
         for label, per_r in r["rows"].items():
@@ -338,7 +344,7 @@ def markdown(r: dict) -> str:
                          + f" | {sum(tune_vals) / len(tune_vals):.4f} | {held} |")
         lines.append("")
         lines += [f"**Means at radius {radius}**: MAE, SSIM (higher is better) and FLIP (lower is better; the AO as a "
-                  "grey image), over the tuning scenes | the held-out meshes", "",
+                  "grey image), over the tuning scenes | the held-out scenes (table, slats and the meshes)", "",
                   "| configuration | MAE | SSIM | FLIP | MAE (held out) | SSIM (held out) | FLIP (held out) |",
                   "|---|---|---|---|---|---|---|"]
         for label, per_r in r["rows"].items():

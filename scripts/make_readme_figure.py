@@ -49,6 +49,14 @@ def main() -> None:
              f"{g_opts.get('occlusion', 'horizon')}, noise {g_opts.get('noise', 'none')}"
              f"{', 4x4 filter' if OcclusionPipeline(cfg).spatial else ''}; {w}x{h}, AO radius {radius:g}")
     out = comparison_grid(rows, args.out, title, w, h, radius=radius, spp=args.spp)
+    try:  # a 256-colour palette keeps the README's figure small (greys and one colour map)
+        from PIL import Image
+
+        with Image.open(out) as im:
+            small = im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
+        small.save(out, optimize=True)
+    except ImportError:
+        pass
     print(f"wrote {out} ({out.stat().st_size // 1024} KB)")
 
 

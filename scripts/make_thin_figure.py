@@ -1,6 +1,6 @@
 """Render the README's thin-geometry picture: per scene (rows), the Embree ground truth, the
 horizon model, the bitmask with its default thickness and the bitmask with the second depth
-layer (columns), all "high" (4 slices x 8 steps) at AO radius 1.
+layer (columns), all the "high" preset (4 rotated slices x 8 steps, the 4x4 filter) at AO radius 1.
 
     python scripts/make_thin_figure.py --out docs/thin.png
 """
@@ -18,6 +18,7 @@ import torch
 import torchocc
 from torchocc import io, scenes
 from torchocc.evaluation import load_frame
+from torchocc.gtao import PRESETS
 
 
 def main() -> None:
@@ -37,7 +38,7 @@ def main() -> None:
         g = frame.gbuffer
         images = [frame.reference(radius)]
         for opts in (dict(), dict(occlusion="bitmask"), dict(occlusion="bitmask", back_depth=g.back_depth)):
-            images.append(torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=radius, slices=4, steps=8, **opts).visibility)
+            images.append(torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=radius, **{**PRESETS["high"], **opts}).visibility)
         # background (no surface) shows white in every column, as the estimators return 1 there
         tiles = [io.visibility_preview(torch.where(g.depth > 0, v, torch.ones_like(v))) for v in images]
         rows.append(np.concatenate(tiles, axis=1))
