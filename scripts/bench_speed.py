@@ -6,7 +6,9 @@
     python scripts/bench_speed.py --profile --sizes 1920x1080    # where the time goes, by operator
 
 Throughput is in depth samples per second: B*H*W*slices*steps*2 (each sample is one depth read,
-bilinear in 1/z). Rows, for the "high" preset (4 slices x 8 steps):
+bilinear in 1/z). Rows, for the "high" preset's 4 slices x 8 steps with fixed slice directions
+(the scan; the preset as it runs, with its R2 noise and 4x4 filter, and the filter alone have
+rows of their own at the first size):
 
 * ``gtao`` eager, and ``gtao`` with ``compile=True`` (the fast path: the chunk setup and the scan
   through torch.compile, dynamic shapes), for the horizon and the bitmask model;
@@ -42,6 +44,7 @@ import torch.utils.benchmark as tb
 import torchocc
 from torchocc.evaluation import machine, synthetic_inputs, write_report
 from torchocc.gtao import CHUNK_SAMPLES, PRESETS
+from torchocc.resample import tile_filter
 
 
 def scene_inputs(width: int, height: int, batch: int, dtype, device: str = "cpu"):
@@ -151,7 +154,9 @@ def main() -> None:
     torch.set_grad_enabled(False)
     # a fresh inductor cache, so the recorded compile time is a cold compile's
     os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="torchocc-inductor-")
-    high = PRESETS["high"]
+    # the estimator's scan at the "high" preset's 4 slices x 8 steps, fixed directions: the
+    # throughput rows; the preset as it runs (R2 noise + the 4x4 filter) has rows of its own
+    high = dict(slices=PRESETS["high"]["slices"], steps=PRESETS["high"]["steps"])
     sizes = [(1920, 1080), (640, 480), (3840, 2160)] if not args.quick else [(128, 96), (64, 48)]
     if args.sizes:
         sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
@@ -223,6 +228,16 @@ def main() -> None:
                     fast["fraction_of_sequential"] = fast["samples_per_s"] / cseq["samples_per_s"]
                     fast["speedup_over_eager"] = eager["median_s"] / fast["median_s"]
             if first:
+                preset = PRESETS["high"]
+                record("high preset (filter)", width, height, batch, dtype, "eager",
+                       lambda: torchocc.gtao(depth, normal, k, **preset), samples)
+                if compiled:
+                    torchocc.gtao(depth, normal, k, compile=True, **preset)
+                    record("high preset (filter)", width, height, batch, dtype, "compile=True",
+                           lambda: torchocc.gtao(depth, normal, k, compile=True, **preset), samples)
+                values = torch.rand(batch, 1, height, width, dtype=torch.float32, device=depth.device)
+                record("4x4 filter alone", width, height, batch, dtype, "eager",
+                       lambda: tile_filter(values, depth.float(), normal.float(), size=4), samples)
                 paper_rows(record, width, height, args.device, compiled)
                 for label, opts in (("gtao bitmask", dict(occlusion="bitmask")),
                                     ("gtao bitmask+layer", dict(occlusion="bitmask", back_depth=back))):
@@ -322,7 +337,8 @@ def write(report: dict, out_dir: str) -> None:
 
 def markdown(r: dict) -> str:
     lines = [f"Command: `{r['command']}`; machine {r['machine']['platform']}, {r['machine']['threads']} threads, "
-             f"torch {r['machine']['torch']}, device {r['machine']['device']}; GTAO preset \"high\" (4 slices x 8 steps).", "",
+             f"torch {r['machine']['torch']}, device {r['machine']['device']}; GTAO at the \"high\" preset's 4 slices x 8 steps, "
+             "fixed directions (the 'high preset (filter)' rows: the preset as it runs, noise and 4x4 filter).", "",
              "| what | size | batch | dtype | mode | median | IQR | Msamples/s | fraction of floor (same mode) | "
              "fraction of sequential gather (same mode) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for row in r["rows"]:

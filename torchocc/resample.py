@@ -106,6 +106,25 @@ def _mean_inverse_depth(zb: torch.Tensor, vb: torch.Tensor) -> torch.Tensor:
     return torch.where(vb.sum(-1) > 0, 1.0 / mean_inv.clamp_min(1e-30), torch.zeros_like(mean_inv))
 
 
+def _power(x: torch.Tensor, exponent: float) -> torch.Tensor:
+    """``x ** exponent`` in place, by repeated squaring for small integer exponents (the filter's
+    default 8 is three squarings instead of a pow per pixel)."""
+    if float(exponent).is_integer() and 0 <= exponent <= 64:
+        n = int(exponent)
+        if n == 0:
+            return x.fill_(1.0)
+        result = None
+        base = x
+        while n:
+            if n & 1:
+                result = base.clone() if result is None else result.mul_(base)
+            n >>= 1
+            if n:
+                base = base * base
+        return result
+    return x.pow_(exponent)
+
+
 def tile_filter(
     values: torch.Tensor,
     depth: torch.Tensor,
@@ -153,12 +172,14 @@ def tile_filter(
     for dy in range(size):
         for dx in range(size):
             zs = zp[:, :, dy : dy + h, dx : dx + w]
-            wgt = okp[:, :, dy : dy + h, dx : dx + w] * torch.exp(-((zs - z) * inv_scale) ** 2)
+            t = (zs - z).mul_(inv_scale)
+            wgt = t.mul_(t).neg_().exp_().mul_(okp[:, :, dy : dy + h, dx : dx + w])
             if np_ is not None:
                 ns = np_[:, :, dy : dy + h, dx : dx + w]
-                wgt = wgt * (normal * ns).sum(1, keepdim=True).clamp_min(0.0) ** normal_power
-            acc = acc + wgt * vp[:, :, dy : dy + h, dx : dx + w]
-            wsum = wsum + wgt
+                cos = (normal[:, 0:1] * ns[:, 0:1]).addcmul_(normal[:, 1:2], ns[:, 1:2]).addcmul_(normal[:, 2:3], ns[:, 2:3])
+                wgt.mul_(_power(cos.clamp_min_(0.0), normal_power))
+            acc.addcmul_(wgt, vp[:, :, dy : dy + h, dx : dx + w])
+            wsum.add_(wgt)
     out = acc / wsum.clamp_min(1e-12)
     return torch.where((wsum > 1e-12) & valid, out, values)
 
