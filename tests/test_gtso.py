@@ -60,6 +60,7 @@ def test_order_on_a_partly_occluded_configuration():
 
 
 def test_shipped_tables_checksum_and_fresh_bake():
+    """A regression pin (not an accuracy test): the shipped tables are the ones the bake script makes."""
     digest = hashlib.sha256(TABLE_FILE.read_bytes()).hexdigest()
     assert digest == TABLE_SHA256, "tables changed: rebake with scripts/bake_gtso_lut.py and update TABLE_SHA256"
     lobe, env = load_tables()
@@ -155,3 +156,38 @@ def test_pipeline_gtso_stage(scene_cache):
     assert float(out["specular_occlusion"].min()) >= 0 and float(out["specular_occlusion"].max()) <= 1
     pipe(g.replace(roughness=None))
     assert pipe.stages == ["gtao", "spatial"]
+
+
+GTSO_VS_TRUTH = {  # measured MAE of gtso(cone_lobe) against raytraced_specular_occlusion, R = 1, 64x48:
+    # (scene, roughness): (fed by the ray-traced AO + bent normal, fed by GTAO's "high" preset)
+    ("spheres", 0.3): (0.0436, 0.0672), ("box", 0.3): (0.0350, 0.0577), ("stairs", 0.3): (0.0479, 0.0978),
+    ("spheres", 0.8): (0.0433, 0.0630), ("box", 0.8): (0.0575, 0.0604), ("stairs", 0.8): (0.0646, 0.0707),
+}
+
+
+@needs_embree
+@pytest.mark.parametrize("name", ["spheres", "box", "stairs"])
+def test_gtso_against_ray_traced_specular_occlusion(name, scene_cache):
+    """gtso() itself against the Embree specular occlusion at a finite radius, fed (a) by the
+    ray-traced AO and bent normal (the method's own error) and (b) by GTAO end to end; each within
+    1.5x of its measured MAE. And the ordering the visibility cone is for: at roughness 0.3, fed
+    the true visibility, the cone/lobe intersection beats using the AO as the specular occlusion."""
+    from torchocc.reference import comparison_mask, raytraced_ao, raytraced_specular_occlusion
+
+    g, geo = scene_cache(name, 64, 48)
+    mask = comparison_mask(geo, g)
+    ao, bent = raytraced_ao(geo, g, radius=1.0, spp=256, seed=31, return_bent_normal=True, progress=False)
+    est = torchocc.GTAO.preset("high", radius=1.0, bent_normals=True)(g.depth, g.normal, g.intrinsics)
+    for rough in (0.3, 0.8):
+        gr = g.replace(roughness=torch.full_like(g.roughness, rough))
+        truth = raytraced_specular_occlusion(geo, gr, spp=256, radius=1.0, seed=37, roughness=rough)
+
+        def mae(v, b, method="cone_lobe", gr=gr, truth=truth):
+            so = torchocc.gtso(v, b, gr.normal, gr.roughness, gr.depth, gr.intrinsics, method=method)
+            return float((so - truth)[mask].abs().mean())
+
+        fed_truth, end_to_end = mae(ao, bent), mae(est.visibility, est.bent_normal)
+        measured_a, measured_b = GTSO_VS_TRUTH[(name, rough)]
+        assert fed_truth <= 1.5 * measured_a and end_to_end <= 1.5 * measured_b, (rough, fed_truth, end_to_end)
+        if rough == 0.3:
+            assert fed_truth < mae(ao, bent, "ao")
