@@ -76,20 +76,14 @@ class Sequence:
     frames: list = field(default_factory=list)
 
 
-def _frame_number(path: Path, fallback: int) -> int:
-    numbers = _NUMBER.findall(path.stem)
+def _frame_number(stem: str, fallback: int) -> int:
+    """The last number in a file stem (the frame), else ``fallback``."""
+    numbers = _NUMBER.findall(stem)
     return int(numbers[-1]) if numbers else fallback
 
 
 def _safe_name(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "sequence"
-
-
-def _frame_sources(path: Path, layout) -> list:
-    """A folder's frames in ``layout`` (multi-file frames grouped into one source each)."""
-    from .layouts import frame_files
-
-    return frame_files(path, layout)
 
 
 def _output_stem(source: str, layout) -> str:
@@ -130,23 +124,16 @@ def discover(inputs: list, out_dir: str | os.PathLike, *, scene_frames: int = 8,
         if layout is not None and layout.layout == "nerf":
             if not (path.is_dir() or path.suffix.lower() == ".json"):
                 raise ValueError(f"--input {item}: the nerf layout reads a folder holding transforms.json, or the file")
+            from .layouts import frame_files
+
             try:
-                sources = _frame_sources(path, layout)
+                sources = frame_files(path, layout)
             except ValueError as exc:
                 raise ValueError(f"--input {item}: {exc}") from exc
             if not sources:
                 raise ValueError(f"--input {item}: transforms.json lists no frames")
             folder = (path if path.is_dir() else path.parent).resolve()
             by_folder.setdefault(folder, []).extend(sources)
-            continue
-        if path.is_dir() and layout is not None:
-            files = _frame_sources(path, layout)
-            if not files:
-                raise ValueError(f"--input {item}: the folder holds no {layout.layout} frames"
-                                 + (" (looked for *_Position.exr / *_VRaySamplerInfo.exr)" if layout.layout == "vray" else
-                                    " (looked for *.exr in it and its subfolders)"))
-            for f in files:
-                by_folder.setdefault(Path(f).parent.resolve(), []).append(f)
             continue
         if path.is_dir():
             files = sorted(p for p in path.rglob("*.exr") if not p.name.startswith("."))
@@ -159,31 +146,24 @@ def discover(inputs: list, out_dir: str | os.PathLike, *, scene_frames: int = 8,
                 raise ValueError(f"--input {item}: no such file or folder")
             if not files:
                 raise ValueError(f"--input {item}: the pattern matches no .exr file")
-            if layout is not None:  # one source per frame (a V-Ray frame by its position pass)
-                from .layouts import _VRAY_POSITION
+        if layout is not None:  # one source per frame (a V-Ray frame by its position pass)
+            from .layouts import frame_sources
 
-                files = [str(f) for f in files
-                         if layout.layout != "vray" or any(f.stem.lower().endswith(x) for x in _VRAY_POSITION)]
-                if not files:
-                    raise ValueError(f"--input {item}: the pattern matches no V-Ray position pass (*_Position.exr)")
-                for f in files:
-                    by_folder.setdefault(Path(f).parent.resolve(), []).append(f)
-                continue
+            files = [Path(f) for f in frame_sources(files, layout)]
+            if not files:
+                raise ValueError(f"--input {item}: no {layout.layout} frames there (looked for *_Position.exr / "
+                                 "*_VRaySamplerInfo.exr)")
         for f in files:
             by_folder.setdefault(f.parent.resolve(), []).append(f)
     common = os.path.commonpath([str(p) for p in by_folder]) if by_folder else ""
     for folder, files in sorted(by_folder.items()):
         rel = os.path.relpath(folder, common) if common else folder.name
         seq_name = _safe_name(folder.name if rel == "." else rel)
-        if files and isinstance(files[0], str):  # sources of a layout
-            ordered = sorted(files, key=lambda s: (_frame_number(Path(_output_stem(s, layout)), 0), s))
-            seq = Sequence(seq_name, [FrameItem(seq_name, _frame_number(Path(_output_stem(s, layout)), i), s,
-                                                out_dir / seq_name / (_output_stem(s, layout) + ".exr"), layout=layout)
-                                      for i, s in enumerate(ordered)])
-        else:
-            ordered = sorted(files, key=lambda p: (_frame_number(p, 0), p.name))
-            seq = Sequence(seq_name, [FrameItem(seq_name, _frame_number(p, i), str(p), out_dir / seq_name / (p.stem + ".exr"),
-                                                layout=layout) for i, p in enumerate(ordered)])
+        # each source with its output stem (a V-Ray frame's base name, a nerf frame's index)
+        named = sorted(((str(f), _output_stem(str(f), layout)) for f in files),
+                       key=lambda sn: (_frame_number(sn[1], 0), sn[1], sn[0]))
+        seq = Sequence(seq_name, [FrameItem(seq_name, _frame_number(stem, i), source, out_dir / seq_name / (stem + ".exr"),
+                                            layout=layout) for i, (source, stem) in enumerate(named)])
         sequences.append(seq)
     names = [s.name for s in sequences]
     dupes = {n for n in names if names.count(n) > 1}

@@ -30,7 +30,7 @@ import functools
 import json
 import math
 import re
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -42,7 +42,7 @@ from .camera import normals_from_depth, pixel_rays, scale_intrinsics
 from .gbuffer import GBuffer
 from .options import INPUT_OPTIONS, LAYOUTS
 
-__all__ = ["Layout", "LayoutError", "read_frame", "check_gbuffer", "guess_layout", "describe", "frame_files",
+__all__ = ["Layout", "LayoutError", "read_frame", "check_gbuffer", "guess_layout", "describe", "frame_files", "frame_sources",
            "CHECK_LIMITS"]
 
 # The checks' limits. Measured on the eight procedural scenes written in every layout
@@ -139,6 +139,11 @@ class _Raw:
 _GL = np.diag([1.0, -1.0, -1.0])  # OpenGL camera frame <-> OpenCV (y and z negated)
 
 
+def _position_cv(raw: _Raw, frame: str) -> np.ndarray:
+    """The position pass ``(3,H,W)`` in the OpenCV view frame (``frame``: the pass's own)."""
+    return np.einsum("ij,jhw->ihw", _GL, raw.depth) if frame == "view_opengl" else raw.depth
+
+
 def k_from_fov(fov_deg: float, axis: str, width: int, height: int) -> np.ndarray:
     """Square-pixel intrinsics with a centred principal point and a field of view along ``axis``."""
     half = (width if axis == "x" else height) / 2.0
@@ -168,7 +173,7 @@ def convert(raw: _Raw, layout: Layout, dtype=torch.float32, device=None, **overr
     """The GBuffer that ``raw`` holds under ``layout`` (``overrides`` replace layout fields: the
     checks use them to try other conventions)."""
     if overrides:
-        layout = Layout(**{**{f.name: getattr(layout, f.name) for f in fields(layout)}, **overrides})
+        layout = replace(layout, **overrides)
     kind = layout.depth_kind or raw.depth_kind
     k = _intrinsics(raw, layout)
     h, w = raw.size
@@ -177,11 +182,7 @@ def convert(raw: _Raw, layout: Layout, dtype=torch.float32, device=None, **overr
         if kind == "position":
             if raw.depth.ndim != 3:
                 raise LayoutError(f"{raw.source}: depth_kind 'position' needs a 3-channel position pass")
-            p = raw.depth
-            frame = layout.position_frame or raw.position_frame
-            if frame == "view_opengl":
-                p = np.einsum("ij,jhw->ihw", _GL, p)
-            z = p[2].copy()
+            z = _position_cv(raw, layout.position_frame or raw.position_frame)[2].copy()
         else:
             d = raw.depth if raw.depth.ndim == 2 else raw.depth[0]
             if kind == "z":
@@ -287,9 +288,7 @@ def _reprojection_px(raw: _Raw, g: GBuffer, frame: str) -> float:
     valid = z > 0
     if int(valid.sum()) == 0:
         return math.nan
-    p = torch.from_numpy(raw.depth)
-    if frame == "view_opengl":
-        p = torch.einsum("ij,jhw->ihw", torch.from_numpy(_GL), p)
+    p = torch.from_numpy(_position_cv(raw, frame))
     k = g.intrinsics[0].double()
     u = k[0, 0] * p[0] / z.clamp_min(1e-30) + k[0, 2]
     v = k[1, 1] * p[1] / z.clamp_min(1e-30) + k[1, 2]
@@ -386,9 +385,7 @@ def check_gbuffer(raw: _Raw, layout: Layout, g: Optional[GBuffer] = None) -> dic
     if r is not None and not math.isnan(r) and r > CHECK_LIMITS["reprojection_px"]:
         h, w = raw.size
         z = g.depth[0, 0].double()
-        p = torch.from_numpy(raw.depth)
-        if (layout.position_frame or raw.position_frame) == "view_opengl":
-            p = torch.einsum("ij,jhw->ihw", torch.from_numpy(_GL), p)
+        p = torch.from_numpy(_position_cv(raw, layout.position_frame or raw.position_frame))
         valid = z > 0
         k = g.intrinsics[0].double()
         x = (p[0] / z.clamp_min(1e-30))[valid]
@@ -785,14 +782,17 @@ def frame_files(folder_or_file, layout="torchocc") -> list:
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise LayoutError(f"{json_path}: not a readable transforms.json with 'frames' ({exc})") from exc
         return [f"{json_path}#{i}" for i in range(count)]
-    files = sorted(f for f in (p.rglob("*.exr") if p.is_dir() else [p]) if not f.name.startswith("."))
-    if layout.layout != "vray":
-        return [str(f) for f in files]
-    out = []
-    for f in files:
-        if any(f.stem.lower().endswith(x) for x in _VRAY_POSITION):
-            out.append(str(f))
-    return out
+    return frame_sources(p.rglob("*.exr") if p.is_dir() else [p], layout)
+
+
+def frame_sources(files, layout) -> list:
+    """EXR files as frame sources, sorted: every file, except that a V-Ray frame is its position pass
+    alone (its other passes are found beside it when it is read)."""
+    layout = Layout.of(layout)
+    files = sorted(Path(f) for f in files if not Path(f).name.startswith("."))
+    if layout.layout == "vray":
+        files = [f for f in files if any(f.stem.lower().endswith(x) for x in _VRAY_POSITION)]
+    return [str(f) for f in files]
 
 
 def read_source(source: str, layout) -> GBuffer:
@@ -850,7 +850,7 @@ def describe(path, layout=None, checks: bool = True) -> str:
         h, w = raw.size
         k = g.intrinsics[0].numpy()
         valid = float((g.depth > 0).double().mean())
-        lines.append(f"  frame: {w}x{h}, depth ({layout_depth(chosen, raw)}) {100 * valid:.1f}% surface, "
+        lines.append(f"  frame: {w}x{h}, depth ({chosen.depth_kind or raw.depth_kind}) {100 * valid:.1f}% surface, "
                      f"K fx {k[0, 0]:.3f} fy {k[1, 1]:.3f} cx {k[0, 2]:.3f} cy {k[1, 2]:.3f} "
                      f"(horizontal fov {fov_of(k, 'x', w, h):.2f} deg, from {raw.k_source or 'the input options'}), "
                      f"normals {'none (rebuilt from depth)' if raw.normal is None else (chosen.normal_frame or raw.normal_frame)}, "
@@ -862,6 +862,3 @@ def describe(path, layout=None, checks: bool = True) -> str:
         lines.append(f"  refused: {exc}")
     return "\n".join(lines)
 
-
-def layout_depth(layout: Layout, raw: _Raw) -> str:
-    return layout.depth_kind or raw.depth_kind

@@ -116,8 +116,8 @@ def _power(x: torch.Tensor, exponent: float) -> torch.Tensor:
         result = None
         base = x
         while n:
-            if n & 1:
-                result = base.clone() if result is None else result.mul_(base)
+            if n & 1:  # the first factor is taken as it is (x itself, or a square made below)
+                result = base if result is None else result.mul_(base)
             n >>= 1
             if n:
                 base = base * base
