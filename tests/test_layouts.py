@@ -240,7 +240,7 @@ def test_missing_passes_and_cameras_are_named(tmp_path, scene_cache):
         Layout(layout="opengl", normal_frame="gl")
 
 
-def test_run_and_inspect_read_a_vray_folder(tmp_path, scene_cache):
+def test_run_and_inspect_read_a_vray_folder(tmp_path, scene_cache, capsys):
     """`torchocc run` with `input.layout: vray` groups each frame's pass files into one frame and
     writes one output per frame (named by its base name); `torchocc inspect` shows the checks."""
     from torchocc.cli import main
@@ -265,7 +265,11 @@ def test_run_and_inspect_read_a_vray_folder(tmp_path, scene_cache):
     expected = torchocc.OcclusionPipeline(cfg_low)(native, frame=1)["visibility"]
     assert float((vis - expected).abs().max()) <= 1e-3  # half-float outputs
     assert main(["inspect", str(frames / "shot_0001_normal.exr")]) == 0
+    capsys.readouterr()
+    # an option without --layout applies to the layout the file looks like (vray), and is checked
     assert main(["inspect", str(frames / "shot_0001_normal.exr"), "--option", "normal_encoding=signed"]) == 1
+    out = capsys.readouterr().out
+    assert "layout: vray (guessed)" in out and "not unit length" in out, out
 
 
 def test_the_blender_camera_export_matches_the_field_of_view():

@@ -190,27 +190,27 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     """Channels, header, the guessed layout and the consistency checks of G-buffer files."""
-    from .layouts import Layout, describe
+    from .layouts import Layout, describe, guess_layout
 
-    layout = None
-    if args.layout or args.option:
-        options = {"layout": args.layout} if args.layout else {}
-        for item in args.option:
-            key, _, value = item.partition("=")
-            try:
-                import yaml
-
-                options[key.strip()] = yaml.safe_load(value)
-            except Exception:  # noqa: BLE001  (a plain string)
-                options[key.strip()] = value
+    options = {"layout": args.layout} if args.layout else {}
+    for item in args.option:
+        key, _, value = item.partition("=")
         try:
-            layout = Layout.of(options) if "layout" in options else Layout.of({"layout": "torchocc", **options})
-        except ValueError as exc:
-            print(f"torchocc inspect: {exc}", file=sys.stderr)
-            return 2
+            import yaml
+
+            options[key.strip()] = yaml.safe_load(value)
+        except Exception:  # noqa: BLE001  (a plain string)
+            options[key.strip()] = value
+    try:  # a bad option is the command's error, before any file
+        Layout.of({"layout": "torchocc", **options})
+    except ValueError as exc:
+        print(f"torchocc inspect: {exc}", file=sys.stderr)
+        return 2
     status = 0
     for path in args.files:
         try:
+            # the options apply to the given layout, else to the one the file looks like
+            layout = Layout.of({"layout": guess_layout(path), **options}) if options else None
             text = describe(path, layout, checks=not args.no_checks)
         except (OSError, ValueError) as exc:
             text, status = f"{path}\n  unreadable: {exc}", 1
