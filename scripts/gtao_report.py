@@ -171,6 +171,13 @@ def markdown(report: dict, names: list[str]) -> str:
     for mode, rows in report["depth_sampling"].items():
         for setting, per in rows.items():
             lines.append(f"| {mode} | {setting} | " + " | ".join(f"{per[n]['mae']:.4f}" for n in names) + f" | {_mean(per):.4f} |")
+    if all("flip" in v for rows in report["depth_sampling"].values() for per in rows.values() for v in per.values()):
+        lines += ["", "**Depth sampling, perceptual** (MAE / SSIM / FLIP, mean over the scenes)", "",
+                  "| option | " + " | ".join(next(iter(report["depth_sampling"].values()))) + " |",
+                  "|---" * (1 + len(next(iter(report["depth_sampling"].values())))) + "|"]
+        for mode, rows in report["depth_sampling"].items():
+            lines.append(f"| {mode} | " + " | ".join(f"{_mean(per):.4f} / {_mean(per, 'ssim'):.3f} / {_mean(per, 'flip'):.4f}"
+                                                     for per in rows.values()) + " |")
     lines += ["", "**Presets** (MAE / bias against the heightfield reference, one frame, each preset's noise and filter)", "",
               "| preset " + head, sep]
     for preset, per in report["presets"].items():

@@ -95,10 +95,12 @@ def markdown(r: dict, names: list) -> str:
         for feed in ("a", "b"):
             lines += [f"**FLIP and SSIM {titles[feed]}**, per roughness averaged over scenes", "",
                       "| method | " + " | ".join(f"FLIP r={x}" for x in r["roughness"]) + " | "
-                      + " | ".join(f"SSIM r={x}" for x in r["roughness"]) + " |", "|---" * (1 + 2 * len(r["roughness"])) + "|"]
+                      + " | ".join(f"SSIM r={x}" for x in r["roughness"]) + " | SSIM, mean |",
+                      "|---" * (2 + 2 * len(r["roughness"])) + "|"]
             for label in r["results"][feed]:
                 cells = [statistics.mean(r[key][feed][label][n][str(x)] for n in names) for key in ("flip", "ssim")
                          for x in r["roughness"]]
+                cells.append(statistics.mean(cells[len(r["roughness"]):]))
                 lines.append(f"| {label} | " + " | ".join(f"{v:.4f}" for v in cells) + " |")
             lines.append("")
     for feed in ("a", "b"):

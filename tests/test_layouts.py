@@ -341,3 +341,16 @@ def test_vray_passes_tiled_half_rgba(tmp_path, scene_cache):
     valid = (native.depth > 0).expand_as(native.normal)
     assert torch.equal(g.depth, native.depth.to(g.depth.dtype)) or float((g.depth - native.depth).abs().max()) <= 1e-5
     assert float((g.normal - native.normal).abs()[valid].max()) <= 4.9e-4 * 1.5
+
+
+@pytest.mark.parametrize("name", ["plane", "corner", "spheres", "pillars", "stairs", "box", "table", "slats"])
+def test_check_figures_of_a_consistent_file(tmp_path, scene_cache, name):
+    """The figures CHECK_LIMITS quotes, on every procedural scene as an OpenGL file: all pixels face
+    the camera, | |n| - 1 | measured <= 5e-8, the median normal angle measured <= 5e-5 degrees (1.5x
+    each); a converter that mixed up a frame or an axis would leave them far from these."""
+    native, z, n, k, pose = _native(scene_cache, name)
+    path = write_opengl(tmp_path, z, n)
+    layout = Layout(layout="opengl", fov=_hfov(k, 64))
+    figures = check_gbuffer(read_raw(path, layout), layout)
+    assert figures["facing_fraction"] == 1.0, figures
+    assert figures["unit_deviation"] <= 7.5e-8 and figures["normal_angle_deg"] <= 7.5e-5, figures

@@ -45,12 +45,13 @@ from .options import INPUT_OPTIONS, LAYOUTS
 __all__ = ["Layout", "LayoutError", "read_frame", "check_gbuffer", "guess_layout", "describe", "frame_files", "frame_sources",
            "CHECK_LIMITS"]
 
-# The checks' limits. Measured on the eight procedural scenes written in every layout
-# (tests/test_layouts.py, 64x48): every valid pixel faces the camera, | |n| - 1 | <= 5e-8, the
-# median angle between the given normals and the normals of the depth <= 5e-5 degrees (flat
-# facets), a position pass reprojects onto its pixel within 1e-3 px. The limits leave room for
-# real renders (smooth and bump-mapped shading normals, antialiased edges); every wrong convention
-# of the tests lands far outside them (2% facing, a 10-degree median angle, a 2 px residual).
+# The checks' limits. Measured on the eight procedural scenes written as OpenGL files and on
+# spheres and box in every layout (tests/test_layouts.py, 64x48): every valid pixel faces the
+# camera, | |n| - 1 | <= 5e-8, the median angle between the given normals and the normals of the
+# depth <= 5e-5 degrees (flat facets), a position pass reprojects onto its pixel within 1e-3 px.
+# The limits leave room for real renders (smooth and bump-mapped shading normals, antialiased
+# edges); every wrong convention of the tests lands far outside them (2% facing, a 10-degree
+# median angle, a 5 px residual).
 CHECK_LIMITS = {
     "facing_fraction": 0.8,  # of the valid pixels with n . V > 0
     "unit_deviation": 0.05,  # median | |n| - 1 |
