@@ -13,10 +13,14 @@ from torchocc.gtso import (
     TABLE_FILE,
     TABLE_SHA256,
     bake_cone_lobe,
+    bake_cone_lobe_view,
     bake_env_brdf,
     cap_intersection,
     load_tables,
 )
+
+# every method that reads the AO and bent normal (method="bitmask" reads the slices: tested below)
+CONE_METHODS = [m for m in METHODS if m != "bitmask"]
 
 
 def _inputs(ao_value=None, h=6, w=8, rough=0.4, tilt=30):
@@ -25,7 +29,7 @@ def _inputs(ao_value=None, h=6, w=8, rough=0.4, tilt=30):
     return ao, n.clone(), n, torch.full((1, 1, h, w), rough), z, k
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", CONE_METHODS)
 def test_unoccluded_is_one_and_fully_occluded_is_zero(method):
     for rough in (0.0, 0.2, 0.6, 1.0):
         for tilt in (0, 40, 80):
@@ -36,7 +40,7 @@ def test_unoccluded_is_one_and_fully_occluded_is_zero(method):
             assert float(s0[z > 0].max()) <= 2e-3, (method, rough, tilt)  # background stays 1
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", CONE_METHODS)
 def test_extremes_finite_and_in_range(method):
     ao, bent, n, r, z, k = _inputs(h=8, w=8)
     rough = torch.linspace(0, 1, 8).view(1, 1, 1, 8).expand(1, 1, 8, 8).contiguous()
@@ -55,7 +59,7 @@ def test_extremes_finite_and_in_range(method):
 
 def test_order_on_a_partly_occluded_configuration():
     ao, bent, n, r, z, k = _inputs(0.6, rough=0.5)
-    vals = {m: float(torchocc.gtso(ao, bent, n, r, z, k, method=m).mean()) for m in METHODS}
+    vals = {m: float(torchocc.gtso(ao, bent, n, r, z, k, method=m).mean()) for m in CONE_METHODS}
     assert all(0 < v < 1 for v in vals.values())
 
 
@@ -63,37 +67,55 @@ def test_shipped_tables_checksum_and_fresh_bake():
     """A regression pin (not an accuracy test): the shipped tables are the ones the bake script makes."""
     digest = hashlib.sha256(TABLE_FILE.read_bytes()).hexdigest()
     assert digest == TABLE_SHA256, "tables changed: rebake with scripts/bake_gtso_lut.py and update TABLE_SHA256"
-    lobe, env = load_tables()
-    assert lobe.shape == (32, 32, 32) and env.shape == (2, 32, 32)
+    tables = load_tables()
+    lobe, env = tables.cone_lobe_3d, tables.env_brdf
+    assert tables.cone_lobe.shape == (16, 16, 32, 32) and lobe.shape == (32, 32, 32) and env.shape == (2, 32, 32)
     fresh = bake_cone_lobe(32, 1 << 14, rows=[3, 16, 31]).float()
     assert float((fresh - lobe[[3, 16, 31]]).abs().max()) < 0.02  # fewer samples than the shipped bake
+    fresh_view = bake_cone_lobe_view(samples=1 << 13, cells=[(4, 12), (15, 3)]).float()
+    assert float((fresh_view - tables.cone_lobe[[4, 15], [12, 3]]).abs().max()) < 0.03
     fresh_env = bake_env_brdf(8, 1 << 12).float()
     idx = torch.linspace(0, 31, 8).round().long()
     # shipped env table at nearby grid points (8-point and 32-point grids differ slightly)
     assert float((fresh_env - env[:, idx][:, :, idx]).abs().max()) < 0.06
 
 
-def _direct_integral(cos_av: float, beta: float, rough: float, n_theta: int = 1500, n_phi: int = 1500) -> float:
-    """S at normal incidence by midpoint quadrature over the hemisphere (independent of the bake)."""
+def _direct_integral(cos_av: float, beta: float, rough: float, theta_v: float = 0.0, n_theta: int = 1500,
+                     n_phi: int = 1500) -> float:
+    """S by midpoint quadrature over the hemisphere (independent of the bakes): the GGX lobe for the
+    view at ``theta_v`` from the normal, masked by the cone of ``cos_av`` whose axis lies in the
+    plane of incidence at ``beta`` from the mirror direction, toward the normal."""
     alpha = alpha_from_roughness(torch.tensor(rough, dtype=torch.float64))
     theta = (torch.arange(n_theta, dtype=torch.float64) + 0.5) * (math.pi / 2) / n_theta
     phi = (torch.arange(n_phi, dtype=torch.float64) + 0.5) * 2 * math.pi / n_phi
     th, ph = torch.meshgrid(theta, phi, indexing="ij")
     light = torch.stack([torch.sin(th) * torch.cos(ph), torch.sin(th) * torch.sin(ph), torch.cos(th)], -1)
-    v = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    sv, cv = math.sin(theta_v), max(math.cos(theta_v), 1e-4)
+    v = torch.tensor([sv, 0.0, cv], dtype=torch.float64)
     hv = (light + v) / (light + v).norm(dim=-1, keepdim=True)
-    f_cos = ggx_d(hv[..., 2], alpha) * g2(light[..., 2], torch.ones_like(th), alpha) / 4.0  # D G2 / (4 n.v), n.v = 1
+    # f cos = D G2 / (4 n.v)
+    f_cos = ggx_d(hv[..., 2], alpha) * g2(light[..., 2], torch.full_like(th, cv), alpha) / (4.0 * cv)
     wgt = f_cos * torch.sin(th)
-    b = torch.tensor([math.sin(beta), 0.0, math.cos(beta)], dtype=torch.float64)
+    mirror, toward_n = torch.tensor([-sv, 0.0, cv], dtype=torch.float64), torch.tensor([cv, 0.0, sv], dtype=torch.float64)
+    b = math.cos(beta) * mirror + math.sin(beta) * toward_n
     inside = (light @ b) >= cos_av
     return float((wgt * inside).sum() / wgt.sum())
 
 
 @pytest.mark.parametrize("i_c,i_b,i_r", [(10, 6, 16), (20, 12, 25), (5, 20, 31), (15, 3, 12)])
 def test_cone_lobe_table_matches_direct_integration(i_c, i_b, i_r):
-    lobe, _ = load_tables(dtype=torch.float64)
+    lobe = load_tables(dtype=torch.float64).cone_lobe_3d
     cos_av, beta, rough = i_c / 31, math.pi * i_b / 31, i_r / 31
     assert float(lobe[i_r, i_b, i_c]) == pytest.approx(_direct_integral(cos_av, beta, rough), abs=1e-3)
+
+
+@pytest.mark.parametrize("i_r,i_v,i_b,i_c", [(8, 10, 6, 16), (12, 14, 12, 25), (15, 5, 20, 8), (5, 15, 3, 12), (10, 0, 9, 20)])
+def test_view_table_matches_direct_integration(i_r, i_v, i_b, i_c):
+    """The 4-D table at oblique views (up to 90 degrees) against the quadrature (float16 storage,
+    2^17 Sobol samples per cell): measured differences <= 2.1e-4, tolerance 1.5x."""
+    lobe = load_tables(dtype=torch.float64).cone_lobe
+    rough, theta_v, beta, cos_av = i_r / 15, (math.pi / 2) * i_v / 15, math.pi * i_b / 31, i_c / 31
+    assert float(lobe[i_r, i_v, i_b, i_c]) == pytest.approx(_direct_integral(cos_av, beta, rough, theta_v), abs=3.2e-4)
 
 
 def test_exact_cap_intersection_against_sampling():
@@ -160,8 +182,8 @@ def test_pipeline_gtso_stage(scene_cache):
 
 GTSO_VS_TRUTH = {  # measured MAE of gtso(cone_lobe) against raytraced_specular_occlusion, R = 1, 64x48:
     # (scene, roughness): (fed by the ray-traced AO + bent normal, fed by GTAO's "high" preset)
-    ("spheres", 0.3): (0.0436, 0.0672), ("box", 0.3): (0.0350, 0.0577), ("stairs", 0.3): (0.0479, 0.0978),
-    ("spheres", 0.8): (0.0433, 0.0630), ("box", 0.8): (0.0575, 0.0604), ("stairs", 0.8): (0.0646, 0.0707),
+    ("spheres", 0.3): (0.0411, 0.0625), ("box", 0.3): (0.0363, 0.0595), ("stairs", 0.3): (0.0471, 0.0937),
+    ("spheres", 0.8): (0.0101, 0.0233), ("box", 0.8): (0.0156, 0.0286), ("stairs", 0.8): (0.0114, 0.0298),
 }
 
 
@@ -170,8 +192,10 @@ GTSO_VS_TRUTH = {  # measured MAE of gtso(cone_lobe) against raytraced_specular_
 def test_gtso_against_ray_traced_specular_occlusion(name, scene_cache):
     """gtso() itself against the Embree specular occlusion at a finite radius, fed (a) by the
     ray-traced AO and bent normal (the method's own error) and (b) by GTAO end to end; each within
-    1.5x of its measured MAE. And the ordering the visibility cone is for: at roughness 0.3, fed
-    the true visibility, the cone/lobe intersection beats using the AO as the specular occlusion."""
+    1.5x of its measured MAE. And the orderings, fed the true visibility: at roughness 0.3 the
+    cone/lobe intersection beats using the AO as the specular occlusion; at 0.8 the view-angle
+    table beats both the normal-incidence table and the AO (measured 0.010-0.016 against
+    0.043-0.065 and 0.015-0.030)."""
     from torchocc.reference import comparison_mask, raytraced_ao, raytraced_specular_occlusion
 
     g, geo = scene_cache(name, 64, 48)
@@ -191,3 +215,134 @@ def test_gtso_against_ray_traced_specular_occlusion(name, scene_cache):
         assert fed_truth <= 1.5 * measured_a and end_to_end <= 1.5 * measured_b, (rough, fed_truth, end_to_end)
         if rough == 0.3:
             assert fed_truth < mae(ao, bent, "ao")
+        else:  # a rough lobe leans off the mirror direction at oblique views: the view-angle table's regime
+            assert fed_truth < mae(ao, bent, "cone_lobe_3d") and fed_truth < mae(ao, bent, "ao")
+
+
+# ------------------------------------------------------------------------------ method="bitmask"
+def _normal_incidence_pixel(rough: float):
+    """One pixel seeing a surface head on (V = N = R), for slice records built by hand."""
+    k = camera.intrinsics_from_fov(1.0, 1, 1)
+    depth = torch.full((1, 1, 1, 1), 2.0)
+    n = torch.tensor([0.0, 0.0, -1.0]).view(1, 3, 1, 1)
+    return n, torch.full((1, 1, 1, 1), rough), depth, k
+
+
+def _slices(horizon, sectors=None, count=0, weighting="cosine", halves=8):
+    from torchocc.gtao import SliceVisibility
+
+    t0 = torch.tensor([1.0, 0.0, 0.0]).view(1, 3, 1, 1)
+    h = horizon if isinstance(horizon, torch.Tensor) else torch.full((1, halves, 1, 1), float(horizon))
+    s = None if sectors is None else torch.full((1, halves, 1, 1), sectors, dtype=torch.int64)
+    return SliceVisibility(t0, h, s, count, weighting)
+
+
+@pytest.mark.parametrize("rough", [0.3, 0.6])
+def test_bitmask_method_integrates_the_lobe_over_the_slices(rough):
+    """At normal incidence a horizon at cos θ0 in every half slice leaves the cone of θ0 around
+    N = R visible, whose lobe fraction the quadrature gives (cosine weighting: the horizon's
+    measure is sin² θ0; uniform: 1 − cos θ0); occupied sectors k1..k2 (of N, equal in sin² θ) hide
+    the ring between asin(sqrt(k1/N)) and asin(sqrt((k2+1)/N)); a fully occluded half slice of
+    four hides a quarter of an azimuthally symmetric lobe (its wedge of azimuths). 4096 lobe
+    samples; measured differences <= 5.7e-4, tolerance 1.5x."""
+    n, r, depth, k = _normal_incidence_pixel(rough)
+
+    def so(slices):
+        return float(torchocc.gtso(None, None, n, r, depth, k, method="bitmask", slices=slices, lobe_samples=4096))
+
+    for c0 in (0.3, 0.7, 0.9):
+        expected = _direct_integral(c0, 0.0, rough)
+        assert so(_slices(1 - c0 * c0)) == pytest.approx(expected, abs=8.5e-4), c0
+        assert so(_slices(1 - c0, weighting="uniform")) == pytest.approx(expected, abs=8.5e-4), c0
+    ring = 1 - (_direct_integral(math.cos(math.asin(math.sqrt(5 / 8))), 0.0, rough)
+                - _direct_integral(math.cos(math.asin(math.sqrt(2 / 8))), 0.0, rough))
+    assert so(_slices(1.0, sectors=0b11100, count=8)) == pytest.approx(ring, abs=8.5e-4)
+    quarter = torch.ones(1, 4, 1, 1)
+    quarter[:, 1] = 0.0
+    assert so(_slices(quarter)) == pytest.approx(0.75, abs=8.5e-4)
+    assert so(_slices(0.0)) == 0.0 and so(_slices(1.0)) == 1.0
+
+
+@pytest.mark.parametrize("occlusion", ["horizon", "bitmask"])
+def test_bitmask_method_on_an_open_plane_is_one(occlusion):
+    """Nothing rises above an open plane: every lobe sample is visible, S = 1 at any roughness and
+    view, with fixed or rotated and filtered slices."""
+    for tilt in (0, 40, 75):
+        z, n, k = analytic_plane(12, 16, 60.0, tilt, 20, dtype=torch.float32)
+        for preset in ("high", "reference"):
+            est = torchocc.GTAO.preset(preset, occlusion=occlusion, return_slices=True)(z, n, k)
+            for rough in (0.05, 0.4, 1.0):
+                s = torchocc.gtso(None, None, n, torch.full_like(z, rough), z, k, method="bitmask", slices=est.slices)
+                assert torch.equal(s, torch.ones_like(s)), (tilt, preset, rough, float(s.min()))
+
+
+def test_bitmask_method_refuses_bad_slices():
+    ao, bent, n, r, z, k = _inputs()
+    with pytest.raises(ValueError, match="slices: expected the SliceVisibility"):
+        torchocc.gtso(ao, bent, n, r, z, k, method="bitmask")
+    est = torchocc.gtao(z[..., :4], n[..., :4], k, return_slices=True)
+    with pytest.raises(ValueError, match="same resolution"):
+        torchocc.gtso(ao, bent, n, r, z, k, method="bitmask", slices=est.slices)
+    with pytest.raises(ValueError, match="lobe_samples"):
+        torchocc.gtso(ao, bent, n, r, z, k, method="bitmask", slices=torchocc.gtao(z, n, k, return_slices=True).slices,
+                      lobe_samples=0)
+
+
+THIN_VS_TRUTH = {  # measured MAE against raytraced_specular_occlusion, R = 1, 64x48, GTAO "high" with the bitmask:
+    # (scene, roughness): (gtso(method="bitmask") on its slices, gtso(cone_lobe) on its AO and bent normal)
+    ("table", 0.3): (0.0474, 0.1003), ("slats", 0.3): (0.0805, 0.1150),
+}
+
+
+@needs_embree
+@pytest.mark.parametrize("name", ["table", "slats"])
+def test_bitmask_method_beats_the_cone_where_visibility_is_no_cone(name, scene_cache):
+    """Under a table top and between slats the visible set is no cone around the bent normal:
+    integrating the lobe over the slices themselves beats the cone/lobe table on the same GTAO
+    call; both within 1.5x of their measured MAE."""
+    from torchocc.reference import comparison_mask, raytraced_specular_occlusion
+
+    g, geo = scene_cache(name, 64, 48)
+    mask = comparison_mask(geo, g)
+    rough = 0.3
+    gr = g.replace(roughness=torch.full_like(g.roughness, rough))
+    truth = raytraced_specular_occlusion(geo, gr, spp=256, radius=1.0, seed=37, roughness=rough)
+    est = torchocc.GTAO.preset("high", radius=1.0, occlusion="bitmask", bent_normals=True, return_slices=True)(g.depth, g.normal,
+                                                                                                            g.intrinsics)
+    slices = torchocc.gtso(None, None, gr.normal, gr.roughness, gr.depth, gr.intrinsics, method="bitmask", slices=est.slices)
+    cone = torchocc.gtso(est.visibility, est.bent_normal, gr.normal, gr.roughness, gr.depth, gr.intrinsics)
+    mae_slices, mae_cone = (float((so - truth)[mask].abs().mean()) for so in (slices, cone))
+    measured_slices, measured_cone = THIN_VS_TRUTH[(name, rough)]
+    assert mae_slices <= 1.5 * measured_slices and mae_cone <= 1.5 * measured_cone, (mae_slices, mae_cone)
+    assert mae_slices < mae_cone
+
+
+@needs_embree
+def test_pipeline_bitmask_gtso(scene_cache):
+    """The pipeline runs gtso(method="bitmask") on its GTAO call's slices and filters the result as
+    a channel of its spatial stage (the G-buffer's second depth layer included): the same as the
+    functional path, where gtso averages over the
+    window the estimator used (a dropped or doubled filter, or a wrong channel, would differ). At
+    half resolution (the roughness averaged per block, the result upsampled) the error against
+    the ray-traced specular occlusion stays within 1.5x of its measured MAE."""
+    from torchocc.gtao import PRESETS
+    from torchocc.reference import comparison_mask, raytraced_specular_occlusion
+
+    g, geo = scene_cache("table", 64, 48)
+    g = g.replace(roughness=torch.full_like(g.roughness, 0.3))
+    cfg = torchocc.PipelineConfig(gtao=dict(PRESETS["high"], occlusion="bitmask", radius=1.0), gtso_method="bitmask",
+                                  outputs=("visibility", "specular_occlusion"))
+    for frame in (0, 1):
+        out = torchocc.OcclusionPipeline(cfg)(g, frame=frame)
+        est = torchocc.gtao(g.depth, g.normal, g.intrinsics, frame=frame, return_slices=True, back_depth=g.back_depth, **cfg.gtao)
+        so = torchocc.gtso(None, None, g.normal, g.roughness, g.depth, g.intrinsics, method="bitmask", slices=est.slices)
+        assert float((out["specular_occlusion"] - so).abs().max()) < 1e-5, frame
+    pipe = torchocc.OcclusionPipeline(cfg.replace(resolution=2))
+    half = pipe(g)["specular_occlusion"]
+    assert pipe.stages == ["downsample", "gtao", "spatial", "upsample", "gtso"]
+    truth = raytraced_specular_occlusion(geo, g, spp=256, radius=1.0, seed=37, roughness=0.3)
+    mask = comparison_mask(geo, g)
+    assert float((half - truth)[mask].abs().mean()) <= 1.5 * HALF_RES_BITMASK_MAE
+
+
+HALF_RES_BITMASK_MAE = 0.0719  # measured: table, 64x48, roughness 0.3, resolution 2 (full resolution: 0.0556)

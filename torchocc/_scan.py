@@ -63,6 +63,7 @@ class ScanOptions:
     bent_normals: bool
     clamp: bool
     flat_reads: bool  # flat-index gathers (compiled) instead of grid_sample (eager)
+    slices_out: bool = False  # also return each slice's visibility (:func:`slice_record`)
 
 
 class Texture(NamedTuple):
@@ -239,7 +240,7 @@ def slice_frame(z, normal, rays, fx, fy, dir_noise, r0: int, height: int, opts: 
                              _border_distance(u, v, -w_u, -w_v, w, height, tiny)], dim=2)
     else:
         reach = (opts.radius * unit_px).clamp(max=opts.max_radius_px).unsqueeze(2)
-    tangent = torch.stack([t_x, t_y, t_z], dim=2) if opts.bent_normals else None
+    tangent = torch.stack([t_x, t_y, t_z], dim=2) if opts.bent_normals or opts.slices_out else None
     low = torch.stack([-sin_g, sin_g], dim=2)  # cos of the hemisphere's edge on each side
     if opts.occlusion == "bitmask":
         measure_sin2, measure_arc = _measure_factors(gamma, sin_g, cos_g, low, opts.weighting, tiny)
@@ -828,9 +829,32 @@ def scan_chunk(texture: Texture, back: Optional[Texture], frame: SliceFrame, k, 
                                     fxy, r0 + q0, opts))
         state = states[0] if len(states) == 1 else _cat_rows(states)
     if opts.occlusion == "bitmask":
-        return integrate_bitmask(state, frame, normal, valid, opts, directions)
+        out = integrate_bitmask(state, frame, normal, valid, opts, directions)
+        if opts.slices_out:
+            out = out + slice_record(frame, frame.low + state.lift, state.sectors, opts)
+        return out
     horizon = state if opts.thickness > 0 else frame.low + state.clamp_min(0.0)
-    return integrate_horizon(horizon, frame, normal, valid, opts)
+    out = integrate_horizon(horizon, frame, normal, valid, opts)
+    if opts.slices_out:
+        out = out + slice_record(frame, horizon, None, opts)
+    return out
+
+
+def slice_record(frame: SliceFrame, horizon: torch.Tensor, sectors: Optional[torch.Tensor], opts: ScanOptions) -> tuple:
+    """Each slice's visibility as :class:`torchocc.gtao.SliceVisibility` holds it (docs/gtso.md,
+    "Specular occlusion from the slices"): the first slice's tangent ``(B,3,R,W)``, then per half
+    slice ``(B,2S,R,W)``, the + sides of slices ``0..S-1`` followed by their − sides (in azimuth
+    order around V): the horizon as its cumulative measure :func:`side_measure` (1 where nothing
+    rose above the tangent plane) and, for the bitmask, the occupied sectors."""
+    if frame.measure_sin2 is None:  # the horizon model: the measure's factors, as the bitmask has them
+        factors = _measure_factors(frame.gamma, frame.sin_g, frame.cos_g, frame.low, opts.weighting, _tiny(horizon.dtype))
+        frame = frame._replace(measure_sin2=factors[0], measure_arc=factors[1])
+    edge = torch.where(horizon > frame.low, side_measure(horizon, frame, opts), torch.ones_like(horizon))
+
+    def halves(x):
+        return None if x is None else x.transpose(1, 2).flatten(1, 2)
+
+    return frame.tangent[:, 0], halves(edge), halves(sectors)
 
 
 def _cat_rows(states: list):

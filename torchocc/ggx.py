@@ -11,7 +11,7 @@ import math
 
 import torch
 
-__all__ = ["MIN_ALPHA", "alpha_from_roughness", "smith_lambda", "g1", "g2", "ggx_d", "sample_vndf", "reflect"]
+__all__ = ["orthonormal_basis", "MIN_ALPHA", "alpha_from_roughness", "smith_lambda", "g1", "g2", "ggx_d", "sample_vndf", "reflect"]
 
 # Below this alpha the GGX lobe is a numerical delta; clamping keeps D and the bake finite.
 MIN_ALPHA = 1e-4
@@ -75,3 +75,14 @@ def sample_vndf(v: torch.Tensor, alpha: torch.Tensor, u1: torch.Tensor, u2: torc
     nh = p1[..., None] * t1 + p2[..., None] * t2 + pz[..., None] * vh
     ne = torch.stack([alpha * nh[..., 0], alpha * nh[..., 1], nh[..., 2].clamp_min(0.0)], dim=-1)
     return ne / ne.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two unit tangents completing unit normals ``n (...,3)`` (Duff et al. 2017, branchless)."""
+    x, y, z = n[..., 0], n[..., 1], n[..., 2]
+    sign = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
+    a = -1.0 / (sign + z)
+    b = x * y * a
+    t1 = torch.stack([1.0 + sign * x * x * a, sign * b, -sign * x], dim=-1)
+    t2 = torch.stack([b, sign + y * y * a, -y], dim=-1)
+    return t1, t2

@@ -68,7 +68,7 @@ from .options import (  # noqa: F401  (re-exported: the option values are part o
 )
 from .resample import tile_filter
 
-__all__ = ["GTAOResult", "gtao", "GTAO", "PRESETS", "paper_noise", "r2_noise", "DEPTH_SAMPLING", "NOISE", "WEIGHTING", "OCCLUSION"]
+__all__ = ["GTAOResult", "SliceVisibility", "gtao", "GTAO", "PRESETS", "paper_noise", "r2_noise", "DEPTH_SAMPLING", "NOISE", "WEIGHTING", "OCCLUSION"]
 
 # Paper §5 and its slides (as HDRP reads them):
 # temporal rotations in turns of pi, indexed frame % 6, and offsets indexed (frame // 6) % 4.
@@ -89,6 +89,44 @@ class GTAOResult:
 
     visibility: torch.Tensor
     bent_normal: Optional[torch.Tensor] = None
+    slices: Optional["SliceVisibility"] = None
+
+
+@dataclass(frozen=True)
+class SliceVisibility:
+    """Each slice's visibility, per pixel (``gtao(..., return_slices=True)``; docs/gtso.md,
+    "Specular occlusion from the slices").
+
+    A slice ``s`` is the plane through the view vector ``V`` and the tangent ``t_s``, ``t_0``
+    rotated about ``V`` by ``s π / S`` (toward ``t_0 × V``). Its half ``j`` (``j < S``: the + side,
+    along ``t_j``; ``j >= S``: the − side of slice ``j − S``) lies at azimuth ``j π / S`` from
+    ``t_0``. A direction of a half slice is placed by its cumulative measure ``u`` in [0,1] from
+    ``V`` (0) to the pixel's tangent plane (1), the cosine-weighted solid angle of the directions
+    between (``weighting="uniform"``: the solid angle); it is visible where ``u`` is below the
+    horizon's and its sector (bitmask) is free.
+
+    Attributes:
+        tangent: ``(B,3,H,W)`` ``t_0``, unit, perpendicular to ``V`` (view space).
+        horizon: ``(B,2S,H,W)`` the horizon's ``u`` per half slice (1 where nothing rose).
+        sectors: ``(B,2S,H,W)`` int64, bit ``k`` set where sector ``k`` (``u`` in ``[k/N, (k+1)/N)``,
+            ``N = sector_count``) is occupied; ``None`` for the horizon model.
+        sector_count, weighting: the bitmask's ``sectors`` (0 for the horizon model) and the
+            estimator's ``weighting``.
+        filter_shift: the 4x4 window placement (0/1, int or ``(B,)``) where the estimator ran its
+            spatial filter (``spatial_filter=True``): ``gtso(method="bitmask")`` then averages its
+            result over the same window, so that it matches the filtered AO; ``None`` otherwise.
+    """
+
+    tangent: torch.Tensor
+    horizon: torch.Tensor
+    sectors: Optional[torch.Tensor] = None
+    sector_count: int = 0
+    weighting: str = "cosine"
+    filter_shift: Optional[Union[int, torch.Tensor]] = None
+
+    @property
+    def slice_count(self) -> int:
+        return self.horizon.shape[1] // 2
 
 
 # The defaults (torchocc/options.py) were chosen by minimising the mean MAE against the Embree mesh
@@ -181,6 +219,7 @@ def gtao(
     frame: Union[int, torch.Tensor] = 0,
     max_radius_px: float = _D["max_radius_px"],
     bent_normals: bool = _D["bent_normals"],
+    return_slices: bool = _D["return_slices"],
     depth_sampling: str = _D["depth_sampling"],
     step_power: float = _D["step_power"],
     radius_scale: float = _D["radius_scale"],
@@ -207,8 +246,8 @@ def gtao(
 {options}
 
     Returns:
-        :class:`GTAOResult` with ``visibility (B,1,H,W)`` and optionally ``bent_normal (B,3,H,W)``,
-        in the input dtype (half inputs are computed in float32).
+        :class:`GTAOResult` with ``visibility (B,1,H,W)``, optionally ``bent_normal (B,3,H,W)`` and
+        ``slices`` (:class:`SliceVisibility`), in the input dtype (half inputs are computed in float32).
 
     Shape:
         depth ``(B,1,H,W)``, normal ``(B,3,H,W)``, intrinsics ``(B,3,3)`` or ``(3,3)``,
@@ -255,6 +294,7 @@ def gtao(
         max_radius_px=float(max_radius_px), depth_sampling=depth_sampling, step_power=float(step_power),
         occlusion=occlusion, object_thickness=float(object_thickness), sectors=int(sectors),
         bent_normals=bool(bent_normals), clamp=bool(clamp) and not spatial_filter, flat_reads=flat_reads,
+        slices_out=bool(return_slices),
     )
     z = depth.to(work)
     valid = valid_depth(z)
@@ -294,9 +334,18 @@ def gtao(
     bent = None
     if bent_normals:
         bent = torch.cat([p[1] for p in parts], dim=2) if len(parts) > 1 else parts[0][1]
+    slices = None
+    if return_slices:
+        # run_chunk's outputs after (visibility, bent normal): slice_record's (a loop, not a
+        # comprehension: a closure over this function's locals would break its locals() under dynamo)
+        fields = []
+        for index in range(2, 5):
+            fields.append(_cat_rows_of(parts, index, out_dtype))
+        slices = SliceVisibility(*fields, sector_count=int(sectors) if occlusion == "bitmask" else 0, weighting=weighting,
+                                 filter_shift=_filter_shift(frame, z.device) if spatial_filter else None)
     if spatial_filter:
         visibility, bent = _spatial_filter(visibility, bent, z, n, frame, bool(clamp))
-    return GTAOResult(visibility.to(out_dtype), None if bent is None else bent.to(out_dtype))
+    return GTAOResult(visibility.to(out_dtype), None if bent is None else bent.to(out_dtype), slices)
 
 
 if gtao.__doc__:  # the options' docs come from their one declaration (torchocc/options.py)
@@ -308,14 +357,27 @@ def _spatial_filter(visibility, bent, z, n, frame, clamp: bool):
     the shading normal where the average cancels out), clamped after averaging so that it stays
     unbiased. The window alternates every other frame, per batch element."""
     values = visibility if bent is None else torch.cat([visibility, bent], dim=1)
-    shift = frame % 2 if isinstance(frame, int) else torch.as_tensor(frame, device=z.device).reshape(-1) % 2
-    values = tile_filter(values, z, n, size=4, shift=shift)
+    values = tile_filter(values, z, n, size=4, shift=_filter_shift(frame, z.device))
     visibility = values[:, :1].clamp(0.0, 1.0) if clamp else values[:, :1]
     if bent is not None:
         bent = values[:, 1:4]
         length = bent.norm(dim=1, keepdim=True)
         bent = torch.where(length > 0.5, bent / length.clamp_min(1e-12), n)
     return visibility, bent
+
+
+def _cat_rows_of(parts: list, index: int, dtype):
+    """Output ``index`` of every chunk, concatenated along the rows (floats in ``dtype``)."""
+    items = [p[index] for p in parts]
+    if items[0] is None:
+        return None
+    field = torch.cat(items, dim=2) if len(items) > 1 else items[0]
+    return field if field.dtype == torch.int64 else field.to(dtype)
+
+
+def _filter_shift(frame, device):
+    """The 4x4 window's placement: it alternates every other frame, per batch element."""
+    return frame % 2 if isinstance(frame, int) else torch.as_tensor(frame, device=device).reshape(-1) % 2
 
 
 def _rows(t: torch.Tensor, r0: int, r1: int, h: int) -> torch.Tensor:
@@ -392,6 +454,7 @@ class GTAO(nn.Module):
         spatial_filter: bool = _D["spatial_filter"],
         max_radius_px: float = _D["max_radius_px"],
         bent_normals: bool = _D["bent_normals"],
+        return_slices: bool = _D["return_slices"],
         depth_sampling: str = _D["depth_sampling"],
         step_power: float = _D["step_power"],
         radius_scale: float = _D["radius_scale"],

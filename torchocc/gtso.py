@@ -32,24 +32,25 @@ import hashlib
 import math
 from functools import lru_cache
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ._checks import check_same, check_shape, check_tensor, compute_dtype
+from ._checks import InputError, check_same, check_shape, check_tensor, compute_dtype
 from .camera import batch_intrinsics, prepare_normals, valid_depth, view_vectors
-from .ggx import alpha_from_roughness, g1, g2, reflect, sample_vndf
+from .ggx import alpha_from_roughness, g1, g2, orthonormal_basis, reflect, sample_vndf
 from .options import APERTURES, METHODS, PIPELINE_OPTIONS
 
-__all__ = ["METHODS", "APERTURES", "gtso", "GTSO", "env_brdf", "bake_cone_lobe", "bake_env_brdf", "load_tables",
+__all__ = ["METHODS", "APERTURES", "gtso", "GTSO", "env_brdf", "bake_cone_lobe", "bake_cone_lobe_view", "bake_env_brdf", "load_tables", "Tables",
            "cap_intersection", "cap_intersection_oat_sander", "reflection_cone_cos", "TABLE_FILE", "TABLE_SHA256"]
 
 
 TABLE_FILE = Path(__file__).resolve().parent / "data" / "gtso_tables.npz"
 # sha256 of the shipped tables; scripts/bake_gtso_lut.py prints it after a bake.
-TABLE_SHA256 = "16c91fe5d0f365eb6462c2f527760cf2a6e6a13c3592ca3ce85b61e2d9e96085"
+TABLE_SHA256 = "fe48792b1eee4c30d0496f6bcdd3eab6ec0fe21af8cb934f8b0d3cb4d530b1f0"
 
 
 # ---------------------------------------------------------------------------------- bakes
@@ -95,6 +96,51 @@ def bake_cone_lobe(size: int = 32, samples: int = 1 << 18, seed: int = 1, rows=N
     return table
 
 
+def bake_cone_lobe_view(size_r: int = 16, size_v: int = 16, size_b: int = 32, size_c: int = 32,
+                        samples: int = 1 << 17, seed: int = 1, cells=None) -> torch.Tensor:
+    """Bake ``S(r, θ_v, β, cos α_v)``: the GGX lobe for the view at angle ``θ_v`` from the normal,
+    masked by a cone whose axis lies in the plane of incidence at angle ``β`` from the reflection
+    vector, on the normal's side (docs/gtso.md, "The view angle").
+
+    Axes (inclusive ends): ``r`` in [0,1] (``size_r``), ``θ_v`` in [0, π/2] (``size_v``), ``β`` in
+    [0, π] (``size_b``), ``cos α_v`` in [0,1] (``size_c``). Returns ``(size_r, size_v, size_b,
+    size_c)`` float64, or only the ``(r, θ_v)`` index pairs in ``cells`` (``(len(cells), size_b,
+    size_c)``). Deterministic: scrambled Sobol points with a fixed seed, the same for every cell;
+    visible-normal samples for the real view (Heitz 2018) with weights ``G2/G1`` (zero below the
+    horizon), so ``S = Σ w·1[l·b >= cos α_v] / Σ w`` over the lobe's part above the horizon.
+    """
+    u = _sobol(samples, seed)
+    cos_av = torch.linspace(0.0, 1.0, size_c, dtype=torch.float64)
+    betas = torch.linspace(0.0, math.pi, size_b, dtype=torch.float64)
+    r_values = torch.linspace(0.0, 1.0, size_r, dtype=torch.float64)
+    t_values = torch.linspace(0.0, math.pi / 2, size_v, dtype=torch.float64)
+    cells = [(i, j) for i in range(size_r) for j in range(size_v)] if cells is None else list(cells)
+    out = torch.empty(len(cells), size_b, size_c, dtype=torch.float64)
+    zero = torch.zeros((), dtype=torch.float64)
+    for out_i, (i, j) in enumerate(cells):
+        alpha = alpha_from_roughness(r_values[i])
+        n_dot_v = torch.cos(t_values[j]).clamp_min(1e-4)
+        sin_v = torch.sqrt(1.0 - n_dot_v * n_dot_v)
+        v = torch.stack([sin_v, zero, n_dot_v]).expand(samples, 3)
+        light = reflect(v, sample_vndf(v, alpha, u[:, 0], u[:, 1]))
+        cos_l = light[:, 2]
+        w = torch.where(cos_l > 0, g2(cos_l, n_dot_v.expand_as(cos_l), alpha) / g1(n_dot_v, alpha), 0.0)
+        total = w.sum()
+        # the mirror direction R and the normal made perpendicular to it (unit): the plane of incidence
+        refl = torch.stack([-sin_v, zero, n_dot_v])
+        toward_n = torch.stack([n_dot_v, zero, sin_v])
+        axes = torch.cos(betas)[:, None] * refl + torch.sin(betas)[:, None] * toward_n  # (size_b, 3)
+        for k in range(size_b):
+            dots = light @ axes[k]
+            order = torch.argsort(dots, descending=True)
+            cum = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(w[order], 0)])
+            count = torch.searchsorted(-dots[order], -cos_av, right=True)
+            out[out_i, k] = cum[count] / total
+    if len(cells) == size_r * size_v and cells == [(i, j) for i in range(size_r) for j in range(size_v)]:
+        return out.reshape(size_r, size_v, size_b, size_c)
+    return out
+
+
 def bake_env_brdf(size: int = 32, samples: int = 1 << 14, seed: int = 2) -> torch.Tensor:
     """Split-sum environment BRDF ``(A, B)`` with ``∫ f cos = F0·A + B`` (Karis 2013), height-
     correlated Smith. Axes: ``n·v`` in [0,1], ``r`` in [0,1] (inclusive). Returns ``(2, size, size)``
@@ -116,7 +162,15 @@ def bake_env_brdf(size: int = 32, samples: int = 1 << 14, seed: int = 2) -> torc
     return out
 
 
-def save_tables(path: Path, cone_lobe: torch.Tensor, env: torch.Tensor) -> str:
+class Tables(NamedTuple):
+    """The shipped GTSO tables (float32 on load)."""
+
+    cone_lobe: torch.Tensor  # (r, θ_v, β, cos α_v): the lobe for the real view (method cone_lobe)
+    cone_lobe_3d: torch.Tensor  # (r, β, cos α_v): the lobe at normal incidence (method cone_lobe_3d)
+    env_brdf: torch.Tensor  # (A|B, r, n·v): the split-sum environment BRDF
+
+
+def save_tables(path: Path, cone_lobe: torch.Tensor, cone_lobe_3d: torch.Tensor, env: torch.Tensor) -> str:
     """Write the tables as a float16 ``.npz`` (atomically, byte-for-byte reproducible: fixed zip
     timestamps) and return the file's sha256."""
     import io as _io
@@ -126,7 +180,7 @@ def save_tables(path: Path, cone_lobe: torch.Tensor, env: torch.Tensor) -> str:
 
     buf = _io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
-        for name, array in (("cone_lobe", cone_lobe), ("env_brdf", env)):
+        for name, array in (("cone_lobe_view", cone_lobe), ("cone_lobe", cone_lobe_3d), ("env_brdf", env)):
             member = _io.BytesIO()
             np.save(member, np.ascontiguousarray(array.numpy().astype(np.float16)))
             zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), member.getvalue())
@@ -136,18 +190,42 @@ def save_tables(path: Path, cone_lobe: torch.Tensor, env: torch.Tensor) -> str:
 
 
 @lru_cache(maxsize=4)
-def _tables_cpu(path: str):
+def _tables_cpu(path: str) -> Tables:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: the GTSO tables are missing; rebuild them with python scripts/bake_gtso_lut.py")
     with np.load(p) as data:
-        return torch.from_numpy(data["cone_lobe"].astype(np.float32)), torch.from_numpy(data["env_brdf"].astype(np.float32))
+        if "cone_lobe_view" not in data:
+            raise FileNotFoundError(f"{p}: no cone_lobe_view table (an old file?); rebuild it with python scripts/bake_gtso_lut.py")
+        return Tables(*(torch.from_numpy(data[key].astype(np.float32)) for key in ("cone_lobe_view", "cone_lobe", "env_brdf")))
 
 
-def load_tables(device=None, dtype=torch.float32, path: Path = TABLE_FILE):
-    """The shipped ``(cone_lobe (S,S,S), env_brdf (2,S,S))`` tables on ``device``."""
-    lobe, env = _tables_cpu(str(path))
-    return lobe.to(device=device, dtype=dtype), env.to(device=device, dtype=dtype)
+def load_tables(device=None, dtype=torch.float32, path: Path = TABLE_FILE) -> Tables:
+    """The shipped tables (:class:`Tables`) on ``device``."""
+    return Tables(*(t.to(device=device, dtype=dtype) for t in _tables_cpu(str(path))))
+
+
+def _lookup4(table: torch.Tensor, coords) -> torch.Tensor:
+    """Quadrilinear read of ``table [a, b, c, d]`` at four coordinates in [0,1] (same shape each)."""
+    shape = coords[0].shape
+    base, frac = [], []
+    for axis, c in enumerate(coords):
+        n = table.shape[axis]
+        x = c.reshape(-1).clamp(0.0, 1.0) * (n - 1)
+        i = x.floor().clamp(max=n - 2)
+        base.append(i.long() * table.stride(axis))
+        frac.append(x - i)
+    flat = table.reshape(-1)
+    out = torch.zeros_like(frac[0])
+    for corner in range(16):
+        offset, weight = 0, 1.0
+        for axis in range(4):
+            if (corner >> axis) & 1:
+                offset, weight = offset + base[axis] + table.stride(axis), weight * frac[axis]
+            else:
+                offset, weight = offset + base[axis], weight * (1.0 - frac[axis])
+        out = out + weight * flat[offset]
+    return out.reshape(shape)
 
 
 def _lookup3(table: torch.Tensor, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
@@ -169,7 +247,7 @@ def _lookup2(table: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Ten
 def env_brdf(n_dot_v: torch.Tensor, roughness: torch.Tensor) -> torch.Tensor:
     """Split-sum scale and bias ``(B,2,H,W)``: ``∫ f cos = F0·A + B`` (baked, height-correlated Smith)."""
     work = compute_dtype(n_dot_v.dtype)
-    _, env = load_tables(n_dot_v.device, work)
+    env = load_tables(n_dot_v.device, work).env_brdf
     out = _lookup2(env, n_dot_v.to(work).clamp(0, 1), roughness.to(work).clamp(0, 1))
     return out.to(n_dot_v.dtype)
 
@@ -214,6 +292,80 @@ def cap_intersection_oat_sander(cos1: torch.Tensor, cos2: torch.Tensor, cos_d: t
     return torch.where(d >= hi, torch.zeros_like(out), out)
 
 
+# ---------------------------------------------------------------------------------- slices
+LOBE_SAMPLES = 32  # reflection-lobe samples per pixel of method="bitmask": 64 and 128 gave the same MAE (docs/gtso.md)
+
+
+@lru_cache(maxsize=8)
+def _lobe_points(count: int, seed: int) -> torch.Tensor:
+    return _sobol(count, seed)
+
+
+def _own_measure(light: torch.Tensor, view: torch.Tensor, n: torch.Tensor, c: torch.Tensor, p_dir: torch.Tensor,
+                 weighting: str) -> torch.Tensor:
+    """The cumulative measure ``u`` of each direction in its own half slice (the plane of ``V`` and
+    its azimuth ``p_dir``): the slice integral from ``V`` to it over the one from ``V`` to the
+    tangent plane (docs/gtso.md; the estimator's sectors use the same measure)."""
+    x_g = (n[:, None] * view[:, None]).sum(-1).expand_as(c)
+    y_g = (n[:, None] * p_dir).sum(-1)
+    n_len = torch.sqrt(x_g * x_g + y_g * y_g).clamp_min(1e-12)
+    sin_g, cos_g = y_g / n_len, x_g / n_len
+    if weighting == "uniform":
+        return ((1.0 - c) / (1.0 + sin_g).clamp_min(1e-12)).clamp(0.0, 1.0)
+    gamma = torch.atan2(y_g, x_g)
+    theta = torch.acos(c.clamp(-1.0, 1.0))
+    sin_t = torch.sin(theta)
+    covered = 0.5 * cos_g * sin_t * sin_t + 0.5 * sin_g * (theta - sin_t * c)
+    edge = 0.25 * (2.0 * cos_g + (2.0 * gamma + math.pi) * sin_g)
+    return (covered / edge.clamp_min(1e-12)).clamp(0.0, 1.0)
+
+
+def _slice_visible(part: dict, j: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Whether half slice ``j (P,K)`` sees the directions at measure ``u (P,K)``."""
+    horizon = part["horizon"].gather(1, j)
+    visible = (u < horizon) | (horizon >= 1.0)
+    if part["sectors"] is not None:
+        n = part["count"]
+        bit = torch.floor(u * n).to(torch.int64).clamp(0, n - 1)
+        visible = visible & (((part["sectors"].gather(1, j) >> bit) & 1) == 0)
+    return visible
+
+
+def _slices_so(slices: dict, n: torch.Tensor, view: torch.Tensor, rough: torch.Tensor, count: int, chunk: int) -> torch.Tensor:
+    """``S = Σ w V / Σ w`` over ``count`` GGX lobe samples per pixel (rows ``(P, ·)``). Each sample
+    is placed in its own azimuth's half slice by its measure ``u`` and seen through the half slice
+    nearest in azimuth (docs/gtso.md, "Specular occlusion from the slices")."""
+    u_pts = _lobe_points(count, 3).to(device=n.device, dtype=n.dtype)
+    alpha = alpha_from_roughness(rough)
+    halves = slices["horizon"].shape[1]
+    out = torch.empty(n.shape[0], dtype=n.dtype, device=n.device)
+    for p0 in range(0, n.shape[0], chunk):
+        p1 = min(p0 + chunk, n.shape[0])
+        nn_, vv, a = n[p0:p1], view[p0:p1], alpha[p0:p1, None]
+        t1, t2 = orthonormal_basis(nn_)
+        v_local = torch.stack([(vv * t1).sum(-1), (vv * t2).sum(-1), (vv * nn_).sum(-1).clamp_min(1e-4)], dim=-1)
+        v_local = v_local / v_local.norm(dim=-1, keepdim=True)
+        vs = v_local[:, None, :].expand(-1, count, 3)
+        light = reflect(vs, sample_vndf(vs, a, u_pts[:, 0], u_pts[:, 1]))  # (P,K,3), local frame
+        cos_l = light[..., 2]
+        w = torch.where(cos_l > 0, g2(cos_l, vs[..., 2], a) / g1(vs[..., 2], a), 0.0)
+        l_view = light[..., 0:1] * t1[:, None] + light[..., 1:2] * t2[:, None] + light[..., 2:3] * nn_[:, None]
+        c = (l_view * vv[:, None]).sum(-1)
+        p_vec = l_view - c[..., None] * vv[:, None]
+        p_dir = p_vec / p_vec.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        u = _own_measure(l_view, vv, nn_, c, p_dir, slices["weighting"])
+        t0 = slices["tangent"][p0:p1]
+        q0 = torch.linalg.cross(t0, vv, dim=-1)  # t_0 turned by +90 degrees of azimuth
+        psi = torch.atan2((p_vec * q0[:, None]).sum(-1), (p_vec * t0[:, None]).sum(-1))
+        # the nearest half slice: each stands for the wedge of azimuths around it, as in the AO's quadrature
+        j = torch.round(torch.remainder(psi, 2.0 * math.pi) * (halves / (2.0 * math.pi))).to(torch.int64) % halves
+        part = {key: (value[p0:p1] if isinstance(value, torch.Tensor) else value) for key, value in slices.items()}
+        vis = _slice_visible(part, j, u).to(w.dtype)
+        total = w.sum(-1)
+        out[p0:p1] = torch.where(total > 0, (w * vis).sum(-1) / total.clamp_min(1e-30), torch.ones_like(total))
+    return out
+
+
 # ---------------------------------------------------------------------------------- runtime
 def gtso(
     visibility: torch.Tensor,
@@ -226,6 +378,8 @@ def gtso(
     method: str = "cone_lobe",
     cone_aperture: str = "filament",
     normalize: bool = True,
+    slices=None,
+    lobe_samples: int = LOBE_SAMPLES,
 ) -> torch.Tensor:
     """Specular occlusion ``(B,1,H,W)`` in [0,1] (1 at background pixels).
 
@@ -242,25 +396,38 @@ def gtso(
             hemisphere (cone of 90 degrees around ``N``), as Blender does for cone/cone: the lobe's
             part below the horizon is then not counted as occluded, and an unoccluded pixel
             (AO = 1, bent normal = normal) is exactly 1.
+        slices: ``method="bitmask"`` only: the :class:`torchocc.gtao.SliceVisibility` of
+            ``gtao(..., return_slices=True)`` for the same depth, normals and intrinsics
+            (``visibility`` and ``bent_normal`` may then be ``None``).
+        lobe_samples: ``method="bitmask"``: reflection-lobe samples per pixel (the same
+            deterministic set at every pixel).
     """
     PIPELINE_OPTIONS["gtso_method"].check(method, "method", "gtso: ")
     PIPELINE_OPTIONS["gtso_cone_aperture"].check(cone_aperture, "cone_aperture", "gtso: ")
-    for t, name in ((visibility, "visibility"), (bent_normal, "bent_normal"), (normal, "normal"), (roughness, "roughness"),
-                    (depth, "depth")):
+    from_slices = method == "bitmask"
+    inputs = [(normal, "normal"), (roughness, "roughness"), (depth, "depth")]
+    if not from_slices or visibility is not None:
+        inputs.append((visibility, "visibility"))
+    if not from_slices or bent_normal is not None:
+        inputs.append((bent_normal, "bent_normal"))
+    for t, name in inputs:
         check_tensor(t, name)
     sizes = check_shape(depth, ["B", "1", "H", "W"], "depth")
-    check_same(sizes, check_shape(visibility, ["B", "1", "H", "W"], "visibility"), "visibility", "depth")
-    check_same(sizes, check_shape(bent_normal, ["B", "3", "H", "W"], "bent_normal"), "bent_normal", "depth")
-    check_same(sizes, check_shape(normal, ["B", "3", "H", "W"], "normal"), "normal", "depth")
-    check_same(sizes, check_shape(roughness, ["B", "1", "H", "W"], "roughness"), "roughness", "depth")
-    out_dtype = visibility.dtype
+    channels = {"visibility": "1", "bent_normal": "3", "normal": "3", "roughness": "1"}
+    for t, name in inputs:
+        if name != "depth":
+            check_same(sizes, check_shape(t, ["B", channels[name], "H", "W"], name), name, "depth")
+    out_dtype = normal.dtype if visibility is None else visibility.dtype
     work = compute_dtype(out_dtype)
     b, _, h, w = depth.shape
     k = batch_intrinsics(intrinsics, b).to(device=depth.device, dtype=work)
-    ao = torch.nan_to_num(visibility.to(work), nan=1.0).clamp(0.0, 1.0)
     rough = torch.nan_to_num(roughness.to(work), nan=0.5).clamp(0.0, 1.0)
     view = view_vectors(k, h, w)
     n = prepare_normals(normal.to(work), depth.to(work), k)
+    if from_slices:
+        so = _gtso_from_slices(slices, n, view, rough, depth, int(lobe_samples), sizes)
+        return so.to(out_dtype)
+    ao = torch.nan_to_num(visibility.to(work), nan=1.0).clamp(0.0, 1.0)
     n_dot_v = (n * view).sum(1, keepdim=True).clamp(0.0, 1.0)
     refl = 2.0 * n_dot_v * n - view
     refl = refl / refl.norm(dim=1, keepdim=True).clamp_min(1e-12)
@@ -283,15 +450,59 @@ def gtso(
             so = cap / cap_fn(torch.zeros_like(cos_av), cos_s, n_dot_v).clamp_min(1e-12)
         else:
             so = cap / (2.0 * math.pi * (1.0 - cos_s))
-    else:
-        lobe, _ = load_tables(depth.device, work)
+    elif method == "cone_lobe_3d":
+        lobe = load_tables(depth.device, work).cone_lobe_3d
         so = _lookup3(lobe, cos_av, torch.acos(cos_beta) / math.pi, rough)
         if normalize:
             # cos(angle(N, R)) = n·R = n·v for a mirror reflection
             so = so / _lookup3(lobe, torch.zeros_like(cos_av), torch.acos(n_dot_v) / math.pi, rough).clamp_min(1e-6)
+    else:
+        lobe = load_tables(depth.device, work).cone_lobe
+        theta_v = torch.acos(n_dot_v) / (0.5 * math.pi)
+        so = _lookup4(lobe, [rough, theta_v, torch.acos(cos_beta) / math.pi, cos_av])
+        if normalize:
+            # the open hemisphere: the cone of 90 degrees around N, at β = angle(N, R) = θ_v, in the
+            # plane of incidence like every cone of the table
+            so = so / _lookup4(lobe, [rough, theta_v, torch.acos(n_dot_v) / math.pi, torch.zeros_like(cos_av)]).clamp_min(1e-6)
     so = torch.nan_to_num(so, nan=1.0).clamp(0.0, 1.0)
     so = torch.where(valid_depth(depth), so, torch.ones_like(so))
     return so.to(out_dtype)
+
+
+def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, sizes) -> torch.Tensor:
+    """``method="bitmask"``: the lobe integrated over each pixel's slices (docs/gtso.md)."""
+    from .gtao import SliceVisibility
+
+    if not isinstance(slices, SliceVisibility):
+        raise InputError("gtso(method='bitmask'): slices: expected the SliceVisibility of "
+                         f"gtao(..., return_slices=True), got {type(slices).__name__}")
+    if lobe_samples < 1:
+        raise InputError(f"gtso: lobe_samples = {lobe_samples}: expected >= 1")
+    b, _, h, w = depth.shape
+    if tuple(slices.horizon.shape[-2:]) != (h, w) or slices.horizon.shape[0] != b:
+        raise InputError(f"gtso: slices: {tuple(slices.horizon.shape)} per half slice, but depth is {tuple(depth.shape)} "
+                         "(the slices must come from gtao on the same G-buffer, at the same resolution)")
+    work = n.dtype
+    valid = valid_depth(depth)[:, 0]  # (B,H,W)
+
+    def rows(x):
+        if x is None:
+            return None
+        x = x.to(device=n.device) if x.dtype == torch.int64 else x.to(device=n.device, dtype=work)
+        return x.permute(0, 2, 3, 1)[valid]
+
+    fields = {key: rows(getattr(slices, key)) for key in ("tangent", "horizon", "sectors")}
+    fields.update(count=slices.sector_count, weighting=slices.weighting)
+    values = _slices_so(fields, rows(n), rows(view), rows(rough)[:, 0], lobe_samples, max(1, (1 << 18) // lobe_samples))
+    so = torch.ones(b, h, w, dtype=work, device=n.device)
+    so[valid] = values
+    so = so[:, None]
+    if slices.filter_shift is not None:  # the estimator averaged its AO over the 4x4 tile: the same here
+        from .resample import tile_filter
+
+        so = tile_filter(so, depth.to(work), n, size=4, shift=slices.filter_shift)
+        so = torch.where(valid[:, None], so, torch.ones_like(so))
+    return so.clamp(0.0, 1.0)
 
 
 class GTSO(nn.Module):
@@ -303,9 +514,9 @@ class GTSO(nn.Module):
         PIPELINE_OPTIONS["gtso_cone_aperture"].check(cone_aperture, "cone_aperture", "GTSO: ")
         self.method, self.cone_aperture, self.normalize = method, cone_aperture, normalize
 
-    def forward(self, visibility, bent_normal, normal, roughness, depth, intrinsics) -> torch.Tensor:
+    def forward(self, visibility, bent_normal, normal, roughness, depth, intrinsics, slices=None) -> torch.Tensor:
         return gtso(visibility, bent_normal, normal, roughness, depth, intrinsics, method=self.method,
-                    cone_aperture=self.cone_aperture, normalize=self.normalize)
+                    cone_aperture=self.cone_aperture, normalize=self.normalize, slices=slices)
 
     def extra_repr(self) -> str:
         return f"method={self.method!r}, cone_aperture={self.cone_aperture!r}, normalize={self.normalize}"

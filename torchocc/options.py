@@ -25,7 +25,7 @@ WEIGHTING = ("cosine", "uniform")
 FALLOFF_SHAPES = ("linear", "smooth")
 OCCLUSION = ("horizon", "bitmask")
 DOWNSAMPLE_MODES = ("nearest", "mean_inv", "min", "max")
-METHODS = ("cone_lobe", "cone_cone", "cone_cone_exact", "lagarde", "ao")  # GTSO's methods (torchocc.gtso)
+METHODS = ("cone_lobe", "cone_lobe_3d", "bitmask", "cone_cone", "cone_cone_exact", "lagarde", "ao")  # GTSO's methods (torchocc.gtso)
 APERTURES = ("filament", "uludag")  # the reflection cone's aperture models (torchocc.gtso)
 OUTPUTS = ("visibility", "bent_normal", "multibounce", "specular_occlusion")
 # G-buffer layouts and conventions (torchocc.layouts, docs/gbuffers.md)
@@ -173,6 +173,10 @@ GTAO_OPTIONS: dict[str, Option] = _table(
     Option("bent_normals", "bool", False, doc=(
         "also return the bent normal (the paper's Algorithm 2; from the free sectors for the bitmask). "
         "Set by the pipeline from its outputs.")),
+    Option("return_slices", "bool", False, doc=(
+        "also return each slice's visibility (``GTAOResult.slices``: horizons and, for the bitmask, its "
+        "sectors), what ``gtso(method=\"bitmask\")`` integrates the reflection lobe over; unfiltered "
+        "(the 4x4 filter acts on the averages only). Set by the pipeline from its GTSO method.")),
     Option("depth_sampling", "choice", "bilinear_inv", choices=DEPTH_SAMPLING, doc=(
         "``\"nearest\"``, ``\"bilinear\"`` (in z) or ``\"bilinear_inv\"`` (in 1/z: exact for planes).")),
     Option("step_power", "float", 1.0, low=1.0, high=16.0, doc=(
@@ -209,7 +213,7 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "resolution and step count; results do not depend on it.")),
 )
 # set by OcclusionPipeline per call, not by a config
-PER_CALL = ("bent_normals", "clamp")
+PER_CALL = ("bent_normals", "return_slices", "clamp")
 
 # The pipeline's stages (PipelineConfig and the top level of a config; ``gtao`` is the dict above).
 PIPELINE_OPTIONS: dict[str, Option] = _table(

@@ -24,8 +24,9 @@ import torch
 import torch.nn as nn
 
 from ._checks import InputError
+from .camera import valid_depth
 from .gbuffer import GBuffer
-from .gtao import PRESETS, gtao
+from .gtao import PRESETS, _filter_shift, gtao
 from .gtso import GTSO
 from .multibounce import MultiBounce
 from .options import PER_CALL, PIPELINE_OPTIONS, check_gtao_options, defaults
@@ -33,6 +34,7 @@ from .resample import (
     depth_aware_upsample,
     downsample_back_depth,
     downsample_gbuffer_tensors,
+    downsample_roughness,
     tile_filter,
 )
 from .temporal import TemporalAccumulator
@@ -170,12 +172,20 @@ class OcclusionPipeline(nn.Module):
                 back = downsample_back_depth(back, cfg.resolution, cfg.downsample)
         # a preset's `spatial_filter` runs as this pipeline's spatial stage (with its sigma and power)
         options = {**cfg.gtao, "spatial_filter": False}
-        result = gtao(depth, normal, k, frame=frame, bent_normals=want_bent, clamp=False, back_depth=back, **options)
+        from_slices = "gtso" in stages and cfg.gtso_method == "bitmask"
+        result = gtao(depth, normal, k, frame=frame, bent_normals=want_bent, clamp=False, back_depth=back,
+                      return_slices=from_slices, **options)
         channels = [result.visibility] + ([result.bent_normal] if want_bent else [])
+        if from_slices:
+            # the lobe over the slices, where they are (at the estimator's resolution, with the
+            # roughness averaged over each block), then filtered and upsampled like the AO
+            rough = gbuffer.roughness if cfg.resolution == 1 else downsample_roughness(gbuffer.roughness, gbuffer.depth,
+                                                                                          cfg.resolution)
+            channels.append(self.gtso_stage(None, None, normal, rough, depth, k, slices=result.slices))
         values = torch.cat(channels, dim=1)
         if "spatial" in stages:
             # the window alternates every other frame, per batch element
-            shift = frame % 2 if isinstance(frame, int) else torch.as_tensor(frame, device=values.device).reshape(-1) % 2
+            shift = _filter_shift(frame, values.device)
             values = tile_filter(values, depth, normal, size=4, depth_sigma=cfg.spatial_depth_sigma,
                                  normal_power=cfg.spatial_normal_power, shift=shift)
         if "temporal" in stages:
@@ -196,6 +206,10 @@ class OcclusionPipeline(nn.Module):
         if "multibounce" in stages:
             out["multibounce"] = self.multibounce_stage(visibility, gbuffer.albedo)
         if "gtso" in stages:
-            out["specular_occlusion"] = self.gtso_stage(visibility, bent, gbuffer.normal, gbuffer.roughness, gbuffer.depth,
-                                                        gbuffer.intrinsics)
+            if from_slices:
+                so = values[:, 4:5] if want_bent else values[:, 1:2]
+                out["specular_occlusion"] = torch.where(valid_depth(gbuffer.depth), so.clamp(0.0, 1.0), torch.ones_like(so))
+            else:
+                out["specular_occlusion"] = self.gtso_stage(visibility, bent, gbuffer.normal, gbuffer.roughness,
+                                                            gbuffer.depth, gbuffer.intrinsics)
         return out

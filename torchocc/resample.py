@@ -18,7 +18,7 @@ from ._checks import InputError
 from .camera import scale_intrinsics, valid_depth
 from .options import DOWNSAMPLE_MODES, PIPELINE_OPTIONS
 
-__all__ = ["DOWNSAMPLE_MODES", "downsample_gbuffer_tensors", "downsample_back_depth", "tile_filter", "depth_aware_upsample"]
+__all__ = ["DOWNSAMPLE_MODES", "downsample_gbuffer_tensors", "downsample_back_depth", "downsample_roughness", "tile_filter", "depth_aware_upsample"]
 
 
 
@@ -96,6 +96,17 @@ def _centre_texels(x: torch.Tensor, factor: int) -> torch.Tensor:
     """Per block of ``factor x factor`` texels, the one nearest its centre (index ``(factor-1)//2``)."""
     o = (factor - 1) // 2
     return x[:, :, o::factor, o::factor][:, :, : x.shape[2] // factor, : x.shape[3] // factor].contiguous()
+
+
+def downsample_roughness(roughness: torch.Tensor, depth: torch.Tensor, factor: int) -> torch.Tensor:
+    """The mean roughness of each block's surface texels (0.5 where the block has none: background,
+    where nothing reads it)."""
+    if factor == 1:
+        return roughness
+    vb = _blocks(valid_depth(depth).to(roughness.dtype), factor)
+    total = (_blocks(roughness, factor) * vb).sum(-1)
+    count = vb.sum(-1)
+    return torch.where(count > 0, total / count.clamp_min(1), torch.full_like(total, 0.5))
 
 
 def _mean_inverse_depth(zb: torch.Tensor, vb: torch.Tensor) -> torch.Tensor:

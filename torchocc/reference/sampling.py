@@ -6,18 +6,9 @@ import math
 
 import torch
 
+from ..ggx import orthonormal_basis  # noqa: F401  (re-exported)
+
 __all__ = ["orthonormal_basis", "cosine_directions", "sobol_uniforms", "progress_bar"]
-
-
-def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Two unit tangents completing unit normals ``n (...,3)`` (Duff et al. 2017, branchless)."""
-    x, y, z = n[..., 0], n[..., 1], n[..., 2]
-    sign = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
-    a = -1.0 / (sign + z)
-    b = x * y * a
-    t1 = torch.stack([1.0 + sign * x * x * a, sign * b, -sign * x], dim=-1)
-    t2 = torch.stack([b, sign + y * y * a, -y], dim=-1)
-    return t1, t2
 
 
 def cosine_directions(normal: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor) -> torch.Tensor:
