@@ -167,6 +167,8 @@ def timing(width: int = 320, height: int = 240, repeat: int = 3) -> dict:
             times.append(1e3 * (time.perf_counter() - start))
         return min(times)
 
+    horizon = dict(FEEDS["GTAO horizon"][0], radius=RADIUS, bent_normals=True)
+    out["gtao (horizon, high)"] = best(lambda: torchocc.gtao(gr.depth, gr.normal, gr.intrinsics, **horizon))
     options = dict(FEEDS["GTAO bitmask"][0], radius=RADIUS, bent_normals=True)
     out["gtao (bitmask, high)"] = best(lambda: torchocc.gtao(gr.depth, gr.normal, gr.intrinsics, **options))
     out["gtao (bitmask, high), with slices"] = best(lambda: torchocc.gtao(gr.depth, gr.normal, gr.intrinsics, return_slices=True,
@@ -227,8 +229,10 @@ def targets(r: dict) -> list:
     names, rough, mae = r["scenes"], r["roughness"], r["mae"]
     rt = mae["ray-traced"]["cone_lobe"]
     worst_rt = max(rt[n][str(x)] for n in names for x in rough)
+    above = sum(rt[n][str(x)] > 0.03 for n in names for x in rough)
     lines = ["**Targets**", "",
-             f"- Fed by ray tracing, cone_lobe's largest MAE over every scene and roughness: {worst_rt:.4f} (target <= 0.03).",
+             f"- Fed by ray tracing, cone_lobe's largest MAE over every scene and roughness: {worst_rt:.4f} (target <= 0.03); "
+             f"above 0.03 on {above} of {len(names) * len(rough)} scene x roughness cells.",
              ]
     best_feed, best_method, best_worst = None, None, None
     for feed in END_TO_END:

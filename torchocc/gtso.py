@@ -357,9 +357,10 @@ def _slices_so(slices: dict, n: torch.Tensor, view: torch.Tensor, rough: torch.T
         t0 = slices["tangent"][p0:p1]
         q0 = torch.linalg.cross(t0, vv, dim=-1)  # t_0 turned by +90 degrees of azimuth
         psi = torch.atan2((p_vec * q0[:, None]).sum(-1), (p_vec * t0[:, None]).sum(-1))
-        # the nearest half slice: each stands for the wedge of azimuths around it, as in the AO's quadrature
-        j = torch.round(torch.remainder(psi, 2.0 * math.pi) * (halves / (2.0 * math.pi))).to(torch.int64) % halves
         part = {key: (value[p0:p1] if isinstance(value, torch.Tensor) else value) for key, value in slices.items()}
+        # the nearest half slice: each stands for the wedge of azimuths around it, as in the AO's
+        # quadrature (a linear blend of the two nearest was smoother and less accurate: docs/gtso.md)
+        j = torch.round(torch.remainder(psi, 2.0 * math.pi) * (halves / (2.0 * math.pi))).to(torch.int64) % halves
         vis = _slice_visible(part, j, u).to(w.dtype)
         total = w.sum(-1)
         out[p0:p1] = torch.where(total > 0, (w * vis).sum(-1) / total.clamp_min(1e-30), torch.ones_like(total))
