@@ -62,6 +62,8 @@ FEEDS = {  # GTAO options, and whether the call gets the G-buffer's second depth
 END_TO_END = [feed for feed in FEEDS if FEEDS[feed] is not None]
 EXACT_CONE = "cone, exact lobe integral (256 samples)"
 LOBE_STUDY = (8, 16, 32, 64, 128)
+INCIDENCE_STUDY = {"no incidence slice": dict(incidence_slice=False), "incidence slice, 1x steps": dict(incidence_steps=8),
+                   "incidence slice, 2x steps (default)": dict(), "incidence slice, 4x steps": dict(incidence_steps=32)}
 THIN = ("pillars", "table", "slats")  # where visibility is not a cone
 
 
@@ -78,7 +80,7 @@ def main() -> None:
     torch.set_grad_enabled(False)
     names = scenes.procedural_names()
     metrics = {key: {feed: {} for feed in FEEDS} for key in ("mae", "bias", "ssim", "flip")}
-    lobe_study = {}
+    lobe_study, incidence_study = {}, {}
     for name in names:
         g, geo = scenes.render(name, width, height)
         mask = comparison_mask(geo, g)
@@ -92,9 +94,14 @@ def main() -> None:
                 est = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=RADIUS, bent_normals=True, return_slices=True,
                                     back_depth=g.back_depth if layered else None, **options)
                 inputs[feed] = (est.visibility, est.bent_normal, est.slices)
+        variants = {label: torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=RADIUS, return_slices=True,
+                                         **FEEDS["GTAO bitmask"][0], **extra).slices for label, extra in INCIDENCE_STUDY.items()}
         for rough in ROUGHNESS:
             gr = g.replace(roughness=torch.full_like(g.roughness, rough))
             truth = raytraced_specular_occlusion(geo, gr, spp=args.spp, radius=RADIUS, seed=37, roughness=rough)
+            for label, variant in variants.items():
+                so = torchocc.gtso(None, None, gr.normal, gr.roughness, gr.depth, gr.intrinsics, method="bitmask", slices=variant)
+                incidence_study.setdefault(label, {}).setdefault(name, {})[str(rough)] = error_metrics(so, truth, mask)["mae"]
             for feed, (ao, bent, slices) in inputs.items():
                 if slices is None:  # the cone model's floor: the lobe masked by the cone, integrated per pixel
                     m = error_metrics(exact_cone(ao, bent, gr), truth, mask, perceptual=True)
@@ -119,7 +126,8 @@ def main() -> None:
         "size": [width, height], "spp": args.spp, "radius": RADIUS, "roughness": ROUGHNESS, "scenes": names,
         "feeds": {k: (None if v is None else {**v[0], "back_depth": v[1]}) for k, v in FEEDS.items()},
         "lobe_samples": LOBE_SAMPLES,
-        **metrics, "lobe_study": lobe_study, "timing_ms": timing(),
+        **metrics, "lobe_study": lobe_study,
+        "incidence_study": incidence_study, "timing_ms": timing(),
     }
     write_report(args.out, "gtso_report", report, markdown(report))
 
@@ -173,6 +181,8 @@ def timing(width: int = 320, height: int = 240, repeat: int = 3) -> dict:
     out["gtao (bitmask, high)"] = best(lambda: torchocc.gtao(gr.depth, gr.normal, gr.intrinsics, **options))
     out["gtao (bitmask, high), with slices"] = best(lambda: torchocc.gtao(gr.depth, gr.normal, gr.intrinsics, return_slices=True,
                                                                         **options))
+    out["gtao (bitmask, high), with slices, no incidence slice"] = best(lambda: torchocc.gtao(
+        gr.depth, gr.normal, gr.intrinsics, return_slices=True, incidence_slice=False, **options))
     est = torchocc.gtao(gr.depth, gr.normal, gr.intrinsics, return_slices=True, **options)
     for label, opts in VARIANTS.items():
         out[label] = best(lambda opts=opts: torchocc.gtso(est.visibility, est.bent_normal, gr.normal, gr.roughness, gr.depth,
@@ -208,6 +218,13 @@ def markdown(r: dict) -> str:
               "| samples | " + " | ".join(f"r={x}" for x in rough) + " |", "|---" * (1 + len(rough)) + "|"]
     for count, per in r["lobe_study"].items():
         lines.append(f"| {count} | " + " | ".join(f"{_mean(per, names, [x]):.4f}" for x in rough) + " |")
+    if "incidence_study" in r:
+        lines += ["", "**The incidence slice** (one more slice per pixel in the plane of V and N, GTAO bitmask input, "
+                  "8 steps per side for the others): MAE of the bitmask method per roughness, mean over scenes (largest)", "",
+                  "| variant | " + " | ".join(f"r={x}" for x in rough) + " |", "|---" * (1 + len(rough)) + "|"]
+        for label, per in r["incidence_study"].items():
+            cells = [f"{_mean(per, names, [x]):.4f} ({max(per[n][str(x)] for n in names):.4f})" for x in rough]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
     t = r["timing_ms"]
     lines += ["", f"**Time per call**, {t['size'][0]}x{t['size'][1]}, eager, {t['threads']} threads, best of 3 (ms)", "",
               "| call | ms |", "|---|---|"]

@@ -290,7 +290,7 @@ def test_bitmask_method_refuses_bad_slices():
 
 THIN_VS_TRUTH = {  # measured MAE against raytraced_specular_occlusion, R = 1, 64x48, GTAO "high" with the bitmask:
     # (scene, roughness): (gtso(method="bitmask") on its slices, gtso(cone_lobe) on its AO and bent normal)
-    ("table", 0.3): (0.0474, 0.1003), ("slats", 0.3): (0.0805, 0.1150),
+    ("table", 0.3): (0.0292, 0.1003), ("slats", 0.3): (0.0701, 0.1150),
 }
 
 
@@ -299,7 +299,8 @@ THIN_VS_TRUTH = {  # measured MAE against raytraced_specular_occlusion, R = 1, 6
 def test_bitmask_method_beats_the_cone_where_visibility_is_no_cone(name, scene_cache):
     """Under a table top and between slats the visible set is no cone around the bent normal:
     integrating the lobe over the slices themselves beats the cone/lobe table on the same GTAO
-    call; both within 1.5x of their measured MAE."""
+    call, and the incidence slice (through the mirror direction) beats leaving it out; within
+    1.5x of their measured MAE."""
     from torchocc.reference import comparison_mask, raytraced_specular_occlusion
 
     g, geo = scene_cache(name, 64, 48)
@@ -311,10 +312,15 @@ def test_bitmask_method_beats_the_cone_where_visibility_is_no_cone(name, scene_c
                                                                                                             g.intrinsics)
     slices = torchocc.gtso(None, None, gr.normal, gr.roughness, gr.depth, gr.intrinsics, method="bitmask", slices=est.slices)
     cone = torchocc.gtso(est.visibility, est.bent_normal, gr.normal, gr.roughness, gr.depth, gr.intrinsics)
-    mae_slices, mae_cone = (float((so - truth)[mask].abs().mean()) for so in (slices, cone))
+    without = torchocc.GTAO.preset("high", radius=1.0, occlusion="bitmask", return_slices=True, incidence_slice=False)(
+        g.depth, g.normal, g.intrinsics)
+    no_plane = torchocc.gtso(None, None, gr.normal, gr.roughness, gr.depth, gr.intrinsics, method="bitmask",
+                             slices=without.slices)
+    mae_slices, mae_cone, mae_no_plane = (float((so - truth)[mask].abs().mean()) for so in (slices, cone, no_plane))
     measured_slices, measured_cone = THIN_VS_TRUTH[(name, rough)]
     assert mae_slices <= 1.5 * measured_slices and mae_cone <= 1.5 * measured_cone, (mae_slices, mae_cone)
     assert mae_slices < mae_cone
+    assert mae_slices < mae_no_plane  # the slice through the mirror direction (measured 0.047 and 0.081 without)
 
 
 @needs_embree
@@ -345,4 +351,4 @@ def test_pipeline_bitmask_gtso(scene_cache):
     assert float((half - truth)[mask].abs().mean()) <= 1.5 * HALF_RES_BITMASK_MAE
 
 
-HALF_RES_BITMASK_MAE = 0.0719  # measured: table, 64x48, roughness 0.3, resolution 2 (full resolution: 0.0556)
+HALF_RES_BITMASK_MAE = 0.0561  # measured: table, 64x48, roughness 0.3, resolution 2 (full resolution: 0.0333)

@@ -33,6 +33,7 @@ arithmetic of a pass into one loop.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from dataclasses import dataclass
@@ -115,6 +116,9 @@ class SliceVisibility:
         filter_shift: the 4x4 window placement (0/1, int or ``(B,)``) where the estimator ran its
             spatial filter (``spatial_filter=True``): ``gtso(method="bitmask")`` then averages its
             result over the same window, so that it matches the filtered AO; ``None`` otherwise.
+        incidence_horizon, incidence_sectors: ``(B,2,H,W)`` the same for one more slice per pixel,
+            in the plane of ``V`` and the normal (``incidence_slice=True``): half 0 toward the
+            normal's side, which holds the mirror direction, half 1 away; ``None`` without it.
     """
 
     tangent: torch.Tensor
@@ -123,6 +127,8 @@ class SliceVisibility:
     sector_count: int = 0
     weighting: str = "cosine"
     filter_shift: Optional[Union[int, torch.Tensor]] = None
+    incidence_horizon: Optional[torch.Tensor] = None
+    incidence_sectors: Optional[torch.Tensor] = None
 
     @property
     def slice_count(self) -> int:
@@ -220,6 +226,8 @@ def gtao(
     max_radius_px: float = _D["max_radius_px"],
     bent_normals: bool = _D["bent_normals"],
     return_slices: bool = _D["return_slices"],
+    incidence_slice: bool = _D["incidence_slice"],
+    incidence_steps: Optional[int] = _D["incidence_steps"],
     depth_sampling: str = _D["depth_sampling"],
     step_power: float = _D["step_power"],
     radius_scale: float = _D["radius_scale"],
@@ -313,23 +321,8 @@ def gtao(
     z_safe = torch.where(valid, z, torch.ones_like(z))
     dir_noise, step_noise = _noise(noise, h, w, frame, depth.device, work)
     directions = sector_directions(sectors, weighting, work, depth.device) if occlusion == "bitmask" and bent_normals else None
-    run = _chunk_runner(opts, bool(compile) and not _is_compiling())
-    # Every per-sample temporary holds one step of a block of rows (about `chunk_samples` / 8 pixel-
-    # slice sides: a few of them fit in the L2 cache), so the peak memory is bounded at any
-    # resolution and step count; the slice geometry is set up for chunks of 8 such blocks (fewer,
-    # larger tensor ops). Compiled, the scan of a chunk is one loop with no per-sample temporaries.
-    per_row = b * w * 2 * slices
-    if flat_reads:
-        rows = h if chunk_samples <= 0 else max(1, min(h, chunk_samples // per_row))
-        block_rows = None
-    else:
-        block_rows = h if chunk_samples <= 0 else max(1, min(h, chunk_samples // (8 * per_row)))
-        rows = min(h, 8 * block_rows)
-    parts = []
-    for r0 in range(0, h, rows):
-        r1 = min(r0 + rows, h)
-        parts.append(run(texture, back, z_safe[:, :, r0:r1], n[:, :, r0:r1], valid[:, :, r0:r1], k,
-                         _rows(dir_noise, r0, r1, h), _rows(step_noise, r0, r1, h), r0, h, block_rows, opts, directions))
+    compiled = bool(compile) and not _is_compiling()
+    parts = _scan_image(texture, back, z_safe, n, valid, k, dir_noise, step_noise, opts, directions, chunk_samples, compiled)
     visibility = torch.cat([p[0] for p in parts], dim=2) if len(parts) > 1 else parts[0][0]
     bent = None
     if bent_normals:
@@ -341,8 +334,19 @@ def gtao(
         fields = []
         for index in range(2, 5):
             fields.append(_cat_rows_of(parts, index, out_dtype))
+        incidence = [None, None]
+        if incidence_slice:
+            # one more slice per pixel, in the plane of V and N (slice azimuth 0: the mirror
+            # direction R lies in it), for the specular occlusion only (docs/gtso.md)
+            plane_steps = opts.step_count if opts.all_steps else (2 * opts.step_count if incidence_steps is None
+                                                                  else int(incidence_steps))
+            plane = dataclasses.replace(opts, slices=1, bent_normals=False, step_count=plane_steps)
+            extra = _scan_image(texture, back, z_safe, n, valid, k, torch.zeros_like(dir_noise[:, :1, :1, :1]), step_noise,
+                                plane, None, chunk_samples, compiled)
+            incidence = [_cat_rows_of(extra, 3, out_dtype), _cat_rows_of(extra, 4, out_dtype)]
         slices = SliceVisibility(*fields, sector_count=int(sectors) if occlusion == "bitmask" else 0, weighting=weighting,
-                                 filter_shift=_filter_shift(frame, z.device) if spatial_filter else None)
+                                 filter_shift=_filter_shift(frame, z.device) if spatial_filter else None,
+                                 incidence_horizon=incidence[0], incidence_sectors=incidence[1])
     if spatial_filter:
         visibility, bent = _spatial_filter(visibility, bent, z, n, frame, bool(clamp))
     return GTAOResult(visibility.to(out_dtype), None if bent is None else bent.to(out_dtype), slices)
@@ -364,6 +368,30 @@ def _spatial_filter(visibility, bent, z, n, frame, clamp: bool):
         length = bent.norm(dim=1, keepdim=True)
         bent = torch.where(length > 0.5, bent / length.clamp_min(1e-12), n)
     return visibility, bent
+
+
+def _scan_image(texture, back, z, n, valid, k, dir_noise, step_noise, opts: ScanOptions, directions, chunk_samples: int,
+                compiled: bool) -> list:
+    """Every chunk of rows through :func:`run_chunk` (or its compiled form): their outputs."""
+    run = _chunk_runner(opts, compiled)
+    b, _, h, w = z.shape
+    # Every per-sample temporary holds one step of a block of rows (about `chunk_samples` / 8 pixel-
+    # slice sides: a few of them fit in the L2 cache), so the peak memory is bounded at any
+    # resolution and step count; the slice geometry is set up for chunks of 8 such blocks (fewer,
+    # larger tensor ops). Compiled, the scan of a chunk is one loop with no per-sample temporaries.
+    per_row = b * w * 2 * opts.slices
+    if opts.flat_reads:
+        rows = h if chunk_samples <= 0 else max(1, min(h, chunk_samples // per_row))
+        block_rows = None
+    else:
+        block_rows = h if chunk_samples <= 0 else max(1, min(h, chunk_samples // (8 * per_row)))
+        rows = min(h, 8 * block_rows)
+    parts = []
+    for r0 in range(0, h, rows):
+        r1 = min(r0 + rows, h)
+        parts.append(run(texture, back, z[:, :, r0:r1], n[:, :, r0:r1], valid[:, :, r0:r1], k,
+                         _rows(dir_noise, r0, r1, h), _rows(step_noise, r0, r1, h), r0, h, block_rows, opts, directions))
+    return parts
 
 
 def _cat_rows_of(parts: list, index: int, dtype):
@@ -455,6 +483,8 @@ class GTAO(nn.Module):
         max_radius_px: float = _D["max_radius_px"],
         bent_normals: bool = _D["bent_normals"],
         return_slices: bool = _D["return_slices"],
+        incidence_slice: bool = _D["incidence_slice"],
+        incidence_steps: Optional[int] = _D["incidence_steps"],
         depth_sampling: str = _D["depth_sampling"],
         step_power: float = _D["step_power"],
         radius_scale: float = _D["radius_scale"],

@@ -360,8 +360,20 @@ def _slices_so(slices: dict, n: torch.Tensor, view: torch.Tensor, rough: torch.T
         part = {key: (value[p0:p1] if isinstance(value, torch.Tensor) else value) for key, value in slices.items()}
         # the nearest half slice: each stands for the wedge of azimuths around it, as in the AO's
         # quadrature (a linear blend of the two nearest was smoother and less accurate: docs/gtso.md)
-        j = torch.round(torch.remainder(psi, 2.0 * math.pi) * (halves / (2.0 * math.pi))).to(torch.int64) % halves
-        vis = _slice_visible(part, j, u).to(w.dtype)
+        x = torch.remainder(psi, 2.0 * math.pi) * (halves / (2.0 * math.pi))
+        j = torch.round(x)
+        vis = _slice_visible(part, j.to(torch.int64) % halves, u)
+        if part["incidence_horizon"] is not None:
+            # the slice in the plane of V and N, where it is nearer in azimuth than every other
+            e_x = nn_ - (nn_ * vv).sum(-1, keepdim=True) * vv
+            e_x = e_x / e_x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            e_y = torch.linalg.cross(e_x, vv, dim=-1)
+            psi_i = torch.atan2((p_vec * e_y[:, None]).sum(-1), (p_vec * e_x[:, None]).sum(-1)).abs()
+            far = psi_i > 0.5 * math.pi
+            nearer = torch.where(far, math.pi - psi_i, psi_i) < (x - j).abs() * (2.0 * math.pi / halves)
+            plane = {"horizon": part["incidence_horizon"], "sectors": part["incidence_sectors"], "count": part["count"]}
+            vis = torch.where(nearer, _slice_visible(plane, far.to(torch.int64), u), vis)
+        vis = vis.to(w.dtype)
         total = w.sum(-1)
         out[p0:p1] = torch.where(total > 0, (w * vis).sum(-1) / total.clamp_min(1e-30), torch.ones_like(total))
     return out
@@ -492,7 +504,8 @@ def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, sizes) -
         x = x.to(device=n.device) if x.dtype == torch.int64 else x.to(device=n.device, dtype=work)
         return x.permute(0, 2, 3, 1)[valid]
 
-    fields = {key: rows(getattr(slices, key)) for key in ("tangent", "horizon", "sectors")}
+    fields = {key: rows(getattr(slices, key)) for key in ("tangent", "horizon", "sectors", "incidence_horizon",
+                                                            "incidence_sectors")}
     fields.update(count=slices.sector_count, weighting=slices.weighting)
     values = _slices_so(fields, rows(n), rows(view), rows(rough)[:, 0], lobe_samples, max(1, (1 << 18) // lobe_samples))
     so = torch.ones(b, h, w, dtype=work, device=n.device)

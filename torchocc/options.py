@@ -177,6 +177,14 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "also return each slice's visibility (``GTAOResult.slices``: horizons and, for the bitmask, its "
         "sectors), what ``gtso(method=\"bitmask\")`` integrates the reflection lobe over; unfiltered "
         "(the 4x4 filter acts on the averages only). Set by the pipeline from its GTSO method.")),
+    Option("incidence_slice", "bool", True, doc=(
+        "with ``return_slices``: also scan one slice per pixel in the plane of the view vector and the normal, "
+        "which holds the mirror direction, for ``gtso(method=\"bitmask\")`` only (not in the AO average; one "
+        "more slice of cost).")),
+    Option("incidence_steps", "int", None, low=1, high=4096, extra=(None,), doc=(
+        "samples per side of the incidence slice; ``None``: twice ``steps`` (``steps=\"all\"``: all), since "
+        "the mirror direction's visibility is read from this one slice (``scripts/gtso_report.py`` measures "
+        "1x, 2x and 4x).")),
     Option("depth_sampling", "choice", "bilinear_inv", choices=DEPTH_SAMPLING, doc=(
         "``\"nearest\"``, ``\"bilinear\"`` (in z) or ``\"bilinear_inv\"`` (in 1/z: exact for planes).")),
     Option("step_power", "float", 1.0, low=1.0, high=16.0, doc=(
