@@ -73,12 +73,16 @@ def main() -> None:
     parser.add_argument("--size", default="96x72")
     parser.add_argument("--spp", type=int, default=256)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--no-meshes", action="store_true", help="the procedural scenes only")
     args = parser.parse_args()
     if args.quick:
         args.size, args.spp = "32x24", 32
     width, height = (int(v) for v in args.size.split("x"))
     torch.set_grad_enabled(False)
     names = scenes.procedural_names()
+    # the test meshes, when present, were held out: no choice of the GTSO methods was made on them
+    held_out = [] if args.no_meshes else [n for n in scenes.names() if n.startswith("mesh:")]
+    names = names + held_out
     metrics = {key: {feed: {} for feed in FEEDS} for key in ("mae", "bias", "ssim", "flip")}
     lobe_study, incidence_study = {}, {}
     for name in names:
@@ -124,6 +128,7 @@ def main() -> None:
         "command": "python scripts/gtso_report.py " + ("--quick " if args.quick else "") + f"--out {args.out}",
         "machine": machine(),
         "size": [width, height], "spp": args.spp, "radius": RADIUS, "roughness": ROUGHNESS, "scenes": names,
+        "held_out": held_out,
         "feeds": {k: (None if v is None else {**v[0], "back_depth": v[1]}) for k, v in FEEDS.items()},
         "lobe_samples": LOBE_SAMPLES,
         **metrics, "lobe_study": lobe_study,
@@ -212,6 +217,18 @@ def markdown(r: dict) -> str:
             cells += [_mean(per, [n], rough) for n in names]
             lines.append(f"| {label} | " + " | ".join(f"{v:+.4f}" if i == len(rough) else f"{v:.4f}"
                                                       for i, v in enumerate(cells)) + " |")
+        lines.append("")
+    held_out = r.get("held_out", [])
+    if held_out:
+        tuned = [n for n in names if n not in held_out]
+        lines += ["**Procedural scenes and the held-out test meshes**: mean MAE per roughness over each group", "",
+                  "| input | method | " + " | ".join(f"scenes r={x}" for x in rough) + " | " + " | ".join(f"meshes r={x}" for x in rough)
+                  + " |", "|---" * (2 + 2 * len(rough)) + "|"]
+        for feed, per_label in r["mae"].items():
+            for label in ("bitmask", "cone_lobe", "cone_lobe_3d (normal incidence)", "lagarde", "ao"):
+                if label in per_label:
+                    cells = [_mean(per_label[label], group, [x]) for group in (tuned, held_out) for x in rough]
+                    lines.append(f"| {feed} | {label} | " + " | ".join(f"{v:.4f}" for v in cells) + " |")
         lines.append("")
     lines += targets(r)
     lines += ["**The bitmask method's lobe samples per pixel** (GTAO bitmask input): MAE per roughness, mean over scenes", "",

@@ -293,7 +293,7 @@ def cap_intersection_oat_sander(cos1: torch.Tensor, cos2: torch.Tensor, cos_d: t
 
 
 # ---------------------------------------------------------------------------------- slices
-LOBE_SAMPLES = 32  # reflection-lobe samples per pixel of method="bitmask": 64 and 128 gave the same MAE (docs/gtso.md)
+LOBE_SAMPLES = 32  # reflection-lobe samples per pixel of method="bitmask" (the trade with time: docs/gtso.md)
 
 
 @lru_cache(maxsize=8)
