@@ -352,3 +352,27 @@ def test_pipeline_bitmask_gtso(scene_cache):
 
 
 HALF_RES_BITMASK_MAE = 0.0561  # measured: table, 64x48, roughness 0.3, resolution 2 (full resolution: 0.0333)
+
+
+def test_bitmask_method_at_the_extremes():
+    """Roughness 0 to 1, views up to grazing, a wall rising from the plane, half precision, NaN
+    roughness: finite, in [0,1], 1 on the background, and float16 in, float16 out (computed in
+    float32 from the half inputs: within 1.5x of the measured mean difference)."""
+    z, n, k = analytic_plane(16, 16, 70.0, 80, 10, dtype=torch.float32)
+    z = z.clone()
+    z[..., 6:9, 4:12] = z[..., 6:9, 4:12] * 0.5  # a step in depth: something occludes
+    z[..., 0, :3] = 0  # background
+    rough = torch.linspace(0, 1, 16).view(1, 1, 1, 16).expand(1, 1, 16, 16).contiguous()
+    for occlusion in ("horizon", "bitmask"):
+        est = torchocc.GTAO.preset("high", occlusion=occlusion, return_slices=True)(z, n, k)
+        s = torchocc.gtso(None, None, n, rough, z, k, method="bitmask", slices=est.slices)
+        assert torch.isfinite(s).all() and float(s.min()) >= 0 and float(s.max()) <= 1
+        assert float(s.min()) < 1  # the step occludes something
+        assert torch.equal(s[..., 0, :3], torch.ones(1, 1, 3))
+        bad = rough.clone()
+        bad[..., 3, 3] = float("nan")
+        assert torch.isfinite(torchocc.gtso(None, None, n, bad, z, k, method="bitmask", slices=est.slices)).all()
+        half = torchocc.GTAO.preset("high", occlusion=occlusion, return_slices=True)(z.half(), n.half(), k.half())
+        s16 = torchocc.gtso(None, None, n.half(), rough.half(), z.half(), k.half(), method="bitmask", slices=half.slices)
+        assert s16.dtype == torch.float16 and torch.isfinite(s16).all()
+        assert float((s16.float() - s).abs().mean()) < 0.0022  # measured 3.4e-4 (horizon), 1.4e-3 (bitmask)

@@ -301,20 +301,20 @@ def _lobe_points(count: int, seed: int) -> torch.Tensor:
     return _sobol(count, seed)
 
 
-def _own_measure(light: torch.Tensor, view: torch.Tensor, n: torch.Tensor, c: torch.Tensor, p_dir: torch.Tensor,
-                 weighting: str) -> torch.Tensor:
-    """The cumulative measure ``u`` of each direction in its own half slice (the plane of ``V`` and
-    its azimuth ``p_dir``): the slice integral from ``V`` to it over the one from ``V`` to the
-    tangent plane (docs/gtso.md; the estimator's sectors use the same measure)."""
-    x_g = (n[:, None] * view[:, None]).sum(-1).expand_as(c)
-    y_g = (n[:, None] * p_dir).sum(-1)
+def _own_measure(c: torch.Tensor, n_dot_l: torch.Tensor, n_dot_v: torch.Tensor, weighting: str) -> torch.Tensor:
+    """The cumulative measure ``u`` of unit directions in their own half slice (the plane of ``V``
+    and their azimuth), from their cosines to ``V`` and to the normal and the normal's cosine to
+    ``V``: the slice integral from ``V`` to them over the one from ``V`` to the tangent plane
+    (docs/gtso.md; the estimator's sectors use the same measure)."""
+    sin_t = torch.sqrt((1.0 - c * c).clamp_min(0.0))
+    x_g = n_dot_v.expand_as(c)
+    y_g = (n_dot_l - c * x_g) / sin_t.clamp_min(1e-12)  # the normal's component along the azimuth
     n_len = torch.sqrt(x_g * x_g + y_g * y_g).clamp_min(1e-12)
     sin_g, cos_g = y_g / n_len, x_g / n_len
     if weighting == "uniform":
         return ((1.0 - c) / (1.0 + sin_g).clamp_min(1e-12)).clamp(0.0, 1.0)
     gamma = torch.atan2(y_g, x_g)
     theta = torch.acos(c.clamp(-1.0, 1.0))
-    sin_t = torch.sin(theta)
     covered = 0.5 * cos_g * sin_t * sin_t + 0.5 * sin_g * (theta - sin_t * c)
     edge = 0.25 * (2.0 * cos_g + (2.0 * gamma + math.pi) * sin_g)
     return (covered / edge.clamp_min(1e-12)).clamp(0.0, 1.0)
@@ -343,20 +343,23 @@ def _slices_so(slices: dict, n: torch.Tensor, view: torch.Tensor, rough: torch.T
         p1 = min(p0 + chunk, n.shape[0])
         nn_, vv, a = n[p0:p1], view[p0:p1], alpha[p0:p1, None]
         t1, t2 = orthonormal_basis(nn_)
-        v_local = torch.stack([(vv * t1).sum(-1), (vv * t2).sum(-1), (vv * nn_).sum(-1).clamp_min(1e-4)], dim=-1)
-        v_local = v_local / v_local.norm(dim=-1, keepdim=True)
-        vs = v_local[:, None, :].expand(-1, count, 3)
-        light = reflect(vs, sample_vndf(vs, a, u_pts[:, 0], u_pts[:, 1]))  # (P,K,3), local frame
-        cos_l = light[..., 2]
-        w = torch.where(cos_l > 0, g2(cos_l, vs[..., 2], a) / g1(vs[..., 2], a), 0.0)
-        l_view = light[..., 0:1] * t1[:, None] + light[..., 1:2] * t2[:, None] + light[..., 2:3] * nn_[:, None]
-        c = (l_view * vv[:, None]).sum(-1)
-        p_vec = l_view - c[..., None] * vv[:, None]
-        p_dir = p_vec / p_vec.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        u = _own_measure(l_view, vv, nn_, c, p_dir, slices["weighting"])
         t0 = slices["tangent"][p0:p1]
-        q0 = torch.linalg.cross(t0, vv, dim=-1)  # t_0 turned by +90 degrees of azimuth
-        psi = torch.atan2((p_vec * q0[:, None]).sum(-1), (p_vec * t0[:, None]).sum(-1))
+        # the view-space axes every sample is measured against: V, t_0, t_0 turned by +90 degrees
+        # of azimuth, and the incidence slice's e_x (the normal made perpendicular to V), e_y
+        e_x = nn_ - (nn_ * vv).sum(-1, keepdim=True) * vv
+        e_x = e_x / e_x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        axes = torch.stack([vv, t0, torch.linalg.cross(t0, vv, dim=-1), e_x, torch.linalg.cross(e_x, vv, dim=-1)], dim=-1)
+        frame = torch.stack([t1, t2, nn_], dim=1)  # (P,3,3): rows are the local frame's axes
+        to_axes = frame @ axes  # (P,3,5): each local axis's components along the five view-space axes
+        v_local = torch.stack([(vv * t1).sum(-1), (vv * t2).sum(-1), (vv * nn_).sum(-1).clamp_min(1e-4)], dim=-1)
+        v_local = (v_local / v_local.norm(dim=-1, keepdim=True))[:, None, :]  # (P,1,3)
+        light = reflect(v_local, sample_vndf(v_local, a, u_pts[:, 0], u_pts[:, 1]))  # (P,K,3), local frame
+        cos_l = light[..., 2]
+        w = torch.where(cos_l > 0, g2(cos_l, v_local[..., 2], a) / g1(v_local[..., 2], a), 0.0)
+        dots = torch.bmm(light, to_axes)  # (P,K,5)
+        c = dots[..., 0]
+        u = _own_measure(c, cos_l, (nn_ * vv).sum(-1, keepdim=True), slices["weighting"])
+        psi = torch.atan2(dots[..., 2], dots[..., 1])
         part = {key: (value[p0:p1] if isinstance(value, torch.Tensor) else value) for key, value in slices.items()}
         # the nearest half slice: each stands for the wedge of azimuths around it, as in the AO's
         # quadrature (a linear blend of the two nearest was smoother and less accurate: docs/gtso.md)
@@ -365,10 +368,7 @@ def _slices_so(slices: dict, n: torch.Tensor, view: torch.Tensor, rough: torch.T
         vis = _slice_visible(part, j.to(torch.int64) % halves, u)
         if part["incidence_horizon"] is not None:
             # the slice in the plane of V and N, where it is nearer in azimuth than every other
-            e_x = nn_ - (nn_ * vv).sum(-1, keepdim=True) * vv
-            e_x = e_x / e_x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-            e_y = torch.linalg.cross(e_x, vv, dim=-1)
-            psi_i = torch.atan2((p_vec * e_y[:, None]).sum(-1), (p_vec * e_x[:, None]).sum(-1)).abs()
+            psi_i = torch.atan2(dots[..., 4], dots[..., 3]).abs()
             far = psi_i > 0.5 * math.pi
             nearer = torch.where(far, math.pi - psi_i, psi_i) < (x - j).abs() * (2.0 * math.pi / halves)
             plane = {"horizon": part["incidence_horizon"], "sectors": part["incidence_sectors"], "count": part["count"]}
