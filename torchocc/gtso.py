@@ -331,6 +331,45 @@ def _slice_visible(part: dict, j: torch.Tensor, u: torch.Tensor) -> torch.Tensor
     return visible
 
 
+def _slices_chunk(fields: dict, n: torch.Tensor, view: torch.Tensor, alpha: torch.Tensor, u_pts: torch.Tensor, halves: int,
+                  count: int, weighting: str) -> torch.Tensor:
+    """:func:`_slices_so` of one chunk of pixels: ``S`` per row."""
+    t1, t2 = orthonormal_basis(n)
+    t0 = fields["tangent"]
+    # the view-space axes every sample is measured against: V, t_0, t_0 turned by +90 degrees
+    # of azimuth, and the incidence slice's e_x (the normal made perpendicular to V), e_y
+    e_x = n - (n * view).sum(-1, keepdim=True) * view
+    e_x = e_x / e_x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    axes = torch.stack([view, t0, torch.linalg.cross(t0, view, dim=-1), e_x, torch.linalg.cross(e_x, view, dim=-1)], dim=-1)
+    frame = torch.stack([t1, t2, n], dim=1)  # (P,3,3): rows are the local frame's axes
+    to_axes = frame @ axes  # (P,3,5): each local axis's components along the five view-space axes
+    v_local = torch.stack([(view * t1).sum(-1), (view * t2).sum(-1), (view * n).sum(-1).clamp_min(1e-4)], dim=-1)
+    v_local = (v_local / v_local.norm(dim=-1, keepdim=True))[:, None, :]  # (P,1,3)
+    a = alpha[:, None]
+    light = reflect(v_local, sample_vndf(v_local, a, u_pts[:, 0], u_pts[:, 1]))  # (P,K,3), local frame
+    cos_l = light[..., 2]
+    w = torch.where(cos_l > 0, g2(cos_l, v_local[..., 2], a) / g1(v_local[..., 2], a), 0.0)
+    dots = torch.bmm(light, to_axes)  # (P,K,5)
+    c = dots[..., 0]
+    u = _own_measure(c, cos_l, (n * view).sum(-1, keepdim=True), weighting)
+    psi = torch.atan2(dots[..., 2], dots[..., 1])
+    # the nearest half slice: each stands for the wedge of azimuths around it, as in the AO's
+    # quadrature (a linear blend of the two nearest was smoother and less accurate: docs/gtso.md)
+    x = torch.remainder(psi, 2.0 * math.pi) * (halves / (2.0 * math.pi))
+    j = torch.round(x)
+    vis = _slice_visible(fields, j.to(torch.int64) % halves, u)
+    if fields["incidence_horizon"] is not None:
+        # the slice in the plane of V and N, where it is nearer in azimuth than every other
+        psi_i = torch.atan2(dots[..., 4], dots[..., 3]).abs()
+        far = psi_i > 0.5 * math.pi
+        nearer = torch.where(far, math.pi - psi_i, psi_i) < (x - j).abs() * (2.0 * math.pi / halves)
+        plane = {"horizon": fields["incidence_horizon"], "sectors": fields["incidence_sectors"], "count": fields["count"]}
+        vis = torch.where(nearer, _slice_visible(plane, far.to(torch.int64), u), vis)
+    vis = vis.to(w.dtype)
+    total = w.sum(-1)
+    return torch.where(total > 0, (w * vis).sum(-1) / total.clamp_min(1e-30), torch.ones_like(total))
+
+
 def _slices_so(slices: dict, n: torch.Tensor, view: torch.Tensor, rough: torch.Tensor, count: int, chunk: int) -> torch.Tensor:
     """``S = Σ w V / Σ w`` over ``count`` GGX lobe samples per pixel (rows ``(P, ·)``). Each sample
     is placed in its own azimuth's half slice by its measure ``u`` and seen through the half slice
@@ -341,41 +380,8 @@ def _slices_so(slices: dict, n: torch.Tensor, view: torch.Tensor, rough: torch.T
     out = torch.empty(n.shape[0], dtype=n.dtype, device=n.device)
     for p0 in range(0, n.shape[0], chunk):
         p1 = min(p0 + chunk, n.shape[0])
-        nn_, vv, a = n[p0:p1], view[p0:p1], alpha[p0:p1, None]
-        t1, t2 = orthonormal_basis(nn_)
-        t0 = slices["tangent"][p0:p1]
-        # the view-space axes every sample is measured against: V, t_0, t_0 turned by +90 degrees
-        # of azimuth, and the incidence slice's e_x (the normal made perpendicular to V), e_y
-        e_x = nn_ - (nn_ * vv).sum(-1, keepdim=True) * vv
-        e_x = e_x / e_x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        axes = torch.stack([vv, t0, torch.linalg.cross(t0, vv, dim=-1), e_x, torch.linalg.cross(e_x, vv, dim=-1)], dim=-1)
-        frame = torch.stack([t1, t2, nn_], dim=1)  # (P,3,3): rows are the local frame's axes
-        to_axes = frame @ axes  # (P,3,5): each local axis's components along the five view-space axes
-        v_local = torch.stack([(vv * t1).sum(-1), (vv * t2).sum(-1), (vv * nn_).sum(-1).clamp_min(1e-4)], dim=-1)
-        v_local = (v_local / v_local.norm(dim=-1, keepdim=True))[:, None, :]  # (P,1,3)
-        light = reflect(v_local, sample_vndf(v_local, a, u_pts[:, 0], u_pts[:, 1]))  # (P,K,3), local frame
-        cos_l = light[..., 2]
-        w = torch.where(cos_l > 0, g2(cos_l, v_local[..., 2], a) / g1(v_local[..., 2], a), 0.0)
-        dots = torch.bmm(light, to_axes)  # (P,K,5)
-        c = dots[..., 0]
-        u = _own_measure(c, cos_l, (nn_ * vv).sum(-1, keepdim=True), slices["weighting"])
-        psi = torch.atan2(dots[..., 2], dots[..., 1])
         part = {key: (value[p0:p1] if isinstance(value, torch.Tensor) else value) for key, value in slices.items()}
-        # the nearest half slice: each stands for the wedge of azimuths around it, as in the AO's
-        # quadrature (a linear blend of the two nearest was smoother and less accurate: docs/gtso.md)
-        x = torch.remainder(psi, 2.0 * math.pi) * (halves / (2.0 * math.pi))
-        j = torch.round(x)
-        vis = _slice_visible(part, j.to(torch.int64) % halves, u)
-        if part["incidence_horizon"] is not None:
-            # the slice in the plane of V and N, where it is nearer in azimuth than every other
-            psi_i = torch.atan2(dots[..., 4], dots[..., 3]).abs()
-            far = psi_i > 0.5 * math.pi
-            nearer = torch.where(far, math.pi - psi_i, psi_i) < (x - j).abs() * (2.0 * math.pi / halves)
-            plane = {"horizon": part["incidence_horizon"], "sectors": part["incidence_sectors"], "count": part["count"]}
-            vis = torch.where(nearer, _slice_visible(plane, far.to(torch.int64), u), vis)
-        vis = vis.to(w.dtype)
-        total = w.sum(-1)
-        out[p0:p1] = torch.where(total > 0, (w * vis).sum(-1) / total.clamp_min(1e-30), torch.ones_like(total))
+        out[p0:p1] = _slices_chunk(part, n[p0:p1], view[p0:p1], alpha[p0:p1], u_pts, halves, count, slices["weighting"])
     return out
 
 
