@@ -8,13 +8,15 @@ bent normal with ``cos α_v = sqrt(1 − AO)`` (a cone's cosine-weighted AO is `
 
 Methods:
 
-* ``cone_lobe`` (default): the GGX lobe (height-correlated Smith, α = r²) masked by the
-  visibility cone, normalised by the unmasked lobe, baked into a 3-D table over
-  ``(cos α_v, β, r)``, β the angle between the bent normal and the reflection vector, read with
-  trilinear interpolation. The table is baked at normal incidence, where the lobe is
-  symmetric about the reflection vector so that these three numbers determine the integral
-  exactly; at oblique views the real lobe stretches and leans off-specular, an approximation
-  measured against Monte Carlo in ``scripts/gtso_report.py``.
+* ``cone_lobe`` (default): the GGX lobe (height-correlated Smith, α = r²) for the pixel's view
+  masked by the visibility cone, from a 4-D table over ``(r, θ_v, β, cos α_v)``: the view angle,
+  β the angle between the bent normal and the reflection vector, the cone's axis taken in the
+  plane of incidence (docs/gtso.md, "The view angle"); quadrilinear interpolation.
+* ``cone_lobe_3d``: the paper's 3-D table of the same integral at normal incidence, where the
+  lobe is symmetric about the reflection vector, over ``(cos α_v, β, r)``.
+* ``bitmask``: no cone: the GGX lobe sampled per pixel and integrated over the visibility of each
+  of GTAO's slices (``gtao(..., return_slices=True)``: horizons, the bitmask's sectors and one
+  slice through the mirror direction; docs/gtso.md, "Specular occlusion from the slices").
 * ``cone_cone``: the reflection lobe as a cone, with the Oat & Sander (2007) smoothstep
   approximation of the cap intersection over the reflection cap's solid angle.
 * ``cone_cone_exact``: the same with the exact cap-intersection solid angle.
@@ -354,7 +356,7 @@ def _slices_chunk(fields: dict, n: torch.Tensor, view: torch.Tensor, alpha: torc
     u = _own_measure(c, cos_l, (n * view).sum(-1, keepdim=True), weighting)
     psi = torch.atan2(dots[..., 2], dots[..., 1])
     # the nearest half slice: each stands for the wedge of azimuths around it, as in the AO's
-    # quadrature (a linear blend of the two nearest was smoother and less accurate: docs/gtso.md)
+    # quadrature (docs/gtso.md)
     x = torch.remainder(psi, 2.0 * math.pi) * (halves / (2.0 * math.pi))
     j = torch.round(x)
     vis = _slice_visible(fields, j.to(torch.int64) % halves, u)
