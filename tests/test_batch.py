@@ -198,3 +198,24 @@ def test_cli_reports_bad_config_and_missing_input(tmp_path):
     res = _run(["run", str(ROOT / "configs" / "demo.yaml"), "--input", str(tmp_path / "empty" / "*.exr"), "--out",
                 str(tmp_path / "o")])
     assert res.returncode == 2 and "the pattern matches no .exr file" in res.stderr
+
+
+def test_run_bitmask_config_writes_the_specular_occlusion_of_the_pipeline(tmp_path, scene_cache):
+    """configs/bitmask.yaml through ``torchocc run``: the G-buffer's second depth layer and roughness
+    survive the EXR round trip, and the written specular occlusion is the pipeline's on the frame
+    read back (within the float16 storage of the outputs)."""
+    from torchocc import OcclusionPipeline, io
+    from torchocc.config import load_config
+
+    g, _ = scene_cache("table", 48, 36)
+    src = tmp_path / "in" / "table" / "frame_0000.exr"
+    io.write_gbuffer(src, g, frame=0)
+    out = tmp_path / "out"
+    res = _run(["run", str(ROOT / "configs" / "bitmask.yaml"), "--input", str(tmp_path / "in"), "--out", str(out)])
+    assert res.returncode == 0, res.stdout + res.stderr
+    read = io.read_gbuffer(src)
+    assert read.back_depth is not None and read.roughness is not None
+    expected = OcclusionPipeline(load_config(ROOT / "configs" / "bitmask.yaml").pipeline)(read, frame=0)
+    got = io.read_layers(out / "table" / "frame_0000.exr", ("specular_occlusion",))
+    assert float(expected["specular_occlusion"].min()) < 0.5  # under the table top
+    assert torch.allclose(got["specular_occlusion"], expected["specular_occlusion"], atol=1e-3)
