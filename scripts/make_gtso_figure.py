@@ -24,6 +24,7 @@ import torchocc
 from torchocc import scenes
 from torchocc.gtao import PRESETS
 from torchocc.reference import comparison_mask, raytraced_specular_occlusion
+from torchocc.sheets import palette_png
 
 ERROR_SCALE = 0.5
 
@@ -92,14 +93,7 @@ def main() -> None:
     fig.suptitle(f"Specular occlusion, roughness {args.roughness:g}, radius 1, {w}x{h}, GTAO \"high\"{layer}", fontsize=9)
     out = Path(args.out)
     fig.savefig(out, dpi=95)
-    try:  # a 256-colour palette keeps the figure small
-        from PIL import Image
-
-        with Image.open(out) as im:
-            small = im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
-        small.save(out, optimize=True)
-    except ImportError:
-        pass
+    palette_png(out)  # a 256-colour palette keeps the figure small
     print(f"wrote {out} ({out.stat().st_size // 1024} KB)")
 
 

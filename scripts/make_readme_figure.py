@@ -20,7 +20,7 @@ import torch
 
 from torchocc import OcclusionPipeline, scenes
 from torchocc.config import load_config
-from torchocc.sheets import comparison_grid
+from torchocc.sheets import comparison_grid, palette_png
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -49,14 +49,7 @@ def main() -> None:
              f"{g_opts.get('occlusion', 'horizon')}, noise {g_opts.get('noise', 'none')}"
              f"{', 4x4 filter' if OcclusionPipeline(cfg).spatial else ''}; {w}x{h}, AO radius {radius:g}")
     out = comparison_grid(rows, args.out, title, w, h, radius=radius, spp=args.spp)
-    try:  # a 256-colour palette keeps the README's figure small (greys and one colour map)
-        from PIL import Image
-
-        with Image.open(out) as im:
-            small = im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
-        small.save(out, optimize=True)
-    except ImportError:
-        pass
+    palette_png(out)  # a 256-colour palette keeps the figure small
     print(f"wrote {out} ({out.stat().st_size // 1024} KB)")
 
 

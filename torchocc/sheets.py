@@ -19,7 +19,7 @@ import numpy as np
 
 from . import io
 
-__all__ = ["comparison_sheet", "comparison_grid", "output_sheet", "PANELS"]
+__all__ = ["comparison_sheet", "comparison_grid", "output_sheet", "palette_png", "PANELS"]
 
 ERROR_SCALE = 0.25  # the error map's colour bar spans |error| 0 .. 0.25
 
@@ -87,6 +87,20 @@ def comparison_sheet(scene: str, exr_path, width: int, height: int, *, radius: f
     title = f"{scene}, {width}x{height}, AO radius {radius:g}" + (f"  |  {config}" if config else "")
     _write(out, [row], title, width, height)
     return out
+
+
+def palette_png(path) -> Path:
+    """Rewrite a PNG with a 256-colour palette (median cut) to keep a figure small: greys and one
+    colour map survive it. Without Pillow the file is left as it is."""
+    path = Path(path)
+    try:
+        from PIL import Image
+    except ImportError:
+        return path
+    with Image.open(path) as im:
+        small = im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
+    small.save(path, optimize=True)
+    return path
 
 
 def output_sheet(gbuffer, outputs: dict, out, title: str) -> Path:
