@@ -376,3 +376,23 @@ def test_bitmask_method_at_the_extremes():
         s16 = torchocc.gtso(None, None, n.half(), rough.half(), z.half(), k.half(), method="bitmask", slices=half.slices)
         assert s16.dtype == torch.float16 and torch.isfinite(s16).all()
         assert float((s16.float() - s).abs().mean()) < 0.0022  # measured 3.4e-4 (horizon), 1.4e-3 (bitmask)
+
+
+@needs_embree
+def test_bitmask_method_batches(scene_cache):
+    """A batch of two G-buffers at different frames (so different filter windows) gives each
+    element's own result: the rows of every pixel stay with their slices."""
+    a, _ = scene_cache("table", 40, 30)
+    b, _ = scene_cache("spheres", 40, 30)
+    rough = torch.cat([torch.full_like(a.roughness, 0.2), torch.full_like(b.roughness, 0.6)])
+    depth, normal = torch.cat([a.depth, b.depth]), torch.cat([a.normal, b.normal])
+    k = torch.cat([a.intrinsics, b.intrinsics])
+    frames = torch.tensor([0, 1])
+    both = torchocc.GTAO.preset("high", occlusion="bitmask", return_slices=True)(depth, normal, k, frame=frames)
+    so = torchocc.gtso(None, None, normal, rough, depth, k, method="bitmask", slices=both.slices)
+    for i in range(2):
+        one = torchocc.GTAO.preset("high", occlusion="bitmask", return_slices=True)(depth[i:i + 1], normal[i:i + 1], k[i:i + 1],
+                                                                                   frame=int(frames[i]))
+        alone = torchocc.gtso(None, None, normal[i:i + 1], rough[i:i + 1], depth[i:i + 1], k[i:i + 1], method="bitmask",
+                              slices=one.slices)
+        assert float((so[i:i + 1] - alone).abs().max()) < 1e-5, i
