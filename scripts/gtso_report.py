@@ -167,7 +167,7 @@ def exact_cone(ao: torch.Tensor, bent: torch.Tensor, g, samples: int = 256) -> t
 
 def timing(width: int = 320, height: int = 240, repeat: int = 3) -> dict:
     """Milliseconds per call of each method at ``width x height`` (spheres, roughness 0.3, eager,
-    best of ``repeat``), and of the GTAO call that feeds it."""
+    best of ``repeat``), and of the GTAO call that feeds it (eager, and compiled once)."""
     g, _ = scenes.render("spheres", width, height)
     gr = g.replace(roughness=torch.full_like(g.roughness, 0.3))
     out = {}
@@ -186,6 +186,10 @@ def timing(width: int = 320, height: int = 240, repeat: int = 3) -> dict:
     out["gtao (bitmask, high)"] = best(lambda: torchocc.gtao(gr.depth, gr.normal, gr.intrinsics, **options))
     out["gtao (bitmask, high), with slices"] = best(lambda: torchocc.gtao(gr.depth, gr.normal, gr.intrinsics, return_slices=True,
                                                                         **options))
+    compiled = dict(options, compile=True)
+    torchocc.gtao(gr.depth, gr.normal, gr.intrinsics, return_slices=True, **compiled)  # compiles, once per process
+    out["gtao (bitmask, high), with slices, compiled"] = best(lambda: torchocc.gtao(gr.depth, gr.normal, gr.intrinsics,
+                                                                                  return_slices=True, **compiled))
     out["gtao (bitmask, high), with slices, no incidence slice"] = best(lambda: torchocc.gtao(
         gr.depth, gr.normal, gr.intrinsics, return_slices=True, incidence_slice=False, **options))
     est = torchocc.gtao(gr.depth, gr.normal, gr.intrinsics, return_slices=True, **options)
@@ -243,7 +247,8 @@ def markdown(r: dict) -> str:
             cells = [f"{_mean(per, names, [x]):.4f} ({max(per[n][str(x)] for n in names):.4f})" for x in rough]
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
     t = r["timing_ms"]
-    lines += ["", f"**Time per call**, {t['size'][0]}x{t['size'][1]}, eager, {t['threads']} threads, best of 3 (ms)", "",
+    lines += ["", f"**Time per call**, {t['size'][0]}x{t['size'][1]}, eager unless marked, {t['threads']} threads, best of 3 (ms)",
+              "",
               "| call | ms |", "|---|---|"]
     lines += [f"| {label} | {ms:.1f} |" for label, ms in t["ms"].items()]
     columns = [*VARIANTS, EXACT_CONE]

@@ -446,7 +446,7 @@ def gtso(
     view = view_vectors(k, h, w)
     n = prepare_normals(normal.to(work), depth.to(work), k)
     if from_slices:
-        so = _gtso_from_slices(slices, n, view, rough, depth, int(lobe_samples), sizes)
+        so = _gtso_from_slices(slices, n, view, rough, depth, int(lobe_samples))
         return so.to(out_dtype)
     ao = torch.nan_to_num(visibility.to(work), nan=1.0).clamp(0.0, 1.0)
     n_dot_v = (n * view).sum(1, keepdim=True).clamp(0.0, 1.0)
@@ -490,7 +490,7 @@ def gtso(
     return so.to(out_dtype)
 
 
-def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, sizes) -> torch.Tensor:
+def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int) -> torch.Tensor:
     """``method="bitmask"``: the lobe integrated over each pixel's slices (docs/gtso.md)."""
     from .gtao import SliceVisibility
 
