@@ -1,6 +1,6 @@
 """GTSO against the Embree specular-occlusion ground truth: every method x input x roughness x scene.
 
-    python scripts/gtso_report.py --out docs/results         # ~8 min on 2 cores
+    python scripts/gtso_report.py --out docs/results         # ~10 min on 2 cores (7 compiling one timing row)
     python scripts/gtso_report.py --quick --out /tmp/gtso     # smoke run
 
 Per procedural scene and roughness 0.1 / 0.3 / 0.5 / 0.8 (set on every face and in the G-buffer),
