@@ -74,6 +74,8 @@ def main() -> None:
     parser.add_argument("--spp", type=int, default=256)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--no-meshes", action="store_true", help="the procedural scenes only")
+    parser.add_argument("--no-timing", action="store_true", help="skip the timing table")
+    parser.add_argument("--stem", default="gtso_report", help="output file names (<stem>.json, <stem>.md)")
     args = parser.parse_args()
     if args.quick:
         args.size, args.spp = "32x24", 32
@@ -125,16 +127,19 @@ def main() -> None:
                 lobe_study.setdefault(str(count), {}).setdefault(name, {})[str(rough)] = error_metrics(so, truth, mask)["mae"]
         print(f"{name}: done", flush=True)
     report = {
-        "command": "python scripts/gtso_report.py " + ("--quick " if args.quick else "") + f"--out {args.out}",
+        "command": "python scripts/gtso_report.py " + ("--quick " if args.quick else "")
+                   + (f"--size {args.size} " if args.size != "96x72" and not args.quick else "")
+                   + ("--no-timing " if args.no_timing else "") + ("--no-meshes " if args.no_meshes else "")
+                   + (f"--stem {args.stem} " if args.stem != "gtso_report" else "") + f"--out {args.out}",
         "machine": machine(),
         "size": [width, height], "spp": args.spp, "radius": RADIUS, "roughness": ROUGHNESS, "scenes": names,
         "held_out": held_out,
         "feeds": {k: (None if v is None else {**v[0], "back_depth": v[1]}) for k, v in FEEDS.items()},
         "lobe_samples": LOBE_SAMPLES,
         **metrics, "lobe_study": lobe_study,
-        "incidence_study": incidence_study, "timing_ms": timing(),
+        "incidence_study": incidence_study, "timing_ms": None if args.no_timing else timing(),
     }
-    write_report(args.out, "gtso_report", report, markdown(report))
+    write_report(args.out, args.stem, report, markdown(report))
 
 
 def exact_cone(ao: torch.Tensor, bent: torch.Tensor, g, samples: int = 256) -> torch.Tensor:
@@ -247,10 +252,10 @@ def markdown(r: dict) -> str:
             cells = [f"{_mean(per, names, [x]):.4f} ({max(per[n][str(x)] for n in names):.4f})" for x in rough]
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
     t = r["timing_ms"]
-    lines += ["", f"**Time per call**, {t['size'][0]}x{t['size'][1]}, eager unless marked, {t['threads']} threads, best of 3 (ms)",
-              "",
-              "| call | ms |", "|---|---|"]
-    lines += [f"| {label} | {ms:.1f} |" for label, ms in t["ms"].items()]
+    if t:
+        lines += ["", f"**Time per call**, {t['size'][0]}x{t['size'][1]}, eager unless marked, {t['threads']} threads, "
+                  "best of 3 (ms)", "", "| call | ms |", "|---|---|"]
+        lines += [f"| {label} | {ms:.1f} |" for label, ms in t["ms"].items()]
     columns = [*VARIANTS, EXACT_CONE]
     lines += ["", "**Every scene and roughness, MAE**", "",
               "| input | scene | roughness | " + " | ".join(columns) + " |", "|---" * (3 + len(columns)) + "|"]
