@@ -139,7 +139,7 @@ def main() -> None:
         **metrics, "lobe_study": lobe_study,
         "incidence_study": incidence_study, "timing_ms": None if args.no_timing else timing(),
     }
-    write_report(args.out, args.stem, report, markdown(report))
+    write_report(args.out, args.stem, report, markdown(report), indent=None)  # one line: a third of the size
 
 
 def exact_cone(ao: torch.Tensor, bent: torch.Tensor, g, samples: int = 256) -> torch.Tensor:

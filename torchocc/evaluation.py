@@ -62,14 +62,16 @@ def machine(device: str = "cpu") -> dict:
             "torch": torch.__version__, "device": device}
 
 
-def write_report(out_dir, stem: str, result: dict, markdown: Optional[str] = None, echo: bool = True) -> None:
-    """``<stem>.json`` (and ``<stem>.md``) in ``out_dir``, each written atomically; the markdown is printed."""
+def write_report(out_dir, stem: str, result: dict, markdown: Optional[str] = None, echo: bool = True,
+                 indent: Optional[int] = 2) -> None:
+    """``<stem>.json`` (and ``<stem>.md``) in ``out_dir``, each written atomically; the markdown is
+    printed. ``indent=None`` writes the JSON on one line (large reports)."""
     import json
 
     from .io import atomic_write_bytes
 
     out = Path(out_dir)
-    atomic_write_bytes(out / f"{stem}.json", json.dumps(result, indent=2, default=str).encode())
+    atomic_write_bytes(out / f"{stem}.json", json.dumps(result, indent=indent, default=str).encode())
     if markdown is not None:
         atomic_write_bytes(out / f"{stem}.md", markdown.encode())
     if echo and markdown is not None:
