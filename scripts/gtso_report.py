@@ -147,7 +147,7 @@ def exact_cone(ao: torch.Tensor, bent: torch.Tensor, g, samples: int = 256) -> t
     visible-normal samples per pixel for the pixel's own view, normal and bent normal (no table,
     no placement of the cone's axis)."""
     from torchocc.camera import batch_intrinsics, prepare_normals, valid_depth, view_vectors
-    from torchocc.ggx import alpha_from_roughness, g1, g2, orthonormal_basis, reflect, sample_vndf
+    from torchocc.ggx import alpha_from_roughness, orthonormal_basis, reflected_samples
 
     b, _, h, w = g.depth.shape
     k = batch_intrinsics(g.intrinsics, b).double()
@@ -158,9 +158,7 @@ def exact_cone(ao: torch.Tensor, bent: torch.Tensor, g, samples: int = 256) -> t
     v_local = torch.stack([(view * t1).sum(-1), (view * t2).sum(-1), (view * n).sum(-1).clamp_min(1e-4)], -1)
     v_local = (v_local / v_local.norm(dim=-1, keepdim=True))[..., None, :].expand(b, h, w, samples, 3)
     alpha = alpha_from_roughness(g.roughness.double()[:, 0])[..., None]
-    light = reflect(v_local, sample_vndf(v_local, alpha, u[:, 0], u[:, 1]))
-    cos_l = light[..., 2]
-    wgt = torch.where(cos_l > 0, g2(cos_l, v_local[..., 2], alpha) / g1(v_local[..., 2], alpha), 0.0)
+    light, wgt = reflected_samples(v_local, alpha, u[:, 0], u[:, 1])
     axis = bent.double().permute(0, 2, 3, 1)
     axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     along = light[..., 0] * (t1 * axis).sum(-1)[..., None] + light[..., 1] * (t2 * axis).sum(-1)[..., None] \

@@ -11,7 +11,7 @@ import math
 
 import torch
 
-__all__ = ["orthonormal_basis", "MIN_ALPHA", "alpha_from_roughness", "smith_lambda", "g1", "g2", "ggx_d", "sample_vndf", "reflect"]
+__all__ = ["orthonormal_basis", "reflected_samples", "MIN_ALPHA", "alpha_from_roughness", "smith_lambda", "g1", "g2", "ggx_d", "sample_vndf", "reflect"]
 
 # Below this alpha the GGX lobe is a numerical delta; clamping keeps D and the bake finite.
 MIN_ALPHA = 1e-4
@@ -86,3 +86,13 @@ def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     t1 = torch.stack([1.0 + sign * x * x * a, sign * b, -sign * x], dim=-1)
     t2 = torch.stack([b, sign + y * y * a, -y], dim=-1)
     return t1, t2
+
+
+def reflected_samples(v: torch.Tensor, alpha: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor):
+    """Directions ``l`` reflected about GGX visible normals for view ``v (...,3)`` (local frame,
+    :func:`sample_vndf`), and their weights ``w = f cos / pdf = G2(l, v) / G1(v)`` (Heitz 2018),
+    zero below the horizon: ``∫ f cos`` is estimated by the mean of ``w``. Returns ``(l, w)``."""
+    light = reflect(v, sample_vndf(v, alpha, u1, u2))
+    cos_l = light[..., 2]
+    cos_v = v[..., 2]
+    return light, torch.where(cos_l > 0, g2(cos_l, cos_v, alpha) / g1(cos_v, alpha), 0.0)

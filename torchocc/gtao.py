@@ -130,10 +130,6 @@ class SliceVisibility:
     incidence_horizon: Optional[torch.Tensor] = None
     incidence_sectors: Optional[torch.Tensor] = None
 
-    @property
-    def slice_count(self) -> int:
-        return self.horizon.shape[1] // 2
-
 
 # The defaults (torchocc/options.py) were chosen by minimising the mean MAE against the Embree mesh
 # ground truth over the procedural scenes at radii 0.5 and 1.0 (coordinate search, as XeGTAO

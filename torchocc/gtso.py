@@ -43,7 +43,7 @@ import torch.nn.functional as F
 
 from ._checks import InputError, check_same, check_shape, check_tensor, compute_dtype
 from .camera import batch_intrinsics, prepare_normals, valid_depth, view_vectors
-from .ggx import alpha_from_roughness, g1, g2, orthonormal_basis, reflect, sample_vndf
+from .ggx import alpha_from_roughness, g1, g2, orthonormal_basis, reflect, reflected_samples, sample_vndf
 from .options import APERTURES, METHODS, PIPELINE_OPTIONS
 
 __all__ = ["METHODS", "APERTURES", "gtso", "GTSO", "env_brdf", "bake_cone_lobe", "bake_cone_lobe_view", "bake_env_brdf", "load_tables", "Tables",
@@ -79,23 +79,23 @@ def bake_cone_lobe(size: int = 32, samples: int = 1 << 18, seed: int = 1, rows=N
     r_values = torch.linspace(0.0, 1.0, size, dtype=torch.float64)
     rows = list(range(size)) if rows is None else list(rows)
     table = torch.empty(len(rows), size, size, dtype=torch.float64)
-    one = torch.ones(1, dtype=torch.float64)
     for out_i, i in enumerate(rows):
         alpha = alpha_from_roughness(r_values[i])
-        h = sample_vndf(v, alpha, u[:, 0], u[:, 1])
-        light = reflect(v, h)
-        cos_l = light[:, 2]
-        w = torch.where(cos_l > 0, g2(cos_l, torch.ones_like(cos_l), alpha) / g1(one, alpha), 0.0)
-        total = w.sum()
+        light, w = reflected_samples(v, alpha, u[:, 0], u[:, 1])
         for j in range(size):
-            dots = light @ axis[j]
-            order = torch.argsort(dots, descending=True)
-            sorted_dots = dots[order]
-            cum = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(w[order], 0)])
-            # number of samples with dot >= c: searchsorted on the ascending negated dots
-            count = torch.searchsorted(-sorted_dots, -cos_av, right=True)
-            table[out_i, j] = cum[count] / total
+            table[out_i, j] = _inside_fractions(light, w, axis[j], cos_av)
     return table
+
+
+def _inside_fractions(light: torch.Tensor, w: torch.Tensor, axis: torch.Tensor, cos_av: torch.Tensor) -> torch.Tensor:
+    """``Σ w·1[l·axis >= c] / Σ w`` for every cone cosine ``c`` in ``cos_av`` at once: the samples
+    sorted by their dot product with the axis, the weights summed cumulatively."""
+    dots = light @ axis
+    order = torch.argsort(dots, descending=True)
+    cum = torch.cat([torch.zeros(1, dtype=w.dtype), torch.cumsum(w[order], 0)])
+    # number of samples with dot >= c: searchsorted on the ascending negated dots
+    count = torch.searchsorted(-dots[order], -cos_av, right=True)
+    return cum[count] / w.sum()
 
 
 def bake_cone_lobe_view(size_r: int = 16, size_v: int = 16, size_b: int = 32, size_c: int = 32,
@@ -124,20 +124,13 @@ def bake_cone_lobe_view(size_r: int = 16, size_v: int = 16, size_b: int = 32, si
         n_dot_v = torch.cos(t_values[j]).clamp_min(1e-4)
         sin_v = torch.sqrt(1.0 - n_dot_v * n_dot_v)
         v = torch.stack([sin_v, zero, n_dot_v]).expand(samples, 3)
-        light = reflect(v, sample_vndf(v, alpha, u[:, 0], u[:, 1]))
-        cos_l = light[:, 2]
-        w = torch.where(cos_l > 0, g2(cos_l, n_dot_v.expand_as(cos_l), alpha) / g1(n_dot_v, alpha), 0.0)
-        total = w.sum()
+        light, w = reflected_samples(v, alpha, u[:, 0], u[:, 1])
         # the mirror direction R and the normal made perpendicular to it (unit): the plane of incidence
         refl = torch.stack([-sin_v, zero, n_dot_v])
         toward_n = torch.stack([n_dot_v, zero, sin_v])
         axes = torch.cos(betas)[:, None] * refl + torch.sin(betas)[:, None] * toward_n  # (size_b, 3)
         for k in range(size_b):
-            dots = light @ axes[k]
-            order = torch.argsort(dots, descending=True)
-            cum = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(w[order], 0)])
-            count = torch.searchsorted(-dots[order], -cos_av, right=True)
-            out[out_i, k] = cum[count] / total
+            out[out_i, k] = _inside_fractions(light, w, axes[k], cos_av)
     if len(cells) == size_r * size_v and cells == [(i, j) for i in range(size_r) for j in range(size_v)]:
         return out.reshape(size_r, size_v, size_b, size_c)
     return out
@@ -334,7 +327,7 @@ def _slice_visible(part: dict, j: torch.Tensor, u: torch.Tensor) -> torch.Tensor
 
 
 def _slices_chunk(fields: dict, n: torch.Tensor, view: torch.Tensor, alpha: torch.Tensor, u_pts: torch.Tensor, halves: int,
-                  count: int, weighting: str) -> torch.Tensor:
+                  weighting: str) -> torch.Tensor:
     """:func:`_slices_so` of one chunk of pixels: ``S`` per row."""
     t1, t2 = orthonormal_basis(n)
     t0 = fields["tangent"]
@@ -347,13 +340,10 @@ def _slices_chunk(fields: dict, n: torch.Tensor, view: torch.Tensor, alpha: torc
     to_axes = frame @ axes  # (P,3,5): each local axis's components along the five view-space axes
     v_local = torch.stack([(view * t1).sum(-1), (view * t2).sum(-1), (view * n).sum(-1).clamp_min(1e-4)], dim=-1)
     v_local = (v_local / v_local.norm(dim=-1, keepdim=True))[:, None, :]  # (P,1,3)
-    a = alpha[:, None]
-    light = reflect(v_local, sample_vndf(v_local, a, u_pts[:, 0], u_pts[:, 1]))  # (P,K,3), local frame
-    cos_l = light[..., 2]
-    w = torch.where(cos_l > 0, g2(cos_l, v_local[..., 2], a) / g1(v_local[..., 2], a), 0.0)
+    light, w = reflected_samples(v_local, alpha[:, None], u_pts[:, 0], u_pts[:, 1])  # (P,K,3), local frame
     dots = torch.bmm(light, to_axes)  # (P,K,5)
     c = dots[..., 0]
-    u = _own_measure(c, cos_l, (n * view).sum(-1, keepdim=True), weighting)
+    u = _own_measure(c, light[..., 2], (n * view).sum(-1, keepdim=True), weighting)
     psi = torch.atan2(dots[..., 2], dots[..., 1])
     # the nearest half slice: each stands for the wedge of azimuths around it, as in the AO's
     # quadrature (docs/gtso.md)
@@ -383,7 +373,7 @@ def _slices_so(slices: dict, n: torch.Tensor, view: torch.Tensor, rough: torch.T
     for p0 in range(0, n.shape[0], chunk):
         p1 = min(p0 + chunk, n.shape[0])
         part = {key: (value[p0:p1] if isinstance(value, torch.Tensor) else value) for key, value in slices.items()}
-        out[p0:p1] = _slices_chunk(part, n[p0:p1], view[p0:p1], alpha[p0:p1], u_pts, halves, count, slices["weighting"])
+        out[p0:p1] = _slices_chunk(part, n[p0:p1], view[p0:p1], alpha[p0:p1], u_pts, halves, slices["weighting"])
     return out
 
 

@@ -162,7 +162,9 @@ class OcclusionPipeline(nn.Module):
         if frame is None:
             frame = self._frame
         self._frame = (frame if isinstance(frame, int) else int(torch.as_tensor(frame).max())) + 1
-        want_bent = "bent_normal" in cfg.outputs or "gtso" in stages
+        # GTSO from the slices reads no bent normal; the cone methods do
+        from_slices = "gtso" in stages and cfg.gtso_method == "bitmask"
+        want_bent = "bent_normal" in cfg.outputs or ("gtso" in stages and not from_slices)
         depth, normal, k = gbuffer.depth, gbuffer.normal, gbuffer.intrinsics
         # the bitmask model takes the second depth layer where the G-buffer has one
         back = gbuffer.back_depth if cfg.gtao.get("occlusion", "horizon") == "bitmask" else None
@@ -172,7 +174,6 @@ class OcclusionPipeline(nn.Module):
                 back = downsample_back_depth(back, cfg.resolution, cfg.downsample)
         # a preset's `spatial_filter` runs as this pipeline's spatial stage (with its sigma and power)
         options = {**cfg.gtao, "spatial_filter": False}
-        from_slices = "gtso" in stages and cfg.gtso_method == "bitmask"
         result = gtao(depth, normal, k, frame=frame, bent_normals=want_bent, clamp=False, back_depth=back,
                       return_slices=from_slices, **options)
         channels = [result.visibility] + ([result.bent_normal] if want_bent else [])
@@ -207,7 +208,7 @@ class OcclusionPipeline(nn.Module):
             out["multibounce"] = self.multibounce_stage(visibility, gbuffer.albedo)
         if "gtso" in stages:
             if from_slices:
-                so = values[:, 4:5] if want_bent else values[:, 1:2]
+                so = values[:, -1:]  # the last channel
                 out["specular_occlusion"] = torch.where(valid_depth(gbuffer.depth), so.clamp(0.0, 1.0), torch.ones_like(so))
             else:
                 out["specular_occlusion"] = self.gtso_stage(visibility, bent, gbuffer.normal, gbuffer.roughness,

@@ -304,7 +304,7 @@ def raytraced_specular_occlusion(
     Returns ``(B,1,H,W)`` (1 where the primary ray misses); with ``return_integrals`` also
     ``(mean(V w), mean(w))`` per pixel, the white-dome integral ``∫ V f cos`` and ``∫ f cos``.
     """
-    from ..ggx import alpha_from_roughness, g1, g2, reflect, sample_vndf
+    from ..ggx import alpha_from_roughness, reflected_samples
 
     if spp < 1:
         raise InputError(f"spp: expected >= 1 rays per pixel, got {spp}")
@@ -331,10 +331,7 @@ def raytraced_specular_occlusion(
         alpha = alpha_from_roughness(torch.from_numpy(rough[start:stop]))
         u1, u2 = sobol_uniforms(m, spp, seed + start, dims=2)
         vs = v_local[:, None, :].expand(m, spp, 3)
-        hh = sample_vndf(vs, alpha[:, None], u1, u2)
-        l_local = reflect(vs, hh)
-        cos_l = l_local[..., 2]
-        weight = torch.where(cos_l > 0, g2(cos_l, vs[..., 2], alpha[:, None]) / g1(vs[..., 2], alpha[:, None]), 0.0)
+        l_local, weight = reflected_samples(vs, alpha[:, None], u1, u2)
         l_world = l_local[..., 0:1] * t1[:, None] + l_local[..., 1:2] * t2[:, None] + l_local[..., 2:3] * n[:, None]
         d = l_world.reshape(-1, 3).numpy()
         p = np.repeat(positions[start:stop], spp, axis=0)
