@@ -201,22 +201,32 @@ def test_bad_bitmask_options_name_the_option():
 def test_scale_invariance_with_the_default_thickness(scene_cache):
     """The default thickness is a fraction of the radius: scaling a scene and its radius together
     keeps the bitmask's occlusion (a thickness in fixed world units would not). The model's sector
-    and surface decisions are thresholds, so float rounding flips a few of them: a relative
-    perturbation of the depths by 1e-7 already changes 1.8% of this image's pixels by more than
-    1e-3 (at most 0.012) and the mean by 9e-5, the same figures as the scalings measured here."""
+    and surface decisions are thresholds, so float rounding flips some of them, and how many
+    depends on the CPU and the thread count: the bound is therefore the flicker that a relative
+    depth noise of 1e-7 (seeded) causes in the same run, not a pinned figure. Measured here: the
+    noise moves the mean by 1.0e-3 to 3.2e-3 (6-12% of the pixels by more than 1e-3); the two
+    scalings by 1.4e-4 and 1.2e-4 (2.2%); a thickness fixed in world units by 0.037."""
     g, _ = scene_cache("table", 40, 32)
-    base = gtao(g.depth, g.normal, g.intrinsics, radius=1.0, occlusion="bitmask", back_depth=g.back_depth).visibility
+
+    def ao(depth, radius, back, **kw):
+        return gtao(depth, g.normal, g.intrinsics, radius=radius, occlusion="bitmask", back_depth=back, **kw).visibility
+
+    base = ao(g.depth, 1.0, g.back_depth)
     assert (base < 0.9).any()
+    noise_mean, noise_frac = [], []
+    for seed in range(4):
+        eps = 1 + 1e-7 * torch.randn(g.depth.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+        d = (ao((g.depth.double() * eps).float(), 1.0, g.back_depth) - base).abs()
+        noise_mean.append(float(d.mean()))
+        noise_frac.append(float((d > 1e-3).float().mean()))
+    floor_mean, floor_frac = sum(noise_mean) / 4, sum(noise_frac) / 4
     for scale in (1e-4, 1e6):
-        scaled = gtao(g.depth * scale, g.normal, g.intrinsics, radius=scale, occlusion="bitmask",
-                      back_depth=g.back_depth * scale).visibility
-        diff = (scaled - base).abs()
-        assert float(diff.mean()) <= 1.4e-4, scale
-        assert float((diff > 1e-3).float().mean()) <= 0.027, scale
-        # a thickness fixed in world units breaks it: the same scene at 1e-4 with 0.2 units is heightfield-thin
-    fixed = gtao(g.depth * 1e-4, g.normal, g.intrinsics, radius=1e-4, occlusion="bitmask", object_thickness=0.2,
-                 back_depth=g.back_depth * 1e-4).visibility
-    assert float((fixed - base).abs().mean()) > 10 * 1.4e-4
+        diff = (ao(g.depth * scale, scale, g.back_depth * scale) - base).abs()
+        assert float(diff.mean()) <= floor_mean, (scale, float(diff.mean()), noise_mean)
+        assert float((diff > 1e-3).float().mean()) <= floor_frac, (scale, noise_frac)
+    # a thickness fixed in world units breaks it: the same scene at 1e-4 with 0.2 units is heightfield-thin
+    fixed = ao(g.depth * 1e-4, 1e-4, g.back_depth * 1e-4, object_thickness=0.2)
+    assert float((fixed - base).abs().mean()) > 5 * max(noise_mean)
 
 
 def test_texture_framing_reads_the_frame_beyond_the_image():

@@ -37,10 +37,12 @@ def test_demo_runs_the_demo_config_and_writes_sheets(tmp_path):
         assert sheet.size[0] == (7 if HAS_EMBREE else 5) * 320 and sheet.size[1] > 240
 
 
-def test_bad_arguments():
+def test_bad_arguments(tmp_path):
     from torchocc import cli
 
+    out = tmp_path / "x"
     with pytest.raises(SystemExit):
-        cli.main(["render-scenes", "--out", "x", "--size", "big"])
+        cli.main(["render-scenes", "--out", str(out), "--size", "big"])
     with pytest.raises(SystemExit, match="unknown scene"):
-        cli.main(["render-scenes", "--out", "x", "--scenes", "nope"])
+        cli.main(["render-scenes", "--out", str(out), "--scenes", "nope"])
+    assert not out.exists()  # a refused command writes nothing

@@ -19,10 +19,11 @@ from torchocc import io
 from torchocc.gtao import PRESETS
 from torchocc.layouts import Layout, LayoutError, check_gbuffer, guess_layout, read_raw
 
+from layout_writers import GL, _hfov, _points, write_blender, write_nerf, write_opengl, write_vray  # isort: skip
+
 pytestmark = [pytest.mark.exr, needs_render]
 
 SCENES = ("spheres", "box")
-GL = np.diag([1.0, -1.0, -1.0])
 
 
 def _native(scene_cache, name):
@@ -32,77 +33,6 @@ def _native(scene_cache, name):
     k = g.intrinsics[0].double().numpy()
     pose = g.world_from_view[0].double().numpy()
     return g, z, n, k, pose
-
-
-def _hfov(k, w):
-    return math.degrees(2 * math.atan(w / 2 / k[0, 0]))
-
-
-def _points(z, k):
-    h, w = z.shape
-    u, v = np.meshgrid(np.arange(w), np.arange(h))
-    return np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z])
-
-
-def _f32(a):
-    return np.ascontiguousarray(a, dtype=np.float32)
-
-
-def write_vray(folder, z, n, k, name="shot_0007", fov=None, position_suffix="_Position", normal_suffix="_normal",
-               signed_normals=False):
-    p_gl = np.einsum("ij,jhw->ihw", GL, _points(z, k)) * (z > 0)
-    n_gl = np.einsum("ij,jhw->ihw", GL, n)
-    enc = n_gl if signed_normals else n_gl * 0.5 + 0.5
-    header = {"cameraFov": float(fov if fov is not None else _hfov(k, z.shape[1])), "cameraAperture": 36.0}
-    io.write_exr(folder / f"{name}{position_suffix}.exr", {c: _f32(p_gl[i]) for i, c in enumerate("RGB")}, header)
-    io.write_exr(folder / f"{name}{normal_suffix}.exr", {c: _f32(enc[i]) for i, c in enumerate("RGB")})
-    io.write_exr(folder / f"{name}.exr", {c: _f32(np.full_like(z, 0.5)) for c in "RGBA"}, header)
-    return folder / f"{name}{position_suffix}.exr"
-
-
-def write_blender(folder, z, n, k, pose, name="render_0001", layer="ViewLayer"):
-    n_world = np.einsum("ij,jhw->ihw", pose[:3, :3], n)
-    depth = np.where(z > 0, z, 1e10)
-    channels = {f"{layer}.Depth.Z": _f32(depth)}
-    channels.update({f"{layer}.Normal.{c}": _f32(n_world[i]) for i, c in enumerate("XYZ")})
-    channels.update({f"{layer}.DiffCol.{c}": _f32(np.full_like(z, 0.8)) for c in "RGB"})
-    io.write_exr(folder / f"{name}.exr", channels)
-    h, w = z.shape
-    c2w_gl = pose @ np.diag([1.0, -1.0, -1.0, 1.0])
-    (folder / "camera.json").write_text(json.dumps({
-        "format": "torchocc.camera/1", "width": w, "height": h, "fx": k[0, 0], "fy": k[1, 1], "cx": k[0, 2],
-        "cy": k[1, 2], "frames": {"1": c2w_gl.tolist()}}))
-    return folder / f"{name}.exr"
-
-
-def write_opengl(folder, z, n, name="frame_0003", depth=None):
-    n_gl = np.einsum("ij,jhw->ihw", GL, n)
-    channels = {"Z": _f32(z if depth is None else depth)}
-    channels.update({f"N.{c}": _f32(n_gl[i]) for i, c in enumerate("xyz")})
-    io.write_exr(folder / f"{name}.exr", channels)
-    return folder / f"{name}.exr"
-
-
-def write_nerf(folder, z, n, k, pose, png_scale=None):
-    h, w = z.shape
-    c2w_gl = pose @ np.diag([1.0, -1.0, -1.0, 1.0])
-    n_world = np.einsum("ij,jhw->ihw", pose[:3, :3], n)
-    if png_scale is None:
-        io.write_exr(folder / "depth_0000.exr", {"Z": _f32(z)})
-        depth_name = "depth_0000.exr"
-    else:
-        from PIL import Image
-
-        Image.fromarray(np.round(z / png_scale).astype(np.uint16)).save(folder / "depth_0000.png")
-        depth_name = "depth_0000.png"
-    io.write_exr(folder / "normal_0000.exr", {c: _f32(n_world[i]) for i, c in enumerate("RGB")})
-    meta = {"fl_x": k[0, 0], "fl_y": k[1, 1], "cx": k[0, 2] + 0.5, "cy": k[1, 2] + 0.5, "w": w, "h": h,
-            "frames": [{"file_path": "images/0000.png", "depth_file_path": depth_name, "normal_file_path": "normal_0000.exr",
-                        "transform_matrix": c2w_gl.tolist()}]}
-    if png_scale is not None:
-        meta["depth_unit_scale_factor"] = png_scale
-    (folder / "transforms.json").write_text(json.dumps(meta))
-    return folder / depth_name
 
 
 def _assert_matches(g, native, depth_tol=1e-5):
@@ -205,7 +135,7 @@ def test_each_wrong_convention_is_caught_with_the_fix(tmp_path, scene_cache):
     folder = tmp_path / "badfov"
     folder.mkdir()
     path = write_vray(folder, z, n, k, fov=hfov * 1.2)
-    message = _refused(path, "vray", "reprojects", "`fov: ")
+    message = _refused(path, "vray", "implies another camera", "`fov: ")
     suggested = float(message.split("`fov: ")[1].split("`")[0])
     assert abs(suggested - hfov) < 0.05, (suggested, hfov)
     # world normals with the wrong pose (an identity camera) are caught too
@@ -354,3 +284,68 @@ def test_check_figures_of_a_consistent_file(tmp_path, scene_cache, name):
     figures = check_gbuffer(read_raw(path, layout), layout)
     assert figures["facing_fraction"] == 1.0, figures
     assert figures["unit_deviation"] <= 7.5e-8 and figures["normal_angle_deg"] <= 7.5e-5, figures
+
+
+PROCEDURAL = ["plane", "corner", "spheres", "pillars", "stairs", "box", "table", "slats"]
+
+
+@pytest.mark.parametrize("name", PROCEDURAL)
+def test_filtered_renders_pass_every_check(tmp_path, name):
+    """Frames written the way production renderers write them (supersampled and box/Gaussian
+    filtered, one jittered sample per pixel, bump-mapped shading normals, half storage) pass every
+    layout's checks. The worst figures over 1680 such frames are in CHECK_LIMITS' comment
+    (scripts/check_calibration.py); the limits sit 1.3x (normal angle) to 15x (principal point)
+    above them, so this test fails if a limit is tightened onto the noise of filtered passes."""
+    from layout_writers import write_layout
+
+    from torchocc import scenes
+
+    cases = [(2, "box", 0.0, 4, False), (4, "gaussian", 8.0, 4, False), (8, "jitter", 8.0, 10, True)]
+    for factor, flt, bump, period, half in cases:
+        frame = scenes.render_filtered(name, 64, 48, factor, flt, bump_deg=bump, bump_period=period)
+        for layout in ("torchocc", "vray", "blender", "opengl", "nerf"):
+            path, options = write_layout(layout, tmp_path / f"{factor}{flt}{layout}", frame, half=half)
+            g = io.read_gbuffer(path, layout=options)  # raises if a check refuses it
+            assert float((g.depth > 0).double().mean()) > 0.2
+
+
+def test_filtered_wrong_conventions_fail_with_a_fix_that_passes(tmp_path):
+    """On a 4x4 Gaussian-filtered position pass: a V-Ray header 2% off in field of view, and a principal
+    point half a pixel off, are refused; each suggested setting differs from the one in effect and,
+    applied, passes (the fitted camera is the true one: fov within 0.05 deg)."""
+    from layout_writers import write_vray
+
+    from torchocc import scenes
+
+    frame = scenes.render_filtered("box", 64, 48, 4, "gaussian", bump_deg=8.0)
+    z, n, k = frame["depth"], frame["normal"], frame["K"]
+    hfov = _hfov(k, 64)
+    folder = tmp_path / "fov"
+    folder.mkdir()
+    path = write_vray(folder, z, n, k, fov=hfov * 1.02, position=frame["position"])
+    message = _refused(path, "vray", "implies another camera", "`fov: ")
+    suggested = float(message.split("`fov: ")[1].split("`")[0])
+    assert abs(suggested - hfov) < 0.05 and abs(suggested - hfov * 1.02) > 1.0, (suggested, hfov)
+    io.read_gbuffer(path, layout={"layout": "vray", "fov": suggested})  # the fix passes
+    folder = tmp_path / "pp"
+    folder.mkdir()
+    path = write_vray(folder, z, n, k, position=frame["position"])
+    shifted = [[k[0, 0], 0, k[0, 2] + 0.5], [0, k[1, 1], k[1, 2] + 0.5], [0, 0, 1]]
+    message = _refused(path, {"layout": "vray", "intrinsics": shifted}, "implies another camera", "`intrinsics: ")
+    fixed = json.loads(message.split("`intrinsics: ")[1].split("`")[0])
+    assert abs(fixed[0][2] - k[0, 2]) < 0.05 and abs(fixed[1][2] - k[1, 2]) < 0.05, fixed
+    io.read_gbuffer(path, layout={"layout": "vray", "intrinsics": fixed})
+
+
+def test_a_noise_level_residual_is_read(tmp_path):
+    """One jittered sample per pixel leaves the position pass ~0.4 px from the pixel centres (the
+    old check refused that at 0.1 px); the camera it implies is the header's, so it is read."""
+    from layout_writers import write_vray
+
+    from torchocc import scenes
+    from torchocc.layouts import Layout, check_gbuffer, read_raw
+
+    frame = scenes.render_filtered("spheres", 64, 48, 8, "jitter")
+    path = write_vray(tmp_path, frame["depth"], frame["normal"], frame["K"], position=frame["position"])
+    figures = check_gbuffer(read_raw(path, Layout("vray")), Layout("vray"))
+    assert figures["reprojection_px"] > 0.2 and figures["focal_error"] < 0.005, figures

@@ -14,6 +14,21 @@ def test_import_is_light():
     assert out.stdout.strip() == ""
 
 
+def test_the_command_line_help_imports_no_torch():
+    """``torchocc --help`` (and every subcommand's) builds its parser without torch, kornia or numpy:
+    the package's names load on first use."""
+    code = ("import sys, contextlib, io, torchocc.cli as c\n"
+            "for argv in (['--help'], ['run', '--help'], ['inspect', '--help']):\n"
+            "    with contextlib.redirect_stdout(io.StringIO()):\n"
+            "        try:\n"
+            "            c.build_parser().parse_args(argv)\n"
+            "        except SystemExit:\n"
+            "            pass\n"
+            "print(','.join(m for m in ('torch', 'kornia', 'numpy') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "", out.stdout
+
+
 @pytest.mark.parametrize(
     "module,call,extra",
     [

@@ -2,18 +2,23 @@
 
 Implements Jimenez, Wu, Pesce, Jarabo, *Practical Realtime Strategies for Accurate Indirect
 Occlusion* (ATVI-TR-16-01, 2016) over G-buffers in the conventions of docs/conventions.md, measured against
-Monte Carlo ground truth. ``import torchocc`` loads only torch, kornia and numpy; the OpenEXR,
-pyrender and Embree parts import their dependency when first used.
+Monte Carlo ground truth. ``import torchocc`` loads nothing heavy: each name imports its module
+(torch, kornia, numpy) on first use, and the OpenEXR, pyrender and Embree parts their dependency.
 """
 
-from . import camera
-from ._checks import InputError, set_validation, validation
-from .gbuffer import GBuffer
-from .gtao import GTAO, GTAOResult, gtao
-from .gtso import GTSO, env_brdf, gtso
-from .multibounce import MultiBounce, multibounce
-from .pipeline import OcclusionPipeline, PipelineConfig
-from .temporal import TemporalAccumulator
+import importlib
+import sys
+import types
+
+# Every name is imported on first use (PEP 562), so that ``import torchocc.cli`` for ``torchocc
+# --help`` loads neither torch nor kornia; ``import torchocc`` then costs nothing until a name is used.
+_LAZY = {
+    "InputError": "._errors", "set_validation": "._checks", "validation": "._checks", "GBuffer": ".gbuffer",
+    "GTAO": ".gtao", "GTAOResult": ".gtao", "gtao": ".gtao", "GTSO": ".gtso", "env_brdf": ".gtso", "gtso": ".gtso",
+    "MultiBounce": ".multibounce", "multibounce": ".multibounce", "OcclusionPipeline": ".pipeline",
+    "PipelineConfig": ".pipeline", "TemporalAccumulator": ".temporal",
+}
+_SUBMODULES = ("camera", "io", "scenes", "reference", "layouts", "metrics", "evaluation", "options", "config", "batch")
 
 __version__ = "0.1.0"
 
@@ -41,9 +46,27 @@ __all__ = [
 
 
 def __getattr__(name):
-    # Lazy submodules: their heavy optional dependencies load on first use only.
-    import importlib
-
-    if name in ("io", "scenes", "reference"):
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name], __name__), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
         return importlib.import_module(f".{name}", __name__)
     raise AttributeError(f"module 'torchocc' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY) | set(_SUBMODULES))
+
+
+class _Package(types.ModuleType):
+    """Importing the submodule ``torchocc.gtao`` makes the import system set the package's ``gtao``
+    to that module; the function of the same name must stay what ``torchocc.gtao`` means."""
+
+    def __setattr__(self, name, value):
+        if name in _LAZY and isinstance(value, types.ModuleType):
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

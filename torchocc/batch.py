@@ -28,6 +28,7 @@ from typing import Optional
 
 import torch
 
+from ._checks import frame_problems, validation, validation_enabled
 from .config import RunConfig
 from .gbuffer import GBuffer
 from .io import (
@@ -35,7 +36,6 @@ from .io import (
     EXRError,
     atomic_write_bytes,
     read_exr,
-    read_gbuffer,
     write_exr,
     write_previews,
 )
@@ -63,11 +63,10 @@ class FrameItem:
 
             gbuffer, _ = scenes.render(self.source[len("scene:"):], self.size[0], self.size[1], frame=self.frame)
             return gbuffer
-        if self.layout is not None:
-            from .layouts import read_source
+        from .layouts import Layout, read_source
 
-            return read_source(self.source, self.layout)
-        return read_gbuffer(self.source)
+        # torchocc's own EXRs through the same reader and checks as `torchocc inspect`
+        return read_source(self.source, self.layout if self.layout is not None else Layout())
 
 
 @dataclass
@@ -218,6 +217,14 @@ def _write_outputs(item: FrameItem, gbuffer: GBuffer, outputs: dict, config: Run
                      f"{item.sequence} frame {item.frame}, {g.width}x{g.height}  |  {Path(config.source).name}")
 
 
+def _write_frame(item: FrameItem, gbuffer: GBuffer, outputs: dict, config: RunConfig, state: Optional[dict],
+                 stale: Optional[Path]) -> None:
+    """A frame's outputs, then (with temporal filtering) its lane's checkpoint."""
+    _write_outputs(item, gbuffer, outputs, config)
+    if state is not None:
+        _write_state(item, state, stale)
+
+
 def _signature(g: GBuffer) -> tuple:
     return (g.height, g.width, g.has_albedo, g.has_roughness, g.has_pose)
 
@@ -227,6 +234,7 @@ class _Lane:
         self.sequence: Optional[Sequence] = None
         self.position = 0
         self.reset = True
+        self.restore: Optional[dict] = None  # a checkpointed temporal state to load before the next frame
 
     def next_item(self) -> Optional[FrameItem]:
         if self.sequence is None or self.position >= len(self.sequence.frames):
@@ -234,6 +242,102 @@ class _Lane:
         item = self.sequence.frames[self.position]
         self.position += 1
         return item
+
+
+# ------------------------------------------------------------------ checkpoints (resume)
+# With temporal accumulation a frame's output depends on every earlier frame of its sequence, so
+# each output is followed by a checkpoint of its lane's accumulator (history, depth, pose,
+# intrinsics, sample count), written atomically beside the outputs; ``--resume`` loads the
+# checkpoint of the frame before the first missing output and goes on from there, which gives
+# what the uninterrupted run gives. A frame without temporal filtering (no poses) checkpoints
+# ``stateless``. Of a sequence's checkpoints the last two and every KEEP_EVERY-th are kept (a
+# 960x540 history is ~12 MB): a resume after outputs were lost further back replays from the
+# newest kept checkpoint before them.
+KEEP_EVERY = 16
+_STATE_FIELDS = ("history", "depth", "pose", "intrinsics", "count")
+STATE_DIR = ".torchocc-state"
+
+
+def state_path(item: FrameItem) -> Path:
+    return item.output.parent / STATE_DIR / (item.output.stem + ".pt")
+
+
+def _write_state(item: FrameItem, state: dict, stale: Optional[Path]) -> None:
+    import io as _io
+
+    buffer = _io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(state_path(item), buffer.getvalue())
+    if stale is not None:
+        stale.unlink(missing_ok=True)
+
+
+def _read_state(item: FrameItem, config_hash: str) -> Optional[dict]:
+    path = state_path(item)
+    if not path.is_file():
+        return None
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001  (a damaged checkpoint is no checkpoint)
+        return None
+    if not isinstance(state, dict) or state.get("config_hash") != config_hash or state.get("frame") != item.frame:
+        return None
+    return state
+
+
+def _resume_point(seq: Sequence, config: RunConfig, config_hash: str) -> tuple[int, Optional[dict]]:
+    """Where a resumed sequence restarts: ``(position, state to restore or None)``. Frames before
+    ``position`` are complete and skipped; without temporal filtering that is the first missing
+    output; with it, the frame after the newest checkpoint that precedes the first missing output."""
+    first_missing = next((i for i, item in enumerate(seq.frames) if not output_complete(item.output, config.outputs)),
+                         len(seq.frames))
+    if not config.pipeline.temporal or first_missing == 0:
+        return first_missing, None
+    for position in range(first_missing - 1, -1, -1):
+        state = _read_state(seq.frames[position], config_hash)
+        if state is not None:
+            return position + 1, state
+    return 0, None  # no checkpoint: replay the sequence from its start
+
+
+def _restore(pipe: OcclusionPipeline, lane: int, lanes: int, state: dict, device) -> bool:
+    """Load a lane's checkpointed accumulator into ``pipe``; False when the checkpoint is stateless."""
+    if state.get("stateless") or pipe.temporal is None:
+        return False
+    acc = pipe.temporal
+    for name in _STATE_FIELDS:
+        value = state[name].to(device)
+        current = getattr(acc, name)
+        if current is None or current.shape[0] != lanes or current.shape[1:] != value.shape[1:]:
+            if name == "pose":
+                current = torch.eye(4, dtype=value.dtype, device=device).expand(lanes, 4, 4).clone()
+            elif name == "intrinsics":
+                current = value.expand(lanes, 3, 3).clone()
+            else:
+                current = torch.zeros((lanes,) + tuple(value.shape[1:]), dtype=value.dtype, device=device)
+        current[lane: lane + 1] = value
+        setattr(acc, name, current)
+    return True
+
+
+def _lane_state(pipe: OcclusionPipeline, lane: int, item: FrameItem, config_hash: str) -> dict:
+    state = {"config_hash": config_hash, "frame": item.frame}
+    acc = pipe.temporal
+    if "temporal" not in pipe.stages or acc is None or acc.history is None:
+        state["stateless"] = True
+        return state
+    for name in _STATE_FIELDS:
+        state[name] = getattr(acc, name)[lane: lane + 1].detach().cpu().clone()
+    return state
+
+
+def _bad_outputs(outputs: dict, idx: int) -> Optional[str]:
+    """Why a lane's outputs are not a result (NaN or inf), or None."""
+    for name, value in outputs.items():
+        bad = int((~torch.isfinite(value[idx: idx + 1])).sum())
+        if bad:
+            return f"output {name!r} has {bad} non-finite value(s) of {value[idx: idx + 1].numel()}"
+    return None
 
 
 def run_batch(
@@ -247,8 +351,11 @@ def run_batch(
 ) -> dict:
     """Process sequences; return the summary dict (also the caller's to write)."""
     total = sum(len(s.frames) for s in sequences)
+    config_hash = config.hash()
     summary = {"frames": total, "done": 0, "skipped": 0, "failed": [], "seconds": 0.0, "compute_seconds": 0.0,
-               "config_hash": config.hash(), "device": device, "batch": batch}
+               "config_hash": config_hash, "device": device, "batch": batch}
+    last_state: dict = {}  # sequence -> [(position, checkpoint)] of its newest checkpoints
+    position_of = {id(item): i for seq in sequences for i, item in enumerate(seq.frames)}
     bar = None
     if progress or (progress is None and sys.stderr.isatty()):
         try:
@@ -281,10 +388,20 @@ def run_batch(
             summary["done"] += 1
             tick()
 
+    checks = config.input is None or config.input.checks
+    min_size = max(1, int(config.pipeline.resolution))
+    size_reason = (f"`resolution: {config.pipeline.resolution}` computes at 1/{config.pipeline.resolution} of each side"
+                   if min_size > 1 else "")
+
     def load(item: FrameItem):
+        """The frame and None, or None and why it cannot be computed (any error: a bad frame never stops a run)."""
         try:
-            return item.load(), None
-        except (EXRError, ValueError, OSError) as exc:
+            g = item.load()  # the layout's reader runs the frame checks unless `input: {checks: false}`
+            if min(g.height, g.width) < min_size:  # the size, always
+                problem = frame_problems(g.depth, None, g.intrinsics, min_size=min_size, min_size_reason=size_reason)
+                return None, f"InputError: {item.source}: " + "; ".join(problem)
+            return g, None
+        except Exception as exc:  # noqa: BLE001
             return None, f"{type(exc).__name__}: {exc}"
 
     def plan_step():
@@ -297,12 +414,12 @@ def run_batch(
                     if not queue:
                         lane.sequence = None
                         break
-                    lane.sequence, lane.position, lane.reset = queue.pop(0), 0, True
-                    continue
-                if resume and output_complete(item.output, config.outputs):
-                    summary["skipped"] += 1
-                    lane.reset = True  # the next computed frame of this lane has no history
-                    tick()
+                    lane.sequence, lane.position, lane.reset, lane.restore = queue.pop(0), 0, True, None
+                    if resume:
+                        start_at, lane.restore = _resume_point(lane.sequence, config, config_hash)
+                        lane.position = start_at
+                        summary["skipped"] += start_at
+                        tick(start_at)
                     continue
                 work.append((i, item))
                 break
@@ -337,17 +454,42 @@ def run_batch(
                 batch_g = [by_lane[i][1] if i in by_lane else filler for i in range(len(lanes))]
                 reset = torch.tensor([lanes[i].reset if i in by_lane else True for i in range(len(lanes))], device=device)
                 frames = torch.tensor([by_lane[i][0].frame if i in by_lane else 0 for i in range(len(lanes))], device=device)
-                stacked = GBuffer.stack(batch_g).to(device)
                 t0 = time.perf_counter()
-                with torch.no_grad():
-                    outputs = pipe(stacked, frame=frames, reset=reset)
-                if device.startswith("cuda"):
-                    torch.cuda.synchronize()
-                summary["compute_seconds"] += time.perf_counter() - t0
+                try:
+                    stacked = GBuffer.stack(batch_g).to(device)
+                    for i in by_lane:
+                        if lanes[i].restore is not None:
+                            if _restore(pipe, i, len(lanes), lanes[i].restore, device):
+                                reset[i] = False
+                            lanes[i].restore = None
+                    with torch.no_grad(), validation(checks and validation_enabled()):
+                        outputs = pipe(stacked, frame=frames, reset=reset)
+                    if device.startswith("cuda"):
+                        torch.cuda.synchronize()
+                except Exception as exc:  # noqa: BLE001  (the frames fail, the run goes on)
+                    for i, (item, _) in by_lane.items():
+                        fail(item, f"compute failed: {type(exc).__name__}: {exc}")
+                        lanes[i].reset = True
+                    continue
+                finally:
+                    summary["compute_seconds"] += time.perf_counter() - t0
                 for idx, (item, gbuffer) in by_lane.items():
+                    bad = _bad_outputs(outputs, idx)
+                    if bad is not None:
+                        fail(item, f"{item.source}: {bad}")
+                        lanes[idx].reset = True
+                        continue
                     lanes[idx].reset = False
                     per = {k: v[idx : idx + 1] for k, v in outputs.items()}
-                    pending_writes.append((item, writer.submit(_write_outputs, item, gbuffer, per, config)))
+                    state = stale = None
+                    if config.pipeline.temporal:
+                        state = _lane_state(pipe, idx, item, config_hash)
+                        written = last_state.setdefault(item.sequence, [])
+                        written.append((position_of[id(item)], state_path(item)))
+                        if len(written) > 2:  # keep the last two, and every KEEP_EVERY-th for a resume further back
+                            old_position, old_path = written.pop(0)
+                            stale = None if old_position % KEEP_EVERY == 0 else old_path
+                    pending_writes.append((item, writer.submit(_write_frame, item, gbuffer, per, config, state, stale)))
             # collect finished writes
             finished = [w[1].done() for w in pending_writes]  # one snapshot: a write may end meanwhile
             for (item, fut), ended in zip(pending_writes, finished):

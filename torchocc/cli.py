@@ -36,10 +36,11 @@ def _scene_list(requested: list[str] | None) -> list[str]:
 def cmd_render_scenes(args: argparse.Namespace) -> int:
     from . import io, scenes
 
+    names = _scene_list(args.scenes)  # before anything is written
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     width, height = args.size
-    for name in _scene_list(args.scenes):
+    for name in names:
         tag = name.replace(":", "_")
         for frame in range(args.frames):
             gbuffer, _ = scenes.render(name, width, height, frame=frame)
@@ -265,7 +266,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    from ._checks import set_audience
+
+    # the errors say how to turn a check off in the reader's terms (a config key, a flag)
+    set_audience({"inspect": "inspect", "run": "run"}.get(args.command, "python"))
+    try:
+        return int(args.func(args) or 0)
+    finally:
+        set_audience("python")
 
 
 if __name__ == "__main__":  # pragma: no cover

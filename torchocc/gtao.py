@@ -46,6 +46,8 @@ from ._checks import (
     InputError,
     _is_compiling,
     check_depth_values,
+    check_frame,
+    check_frame_shapes,
     check_same,
     check_shape,
     check_tensor,
@@ -269,13 +271,8 @@ def gtao(
     """
     # the keyword options, as declared in torchocc/options.py (first statement: locals() holds the arguments only)
     check_gtao_options({k: v for k, v in locals().items() if k in GTAO_OPTIONS})
-    check_tensor(depth, "depth")
-    check_tensor(normal, "normal")
-    sizes = check_shape(depth, ["B", "1", "H", "W"], "depth")
-    check_same(sizes, check_shape(normal, ["B", "3", "H", "W"], "normal"), "normal", "depth")
-    if normal.device != depth.device:
-        raise InputError(f"normal: on device {normal.device}, but depth is on {depth.device}")
-    check_depth_values(depth, "depth")
+    sizes = check_frame_shapes(depth, normal)
+    check_frame(depth, normal, batch_intrinsics(intrinsics, sizes["B"]))
     if back_depth is not None:
         if occlusion != "bitmask":
             raise InputError("back_depth: a second depth layer is used by occlusion='bitmask' only")

@@ -44,6 +44,7 @@ __all__ = [
     "LAYER_CHANNELS",
     "write_exr",
     "read_exr",
+    "read_exr_parts",
     "write_gbuffer",
     "read_gbuffer",
     "write_png",
@@ -194,7 +195,33 @@ def write_exr(
 
 
 def read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, object]]:
-    """Read every channel of an EXR file: ``({channel: (H,W) array}, header)``."""
+    """Read every channel of an EXR file: ``({channel: (H,W) array}, header)``. A multi-part file's
+    parts are merged (channel names as :func:`read_exr_parts` gives them; the header of the first
+    part, then any attribute only a later part has)."""
+    parts = read_exr_parts(path)
+    channels: dict[str, np.ndarray] = {}
+    header: dict[str, object] = {}
+    for part in parts:
+        for key, value in part["header"].items():
+            header.setdefault(key, value)
+        channels.update(part["channels"])
+    return channels, header
+
+
+def _part_channel_names(part_name: str | None, names, several: bool) -> dict:
+    """``{name in the part: name in the merged file}``. A multi-part file (Blender 5 writes one part
+    per pass, ``ViewLayer.Depth`` holding ``Z``) keeps a channel's name where it already carries its
+    layer (``ViewLayer.Depth.Z``), else prefixes the part's name, so that the merged names are those
+    of the same passes written as one part."""
+    if not several or not part_name:
+        return {n: n for n in names}
+    return {n: (n if n.startswith(part_name + ".") or n == part_name else f"{part_name}.{n}") for n in names}
+
+
+def read_exr_parts(path: str | os.PathLike) -> list[dict]:
+    """Every part of an EXR file (single- or multi-part, scanline or tiled, half or float): a list of
+    ``{"name", "type", "size": (W, H), "header", "channels": {merged name: (H,W) array}}``; see
+    :func:`read_exr` for how the channels of several parts are named."""
     OpenEXR = _require_openexr()
     path = Path(path)
     if not path.is_file():
@@ -205,11 +232,21 @@ def read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, 
         raise EXRError(f"{path}: not an OpenEXR file (bad magic number)")
     try:
         with OpenEXR.File(str(path), separate_channels=True) as f:
-            header = dict(f.header())
-            channels = {name: np.array(ch.pixels) for name, ch in f.channels().items()}
+            several = len(f.parts) > 1
+            out = []
+            for index, part in enumerate(f.parts):
+                header = dict(part.header)
+                name = header.get("name") if isinstance(header.get("name"), str) else None
+                mapping = _part_channel_names(name, list(part.channels), several)
+                channels = {mapping[n]: np.array(ch.pixels) for n, ch in part.channels.items()}
+                clash = set(channels) & {c for p in out for c in p["channels"]}
+                if clash:  # the same channel in two parts (a stereo file's views): keep both, by part
+                    channels = {(f"{name or index}.{c}" if c in clash else c): a for c, a in channels.items()}
+                out.append({"name": name or f"part {index}", "type": str(part.type()).split(".")[-1],
+                            "size": (int(part.width()), int(part.height())), "header": header, "channels": channels})
     except Exception as exc:  # OpenEXR raises RuntimeError for truncated / damaged files
         raise EXRError(f"{path}: unreadable or truncated EXR ({exc})") from exc
-    return channels, header
+    return out
 
 
 def _layer(channels: dict[str, np.ndarray], layer: str, path: Path, required: bool) -> np.ndarray | None:

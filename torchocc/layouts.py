@@ -37,7 +37,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-from ._checks import InputError
+from ._checks import FRAME_LIMITS, InputError, checks_off_hint, frame_figures, frame_problems
 from .camera import normals_from_depth, pixel_rays, scale_intrinsics
 from .gbuffer import GBuffer
 from .options import INPUT_OPTIONS, LAYOUTS
@@ -45,18 +45,25 @@ from .options import INPUT_OPTIONS, LAYOUTS
 __all__ = ["Layout", "LayoutError", "read_frame", "check_gbuffer", "guess_layout", "describe", "frame_files", "frame_sources",
            "CHECK_LIMITS"]
 
-# The checks' limits. Measured on the eight procedural scenes written as OpenGL files and on
-# spheres and box in every layout (tests/test_layouts.py, 64x48): every valid pixel faces the
-# camera, | |n| - 1 | <= 5e-8, the median angle between the given normals and the normals of the
-# depth <= 5e-5 degrees (flat facets), a position pass reprojects onto its pixel within 1e-3 px.
-# The limits leave room for real renders (smooth and bump-mapped shading normals, antialiased
-# edges); every wrong convention of the tests lands far outside them (2% facing, a 10-degree
-# median angle, a 5 px residual).
+# The checks' limits (docs/gbuffers.md, "What is checked"), with the facing and unit-length limits
+# of every frame (torchocc._checks.FRAME_LIMITS). Measured on every built-in scene in every layout,
+# plain and as production renderers write their passes (supersampled 2x2, 4x4 and 8x8 with box
+# and Gaussian filters, one jittered sample per pixel, bump-mapped normals, half storage:
+# tests/test_layouts.py::test_filtered_renders_pass_every_check): the median angle between the
+# normals and the normals of the depth <= 1.1 degrees (bump-mapped) and <= 5e-5 (plain); the
+# position pass through the best-fitting pinhole camera leaves a median residual <= 0.45 px (one
+# jittered sample per pixel; filtered passes 0.01-0.07 px), and that camera's focal length is
+# within 0.05% of the true one and its principal point within 0.01 px. A per-pixel residual of a
+# filtered or jittered pass is noise and not judged; what is judged is the camera it implies. The
+# wrong conventions of the tests land far outside: 2% facing, a 10-degree median angle, a 2%
+# field of view error as a 2% focal error, a half-pixel principal point shift.
 CHECK_LIMITS = {
-    "facing_fraction": 0.8,  # of the valid pixels with n . V > 0
-    "unit_deviation": 0.05,  # median | |n| - 1 |
-    "normal_angle_deg": 5.0,  # median angle between the normals and the normals of the depth
-    "reprojection_px": 0.1,  # median distance of a reprojected position-pass point from its pixel
+    "facing_fraction": FRAME_LIMITS["facing_fraction"],  # of the valid pixels with n . V > 0 (at least)
+    "unit_deviation": FRAME_LIMITS["unit_deviation"],  # median | |n| - 1 | (at most)
+    "normal_angle_deg": 7.5,  # median angle between the 7x7-averaged normals and normals of the depth
+    "focal_error": 0.005,  # relative, between K and the pinhole camera the position pass implies
+    "principal_offset_px": 0.25,  # between K's principal point and the one the position pass implies
+    "fit_residual_px": 2.0,  # median distance of a position-pass point from its pixel through that camera
 }
 
 
@@ -155,7 +162,7 @@ def k_from_fov(fov_deg: float, axis: str, width: int, height: int) -> np.ndarray
 def fov_of(k: np.ndarray, axis: str, width: int, height: int) -> float:
     """The field of view (degrees) of ``K`` along ``axis``."""
     f, half = (k[0, 0], width / 2.0) if axis == "x" else (k[1, 1], height / 2.0)
-    return math.degrees(2.0 * math.atan(half / f))
+    return math.degrees(2.0 * math.atan(half / f)) if f > 0 else math.nan
 
 
 def _intrinsics(raw: _Raw, layout: Layout) -> np.ndarray:
@@ -170,15 +177,11 @@ def _intrinsics(raw: _Raw, layout: Layout) -> np.ndarray:
     return raw.k
 
 
-def convert(raw: _Raw, layout: Layout, dtype=torch.float32, device=None, **overrides) -> GBuffer:
-    """The GBuffer that ``raw`` holds under ``layout`` (``overrides`` replace layout fields: the
-    checks use them to try other conventions)."""
-    if overrides:
-        layout = replace(layout, **overrides)
+def _view_z(raw: _Raw, layout: Layout, k: np.ndarray) -> np.ndarray:
+    """View z of every pixel as the files give it, before background is set aside (NaN and
+    negative values kept: the checks count them)."""
     kind = layout.depth_kind or raw.depth_kind
-    k = _intrinsics(raw, layout)
     h, w = raw.size
-    rays = pixel_rays(torch.from_numpy(k)[None], h, w)[0].numpy()  # (3,H,W), unit z
     with np.errstate(invalid="ignore", divide="ignore"):
         if kind == "position":
             if raw.depth.ndim != 3:
@@ -189,6 +192,7 @@ def convert(raw: _Raw, layout: Layout, dtype=torch.float32, device=None, **overr
             if kind == "z":
                 z = d.copy()
             elif kind == "ray_distance":
+                rays = pixel_rays(torch.from_numpy(k)[None], h, w)[0].numpy()  # (3,H,W), unit z
                 z = d / np.sqrt((rays * rays).sum(0))
             else:  # ndc: an OpenGL depth buffer in [0,1]
                 near = layout.near if layout.near is not None else raw.near
@@ -198,11 +202,23 @@ def convert(raw: _Raw, layout: Layout, dtype=torch.float32, device=None, **overr
                 ndc = 2.0 * d - 1.0
                 z = 2.0 * near * far / ((far + near) - ndc * (far - near))
                 z = np.where(d >= 1.0, 0.0, z)
+    return z
+
+
+def convert(raw: _Raw, layout: Layout, dtype=torch.float32, device=None, **overrides) -> GBuffer:
+    """The GBuffer that ``raw`` holds under ``layout`` (``overrides`` replace layout fields: the
+    checks use them to try other conventions)."""
+    if overrides:
+        layout = replace(layout, **overrides)
+    k = _intrinsics(raw, layout)
+    h, w = raw.size
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = _view_z(raw, layout, k)
         background = ~np.isfinite(z) | (z <= 0) | (z >= layout.max_depth)
         if raw.half_depth:
             background |= np.abs(z) >= 65504.0
         z = np.where(background, 0.0, z)
-    normal = np.zeros((3, h, w)) if raw.normal is None else raw.normal.astype(np.float64)
+    normal = None if raw.normal is None else raw.normal.astype(np.float64)
     if raw.normal is not None:
         if (layout.normal_encoding or raw.normal_encoding) == "unit":
             normal = normal * 2.0 - 1.0
@@ -214,16 +230,19 @@ def convert(raw: _Raw, layout: Layout, dtype=torch.float32, device=None, **overr
                 raise LayoutError(f"{raw.source}: world-space normals need the camera pose, and the files give none")
             rotation = raw.world_from_view[:3, :3]
             normal = np.einsum("ji,jhw->ihw", rotation, normal)  # R^T n: world -> view
-        normal = np.where(np.isfinite(normal), normal, 0.0)
-        normal = np.where(background[None], 0.0, normal)
+        normal = np.where(background[None], 0.0, normal)  # non-finite normals on a surface stay (the checks count them)
 
     def t(a):
         return None if a is None else torch.from_numpy(np.ascontiguousarray(a)).to(dtype=dtype, device=device)[None]
 
     back = None if raw.back_depth is None else np.where(np.isfinite(raw.back_depth) & (raw.back_depth > 0),
                                                          raw.back_depth, 0.0)
+    if normal is None:  # no normal pass: the normals of the depth
+        normal_t = normals_from_depth(t(z[None]).double(), torch.from_numpy(k)[None]).to(dtype=dtype, device=device)
+    else:
+        normal_t = t(normal)
     try:
-        return GBuffer(depth=t(z[None]), normal=t(normal), intrinsics=t(k), albedo=t(raw.albedo),
+        return GBuffer(depth=t(z[None]), normal=normal_t, intrinsics=t(k), albedo=t(raw.albedo),
                        roughness=t(raw.roughness), world_from_view=t(raw.world_from_view), back_depth=t(back))
     except ValueError as exc:
         raise LayoutError(f"{raw.source}: {exc}") from exc
@@ -250,53 +269,78 @@ def _smooth_interior(z: torch.Tensor, tolerance: float = 0.02) -> torch.Tensor:
     return inner
 
 
-def _angle_deg(g: GBuffer) -> float:
-    """Median angle between the given normals and the normals of the depth, over smooth interior pixels."""
+def _angle_deg(g: GBuffer) -> Optional[float]:
+    """Median angle between the given normals and the normals of the depth, over smooth interior
+    pixels; None where fewer than 16 such pixels have a normal (nothing to judge)."""
     z = g.depth.double()
-    mask = _smooth_interior(z)
+    # 10% of 1/z's second difference: a jittered sample per pixel moves it by a few percent on a plane
+    mask = _smooth_interior(z, tolerance=0.1)
     n = g.normal.double()
+    n = torch.where(torch.isfinite(n), n, torch.zeros_like(n))
     has = (n * n).sum(1, keepdim=True) > 1e-12
     mask &= has
     if int(mask.sum()) < 16:
-        return math.nan
+        return None
     rebuilt = normals_from_depth(z, g.intrinsics.double())
-    cos = (_unit(rebuilt) * _unit(n)).sum(1, keepdim=True).abs().clamp(max=1.0)
-    return float(torch.rad2deg(torch.acos(cos[mask])).median())
+    # both averaged over 7x7 pixels of the smooth interior first: bump-mapped shading normals tilt
+    # about the surface's normal by zero-mean amounts that the window cancels, a wrong convention
+    # tilts every pixel the same way (docs/gbuffers.md)
+    m = mask.double()
+    count = torch.nn.functional.avg_pool2d(m, 7, stride=1, padding=3, count_include_pad=False)
+    ok = mask & (count >= 0.3)
+
+    def window(v):
+        return torch.nn.functional.avg_pool2d(_unit(v) * m, 7, stride=1, padding=3, count_include_pad=False)
+
+    if int(ok.sum()) < 16:
+        return None
+    cos = (_unit(window(rebuilt)) * _unit(window(n))).sum(1, keepdim=True).abs().clamp(max=1.0)
+    return float(torch.rad2deg(torch.acos(cos[ok])).median())
 
 
-def _facing(g: GBuffer) -> float:
-    n = g.normal.double()
-    valid = (g.depth > 0) & ((n * n).sum(1, keepdim=True) > 1e-12)
-    if int(valid.sum()) == 0:
-        return math.nan
-    from .camera import view_vectors
-
-    v = view_vectors(g.intrinsics.double(), g.height, g.width)
-    return float(((n * v).sum(1, keepdim=True) > 0)[valid].double().mean())
+def _normal_figures(g: GBuffer) -> dict:
+    """The normals' figures of the frame checks (torchocc._checks.frame_figures), absent ones left out."""
+    figures = frame_figures(g.depth, g.normal, g.intrinsics)
+    return {k: figures[k] for k in ("facing_fraction", "unit_deviation") if k in figures}
 
 
-def _unit_deviation(g: GBuffer) -> float:
-    n = g.normal.double()
-    valid = (g.depth > 0) & ((n * n).sum(1, keepdim=True) > 1e-12)
-    if int(valid.sum()) == 0:
-        return math.nan
-    return float((n.norm(dim=1, keepdim=True) - 1.0).abs()[valid].median())
+def _fit_axis(coord: torch.Tensor, ratio: torch.Tensor) -> tuple[float, float, torch.Tensor]:
+    """Least squares of ``coord = f * ratio + c`` (a pinhole camera along one axis), refit once
+    without the points more than 4 median residuals off (silhouettes, where a filtered position
+    pass mixes two surfaces): ``(f, c, residuals of every point)``."""
+    keep = torch.ones_like(coord, dtype=torch.bool)
+    for _ in range(2):
+        x, y = ratio[keep], coord[keep]
+        a = torch.stack([x, torch.ones_like(x)], dim=1)
+        solution = torch.linalg.lstsq(a, y[:, None]).solution[:, 0]
+        f, c = float(solution[0]), float(solution[1])
+        residual = coord - (f * ratio + c)
+        keep = residual.abs() <= 4.0 * residual.abs().median().clamp_min(1e-6)
+    return f, c, residual
 
 
-def _reprojection_px(raw: _Raw, g: GBuffer, frame: str) -> float:
-    """Median distance (pixels) from each pixel to where the intrinsics project its position-pass point."""
+def _position_figures(raw: _Raw, g: GBuffer, frame: str) -> dict:
+    """How the position pass projects through ``K``: the pinhole camera it implies (least squares
+    over the surface pixels) against ``K`` (relative focal error, principal point offset), the
+    median residual through that camera, and through ``K`` itself."""
     z = g.depth[0, 0].double()
-    valid = z > 0
-    if int(valid.sum()) == 0:
-        return math.nan
     p = torch.from_numpy(_position_cv(raw, frame))
+    valid = (z > 0) & torch.isfinite(p).all(0) & (p[2] > 0)
+    if int(valid.sum()) < 16:
+        return {}
     k = g.intrinsics[0].double()
-    u = k[0, 0] * p[0] / z.clamp_min(1e-30) + k[0, 2]
-    v = k[1, 1] * p[1] / z.clamp_min(1e-30) + k[1, 2]
     h, w = z.shape
-    jj = torch.arange(w, dtype=torch.float64).view(1, w)
-    ii = torch.arange(h, dtype=torch.float64).view(h, 1)
-    return float(torch.sqrt((u - jj) ** 2 + (v - ii) ** 2)[valid].median())
+    jj = torch.arange(w, dtype=torch.float64).view(1, w).expand(h, w)[valid]
+    ii = torch.arange(h, dtype=torch.float64).view(h, 1).expand(h, w)[valid]
+    x, y = (p[0] / p[2])[valid], (p[1] / p[2])[valid]
+    fx, cx, rx = _fit_axis(jj, x)
+    fy, cy, ry = _fit_axis(ii, y)
+    through_k = torch.sqrt((k[0, 0] * x + k[0, 2] - jj) ** 2 + (k[1, 1] * y + k[1, 2] - ii) ** 2)
+    return {"reprojection_px": float(through_k.median()),
+            "fit_residual_px": float(torch.sqrt(rx ** 2 + ry ** 2).median()),
+            "focal_error": max(abs(fx / float(k[0, 0]) - 1.0), abs(fy / float(k[1, 1]) - 1.0)),
+            "principal_offset_px": max(abs(cx - float(k[0, 2])), abs(cy - float(k[1, 2]))),
+            "_fit": (fx, fy, cx, cy)}
 
 
 def _fov_search(raw: _Raw, layout: Layout, assemble: Callable) -> tuple[float, float]:
@@ -314,7 +358,7 @@ def _fov_search(raw: _Raw, layout: Layout, assemble: Callable) -> tuple[float, f
             g = GBuffer(depth=g.depth[..., ::factor, ::factor], normal=g.normal[..., ::factor, ::factor],
                         intrinsics=scale_intrinsics(g.intrinsics, factor))
         value = _angle_deg(g)
-        return math.inf if math.isnan(value) else value
+        return math.inf if value is None else value
 
     grid = np.geomspace(0.35, 3.0, 49)  # 4.6% apart
     values = [angle_at(float(s)) for s in grid]
@@ -336,9 +380,50 @@ def _fov_search(raw: _Raw, layout: Layout, assemble: Callable) -> tuple[float, f
     return scale, angle_at(scale)
 
 
+def _judged(figures: dict) -> dict:
+    return {k: v for k, v in figures.items() if not k.startswith("_")}
+
+
+def _fails(key: str, value: Optional[float]) -> bool:
+    """Whether a figure fails its limit (an absent figure has nothing to judge; NaN always fails)."""
+    if value is None:
+        return False
+    if math.isnan(value):
+        return True
+    return value < CHECK_LIMITS[key] if key == "facing_fraction" else value > CHECK_LIMITS[key]
+
+
+def _position_fix(raw: _Raw, layout: Layout, g: GBuffer, fit, frame: str) -> Optional[str]:
+    """The camera setting the position pass implies, as input options, if it passes the check
+    under that setting and differs from the one in effect."""
+    fx, fy, cx, cy = fit
+    h, w = raw.size
+    k = g.intrinsics[0].double().numpy()
+    if abs(fx / k[0, 0] - 1.0) > CHECK_LIMITS["focal_error"] and \
+            max(abs(cx - k[0, 2]), abs(cy - k[1, 2])) <= CHECK_LIMITS["principal_offset_px"] and \
+            abs(fy / fx - k[1, 1] / k[0, 0]) <= 1e-3 * k[1, 1] / k[0, 0]:
+        fov = fov_of(np.array([[fx, 0, k[0, 2]], [0, fy, k[1, 2]], [0, 0, 1]]), "x", w, h)
+        option = {"fov": round(fov, 3), "fov_axis": "x"}
+        text = f"`fov: {fov:.3f}` (horizontal)"
+    else:
+        m = ((round(fx, 4), 0.0, round(cx, 4)), (0.0, round(fy, 4), round(cy, 4)), (0.0, 0.0, 1.0))
+        option = {"intrinsics": m, "fov": None}
+        text = f"`intrinsics: {[list(r) for r in m]}`"
+    try:
+        g2 = convert(raw, layout, dtype=torch.float64, **option)
+    except LayoutError:
+        return None
+    after = _position_figures(raw, g2, frame)
+    if any(_fails(key, after.get(key)) for key in ("focal_error", "principal_offset_px")):
+        return None
+    return text
+
+
 def check_gbuffer(raw: _Raw, layout: Layout, g: Optional[GBuffer] = None) -> dict:
     """Measure the consistency figures of a frame (see :data:`CHECK_LIMITS`); raise
-    :class:`LayoutError` naming the file, the figure and the likely fix where one fails."""
+    :class:`LayoutError` naming the file, the figure and the likely fix where one fails. The frame
+    checks every input gets (torchocc._checks.frame_problems: intrinsics, NaN / negative depth,
+    holes, empty or non-finite normals) come first, on the depth as the files give it."""
     k_source = "the input options" if layout.intrinsics is not None or layout.fov is not None else raw.k_source
 
     def assemble(**o):
@@ -346,24 +431,28 @@ def check_gbuffer(raw: _Raw, layout: Layout, g: Optional[GBuffer] = None) -> dic
 
     g = assemble() if g is None else g
     kind = layout.depth_kind or raw.depth_kind
+    with np.errstate(invalid="ignore"):
+        z_files = torch.from_numpy(_view_z(raw, layout, g.intrinsics[0].double().numpy()))[None, None]
+    # the frame checks on the depth as stored (background: 0, +inf, or beyond max_depth / 65504)
+    finite = torch.isfinite(z_files)  # +inf stays: an isolated one is a hole, not background
+    stored_background = finite & ((z_files >= layout.max_depth) | ((z_files.abs() >= 65504.0) if raw.half_depth else False))
+    z_files = torch.where(stored_background, torch.zeros_like(z_files), z_files)
+    problems = frame_problems(z_files, g.normal if raw.normal is not None else None, g.intrinsics, orientation=False)
+    if problems:
+        raise LayoutError(f"{raw.source}: " + "; ".join(problems)
+                          + f" ({checks_off_hint(python='read_gbuffer(..., checks=False) reads it as it is')})")
     figures = {}
     if kind == "position":
-        figures["reprojection_px"] = _reprojection_px(raw, g, layout.position_frame or raw.position_frame)
+        figures.update(_position_figures(raw, g, layout.position_frame or raw.position_frame))
     if raw.normal is not None:
-        figures["facing_fraction"] = _facing(g)
-        figures["unit_deviation"] = _unit_deviation(g)
-        figures["normal_angle_deg"] = _angle_deg(g)
-    problems = []
+        figures.update(_normal_figures(g))
+        angle = _angle_deg(g)
+        if angle is not None:
+            figures["normal_angle_deg"] = angle
 
     def passes(gb, keys=("facing_fraction", "unit_deviation", "normal_angle_deg")) -> bool:
-        got = {"facing_fraction": _facing, "unit_deviation": _unit_deviation, "normal_angle_deg": _angle_deg}
-        for key in keys:
-            value = got[key](gb)
-            if math.isnan(value):
-                continue
-            if (value < CHECK_LIMITS[key]) if key == "facing_fraction" else (value > CHECK_LIMITS[key]):
-                return False
-        return True
+        got = {**_normal_figures(gb), "normal_angle_deg": _angle_deg(gb)}
+        return not any(_fails(key, got.get(key)) for key in keys)
 
     def alternatives(candidates):
         """The first override (as 'key: value' text) under which every normal check passes."""
@@ -382,36 +471,39 @@ def check_gbuffer(raw: _Raw, layout: Layout, g: Optional[GBuffer] = None) -> dic
     normal_fixes = [{"normal_frame": f} for f in frames] + [{"normal_encoding": e} for e in encodings] + [
         {"normal_frame": f, "normal_encoding": e} for f in frames for e in encodings]
 
-    r = figures.get("reprojection_px")
-    if r is not None and not math.isnan(r) and r > CHECK_LIMITS["reprojection_px"]:
+    position_frame = layout.position_frame or raw.position_frame
+    if _fails("fit_residual_px", figures.get("fit_residual_px")):
+        other = "view_opencv" if position_frame == "view_opengl" else "view_opengl"
+        problems.append(f"the position pass is not a pinhole camera's view: through the best-fitting one its points "
+                        f"lie a median {figures['fit_residual_px']:.2f} px from their pixels (limit "
+                        f"{CHECK_LIMITS['fit_residual_px']} px; read as `position_frame: {position_frame}`): "
+                        f"world-space positions? (camera-space points are expected; or `position_frame: {other}`)")
+    elif _fails("focal_error", figures.get("focal_error")) or _fails("principal_offset_px", figures.get("principal_offset_px")):
         h, w = raw.size
-        z = g.depth[0, 0].double()
-        p = torch.from_numpy(_position_cv(raw, layout.position_frame or raw.position_frame))
-        valid = z > 0
-        k = g.intrinsics[0].double()
-        x = (p[0] / z.clamp_min(1e-30))[valid]
-        du = (torch.arange(w, dtype=torch.float64).view(1, w).expand(h, w)[valid] - k[0, 2])
-        fx = float((x * du).sum() / (x * x).sum())  # least squares of u - cx = fx X/Z
-        fov = math.degrees(2 * math.atan(w / 2 / fx))
-        given = fov_of(k.numpy(), "x", w, h)
-        problems.append(f"the position pass reprojects {r:.2f} px from its pixels through the intrinsics (limit "
-                        f"{CHECK_LIMITS['reprojection_px']} px): it implies a horizontal field of view of {fov:.2f} deg, "
-                        f"the camera gives {given:.2f} deg ({k_source}); set `fov: {fov:.2f}`")
+        fx, fy, cx, cy = figures["_fit"]
+        k = g.intrinsics[0].double().numpy()
+        fix = _position_fix(raw, layout, g, figures["_fit"], position_frame)
+        problems.append(f"the position pass implies another camera than the intrinsics: focal length {fx:.3f} px "
+                        f"(horizontal field of view {fov_of(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), 'x', w, h):.3f} "
+                        f"deg) and principal point ({cx:.3f}, {cy:.3f}); the camera gives {k[0, 0]:.3f} px "
+                        f"({fov_of(k, 'x', w, h):.3f} deg) and ({k[0, 2]:.3f}, {k[1, 2]:.3f}) from {k_source} "
+                        f"(limits: {100 * CHECK_LIMITS['focal_error']:.1f}% focal, {CHECK_LIMITS['principal_offset_px']} px)"
+                        + (f"; set {fix}" if fix else ""))
     f = figures.get("facing_fraction")
     u = figures.get("unit_deviation")
     a = figures.get("normal_angle_deg")
-    if u is not None and not math.isnan(u) and u > CHECK_LIMITS["unit_deviation"]:
+    if _fails("unit_deviation", u):
         fix = alternatives([{"normal_encoding": e} for e in encodings] + normal_fixes)
         problems.append(f"the decoded normals are not unit length (median | |n| - 1 | = {u:.3f}, limit "
                         f"{CHECK_LIMITS['unit_deviation']}; read as `normal_encoding: {encoding}`)"
                         + (f"; they are with {fix}" if fix else ""))
-    elif f is not None and not math.isnan(f) and f < CHECK_LIMITS["facing_fraction"]:
+    elif _fails("facing_fraction", f):
         fix = alternatives(normal_fixes)
         hint = (f"; they do with {fix}" if fix else
                 "; no other normal frame or encoding fixes it (are these normals, and is the pose right?)")
         problems.append(f"only {100 * f:.1f}% of the normals face the camera (read as `normal_frame: {frame}`; "
                         f"expected at least {100 * CHECK_LIMITS['facing_fraction']:.0f}%)" + hint)
-    elif a is not None and not math.isnan(a) and a > CHECK_LIMITS["normal_angle_deg"]:
+    elif _fails("normal_angle_deg", a):
         fixes = []
         for other in [d for d in ("z", "ray_distance") if d != kind and kind in ("z", "ray_distance")]:
             if passes(assemble(depth_kind=other), ("normal_angle_deg",)):
@@ -435,8 +527,9 @@ def check_gbuffer(raw: _Raw, layout: Layout, g: Optional[GBuffer] = None) -> dic
                         + (f"; they agree with {fixes[0]}" if fixes else
                            "; neither the depth kind, the normal frame nor the field of view explains it"))
     if problems:
-        raise LayoutError(f"{raw.source}: " + "; ".join(problems) + " (or set `checks: false` to read it as it is)")
-    return figures
+        raise LayoutError(f"{raw.source}: " + "; ".join(problems)
+                          + f" ({checks_off_hint(python='read_gbuffer(..., checks=False) reads it as it is')})")
+    return _judged(figures)
 
 
 # ------------------------------------------------------------------------------------- files
@@ -833,15 +926,23 @@ def describe(path, layout=None, checks: bool = True) -> str:
     path = Path(path)
     lines = [f"{path}"]
     if path.suffix.lower() != ".json":
-        channels, header = _exr(path)
-        lines.append("  channels:")
-        for name in sorted(channels):
-            a = channels[name]
-            lines.append(f"    {name:28s} {str(a.dtype):8s} {a.shape[1]}x{a.shape[0]}  "
-                         f"min {np.nanmin(a):.4g}  max {np.nanmax(a):.4g}")
-        lines.append("  header:")
-        for key in sorted(header):
-            lines.append(f"    {key}: {_short(header[key])}")
+        from .io import read_exr_parts
+
+        parts = read_exr_parts(path)
+        for part in parts:
+            if len(parts) > 1:
+                lines.append(f"  part {part['name']!r} ({part['type']}, {part['size'][0]}x{part['size'][1]}):")
+            lines.append("  channels:" if len(parts) == 1 else "    channels:")
+            indent = "    " if len(parts) == 1 else "      "
+            for name in sorted(part["channels"]):
+                a = part["channels"][name]
+                finite = a[np.isfinite(a)]
+                low, high = (f"{finite.min():.4g}", f"{finite.max():.4g}") if finite.size else ("-", "-")
+                extra = f"  {a.size - finite.size} non-finite" if finite.size != a.size else ""
+                lines.append(f"{indent}{name:28s} {str(a.dtype):8s} {a.shape[1]}x{a.shape[0]}  min {low}  max {high}{extra}")
+            lines.append("  header:" if len(parts) == 1 else "    header:")
+            for key in sorted(part["header"]):
+                lines.append(f"{indent}{key}: {_short(part['header'][key])}")
     guessed = guess_layout(path)
     chosen = Layout.of(layout) if layout is not None else Layout(layout=guessed)
     lines.append(f"  layout: {guessed} (guessed)" + (f"; reading as {chosen.layout}" if chosen.layout != guessed else ""))
@@ -858,7 +959,8 @@ def describe(path, layout=None, checks: bool = True) -> str:
                      f"pose {'yes' if raw.world_from_view is not None else 'no'}")
         figures = check_gbuffer(raw, chosen, g) if checks else {}
         if checks:
-            lines.append("  checks passed: " + ", ".join(f"{k} {v:.4g}" for k, v in figures.items()))
+            measured = ", ".join(f"{k} {v:.4g}" for k, v in figures.items())
+            lines.append("  checks passed: " + (measured or "nothing to measure (no normals, no position pass)"))
     except (LayoutError, InputError) as exc:
         lines.append(f"  refused: {exc}")
     return "\n".join(lines)

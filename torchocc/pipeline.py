@@ -23,7 +23,7 @@ from typing import Optional
 import torch
 import torch.nn as nn
 
-from ._checks import InputError
+from ._checks import InputError, check_frame
 from .camera import valid_depth
 from .gbuffer import GBuffer
 from .gtao import PRESETS, _filter_shift, gtao
@@ -155,8 +155,22 @@ class OcclusionPipeline(nn.Module):
             stages.append("gtso")
         return stages
 
+    @property
+    def min_size(self) -> int:
+        """The smallest frame side this config computes on: one pixel at the estimator's resolution."""
+        return max(1, int(self.config.resolution))
+
+    def check(self, gbuffer: GBuffer) -> None:
+        """Raise :class:`~torchocc.InputError` naming every problem of ``gbuffer`` for this config
+        (the frame checks of docs/gbuffers.md and the minimum size)."""
+        check_frame(gbuffer.depth, gbuffer.normal, gbuffer.intrinsics,
+                    names=("GBuffer.depth", "GBuffer.normal", "GBuffer.intrinsics"), min_size=self.min_size,
+                    min_size_reason=f"resolution: {self.config.resolution} computes at 1/{self.config.resolution} "
+                                    "of each side" if self.config.resolution > 1 else "")
+
     def forward(self, gbuffer: GBuffer, frame=None, reset: Optional[torch.Tensor] = None) -> dict:
         cfg = self.config
+        self.check(gbuffer)
         stages = self.plan(gbuffer)
         self.stages = stages
         if frame is None:

@@ -36,7 +36,8 @@ import torch
 from .camera import gl_from_cv, intrinsics_from_fov
 from .gbuffer import GBuffer
 
-__all__ = ["SceneGeometry", "CameraPath", "names", "procedural_names", "mesh_dir", "render", "geometry"]
+__all__ = ["SceneGeometry", "CameraPath", "names", "procedural_names", "mesh_dir", "render", "geometry", "render_filtered",
+           "FILTERS"]
 
 
 def _require(module: str, extra: str):
@@ -520,3 +521,91 @@ def _render(name, width, height, frame, yfov_deg, dtype):
         back_depth=t(back_depth)[None, None],
     )
     return gbuffer, geometry(name)
+
+
+# --------------------------------------------------------------- passes as renderers write them
+FILTERS = ("box", "gaussian", "jitter")
+
+
+def render_filtered(name: str, width: int, height: int, factor: int = 4, filter: str = "box", *, frame: int = 0,
+                    bump_deg: float = 0.0, bump_period: float = 4.0, seed: int = 0) -> dict:
+    """A frame's passes as a production renderer writes them: rendered at ``factor`` x ``factor``
+    samples per pixel and filtered down to ``width x height``, for testing what the layout checks
+    must accept (docs/gbuffers.md, "What is checked").
+
+    ``filter``: ``"box"`` (the mean of the pixel's samples), ``"gaussian"`` (sigma 0.5 px, 3x3 px
+    support: neighbouring pixels' samples mix in) or ``"jitter"`` (one sample per pixel at a random
+    sub-pixel position, as a low-sample or adaptive render leaves it). The position pass averages
+    every sample, background ones as 0 (V-Ray's convention); depth and normals average the samples
+    on a surface (normals not renormalised), a pixel is background where fewer than half of its
+    weight is on one. ``bump_deg`` tilts the shading normals by a checker of sine bumps of that
+    amplitude and ``bump_period`` output pixels. Returns ``{"depth" (H,W), "normal" (3,H,W), "position" (3,H,W), "K", "pose"}``
+    as float64 numpy arrays in torchocc's conventions (OpenCV view frame, view z, pixel centres at
+    integers), ``pose`` the OpenCV camera-to-world matrix.
+    """
+    if filter not in FILTERS:
+        raise ValueError(f"filter = {filter!r}: expected one of {FILTERS}")
+    if factor < 1:
+        raise ValueError(f"factor = {factor}: expected >= 1")
+    from .camera import pixel_rays, scale_intrinsics
+
+    g, _ = render(name, width * factor, height * factor, frame=frame, dtype=torch.float64)
+    z = g.depth.double()
+    surface = (z > 0).double()
+    n = g.normal.double() * surface
+    position = pixel_rays(g.intrinsics.double(), z.shape[-2], z.shape[-1]) * z * surface
+    if bump_deg > 0:
+        n = _bump(n, g.intrinsics.double(), math.radians(bump_deg), bump_period * factor) * surface
+    if filter == "jitter":
+        gen = np.random.default_rng(seed)
+        di = torch.from_numpy(gen.integers(0, factor, (height, width)))
+        dj = torch.from_numpy(gen.integers(0, factor, (height, width)))
+        rows = (torch.arange(height).view(-1, 1) * factor + di).view(-1)
+        cols = (torch.arange(width).view(1, -1) * factor + dj).view(-1)
+
+        def pick(x):
+            return x[0][:, rows, cols].view(x.shape[1], height, width)
+
+        depth, normal, pos = pick(z)[0], pick(n), pick(position)
+    else:
+        if filter == "box":
+            kernel = torch.ones(factor, factor, dtype=torch.float64)
+            pad = 0
+        else:  # a Gaussian of sigma 0.5 output pixel over the 3x3 output pixels around the pixel
+            taps = torch.arange(3 * factor, dtype=torch.float64) - (3 * factor - 1) / 2.0
+            w1 = torch.exp(-0.5 * (taps / (0.5 * factor)) ** 2)
+            kernel = w1[:, None] * w1[None, :]
+            pad = factor
+        kernel = kernel / kernel.sum()
+
+        def conv(x):
+            c = x.shape[1]
+            weight = kernel.expand(c, 1, *kernel.shape).contiguous()
+            return torch.nn.functional.conv2d(x, weight, stride=factor, padding=pad, groups=c)[0]
+
+        cover = conv(surface)[0]
+        safe = cover.clamp_min(1e-12)
+        keep = cover >= 0.5
+        depth = torch.where(keep, conv(z * surface)[0] / safe, torch.zeros_like(cover))
+        normal = torch.where(keep, conv(n) / safe, torch.zeros_like(n[0, :, ::factor, ::factor]))
+        pos = conv(position)
+    k = scale_intrinsics(g.intrinsics.double(), factor)[0]
+    return {"depth": depth.numpy(), "normal": normal.numpy(), "position": pos.numpy(), "K": k.numpy(),
+            "pose": g.world_from_view[0].double().numpy()}
+
+
+def _bump(n: torch.Tensor, k: torch.Tensor, amplitude: float, period: float) -> torch.Tensor:
+    """Normals tilted by ``amplitude`` radians along a checker of sine bumps of ``period`` pixels."""
+    from .camera import pixel_rays
+
+    _, _, h, w = n.shape
+    jj = torch.arange(w, dtype=n.dtype).view(1, 1, 1, w)
+    ii = torch.arange(h, dtype=n.dtype).view(1, 1, h, 1)
+    a = amplitude * torch.sin(2 * math.pi * jj / period)
+    b = amplitude * torch.sin(2 * math.pi * ii / period)
+    ray = pixel_rays(k, h, w)
+    t1 = torch.linalg.cross(n, ray, dim=1)
+    t1 = t1 / t1.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    t2 = torch.linalg.cross(n, t1, dim=1)
+    tilted = n * torch.cos(a) * torch.cos(b) + t1 * torch.sin(a) + t2 * torch.sin(b) * torch.cos(a)
+    return tilted / tilted.norm(dim=1, keepdim=True).clamp_min(1e-12)
