@@ -8,6 +8,7 @@ fov from K), so a reader that inverts a convention wrongly fails the round trip.
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -349,3 +350,58 @@ def test_a_noise_level_residual_is_read(tmp_path):
     path = write_vray(tmp_path, frame["depth"], frame["normal"], frame["K"], position=frame["position"])
     figures = check_gbuffer(read_raw(path, Layout("vray")), Layout("vray"))
     assert figures["reprojection_px"] > 0.2 and figures["focal_error"] < 0.005, figures
+
+
+BLENDER5 = Path(__file__).parent / "data" / "blender5" / "box"
+
+
+def test_a_blender_5_multipart_frame_reads_with_its_checks(scene_cache, capsys):
+    """tests/data/blender5/box: what Blender 5.0.1 itself wrote (Cycles, 16 samples, one part per pass;
+    made by `python scripts/blender_frames.py --out tests/data/blender5 --scenes box --size 64x48
+    --samples 16 --no-report`), read with layout='blender' and its camera JSON, checks on. Against
+    pyrender's render of the same triangles and camera: depth within 1e-4 relative (measured median
+    1.1e-5, Cycles filters its depth pass), K exactly, the normals at a median of 0.0003 degrees
+    of the depth's (measured, limit 7.5)."""
+    from torchocc.cli import main
+
+    g = io.read_gbuffer(BLENDER5 / "render_0001.exr", layout="blender")
+    native, *_ = _native(scene_cache, "box")
+    valid = (g.depth > 0) & (native.depth > 0)
+    assert float(valid.double().mean()) > 0.99
+    rel = ((g.depth - native.depth).abs() / native.depth)[valid]
+    assert float(rel.median()) <= 1e-4, float(rel.median())
+    assert torch.allclose(g.intrinsics.double(), native.intrinsics.double(), atol=1e-4)
+    cos = (g.normal * native.normal).sum(1, keepdim=True)[valid]
+    assert float(cos.median()) >= math.cos(math.radians(0.1))
+    assert main(["inspect", str(BLENDER5 / "render_0001.exr")]) == 0
+    text = capsys.readouterr().out
+    for part in ("ViewLayer.Combined", "ViewLayer.Depth", "ViewLayer.Normal", "ViewLayer.Position", "ViewLayer.Ambient Occlusion"):
+        assert f"part '{part}'" in text, text
+    assert "layout: blender (guessed)" in text and "checks passed" in text
+
+
+def test_multipart_tiled_half_files_merge_as_one_part(tmp_path, scene_cache):
+    """A multi-part file whose parts carry bare channel names (``Z`` in part ``ViewLayer.Depth``, one
+    part tiled and half) reads as the same passes written as one part; the single-part writer's file
+    and the multi-part one give the same G-buffer (normals within half precision, 4.9e-4)."""
+    import OpenEXR
+
+    native, z, n, k, pose = _native(scene_cache, "spheres")
+    single = write_blender(tmp_path, z, n, k, pose)
+    channels, _ = io.read_exr(single)
+    tiles = OpenEXR.TileDescription()
+    tiles.xSize, tiles.ySize, tiles.mode = 16, 16, OpenEXR.LevelMode.ONE_LEVEL
+    depth = OpenEXR.Part({"name": "ViewLayer.Depth", "type": OpenEXR.scanlineimage, "compression": OpenEXR.ZIP_COMPRESSION},
+                         {"Z": channels["ViewLayer.Depth.Z"]})
+    normal = OpenEXR.Part({"name": "ViewLayer.Normal", "type": OpenEXR.tiledimage, "tiles": tiles,
+                           "compression": OpenEXR.ZIP_COMPRESSION},
+                          {c: channels[f"ViewLayer.Normal.{c}"].astype(np.float16) for c in "XYZ"})
+    multi = tmp_path / "multi"
+    multi.mkdir()
+    (multi / "camera.json").write_text((tmp_path / "camera.json").read_text())
+    OpenEXR.File([depth, normal]).write(str(multi / "render_0001.exr"))
+    parts = io.read_exr_parts(multi / "render_0001.exr")
+    assert [p["name"] for p in parts] == ["ViewLayer.Depth", "ViewLayer.Normal"] and parts[1]["type"] == "tiledimage"
+    a = io.read_gbuffer(single, layout="blender")
+    b = io.read_gbuffer(multi / "render_0001.exr", layout="blender")
+    assert torch.equal(a.depth, b.depth) and float((a.normal - b.normal).abs().max()) <= 4.9e-4 * 1.5

@@ -921,6 +921,12 @@ def _short(value) -> str:
     return text if len(text) < 100 else text[:97] + "..."
 
 
+# the attributes every EXR part has (listed once for a single-part file, left out per part of a multi-part one)
+_STANDARD_ATTRIBUTES = {"channels", "chunkCount", "compression", "dataWindow", "displayWindow", "lineOrder", "name",
+                        "pixelAspectRatio", "screenWindowCenter", "screenWindowWidth", "tiles", "type", "version",
+                        "colorInteropID"}
+
+
 def describe(path, layout=None, checks: bool = True) -> str:
     """What ``torchocc inspect`` prints for one file: channels, header, the guessed layout and the checks."""
     path = Path(path)
@@ -942,7 +948,8 @@ def describe(path, layout=None, checks: bool = True) -> str:
                 lines.append(f"{indent}{name:28s} {str(a.dtype):8s} {a.shape[1]}x{a.shape[0]}  min {low}  max {high}{extra}")
             lines.append("  header:" if len(parts) == 1 else "    header:")
             for key in sorted(part["header"]):
-                lines.append(f"{indent}{key}: {_short(part['header'][key])}")
+                if len(parts) == 1 or key not in _STANDARD_ATTRIBUTES:  # a part's own attributes only
+                    lines.append(f"{indent}{key}: {_short(part['header'][key])}")
     guessed = guess_layout(path)
     chosen = Layout.of(layout) if layout is not None else Layout(layout=guessed)
     lines.append(f"  layout: {guessed} (guessed)" + (f"; reading as {chosen.layout}" if chosen.layout != guessed else ""))
