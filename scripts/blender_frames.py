@@ -154,7 +154,9 @@ def report(names, out: Path, width: int, height: int, radius: float, rays: int, 
             row[f"{label}_vs_embree"] = _mae(vis, truth, valid)
         rows.append(row)
         print(json.dumps(row))
-    result = {"command": "python scripts/blender_frames.py " + " ".join(sys.argv[1:]), "size": [width, height],
+    # the command that renders the frames and writes this report (``--report-only`` repeats the report alone)
+    argv = [a for a in sys.argv[1:] if a != "--report-only"]
+    result = {"command": "python scripts/blender_frames.py " + " ".join(argv), "size": [width, height],
               "radius": radius, "embree_rays": rays, "rows": rows}
     report_dir = out if report_dir is None else report_dir
     report_dir.mkdir(parents=True, exist_ok=True)

@@ -2,6 +2,8 @@
 # One entry point for the README's two Quick-start commands.
 #   bash scripts/dev.sh demo   set up (if needed) and render/run the built-in scenes
 #   bash scripts/dev.sh test   set up (if needed) and run the whole test suite
+#   bash scripts/dev.sh torchocc ARGS   any torchocc command (the console script lives in .venv/bin)
+#   bash scripts/dev.sh blender         Blender 5 (bpy) in .venv-blender, for scripts/blender_frames.py
 # Set-up: Debian EGL/Mesa packages (pyrender headless), a virtual environment in .venv,
 # and the package with torch pinned to 2.13.0 so pip never downloads a CUDA build.
 set -euo pipefail
@@ -76,5 +78,15 @@ case "$cmd" in
     setup
     "$VENV/bin/python" -m pytest -q "$@"
     ;;
-  *) echo "usage: bash scripts/dev.sh {setup|demo|test} [args]" >&2; exit 2 ;;
+  torchocc)  # any torchocc command, e.g. bash scripts/dev.sh torchocc inspect out/demo/gbuffers/box/frame_0000.exr
+    setup
+    "$VENV/bin/torchocc" "$@"
+    ;;
+  blender)  # Blender 5 as a Python module (about 1 GB) in a venv of its own, for scripts/blender_frames.py
+    BVENV=${TORCHOCC_BLENDER_VENV:-$ROOT/.venv-blender}
+    [ -x "$BVENV/bin/python" ] || python3 -m venv "$BVENV"
+    echo "[setup] installing bpy==5.0.1 into $BVENV"
+    "$BVENV/bin/pip" install -q "bpy==5.0.1"
+    ;;
+  *) echo "usage: bash scripts/dev.sh {setup|demo|test|torchocc|blender} [args]" >&2; exit 2 ;;
 esac

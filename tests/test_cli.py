@@ -29,6 +29,8 @@ def test_demo_runs_the_demo_config_and_writes_sheets(tmp_path):
     assert torch.allclose(plane["visibility"], torch.ones(1, 1, 24, 32), atol=2e-3)
     corner = io.read_layers(tmp_path / "corner" / "frame_0000.exr", ("visibility",))
     assert float(corner["visibility"].mean()) < 0.99
+    # the rendered G-buffers are kept, and pass inspect's checks
+    assert cli.main(["inspect", str(tmp_path / "gbuffers" / "corner" / "frame_0000.exr")]) == 0
     # the labelled sheet: 320 pixels of width per panel whatever the render size (normals, albedo, GTAO,
     # multi-bounce, GTSO, ground truth, error map with its colour bar)
     from PIL import Image

@@ -169,8 +169,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
     config = load_config(path) if path else config_from_dict(_DEMO_FALLBACK, "<built-in demo config>")
     width, height = args.size
     names = _scene_list(args.scenes)
-    sequences = [Sequence(n.replace(":", "_"), [FrameItem(n.replace(":", "_"), 0, f"scene:{n}", out / n.replace(":", "_") / "frame_0000.exr",
-                                                           (width, height))]) for n in names]
+    from . import io, scenes
+
+    if not args.scenes and scenes.mesh_dir() is None:
+        print("demo: the mesh scenes are left out: no test meshes found (set TORCHOCC_MESH_DIR to a folder of .obj "
+              "files, or pass --scenes)")
+    # the G-buffers first, as files: `torchocc inspect` and `torchocc run` can be tried on them
+    sequences = []
+    for n in names:
+        tag = n.replace(":", "_")
+        source = out / "gbuffers" / tag / "frame_0000.exr"
+        gbuffer, _ = scenes.render(n, width, height)
+        io.write_gbuffer(source, gbuffer, frame=0)
+        sequences.append(Sequence(tag, [FrameItem(tag, 0, str(source), out / tag / "frame_0000.exr")]))
     summary = run_batch(config, sequences, batch=1, progress=False)
     write_summary(out / "summary.json", summary)
     from .sheets import comparison_sheet
@@ -186,6 +197,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
                                  radius=float(config.pipeline.gtao.get("radius", 1.0)), config=label)
         print(f"{name:24s} {sheet}")
     print(f"demo: {summary['done']} frames, {summary['seconds_per_frame'] * 1000:.0f} ms per frame; outputs in {out}")
+    print(f"demo: the G-buffers are in {out / 'gbuffers'}: try `torchocc inspect {out / 'gbuffers' / names[0].replace(':', '_')}"
+          f"/frame_0000.exr` or `torchocc run configs/demo.yaml --input {out / 'gbuffers'} --out out/run`")
     return 1 if summary["failed"] else 0
 
 

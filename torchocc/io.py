@@ -232,6 +232,8 @@ def read_exr_parts(path: str | os.PathLike) -> list[dict]:
         raise EXRError(f"{path}: not an OpenEXR file (bad magic number)")
     try:
         with OpenEXR.File(str(path), separate_channels=True) as f:
+            if not f.parts:  # OpenEXR drops a part whose pixels it cannot read (a truncated file) with a warning
+                raise RuntimeError("no part with readable pixels")
             several = len(f.parts) > 1
             out = []
             for index, part in enumerate(f.parts):

@@ -574,6 +574,10 @@ def _read_torchocc(path: Path, layout: Layout) -> _Raw:
     channels, header = _exr(path)
     names = _pick(channels, [("Z",)], path, "depth")
     normal = _pick(channels, [("N.x", "N.y", "N.z")], path, "normal", required=False)
+    partial = [c for c in ("N.x", "N.y", "N.z") if c not in channels]
+    if normal is None and len(partial) < 3:  # some of the layer: a broken file, not a frame without normals
+        raise LayoutError(f"{path}: missing channel {partial[0]!r} of layer 'normal' (the file has "
+                          f"{', '.join(sorted(channels))})")
     k = _header_matrix(header, "torchocc.intrinsics", (3, 3))
     pose = _header_matrix(header, "torchocc.world_from_view", (4, 4))
     albedo = _pick(channels, [("albedo.R", "albedo.G", "albedo.B")], path, "albedo", required=False)
