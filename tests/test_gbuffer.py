@@ -51,7 +51,8 @@ def test_nan_and_negative_depth_are_counted():
     d = torch.full((2, 1, 6, 8), 2.0)
     d[0, 0, 0, :3] = float("nan")
     d[1, 0, 2, 2] = -1.0
-    with pytest.raises(ValueError, match=r"GBuffer.depth: 3 NaN and 1 negative value\(s\) out of 96"):
+    with pytest.raises(ValueError, match=r"GBuffer.depth: 3 NaN \(first at element 0, row 0, column 0\) and 1 negative \(first at "
+                                           r"element 1, row 2, column 2\) value\(s\) out of 96"):
         make(depth=d)
     with validation(False):
         make(depth=d)  # validation can be turned off

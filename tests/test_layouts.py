@@ -295,7 +295,7 @@ def test_filtered_renders_pass_every_check(tmp_path, name):
     """Frames written the way production renderers write them (supersampled and box/Gaussian
     filtered, one jittered sample per pixel, bump-mapped shading normals, half storage) pass every
     layout's checks. The worst figures over 1680 such frames are in CHECK_LIMITS' comment
-    (scripts/check_calibration.py); the limits sit 1.3x (normal angle) to 15x (principal point)
+    (scripts/check_calibration.py); the limits sit 1.6x (normal angle) to 15x (principal point)
     above them, so this test fails if a limit is tightened onto the noise of filtered passes."""
     from layout_writers import write_layout
 

@@ -8,6 +8,7 @@ host sync, so they are skipped under ``torch.compile`` and can be switched off g
 
 from __future__ import annotations
 
+import contextvars
 import os
 from contextlib import contextmanager
 from typing import Iterator, Sequence
@@ -58,19 +59,24 @@ def set_validation(enabled: bool) -> None:
 def validation_enabled() -> bool:
     if _is_compiling():
         return False
-    return _VALIDATE
+    local = _LOCAL.get()
+    return _VALIDATE if local is None else local
+
+
+# what `validation(...)` says, for this thread (or task) only: a batch run checks frames in its
+# reader threads while the main thread computes on frames it has checked already
+_LOCAL: contextvars.ContextVar = contextvars.ContextVar("torchocc_validation", default=None)
 
 
 @contextmanager
 def validation(enabled: bool) -> Iterator[None]:
-    """Context manager form of :func:`set_validation`."""
-    global _VALIDATE
-    old = _VALIDATE
-    _VALIDATE = bool(enabled)
+    """Turn the value checks on or off inside a ``with`` block, in this thread only (other threads
+    keep :func:`set_validation`'s setting)."""
+    token = _LOCAL.set(bool(enabled))
     try:
         yield
     finally:
-        _VALIDATE = old
+        _LOCAL.reset(token)
 
 
 def _is_compiling() -> bool:
@@ -158,11 +164,11 @@ def compute_dtype(dtype: torch.dtype) -> torch.dtype:
 
 # ------------------------------------------------------------------------ one check of a frame
 # The limits of the frame checks (docs/gbuffers.md, "What is checked"). Every frame of the
-# built-in scenes, rendered plain and supersampled/filtered the way production renderers write
-# their passes (tests/test_layouts.py), has every valid normal facing the camera and a median
-# | |n| - 1 | <= 2e-3 (half storage, normals averaged over a pixel), far inside them; a normal pass
-# in the wrong camera frame faces the camera at <= 2% of the pixels and a [0,1]-encoded one read
-# as signed is off unit length by ~0.4.
+# procedural scenes, rendered plain and supersampled/filtered the way production renderers write
+# their passes (scripts/check_calibration.py: 1680 frames), has at least 96.2% of its normals facing
+# the camera and a median | |n| - 1 | <= 0.0047 (half storage, normals averaged over a pixel, not
+# renormalised); a normal pass in the wrong camera frame faces it at <= 3.2% of the pixels, and a
+# [0,1]-encoded one read as signed is off unit length by 0.18 to 0.45.
 FRAME_LIMITS = {
     "facing_fraction": 0.8,  # of the surface pixels with a normal, the share with n . V > 0 (at least)
     "unit_deviation": 0.05,  # median | |n| - 1 | over the surface pixels with a normal (at most)
@@ -199,53 +205,56 @@ def check_frame_shapes(depth: torch.Tensor, normal: torch.Tensor, names=("depth"
     return sizes
 
 
-def frame_figures(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics: torch.Tensor) -> dict:
+def frame_figures(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics: torch.Tensor, *,
+                  exact: bool = True) -> dict:
     """The figures the frame checks judge: per batch element, the worst one. A figure with nothing
-    to measure (no surface pixel, no normal) is absent, never NaN."""
-    d = depth.detach().float()
-    k = intrinsics.detach().double().reshape(-1, 3, 3)
+    to measure (no surface pixel, no normal) is absent, never NaN. ``exact=False`` (the checks of
+    every computing call) measures the median unit deviation only where it exceeds its limit
+    (more than half of the normals off by more than it), else leaves it out."""
+    d = depth.detach()
+    d = d if d.dtype in (torch.float32, torch.float64) else d.float()
     b, _, h, w = d.shape
-    surface = torch.isfinite(d) & (d > 0)
-    figures: dict = {"surface_fraction": float(surface.double().mean()) if d.numel() else 0.0}
+    surface = (d > 0) & torch.isfinite(d)  # NaN > 0 is false
+    count = surface.flatten(1).sum(1)
+    figures: dict = {"surface_fraction": float(count.sum()) / max(d.numel(), 1)}
     if normal is None or not d.numel():
         return figures
-    n = normal.detach().float()
-    finite = torch.isfinite(n).all(dim=1, keepdim=True)
-    n = torch.where(finite, n, torch.zeros_like(n))
-    length = torch.sqrt((n * n).sum(dim=1, keepdim=True))
-    has = surface & finite & (length > 1e-6)
-    count = surface.flatten(1).sum(1)
-    zero = (surface & finite & ~(length > 1e-6)).flatten(1).sum(1)
+    n = normal.detach()
+    n = n if n.dtype in (torch.float32, torch.float64) else n.float()
+    length2 = (n * n).sum(dim=1, keepdim=True)  # NaN or inf wherever a component is
+    finite = torch.isfinite(length2)
+    present = length2 > 1e-12  # false for NaN
+    has = surface & present & finite
+    zero = (surface & finite & ~present).flatten(1).sum(1)
     with_surface = count > 0
     if bool(with_surface.any()):
         figures["zero_normal_fraction"] = float((zero[with_surface].double() / count[with_surface]).max())
     figures["nonfinite_normals"] = int((surface & ~finite).sum())
-    if not bool(has.any()):
-        return figures
-    kf = k.float().to(d.device)
-    if kf.shape[0] == 1 and b > 1:
-        kf = kf.expand(b, 3, 3)
-    jj = torch.arange(w, dtype=torch.float32, device=d.device).view(1, 1, 1, w)
-    ii = torch.arange(h, dtype=torch.float32, device=d.device).view(1, 1, h, 1)
-    fx, fy = kf[:, 0, 0].view(b, 1, 1, 1), kf[:, 1, 1].view(b, 1, 1, 1)
-    rx = (jj - kf[:, 0, 2].view(b, 1, 1, 1)) / fx
-    ry = (ii - kf[:, 1, 2].view(b, 1, 1, 1)) / fy
-    facing_dot = -(n[:, 0:1] * rx + n[:, 1:2] * ry + n[:, 2:3])  # n . (-ray): positive when facing the camera
     per = has.flatten(1).sum(1)
     ok = per > 0
-    facing = ((facing_dot > 0) & has).flatten(1).sum(1).double() / per.clamp_min(1)
-    figures["facing_fraction"] = float(facing[ok].min())
-    deviations = []
-    for e in range(b):
-        if bool(ok[e]):
-            deviations.append(float((length[e][has[e]] - 1.0).abs().median()))
-    figures["unit_deviation"] = max(deviations)
+    if not bool(ok.any()):
+        return figures
+    k = intrinsics.detach().reshape(-1, 3, 3).to(device=d.device, dtype=n.dtype)
+    k = k.expand(b, 3, 3) if k.shape[0] == 1 and b > 1 else k
+    jj = torch.arange(w, dtype=n.dtype, device=d.device).view(1, 1, 1, w)
+    ii = torch.arange(h, dtype=n.dtype, device=d.device).view(1, 1, h, 1)
+    rx = (jj - k[:, 0, 2].view(b, 1, 1, 1)) / k[:, 0, 0].view(b, 1, 1, 1)
+    ry = (ii - k[:, 1, 2].view(b, 1, 1, 1)) / k[:, 1, 1].view(b, 1, 1, 1)
+    # n . ray < 0: the normal faces the camera (V = -ray / |ray|)
+    facing = ((n[:, 0:1] * rx + n[:, 1:2] * ry + n[:, 2:3]) < 0) & has
+    figures["facing_fraction"] = float((facing.flatten(1).sum(1)[ok].double() / per[ok]).min())
+    deviation = (torch.sqrt(length2) - 1.0).abs()
+    if not exact:
+        off = ((deviation > FRAME_LIMITS["unit_deviation"]) & has).flatten(1).sum(1)
+        if not bool((2 * off[ok] > per[ok]).any()):
+            return figures  # the median is within the limit
+    figures["unit_deviation"] = max(float(deviation[e][has[e]].median()) for e in range(b) if bool(ok[e]))
     return figures
 
 
 def frame_problems(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics: torch.Tensor, *,
                    names=("depth", "normal", "intrinsics"), min_size: int = 1, min_size_reason: str = "",
-                   figures: dict | None = None, orientation: bool = True) -> list[str]:
+                   figures: dict | None = None, orientation: bool = True, exact: bool = True) -> list[str]:
     """Everything wrong with a frame, each as a message naming the tensor, the measured figure and
     what would fix it (empty: the frame is good). The one validation behind :func:`check_frame`,
     the layouts' checks, ``torchocc inspect`` and ``torchocc run``. ``orientation=False`` leaves
@@ -290,7 +299,7 @@ def frame_problems(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics:
             problems.append(f"{dn}: {int(holes.sum())} +inf pixel(s) inside surfaces ({_where(holes)}), every neighbour "
                             "a surface: +inf means background, so these are holes in the depth pass (a failed "
                             "sample or a division by zero?); write real depths there")
-    figures = frame_figures(depth, normal, intrinsics) if figures is None else figures
+    figures = frame_figures(depth, normal, intrinsics, exact=exact) if figures is None else figures
     if normal is not None:
         if figures.get("nonfinite_normals", 0):
             problems.append(f"{nn}: {figures['nonfinite_normals']} non-finite value(s) at surface pixels")
@@ -322,6 +331,6 @@ def check_frame(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics: to
                                         min_size_reason=min_size_reason)[0])
     if not validation_enabled():
         return
-    problems = frame_problems(depth, normal, intrinsics, names=names)
+    problems = frame_problems(depth, normal, intrinsics, names=names, exact=False)
     if problems:
         raise InputError("; ".join(problems) + f" ({checks_off_hint()})")

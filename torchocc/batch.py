@@ -28,7 +28,7 @@ from typing import Optional
 
 import torch
 
-from ._checks import frame_problems, validation, validation_enabled
+from ._checks import frame_problems, validation
 from .config import RunConfig
 from .gbuffer import GBuffer
 from .io import (
@@ -388,7 +388,6 @@ def run_batch(
             summary["done"] += 1
             tick()
 
-    checks = config.input is None or config.input.checks
     min_size = max(1, int(config.pipeline.resolution))
     size_reason = (f"`resolution: {config.pipeline.resolution}` computes at 1/{config.pipeline.resolution} of each side"
                    if min_size > 1 else "")
@@ -462,7 +461,8 @@ def run_batch(
                             if _restore(pipe, i, len(lanes), lanes[i].restore, device):
                                 reset[i] = False
                             lanes[i].restore = None
-                    with torch.no_grad(), validation(checks and validation_enabled()):
+                    # the reader threads checked every frame (or `checks: false` said not to)
+                    with torch.no_grad(), validation(False):
                         outputs = pipe(stacked, frame=frames, reset=reset)
                     if device.startswith("cuda"):
                         torch.cuda.synchronize()

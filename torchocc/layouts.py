@@ -46,21 +46,21 @@ __all__ = ["Layout", "LayoutError", "read_frame", "check_gbuffer", "guess_layout
            "CHECK_LIMITS"]
 
 # The checks' limits (docs/gbuffers.md, "What is checked"), with the facing and unit-length limits
-# of every frame (torchocc._checks.FRAME_LIMITS). Measured on every built-in scene in every layout,
-# plain and as production renderers write their passes (supersampled 2x2, 4x4 and 8x8 with box
-# and Gaussian filters, one jittered sample per pixel, bump-mapped normals, half storage:
-# tests/test_layouts.py::test_filtered_renders_pass_every_check): the median angle between the
-# normals and the normals of the depth <= 1.1 degrees (bump-mapped) and <= 5e-5 (plain); the
-# position pass through the best-fitting pinhole camera leaves a median residual <= 0.45 px (one
-# jittered sample per pixel; filtered passes 0.01-0.07 px), and that camera's focal length is
-# within 0.05% of the true one and its principal point within 0.01 px. A per-pixel residual of a
-# filtered or jittered pass is noise and not judged; what is judged is the camera it implies. The
-# wrong conventions of the tests land far outside: 2% facing, a 10-degree median angle, a 2%
-# field of view error as a 2% focal error, a half-pixel principal point shift.
+# of every frame (torchocc._checks.FRAME_LIMITS). Measured by scripts/check_calibration.py on every
+# procedural scene in every layout, written as production renderers write their passes
+# (supersampled 2x2, 4x4 and 8x8 with box and Gaussian filters, one jittered sample per pixel,
+# bump-mapped normals of 8 degrees, half storage; 1680 frames at 64x48): facing >= 96.2%, unit
+# deviation <= 0.0047, the median angle of the 7x7-averaged normals to the depth's <= 4.6 degrees
+# (0.0001 on plain renders), the position pass's fitted camera within 0.16% in focal length and
+# 0.017 px in principal point of the true one, its median residual through that camera <= 0.43 px
+# (one jittered sample; the residual through K, 0.44 px, is noise and not judged). The wrong
+# conventions on the same frames at their nearest to passing: facing 3.2%, unit deviation 0.18, a
+# normal angle of 12.4 degrees (ray distance read as z), a 2.7% focal error (a 2% wider field of
+# view), a 0.50 px principal point offset.
 CHECK_LIMITS = {
     "facing_fraction": FRAME_LIMITS["facing_fraction"],  # of the valid pixels with n . V > 0 (at least)
     "unit_deviation": FRAME_LIMITS["unit_deviation"],  # median | |n| - 1 | (at most)
-    "normal_angle_deg": 7.5,  # median angle between the 7x7-averaged normals and normals of the depth
+    "normal_angle_deg": 7.5,  # median angle between the 7x7-averaged normals and normals of the depth (1.6x both ways)
     "focal_error": 0.005,  # relative, between K and the pinhole camera the position pass implies
     "principal_offset_px": 0.25,  # between K's principal point and the one the position pass implies
     "fit_residual_px": 2.0,  # median distance of a position-pass point from its pixel through that camera

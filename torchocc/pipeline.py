@@ -23,7 +23,7 @@ from typing import Optional
 import torch
 import torch.nn as nn
 
-from ._checks import InputError, check_frame
+from ._checks import InputError, check_frame, validation
 from .camera import valid_depth
 from .gbuffer import GBuffer
 from .gtao import PRESETS, _filter_shift, gtao
@@ -188,8 +188,9 @@ class OcclusionPipeline(nn.Module):
                 back = downsample_back_depth(back, cfg.resolution, cfg.downsample)
         # a preset's `spatial_filter` runs as this pipeline's spatial stage (with its sigma and power)
         options = {**cfg.gtao, "spatial_filter": False}
-        result = gtao(depth, normal, k, frame=frame, bent_normals=want_bent, clamp=False, back_depth=back,
-                      return_slices=from_slices, **options)
+        with validation(False):  # checked above, at full resolution
+            result = gtao(depth, normal, k, frame=frame, bent_normals=want_bent, clamp=False, back_depth=back,
+                          return_slices=from_slices, **options)
         channels = [result.visibility] + ([result.bent_normal] if want_bent else [])
         if from_slices:
             # the lobe over the slices, where they are (at the estimator's resolution, with the
