@@ -48,7 +48,7 @@ def scene_code_hash() -> str:
 
 def _code_hash() -> str:
     """The hash of the scenes and the ray tracer (a cache key of ground truth)."""
-    return code_hash([_PKG / "scenes.py", _PKG / "camera.py", _PKG / "reference" / "raytrace.py",
+    return code_hash([_PKG / "scenes.py", _PKG / "camera.py", _PKG / "reference" / "raytrace.py", _PKG / "reference" / "ggx.py",
                       _PKG / "reference" / "sampling.py", *sorted((_PKG / "shaders").glob("*"))])
 
 

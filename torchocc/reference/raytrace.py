@@ -296,15 +296,17 @@ def raytraced_specular_occlusion(
 ):
     """Embree ground truth of the specular occlusion ``S = ∫ V f cos / ∫ f cos`` (docs/ground_truth.md).
 
-    Rays leave each pixel's primary-hit point along GGX visible-normal samples (Heitz 2018) for
-    the camera's view direction around the triangle's geometric normal, with weight
-    ``w = G2/G1`` (= ``f cos / pdf``, Fresnel 1): ``S = Σ V w / Σ w``. Roughness is the hit face's
+    Rays leave each pixel's primary-hit point along GGX visible-normal samples for the camera's
+    view direction around the triangle's geometric normal (the spherical-cap sampler of
+    :mod:`torchocc.reference.ggx`, not the estimators' code), with weight ``w = f cos / pdf``
+    (Fresnel 1; G2/G1 in closed form): ``S = Σ V w / Σ w``. Roughness is the hit face's
     (``geometry.face_roughness``) unless ``roughness`` overrides it for every face.
 
     Returns ``(B,1,H,W)`` (1 where the primary ray misses); with ``return_integrals`` also
     ``(mean(V w), mean(w))`` per pixel, the white-dome integral ``∫ V f cos`` and ``∫ f cos``.
     """
-    from ..ggx import alpha_from_roughness, reflected_samples
+    from .ggx import alpha as ggx_alpha
+    from .ggx import sample_reflection
 
     if spp < 1:
         raise InputError(f"spp: expected >= 1 rays per pixel, got {spp}")
@@ -328,16 +330,18 @@ def raytraced_specular_occlusion(
         v_local = torch.stack([(v_world * t1).sum(1), (v_world * t2).sum(1), (v_world * n).sum(1)], dim=1)
         v_local[:, 2] = v_local[:, 2].clamp_min(1e-4)
         v_local = v_local / v_local.norm(dim=1, keepdim=True)
-        alpha = alpha_from_roughness(torch.from_numpy(rough[start:stop]))
+        # GGX from torchocc.reference.ggx (written apart from the estimators' torchocc.ggx)
+        alpha = ggx_alpha(rough[start:stop])
         u1, u2 = sobol_uniforms(m, spp, seed + start, dims=2)
-        vs = v_local[:, None, :].expand(m, spp, 3)
-        l_local, weight = reflected_samples(vs, alpha[:, None], u1, u2)
+        vs = np.broadcast_to(v_local.numpy()[:, None, :], (m, spp, 3))
+        l_local, weight = sample_reflection(vs, alpha[:, None], u1.numpy(), u2.numpy())
+        l_local = torch.from_numpy(l_local)
         l_world = l_local[..., 0:1] * t1[:, None] + l_local[..., 1:2] * t2[:, None] + l_local[..., 2:3] * n[:, None]
         d = l_world.reshape(-1, 3).numpy()
         p = np.repeat(positions[start:stop], spp, axis=0)
         nn_ = np.repeat(normals[start:stop], spp, axis=0)
         blocked = tracer.occluded(_offset(tracer, p, nn_), d, np.full(len(d), tfar_value)).reshape(m, spp)
-        wt = weight.numpy()
+        wt = weight
         visible = (~blocked) & (wt > 0)
         sum_w = wt.sum(axis=1)
         sum_vw = (wt * visible).sum(axis=1)
