@@ -18,13 +18,22 @@ def test_intrinsics_from_fov_matches_spec():
         camera.intrinsics_from_fov(4.0, 10, 10)
 
 
-def test_intrinsics_from_pyrender_camera_object():
-    class Cam:
-        yfov = math.radians(50)
-        aspectRatio = 2.0
-
-    k = camera.intrinsics_from_pyrender(Cam(), 200, 100, dtype=torch.float64)
-    assert k[0, 0].item() == pytest.approx(k[1, 1].item())
+@pytest.mark.parametrize("aspect", [None, 2.0, 1.5])
+def test_intrinsics_from_pyrender_camera_object(aspect):
+    """K from a pyrender camera against pyrender's own projection matrix (fx = P00 W/2, fy = P11 H/2,
+    the principal point at the centre, pixel centres at integers), with an aspect ratio equal to
+    W/H, none (pyrender then takes W/H) and one that is not W/H (non-square pixels: fx != fy), so
+    that an ignored aspect ratio fails."""
+    pyrender = pytest.importorskip("pyrender")
+    cam = pyrender.PerspectiveCamera(yfov=math.radians(50), aspectRatio=aspect)
+    w, h = 200, 100
+    k = camera.intrinsics_from_pyrender(cam, w, h, dtype=torch.float64)
+    p = cam.get_projection_matrix(w, h)
+    assert k[0, 0].item() == pytest.approx(p[0, 0] * w / 2, rel=1e-12)
+    assert k[1, 1].item() == pytest.approx(p[1, 1] * h / 2, rel=1e-12)
+    assert (k[0, 2].item(), k[1, 2].item()) == (w / 2 - 0.5, h / 2 - 0.5)
+    if aspect == 1.5:
+        assert k[0, 0].item() == pytest.approx(k[1, 1].item() * (w / h) / 1.5, rel=1e-12)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

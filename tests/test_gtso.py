@@ -1,6 +1,7 @@
 import hashlib
 import math
 
+import numpy as np
 import pytest
 import torch
 from conftest import analytic_plane, needs_embree
@@ -57,10 +58,34 @@ def test_extremes_finite_and_in_range(method):
     assert torch.equal(torchocc.gtso(ao, refl, n, rough, zb, k, method=method)[..., 0], torch.ones(1, 1, 8))
 
 
-def test_order_on_a_partly_occluded_configuration():
-    ao, bent, n, r, z, k = _inputs(0.6, rough=0.5)
-    vals = {m: float(torchocc.gtso(ao, bent, n, r, z, k, method=m).mean()) for m in CONE_METHODS}
-    assert all(0 < v < 1 for v in vals.values())
+@pytest.mark.parametrize("rough,ao_value,tilt", [(0.5, 0.6, 30), (0.3, 0.6, 30), (0.8, 0.6, 30), (0.5, 0.3, 60)])
+def test_cone_methods_against_the_exact_cone_integral(rough, ao_value, tilt):
+    """Partly occluded: a visibility cone around the normal of cos(aperture) = sqrt(1 - AO) over a
+    tilted plane (every pixel its own view angle). The exact specular occlusion of that cone,
+    sum of f cos / p over the reflected GGX samples inside it over the sum over all, from the
+    independent torchocc.reference.ggx (50000 samples a pixel), against each method: the 4-D
+    cone/lobe table (a bake of this integral) within 0.009 (measured 0.0009-0.0058, 1.5x), and
+    closer to it than the normal-incidence table, the exact cone/cone intersection and AO-as-SO
+    (measured 0.020-0.071, 0.060-0.107, 0.022-0.286)."""
+    from torchocc.reference import ggx as ref
+
+    ao, bent, n, r, z, k = _inputs(ao_value, rough=rough, tilt=tilt)
+    h, w = z.shape[-2:]
+    n_dot_v = (n * camera.view_vectors(k, h, w)).sum(1).clamp(0, 1)[0]
+    rng = np.random.default_rng(0)
+    u1, u2 = rng.random(50000), rng.random(50000)
+    cos_cone = math.sqrt(1.0 - ao_value)
+    exact = torch.zeros(1, 1, h, w)
+    for i in range(h):
+        for j in range(w):
+            c = float(n_dot_v[i, j])
+            v = np.array([math.sqrt(max(1.0 - c * c, 0.0)), 0.0, c])
+            light, weight = ref.sample_reflection(np.broadcast_to(v, (len(u1), 3)), ref.alpha(rough), u1, u2)
+            exact[0, 0, i, j] = float((weight * (light[:, 2] >= cos_cone)).sum() / weight.sum())
+    err = {m: float((torchocc.gtso(ao, bent, n, r, z, k, method=m) - exact).abs().mean()) for m in CONE_METHODS}
+    assert err["cone_lobe"] <= 0.009, err
+    for other in ("cone_lobe_3d", "cone_cone_exact", "ao"):
+        assert err["cone_lobe"] < err[other], (other, err)
 
 
 def test_shipped_tables_checksum_and_fresh_bake():
@@ -170,12 +195,26 @@ def test_white_dome_equality_with_true_visibility(scene_cache):
 
 
 @needs_embree
-def test_pipeline_gtso_stage(scene_cache):
-    g, _ = scene_cache("spheres", 40, 30)
+def test_pipeline_gtso_stage_against_ray_traced_specular_occlusion(scene_cache):
+    """The default pipeline's specular occlusion (GTAO "high" and the cone/lobe table, per face
+    roughness) against the Embree specular occlusion of the same frame, radius infinite as the
+    config's: MAE within 1.5x of the measured 0.054, and below both no occlusion (0.114) and the AO
+    used as the specular occlusion (0.069). A G-buffer without roughness gets no GTSO stage."""
+    from torchocc.reference import comparison_mask, raytraced_specular_occlusion
+
+    g, geo = scene_cache("spheres", 40, 30)
     pipe = torchocc.OcclusionPipeline(torchocc.PipelineConfig(outputs=("visibility", "specular_occlusion")))
     out = pipe(g)
     assert pipe.stages == ["gtao", "spatial", "gtso"] and set(out) == {"visibility", "specular_occlusion"}
-    assert float(out["specular_occlusion"].min()) >= 0 and float(out["specular_occlusion"].max()) <= 1
+    truth = raytraced_specular_occlusion(geo, g, spp=256, seed=5)
+    mask = comparison_mask(geo, g)
+
+    def mae(x):
+        return float((x - truth)[mask].abs().mean())
+
+    error = mae(out["specular_occlusion"])
+    assert error <= 1.5 * 0.054, error
+    assert error < mae(torch.ones_like(truth)) and error < mae(out["visibility"])
     pipe(g.replace(roughness=None))
     assert pipe.stages == ["gtao", "spatial"]
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 import torch
-from conftest import needs_render
+from conftest import needs_embree, needs_render
 
 from torchocc import camera
 
@@ -60,26 +60,25 @@ def test_every_procedural_scene_renders(name, scene_cache):
     assert seen <= palette
 
 
-def test_scene_depth_matches_geometry_vertices():
-    # Project a vertex of the world geometry: where it is visible, the G-buffer depth agrees.
+@needs_embree
+@pytest.mark.parametrize("name", ["plane", "corner", "spheres", "pillars", "stairs", "box", "table", "slats"])
+def test_scene_depth_matches_ray_traced_geometry(name):
+    """pyrender's depth of every pixel centre against Embree's primary hit of the same triangles
+    through the same camera (an independent rasteriser and ray tracer): both see a surface at the
+    same pixels, and over every such pixel (at least 60% of the image, so the test cannot pass on
+    little) the relative depth difference is a median <= 1.5e-6 and a 99th percentile <= 3e-6
+    (measured at most 4.6e-7 and 1.3e-6, float32 interpolation): a uniform scale error of 1e-5 fails."""
     from torchocc import scenes
+    from torchocc.reference import primary_hits
 
-    g, geo = scenes.render("stairs", 96, 72)
-    view_from_world = torch.linalg.inv(g.world_from_view[0].double())
-    pts = torch.from_numpy(geo.vertices).double().T
-    view = view_from_world[:3, :3] @ pts + view_from_world[:3, 3:4]
-    from kornia.geometry.camera import project_points
-
-    ok = view[2] > 1e-6
-    uv = project_points(view.T, g.intrinsics[0].double()[None].expand(view.shape[1], 3, 3))
-    u, v = uv[:, 0], uv[:, 1]
-    near_centre = ok & ((u - u.round()).abs() < 0.02) & ((v - v.round()).abs() < 0.02)
-    near_centre &= (u >= 1) & (u <= 94) & (v >= 1) & (v <= 70)
-    idx = near_centre.nonzero()[:, 0]
-    d = g.depth[0, 0, v[idx].round().long(), u[idx].round().long()].double()
-    rel = (d - view[2, idx]).abs() / view[2, idx]
-    # a vertex is either the visible surface there (equal depth) or hidden behind it
-    assert bool(((rel < 1e-3) | (d < view[2, idx])).all())
+    g, geo = scenes.render(name, 96, 72, dtype=torch.float64)
+    hits = primary_hits(geo, g)
+    depth, traced, hit = g.depth[0, 0].numpy(), hits["depth"][0], hits["hit"][0]
+    assert ((depth > 0) == hit).mean() >= 0.999
+    both = hit & (depth > 0)
+    assert both.mean() >= 0.6, both.mean()
+    rel = np.abs(depth - traced)[both] / traced[both]
+    assert np.median(rel) <= 1.5e-6 and np.quantile(rel, 0.99) <= 3e-6, (np.median(rel), np.quantile(rel, 0.99))
 
 
 def test_camera_path_moves_smoothly():
