@@ -135,7 +135,7 @@ def report(names, out: Path, width: int, height: int, radius: float, rays: int, 
     for name in names:
         folder = out / name.replace(":", "_")
         path = folder / "render_0001.exr"
-        g = io.read_gbuffer(path, layout="blender")  # checks on
+        g = torchocc.read_gbuffer(path, layout="blender")  # checks on
         channels, _ = io.read_exr(path)
         cycles = torch.from_numpy(np.stack([channels[f"ViewLayer.Ambient Occlusion.{c}"] for c in "RGB"]).mean(0)
                                   .astype(np.float32))[None, None]

@@ -61,10 +61,10 @@ def render_cached(name: str, width: int, height: int, frame: int = 0):
     path = CACHE / _scene_code_hash() / f"{name.replace(':', '_')}_{width}x{height}_f{frame}.exr"
     gbuffer = None
     if HAS_EXR and path.is_file():
-        from torchocc import io
+        from torchocc import read_gbuffer
 
         try:
-            gbuffer = io.read_gbuffer(path)
+            gbuffer = read_gbuffer(path)
         except OSError:
             gbuffer = None
     if gbuffer is None:

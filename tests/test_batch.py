@@ -10,6 +10,8 @@ import pytest
 import torch
 from conftest import ROOT, needs_exr, needs_render
 
+import torchocc
+
 pytestmark = [needs_exr, needs_render]
 
 CONFIG = """
@@ -68,13 +70,13 @@ def test_run_survives_bad_frames_and_outputs_are_correct(inputs):
     config = load_config(cfg)
     pipe = OcclusionPipeline(config.pipeline)
     for f in (0, 1, 2):
-        g = io.read_gbuffer(tmp / "in" / "seqA" / f"frame_{f:04d}.exr")
+        g = torchocc.read_gbuffer(tmp / "in" / "seqA" / f"frame_{f:04d}.exr")
         expected = pipe(g, frame=f)
         got = io.read_layers(out / "seqA" / f"frame_{f:04d}.exr", ("visibility", "multibounce"))
         assert torch.allclose(got["visibility"], expected["visibility"], atol=1e-3)
         assert torch.allclose(got["multibounce"], expected["multibounce"], atol=2e-3)
     fresh = OcclusionPipeline(config.pipeline)
-    g4 = io.read_gbuffer(tmp / "in" / "seqA" / "frame_0004.exr")
+    g4 = torchocc.read_gbuffer(tmp / "in" / "seqA" / "frame_0004.exr")
     got = io.read_layers(out / "seqA" / "frame_0004.exr", ("visibility",))
     assert torch.allclose(got["visibility"], fresh(g4, frame=4)["visibility"], atol=1e-3)
     assert not list(out.rglob("*.tmp*"))
@@ -106,7 +108,7 @@ def test_paper_config_in_batch_equals_the_pipeline_frame_by_frame(tmp_path, scen
     for seq, (_, frames) in seqs.items():
         pipe = OcclusionPipeline(config.pipeline)
         for f in frames:
-            g = io.read_gbuffer(tmp_path / "in" / seq / f"frame_{f:04d}.exr")
+            g = torchocc.read_gbuffer(tmp_path / "in" / seq / f"frame_{f:04d}.exr")
             expected = pipe(g, frame=f)
             assert pipe.stages == ["downsample", "gtao", "spatial", "temporal", "upsample", "multibounce", "gtso"]
             got = io.read_layers(out / seq / f"frame_{f:04d}.exr", layers)
@@ -213,7 +215,7 @@ def test_run_bitmask_config_writes_the_specular_occlusion_of_the_pipeline(tmp_pa
     out = tmp_path / "out"
     res = _run(["run", str(ROOT / "configs" / "bitmask.yaml"), "--input", str(tmp_path / "in"), "--out", str(out)])
     assert res.returncode == 0, res.stdout + res.stderr
-    read = io.read_gbuffer(src)
+    read = torchocc.read_gbuffer(src)
     assert read.back_depth is not None and read.roughness is not None
     expected = OcclusionPipeline(load_config(ROOT / "configs" / "bitmask.yaml").pipeline)(read, frame=0)
     got = io.read_layers(out / "table" / "frame_0000.exr", ("specular_occlusion",))

@@ -4,17 +4,19 @@ import pytest
 import torch
 from conftest import HAS_EMBREE, needs_exr, needs_render
 
+import torchocc
+
 pytestmark = [needs_render, needs_exr]
 
 
 def test_render_scenes_writes_exr_and_previews(tmp_path):
-    from torchocc import cli, io
+    from torchocc import cli
 
     rc = cli.main(["render-scenes", "--out", str(tmp_path), "--size", "32x24", "--scenes", "plane", "box", "--frames", "2"])
     assert rc == 0
     for scene in ("plane", "box"):
         for f in (0, 1):
-            g = io.read_gbuffer(tmp_path / scene / f"frame_{f:04d}.exr")
+            g = torchocc.read_gbuffer(tmp_path / scene / f"frame_{f:04d}.exr")
             assert g.depth.shape == (1, 1, 24, 32) and g.has_pose
         assert (tmp_path / scene / "frame_0000_normal.png").stat().st_size > 0
 

@@ -221,7 +221,17 @@ def test_extremes_finite_in_unit_range_with_finite_gradients(case):
     elif case == "nan_normals":
         n = n.clone()
         n[:, :, 0, 0] = float("nan")
-    v = _finite_in_range_with_grads(z, n, k, **opts)
+    refused = {"perpendicular": "face the camera", "backfacing": "face the camera", "zero_normals": "zero at 100.0%",
+               "nan_normals": r"non-finite value\(s\) at surface pixels"}
+    if case in refused:
+        # the frame checks refuse such a frame by default (docs/gbuffers.md, "What is checked"); read
+        # as it is, the estimator's policy (flip, rebuild from depth) still keeps every value finite
+        with pytest.raises(InputError, match=refused[case]):
+            gtao(z, n, k, **opts)
+        with torchocc.validation(False):
+            v = _finite_in_range_with_grads(z, n, k, **opts)
+    else:
+        v = _finite_in_range_with_grads(z, n, k, **opts)
     if case in ("background", "radius0"):
         assert torch.equal(v, torch.ones_like(v))
 
@@ -308,7 +318,7 @@ def test_bad_inputs_name_the_tensor():
     z, n, k = _scene()
     bad = z.clone()
     bad[0, 0, 0, 0] = float("nan")
-    with pytest.raises(ValueError, match=r"depth: 1 NaN value\(s\)"):
+    with pytest.raises(ValueError, match=r"depth: 1 NaN \(first at row 0, column 0\) value\(s\)"):
         gtao(bad, n, k)
     with pytest.raises(InputError, match=r"normal: .*dim 1 must be 3"):
         gtao(z, n[:, :2], k)

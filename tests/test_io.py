@@ -7,6 +7,7 @@ import pytest
 import torch
 from conftest import needs_exr
 
+import torchocc
 from torchocc import GBuffer
 
 pytestmark = needs_exr
@@ -55,7 +56,7 @@ def test_gbuffer_round_trip(tmp_path, io):
     g = gbuf()
     out = {"visibility": torch.rand(1, 1, 5, 7), "bent_normal": torch.randn(1, 3, 5, 7)}
     io.write_gbuffer(tmp_path / "g.exr", g, outputs=out, frame=12, half_material=False)
-    r = io.read_gbuffer(tmp_path / "g.exr")
+    r = torchocc.read_gbuffer(tmp_path / "g.exr")
     for name in ("depth", "normal", "intrinsics", "albedo", "roughness", "world_from_view"):
         assert torch.equal(getattr(r, name), getattr(g, name).float()), name
     layers = io.read_layers(tmp_path / "g.exr", ("visibility", "bent_normal"))
@@ -72,21 +73,21 @@ def test_gbuffer_half_material_and_no_pose(tmp_path, io):
     io.write_gbuffer(tmp_path / "g.exr", g)
     chans, _ = io.read_exr(tmp_path / "g.exr")
     assert chans["albedo.R"].dtype == np.float16 and chans["Z"].dtype == np.float32
-    r = io.read_gbuffer(tmp_path / "g.exr")
+    r = torchocc.read_gbuffer(tmp_path / "g.exr")
     assert r.world_from_view is None
     assert torch.equal(r.albedo, g.albedo.half().float())
 
 
 def test_missing_file(tmp_path, io):
     with pytest.raises(io.EXRError, match=r"nope\.exr: no such file"):
-        io.read_gbuffer(tmp_path / "nope.exr")
+        torchocc.read_gbuffer(tmp_path / "nope.exr")
 
 
 def test_not_exr(tmp_path, io):
     p = tmp_path / "text.exr"
     p.write_text("hello, not an image")
     with pytest.raises(io.EXRError, match=r"text\.exr: not an OpenEXR file"):
-        io.read_gbuffer(p)
+        torchocc.read_gbuffer(p)
 
 
 @pytest.mark.parametrize("keep", [0.3, 0.6, 0.95])
@@ -95,7 +96,7 @@ def test_truncated(tmp_path, io, keep):
     data = (tmp_path / "g.exr").read_bytes()
     (tmp_path / "t.exr").write_bytes(data[: int(len(data) * keep)])
     with pytest.raises(io.EXRError, match=r"t\.exr: unreadable or truncated EXR"):
-        io.read_gbuffer(tmp_path / "t.exr")
+        torchocc.read_gbuffer(tmp_path / "t.exr")
 
 
 def test_missing_channel(tmp_path, io):
@@ -103,10 +104,11 @@ def test_missing_channel(tmp_path, io):
     io.write_exr(tmp_path / "m.exr", {"Z": g.depth[0], "N.x": g.normal[0, 0], "N.y": g.normal[0, 1]},
                  {"torchocc.intrinsics": g.intrinsics[0].double().numpy()})
     with pytest.raises(io.MissingChannelError, match=r"m\.exr: missing channel 'N\.z' of layer 'normal'"):
-        io.read_gbuffer(tmp_path / "m.exr")
+        torchocc.read_gbuffer(tmp_path / "m.exr")
     io.write_exr(tmp_path / "k.exr", {"Z": g.depth[0], "N.x": g.normal[0, 0], "N.y": g.normal[0, 1], "N.z": g.normal[0, 2]})
-    with pytest.raises(io.MissingChannelError, match=r"k\.exr: missing header attribute 'torchocc\.intrinsics'"):
-        io.read_gbuffer(tmp_path / "k.exr")
+    with pytest.raises(ValueError, match=r"k\.exr: no camera intrinsics in the files \(no 'torchocc\.intrinsics' header\); "
+                                         r"give `fov`"):
+        torchocc.read_gbuffer(tmp_path / "k.exr")
 
 
 def test_nan_depth_in_file_names_the_file(tmp_path, io):
@@ -115,7 +117,7 @@ def test_nan_depth_in_file_names_the_file(tmp_path, io):
     d[0, 0, 0, 0] = float("nan")
     io.write_exr(tmp_path / "n.exr", {"depth": d[0], "normal": g.normal[0]}, {"torchocc.intrinsics": g.intrinsics[0].double().numpy()})
     with pytest.raises(ValueError, match=r"n\.exr: GBuffer\.depth: 1 NaN"):
-        io.read_gbuffer(tmp_path / "n.exr")
+        torchocc.read_gbuffer(tmp_path / "n.exr")
 
 
 def test_atomic_write_leaves_no_partial_file(tmp_path, io, monkeypatch):

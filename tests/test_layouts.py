@@ -69,7 +69,7 @@ def test_every_layout_round_trips_a_built_in_scene(tmp_path, scene_cache, name):
         folder = tmp_path / label.replace(" ", "_").replace(",", "").replace("(", "").replace(")", "")
         folder.mkdir()
         path = write(folder)
-        g = io.read_gbuffer(path, layout=layout)
+        g = torchocc.read_gbuffer(path, layout=layout)
         # the NDC buffer is stored as float32 in [0,1]: its relative depth precision is ~1e-7 * far / near
         _assert_matches(g, native, depth_tol=2e-4 if "ndc" in label else 1e-5)
         raw = read_raw(path, Layout.of(layout))
@@ -82,7 +82,7 @@ def test_every_layout_round_trips_a_built_in_scene(tmp_path, scene_cache, name):
     # every pass file of a V-Ray frame names the frame
     vray = tmp_path / "vray"
     for f in sorted(vray.glob("*.exr")):
-        assert torch.equal(io.read_gbuffer(f, layout="vray").depth, io.read_gbuffer(vray / "shot_0007_Position.exr",
+        assert torch.equal(torchocc.read_gbuffer(f, layout="vray").depth, torchocc.read_gbuffer(vray / "shot_0007_Position.exr",
                                                                                   layout="vray").depth)
     assert guess_layout(vray / "shot_0007_normal.exr") == "vray"
     assert guess_layout(tmp_path / "blender" / "render_0001.exr") == "blender"
@@ -93,21 +93,21 @@ def test_a_16_bit_png_depth_with_its_scale(tmp_path, scene_cache):
     pytest.importorskip("PIL")
     native, z, n, k, pose = _native(scene_cache, "spheres")
     path = write_nerf(tmp_path, z, n, k, pose, png_scale=1e-3)
-    g = io.read_gbuffer(path, layout={"layout": "nerf", "normal_frame": "world"})
+    g = torchocc.read_gbuffer(path, layout={"layout": "nerf", "normal_frame": "world"})
     valid = native.depth > 0
     assert float((g.depth - native.depth).abs()[valid].max()) <= 0.5e-3 + 1e-6  # half a stored unit (1 mm)
     with pytest.raises(LayoutError, match="normal_frame"):
-        io.read_gbuffer(path, layout="nerf")  # normal images of an unstated frame
+        torchocc.read_gbuffer(path, layout="nerf")  # normal images of an unstated frame
 
 
 def _refused(path, layout, *patterns):
     with pytest.raises(LayoutError) as info:
-        io.read_gbuffer(path, layout=layout)
+        torchocc.read_gbuffer(path, layout=layout)
     message = str(info.value)
     assert str(path.parent) in message or str(path) in message, message
     for p in patterns:
         assert p in message, message
-    io.read_gbuffer(path, layout=layout, checks=False)  # the escape hatch reads it as it is
+    torchocc.read_gbuffer(path, layout=layout, checks=False)  # the escape hatch reads it as it is
     return message
 
 
@@ -147,26 +147,26 @@ def test_each_wrong_convention_is_caught_with_the_fix(tmp_path, scene_cache):
     cam["frames"]["1"] = np.eye(4).tolist()
     (folder / "camera.json").write_text(json.dumps(cam))
     with pytest.raises(LayoutError):
-        io.read_gbuffer(path, layout="blender")
+        torchocc.read_gbuffer(path, layout="blender")
 
 
 def test_missing_passes_and_cameras_are_named(tmp_path, scene_cache):
     native, z, n, k, pose = _native(scene_cache, "spheres")
     path = write_opengl(tmp_path, z, n)
     with pytest.raises(LayoutError, match="no camera intrinsics.*`fov`"):
-        io.read_gbuffer(path, layout="opengl")
+        torchocc.read_gbuffer(path, layout="opengl")
     with pytest.raises(LayoutError, match="needs `near` and `far`"):
-        io.read_gbuffer(path, layout={"layout": "opengl", "fov": 60.0, "depth_kind": "ndc"})
+        torchocc.read_gbuffer(path, layout={"layout": "opengl", "fov": 60.0, "depth_kind": "ndc"})
     with pytest.raises(LayoutError, match="no position pass"):
-        io.read_gbuffer(path, layout="vray")
+        torchocc.read_gbuffer(path, layout="vray")
     with pytest.raises(LayoutError, match=r"Depth\.Z"):
-        io.read_gbuffer(path, layout="blender")
+        torchocc.read_gbuffer(path, layout="blender")
     folder = tmp_path / "b"
     folder.mkdir()
     bpath = write_blender(folder, z, n, k, pose)
     (folder / "camera.json").unlink()
     with pytest.raises(LayoutError, match="no camera JSON"):
-        io.read_gbuffer(bpath, layout="blender")
+        torchocc.read_gbuffer(bpath, layout="blender")
     with pytest.raises(ValueError, match="normal_frame = 'gl'"):
         Layout(layout="opengl", normal_frame="gl")
 
@@ -268,7 +268,7 @@ def test_vray_passes_tiled_half_rgba(tmp_path, scene_cache):
     channels = {c: enc[i].astype(np.float16) for i, c in enumerate("RGB")}
     channels["A"] = np.ones_like(z, dtype=np.float16)
     io.write_exr(tmp_path / "shot_0007_normal.exr", channels, {"type": OpenEXR.tiledimage, "tiles": tiles})
-    g = io.read_gbuffer(path, layout="vray")
+    g = torchocc.read_gbuffer(path, layout="vray")
     valid = (native.depth > 0).expand_as(native.normal)
     assert torch.equal(g.depth, native.depth.to(g.depth.dtype)) or float((g.depth - native.depth).abs().max()) <= 1e-5
     assert float((g.normal - native.normal).abs()[valid].max()) <= 4.9e-4 * 1.5
@@ -306,7 +306,7 @@ def test_filtered_renders_pass_every_check(tmp_path, name):
         frame = scenes.render_filtered(name, 64, 48, factor, flt, bump_deg=bump, bump_period=period)
         for layout in ("torchocc", "vray", "blender", "opengl", "nerf"):
             path, options = write_layout(layout, tmp_path / f"{factor}{flt}{layout}", frame, half=half)
-            g = io.read_gbuffer(path, layout=options)  # raises if a check refuses it
+            g = torchocc.read_gbuffer(path, layout=options)  # raises if a check refuses it
             assert float((g.depth > 0).double().mean()) > 0.2
 
 
@@ -327,7 +327,7 @@ def test_filtered_wrong_conventions_fail_with_a_fix_that_passes(tmp_path):
     message = _refused(path, "vray", "implies another camera", "`fov: ")
     suggested = float(message.split("`fov: ")[1].split("`")[0])
     assert abs(suggested - hfov) < 0.05 and abs(suggested - hfov * 1.02) > 1.0, (suggested, hfov)
-    io.read_gbuffer(path, layout={"layout": "vray", "fov": suggested})  # the fix passes
+    torchocc.read_gbuffer(path, layout={"layout": "vray", "fov": suggested})  # the fix passes
     folder = tmp_path / "pp"
     folder.mkdir()
     path = write_vray(folder, z, n, k, position=frame["position"])
@@ -335,7 +335,7 @@ def test_filtered_wrong_conventions_fail_with_a_fix_that_passes(tmp_path):
     message = _refused(path, {"layout": "vray", "intrinsics": shifted}, "implies another camera", "`intrinsics: ")
     fixed = json.loads(message.split("`intrinsics: ")[1].split("`")[0])
     assert abs(fixed[0][2] - k[0, 2]) < 0.05 and abs(fixed[1][2] - k[1, 2]) < 0.05, fixed
-    io.read_gbuffer(path, layout={"layout": "vray", "intrinsics": fixed})
+    torchocc.read_gbuffer(path, layout={"layout": "vray", "intrinsics": fixed})
 
 
 def test_a_noise_level_residual_is_read(tmp_path):
@@ -364,7 +364,7 @@ def test_a_blender_5_multipart_frame_reads_with_its_checks(scene_cache, capsys):
     of the depth's (measured, limit 7.5)."""
     from torchocc.cli import main
 
-    g = io.read_gbuffer(BLENDER5 / "render_0001.exr", layout="blender")
+    g = torchocc.read_gbuffer(BLENDER5 / "render_0001.exr", layout="blender")
     native, *_ = _native(scene_cache, "box")
     valid = (g.depth > 0) & (native.depth > 0)
     assert float(valid.double().mean()) > 0.99
@@ -402,6 +402,6 @@ def test_multipart_tiled_half_files_merge_as_one_part(tmp_path, scene_cache):
     OpenEXR.File([depth, normal]).write(str(multi / "render_0001.exr"))
     parts = io.read_exr_parts(multi / "render_0001.exr")
     assert [p["name"] for p in parts] == ["ViewLayer.Depth", "ViewLayer.Normal"] and parts[1]["type"] == "tiledimage"
-    a = io.read_gbuffer(single, layout="blender")
-    b = io.read_gbuffer(multi / "render_0001.exr", layout="blender")
+    a = torchocc.read_gbuffer(single, layout="blender")
+    b = torchocc.read_gbuffer(multi / "render_0001.exr", layout="blender")
     assert torch.equal(a.depth, b.depth) and float((a.normal - b.normal).abs().max()) <= 4.9e-4 * 1.5

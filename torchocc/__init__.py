@@ -16,7 +16,7 @@ _LAZY = {
     "InputError": "._errors", "set_validation": "._checks", "validation": "._checks", "GBuffer": ".gbuffer",
     "GTAO": ".gtao", "GTAOResult": ".gtao", "gtao": ".gtao", "GTSO": ".gtso", "env_brdf": ".gtso", "gtso": ".gtso",
     "MultiBounce": ".multibounce", "multibounce": ".multibounce", "OcclusionPipeline": ".pipeline",
-    "PipelineConfig": ".pipeline", "TemporalAccumulator": ".temporal",
+    "PipelineConfig": ".pipeline", "TemporalAccumulator": ".temporal", "read_gbuffer": ".layouts",
 }
 _SUBMODULES = ("camera", "io", "scenes", "reference", "layouts", "metrics", "evaluation", "options", "config", "batch")
 
@@ -39,6 +39,7 @@ __all__ = [
     "PipelineConfig",
     "OcclusionPipeline",
     "TemporalAccumulator",
+    "read_gbuffer",
     "io",
     "scenes",
     "reference",

@@ -36,7 +36,7 @@ from .io import (
     EXRError,
     atomic_write_bytes,
     read_exr,
-    write_exr,
+    write_outputs,
     write_previews,
 )
 from .pipeline import OcclusionPipeline
@@ -85,18 +85,6 @@ def _safe_name(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "sequence"
 
 
-def _output_stem(source: str, layout) -> str:
-    """The output file name of a frame: a V-Ray frame's base name, a nerf frame's index."""
-    if "#" in source and source.rsplit("#", 1)[0].lower().endswith(".json"):
-        return f"frame_{int(source.rsplit('#', 1)[1]):04d}"
-    stem = Path(source).stem
-    if layout is not None and layout.layout == "vray":
-        from .layouts import _vray_base
-
-        return _vray_base(stem)
-    return stem
-
-
 def discover(inputs: list, out_dir: str | os.PathLike, *, scene_frames: int = 8, scene_size=(320, 240),
              layout=None) -> list:
     """Turn inputs (folders, globs, ``scene:NAME``) into sequences ordered by name and frame.
@@ -104,6 +92,8 @@ def discover(inputs: list, out_dir: str | os.PathLike, *, scene_frames: int = 8,
     ``layout`` (a :class:`torchocc.layouts.Layout`, from a config's ``input:`` block) says how the
     files are read and grouped into frames: a V-Ray frame is one source (its position pass), a
     nerf input is a folder holding ``transforms.json`` (or the file itself), one frame per entry."""
+    from .layouts import frame_stem
+
     out_dir = Path(out_dir)
     by_folder: dict[Path, list[Path]] = {}
     sequences: list[Sequence] = []
@@ -159,7 +149,7 @@ def discover(inputs: list, out_dir: str | os.PathLike, *, scene_frames: int = 8,
         rel = os.path.relpath(folder, common) if common else folder.name
         seq_name = _safe_name(folder.name if rel == "." else rel)
         # each source with its output stem (a V-Ray frame's base name, a nerf frame's index)
-        named = sorted(((str(f), _output_stem(str(f), layout)) for f in files),
+        named = sorted(((str(f), frame_stem(str(f), layout)) for f in files),
                        key=lambda sn: (_frame_number(sn[1], 0), sn[1], sn[0]))
         seq = Sequence(seq_name, [FrameItem(seq_name, _frame_number(stem, i), source, out_dir / seq_name / (stem + ".exr"),
                                             layout=layout) for i, (source, stem) in enumerate(named)])
@@ -203,9 +193,7 @@ def _write_outputs(item: FrameItem, gbuffer: GBuffer, outputs: dict, config: Run
         if name in outputs:
             value = outputs[name][0].detach().float().cpu()
             layers[name] = value.half() if config.half_outputs else value
-    header = {"torchocc.layout": 1, "torchocc.frame": int(item.frame), "torchocc.layers": ",".join(layers),
-              "torchocc.intrinsics": gbuffer.intrinsics[0].detach().cpu().double().numpy().copy()}
-    write_exr(item.output, layers, header)
+    write_outputs(item.output, layers, gbuffer.intrinsics[0], frame=item.frame)
     if config.previews:
         write_previews(str(item.output.with_suffix("")), gbuffer, {k: outputs[k][:1].float().cpu() for k in layers})
     if config.sheets:
@@ -298,6 +286,16 @@ def _resume_point(seq: Sequence, config: RunConfig, config_hash: str) -> tuple[i
         if state is not None:
             return position + 1, state
     return 0, None  # no checkpoint: replay the sequence from its start
+
+
+def _remove_stale_temporaries(seq: Sequence) -> None:
+    """The temporary files a killed run left (an atomic write that never reached its rename; SIGKILL
+    runs no cleanup): in the sequence's output folders and their checkpoint folders."""
+    folders = {item.output.parent for item in seq.frames}
+    for folder in folders | {f / STATE_DIR for f in folders}:
+        if folder.is_dir():
+            for stale in folder.glob(".*.tmp*"):
+                stale.unlink(missing_ok=True)
 
 
 def _restore(pipe: OcclusionPipeline, lane: int, lanes: int, state: dict, device) -> bool:
@@ -415,6 +413,7 @@ def run_batch(
                         break
                     lane.sequence, lane.position, lane.reset, lane.restore = queue.pop(0), 0, True, None
                     if resume:
+                        _remove_stale_temporaries(lane.sequence)
                         start_at, lane.restore = _resume_point(lane.sequence, config, config_hash)
                         lane.position = start_at
                         summary["skipped"] += start_at

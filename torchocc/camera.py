@@ -10,7 +10,8 @@ Convention:
     * Poses are ``world_from_view (B,4,4)``: camera-to-world, OpenCV frame.
     * At background pixels (z = 0 or z = inf) :func:`unproject` returns the zero vector, so no
       inf or NaN leaves this module; :func:`view_vectors` never depends on depth and is defined
-      everywhere; :func:`project` reports ``z <= eps`` points as invalid instead of dividing.
+      everywhere; :func:`reproject` reports points behind the other camera as invalid instead of
+      dividing by their depth.
 """
 
 from __future__ import annotations
@@ -23,7 +24,11 @@ from ._checks import InputError, check_shape, check_tensor, compute_dtype
 
 __all__ = [
     "intrinsics_from_fov",
+    "intrinsics_from_field_of_view",
+    "field_of_view",
     "intrinsics_from_pyrender",
+    "OPENGL_FROM_OPENCV",
+    "reproject",
     "batch_intrinsics",
     "scale_intrinsics",
     "pixel_rays",
@@ -38,6 +43,9 @@ __all__ = [
 
 # Flip between the OpenGL camera frame (x right, y up, -z forward) and OpenCV (x right, y down, z forward).
 _GL_CV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
+# The same flip for directions and points in view space (3x3, its own inverse): an OpenGL-frame
+# vector v is OPENGL_FROM_OPENCV @ v in the OpenCV frame and back.
+OPENGL_FROM_OPENCV = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
 
 
 def intrinsics_from_fov(
@@ -67,6 +75,28 @@ def intrinsics_from_fov(
         [[fx, 0.0, width / 2.0 - 0.5], [0.0, fy, height / 2.0 - 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64
     )
     return k.to(dtype=dtype, device=device)
+
+
+def intrinsics_from_field_of_view(fov_deg: float, width: int, height: int, axis: str = "y", *,
+                                  dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
+    """Square-pixel intrinsics ``(3,3)`` with the principal point at the centre and a field of view
+    of ``fov_deg`` degrees along ``axis`` ("x": the image width, "y": its height), as renderers and
+    datasets state a camera (V-Ray's ``cameraFov`` is horizontal, a NeRF ``camera_angle_x`` too)."""
+    if axis not in ("x", "y"):
+        raise InputError(f"axis = {axis!r}: expected 'x' or 'y'")
+    if not (0.0 < fov_deg < 180.0):
+        raise InputError(f"fov: expected a field of view in (0, 180) degrees, got {fov_deg}")
+    half = (width if axis == "x" else height) / 2.0
+    f = half / math.tan(math.radians(fov_deg) / 2.0)
+    return intrinsics_from_fov(2.0 * math.atan((height / 2.0) / f), width, height, dtype=dtype, device=device)
+
+
+def field_of_view(intrinsics, width: int, height: int, axis: str = "x") -> float:
+    """The field of view (degrees) of ``K`` (a 3x3 tensor or array) along ``axis``; NaN for a
+    focal length that is not positive."""
+    k = torch.as_tensor(intrinsics, dtype=torch.float64).reshape(-1, 3, 3)[0]
+    f, half = (float(k[0, 0]), width / 2.0) if axis == "x" else (float(k[1, 1]), height / 2.0)
+    return math.degrees(2.0 * math.atan(half / f)) if f > 0 else math.nan
 
 
 def intrinsics_from_pyrender(camera, width: int, height: int, **kwargs) -> torch.Tensor:
@@ -213,3 +243,34 @@ def _any(mask: torch.Tensor) -> bool:
     if _is_compiling():
         return True
     return bool(mask.any())
+
+
+def reproject(
+    depth: torch.Tensor,
+    intrinsics: torch.Tensor,
+    world_from_view: torch.Tensor,
+    prev_world_from_view: torch.Tensor,
+    prev_intrinsics: torch.Tensor,
+    prev_height: int,
+    prev_width: int,
+):
+    """Where each current pixel's surface point lands in the previous view.
+
+    Returns ``(u, v, z_prev, in_front)``, each ``(B,1,H,W)``: pixel coordinates in the previous
+    image, the point's depth in the previous view, and whether it is in front of that camera.
+    """
+    from kornia.geometry import project_points, transform_points
+
+    b, _, h, w = depth.shape
+    valid = valid_depth(depth)
+    z = torch.where(valid, depth, torch.ones_like(depth))
+    points = (pixel_rays(intrinsics, h, w) * z).permute(0, 2, 3, 1).reshape(b, h * w, 3)
+    prev_from_cur = torch.linalg.inv(prev_world_from_view) @ world_from_view
+    in_prev = transform_points(prev_from_cur, points)  # (B, HW, 3)
+    z_prev = in_prev[..., 2]
+    in_front = z_prev > 1e-6
+    safe = torch.where(in_front[..., None], in_prev, torch.ones_like(in_prev))
+    uv = project_points(safe, prev_intrinsics[:, None].expand(b, h * w, 3, 3))
+    u = uv[..., 0].reshape(b, 1, h, w)
+    v = uv[..., 1].reshape(b, 1, h, w)
+    return u, v, z_prev.reshape(b, 1, h, w), (in_front.reshape(b, 1, h, w) & valid)

@@ -20,7 +20,9 @@ Output layers use ``visibility`` (1 channel), ``bent_normal.x/y/z``, ``multiboun
 Every write goes to a temporary file in the destination folder and is renamed into place, so an
 interrupted write never leaves a partial file under the final name. Reading a missing,
 truncated or non-EXR file, or one that lacks a required channel, raises :class:`EXRError`
-naming the file (and the channel).
+naming the file (and the channel). This module is the codec and the format; reading a G-buffer
+(torchocc's or another renderer's, with its checks) is :func:`torchocc.layouts.read_gbuffer`
+(also ``torchocc.read_gbuffer``).
 """
 
 from __future__ import annotations
@@ -46,7 +48,8 @@ __all__ = [
     "read_exr",
     "read_exr_parts",
     "write_gbuffer",
-    "read_gbuffer",
+    "write_outputs",
+    "torchocc_header",
     "write_png",
     "linear_to_srgb",
     "read_layers",
@@ -299,62 +302,30 @@ def write_gbuffer(
         if name in channels:
             depth = channels[name]
             channels[name] = torch.where(torch.isfinite(depth), depth, torch.zeros_like(depth))
+    write_exr(path, channels, torchocc_header(gbuffer.intrinsics[0], gbuffer.world_from_view, frame))
+
+
+def torchocc_header(intrinsics, world_from_view=None, frame: int | None = None, layers=None) -> dict:
+    """The header attributes of a torchocc EXR, G-buffer or batch output alike: the layout version,
+    ``K`` (3x3 float64), the pose (4x4, optional), the frame number and the output layers written."""
     header: dict[str, object] = {
         "torchocc.layout": LAYOUT_VERSION,
-        "torchocc.intrinsics": gbuffer.intrinsics[0].detach().cpu().double().numpy().copy(),
+        "torchocc.intrinsics": torch.as_tensor(intrinsics).detach().cpu().double().reshape(3, 3).numpy().copy(),
     }
-    if gbuffer.world_from_view is not None:
-        header["torchocc.world_from_view"] = gbuffer.world_from_view[0].detach().cpu().double().numpy().copy()
+    if world_from_view is not None:
+        header["torchocc.world_from_view"] = torch.as_tensor(world_from_view).detach().cpu().double().reshape(-1, 4, 4)[0] \
+            .numpy().copy()
     if frame is not None:
         header["torchocc.frame"] = int(frame)
-    write_exr(path, channels, header)
+    if layers is not None:
+        header["torchocc.layers"] = ",".join(layers)
+    return header
 
 
-def read_gbuffer(
-    path: str | os.PathLike, *, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None,
-    layout=None, checks: bool | None = None, frame: int | None = None,
-) -> GBuffer:
-    """Read a G-buffer into a batch-1 :class:`GBuffer`.
-
-    Without ``layout``: a torchocc EXR written by :func:`write_gbuffer`, as it is. With ``layout``
-    (a name of ``torchocc.options.LAYOUTS``, a mapping of input options or a
-    :class:`torchocc.layouts.Layout`): the files of one frame in that renderer's convention,
-    converted and checked for consistency unless ``checks=False`` (docs/gbuffers.md); ``path``
-    names any pass file of the frame (nerf: a depth image, or the transforms.json with ``frame``).
-    """
-    if layout is not None:
-        from .layouts import read_frame
-
-        return read_frame(path, layout, frame=frame, dtype=dtype, device=device, checks=checks)
-    path = Path(path)
-    channels, header = read_exr(path)
-    depth = _layer(channels, "depth", path, True)
-    normal = _layer(channels, "normal", path, True)
-    albedo = _layer(channels, "albedo", path, False)
-    rough = _layer(channels, "roughness", path, False)
-    back = _layer(channels, "back_depth", path, False)
-    if "torchocc.intrinsics" not in header:
-        raise MissingChannelError(f"{path}: missing header attribute 'torchocc.intrinsics'")
-    k = np.asarray(header["torchocc.intrinsics"], dtype=np.float64)
-    if k.shape != (3, 3):
-        raise EXRError(f"{path}: header 'torchocc.intrinsics' must be 3x3, got shape {k.shape}")
-    pose = header.get("torchocc.world_from_view")
-
-    def t(a):
-        return None if a is None else torch.from_numpy(np.ascontiguousarray(a)).to(dtype=dtype, device=device)[None]
-
-    try:
-        return GBuffer(
-            depth=t(depth),
-            normal=t(normal),
-            intrinsics=t(k),
-            albedo=t(albedo),
-            roughness=t(rough),
-            world_from_view=None if pose is None else t(np.asarray(pose, dtype=np.float64)),
-            back_depth=t(back),
-        )
-    except ValueError as exc:
-        raise type(exc)(f"{path}: {exc}") from exc
+def write_outputs(path: str | os.PathLike, layers: Mapping[str, torch.Tensor], intrinsics, frame: int | None = None) -> None:
+    """Write a frame's output layers (``{name: (C,H,W)}``, names of :data:`LAYER_CHANNELS`) with the
+    torchocc header, which lists the layers (``torchocc.layers``: a resumed run checks them)."""
+    write_exr(path, dict(layers), torchocc_header(intrinsics, frame=frame, layers=list(layers)))
 
 
 def read_layers(path: str | os.PathLike, layers: tuple[str, ...], *, missing_ok: bool = False) -> dict[str, torch.Tensor]:

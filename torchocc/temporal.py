@@ -18,41 +18,10 @@ import torch
 import torch.nn as nn
 
 from ._checks import InputError
-from .camera import pixel_rays, valid_depth
+from .camera import reproject, valid_depth
 from .options import PIPELINE_OPTIONS
 
-__all__ = ["TemporalAccumulator", "reproject", "warp_previous"]
-
-
-def reproject(
-    depth: torch.Tensor,
-    intrinsics: torch.Tensor,
-    world_from_view: torch.Tensor,
-    prev_world_from_view: torch.Tensor,
-    prev_intrinsics: torch.Tensor,
-    prev_height: int,
-    prev_width: int,
-):
-    """Where each current pixel's surface point lands in the previous view.
-
-    Returns ``(u, v, z_prev, in_front)``, each ``(B,1,H,W)``: pixel coordinates in the previous
-    image, the point's depth in the previous view, and whether it is in front of that camera.
-    """
-    from kornia.geometry import project_points, transform_points
-
-    b, _, h, w = depth.shape
-    valid = valid_depth(depth)
-    z = torch.where(valid, depth, torch.ones_like(depth))
-    points = (pixel_rays(intrinsics, h, w) * z).permute(0, 2, 3, 1).reshape(b, h * w, 3)
-    prev_from_cur = torch.linalg.inv(prev_world_from_view) @ world_from_view
-    in_prev = transform_points(prev_from_cur, points)  # (B, HW, 3)
-    z_prev = in_prev[..., 2]
-    in_front = z_prev > 1e-6
-    safe = torch.where(in_front[..., None], in_prev, torch.ones_like(in_prev))
-    uv = project_points(safe, prev_intrinsics[:, None].expand(b, h * w, 3, 3))
-    u = uv[..., 0].reshape(b, 1, h, w)
-    v = uv[..., 1].reshape(b, 1, h, w)
-    return u, v, z_prev.reshape(b, 1, h, w), (in_front.reshape(b, 1, h, w) & valid)
+__all__ = ["TemporalAccumulator", "reproject", "warp_previous"]  # reproject: torchocc.camera's
 
 
 def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics, depth, intrinsics, world_from_view,
