@@ -338,6 +338,164 @@ def _bad_outputs(outputs: dict, idx: int) -> Optional[str]:
     return None
 
 
+class _Scheduler:
+    """One run: lanes that each play a sequence, a reader pool that loads and checks the next
+    step's frames while this one computes, one pipeline per frame signature, a writer pool, and
+    the summary. :func:`run_batch` drives it step by step."""
+
+    def __init__(self, config: RunConfig, sequences: list, device: str, batch: int, resume: bool, bar) -> None:
+        self.config, self.device, self.resume, self.bar = config, device, resume, bar
+        self.config_hash = config.hash()
+        self.summary = {"frames": sum(len(s.frames) for s in sequences), "done": 0, "skipped": 0, "failed": [],
+                        "seconds": 0.0, "compute_seconds": 0.0, "config_hash": self.config_hash, "device": device,
+                        "batch": batch}
+        self.queue = list(sequences)
+        self.lanes = [_Lane() for _ in range(max(1, batch))]
+        self.pipes: dict = {}
+        self.pending: list = []  # (item, future of its write)
+        self.checkpoints: dict = {}  # sequence -> [(position, checkpoint)] of its newest checkpoints
+        self.position_of = {id(item): i for seq in sequences for i, item in enumerate(seq.frames)}
+        self.min_size = max(1, int(config.pipeline.resolution))
+        self.loader = cf.ThreadPoolExecutor(max_workers=2, thread_name_prefix="torchocc-read")
+        self.writer = cf.ThreadPoolExecutor(max_workers=2, thread_name_prefix="torchocc-write")
+
+    # -------------------------------------------------------------------- bookkeeping
+    def tick(self, n: int = 1) -> None:
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def fail(self, item: FrameItem, reason: str) -> None:
+        self.summary["failed"].append({"sequence": item.sequence, "frame": item.frame, "source": item.source,
+                                       "reason": reason})
+        self.tick()
+
+    def finish(self, item: FrameItem, fut) -> None:
+        exc = fut.exception()  # waits for the write
+        if exc is not None:
+            self.fail(item, f"write failed: {type(exc).__name__}: {exc}")
+        else:
+            self.summary["done"] += 1
+            self.tick()
+
+    # -------------------------------------------------------------------- reading
+    def load(self, item: FrameItem):
+        """The frame and None, or None and why it cannot be computed (any error: a bad frame never stops a run)."""
+        try:
+            g = item.load()  # the layout's reader runs the frame checks unless `input: {checks: false}`
+            if min(g.height, g.width) < self.min_size:  # the size, always
+                reason = f"`resolution: {self.config.pipeline.resolution}` computes at 1/{self.min_size} of each side"
+                problem = frame_problems(g.depth, None, g.intrinsics, min_size=self.min_size, min_size_reason=reason)
+                return None, f"InputError: {item.source}: " + "; ".join(problem)
+            return g, None
+        except Exception as exc:  # noqa: BLE001
+            return None, f"{type(exc).__name__}: {exc}"
+
+    def plan(self) -> list:
+        """Advance each lane to its next frame (a lane that ends its sequence takes the next one from
+        the queue, resumed where its outputs stop); return ``[(lane, item, future of its load)]``."""
+        work = []
+        for i, lane in enumerate(self.lanes):
+            while True:
+                item = lane.next_item()
+                if item is not None:
+                    work.append((i, item, self.loader.submit(self.load, item)))
+                    break
+                if not self.queue:
+                    lane.sequence = None
+                    break
+                lane.sequence, lane.position, lane.reset, lane.restore = self.queue.pop(0), 0, True, None
+                if self.resume:
+                    _remove_stale_temporaries(lane.sequence)
+                    start_at, lane.restore = _resume_point(lane.sequence, self.config, self.config_hash)
+                    lane.position = start_at
+                    self.summary["skipped"] += start_at
+                    self.tick(start_at)
+        return work
+
+    # -------------------------------------------------------------------- computing
+    def compute(self, members: list) -> None:
+        """Run the frames of one signature as one batch: one pipeline per signature holds one history
+        slot per lane; lanes without such a frame this step get a placeholder (reset, output dropped)."""
+        sig = _signature(members[0][2])
+        pipe = self.pipes.get(sig)
+        if pipe is None:
+            pipe = self.pipes[sig] = OcclusionPipeline(self.config.pipeline).to(self.device)
+        lanes, device = self.lanes, self.device
+        by_lane = {idx: (item, g) for idx, item, g in members}
+        frames = [by_lane[i][1] if i in by_lane else members[0][2] for i in range(len(lanes))]
+        reset = torch.tensor([lanes[i].reset if i in by_lane else True for i in range(len(lanes))], device=device)
+        numbers = torch.tensor([by_lane[i][0].frame if i in by_lane else 0 for i in range(len(lanes))], device=device)
+        t0 = time.perf_counter()
+        try:
+            stacked = GBuffer.stack(frames).to(device)
+            for i in by_lane:
+                if lanes[i].restore is not None:
+                    if _restore(pipe, i, len(lanes), lanes[i].restore, device):
+                        reset[i] = False
+                    lanes[i].restore = None
+            # the reader threads checked every frame (or `checks: false` said not to)
+            with torch.no_grad(), validation(False):
+                outputs = pipe(stacked, frame=numbers, reset=reset)
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+        except Exception as exc:  # noqa: BLE001  (the frames fail, the run goes on)
+            for i, (item, _) in by_lane.items():
+                self.fail(item, f"compute failed: {type(exc).__name__}: {exc}")
+                lanes[i].reset = True
+            return
+        finally:
+            self.summary["compute_seconds"] += time.perf_counter() - t0
+        for idx, (item, gbuffer) in by_lane.items():
+            self.emit(pipe, idx, item, gbuffer, outputs)
+
+    def emit(self, pipe: OcclusionPipeline, idx: int, item: FrameItem, gbuffer: GBuffer, outputs: dict) -> None:
+        """Queue a lane's outputs (and its checkpoint) for writing, or fail it for a non-finite output."""
+        bad = _bad_outputs(outputs, idx)
+        if bad is not None:
+            self.fail(item, f"{item.source}: {bad}")
+            self.lanes[idx].reset = True
+            return
+        self.lanes[idx].reset = False
+        per = {k: v[idx: idx + 1] for k, v in outputs.items()}
+        state = stale = None
+        if self.config.pipeline.temporal:
+            state = _lane_state(pipe, idx, item, self.config_hash)
+            written = self.checkpoints.setdefault(item.sequence, [])
+            written.append((self.position_of[id(item)], state_path(item)))
+            if len(written) > 2:  # keep the last two, and every KEEP_EVERY-th for a resume further back
+                old_position, old_path = written.pop(0)
+                stale = None if old_position % KEEP_EVERY == 0 else old_path
+        self.pending.append((item, self.writer.submit(_write_frame, item, gbuffer, per, self.config, state, stale)))
+
+    def step(self, work: list) -> list:
+        """Compute one step's frames (prefetching the next step's); return the next step's work."""
+        loaded = [(idx, item, *fut.result()) for idx, item, fut in work]
+        upcoming = self.plan()
+        groups: dict = {}  # lanes of one batch must agree in size and fields; others run on their own
+        for idx, item, gbuffer, error in loaded:
+            if error is not None:
+                self.fail(item, error)
+                self.lanes[idx].reset = True
+            else:
+                groups.setdefault(_signature(gbuffer), []).append((idx, item, gbuffer))
+        for members in groups.values():
+            self.compute(members)
+        self.collect(wait=False)
+        return upcoming
+
+    def collect(self, wait: bool) -> None:
+        """Record the writes that ended (all of them, waiting, with ``wait``)."""
+        finished = [wait or fut.done() for _, fut in self.pending]  # one snapshot: a write may end meanwhile
+        for (item, fut), ended in zip(self.pending, finished):
+            if ended:
+                self.finish(item, fut)
+        self.pending = [w for w, ended in zip(self.pending, finished) if not ended]
+
+    def close(self) -> None:
+        self.loader.shutdown(wait=True, cancel_futures=True)
+        self.writer.shutdown(wait=True)
+
+
 def run_batch(
     config: RunConfig,
     sequences: list,
@@ -348,170 +506,33 @@ def run_batch(
     progress: Optional[bool] = None,
 ) -> dict:
     """Process sequences; return the summary dict (also the caller's to write)."""
-    total = sum(len(s.frames) for s in sequences)
-    config_hash = config.hash()
-    summary = {"frames": total, "done": 0, "skipped": 0, "failed": [], "seconds": 0.0, "compute_seconds": 0.0,
-               "config_hash": config_hash, "device": device, "batch": batch}
-    last_state: dict = {}  # sequence -> [(position, checkpoint)] of its newest checkpoints
-    position_of = {id(item): i for seq in sequences for i, item in enumerate(seq.frames)}
     bar = None
     if progress or (progress is None and sys.stderr.isatty()):
         try:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=total, unit="frame", desc="torchocc run")
+            bar = tqdm(total=sum(len(s.frames) for s in sequences), unit="frame", desc="torchocc run")
         except ImportError:
             bar = None
     start = time.perf_counter()
-    queue = list(sequences)
-    lanes = [_Lane() for _ in range(max(1, batch))]
-    pipes: dict = {}
-    loader = cf.ThreadPoolExecutor(max_workers=2, thread_name_prefix="torchocc-read")
-    writer = cf.ThreadPoolExecutor(max_workers=2, thread_name_prefix="torchocc-write")
-    pending_writes: list = []
-
-    def tick(n=1):
-        if bar is not None:
-            bar.update(n)
-
-    def fail(item: FrameItem, reason: str):
-        summary["failed"].append({"sequence": item.sequence, "frame": item.frame, "source": item.source, "reason": reason})
-        tick()
-
-    def finish(item: FrameItem, fut) -> None:
-        exc = fut.exception()  # waits for the write
-        if exc is not None:
-            fail(item, f"write failed: {type(exc).__name__}: {exc}")
-        else:
-            summary["done"] += 1
-            tick()
-
-    min_size = max(1, int(config.pipeline.resolution))
-    size_reason = (f"`resolution: {config.pipeline.resolution}` computes at 1/{config.pipeline.resolution} of each side"
-                   if min_size > 1 else "")
-
-    def load(item: FrameItem):
-        """The frame and None, or None and why it cannot be computed (any error: a bad frame never stops a run)."""
-        try:
-            g = item.load()  # the layout's reader runs the frame checks unless `input: {checks: false}`
-            if min(g.height, g.width) < min_size:  # the size, always
-                problem = frame_problems(g.depth, None, g.intrinsics, min_size=min_size, min_size_reason=size_reason)
-                return None, f"InputError: {item.source}: " + "; ".join(problem)
-            return g, None
-        except Exception as exc:  # noqa: BLE001
-            return None, f"{type(exc).__name__}: {exc}"
-
-    def plan_step():
-        """Advance each lane; return [(lane_index, item)] to compute this step."""
-        work = []
-        for i, lane in enumerate(lanes):
-            while True:
-                item = lane.next_item()
-                if item is None:
-                    if not queue:
-                        lane.sequence = None
-                        break
-                    lane.sequence, lane.position, lane.reset, lane.restore = queue.pop(0), 0, True, None
-                    if resume:
-                        _remove_stale_temporaries(lane.sequence)
-                        start_at, lane.restore = _resume_point(lane.sequence, config, config_hash)
-                        lane.position = start_at
-                        summary["skipped"] += start_at
-                        tick(start_at)
-                    continue
-                work.append((i, item))
-                break
-        return work
-
+    run = _Scheduler(config, sequences, device, batch, resume, bar)
     try:
-        work = plan_step()
-        future = {idx: loader.submit(load, item) for idx, item in work}
+        work = run.plan()
         while work:
-            loaded = [(idx, item, *future[idx].result()) for idx, item in work]
-            next_work = plan_step()  # prefetch the next step while this one computes
-            next_future = {idx: loader.submit(load, item) for idx, item in next_work}
-            good = []
-            for idx, item, gbuffer, error in loaded:
-                if error is not None:
-                    fail(item, error)
-                    lanes[idx].reset = True
-                else:
-                    good.append((idx, item, gbuffer))
-            # lanes of one batch must agree in size and fields; others run on their own
-            groups: dict = {}
-            for idx, item, gbuffer in good:
-                groups.setdefault(_signature(gbuffer), []).append((idx, item, gbuffer))
-            for sig, members in groups.items():
-                # One pipeline per signature holds one history slot per lane; lanes without a
-                # frame of this signature this step get a placeholder (reset, output dropped).
-                pipe = pipes.get(sig)
-                if pipe is None:
-                    pipe = pipes[sig] = OcclusionPipeline(config.pipeline).to(device)
-                by_lane = {idx: (item, g) for idx, item, g in members}
-                filler = members[0][2]
-                batch_g = [by_lane[i][1] if i in by_lane else filler for i in range(len(lanes))]
-                reset = torch.tensor([lanes[i].reset if i in by_lane else True for i in range(len(lanes))], device=device)
-                frames = torch.tensor([by_lane[i][0].frame if i in by_lane else 0 for i in range(len(lanes))], device=device)
-                t0 = time.perf_counter()
-                try:
-                    stacked = GBuffer.stack(batch_g).to(device)
-                    for i in by_lane:
-                        if lanes[i].restore is not None:
-                            if _restore(pipe, i, len(lanes), lanes[i].restore, device):
-                                reset[i] = False
-                            lanes[i].restore = None
-                    # the reader threads checked every frame (or `checks: false` said not to)
-                    with torch.no_grad(), validation(False):
-                        outputs = pipe(stacked, frame=frames, reset=reset)
-                    if device.startswith("cuda"):
-                        torch.cuda.synchronize()
-                except Exception as exc:  # noqa: BLE001  (the frames fail, the run goes on)
-                    for i, (item, _) in by_lane.items():
-                        fail(item, f"compute failed: {type(exc).__name__}: {exc}")
-                        lanes[i].reset = True
-                    continue
-                finally:
-                    summary["compute_seconds"] += time.perf_counter() - t0
-                for idx, (item, gbuffer) in by_lane.items():
-                    bad = _bad_outputs(outputs, idx)
-                    if bad is not None:
-                        fail(item, f"{item.source}: {bad}")
-                        lanes[idx].reset = True
-                        continue
-                    lanes[idx].reset = False
-                    per = {k: v[idx : idx + 1] for k, v in outputs.items()}
-                    state = stale = None
-                    if config.pipeline.temporal:
-                        state = _lane_state(pipe, idx, item, config_hash)
-                        written = last_state.setdefault(item.sequence, [])
-                        written.append((position_of[id(item)], state_path(item)))
-                        if len(written) > 2:  # keep the last two, and every KEEP_EVERY-th for a resume further back
-                            old_position, old_path = written.pop(0)
-                            stale = None if old_position % KEEP_EVERY == 0 else old_path
-                    pending_writes.append((item, writer.submit(_write_frame, item, gbuffer, per, config, state, stale)))
-            # collect finished writes
-            finished = [w[1].done() for w in pending_writes]  # one snapshot: a write may end meanwhile
-            for (item, fut), ended in zip(pending_writes, finished):
-                if ended:
-                    finish(item, fut)
-            pending_writes = [w for w, ended in zip(pending_writes, finished) if not ended]
-            work, future = next_work, next_future
-        for item, fut in pending_writes:
-            finish(item, fut)
-        pending_writes = []
+            work = run.step(work)
+        run.collect(wait=True)
     except KeyboardInterrupt:
-        summary["interrupted"] = True
-        for _, fut in pending_writes:
+        run.summary["interrupted"] = True
+        for _, fut in run.pending:
             fut.cancel()
         raise
     finally:
-        loader.shutdown(wait=True, cancel_futures=True)
-        writer.shutdown(wait=True)
+        run.close()
         if bar is not None:
             bar.close()
-        summary["seconds"] = time.perf_counter() - start
-        summary["seconds_per_frame"] = summary["compute_seconds"] / max(summary["done"], 1)
-    return summary
+        run.summary["seconds"] = time.perf_counter() - start
+        run.summary["seconds_per_frame"] = run.summary["compute_seconds"] / max(run.summary["done"], 1)
+    return run.summary
 
 
 def write_summary(path: Path, summary: dict) -> None:

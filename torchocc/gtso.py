@@ -378,6 +378,50 @@ def _slices_so(slices: dict, n: torch.Tensor, view: torch.Tensor, rough: torch.T
 
 
 # ---------------------------------------------------------------------------------- runtime
+def _from_cone(method: str, visibility, bent_normal, n, view, rough, depth, cone_aperture: str, normalize: bool,
+               work) -> torch.Tensor:
+    """The specular occlusion of the visibility cone (axis the bent normal, ``cos α_v = sqrt(1 - AO)``)
+    by ``method``, before clamping (docs/gtso.md)."""
+    ao = torch.nan_to_num(visibility.to(work), nan=1.0).clamp(0.0, 1.0)
+    n_dot_v = (n * view).sum(1, keepdim=True).clamp(0.0, 1.0)
+    refl = 2.0 * n_dot_v * n - view
+    refl = refl / refl.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    bent = torch.nan_to_num(bent_normal.to(work))
+    blen = bent.norm(dim=1, keepdim=True)
+    bent = torch.where(blen > 1e-6, bent / blen.clamp_min(1e-12), n)  # degenerate bent normal: the normal
+    cos_beta = (bent * refl).sum(1, keepdim=True).clamp(-1.0, 1.0)
+    cos_av = torch.sqrt((1.0 - ao).clamp_min(0.0))
+    alpha = alpha_from_roughness(rough)
+    if method == "ao":
+        so = ao
+    elif method == "lagarde":
+        # Lagarde & de Rousiers 2014 (Moving Frostbite to PBR §4.10.2), roughness argument α
+        so = (torch.pow((n_dot_v + ao).clamp_min(0.0), torch.exp2(-16.0 * alpha - 1.0)) - 1.0 + ao)
+    elif method in ("cone_cone", "cone_cone_exact"):
+        cos_s = reflection_cone_cos(alpha, cone_aperture).clamp(0.0, 1.0 - 1e-6)
+        cap_fn = cap_intersection if method == "cone_cone_exact" else cap_intersection_oat_sander
+        cap = cap_fn(cos_av, cos_s, cos_beta)
+        if normalize:
+            so = cap / cap_fn(torch.zeros_like(cos_av), cos_s, n_dot_v).clamp_min(1e-12)
+        else:
+            so = cap / (2.0 * math.pi * (1.0 - cos_s))
+    elif method == "cone_lobe_3d":
+        lobe = load_tables(depth.device, work).cone_lobe_3d
+        so = _lookup3(lobe, cos_av, torch.acos(cos_beta) / math.pi, rough)
+        if normalize:
+            # cos(angle(N, R)) = n·R = n·v for a mirror reflection
+            so = so / _lookup3(lobe, torch.zeros_like(cos_av), torch.acos(n_dot_v) / math.pi, rough).clamp_min(1e-6)
+    else:
+        lobe = load_tables(depth.device, work).cone_lobe
+        theta_v = torch.acos(n_dot_v) / (0.5 * math.pi)
+        so = _lookup4(lobe, [rough, theta_v, torch.acos(cos_beta) / math.pi, cos_av])
+        if normalize:
+            # the open hemisphere: the cone of 90 degrees around N, at β = angle(N, R) = θ_v, in the
+            # plane of incidence like every cone of the table
+            so = so / _lookup4(lobe, [rough, theta_v, torch.acos(n_dot_v) / math.pi, torch.zeros_like(cos_av)]).clamp_min(1e-6)
+    return so
+
+
 def gtso(
     visibility: torch.Tensor,
     bent_normal: torch.Tensor,
@@ -438,43 +482,7 @@ def gtso(
     if from_slices:
         so = _gtso_from_slices(slices, n, view, rough, depth, int(lobe_samples))
         return so.to(out_dtype)
-    ao = torch.nan_to_num(visibility.to(work), nan=1.0).clamp(0.0, 1.0)
-    n_dot_v = (n * view).sum(1, keepdim=True).clamp(0.0, 1.0)
-    refl = 2.0 * n_dot_v * n - view
-    refl = refl / refl.norm(dim=1, keepdim=True).clamp_min(1e-12)
-    bent = torch.nan_to_num(bent_normal.to(work))
-    blen = bent.norm(dim=1, keepdim=True)
-    bent = torch.where(blen > 1e-6, bent / blen.clamp_min(1e-12), n)  # degenerate bent normal: the normal
-    cos_beta = (bent * refl).sum(1, keepdim=True).clamp(-1.0, 1.0)
-    cos_av = torch.sqrt((1.0 - ao).clamp_min(0.0))
-    alpha = alpha_from_roughness(rough)
-    if method == "ao":
-        so = ao
-    elif method == "lagarde":
-        # Lagarde & de Rousiers 2014 (Moving Frostbite to PBR §4.10.2), roughness argument α
-        so = (torch.pow((n_dot_v + ao).clamp_min(0.0), torch.exp2(-16.0 * alpha - 1.0)) - 1.0 + ao)
-    elif method in ("cone_cone", "cone_cone_exact"):
-        cos_s = reflection_cone_cos(alpha, cone_aperture).clamp(0.0, 1.0 - 1e-6)
-        cap_fn = cap_intersection if method == "cone_cone_exact" else cap_intersection_oat_sander
-        cap = cap_fn(cos_av, cos_s, cos_beta)
-        if normalize:
-            so = cap / cap_fn(torch.zeros_like(cos_av), cos_s, n_dot_v).clamp_min(1e-12)
-        else:
-            so = cap / (2.0 * math.pi * (1.0 - cos_s))
-    elif method == "cone_lobe_3d":
-        lobe = load_tables(depth.device, work).cone_lobe_3d
-        so = _lookup3(lobe, cos_av, torch.acos(cos_beta) / math.pi, rough)
-        if normalize:
-            # cos(angle(N, R)) = n·R = n·v for a mirror reflection
-            so = so / _lookup3(lobe, torch.zeros_like(cos_av), torch.acos(n_dot_v) / math.pi, rough).clamp_min(1e-6)
-    else:
-        lobe = load_tables(depth.device, work).cone_lobe
-        theta_v = torch.acos(n_dot_v) / (0.5 * math.pi)
-        so = _lookup4(lobe, [rough, theta_v, torch.acos(cos_beta) / math.pi, cos_av])
-        if normalize:
-            # the open hemisphere: the cone of 90 degrees around N, at β = angle(N, R) = θ_v, in the
-            # plane of incidence like every cone of the table
-            so = so / _lookup4(lobe, [rough, theta_v, torch.acos(n_dot_v) / math.pi, torch.zeros_like(cos_av)]).clamp_min(1e-6)
+    so = _from_cone(method, visibility, bent_normal, n, view, rough, depth, cone_aperture, normalize, work)
     so = torch.nan_to_num(so, nan=1.0).clamp(0.0, 1.0)
     so = torch.where(valid_depth(depth), so, torch.ones_like(so))
     return so.to(out_dtype)

@@ -213,109 +213,138 @@ def check_gbuffer(raw: _Raw, layout: Layout, g: Optional[GBuffer] = None) -> dic
     :class:`LayoutError` naming the file, the figure and the likely fix where one fails. The frame
     checks every input gets (torchocc._checks.frame_problems: intrinsics, NaN / negative depth,
     holes, empty or non-finite normals) come first, on the depth as the files give it."""
-    k_source = "the input options" if layout.intrinsics is not None or layout.fov is not None else raw.k_source
+    return _Checker(raw, layout, g).run()
 
-    def assemble(**o):
-        return convert(raw, layout, dtype=torch.float64, **o)
 
-    g = assemble() if g is None else g
-    kind = layout.depth_kind or raw.depth_kind
-    with np.errstate(invalid="ignore"):
-        z_files = torch.from_numpy(_view_z(raw, layout, g.intrinsics[0].double().numpy()))[None, None]
-    # the frame checks on the depth as stored (background: 0, +inf, or beyond max_depth / 65504)
-    finite = torch.isfinite(z_files)  # +inf stays: an isolated one is a hole, not background
-    stored_background = finite & ((z_files >= layout.max_depth) | ((z_files.abs() >= 65504.0) if raw.half_depth else False))
-    z_files = torch.where(stored_background, torch.zeros_like(z_files), z_files)
-    problems = frame_problems(z_files, g.normal if raw.normal is not None else None, g.intrinsics, orientation=False)
-    if problems:
-        raise LayoutError(f"{raw.source}: " + "; ".join(problems)
-                          + f" ({checks_off_hint(python='read_gbuffer(..., checks=False) reads it as it is')})")
-    figures = {}
-    if kind == "position":
-        figures.update(_position_figures(raw, g, layout.position_frame or raw.position_frame))
-    if raw.normal is not None:
-        figures.update(_normal_figures(g))
-        angle = _angle_deg(g)
-        if angle is not None:
-            figures["normal_angle_deg"] = angle
+class _Checker:
+    """The checks of one frame: its figures, the problems they show and the fixes that pass."""
 
-    def passes(gb, keys=("facing_fraction", "unit_deviation", "normal_angle_deg")) -> bool:
+    def __init__(self, raw: _Raw, layout: Layout, g: Optional[GBuffer]) -> None:
+        self.raw, self.layout = raw, layout
+        self.k_source = "the input options" if layout.intrinsics is not None or layout.fov is not None else raw.k_source
+        self.g = self.assemble() if g is None else g
+        self.kind = layout.depth_kind or raw.depth_kind
+        self.frame = layout.normal_frame or raw.normal_frame
+        self.encoding = layout.normal_encoding or raw.normal_encoding
+        self.position_frame = layout.position_frame or raw.position_frame
+        self.frames = [f for f in ("view_opencv", "view_opengl", "world") if f != self.frame]
+        self.encodings = [e for e in ("signed", "unit") if e != self.encoding]
+        self.normal_fixes = [{"normal_frame": f} for f in self.frames] + [{"normal_encoding": e} for e in self.encodings] \
+            + [{"normal_frame": f, "normal_encoding": e} for f in self.frames for e in self.encodings]
+
+    def assemble(self, **overrides) -> GBuffer:
+        return convert(self.raw, self.layout, dtype=torch.float64, **overrides)
+
+    def run(self) -> dict:
+        self.frame_checks()
+        figures = self.figures()
+        problems = [p for p in (self.position_problem(figures), self.normal_problem(figures)) if p]
+        if problems:
+            raise LayoutError(f"{self.raw.source}: " + "; ".join(problems)
+                              + f" ({checks_off_hint(python='read_gbuffer(..., checks=False) reads it as it is')})")
+        return _judged(figures)
+
+    def frame_checks(self) -> None:
+        """The checks of every frame, on the depth as stored (background: 0, +inf, or beyond
+        max_depth / 65504; an isolated +inf stays: it is a hole, not background)."""
+        raw, layout, g = self.raw, self.layout, self.g
+        with np.errstate(invalid="ignore"):
+            z = torch.from_numpy(_view_z(raw, layout, g.intrinsics[0].double().numpy()))[None, None]
+        finite = torch.isfinite(z)
+        stored_background = finite & ((z >= layout.max_depth) | ((z.abs() >= 65504.0) if raw.half_depth else False))
+        z = torch.where(stored_background, torch.zeros_like(z), z)
+        problems = frame_problems(z, g.normal if raw.normal is not None else None, g.intrinsics, orientation=False)
+        if problems:
+            raise LayoutError(f"{raw.source}: " + "; ".join(problems)
+                              + f" ({checks_off_hint(python='read_gbuffer(..., checks=False) reads it as it is')})")
+
+    def figures(self) -> dict:
+        figures = {}
+        if self.kind == "position":
+            figures.update(_position_figures(self.raw, self.g, self.position_frame))
+        if self.raw.normal is not None:
+            figures.update(_normal_figures(self.g))
+            angle = _angle_deg(self.g)
+            if angle is not None:
+                figures["normal_angle_deg"] = angle
+        return figures
+
+    def passes(self, gb: GBuffer, keys=("facing_fraction", "unit_deviation", "normal_angle_deg")) -> bool:
         got = {**_normal_figures(gb), "normal_angle_deg": _angle_deg(gb)}
         return not any(_fails(key, got.get(key)) for key in keys)
 
-    def alternatives(candidates):
+    def alternatives(self, candidates) -> Optional[str]:
         """The first override (as 'key: value' text) under which every normal check passes."""
         for override in candidates:
             try:
-                if passes(assemble(**override)):
+                if self.passes(self.assemble(**override)):
                     return ", ".join(f"`{k}: {v}`" for k, v in override.items())
             except LayoutError:
                 continue
         return None
 
-    frame = layout.normal_frame or raw.normal_frame
-    encoding = layout.normal_encoding or raw.normal_encoding
-    frames = [f for f in ("view_opencv", "view_opengl", "world") if f != frame]
-    encodings = [e for e in ("signed", "unit") if e != encoding]
-    normal_fixes = [{"normal_frame": f} for f in frames] + [{"normal_encoding": e} for e in encodings] + [
-        {"normal_frame": f, "normal_encoding": e} for f in frames for e in encodings]
-
-    position_frame = layout.position_frame or raw.position_frame
-    if _fails("fit_residual_px", figures.get("fit_residual_px")):
-        other = "view_opencv" if position_frame == "view_opengl" else "view_opengl"
-        problems.append(f"the position pass is not a pinhole camera's view: through the best-fitting one its points "
-                        f"lie a median {figures['fit_residual_px']:.2f} px from their pixels (limit "
-                        f"{CHECK_LIMITS['fit_residual_px']} px; read as `position_frame: {position_frame}`): "
-                        f"world-space positions? (camera-space points are expected; or `position_frame: {other}`)")
-    elif _fails("focal_error", figures.get("focal_error")) or _fails("principal_offset_px", figures.get("principal_offset_px")):
-        h, w = raw.size
+    def position_problem(self, figures: dict) -> Optional[str]:
+        if _fails("fit_residual_px", figures.get("fit_residual_px")):
+            other = "view_opencv" if self.position_frame == "view_opengl" else "view_opengl"
+            return (f"the position pass is not a pinhole camera's view: through the best-fitting one its points "
+                    f"lie a median {figures['fit_residual_px']:.2f} px from their pixels (limit "
+                    f"{CHECK_LIMITS['fit_residual_px']} px; read as `position_frame: {self.position_frame}`): "
+                    f"world-space positions? (camera-space points are expected; or `position_frame: {other}`)")
+        if not (_fails("focal_error", figures.get("focal_error")) or
+                _fails("principal_offset_px", figures.get("principal_offset_px"))):
+            return None
+        h, w = self.raw.size
         fx, fy, cx, cy = figures["_fit"]
-        k = g.intrinsics[0].double().numpy()
-        fix = _position_fix(raw, layout, g, figures["_fit"], position_frame)
-        problems.append(f"the position pass implies another camera than the intrinsics: focal length {fx:.3f} px "
-                        f"(horizontal field of view {fov_of(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), 'x', w, h):.3f} "
-                        f"deg) and principal point ({cx:.3f}, {cy:.3f}); the camera gives {k[0, 0]:.3f} px "
-                        f"({fov_of(k, 'x', w, h):.3f} deg) and ({k[0, 2]:.3f}, {k[1, 2]:.3f}) from {k_source} "
-                        f"(limits: {100 * CHECK_LIMITS['focal_error']:.1f}% focal, {CHECK_LIMITS['principal_offset_px']} px)"
-                        + (f"; set {fix}" if fix else ""))
-    f = figures.get("facing_fraction")
-    u = figures.get("unit_deviation")
-    a = figures.get("normal_angle_deg")
-    if _fails("unit_deviation", u):
-        fix = alternatives([{"normal_encoding": e} for e in encodings] + normal_fixes)
-        problems.append(f"the decoded normals are not unit length (median | |n| - 1 | = {u:.3f}, limit "
-                        f"{CHECK_LIMITS['unit_deviation']}; read as `normal_encoding: {encoding}`)"
-                        + (f"; they are with {fix}" if fix else ""))
-    elif _fails("facing_fraction", f):
-        fix = alternatives(normal_fixes)
-        hint = (f"; they do with {fix}" if fix else
-                "; no other normal frame or encoding fixes it (are these normals, and is the pose right?)")
-        problems.append(f"only {100 * f:.1f}% of the normals face the camera (read as `normal_frame: {frame}`; "
-                        f"expected at least {100 * CHECK_LIMITS['facing_fraction']:.0f}%)" + hint)
-    elif _fails("normal_angle_deg", a):
+        k = self.g.intrinsics[0].double().numpy()
+        fix = _position_fix(self.raw, self.layout, self.g, figures["_fit"], self.position_frame)
+        fitted = fov_of(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), "x", w, h)
+        return (f"the position pass implies another camera than the intrinsics: focal length {fx:.3f} px "
+                f"(horizontal field of view {fitted:.3f} deg) and principal point ({cx:.3f}, {cy:.3f}); the camera "
+                f"gives {k[0, 0]:.3f} px ({fov_of(k, 'x', w, h):.3f} deg) and ({k[0, 2]:.3f}, {k[1, 2]:.3f}) from "
+                f"{self.k_source} (limits: {100 * CHECK_LIMITS['focal_error']:.1f}% focal, "
+                f"{CHECK_LIMITS['principal_offset_px']} px)" + (f"; set {fix}" if fix else ""))
+
+    def normal_problem(self, figures: dict) -> Optional[str]:
+        f, u, a = (figures.get(k) for k in ("facing_fraction", "unit_deviation", "normal_angle_deg"))
+        if _fails("unit_deviation", u):
+            fix = self.alternatives([{"normal_encoding": e} for e in self.encodings] + self.normal_fixes)
+            return (f"the decoded normals are not unit length (median | |n| - 1 | = {u:.3f}, limit "
+                    f"{CHECK_LIMITS['unit_deviation']}; read as `normal_encoding: {self.encoding}`)"
+                    + (f"; they are with {fix}" if fix else ""))
+        if _fails("facing_fraction", f):
+            fix = self.alternatives(self.normal_fixes)
+            hint = (f"; they do with {fix}" if fix else
+                    "; no other normal frame or encoding fixes it (are these normals, and is the pose right?)")
+            return (f"only {100 * f:.1f}% of the normals face the camera (read as `normal_frame: {self.frame}`; "
+                    f"expected at least {100 * CHECK_LIMITS['facing_fraction']:.0f}%)" + hint)
+        if _fails("normal_angle_deg", a):
+            fixes = self.angle_fixes()
+            return (f"the depth and the normals disagree: median angle {a:.1f} deg between the normals and the normals "
+                    f"of the depth (limit {CHECK_LIMITS['normal_angle_deg']} deg; depth read as `depth_kind: {self.kind}`)"
+                    + (f"; they agree with {fixes[0]}" if fixes else
+                       "; neither the depth kind, the normal frame nor the field of view explains it"))
+        return None
+
+    def angle_fixes(self) -> list:
+        """What makes the depth and the normals agree: the other depth kind, another normal frame,
+        or the field of view the search finds."""
         fixes = []
-        for other in [d for d in ("z", "ray_distance") if d != kind and kind in ("z", "ray_distance")]:
-            if passes(assemble(depth_kind=other), ("normal_angle_deg",)):
-                fixes.append(f"`depth_kind: {other}` (the depth looks like {'distance along the ray' if other == 'ray_distance' else 'view z'})")
+        for other in [d for d in ("z", "ray_distance") if d != self.kind and self.kind in ("z", "ray_distance")]:
+            if self.passes(self.assemble(depth_kind=other), ("normal_angle_deg",)):
+                looks = "distance along the ray" if other == "ray_distance" else "view z"
+                fixes.append(f"`depth_kind: {other}` (the depth looks like {looks})")
         if not fixes:
-            frame_fix = alternatives([{"normal_frame": fr} for fr in frames])
+            frame_fix = self.alternatives([{"normal_frame": fr} for fr in self.frames])
             if frame_fix:
                 fixes.append(frame_fix)
         if not fixes:
-            scale, angle = _fov_search(raw, layout, assemble)
+            scale, angle = _fov_search(self.raw, self.layout, self.assemble)
             if angle <= CHECK_LIMITS["normal_angle_deg"] and abs(scale - 1.0) > 0.01:
-                h, w = raw.size
-                k = _intrinsics(raw, layout).copy()
+                h, w = self.raw.size
+                k = _intrinsics(self.raw, self.layout).copy()
                 k[0, 0] *= scale
-                given = fov_of(_intrinsics(raw, layout), "x", w, h)
+                given = fov_of(_intrinsics(self.raw, self.layout), "x", w, h)
                 fixes.append(f"`fov: {fov_of(k, 'x', w, h):.1f}` (the depth and normals agree, median {angle:.2f} deg, "
                              f"at a horizontal field of view of {fov_of(k, 'x', w, h):.1f} deg; the camera gives "
-                             f"{given:.1f} deg from {k_source})")
-        problems.append(f"the depth and the normals disagree: median angle {a:.1f} deg between the normals and the normals "
-                        f"of the depth (limit {CHECK_LIMITS['normal_angle_deg']} deg; depth read as `depth_kind: {kind}`)"
-                        + (f"; they agree with {fixes[0]}" if fixes else
-                           "; neither the depth kind, the normal frame nor the field of view explains it"))
-    if problems:
-        raise LayoutError(f"{raw.source}: " + "; ".join(problems)
-                          + f" ({checks_off_hint(python='read_gbuffer(..., checks=False) reads it as it is')})")
-    return _judged(figures)
+                             f"{given:.1f} deg from {self.k_source})")
+        return fixes

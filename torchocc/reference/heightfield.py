@@ -39,6 +39,42 @@ __all__ = ["heightfield_ao"]
 
 
 @torch.no_grad()
+def _trace_pixels(p_all, n_all, camera, bi, iz_buffer, spp: int, seed: int, weighting: str, radius: float,
+                  step_px: float, skip_empty: bool, chunk_rays: int, progress):
+    """March ``spp`` hemisphere rays of every surface pixel through the depth buffer, in chunks:
+    the fraction that escapes and the sum of the escaping directions, per pixel."""
+    f64, device = torch.float64, p_all.device
+    fx_all, fy_all, cx_all, cy_all = camera
+    u1, u2, u3 = sobol_uniforms(len(p_all), spp, seed, dims=3, dtype=f64, device=device)
+    if weighting == "uniform":
+        u1 = 1.0 - (1.0 - u1) ** 2  # uniform hemisphere: cos(theta) = 1 - u, i.e. r^2 = 1 - (1-u)^2
+    pixels_per_chunk = max(1, chunk_rays // spp)
+    visible = torch.empty(len(p_all), dtype=f64, device=device)
+    bent = torch.empty(len(p_all), 3, dtype=f64, device=device)
+    bar = progress_bar(len(p_all), progress, "heightfield_ao")
+    for start in range(0, len(p_all), pixels_per_chunk):
+        sl = slice(start, start + pixels_per_chunk)
+        dirs = cosine_directions(n_all[sl], u1[sl], u2[sl])  # (m,S,3)
+        m = dirs.shape[0]
+
+        def per_ray(x, sl=sl, m=m):
+            return x[sl, None].expand(m, spp).reshape(-1)
+
+        escaped = _march(
+            p_all[sl, None, :].expand(m, spp, 3).reshape(-1, 3), dirs.reshape(-1, 3),
+            per_ray(fx_all), per_ray(fy_all), per_ray(cx_all), per_ray(cy_all), per_ray(bi),
+            iz_buffer, radius, step_px, u3[sl].reshape(-1), skip_empty,
+        )
+        escaped = escaped.reshape(m, spp).to(f64)
+        visible[sl] = escaped.mean(dim=1)
+        bent[sl] = (escaped[..., None] * dirs).sum(dim=1)
+        if bar is not None:
+            bar.update(m)
+    if bar is not None:
+        bar.close()
+    return visible, bent
+
+
 def heightfield_ao(
     depth: torch.Tensor,
     normal: torch.Tensor,
@@ -110,33 +146,8 @@ def heightfield_ao(
     fx_all, fy_all = k[bi, 0, 0], k[bi, 1, 1]
     cx_all, cy_all = k[bi, 0, 2], k[bi, 1, 2]
 
-    u1, u2, u3 = sobol_uniforms(len(idx), spp, seed, dims=3, dtype=f64, device=device)
-    if weighting == "uniform":
-        u1 = 1.0 - (1.0 - u1) ** 2  # uniform hemisphere: cos(theta) = 1 - u, i.e. r^2 = 1 - (1-u)^2
-    pixels_per_chunk = max(1, chunk_rays // spp)
-    visible = torch.empty(len(idx), dtype=f64, device=device)
-    bent = torch.empty(len(idx), 3, dtype=f64, device=device)
-    bar = progress_bar(len(idx), progress, "heightfield_ao")
-    for start in range(0, len(idx), pixels_per_chunk):
-        sl = slice(start, start + pixels_per_chunk)
-        dirs = cosine_directions(n_all[sl], u1[sl], u2[sl])  # (m,S,3)
-        m = dirs.shape[0]
-        p = p_all[sl, None, :].expand(m, spp, 3)
-        fx, fy = fx_all[sl, None], fy_all[sl, None]
-        cx, cy = cx_all[sl, None], cy_all[sl, None]
-        escaped = _march(
-            p.reshape(-1, 3), dirs.reshape(-1, 3),
-            fx.expand(m, spp).reshape(-1), fy.expand(m, spp).reshape(-1),
-            cx.expand(m, spp).reshape(-1), cy.expand(m, spp).reshape(-1),
-            bi[sl, None].expand(m, spp).reshape(-1), iz_buffer, radius, step_px, u3[sl].reshape(-1), skip_empty,
-        )
-        escaped = escaped.reshape(m, spp).to(f64)
-        visible[sl] = escaped.mean(dim=1)
-        bent[sl] = (escaped[..., None] * dirs).sum(dim=1)
-        if bar is not None:
-            bar.update(m)
-    if bar is not None:
-        bar.close()
+    visible, bent = _trace_pixels(p_all, n_all, (fx_all, fy_all, cx_all, cy_all), bi, iz_buffer, spp, seed, weighting,
+                                  radius, step_px, skip_empty, chunk_rays, progress)
     result[bi, yi, xi] = visible
     vis = result[:, None].to(out_dtype)
     if not return_bent_normal:
