@@ -114,3 +114,58 @@ def test_the_rule_between_options():
 def test_docs_options_md_is_current():
     """docs/options.md is generated from the tables: regenerate with `python scripts/make_options_md.py`."""
     assert (ROOT / "docs" / "options.md").read_text() == markdown()
+
+
+# every other public callable whose parameter is an option: (callable, {parameter: (table, key)})
+def _pins():
+    from torchocc import GTSO, TemporalAccumulator, gtso
+    from torchocc.layouts import Layout
+    from torchocc.options import INPUT_OPTIONS
+    from torchocc.resample import (
+        depth_aware_upsample,
+        downsample_back_depth,
+        downsample_gbuffer_tensors,
+        tile_filter,
+    )
+
+    p = PIPELINE_OPTIONS
+    return {
+        "tile_filter": (tile_filter, {"depth_sigma": p["spatial_depth_sigma"], "normal_power": p["spatial_normal_power"]}),
+        "depth_aware_upsample": (depth_aware_upsample, {"depth_sigma": p["upsample_depth_sigma"]}),
+        "downsample_gbuffer_tensors": (downsample_gbuffer_tensors, {"mode": p["downsample"]}),
+        "downsample_back_depth": (downsample_back_depth, {"mode": p["downsample"]}),
+        "TemporalAccumulator": (TemporalAccumulator.__init__, {
+            "max_frames": p["temporal_max_frames"], "depth_tolerance": p["temporal_depth_tolerance"],
+            "cut_translation": p["temporal_cut_translation"], "cut_rotation_deg": p["temporal_cut_rotation_deg"]}),
+        "gtso": (gtso, {"method": p["gtso_method"], "cone_aperture": p["gtso_cone_aperture"],
+                        "lobe_samples": p["gtso_lobe_samples"]}),
+        "GTSO": (GTSO.__init__, {"method": p["gtso_method"], "cone_aperture": p["gtso_cone_aperture"],
+                                 "lobe_samples": p["gtso_lobe_samples"]}),
+        "Layout": (Layout, {name: option for name, option in INPUT_OPTIONS.items()}),
+    }
+
+
+@pytest.mark.parametrize("name", ["tile_filter", "depth_aware_upsample", "downsample_gbuffer_tensors",
+                                  "downsample_back_depth", "TemporalAccumulator", "gtso", "GTSO", "Layout"])
+def test_every_public_signature_takes_its_defaults_from_the_table(name):
+    """A default written again in a signature drifts from the table (the downsample functions said
+    'mean_inv' while the table said 'nearest'): each of these parameters' default is its option's."""
+    fn, pins = _pins()[name]
+    params = inspect.signature(fn).parameters
+    got = {param: params[param].default for param in pins}
+    assert got == {param: option.default for param, option in pins.items()}
+    if name == "Layout":  # and the dataclass has exactly the table's fields
+        assert [f.name for f in dataclasses.fields(fn)] == list(pins)
+
+
+def test_the_pipeline_passes_every_stage_option_on():
+    """Each pipeline option reaches the stage it configures (a stage built with its own default would
+    ignore the config): the temporal accumulator's history, tolerance and cuts, GTSO's method,
+    aperture and lobe samples."""
+    cfg = PipelineConfig(temporal=True, temporal_max_frames=7, temporal_depth_tolerance=0.05,
+                         temporal_cut_translation=2.5, temporal_cut_rotation_deg=12.0, gtso_method="cone_cone",
+                         gtso_cone_aperture="uludag", gtso_lobe_samples=8, outputs=("visibility", "specular_occlusion"))
+    pipe = torchocc.OcclusionPipeline(cfg)
+    t, s = pipe.temporal, pipe.gtso_stage
+    assert (t.max_frames, t.depth_tolerance, t.cut_translation, t.cut_rotation_deg) == (7, 0.05, 2.5, 12.0)
+    assert (s.method, s.cone_aperture, s.lobe_samples) == ("cone_cone", "uludag", 8)

@@ -39,6 +39,7 @@ from .io import (
     write_outputs,
     write_previews,
 )
+from .options import SCENE_FRAMES, SCENE_SIZE
 from .pipeline import OcclusionPipeline
 
 __all__ = ["FrameItem", "Sequence", "discover", "shard", "run_batch", "output_complete"]
@@ -85,7 +86,7 @@ def _safe_name(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "sequence"
 
 
-def discover(inputs: list, out_dir: str | os.PathLike, *, scene_frames: int = 8, scene_size=(320, 240),
+def discover(inputs: list, out_dir: str | os.PathLike, *, scene_frames: int = SCENE_FRAMES, scene_size=SCENE_SIZE,
              layout=None) -> list:
     """Turn inputs (folders, globs, ``scene:NAME``) into sequences ordered by name and frame.
 

@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from .options import LAYOUTS
+from .options import GTAO_OPTIONS, LAYOUTS, SCENE_FRAMES, SCENE_SIZE
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -58,9 +58,8 @@ def _config_path(name: str) -> Path | None:
     return p if p.is_file() else None
 
 
-# Used when the package is installed without the checkout's configs/ folder; mirrors configs/demo.yaml.
-_DEMO_FALLBACK = {"gtao": {"preset": "high", "radius": 1.0}, "outputs": ["visibility", "bent_normal", "multibounce", "specular_occlusion"],
-                  "previews": True}
+# The demo config: configs/demo.yaml of a checkout is a link to this packaged file.
+_DEMO_CONFIG = Path(__file__).resolve().parent / "data" / "demo.yaml"
 
 
 def _distributed():
@@ -161,12 +160,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     """Render the built-in scenes, run configs/demo.yaml on them, write outputs and comparison sheets."""
     from .batch import FrameItem, Sequence, run_batch, write_summary
-    from .config import config_from_dict, load_config
+    from .config import load_config
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    path = _config_path("demo")
-    config = load_config(path) if path else config_from_dict(_DEMO_FALLBACK, "<built-in demo config>")
+    config = load_config(_config_path("demo") or _DEMO_CONFIG)
     width, height = args.size
     names = _scene_list(args.scenes)
     from . import io, scenes
@@ -188,13 +186,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     g_opts = config.pipeline.gtao
     label = (f"{Path(config.source).name}: GTAO {g_opts.get('slices')}x{g_opts.get('steps')}, "
-             f"{g_opts.get('occlusion', 'horizon')}, noise {g_opts.get('noise', 'none')}"
+             f"{g_opts.get('occlusion', GTAO_OPTIONS['occlusion'].default)}, "
+             f"noise {g_opts.get('noise', GTAO_OPTIONS['noise'].default)}"
              f"{', 4x4 filter' if config.pipeline.spatial or g_opts.get('spatial_filter') else ''}")
 
     for name in names:
         tag = name.replace(":", "_")
         sheet = comparison_sheet(name, out / tag / "frame_0000.exr", width, height, ground_truth=not args.no_ground_truth,
-                                 radius=float(config.pipeline.gtao.get("radius", 1.0)), config=label)
+                                 radius=float(config.pipeline.gtao.get("radius", GTAO_OPTIONS["radius"].default)),
+                                 config=label)
         print(f"{name:24s} {sheet}")
     print(f"demo: {summary['done']} frames, {summary['seconds_per_frame'] * 1000:.0f} ms per frame; outputs in {out}")
     print(f"demo: the G-buffers are in {out / 'gbuffers'}: try `torchocc inspect {out / 'gbuffers' / names[0].replace(':', '_')}"
@@ -240,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("render-scenes", help="render the built-in scenes' G-buffers to EXR and PNG")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--size", type=_size, default=(320, 240), help="WIDTHxHEIGHT (default 320x240)")
+    p.add_argument("--size", type=_size, default=SCENE_SIZE, help=f"WIDTHxHEIGHT (default {SCENE_SIZE[0]}x{SCENE_SIZE[1]})")
     p.add_argument("--frames", type=int, default=1, help="frames of each scene's camera path (default 1)")
     p.add_argument("--scenes", nargs="*", help="scene names (default: all, see torchocc.scenes.names())")
     p.add_argument("--previews-all", action="store_true", help="PNG previews for every frame, not only the first")
@@ -253,8 +253,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
     p.add_argument("--batch", type=int, default=1, help="sequences processed together on the device (default 1)")
     p.add_argument("--resume", action="store_true", help="skip frames whose outputs exist and are complete")
-    p.add_argument("--scene-frames", type=int, default=8, help="frames rendered for each scene:NAME input (default 8)")
-    p.add_argument("--scene-size", type=_size, default=(320, 240), help="size of scene:NAME renders (default 320x240)")
+    p.add_argument("--scene-frames", type=int, default=SCENE_FRAMES,
+                   help=f"frames rendered for each scene:NAME input (default {SCENE_FRAMES})")
+    p.add_argument("--scene-size", type=_size, default=SCENE_SIZE,
+                   help=f"size of scene:NAME renders (default {SCENE_SIZE[0]}x{SCENE_SIZE[1]})")
     p.add_argument("--progress", dest="progress", action="store_true", default=None, help="force the progress bar")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     p.set_defaults(func=cmd_run)
@@ -269,7 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="render the built-in scenes, run configs/demo.yaml, write comparison sheets")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
-    p.add_argument("--size", type=_size, default=(320, 240), help="WIDTHxHEIGHT (default 320x240)")
+    p.add_argument("--size", type=_size, default=SCENE_SIZE, help=f"WIDTHxHEIGHT (default {SCENE_SIZE[0]}x{SCENE_SIZE[1]})")
     p.add_argument("--scenes", nargs="*", help="scene names (default: all)")
     p.add_argument("--no-ground-truth", action="store_true", help="skip the Embree ground truth in the sheets")
     p.set_defaults(func=cmd_demo)

@@ -44,7 +44,9 @@ import torch.nn.functional as F
 from ._checks import InputError, check_same, check_shape, check_tensor, compute_dtype
 from .camera import batch_intrinsics, prepare_normals, valid_depth, view_vectors
 from .ggx import alpha_from_roughness, g1, g2, orthonormal_basis, reflect, reflected_samples, sample_vndf
-from .options import APERTURES, METHODS, PIPELINE_OPTIONS
+from .options import APERTURES, METHODS, PIPELINE_OPTIONS, defaults
+
+_P = defaults(PIPELINE_OPTIONS)  # the defaults of gtso() and GTSO are the options table's
 
 __all__ = ["METHODS", "APERTURES", "gtso", "GTSO", "env_brdf", "bake_cone_lobe", "bake_cone_lobe_view", "bake_env_brdf", "load_tables", "Tables",
            "cap_intersection", "cap_intersection_oat_sander", "reflection_cone_cos", "TABLE_FILE", "TABLE_SHA256"]
@@ -288,7 +290,7 @@ def cap_intersection_oat_sander(cos1: torch.Tensor, cos2: torch.Tensor, cos_d: t
 
 
 # ---------------------------------------------------------------------------------- slices
-LOBE_SAMPLES = 32  # reflection-lobe samples per pixel of method="bitmask" (the trade with time: docs/gtso.md)
+LOBE_SAMPLES = _P["gtso_lobe_samples"]  # reflection-lobe samples per pixel of method="bitmask" (docs/gtso.md)
 
 
 @lru_cache(maxsize=8)
@@ -430,11 +432,11 @@ def gtso(
     depth: torch.Tensor,
     intrinsics: torch.Tensor,
     *,
-    method: str = "cone_lobe",
-    cone_aperture: str = "filament",
+    method: str = _P["gtso_method"],
+    cone_aperture: str = _P["gtso_cone_aperture"],
     normalize: bool = True,
     slices=None,
-    lobe_samples: int = LOBE_SAMPLES,
+    lobe_samples: int = _P["gtso_lobe_samples"],
 ) -> torch.Tensor:
     """Specular occlusion ``(B,1,H,W)`` in [0,1] (1 at background pixels).
 
@@ -528,15 +530,19 @@ def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int) -> torch
 class GTSO(nn.Module):
     """Module form of :func:`gtso`."""
 
-    def __init__(self, method: str = "cone_lobe", cone_aperture: str = "filament", normalize: bool = True) -> None:
+    def __init__(self, method: str = _P["gtso_method"], cone_aperture: str = _P["gtso_cone_aperture"],
+                 normalize: bool = True, lobe_samples: int = _P["gtso_lobe_samples"]) -> None:
         super().__init__()
         PIPELINE_OPTIONS["gtso_method"].check(method, "method", "GTSO: ")
         PIPELINE_OPTIONS["gtso_cone_aperture"].check(cone_aperture, "cone_aperture", "GTSO: ")
-        self.method, self.cone_aperture, self.normalize = method, cone_aperture, normalize
+        PIPELINE_OPTIONS["gtso_lobe_samples"].check(lobe_samples, "lobe_samples", "GTSO: ")
+        self.method, self.cone_aperture, self.normalize, self.lobe_samples = method, cone_aperture, normalize, lobe_samples
 
     def forward(self, visibility, bent_normal, normal, roughness, depth, intrinsics, slices=None) -> torch.Tensor:
         return gtso(visibility, bent_normal, normal, roughness, depth, intrinsics, method=self.method,
-                    cone_aperture=self.cone_aperture, normalize=self.normalize, slices=slices)
+                    cone_aperture=self.cone_aperture, normalize=self.normalize, slices=slices,
+                    lobe_samples=self.lobe_samples)
 
     def extra_repr(self) -> str:
-        return f"method={self.method!r}, cone_aperture={self.cone_aperture!r}, normalize={self.normalize}"
+        return (f"method={self.method!r}, cone_aperture={self.cone_aperture!r}, normalize={self.normalize}, "
+                f"lobe_samples={self.lobe_samples}")

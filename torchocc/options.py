@@ -17,7 +17,7 @@ from ._errors import InputError
 __all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "INPUT_OPTIONS", "check_gtao_options", "defaults",
            "LAYOUTS", "DEPTH_KINDS", "NORMAL_FRAMES", "NORMAL_ENCODINGS", "VIEW_FRAMES", "FOV_AXES",
            "DEPTH_SAMPLING", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "OUTPUTS", "MAX_SECTORS",
-           "THICKNESS_PER_RADIUS", "CHUNK_SAMPLES"]
+           "THICKNESS_PER_RADIUS", "CHUNK_SAMPLES", "SCENE_FRAMES", "SCENE_SIZE"]
 
 DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv")
 NOISE = ("none", "paper", "r2")
@@ -43,6 +43,9 @@ MAX_SECTORS = 62  # bits of one int64 per side, below its sign bit
 THICKNESS_PER_RADIUS = 0.2
 # Samples per block of the horizon search (bench_speed.py measured 2^18..2^22 on 2 cores).
 CHUNK_SAMPLES = 1 << 20
+# `torchocc run`'s built-in scene inputs (scene:NAME): frames of the camera path, and their size
+SCENE_FRAMES = 8
+SCENE_SIZE = (320, 240)
 
 
 @dataclass(frozen=True)
@@ -58,7 +61,7 @@ class Option:
         >>> GTAO_OPTIONS["falloff"].check(1.5)
         Traceback (most recent call last):
         ...
-        torchocc._checks.InputError: falloff = 1.5: expected a number in [0, 1]
+        torchocc.InputError: falloff = 1.5: expected a number in [0, 1]
     """
 
     name: str
@@ -238,11 +241,17 @@ PIPELINE_OPTIONS: dict[str, Option] = _table(
     Option("temporal_max_frames", "int", 24, low=1, high=100000, doc="frames of history at most (the exponential average's 1/alpha)."),
     Option("temporal_depth_tolerance", "float", 0.02, low=0.0, low_open=True, high=10.0, doc=(
         "relative depth difference beyond which reprojected history is rejected.")),
+    Option("temporal_cut_rotation_deg", "float", 30.0, low=0.0, high=180.0, doc=(
+        "a camera rotation between two frames above this (degrees) is a cut: the history restarts.")),
+    Option("temporal_cut_translation", "float", INF, low=0.0, low_open=True, high=INF, doc=(
+        "a camera translation between two frames above this (scene units) is a cut: the history restarts.")),
     Option("upsample_depth_sigma", "float", 0.05, low=0.0, low_open=True, high=10.0, doc=(
         "relative depth tolerance of the depth-aware upsample.")),
     Option("multibounce", "bool", True, doc="apply the multi-bounce fit when the G-buffer has albedo."),
     Option("gtso_method", "choice", "cone_lobe", choices=METHODS, doc="the specular occlusion stage's method."),
     Option("gtso_cone_aperture", "choice", "filament", choices=APERTURES, doc="the reflection cone's aperture model."),
+    Option("gtso_lobe_samples", "int", 32, low=1, high=4096, doc=(
+        "GGX lobe samples per pixel of ``gtso_method: bitmask`` (one Sobol set for every pixel).")),
     Option("outputs", "subset", ("visibility", "multibounce"), choices=OUTPUTS, doc=(
         "what to return / write (``specular_occlusion`` needs roughness, ``multibounce`` albedo).")),
     Option("temporal_required", "bool", False, doc="raise instead of skipping temporal when a G-buffer has no pose."),
@@ -310,7 +319,8 @@ def check_gtao_options(options: dict, where: str = "", prefix: str = "") -> None
         if key not in GTAO_OPTIONS:
             raise InputError(f"{where}unknown option '{prefix}{key}'; expected one of {', '.join(GTAO_OPTIONS)}")
         GTAO_OPTIONS[key].check(value, prefix + key, where)
-    if options.get("occlusion", "horizon") == "bitmask" and options.get("thickness", 0.0) > 0:
+    if options.get("occlusion", GTAO_OPTIONS["occlusion"].default) == "bitmask" and \
+            options.get("thickness", GTAO_OPTIONS["thickness"].default) > 0:
         raise InputError(f"{where}{prefix}thickness = {options['thickness']!r}: the horizon model's heuristic; "
                          "occlusion='bitmask' takes object_thickness instead")
 

@@ -29,7 +29,7 @@ from .gbuffer import GBuffer
 from .gtao import PRESETS, _filter_shift, gtao
 from .gtso import GTSO
 from .multibounce import MultiBounce
-from .options import PER_CALL, PIPELINE_OPTIONS, check_gtao_options, defaults
+from .options import GTAO_OPTIONS, PER_CALL, PIPELINE_OPTIONS, check_gtao_options, defaults
 from .resample import (
     depth_aware_upsample,
     downsample_back_depth,
@@ -62,10 +62,13 @@ class PipelineConfig:
     temporal: bool = _P["temporal"]
     temporal_max_frames: int = _P["temporal_max_frames"]
     temporal_depth_tolerance: float = _P["temporal_depth_tolerance"]
+    temporal_cut_rotation_deg: float = _P["temporal_cut_rotation_deg"]
+    temporal_cut_translation: float = _P["temporal_cut_translation"]
     upsample_depth_sigma: float = _P["upsample_depth_sigma"]
     multibounce: bool = _P["multibounce"]
     gtso_method: str = _P["gtso_method"]
     gtso_cone_aperture: str = _P["gtso_cone_aperture"]
+    gtso_lobe_samples: int = _P["gtso_lobe_samples"]
     outputs: tuple = _P["outputs"]
     temporal_required: bool = _P["temporal_required"]
 
@@ -113,10 +116,12 @@ class OcclusionPipeline(nn.Module):
         super().__init__()
         self.config = config or PipelineConfig()
         self.config.validate()
-        self.temporal = TemporalAccumulator(self.config.temporal_max_frames, self.config.temporal_depth_tolerance) \
+        self.temporal = TemporalAccumulator(self.config.temporal_max_frames, self.config.temporal_depth_tolerance,
+                                            self.config.temporal_cut_translation, self.config.temporal_cut_rotation_deg) \
             if self.config.temporal else None
         self.multibounce_stage = MultiBounce() if self.config.multibounce else None
-        self.gtso_stage = GTSO(self.config.gtso_method, self.config.gtso_cone_aperture) \
+        self.gtso_stage = GTSO(self.config.gtso_method, self.config.gtso_cone_aperture,
+                               lobe_samples=self.config.gtso_lobe_samples) \
             if "specular_occlusion" in self.config.outputs else None
         self.stages: list[str] = []
         self._frame = 0
@@ -181,7 +186,7 @@ class OcclusionPipeline(nn.Module):
         want_bent = "bent_normal" in cfg.outputs or ("gtso" in stages and not from_slices)
         depth, normal, k = gbuffer.depth, gbuffer.normal, gbuffer.intrinsics
         # the bitmask model takes the second depth layer where the G-buffer has one
-        back = gbuffer.back_depth if cfg.gtao.get("occlusion", "horizon") == "bitmask" else None
+        back = gbuffer.back_depth if cfg.gtao.get("occlusion", GTAO_OPTIONS["occlusion"].default) == "bitmask" else None
         if "downsample" in stages:
             depth, normal, k = downsample_gbuffer_tensors(depth, normal, k, cfg.resolution, cfg.downsample)
             if back is not None:

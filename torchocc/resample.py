@@ -16,7 +16,9 @@ import torch.nn.functional as F
 
 from ._checks import InputError
 from .camera import scale_intrinsics, valid_depth
-from .options import DOWNSAMPLE_MODES, PIPELINE_OPTIONS
+from .options import DOWNSAMPLE_MODES, PIPELINE_OPTIONS, defaults
+
+_P = defaults(PIPELINE_OPTIONS)  # every default of this module is the options table's
 
 __all__ = ["DOWNSAMPLE_MODES", "downsample_gbuffer_tensors", "downsample_back_depth", "downsample_roughness", "tile_filter", "depth_aware_upsample"]
 
@@ -31,7 +33,8 @@ def _blocks(x: torch.Tensor, factor: int) -> torch.Tensor:
     return x.reshape(b, c, hh, ww, factor * factor)
 
 
-def downsample_gbuffer_tensors(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, factor: int, mode: str = "mean_inv"):
+def downsample_gbuffer_tensors(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, factor: int,
+                               mode: str = _P["downsample"]):
     """Downsample depth, normals and intrinsics by an integer ``factor``.
 
     Modes (compared against the mesh ground truth in ``scripts/pipeline_report.py``):
@@ -78,7 +81,7 @@ def downsample_gbuffer_tensors(depth: torch.Tensor, normal: torch.Tensor, intrin
     return d, n, k_low
 
 
-def downsample_back_depth(back_depth: torch.Tensor, factor: int, mode: str = "mean_inv") -> torch.Tensor:
+def downsample_back_depth(back_depth: torch.Tensor, factor: int, mode: str = _P["downsample"]) -> torch.Tensor:
     """Downsample a second depth layer (``GBuffer.back_depth``) like :func:`downsample_gbuffer_tensors`
     does the first: the same texel for ``nearest``; otherwise the mean of ``1/z`` over the block's
     texels that have a second surface (0 where none has). GTAO keeps a second layer only where it
@@ -142,8 +145,8 @@ def tile_filter(
     normal: torch.Tensor | None = None,
     *,
     size: int = 4,
-    depth_sigma: float = 0.02,
-    normal_power: float = 8.0,
+    depth_sigma: float = _P["spatial_depth_sigma"],
+    normal_power: float = _P["spatial_normal_power"],
     shift: int | torch.Tensor = 0,
 ) -> torch.Tensor:
     """Edge-aware ``size x size`` average (joint bilateral with depth and normal guidance).
@@ -201,7 +204,7 @@ def depth_aware_upsample(
     depth_full: torch.Tensor,
     factor: int,
     *,
-    depth_sigma: float = 0.05,
+    depth_sigma: float = _P["upsample_depth_sigma"],
 ) -> torch.Tensor:
     """Upsample ``(B,C,h,w)`` low-resolution values to the full-resolution depth's size.
 

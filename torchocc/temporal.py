@@ -11,7 +11,6 @@ rejected pixels (disocclusions) restart their history instead of being smeared.
 
 from __future__ import annotations
 
-import math
 from typing import Optional
 
 import torch
@@ -19,7 +18,9 @@ import torch.nn as nn
 
 from ._checks import InputError
 from .camera import reproject, valid_depth
-from .options import PIPELINE_OPTIONS
+from .options import PIPELINE_OPTIONS, defaults
+
+_P = defaults(PIPELINE_OPTIONS)
 
 __all__ = ["TemporalAccumulator", "reproject", "warp_previous"]  # reproject: torchocc.camera's
 
@@ -60,11 +61,15 @@ class TemporalAccumulator(nn.Module):
         cut_rotation_deg: camera rotation between frames treated as a cut.
     """
 
-    def __init__(self, max_frames: int = 24, depth_tolerance: float = 0.02, cut_translation: float = math.inf,
-                 cut_rotation_deg: float = 30.0) -> None:
+    def __init__(self, max_frames: int = _P["temporal_max_frames"],
+                 depth_tolerance: float = _P["temporal_depth_tolerance"],
+                 cut_translation: float = _P["temporal_cut_translation"],
+                 cut_rotation_deg: float = _P["temporal_cut_rotation_deg"]) -> None:
         super().__init__()
         PIPELINE_OPTIONS["temporal_max_frames"].check(max_frames, "max_frames", "TemporalAccumulator: ")
         PIPELINE_OPTIONS["temporal_depth_tolerance"].check(depth_tolerance, "depth_tolerance", "TemporalAccumulator: ")
+        PIPELINE_OPTIONS["temporal_cut_translation"].check(cut_translation, "cut_translation", "TemporalAccumulator: ")
+        PIPELINE_OPTIONS["temporal_cut_rotation_deg"].check(cut_rotation_deg, "cut_rotation_deg", "TemporalAccumulator: ")
         self.max_frames = max_frames
         self.depth_tolerance = depth_tolerance
         self.cut_translation = cut_translation

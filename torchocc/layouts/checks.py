@@ -12,6 +12,7 @@ import torch
 from .._checks import FRAME_LIMITS, checks_off_hint, frame_figures, frame_problems
 from ..camera import normals_from_depth, scale_intrinsics
 from ..gbuffer import GBuffer
+from ..options import NORMAL_ENCODINGS, NORMAL_FRAMES
 from .conventions import Layout, LayoutError, _intrinsics, _position_cv, _Raw, _view_z, convert, fov_of
 
 __all__ = ["CHECK_LIMITS", "check_gbuffer"]
@@ -227,8 +228,8 @@ class _Checker:
         self.frame = layout.normal_frame or raw.normal_frame
         self.encoding = layout.normal_encoding or raw.normal_encoding
         self.position_frame = layout.position_frame or raw.position_frame
-        self.frames = [f for f in ("view_opencv", "view_opengl", "world") if f != self.frame]
-        self.encodings = [e for e in ("signed", "unit") if e != self.encoding]
+        self.frames = [f for f in NORMAL_FRAMES if f != self.frame]
+        self.encodings = [e for e in NORMAL_ENCODINGS if e != self.encoding]
         self.normal_fixes = [{"normal_frame": f} for f in self.frames] + [{"normal_encoding": e} for e in self.encodings] \
             + [{"normal_frame": f, "normal_encoding": e} for f in self.frames for e in self.encodings]
 
@@ -329,6 +330,7 @@ class _Checker:
         """What makes the depth and the normals agree: the other depth kind, another normal frame,
         or the field of view the search finds."""
         fixes = []
+        # the two kinds a single-channel depth is confused between (a position pass or NDC buffer is unambiguous)
         for other in [d for d in ("z", "ray_distance") if d != self.kind and self.kind in ("z", "ray_distance")]:
             if self.passes(self.assemble(depth_kind=other), ("normal_angle_deg",)):
                 looks = "distance along the ray" if other == "ray_distance" else "view z"

@@ -32,6 +32,9 @@ class LayoutError(InputError):
     """A G-buffer that its layout cannot read, or that fails a consistency check."""
 
 
+LayoutError.__module__ = "torchocc.layouts"  # its public name
+
+
 @dataclass(frozen=True)
 class Layout:
     """How to read a frame's files: the layout and any conventions that override its defaults
