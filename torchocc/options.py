@@ -195,7 +195,7 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "(XeGTAO's SampleDistributionPower); unused for ``steps=\"all\"``.")),
     Option("radius_scale", "float", 1.2, low=0.0, low_open=True, high=100.0, doc=(
         "the horizon search reaches ``radius * radius_scale`` (XeGTAO's RadiusMultiplier): a heuristic that "
-        "compensates the heightfield's missing geometry, tuned against the mesh ground truth (README).")),
+        "compensates the heightfield's missing geometry, tuned against the mesh ground truth (docs/results/README.md).")),
     Option("falloff_shape", "choice", "linear", choices=FALLOFF_SHAPES, doc=(
         "``\"linear\"`` ramp of the falloff weight (XeGTAO) or ``\"smooth\"`` (its smoothstep).")),
     Option("occlusion", "choice", "horizon", choices=OCCLUSION, doc=(
