@@ -14,7 +14,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from torchocc.gtso import TABLE_FILE, bake_cone_lobe, bake_cone_lobe_view, bake_env_brdf, save_tables
+from torchocc.gtso import TABLE_FILE
+from torchocc.gtso_bake import bake_cone_lobe, bake_cone_lobe_view, bake_env_brdf, save_tables
 
 
 def main() -> None:

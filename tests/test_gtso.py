@@ -13,12 +13,10 @@ from torchocc.gtso import (
     METHODS,
     TABLE_FILE,
     TABLE_SHA256,
-    bake_cone_lobe,
-    bake_cone_lobe_view,
-    bake_env_brdf,
     cap_intersection,
     load_tables,
 )
+from torchocc.gtso_bake import bake_cone_lobe, bake_cone_lobe_view, bake_env_brdf
 
 # every method that reads the AO and bent normal (method="bitmask" reads the slices: tested below)
 CONE_METHODS = [m for m in METHODS if m != "bitmask"]

@@ -23,6 +23,7 @@ Methods:
 * ``lagarde``: Lagarde & de Rousiers 2014, ``saturate((n·v + AO)^(2^(−16α − 1)) − 1 + AO)``.
 * ``ao``: the AO itself.
 
+The tables are baked offline by :mod:`torchocc.gtso_bake` (``python scripts/bake_gtso_lut.py``).
 The reflection-cone aperture of the cone/cone methods is ``cone_aperture="filament"``
 (``cos α_s = 10^(−α²)``, what Filament and HDRP ship) or ``"uludag"``
 (``α_s = acos(0.244^(1/(p+1)))``, ``p = 2/α² − 2``).
@@ -30,7 +31,6 @@ The reflection-cone aperture of the cone/cone methods is ``cone_aperture="filame
 
 from __future__ import annotations
 
-import hashlib
 import math
 from functools import lru_cache
 from pathlib import Path
@@ -43,12 +43,12 @@ import torch.nn.functional as F
 
 from ._checks import InputError, check_same, check_shape, check_tensor, compute_dtype
 from .camera import batch_intrinsics, prepare_normals, valid_depth, view_vectors
-from .ggx import alpha_from_roughness, g1, g2, orthonormal_basis, reflect, reflected_samples, sample_vndf
+from .ggx import alpha_from_roughness, orthonormal_basis, reflected_samples
 from .options import APERTURES, METHODS, PIPELINE_OPTIONS, defaults
 
 _P = defaults(PIPELINE_OPTIONS)  # the defaults of gtso() and GTSO are the options table's
 
-__all__ = ["METHODS", "APERTURES", "gtso", "GTSO", "env_brdf", "bake_cone_lobe", "bake_cone_lobe_view", "bake_env_brdf", "load_tables", "Tables",
+__all__ = ["METHODS", "APERTURES", "gtso", "GTSO", "env_brdf", "load_tables", "Tables",
            "cap_intersection", "cap_intersection_oat_sander", "reflection_cone_cos", "TABLE_FILE", "TABLE_SHA256"]
 
 
@@ -57,106 +57,10 @@ TABLE_FILE = Path(__file__).resolve().parent / "data" / "gtso_tables.npz"
 TABLE_SHA256 = "fe48792b1eee4c30d0496f6bcdd3eab6ec0fe21af8cb934f8b0d3cb4d530b1f0"
 
 
-# ---------------------------------------------------------------------------------- bakes
 def _sobol(n: int, seed: int) -> torch.Tensor:
+    """``n`` scrambled Sobol points in the unit square (the bakes' and the lobe samples' one sequence)."""
     engine = torch.quasirandom.SobolEngine(dimension=2, scramble=True, seed=seed)
     return engine.draw(n, dtype=torch.float64)
-
-
-def bake_cone_lobe(size: int = 32, samples: int = 1 << 18, seed: int = 1, rows=None) -> torch.Tensor:
-    """Bake ``S(cos α_v, β, r)``: the GGX lobe at normal incidence masked by a cone.
-
-    Axes (each ``size`` points, inclusive ends): ``cos α_v`` in [0,1], ``β`` in [0,π], ``r`` in
-    [0,1]. Returns ``(len(rows), size, size)`` float64 indexed ``[r, β, cos α_v]`` (all ``size``
-    roughness rows by default). Deterministic: scrambled Sobol points with a fixed seed, the same
-    directions for every cell of one ``r``. With the view along the normal the visible-normal
-    samples' weights ``G2/G1`` (Heitz 2018) are ``f cos / pdf``, so
-    ``S = Σ w·1[l·b >= cos α_v] / Σ w``, evaluated for all ``cos α_v`` at once by sorting.
-    """
-    u = _sobol(samples, seed)
-    cos_av = torch.linspace(0.0, 1.0, size, dtype=torch.float64)
-    beta = torch.linspace(0.0, math.pi, size, dtype=torch.float64)
-    axis = torch.stack([torch.sin(beta), torch.zeros_like(beta), torch.cos(beta)], dim=-1)  # bent normals (size,3)
-    v = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(samples, 3)
-    r_values = torch.linspace(0.0, 1.0, size, dtype=torch.float64)
-    rows = list(range(size)) if rows is None else list(rows)
-    table = torch.empty(len(rows), size, size, dtype=torch.float64)
-    for out_i, i in enumerate(rows):
-        alpha = alpha_from_roughness(r_values[i])
-        light, w = reflected_samples(v, alpha, u[:, 0], u[:, 1])
-        for j in range(size):
-            table[out_i, j] = _inside_fractions(light, w, axis[j], cos_av)
-    return table
-
-
-def _inside_fractions(light: torch.Tensor, w: torch.Tensor, axis: torch.Tensor, cos_av: torch.Tensor) -> torch.Tensor:
-    """``Σ w·1[l·axis >= c] / Σ w`` for every cone cosine ``c`` in ``cos_av`` at once: the samples
-    sorted by their dot product with the axis, the weights summed cumulatively."""
-    dots = light @ axis
-    order = torch.argsort(dots, descending=True)
-    cum = torch.cat([torch.zeros(1, dtype=w.dtype), torch.cumsum(w[order], 0)])
-    # number of samples with dot >= c: searchsorted on the ascending negated dots
-    count = torch.searchsorted(-dots[order], -cos_av, right=True)
-    return cum[count] / w.sum()
-
-
-def bake_cone_lobe_view(size_r: int = 16, size_v: int = 16, size_b: int = 32, size_c: int = 32,
-                        samples: int = 1 << 17, seed: int = 1, cells=None) -> torch.Tensor:
-    """Bake ``S(r, θ_v, β, cos α_v)``: the GGX lobe for the view at angle ``θ_v`` from the normal,
-    masked by a cone whose axis lies in the plane of incidence at angle ``β`` from the reflection
-    vector, on the normal's side (docs/gtso.md, "The view angle").
-
-    Axes (inclusive ends): ``r`` in [0,1] (``size_r``), ``θ_v`` in [0, π/2] (``size_v``), ``β`` in
-    [0, π] (``size_b``), ``cos α_v`` in [0,1] (``size_c``). Returns ``(size_r, size_v, size_b,
-    size_c)`` float64, or only the ``(r, θ_v)`` index pairs in ``cells`` (``(len(cells), size_b,
-    size_c)``). Deterministic: scrambled Sobol points with a fixed seed, the same for every cell;
-    visible-normal samples for the real view (Heitz 2018) with weights ``G2/G1`` (zero below the
-    horizon), so ``S = Σ w·1[l·b >= cos α_v] / Σ w`` over the lobe's part above the horizon.
-    """
-    u = _sobol(samples, seed)
-    cos_av = torch.linspace(0.0, 1.0, size_c, dtype=torch.float64)
-    betas = torch.linspace(0.0, math.pi, size_b, dtype=torch.float64)
-    r_values = torch.linspace(0.0, 1.0, size_r, dtype=torch.float64)
-    t_values = torch.linspace(0.0, math.pi / 2, size_v, dtype=torch.float64)
-    cells = [(i, j) for i in range(size_r) for j in range(size_v)] if cells is None else list(cells)
-    out = torch.empty(len(cells), size_b, size_c, dtype=torch.float64)
-    zero = torch.zeros((), dtype=torch.float64)
-    for out_i, (i, j) in enumerate(cells):
-        alpha = alpha_from_roughness(r_values[i])
-        n_dot_v = torch.cos(t_values[j]).clamp_min(1e-4)
-        sin_v = torch.sqrt(1.0 - n_dot_v * n_dot_v)
-        v = torch.stack([sin_v, zero, n_dot_v]).expand(samples, 3)
-        light, w = reflected_samples(v, alpha, u[:, 0], u[:, 1])
-        # the mirror direction R and the normal made perpendicular to it (unit): the plane of incidence
-        refl = torch.stack([-sin_v, zero, n_dot_v])
-        toward_n = torch.stack([n_dot_v, zero, sin_v])
-        axes = torch.cos(betas)[:, None] * refl + torch.sin(betas)[:, None] * toward_n  # (size_b, 3)
-        for k in range(size_b):
-            out[out_i, k] = _inside_fractions(light, w, axes[k], cos_av)
-    if len(cells) == size_r * size_v and cells == [(i, j) for i in range(size_r) for j in range(size_v)]:
-        return out.reshape(size_r, size_v, size_b, size_c)
-    return out
-
-
-def bake_env_brdf(size: int = 32, samples: int = 1 << 14, seed: int = 2) -> torch.Tensor:
-    """Split-sum environment BRDF ``(A, B)`` with ``∫ f cos = F0·A + B`` (Karis 2013), height-
-    correlated Smith. Axes: ``n·v`` in [0,1], ``r`` in [0,1] (inclusive). Returns ``(2, size, size)``
-    indexed ``[A|B, r, n·v]``."""
-    u = _sobol(samples, seed)
-    out = torch.empty(2, size, size, dtype=torch.float64)
-    for i, r in enumerate(torch.linspace(0.0, 1.0, size, dtype=torch.float64)):
-        alpha = alpha_from_roughness(r)
-        for j, nv in enumerate(torch.linspace(0.0, 1.0, size, dtype=torch.float64)):
-            nv = nv.clamp_min(1e-4)
-            v = torch.stack([torch.sqrt(1 - nv * nv), torch.zeros_like(nv), nv]).expand(samples, 3)
-            h = sample_vndf(v, alpha, u[:, 0], u[:, 1])
-            light = reflect(v, h)
-            cos_l = light[:, 2]
-            w = torch.where(cos_l > 0, g2(cos_l, nv.expand_as(cos_l), alpha) / g1(nv, alpha), 0.0)
-            fc = (1.0 - (v * h).sum(-1).clamp(0, 1)) ** 5
-            out[0, i, j] = (w * (1 - fc)).mean()
-            out[1, i, j] = (w * fc).mean()
-    return out
 
 
 class Tables(NamedTuple):
@@ -165,25 +69,6 @@ class Tables(NamedTuple):
     cone_lobe: torch.Tensor  # (r, θ_v, β, cos α_v): the lobe for the real view (method cone_lobe)
     cone_lobe_3d: torch.Tensor  # (r, β, cos α_v): the lobe at normal incidence (method cone_lobe_3d)
     env_brdf: torch.Tensor  # (A|B, r, n·v): the split-sum environment BRDF
-
-
-def save_tables(path: Path, cone_lobe: torch.Tensor, cone_lobe_3d: torch.Tensor, env: torch.Tensor) -> str:
-    """Write the tables as a float16 ``.npz`` (atomically, byte-for-byte reproducible: fixed zip
-    timestamps) and return the file's sha256."""
-    import io as _io
-    import zipfile
-
-    from .io import atomic_write_bytes
-
-    buf = _io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
-        for name, array in (("cone_lobe_view", cone_lobe), ("cone_lobe", cone_lobe_3d), ("env_brdf", env)):
-            member = _io.BytesIO()
-            np.save(member, np.ascontiguousarray(array.numpy().astype(np.float16)))
-            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), member.getvalue())
-    data = buf.getvalue()
-    atomic_write_bytes(path, data)
-    return hashlib.sha256(data).hexdigest()
 
 
 @lru_cache(maxsize=4)
