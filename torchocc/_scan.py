@@ -829,19 +829,30 @@ def scan_chunk(texture: Texture, back: Optional[Texture], frame: SliceFrame, k, 
                                     fxy, r0 + q0, opts))
         state = states[0] if len(states) == 1 else _cat_rows(states)
     if opts.occlusion == "bitmask":
-        out = integrate_bitmask(state, frame, normal, valid, opts, directions)
+        visibility, bent = integrate_bitmask(state, frame, normal, valid, opts, directions)
         if opts.slices_out:
-            out = out + slice_record(frame, frame.low + state.lift, state.sectors, opts)
-        return out
+            return ChunkOutput(visibility, bent, *slice_record(frame, frame.low + state.lift, state.sectors, opts))
+        return ChunkOutput(visibility, bent)
     horizon = state if opts.thickness > 0 else frame.low + state.clamp_min(0.0)
-    out = integrate_horizon(horizon, frame, normal, valid, opts)
+    visibility, bent = integrate_horizon(horizon, frame, normal, valid, opts)
     if opts.slices_out:
-        out = out + slice_record(frame, horizon, None, opts)
-    return out
+        return ChunkOutput(visibility, bent, *slice_record(frame, horizon, None, opts))
+    return ChunkOutput(visibility, bent)
+
+
+class ChunkOutput(NamedTuple):
+    """What a chunk of rows yields: its visibility ``(B,1,R,W)`` and bent normal (or ``None``), and
+    with ``opts.slices_out`` its slice record (:func:`slice_record`)."""
+
+    visibility: torch.Tensor
+    bent_normal: Optional[torch.Tensor]
+    tangent: Optional[torch.Tensor] = None
+    horizon: Optional[torch.Tensor] = None
+    sectors: Optional[torch.Tensor] = None
 
 
 def slice_record(frame: SliceFrame, horizon: torch.Tensor, sectors: Optional[torch.Tensor], opts: ScanOptions) -> tuple:
-    """Each slice's visibility as :class:`torchocc.gtao.SliceVisibility` holds it (docs/gtso.md,
+    """``(tangent, horizon, sectors)`` (the fields :class:`ChunkOutput` names): each slice's visibility as :class:`torchocc.gtao.SliceVisibility` holds it (docs/gtso.md,
     "Specular occlusion from the slices"): the first slice's tangent ``(B,3,R,W)``, then per half
     slice ``(B,2S,R,W)``, the + sides of slices ``0..S-1`` followed by their − sides (in azimuth
     order around V): the horizon as its cumulative measure :func:`side_measure` (1 where nothing

@@ -34,9 +34,11 @@ arithmetic of a pass into one loop.
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import inspect
 import math
-import warnings
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Optional, Union
 
 import torch
@@ -53,7 +55,8 @@ from ._checks import (
     check_tensor,
     compute_dtype,
 )
-from ._scan import ScanOptions, build_texture, chunk_frame, run_chunk, scan_chunk, sector_directions
+from ._compile import chunk_runner
+from ._scan import ScanOptions, build_texture, sector_directions
 from .camera import batch_intrinsics, prepare_normals, valid_depth
 from .options import (  # noqa: F401  (re-exported: the option values are part of this module's API)
     CHUNK_SAMPLES,
@@ -316,17 +319,15 @@ def gtao(
     directions = sector_directions(sectors, weighting, work, depth.device) if occlusion == "bitmask" and bent_normals else None
     compiled = bool(compile) and not _is_compiling()
     parts = _scan_image(texture, back, z_safe, n, valid, k, dir_noise, step_noise, opts, directions, chunk_samples, compiled)
-    visibility = torch.cat([p[0] for p in parts], dim=2) if len(parts) > 1 else parts[0][0]
-    bent = None
-    if bent_normals:
-        bent = torch.cat([p[1] for p in parts], dim=2) if len(parts) > 1 else parts[0][1]
+    visibility = _cat_rows_of(parts, "visibility", work)
+    bent = _cat_rows_of(parts, "bent_normal", work) if bent_normals else None
     slices = None
     if return_slices:
-        # run_chunk's outputs after (visibility, bent normal): slice_record's (a loop, not a
-        # comprehension: a closure over this function's locals would break its locals() under dynamo)
+        # the slice record of every chunk (a loop, not a comprehension: a closure over this
+        # function's locals would break its locals() under dynamo)
         fields = []
-        for index in range(2, 5):
-            fields.append(_cat_rows_of(parts, index, out_dtype))
+        for name in ("tangent", "horizon", "sectors"):
+            fields.append(_cat_rows_of(parts, name, out_dtype))
         incidence = [None, None]
         if incidence_slice:
             # one more slice per pixel, in the plane of V and N (slice azimuth 0: the mirror
@@ -336,7 +337,7 @@ def gtao(
             plane = dataclasses.replace(opts, slices=1, bent_normals=False, step_count=plane_steps)
             extra = _scan_image(texture, back, z_safe, n, valid, k, torch.zeros_like(dir_noise[:, :1, :1, :1]), step_noise,
                                 plane, None, chunk_samples, compiled)
-            incidence = [_cat_rows_of(extra, 3, out_dtype), _cat_rows_of(extra, 4, out_dtype)]
+            incidence = [_cat_rows_of(extra, "horizon", out_dtype), _cat_rows_of(extra, "sectors", out_dtype)]
         slices = SliceVisibility(*fields, sector_count=int(sectors) if occlusion == "bitmask" else 0, weighting=weighting,
                                  filter_shift=_filter_shift(frame, z.device) if spatial_filter else None,
                                  incidence_horizon=incidence[0], incidence_sectors=incidence[1])
@@ -366,7 +367,7 @@ def _spatial_filter(visibility, bent, z, n, frame, clamp: bool):
 def _scan_image(texture, back, z, n, valid, k, dir_noise, step_noise, opts: ScanOptions, directions, chunk_samples: int,
                 compiled: bool) -> list:
     """Every chunk of rows through :func:`run_chunk` (or its compiled form): their outputs."""
-    run = _chunk_runner(opts, compiled)
+    run = chunk_runner(opts, compiled)
     b, _, h, w = z.shape
     # Every per-sample temporary holds one step of a block of rows (about `chunk_samples` / 8 pixel-
     # slice sides: a few of them fit in the L2 cache), so the peak memory is bounded at any
@@ -387,9 +388,10 @@ def _scan_image(texture, back, z, n, valid, k, dir_noise, step_noise, opts: Scan
     return parts
 
 
-def _cat_rows_of(parts: list, index: int, dtype):
-    """Output ``index`` of every chunk, concatenated along the rows (floats in ``dtype``)."""
-    items = [p[index] for p in parts]
+def _cat_rows_of(parts: list, name: str, dtype):
+    """Field ``name`` of every chunk's :class:`~torchocc._scan.ChunkOutput`, concatenated along the
+    rows (floats in ``dtype``)."""
+    items = [getattr(p, name) for p in parts]
     if items[0] is None:
         return None
     field = torch.cat(items, dim=2) if len(items) > 1 else items[0]
@@ -403,49 +405,6 @@ def _filter_shift(frame, device):
 
 def _rows(t: torch.Tensor, r0: int, r1: int, h: int) -> torch.Tensor:
     return t[:, :, r0:r1] if t.shape[2] == h else t
-
-
-_COMPILED: dict = {"frame": None, "scan": None, "failed": False}
-_RECOMPILE_LIMIT = 64  # compiled option sets per process (each GTAO configuration is one)
-
-
-def _chunk_runner(opts: ScanOptions, compiled: bool):
-    """``run_chunk``, or its compiled form: ``chunk_frame`` and ``scan_chunk`` through
-    ``torch.compile`` (built once per process; dynamic shapes, so a new resolution or the last,
-    shorter chunk of rows does not recompile). Two graphs rather than one: the slice geometry is
-    then a materialised input of the scan, whose samples inductor runs as one flat loop over the
-    pixels (1080p "high": 0.61 s against 0.74 s as one graph, bench_speed.py on 2 cores)."""
-    if not compiled or _COMPILED["failed"]:
-        return run_chunk
-    if _COMPILED["scan"] is None:
-        # Every gather index is clamped into its texture before the read, so inductor's per-read
-        # bounds assertion is redundant (it costs ~10% of the scan on CPU).
-        options = {"assert_indirect_indexing": False}
-        _COMPILED["frame"] = torch.compile(chunk_frame, dynamic=True, fullgraph=True, options=options)
-        _COMPILED["scan"] = torch.compile(scan_chunk, dynamic=True, fullgraph=True, options=options)
-
-    def run(texture, back, z, normal, valid, k, dir_noise, step_noise, r0, height, block_rows, opts, directions):
-        if not _COMPILED["failed"]:
-            # Fresh contiguous tensors: the compiled code guards on memory layout and on the bases
-            # of views, which would recompile it for another caller's layout or chunking.
-            z, normal, valid, k, dir_noise, step_noise = (
-                x.clone(memory_format=torch.contiguous_format) for x in (z, normal, valid, k, dir_noise, step_noise))
-            try:
-                # the options' floats are constants of the compiled code (they choose its branches);
-                # every option set is a graph of its own, so dynamo's default limit of 8 graphs per
-                # function would be reached by a sweep over presets (and then fail under fullgraph)
-                limit = max(int(torch._dynamo.config.recompile_limit), _RECOMPILE_LIMIT)
-                with torch._dynamo.config.patch(specialize_float=True, recompile_limit=limit):
-                    frame = _COMPILED["frame"](z, normal, k, dir_noise, r0, height, opts)
-                    return _COMPILED["scan"](texture, back, frame, k, normal, valid, step_noise, r0, block_rows, opts,
-                                             directions)
-            except Exception as exc:  # no C++ compiler, unsupported device, ...: stay correct, warn once
-                _COMPILED["failed"] = True
-                warnings.warn(f"torchocc.gtao(compile=True): torch.compile failed ({type(exc).__name__}: {exc}); "
-                              "running in eager mode", RuntimeWarning, stacklevel=3)
-        return run_chunk(texture, back, z, normal, valid, k, dir_noise, step_noise, r0, height, block_rows, opts, directions)
-
-    return run
 
 
 class GTAO(nn.Module):
@@ -462,43 +421,16 @@ class GTAO(nn.Module):
         'bitmask'
     """
 
-    def __init__(
-        self,
-        *,
-        radius: float = _D["radius"],
-        slices: int = _D["slices"],
-        steps: Union[int, str] = _D["steps"],
-        falloff: float = _D["falloff"],
-        thickness: float = _D["thickness"],
-        weighting: str = _D["weighting"],
-        noise: str = _D["noise"],
-        spatial_filter: bool = _D["spatial_filter"],
-        max_radius_px: float = _D["max_radius_px"],
-        bent_normals: bool = _D["bent_normals"],
-        return_slices: bool = _D["return_slices"],
-        incidence_slice: bool = _D["incidence_slice"],
-        incidence_steps: Optional[int] = _D["incidence_steps"],
-        depth_sampling: str = _D["depth_sampling"],
-        step_power: float = _D["step_power"],
-        radius_scale: float = _D["radius_scale"],
-        falloff_shape: str = _D["falloff_shape"],
-        occlusion: str = _D["occlusion"],
-        object_thickness: Optional[float] = _D["object_thickness"],
-        sectors: int = _D["sectors"],
-        clamp: bool = _D["clamp"],
-        compile: bool = _D["compile"],
-        chunk_samples: int = _D["chunk_samples"],
-    ) -> None:
+    def __init__(self, **options) -> None:
         super().__init__()
-        # every keyword is an option of torchocc/options.py (a test pins the signature to the table)
-        self._options = {k: v for k, v in locals().items() if k in GTAO_OPTIONS}
-        check_gtao_options(self._options, where="GTAO: ")
-
-    def __getattr__(self, name: str):
-        options = self.__dict__.get("_options")
-        if options is not None and name in options:
-            return options[name]
-        return super().__getattr__(name)
+        unknown = [k for k in options if k not in GTAO_OPTIONS]
+        if unknown:
+            hint = difflib.get_close_matches(unknown[0], list(GTAO_OPTIONS), n=1)
+            raise InputError(f"GTAO: unknown option {unknown[0]!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                             + f"; the options are {', '.join(GTAO_OPTIONS)}")
+        # one read-only mapping of every option, defaults filled in from the table
+        self._options = MappingProxyType({name: options.get(name, _D[name]) for name in GTAO_OPTIONS})
+        check_gtao_options(dict(self._options), where="GTAO: ")
 
     def options(self) -> dict:
         """The keyword arguments passed to :func:`gtao`."""
@@ -518,3 +450,14 @@ class GTAO(nn.Module):
     def extra_repr(self) -> str:
         shown = ("radius", "slices", "steps")  # and whatever differs from its default
         return ", ".join(f"{k}={v!r}" for k, v in self._options.items() if k in shown or v != _D[k])
+
+
+# GTAO's signature is the table's: keyword-only options with their defaults (introspection, help()),
+# and each option readable as an attribute (module.slices) unless nn.Module has that name (compile).
+GTAO.__init__.__signature__ = inspect.Signature(
+    [inspect.Parameter("self", inspect.Parameter.POSITIONAL_OR_KEYWORD)]
+    + [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option.default) for name, option in GTAO_OPTIONS.items()])
+for _name in GTAO_OPTIONS:
+    if not hasattr(nn.Module, _name):
+        setattr(GTAO, _name, property(lambda self, _n=_name: self._options[_n], doc=GTAO_OPTIONS[_name].doc))
+del _name
