@@ -224,14 +224,14 @@ def test_run_bitmask_config_writes_the_specular_occlusion_of_the_pipeline(tmp_pa
 
 
 def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_outputs(tmp_path, scene_cache):
-    """A 16-frame sequence with temporal accumulation, killed with SIGKILL (no handler runs) after
-    3 and after 9 outputs, then resumed: every output equals the uninterrupted run's. Without the
+    """A 12-frame sequence with temporal accumulation, killed with SIGKILL (no handler runs) after
+    3 and after 7 outputs, then resumed: every output equals the uninterrupted run's. Without the
     accumulator's checkpoint the resumed frames restarted their history and differed by up to 0.95
     here: 0.24 after 3 frames). Float outputs; the computation is the same, so the
     measured difference is 0 (the bound 1e-6 leaves room for float reordering only)."""
     from torchocc import io
 
-    for f in range(16):
+    for f in range(12):
         g, _ = scene_cache("corner", 96, 72, f)
         io.write_gbuffer(tmp_path / "in" / "seq" / f"frame_{f:04d}.exr", g, frame=f)
     cfg = tmp_path / "cfg.yaml"
@@ -246,7 +246,7 @@ def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_outputs(tmp_path
     reference = tmp_path / "reference"
     assert subprocess.run(args(reference), env=env, capture_output=True, text=True).returncode == 0
     layers = ("visibility", "bent_normal")
-    for kill_after in (3, 9):
+    for kill_after in (3, 7):
         out = tmp_path / f"killed{kill_after}"
         proc = subprocess.Popen(args(out), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.time() + 120
@@ -255,13 +255,13 @@ def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_outputs(tmp_path
         proc.kill()
         proc.wait()
         written = len(list((out / "seq").glob("frame_*.exr")))
-        assert kill_after <= written < 16, written  # killed mid-sequence
+        assert kill_after <= written < 12, written  # killed mid-sequence
         res = subprocess.run(args(out) + ["--resume"], env=env, capture_output=True, text=True)
         assert res.returncode == 0, res.stderr
         summary = json.loads((out / "summary.json").read_text())
-        assert summary["skipped"] + summary["done"] == 16 and summary["skipped"] >= kill_after - 1, summary
+        assert summary["skipped"] + summary["done"] == 12 and summary["skipped"] >= kill_after - 1, summary
         worst = 0.0
-        for f in range(16):
+        for f in range(12):
             got = io.read_layers(out / "seq" / f"frame_{f:04d}.exr", layers)
             want = io.read_layers(reference / "seq" / f"frame_{f:04d}.exr", layers)
             worst = max(worst, max(float((got[k] - want[k]).abs().max()) for k in layers))

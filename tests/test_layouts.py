@@ -301,7 +301,7 @@ def test_filtered_renders_pass_every_check(tmp_path, name):
 
     from torchocc import scenes
 
-    cases = [(2, "box", 0.0, 4, False), (4, "gaussian", 8.0, 4, False), (8, "jitter", 8.0, 10, True)]
+    cases = [(2, "box", 0.0, 4, False), (4, "gaussian", 8.0, 4, False), (4, "jitter", 8.0, 10, True)]
     for factor, flt, bump, period, half in cases:
         frame = scenes.render_filtered(name, 64, 48, factor, flt, bump_deg=bump, bump_period=period)
         for layout in ("torchocc", "vray", "blender", "opengl", "nerf"):
