@@ -210,37 +210,8 @@ def _noise(kind: str, height: int, width: int, frame, device, dtype):
     return r2_noise(height, width, frame, device, dtype)
 
 
-def gtao(
-    depth: torch.Tensor,
-    normal: torch.Tensor,
-    intrinsics: torch.Tensor,
-    *,
-    radius: float = _D["radius"],
-    slices: int = _D["slices"],
-    steps: Union[int, str] = _D["steps"],
-    falloff: float = _D["falloff"],
-    thickness: float = _D["thickness"],
-    weighting: str = _D["weighting"],
-    noise: str = _D["noise"],
-    spatial_filter: bool = _D["spatial_filter"],
-    frame: Union[int, torch.Tensor] = 0,
-    max_radius_px: float = _D["max_radius_px"],
-    bent_normals: bool = _D["bent_normals"],
-    return_slices: bool = _D["return_slices"],
-    incidence_slice: bool = _D["incidence_slice"],
-    incidence_steps: Optional[int] = _D["incidence_steps"],
-    depth_sampling: str = _D["depth_sampling"],
-    step_power: float = _D["step_power"],
-    radius_scale: float = _D["radius_scale"],
-    falloff_shape: str = _D["falloff_shape"],
-    occlusion: str = _D["occlusion"],
-    object_thickness: Optional[float] = _D["object_thickness"],
-    back_depth: Optional[torch.Tensor] = None,
-    sectors: int = _D["sectors"],
-    clamp: bool = _D["clamp"],
-    compile: bool = _D["compile"],
-    chunk_samples: int = _D["chunk_samples"],
-) -> GTAOResult:
+def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *, frame: Union[int, torch.Tensor] = 0,
+         back_depth: Optional[torch.Tensor] = None, **options) -> GTAOResult:
     """Ground-truth ambient occlusion from a depth buffer and normals.
 
     Args:
@@ -272,78 +243,112 @@ def gtao(
         >>> round(float(torchocc.gtao(depth, normal, K, occlusion="bitmask").visibility.min()), 6)  # an open plane
         1.0
     """
-    # the keyword options, as declared in torchocc/options.py (first statement: locals() holds the arguments only)
-    check_gtao_options({k: v for k, v in locals().items() if k in GTAO_OPTIONS})
+    o = resolve_options(options, "", "gtao: ")
     sizes = check_frame_shapes(depth, normal)
     check_frame(depth, normal, batch_intrinsics(intrinsics, sizes["B"]))
-    if back_depth is not None:
-        if occlusion != "bitmask":
-            raise InputError("back_depth: a second depth layer is used by occlusion='bitmask' only")
-        check_tensor(back_depth, "back_depth")
-        check_same(sizes, check_shape(back_depth, ["B", "1", "H", "W"], "back_depth"), "back_depth", "depth")
-        if back_depth.device != depth.device:
-            raise InputError(f"back_depth: on device {back_depth.device}, but depth is on {depth.device}")
-        check_depth_values(back_depth, "back_depth")
-    if object_thickness is None:
-        object_thickness = THICKNESS_PER_RADIUS * float(radius) if math.isfinite(radius) else math.inf
-    out_dtype = depth.dtype
-    work = compute_dtype(out_dtype)
+    _check_back_depth(back_depth, depth, sizes, o["occlusion"])
+    out_dtype, work = depth.dtype, compute_dtype(depth.dtype)
     b, _, h, w = depth.shape
     k = batch_intrinsics(intrinsics, b).to(device=depth.device, dtype=work)
-    flat_reads = bool(compile) or _is_compiling()
-    opts = ScanOptions(
-        slices=slices, step_count=int(math.ceil(math.hypot(h, w))) if steps == "all" else int(steps),
-        all_steps=steps == "all", radius=float(radius) * float(radius_scale), falloff=float(falloff),
-        falloff_shape=falloff_shape, thickness=float(thickness), weighting=weighting,
-        max_radius_px=float(max_radius_px), depth_sampling=depth_sampling, step_power=float(step_power),
-        occlusion=occlusion, object_thickness=float(object_thickness), sectors=int(sectors),
-        bent_normals=bool(bent_normals), clamp=bool(clamp) and not spatial_filter, flat_reads=flat_reads,
-        slices_out=bool(return_slices),
-    )
+    opts = _scan_options(o, h, w)
     z = depth.to(work)
     valid = valid_depth(z)
     # Finite slabs also read the surface texture (1/z and its gradient at the nearest texel), to drop
     # reads that blend across depth edges and to join samples of one surface (an infinitely thick
     # scene is the heightfield, where such reads are part of the surface).
-    finite_slabs = occlusion == "bitmask" and (back_depth is not None or math.isfinite(object_thickness))
-    texture = build_texture(z, valid, depth_sampling, surface=finite_slabs and depth_sampling != "nearest")
+    finite_slabs = o["occlusion"] == "bitmask" and (back_depth is not None or math.isfinite(opts.object_thickness))
+    texture = build_texture(z, valid, o["depth_sampling"], surface=finite_slabs and o["depth_sampling"] != "nearest")
     back = None
     if back_depth is not None:
         zb = back_depth.to(work)
-        # a second surface counts only behind the first one
-        back_valid = valid_depth(zb) & valid & (zb > z)
-        back = build_texture(zb, back_valid, depth_sampling)
+        back = build_texture(zb, valid_depth(zb) & valid & (zb > z), o["depth_sampling"])  # behind the first only
     n = prepare_normals(normal.to(work), z, k)
     z_safe = torch.where(valid, z, torch.ones_like(z))
-    dir_noise, step_noise = _noise(noise, h, w, frame, depth.device, work)
-    directions = sector_directions(sectors, weighting, work, depth.device) if occlusion == "bitmask" and bent_normals else None
-    compiled = bool(compile) and not _is_compiling()
-    parts = _scan_image(texture, back, z_safe, n, valid, k, dir_noise, step_noise, opts, directions, chunk_samples, compiled)
+    dir_noise, step_noise = _noise(o["noise"], h, w, frame, depth.device, work)
+    directions = sector_directions(o["sectors"], o["weighting"], work, depth.device) \
+        if o["occlusion"] == "bitmask" and o["bent_normals"] else None
+    compiled = bool(o["compile"]) and not _is_compiling()
+    scan = (texture, back, z_safe, n, valid, k, dir_noise, step_noise)
+    parts = _scan_image(*scan, opts, directions, o["chunk_samples"], compiled)
     visibility = _cat_rows_of(parts, "visibility", work)
-    bent = _cat_rows_of(parts, "bent_normal", work) if bent_normals else None
-    slices = None
-    if return_slices:
-        # the slice record of every chunk (a loop, not a comprehension: a closure over this
-        # function's locals would break its locals() under dynamo)
-        fields = []
-        for name in ("tangent", "horizon", "sectors"):
-            fields.append(_cat_rows_of(parts, name, out_dtype))
-        incidence = [None, None]
-        if incidence_slice:
-            # one more slice per pixel, in the plane of V and N (slice azimuth 0: the mirror
-            # direction R lies in it), for the specular occlusion only (docs/gtso.md)
-            plane_steps = opts.step_count if opts.all_steps else (2 * opts.step_count if incidence_steps is None
-                                                                  else int(incidence_steps))
-            plane = dataclasses.replace(opts, slices=1, bent_normals=False, step_count=plane_steps)
-            extra = _scan_image(texture, back, z_safe, n, valid, k, torch.zeros_like(dir_noise[:, :1, :1, :1]), step_noise,
-                                plane, None, chunk_samples, compiled)
-            incidence = [_cat_rows_of(extra, "horizon", out_dtype), _cat_rows_of(extra, "sectors", out_dtype)]
-        slices = SliceVisibility(*fields, sector_count=int(sectors) if occlusion == "bitmask" else 0, weighting=weighting,
-                                 filter_shift=_filter_shift(frame, z.device) if spatial_filter else None,
-                                 incidence_horizon=incidence[0], incidence_sectors=incidence[1])
-    if spatial_filter:
-        visibility, bent = _spatial_filter(visibility, bent, z, n, frame, bool(clamp))
-    return GTAOResult(visibility.to(out_dtype), None if bent is None else bent.to(out_dtype), slices)
+    bent = _cat_rows_of(parts, "bent_normal", work) if o["bent_normals"] else None
+    record = _slice_visibility(parts, scan, opts, o, frame, compiled, out_dtype) if o["return_slices"] else None
+    if o["spatial_filter"]:
+        visibility, bent = _spatial_filter(visibility, bent, z, n, frame, bool(o["clamp"]))
+    return GTAOResult(visibility.to(out_dtype), None if bent is None else bent.to(out_dtype), record)
+
+
+def resolve_options(options: dict, where: str, caller: str | None = None) -> dict:
+    """Every option of the table (torchocc/options.py), the given ones checked and the rest at
+    their defaults; an unknown name is an :class:`~torchocc.InputError` with a "did you mean".
+    ``where`` prefixes a bad value's message, ``caller`` (default: ``where``) an unknown name's."""
+    unknown = [key for key in options if key not in GTAO_OPTIONS]
+    if unknown:
+        hint = difflib.get_close_matches(unknown[0], list(GTAO_OPTIONS), n=1)
+        raise InputError(f"{where if caller is None else caller}unknown option {unknown[0]!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                         + f"; the options are {', '.join(GTAO_OPTIONS)}")
+    full = {name: options.get(name, default) for name, default in _D.items()}
+    check_gtao_options(full, where=where)
+    return full
+
+
+def _check_back_depth(back_depth, depth, sizes: dict, occlusion: str) -> None:
+    if back_depth is None:
+        return
+    if occlusion != "bitmask":
+        raise InputError("back_depth: a second depth layer is used by occlusion='bitmask' only")
+    check_tensor(back_depth, "back_depth")
+    check_same(sizes, check_shape(back_depth, ["B", "1", "H", "W"], "back_depth"), "back_depth", "depth")
+    if back_depth.device != depth.device:
+        raise InputError(f"back_depth: on device {back_depth.device}, but depth is on {depth.device}")
+    check_depth_values(back_depth, "back_depth")
+
+
+def _scan_options(o: dict, h: int, w: int) -> ScanOptions:
+    """The scan's options from the estimator's (the bitmask's default thickness a fraction of the radius)."""
+    thickness = o["object_thickness"]
+    if thickness is None:
+        thickness = THICKNESS_PER_RADIUS * float(o["radius"]) if math.isfinite(o["radius"]) else math.inf
+    steps = o["steps"]
+    return ScanOptions(
+        slices=o["slices"], step_count=int(math.ceil(math.hypot(h, w))) if steps == "all" else int(steps),
+        all_steps=steps == "all", radius=float(o["radius"]) * float(o["radius_scale"]), falloff=float(o["falloff"]),
+        falloff_shape=o["falloff_shape"], thickness=float(o["thickness"]), weighting=o["weighting"],
+        max_radius_px=float(o["max_radius_px"]), depth_sampling=o["depth_sampling"], step_power=float(o["step_power"]),
+        occlusion=o["occlusion"], object_thickness=float(thickness), sectors=int(o["sectors"]),
+        bent_normals=bool(o["bent_normals"]), clamp=bool(o["clamp"]) and not o["spatial_filter"],
+        flat_reads=bool(o["compile"]) or _is_compiling(), slices_out=bool(o["return_slices"]),
+    )
+
+
+def _slice_visibility(parts: list, scan: tuple, opts: ScanOptions, o: dict, frame, compiled: bool, out_dtype):
+    """The :class:`SliceVisibility` of the chunks' slice records, with the incidence slice where asked."""
+    fields = [_cat_rows_of(parts, name, out_dtype) for name in ("tangent", "horizon", "sectors")]
+    incidence = [None, None]
+    if o["incidence_slice"]:
+        # one more slice per pixel, in the plane of V and N (slice azimuth 0: the mirror direction R
+        # lies in it), for the specular occlusion only (docs/gtso.md)
+        steps = o["incidence_steps"]
+        plane_steps = opts.step_count if opts.all_steps else (2 * opts.step_count if steps is None else int(steps))
+        plane = dataclasses.replace(opts, slices=1, bent_normals=False, step_count=plane_steps)
+        texture, back, z, n, valid, k, dir_noise, step_noise = scan
+        extra = _scan_image(texture, back, z, n, valid, k, torch.zeros_like(dir_noise[:, :1, :1, :1]), step_noise, plane,
+                            None, o["chunk_samples"], compiled)
+        incidence = [_cat_rows_of(extra, "horizon", out_dtype), _cat_rows_of(extra, "sectors", out_dtype)]
+    return SliceVisibility(*fields, sector_count=int(o["sectors"]) if o["occlusion"] == "bitmask" else 0,
+                           weighting=o["weighting"],
+                           filter_shift=_filter_shift(frame, fields[1].device) if o["spatial_filter"] else None,
+                           incidence_horizon=incidence[0], incidence_sectors=incidence[1])
+
+
+# gtao's signature is the table's: depth, normal, intrinsics, then every option keyword-only with its
+# default (introspection, help(), the test that pins it), then the per-frame inputs
+gtao.__signature__ = inspect.Signature(
+    [inspect.Parameter(name, inspect.Parameter.POSITIONAL_OR_KEYWORD) for name in ("depth", "normal", "intrinsics")]
+    + [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option.default) for name, option in GTAO_OPTIONS.items()]
+    + [inspect.Parameter("frame", inspect.Parameter.KEYWORD_ONLY, default=0),
+       inspect.Parameter("back_depth", inspect.Parameter.KEYWORD_ONLY, default=None)],
+    return_annotation=GTAOResult)
 
 
 if gtao.__doc__:  # the options' docs come from their one declaration (torchocc/options.py)
@@ -423,14 +428,8 @@ class GTAO(nn.Module):
 
     def __init__(self, **options) -> None:
         super().__init__()
-        unknown = [k for k in options if k not in GTAO_OPTIONS]
-        if unknown:
-            hint = difflib.get_close_matches(unknown[0], list(GTAO_OPTIONS), n=1)
-            raise InputError(f"GTAO: unknown option {unknown[0]!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
-                             + f"; the options are {', '.join(GTAO_OPTIONS)}")
         # one read-only mapping of every option, defaults filled in from the table
-        self._options = MappingProxyType({name: options.get(name, _D[name]) for name in GTAO_OPTIONS})
-        check_gtao_options(dict(self._options), where="GTAO: ")
+        self._options = MappingProxyType(resolve_options(options, "GTAO: "))
 
     def options(self) -> dict:
         """The keyword arguments passed to :func:`gtao`."""
