@@ -30,13 +30,14 @@ from pathlib import Path
 from typing import Optional
 
 from ._checks import InputError
-from .gtao import PRESETS
 from .layouts import Layout
 from .options import (
     GTAO_OPTIONS,
     INPUT_OPTIONS,
     PER_CALL,
     PIPELINE_OPTIONS,
+    PRESET_OPTION,
+    PRESETS,
     RUN_OPTIONS,
     Option,
     check_gtao_options,
@@ -52,7 +53,7 @@ class ConfigError(InputError):
 
 # The keys of a config file: every option of torchocc/options.py (the estimator's under ``gtao:``,
 # less those the pipeline sets per call), and the config-only ``gtao.preset``.
-_PRESET = Option("preset", "choice", None, choices=tuple(PRESETS), doc="named slices x steps, applied first.")
+_PRESET = PRESET_OPTION
 _GTAO_KEYS: dict[str, Option] = {"preset": _PRESET, **{k: o for k, o in GTAO_OPTIONS.items() if k not in PER_CALL}}
 _TOP_KEYS: dict[str, Option | None] = {"gtao": None, **PIPELINE_OPTIONS, **RUN_OPTIONS, "input": None}
 

@@ -66,6 +66,7 @@ from .options import (  # noqa: F401  (re-exported: the option values are part o
     MAX_SECTORS,
     NOISE,
     OCCLUSION,
+    PRESETS,
     THICKNESS_PER_RADIUS,
     WEIGHTING,
     check_gtao_options,
@@ -144,22 +145,7 @@ class SliceVisibility:
 # spacing) and no thickness heuristic (its step-invariant form did not lower the mean error).
 _D = defaults(GTAO_OPTIONS)
 
-# Named presets: slices x steps per side, each slice rotated per pixel (R2 noise in the paper's
-# 4x4 strata) and the 4x4 tile averaged by the edge-aware filter, so that no preset shows the
-# wedges of a few fixed slice directions. Measured on every built-in scene against the mesh
-# ground truth (`python scripts/preset_study.py`, docs/results/preset_study.md): at "high" the
-# mean MAE drops from 0.031 to 0.027 and FLIP from 0.112 to 0.096 against noise="none".
-# "paper" is the paper's production setting (1 slice, 6 steps per side, its spatio-temporal
-# noise; meant for half resolution + temporal accumulation, XeGTAO README). "reference" keeps
-# 32 fixed directions and no filter: an exhaustive quadrature for studies, not for pictures.
-PRESETS: dict[str, dict] = {
-    "low": dict(slices=2, steps=4, noise="r2", spatial_filter=True),
-    "medium": dict(slices=3, steps=6, noise="r2", spatial_filter=True),
-    "high": dict(slices=4, steps=8, noise="r2", spatial_filter=True),
-    "ultra": dict(slices=8, steps=16, noise="r2", spatial_filter=True),
-    "paper": dict(slices=1, steps=6, noise="paper", spatial_filter=True),
-    "reference": dict(slices=32, steps=64),
-}
+# PRESETS: the named option sets, declared with the options (torchocc/options.py)
 
 def _noise_tile(height: int, width: int, device, dtype):
     """The paper's 4x4 spatial tile (slides; HDRP's reading with ``y & 3``), each ``(1,1,H,W)``:

@@ -17,7 +17,7 @@ from ._errors import InputError
 __all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "INPUT_OPTIONS", "check_gtao_options", "defaults",
            "LAYOUTS", "DEPTH_KINDS", "NORMAL_FRAMES", "NORMAL_ENCODINGS", "VIEW_FRAMES", "FOV_AXES",
            "DEPTH_SAMPLING", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "OUTPUTS", "MAX_SECTORS",
-           "THICKNESS_PER_RADIUS", "CHUNK_SAMPLES", "SCENE_FRAMES", "SCENE_SIZE"]
+           "THICKNESS_PER_RADIUS", "CHUNK_SAMPLES", "SCENE_FRAMES", "SCENE_SIZE", "PRESETS", "PRESET_OPTION"]
 
 DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv")
 NOISE = ("none", "paper", "r2")
@@ -223,6 +223,24 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "everything at once; compiled chunks hold this many pixel-slice sides): bounds the peak memory at any "
         "resolution and step count; results do not depend on it.")),
 )
+# Named presets: slices x steps per side, each slice rotated per pixel (R2 noise in the paper's
+# 4x4 strata) and the 4x4 tile averaged by the edge-aware filter, so that no preset shows the
+# wedges of a few fixed slice directions. Measured on every built-in scene against the mesh
+# ground truth (`python scripts/preset_study.py`, docs/results/preset_study.md): at "high" the
+# mean MAE drops from 0.031 to 0.027 and FLIP from 0.112 to 0.096 against noise="none".
+# "paper" is the paper's production setting (1 slice, 6 steps per side, its spatio-temporal
+# noise; meant for half resolution + temporal accumulation, XeGTAO README). "reference" keeps
+# 32 fixed directions and no filter: an exhaustive quadrature for studies, not for pictures.
+PRESETS: dict[str, dict] = {
+    "low": dict(slices=2, steps=4, noise="r2", spatial_filter=True),
+    "medium": dict(slices=3, steps=6, noise="r2", spatial_filter=True),
+    "high": dict(slices=4, steps=8, noise="r2", spatial_filter=True),
+    "ultra": dict(slices=8, steps=16, noise="r2", spatial_filter=True),
+    "paper": dict(slices=1, steps=6, noise="paper", spatial_filter=True),
+    "reference": dict(slices=32, steps=64),
+}
+PRESET_OPTION = Option("preset", "choice", None, choices=tuple(PRESETS), doc="named slices x steps, applied first.")
+
 # set by OcclusionPipeline per call, not by a config
 PER_CALL = ("bent_normals", "return_slices", "clamp")
 

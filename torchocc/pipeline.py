@@ -26,10 +26,10 @@ import torch.nn as nn
 from ._checks import InputError, check_frame, validation
 from .camera import valid_depth
 from .gbuffer import GBuffer
-from .gtao import PRESETS, _filter_shift, gtao
+from .gtao import _filter_shift, gtao
 from .gtso import GTSO
 from .multibounce import MultiBounce
-from .options import GTAO_OPTIONS, PER_CALL, PIPELINE_OPTIONS, check_gtao_options, defaults
+from .options import GTAO_OPTIONS, PER_CALL, PIPELINE_OPTIONS, PRESETS, check_gtao_options, defaults
 from .resample import (
     depth_aware_upsample,
     downsample_back_depth,

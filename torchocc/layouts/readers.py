@@ -58,25 +58,14 @@ def _frame_number(path: Path) -> Optional[int]:
 
 
 def _read_torchocc(path: Path, layout: Layout) -> _Raw:
-    channels, header = _exr(path)
-    names = _pick(channels, [("Z",)], path, "depth")
-    normal = _pick(channels, [("N.x", "N.y", "N.z")], path, "normal", required=False)
-    partial = [c for c in ("N.x", "N.y", "N.z") if c not in channels]
-    if normal is None and len(partial) < 3:  # some of the layer: a broken file, not a frame without normals
-        from ..io import MissingChannelError
+    from ..io import read_torchocc
 
-        raise MissingChannelError(f"{path}: missing channel {partial[0]!r} of layer 'normal' (the file has "
-                                  f"{', '.join(sorted(channels))})")
-    k = _header_matrix(header, "torchocc.intrinsics", (3, 3))
-    pose = _header_matrix(header, "torchocc.world_from_view", (4, 4))
-    albedo = _pick(channels, [("albedo.R", "albedo.G", "albedo.B")], path, "albedo", required=False)
-    return _Raw(str(path), channels[names[0]].astype(np.float64), "z", None if normal is None else _stack(channels, normal),
-                "view_opencv", "signed", k=k, k_source="header 'torchocc.intrinsics'" if k is not None else
-                "no 'torchocc.intrinsics' header", world_from_view=pose,
-                albedo=None if albedo is None else _stack(channels, albedo),
-                roughness=channels["roughness"].astype(np.float64)[None] if "roughness" in channels else None,
-                back_depth=channels["Z.back"].astype(np.float64)[None] if "Z.back" in channels else None,
-                half_depth=_half(channels, names[0]))
+    f = read_torchocc(path)
+    k = f["intrinsics"]
+    return _Raw(str(path), f["depth"], "z", f["normal"], "view_opencv", "signed", k=k,
+                k_source="header 'torchocc.intrinsics'" if k is not None else "no 'torchocc.intrinsics' header",
+                world_from_view=f["world_from_view"], albedo=f["albedo"], roughness=f["roughness"],
+                back_depth=f["back_depth"], half_depth=f["half_depth"])
 
 
 # V-Ray: pass suffixes, matched case-insensitively
