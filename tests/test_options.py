@@ -138,9 +138,9 @@ def _pins():
             "max_frames": p["temporal_max_frames"], "depth_tolerance": p["temporal_depth_tolerance"],
             "cut_translation": p["temporal_cut_translation"], "cut_rotation_deg": p["temporal_cut_rotation_deg"]}),
         "gtso": (gtso, {"method": p["gtso_method"], "cone_aperture": p["gtso_cone_aperture"],
-                        "lobe_samples": p["gtso_lobe_samples"]}),
+                        "normalize": p["gtso_normalize"], "lobe_samples": p["gtso_lobe_samples"]}),
         "GTSO": (GTSO.__init__, {"method": p["gtso_method"], "cone_aperture": p["gtso_cone_aperture"],
-                                 "lobe_samples": p["gtso_lobe_samples"]}),
+                                 "normalize": p["gtso_normalize"], "lobe_samples": p["gtso_lobe_samples"]}),
         "Layout": (Layout, {name: option for name, option in INPUT_OPTIONS.items()}),
     }
 
@@ -164,8 +164,9 @@ def test_the_pipeline_passes_every_stage_option_on():
     aperture and lobe samples."""
     cfg = PipelineConfig(temporal=True, temporal_max_frames=7, temporal_depth_tolerance=0.05,
                          temporal_cut_translation=2.5, temporal_cut_rotation_deg=12.0, gtso_method="cone_cone",
-                         gtso_cone_aperture="uludag", gtso_lobe_samples=8, outputs=("visibility", "specular_occlusion"))
+                         gtso_cone_aperture="uludag", gtso_normalize=False, gtso_lobe_samples=8,
+                         outputs=("visibility", "specular_occlusion"))
     pipe = torchocc.OcclusionPipeline(cfg)
     t, s = pipe.temporal, pipe.gtso_stage
     assert (t.max_frames, t.depth_tolerance, t.cut_translation, t.cut_rotation_deg) == (7, 0.05, 2.5, 12.0)
-    assert (s.method, s.cone_aperture, s.lobe_samples) == ("cone_cone", "uludag", 8)
+    assert (s.method, s.cone_aperture, s.normalize, s.lobe_samples) == ("cone_cone", "uludag", False, 8)

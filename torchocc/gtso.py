@@ -319,7 +319,7 @@ def gtso(
     *,
     method: str = _P["gtso_method"],
     cone_aperture: str = _P["gtso_cone_aperture"],
-    normalize: bool = True,
+    normalize: bool = _P["gtso_normalize"],
     slices=None,
     lobe_samples: int = _P["gtso_lobe_samples"],
 ) -> torch.Tensor:
@@ -416,7 +416,7 @@ class GTSO(nn.Module):
     """Module form of :func:`gtso`."""
 
     def __init__(self, method: str = _P["gtso_method"], cone_aperture: str = _P["gtso_cone_aperture"],
-                 normalize: bool = True, lobe_samples: int = _P["gtso_lobe_samples"]) -> None:
+                 normalize: bool = _P["gtso_normalize"], lobe_samples: int = _P["gtso_lobe_samples"]) -> None:
         super().__init__()
         PIPELINE_OPTIONS["gtso_method"].check(method, "method", "GTSO: ")
         PIPELINE_OPTIONS["gtso_cone_aperture"].check(cone_aperture, "cone_aperture", "GTSO: ")

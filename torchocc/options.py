@@ -268,6 +268,9 @@ PIPELINE_OPTIONS: dict[str, Option] = _table(
     Option("multibounce", "bool", True, doc="apply the multi-bounce fit when the G-buffer has albedo."),
     Option("gtso_method", "choice", "cone_lobe", choices=METHODS, doc="the specular occlusion stage's method."),
     Option("gtso_cone_aperture", "choice", "filament", choices=APERTURES, doc="the reflection cone's aperture model."),
+    Option("gtso_normalize", "bool", True, doc=(
+        "divide the cone methods' specular occlusion by the open hemisphere's (the paper's final form; false: by "
+        "the whole lobe).")),
     Option("gtso_lobe_samples", "int", 32, low=1, high=4096, doc=(
         "GGX lobe samples per pixel of ``gtso_method: bitmask`` (one Sobol set for every pixel).")),
     Option("outputs", "subset", ("visibility", "multibounce"), choices=OUTPUTS, doc=(

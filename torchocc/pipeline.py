@@ -68,6 +68,7 @@ class PipelineConfig:
     multibounce: bool = _P["multibounce"]
     gtso_method: str = _P["gtso_method"]
     gtso_cone_aperture: str = _P["gtso_cone_aperture"]
+    gtso_normalize: bool = _P["gtso_normalize"]
     gtso_lobe_samples: int = _P["gtso_lobe_samples"]
     outputs: tuple = _P["outputs"]
     temporal_required: bool = _P["temporal_required"]
@@ -120,7 +121,7 @@ class OcclusionPipeline(nn.Module):
                                             self.config.temporal_cut_translation, self.config.temporal_cut_rotation_deg) \
             if self.config.temporal else None
         self.multibounce_stage = MultiBounce() if self.config.multibounce else None
-        self.gtso_stage = GTSO(self.config.gtso_method, self.config.gtso_cone_aperture,
+        self.gtso_stage = GTSO(self.config.gtso_method, self.config.gtso_cone_aperture, self.config.gtso_normalize,
                                lobe_samples=self.config.gtso_lobe_samples) \
             if "specular_occlusion" in self.config.outputs else None
         self.stages: list[str] = []
