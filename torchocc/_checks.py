@@ -22,9 +22,6 @@ __all__ = ["InputError", "set_validation", "validation_enabled", "validation", "
 
 _VALIDATE = os.environ.get("TORCHOCC_VALIDATE", "1") not in ("0", "false", "False", "")
 
-
-
-
 # Who reads the messages: "python" (the API), "run" (``torchocc run``: a config) or "inspect"
 # (``torchocc inspect``). The command line sets it once per process; each says how to turn checks off.
 _AUDIENCE = "python"

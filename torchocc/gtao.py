@@ -231,11 +231,12 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     """
     o = resolve_options(options, "", "gtao: ")
     sizes = check_frame_shapes(depth, normal)
-    check_frame(depth, normal, batch_intrinsics(intrinsics, sizes["B"]))
+    k = batch_intrinsics(intrinsics, sizes["B"])
+    check_frame(depth, normal, k)
     _check_back_depth(back_depth, depth, sizes, o["occlusion"])
     out_dtype, work = depth.dtype, compute_dtype(depth.dtype)
     b, _, h, w = depth.shape
-    k = batch_intrinsics(intrinsics, b).to(device=depth.device, dtype=work)
+    k = k.to(device=depth.device, dtype=work)
     opts = _scan_options(o, h, w)
     z = depth.to(work)
     valid = valid_depth(z)

@@ -43,7 +43,7 @@ def _unit(n: torch.Tensor) -> torch.Tensor:
     return n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
 
 
-def _smooth_interior(z: torch.Tensor, tolerance: float = 0.02) -> torch.Tensor:
+def _smooth_interior(z: torch.Tensor, tolerance: float = 0.1) -> torch.Tensor:
     """Pixels inside a smooth surface: 1/z (linear across the screen on a plane) has a second
     difference below ``tolerance`` of its value along both image axes, all neighbours on a surface."""
     ok = z > 0
@@ -63,8 +63,8 @@ def _angle_deg(g: GBuffer) -> Optional[float]:
     """Median angle between the given normals and the normals of the depth, over smooth interior
     pixels; None where fewer than 16 such pixels have a normal (nothing to judge)."""
     z = g.depth.double()
-    # 10% of 1/z's second difference: a jittered sample per pixel moves it by a few percent on a plane
-    mask = _smooth_interior(z, tolerance=0.1)
+    # (10% of 1/z's second difference: a jittered sample per pixel moves it by a few percent on a plane)
+    mask = _smooth_interior(z)
     n = g.normal.double()
     n = torch.where(torch.isfinite(n), n, torch.zeros_like(n))
     has = (n * n).sum(1, keepdim=True) > 1e-12
@@ -90,7 +90,10 @@ def _angle_deg(g: GBuffer) -> Optional[float]:
 
 def _normal_figures(g: GBuffer) -> dict:
     """The normals' figures of the frame checks (torchocc._checks.frame_figures), absent ones left out."""
-    figures = frame_figures(g.depth, g.normal, g.intrinsics)
+    return _normal_subset(frame_figures(g.depth, g.normal, g.intrinsics))
+
+
+def _normal_subset(figures: dict) -> dict:
     return {k: figures[k] for k in ("facing_fraction", "unit_deviation") if k in figures}
 
 
@@ -237,34 +240,38 @@ class _Checker:
         return convert(self.raw, self.layout, dtype=torch.float64, **overrides)
 
     def run(self) -> dict:
-        self.frame_checks()
-        figures = self.figures()
+        figures = self.figures(self.frame_checks())
         problems = [p for p in (self.position_problem(figures), self.normal_problem(figures)) if p]
         if problems:
             raise LayoutError(f"{self.raw.source}: " + "; ".join(problems)
                               + f" ({checks_off_hint(python='read_gbuffer(..., checks=False) reads it as it is')})")
         return _judged(figures)
 
-    def frame_checks(self) -> None:
+    def frame_checks(self) -> dict:
         """The checks of every frame, on the depth as stored (background: 0, +inf, or beyond
-        max_depth / 65504; an isolated +inf stays: it is a hole, not background)."""
+        max_depth / 65504; an isolated +inf stays: it is a hole, not background); their figures.
+        Where they pass, that depth has the converted frame's surface pixels, so the normals'
+        figures are the converted frame's too."""
         raw, layout, g = self.raw, self.layout, self.g
         with np.errstate(invalid="ignore"):
             z = torch.from_numpy(_view_z(raw, layout, g.intrinsics[0].double().numpy()))[None, None]
         finite = torch.isfinite(z)
         stored_background = finite & ((z >= layout.max_depth) | ((z.abs() >= 65504.0) if raw.half_depth else False))
         z = torch.where(stored_background, torch.zeros_like(z), z)
-        problems = frame_problems(z, g.normal if raw.normal is not None else None, g.intrinsics, orientation=False)
+        normal = g.normal if raw.normal is not None else None
+        measured = frame_figures(z, normal, g.intrinsics)
+        problems = frame_problems(z, normal, g.intrinsics, figures=measured, orientation=False)
         if problems:
             raise LayoutError(f"{raw.source}: " + "; ".join(problems)
                               + f" ({checks_off_hint(python='read_gbuffer(..., checks=False) reads it as it is')})")
+        return measured
 
-    def figures(self) -> dict:
+    def figures(self, measured: dict) -> dict:
         figures = {}
         if self.kind == "position":
             figures.update(_position_figures(self.raw, self.g, self.position_frame))
         if self.raw.normal is not None:
-            figures.update(_normal_figures(self.g))
+            figures.update(_normal_subset(measured))
             angle = _angle_deg(self.g)
             if angle is not None:
                 figures["normal_angle_deg"] = angle
