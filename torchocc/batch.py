@@ -243,7 +243,6 @@ class _Lane:
 # 960x540 history is ~12 MB): a resume after outputs were lost further back replays from the
 # newest kept checkpoint before them.
 KEEP_EVERY = 16
-_STATE_FIELDS = ("history", "depth", "pose", "intrinsics", "count")
 STATE_DIR = ".torchocc-state"
 
 
@@ -303,31 +302,15 @@ def _restore(pipe: OcclusionPipeline, lane: int, lanes: int, state: dict, device
     """Load a lane's checkpointed accumulator into ``pipe``; False when the checkpoint is stateless."""
     if state.get("stateless") or pipe.temporal is None:
         return False
-    acc = pipe.temporal
-    for name in _STATE_FIELDS:
-        value = state[name].to(device)
-        current = getattr(acc, name)
-        if current is None or current.shape[0] != lanes or current.shape[1:] != value.shape[1:]:
-            if name == "pose":
-                current = torch.eye(4, dtype=value.dtype, device=device).expand(lanes, 4, 4).clone()
-            elif name == "intrinsics":
-                current = value.expand(lanes, 3, 3).clone()
-            else:
-                current = torch.zeros((lanes,) + tuple(value.shape[1:]), dtype=value.dtype, device=device)
-        current[lane: lane + 1] = value
-        setattr(acc, name, current)
+    pipe.temporal.load_lane_state(lane, lanes, {k: v.to(device) for k, v in state.items() if k in pipe.temporal.STATE})
     return True
 
 
 def _lane_state(pipe: OcclusionPipeline, lane: int, item: FrameItem, config_hash: str) -> dict:
-    state = {"config_hash": config_hash, "frame": item.frame}
+    """The checkpoint of a lane after ``item``: its accumulator's state, or ``stateless``."""
     acc = pipe.temporal
-    if "temporal" not in pipe.stages or acc is None or acc.history is None:
-        state["stateless"] = True
-        return state
-    for name in _STATE_FIELDS:
-        state[name] = getattr(acc, name)[lane: lane + 1].detach().cpu().clone()
-    return state
+    kept = acc.lane_state(lane) if acc is not None and "temporal" in pipe.stages else {}
+    return {"config_hash": config_hash, "frame": item.frame, **(kept or {"stateless": True})}
 
 
 def _bad_outputs(outputs: dict, idx: int) -> Optional[str]:

@@ -74,16 +74,42 @@ class TemporalAccumulator(nn.Module):
         self.depth_tolerance = depth_tolerance
         self.cut_translation = cut_translation
         self.cut_rotation_deg = cut_rotation_deg
-        for name in ("history", "depth", "pose", "intrinsics", "count"):
+        for name in self.STATE:
             self.register_buffer(name, None, persistent=False)
+
+    STATE = ("history", "depth", "pose", "intrinsics", "count")  # the buffers that carry a sequence on
 
     @property
     def has_history(self) -> bool:
         return self.history is not None
 
+    def lane_state(self, lane: int) -> dict:
+        """Batch element ``lane``'s state, ``{buffer: (1,...) CPU tensor}`` (a checkpoint), or ``{}``
+        without history."""
+        if self.history is None:
+            return {}
+        return {name: getattr(self, name)[lane: lane + 1].detach().cpu().clone() for name in self.STATE}
+
+    def load_lane_state(self, lane: int, batch: int, state: dict) -> None:
+        """Put a :meth:`lane_state` back into batch element ``lane`` of a ``batch``-element history
+        (the other elements, where there is no history of this shape yet, are empty: they restart)."""
+        for name in self.STATE:
+            value = state[name]
+            current = getattr(self, name)
+            if current is None or current.shape[0] != batch or current.shape[1:] != value.shape[1:]:
+                if name == "pose":
+                    current = torch.eye(4, dtype=value.dtype, device=value.device).expand(batch, 4, 4).clone()
+                elif name == "intrinsics":
+                    current = value.expand(batch, 3, 3).clone()
+                else:
+                    current = torch.zeros((batch,) + tuple(value.shape[1:]), dtype=value.dtype, device=value.device)
+            current[lane: lane + 1] = value
+            setattr(self, name, current)
+
     def reset(self) -> None:
         """Forget all history."""
-        self.history = self.depth = self.pose = self.intrinsics = self.count = None
+        for name in self.STATE:
+            setattr(self, name, None)
 
     def extra_repr(self) -> str:
         return f"max_frames={self.max_frames}, depth_tolerance={self.depth_tolerance}"
