@@ -40,7 +40,7 @@ from .io import (
     write_previews,
 )
 from .options import SCENE_FRAMES, SCENE_SIZE
-from .pipeline import OcclusionPipeline
+from .pipeline import OcclusionPipeline, min_frame_size
 
 __all__ = ["FrameItem", "Sequence", "discover", "shard", "run_batch", "output_complete"]
 
@@ -339,7 +339,7 @@ class _Scheduler:
         self.pending: list = []  # (item, future of its write)
         self.checkpoints: dict = {}  # sequence -> [(position, checkpoint)] of its newest checkpoints
         self.position_of = {id(item): i for seq in sequences for i, item in enumerate(seq.frames)}
-        self.min_size = max(1, int(config.pipeline.resolution))
+        self.min_size, self.size_reason = min_frame_size(config.pipeline)
         self.loader = cf.ThreadPoolExecutor(max_workers=2, thread_name_prefix="torchocc-read")
         self.writer = cf.ThreadPoolExecutor(max_workers=2, thread_name_prefix="torchocc-write")
 
@@ -367,8 +367,8 @@ class _Scheduler:
         try:
             g = item.load()  # the layout's reader runs the frame checks unless `input: {checks: false}`
             if min(g.height, g.width) < self.min_size:  # the size, always
-                reason = f"`resolution: {self.config.pipeline.resolution}` computes at 1/{self.min_size} of each side"
-                problem = frame_problems(g.depth, None, g.intrinsics, min_size=self.min_size, min_size_reason=reason)
+                problem = frame_problems(g.depth, None, g.intrinsics, min_size=self.min_size,
+                                         min_size_reason=self.size_reason)
                 return None, f"InputError: {item.source}: " + "; ".join(problem)
             return g, None
         except Exception as exc:  # noqa: BLE001

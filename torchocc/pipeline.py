@@ -104,6 +104,13 @@ class PipelineConfig:
         return dataclasses.replace(self, **changes)
 
 
+def min_frame_size(config: PipelineConfig) -> tuple[int, str]:
+    """The smallest frame side ``config`` computes on (one pixel at the estimator's resolution) and
+    why, for the error that refuses a smaller frame."""
+    factor = max(1, int(config.resolution))
+    return factor, (f"resolution: {factor} computes at 1/{factor} of each side" if factor > 1 else "")
+
+
 class OcclusionPipeline(nn.Module):
     """``nn.Module`` running a :class:`PipelineConfig` over :class:`~torchocc.GBuffer` batches.
 
@@ -164,15 +171,14 @@ class OcclusionPipeline(nn.Module):
     @property
     def min_size(self) -> int:
         """The smallest frame side this config computes on: one pixel at the estimator's resolution."""
-        return max(1, int(self.config.resolution))
+        return min_frame_size(self.config)[0]
 
     def check(self, gbuffer: GBuffer) -> None:
         """Raise :class:`~torchocc.InputError` naming every problem of ``gbuffer`` for this config
         (the frame checks of docs/gbuffers.md and the minimum size)."""
+        size, reason = min_frame_size(self.config)
         check_frame(gbuffer.depth, gbuffer.normal, gbuffer.intrinsics,
-                    names=("GBuffer.depth", "GBuffer.normal", "GBuffer.intrinsics"), min_size=self.min_size,
-                    min_size_reason=f"resolution: {self.config.resolution} computes at 1/{self.config.resolution} "
-                                    "of each side" if self.config.resolution > 1 else "")
+                    names=("GBuffer.depth", "GBuffer.normal", "GBuffer.intrinsics"), min_size=size, min_size_reason=reason)
 
     def forward(self, gbuffer: GBuffer, frame=None, reset: Optional[torch.Tensor] = None) -> dict:
         cfg = self.config
