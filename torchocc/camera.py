@@ -41,11 +41,11 @@ __all__ = [
     "prepare_normals",
 ]
 
-# Flip between the OpenGL camera frame (x right, y up, -z forward) and OpenCV (x right, y down, z forward).
-_GL_CV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
-# The same flip for directions and points in view space (3x3, its own inverse): an OpenGL-frame
-# vector v is OPENGL_FROM_OPENCV @ v in the OpenCV frame and back.
+# The flip between the OpenGL camera frame (x right, y up, -z forward) and OpenCV's (x right, y
+# down, z forward), for view-space directions and points (3x3, its own inverse: an OpenGL-frame
+# vector v is OPENGL_FROM_OPENCV @ v in the OpenCV frame and back), and for poses (4x4).
 OPENGL_FROM_OPENCV = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
+_GL_CV = torch.block_diag(OPENGL_FROM_OPENCV, torch.ones(1, 1, dtype=torch.float64))
 
 
 def intrinsics_from_fov(

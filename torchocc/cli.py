@@ -52,12 +52,6 @@ def cmd_render_scenes(args: argparse.Namespace) -> int:
     return 0
 
 
-def _config_path(name: str) -> Path | None:
-    """``configs/NAME.yaml`` of the checkout (editable installs), if present."""
-    p = Path(__file__).resolve().parent.parent / "configs" / f"{name}.yaml"
-    return p if p.is_file() else None
-
-
 # The demo config: configs/demo.yaml of a checkout is a link to this packaged file.
 _DEMO_CONFIG = Path(__file__).resolve().parent / "data" / "demo.yaml"
 
@@ -164,7 +158,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    config = load_config(_config_path("demo") or _DEMO_CONFIG)
+    config = load_config(_DEMO_CONFIG)
     width, height = args.size
     names = _scene_list(args.scenes)
     from . import io, scenes

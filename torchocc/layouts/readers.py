@@ -13,6 +13,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from ..camera import gl_from_cv
 from ..gbuffer import GBuffer
 from .checks import check_gbuffer
 from .conventions import Layout, LayoutError, _Raw, convert, k_from_fov
@@ -50,6 +51,11 @@ def _header_matrix(header: dict, key: str, shape) -> Optional[np.ndarray]:
         return None
     m = np.asarray(header[key], dtype=np.float64)
     return m if m.shape == shape else None
+
+
+def _pose_cv(gl_camera_to_world) -> np.ndarray:
+    """An OpenGL-frame camera-to-world matrix (Blender, 3ds Max, NeRF datasets) as torchocc's OpenCV-frame pose."""
+    return gl_from_cv(torch.as_tensor(np.asarray(gl_camera_to_world, dtype=np.float64))).numpy()
 
 
 def _frame_number(path: Path) -> Optional[int]:
@@ -134,7 +140,7 @@ def _read_vray(path: Path, layout: Layout) -> _Raw:
                 # look down their local -z with y up, the OpenGL frame
                 if np.allclose(m[:3, 3], 0) and not np.allclose(m[3, :3], 0):
                     m = m.T
-                pose = m @ np.diag([1.0, -1.0, -1.0, 1.0])
+                pose = _pose_cv(m)
             break
     return _Raw(str(files["position"]), position, "position", normal, "view_opengl", "unit", position_frame="view_opengl",
                 k=k, k_source=k_source, world_from_view=pose)
@@ -188,9 +194,9 @@ def _read_blender(path: Path, layout: Layout) -> _Raw:
     number = _frame_number(path)
     key = str(number) if number is not None else None
     if key in frames:
-        pose = np.asarray(frames[key], dtype=np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])
+        pose = _pose_cv(frames[key])
     elif len(frames) == 1:
-        pose = np.asarray(next(iter(frames.values())), dtype=np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])
+        pose = _pose_cv(next(iter(frames.values())))
     elif normal_names is not None and (layout.normal_frame or "world") == "world":
         raise LayoutError(f"{path}: frame {number}: {cam_path} has no pose for it (its frames: "
                           f"{', '.join(list(frames)[:8]) or 'none'}), and world-space normals need one")
@@ -301,7 +307,7 @@ def _read_nerf(path: Path, layout: Layout, frame: Optional[int] = None) -> _Raw:
         c2w = np.asarray(fr["transform_matrix"], dtype=np.float64)
         if c2w.shape == (3, 4):
             c2w = np.vstack([c2w, [0, 0, 0, 1.0]])
-        pose = c2w @ np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL camera-to-world -> OpenCV
+        pose = _pose_cv(c2w)  # OpenGL camera-to-world -> OpenCV
     except (KeyError, ValueError) as exc:
         raise LayoutError(f"{source}: no usable 'transform_matrix' ({exc})") from exc
     normal, frame_name, encoding = None, "world", "signed"
