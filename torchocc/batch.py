@@ -38,6 +38,7 @@ from .io import (
     read_exr,
     write_outputs,
     write_previews,
+    written_layers,
 )
 from .options import SCENE_FRAMES, SCENE_SIZE
 from .pipeline import OcclusionPipeline, min_frame_size
@@ -183,8 +184,7 @@ def output_complete(path: Path, outputs) -> bool:
         channels, header = read_exr(path)
     except EXRError:
         return False
-    written = str(header.get("torchocc.layers", "")).split(",")
-    layers = [w for w in written if w in LAYER_CHANNELS] or list(outputs)
+    layers = written_layers(header) or list(outputs)
     return all(name in channels for name in _layer_names(layers))
 
 

@@ -50,6 +50,7 @@ __all__ = [
     "write_gbuffer",
     "write_outputs",
     "read_torchocc",
+    "written_layers",
     "torchocc_header",
     "write_png",
     "linear_to_srgb",
@@ -326,8 +327,7 @@ def torchocc_header(intrinsics, world_from_view=None, frame: int | None = None, 
 def read_torchocc(path: str | os.PathLike) -> dict:
     """A torchocc EXR's layers as float64 numpy arrays and its header parsed: ``{"depth" (H,W),
     "normal" (3,H,W) or None, "albedo", "roughness" (1,H,W), "back_depth" (1,H,W) (each None where
-    absent), "intrinsics" 3x3 or None, "world_from_view" 4x4 or None, "half_depth", "frame",
-    "layers"}``. Part of a layer (``N.x`` without ``N.z``) is a :class:`MissingChannelError`; the
+    absent), "intrinsics" 3x3 or None, "world_from_view" 4x4 or None, "half_depth"}``. Part of a layer (``N.x`` without ``N.z``) is a :class:`MissingChannelError`; the
     checks and the conversion are :func:`torchocc.layouts.read_gbuffer`'s."""
     path = Path(path)
     channels, header = read_exr(path)
@@ -342,12 +342,15 @@ def read_torchocc(path: str | os.PathLike) -> dict:
         m = np.asarray(header[key], dtype=np.float64) if key in header else None
         return m if m is not None and m.shape == shape else None
 
-    layers = str(header.get("torchocc.layers", ""))
     return {"depth": channels["Z"].astype(np.float64), "normal": layer("normal"), "albedo": layer("albedo"),
             "roughness": layer("roughness"), "back_depth": layer("back_depth"),
             "intrinsics": matrix("torchocc.intrinsics", (3, 3)), "world_from_view": matrix("torchocc.world_from_view", (4, 4)),
-            "half_depth": channels["Z"].dtype == np.float16, "frame": header.get("torchocc.frame"),
-            "layers": [x for x in layers.split(",") if x]}
+            "half_depth": channels["Z"].dtype == np.float16}
+
+
+def written_layers(header: Mapping) -> list:
+    """The output layers a torchocc EXR's header says were written (its ``torchocc.layers``)."""
+    return [name for name in str(header.get("torchocc.layers", "")).split(",") if name in LAYER_CHANNELS]
 
 
 def write_outputs(path: str | os.PathLike, layers: Mapping[str, torch.Tensor], intrinsics, frame: int | None = None) -> None:
