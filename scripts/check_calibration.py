@@ -28,17 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from layout_writers import write_layout, write_opengl, write_vray  # noqa: E402
 
 from torchocc import scenes  # noqa: E402
-from torchocc.layouts import (  # noqa: E402
-    CHECK_LIMITS,
-    Layout,
-    LayoutError,
-    _angle_deg,
-    _normal_figures,
-    _position_figures,
-    check_gbuffer,
-    convert,
-    read_raw,
-)
+from torchocc.layouts import CHECK_LIMITS, Layout, LayoutError, check_gbuffer, convert, read_raw  # noqa: E402
+from torchocc.layouts.checks import _angle_deg, _normal_figures, _position_figures  # noqa: E402
 
 # the figure each wrong convention is judged by (its value measured without raising)
 WRONG_FIGURE = {
