@@ -37,12 +37,13 @@ def _theta_grid(a, n=200000):
 
 @pytest.mark.parametrize("a", ALPHAS)
 def test_d_is_normalised_over_projected_area(a):
-    """int D(h) (n.h) dw = 1 (Walter 2007 eq. 4); measured error of the quadrature <= 2e-7 for both."""
+    """int D(h) (n.h) dw = 1 (Walter 2007 eq. 4); the quadrature's error, measured over these
+    alphas for both implementations, is at most 2.1e-11 (bound 1.5x)."""
     theta, dtheta = _theta_grid(a)
     w = 2 * math.pi * np.cos(theta) * np.sin(theta) * dtheta
-    assert abs(float((ref.ndf(np.cos(theta), a) * w).sum()) - 1.0) <= 1e-5
+    assert abs(float((ref.ndf(np.cos(theta), a) * w).sum()) - 1.0) <= 3.1e-11
     d = ggx.ggx_d(torch.from_numpy(np.cos(theta)), torch.tensor(a, dtype=torch.float64)).numpy()
-    assert abs(float((d * w).sum()) - 1.0) <= 1e-5
+    assert abs(float((d * w).sum()) - 1.0) <= 3.1e-11
 
 
 @pytest.mark.parametrize("a", (0.1, 0.3, 0.6, 1.0))
@@ -50,14 +51,14 @@ def test_d_is_normalised_over_projected_area(a):
 def test_masking_conserves_projected_area(a, theta_v):
     """Heitz 2014 eq. 7: int G1(v) max(0, v.h) D(h) dw_h = n.v (the visible microfacets project to the
     macro surface), i.e. the density of visible normals integrates to 1; the hemisphere quadrature at
-    800x400 leaves <= 2e-3 (alpha 0.1, grazing)."""
+    800x400 leaves at most 3.2e-5 over these cases (measured; bound 1.5x)."""
     v = np.array([math.sin(theta_v), 0.0, math.cos(theta_v)])
     h, dw = _sphere_grid()
-    assert abs(float((ref.vndf_pdf(h, v, a) * dw).sum()) - 1.0) <= 3e-3
+    assert abs(float((ref.vndf_pdf(h, v, a) * dw).sum()) - 1.0) <= 4.8e-5
     vh = np.maximum(h @ v, 0.0)
     g1 = ggx.g1(torch.tensor(v[2], dtype=torch.float64), torch.tensor(a, dtype=torch.float64)).item()
     d = ggx.ggx_d(torch.from_numpy(h[..., 2]), torch.tensor(a, dtype=torch.float64)).numpy()
-    assert abs(float((g1 * vh * d * dw).sum()) - v[2]) <= 3e-3
+    assert abs(float((g1 * vh * d * dw).sum()) - v[2]) <= 4.8e-5
 
 
 def test_smith_limits_and_the_two_implementations_agree():
@@ -80,7 +81,8 @@ def test_smith_limits_and_the_two_implementations_agree():
 def test_visible_normal_samplers_follow_the_vndf(sampler, a, theta_v):
     """Both samplers (Heitz 2018's disk; Dupuy-Benyoub 2023's cap) against the closed-form density:
     the share of 200000 samples in each of 8 x 8 (cos theta_h, phi_h) bins within 4 standard errors
-    plus 2e-4 (the density's quadrature over a bin) of its integral."""
+    (measured at most 3.1) plus 4.5e-4 of its integral: the bin integrals' quadrature error at
+    1600x800 (measured 2.9e-4 against 3200x1600, 1.5x)."""
     rng = np.random.default_rng(7)
     n = 200000
     u1, u2 = rng.random(n), rng.random(n)
@@ -101,7 +103,7 @@ def test_visible_normal_samplers_follow_the_vndf(sampler, a, theta_v):
 
     expected = np.bincount(bins(grid).ravel(), weights=pdf.ravel(), minlength=64)
     got = np.bincount(bins(h), minlength=64) / n
-    err = 4 * np.sqrt(np.maximum(expected * (1 - expected), 1e-12) / n) + 2e-4
+    err = 4 * np.sqrt(np.maximum(expected * (1 - expected), 1e-12) / n) + 4.5e-4
     assert np.all(np.abs(got - expected) <= err), np.abs(got - expected).max()
 
 
@@ -109,8 +111,8 @@ def test_visible_normal_samplers_follow_the_vndf(sampler, a, theta_v):
 def test_white_furnace_weights_against_quadrature(a, theta_v):
     """The directional albedo E(v) = int D G2 / (4 n.v) dl (Fresnel 1), by quadrature over l, against
     the mean Monte Carlo weight of each sampler: the estimators' G2/G1 shortcut and the reference's
-    f cos / p from its separate factors (4 standard errors of 100000 samples; the quadrature's own
-    error, measured against 2x the resolution, <= 1e-3 at alpha 0.05)."""
+    f cos / p from its separate factors (4 standard errors of 100000 samples, measured at most 1.8,
+    plus the quadrature's own error: at most 7.2e-8 against 2x the resolution, bound 1.5x)."""
     v = np.array([math.sin(theta_v), 0.0, math.cos(theta_v)])
     ls, dw = _sphere_grid(3000, 1200)
     albedo = float((ref.brdf_cos(ls, v, a) * dw).sum())
@@ -124,7 +126,7 @@ def test_white_furnace_weights_against_quadrature(a, theta_v):
                                      torch.from_numpy(u1), torch.from_numpy(u2))
     w_est = w_est.numpy()
     for w in (w_ref, w_est):
-        assert abs(w.mean() - albedo) <= 4 * w.std() / math.sqrt(n) + 1e-3, (w.mean(), albedo)
+        assert abs(w.mean() - albedo) <= 4 * w.std() / math.sqrt(n) + 1.1e-7, (w.mean(), albedo)
     # the weights themselves: f cos / p from the separate factors equals G2 / G1 sample by sample
     light, w = ref.sample_reflection(vs[:1000], a, u1[:1000], u2[:1000])
     shortcut = np.where(light[..., 2] > 0, ref.masking_shadowing(light[..., 2], v[2], a) / ref.masking(v[2], a), 0.0)

@@ -62,9 +62,9 @@ def test_cone_methods_against_the_exact_cone_integral(rough, ao_value, tilt):
     tilted plane (every pixel its own view angle). The exact specular occlusion of that cone,
     sum of f cos / p over the reflected GGX samples inside it over the sum over all, from the
     independent torchocc.reference.ggx (50000 samples a pixel), against each method: the 4-D
-    cone/lobe table (a bake of this integral) within 0.009 (measured 0.0009-0.0058, 1.5x), and
+    cone/lobe table (a bake of this integral) within 0.009 (measured 0.0012-0.0065, 1.4x), and
     closer to it than the normal-incidence table, the exact cone/cone intersection and AO-as-SO
-    (measured 0.020-0.071, 0.060-0.107, 0.022-0.286)."""
+    (measured 0.020-0.070, 0.060-0.106, 0.021-0.287)."""
     from torchocc.reference import ggx as ref
 
     ao, bent, n, r, z, k = _inputs(ao_value, rough=rough, tilt=tilt)

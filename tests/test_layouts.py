@@ -313,7 +313,9 @@ def test_filtered_renders_pass_every_check(tmp_path, name):
 def test_filtered_wrong_conventions_fail_with_a_fix_that_passes(tmp_path):
     """On a 4x4 Gaussian-filtered position pass: a V-Ray header 2% off in field of view, and a principal
     point half a pixel off, are refused; each suggested setting differs from the one in effect and,
-    applied, passes (the fitted camera is the true one: fov within 0.05 deg)."""
+    applied, passes. The fitted camera is the true one: the suggested fov within 1e-3 deg (its printed
+    precision 5e-4 plus the fit's measured 1.8e-4), the principal point within 0.0055 px (measured
+    0.0036, 1.5x)."""
     from layout_writers import write_vray
 
     from torchocc import scenes
@@ -326,7 +328,7 @@ def test_filtered_wrong_conventions_fail_with_a_fix_that_passes(tmp_path):
     path = write_vray(folder, z, n, k, fov=hfov * 1.02, position=frame["position"])
     message = _refused(path, "vray", "implies another camera", "`fov: ")
     suggested = float(message.split("`fov: ")[1].split("`")[0])
-    assert abs(suggested - hfov) < 0.05 and abs(suggested - hfov * 1.02) > 1.0, (suggested, hfov)
+    assert abs(suggested - hfov) < 1e-3 and abs(suggested - hfov * 1.02) > 1.0, (suggested, hfov)
     torchocc.read_gbuffer(path, layout={"layout": "vray", "fov": suggested})  # the fix passes
     folder = tmp_path / "pp"
     folder.mkdir()
@@ -334,7 +336,7 @@ def test_filtered_wrong_conventions_fail_with_a_fix_that_passes(tmp_path):
     shifted = [[k[0, 0], 0, k[0, 2] + 0.5], [0, k[1, 1], k[1, 2] + 0.5], [0, 0, 1]]
     message = _refused(path, {"layout": "vray", "intrinsics": shifted}, "implies another camera", "`intrinsics: ")
     fixed = json.loads(message.split("`intrinsics: ")[1].split("`")[0])
-    assert abs(fixed[0][2] - k[0, 2]) < 0.05 and abs(fixed[1][2] - k[1, 2]) < 0.05, fixed
+    assert abs(fixed[0][2] - k[0, 2]) < 0.0055 and abs(fixed[1][2] - k[1, 2]) < 0.0055, fixed
     torchocc.read_gbuffer(path, layout={"layout": "vray", "intrinsics": fixed})
 
 
@@ -359,9 +361,10 @@ def test_a_blender_5_multipart_frame_reads_with_its_checks(scene_cache, capsys):
     """tests/data/blender5/box: what Blender 5.0.1 itself wrote (Cycles, 16 samples, one part per pass;
     made by `python scripts/blender_frames.py --out tests/data/blender5 --scenes box --size 64x48
     --samples 16 --no-report`), read with layout='blender' and its camera JSON, checks on. Against
-    pyrender's render of the same triangles and camera: depth within 1e-4 relative (measured median
-    1.1e-5, Cycles filters its depth pass), K exactly, the normals at a median of 0.0003 degrees
-    of the depth's (measured, limit 7.5)."""
+    pyrender's render of the same triangles and camera: the median relative depth difference at
+    most 1.6e-5 (measured 1.06e-5, 1.5x), K equal (measured 0; 1e-6 covers float32 rounding), the
+    median angle to pyrender's normals below 0.1 degrees (measured 0, which float32 cosines resolve
+    to about 0.02 degrees); `inspect` lists every part and passes the checks."""
     from torchocc.cli import main
 
     g = torchocc.read_gbuffer(BLENDER5 / "render_0001.exr", layout="blender")
@@ -369,8 +372,8 @@ def test_a_blender_5_multipart_frame_reads_with_its_checks(scene_cache, capsys):
     valid = (g.depth > 0) & (native.depth > 0)
     assert float(valid.double().mean()) > 0.99
     rel = ((g.depth - native.depth).abs() / native.depth)[valid]
-    assert float(rel.median()) <= 1e-4, float(rel.median())
-    assert torch.allclose(g.intrinsics.double(), native.intrinsics.double(), atol=1e-4)
+    assert float(rel.median()) <= 1.6e-5, float(rel.median())
+    assert torch.allclose(g.intrinsics.double(), native.intrinsics.double(), rtol=0, atol=1e-6)
     cos = (g.normal * native.normal).sum(1, keepdim=True)[valid]
     assert float(cos.median()) >= math.cos(math.radians(0.1))
     assert main(["inspect", str(BLENDER5 / "render_0001.exr")]) == 0

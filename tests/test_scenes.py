@@ -66,8 +66,8 @@ def test_scene_depth_matches_ray_traced_geometry(name):
     """pyrender's depth of every pixel centre against Embree's primary hit of the same triangles
     through the same camera (an independent rasteriser and ray tracer): both see a surface at the
     same pixels, and over every such pixel (at least 60% of the image, so the test cannot pass on
-    little) the relative depth difference is a median <= 1.5e-6 and a 99th percentile <= 3e-6
-    (measured at most 4.6e-7 and 1.3e-6, float32 interpolation): a uniform scale error of 1e-5 fails."""
+    little) the relative depth difference is a median <= 7e-7 and a 99th percentile <= 2e-6
+    (measured at most 4.6e-7 and 1.3e-6, float32 interpolation; 1.5x): a uniform scale error of 1e-5 fails."""
     from torchocc import scenes
     from torchocc.reference import primary_hits
 
@@ -78,7 +78,7 @@ def test_scene_depth_matches_ray_traced_geometry(name):
     both = hit & (depth > 0)
     assert both.mean() >= 0.6, both.mean()
     rel = np.abs(depth - traced)[both] / traced[both]
-    assert np.median(rel) <= 1.5e-6 and np.quantile(rel, 0.99) <= 3e-6, (np.median(rel), np.quantile(rel, 0.99))
+    assert np.median(rel) <= 7e-7 and np.quantile(rel, 0.99) <= 2e-6, (np.median(rel), np.quantile(rel, 0.99))
 
 
 def test_camera_path_moves_smoothly():
