@@ -60,8 +60,8 @@ setup() {
   # torch first and pinned: a bare 'torch' requirement would pull a multi-GB CUDA build.
   echo "[setup] installing $TORCH_PIN (CPU build unless TORCHOCC_TORCH says otherwise)"
   "$VENV/bin/pip" install $quiet "$TORCH_PIN"
-  echo "[setup] installing torchocc with the exr, render, reference, mitsuba and dev extras"
-  "$VENV/bin/pip" install $quiet -e ".[exr,render,reference,mitsuba,dev]" "$TORCH_PIN"
+  echo "[setup] installing torchocc with the kernel, exr, render, reference, mitsuba and dev extras"
+  "$VENV/bin/pip" install $quiet -e ".[kernel,exr,render,reference,mitsuba,dev]" "$TORCH_PIN"
   echo "$want" > "$stamp"
   echo "[setup] done"
 }

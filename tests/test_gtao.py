@@ -345,7 +345,7 @@ def test_grid_written_in_place_equals_the_autograd_path(scene_cache):
     for opts in (dict(), dict(noise="r2", frame=5, bent_normals=True), dict(depth_sampling="nearest"), dict(thickness=0.3),
                  dict(occlusion="bitmask", bent_normals=True)):
         with torch.no_grad():
-            fast = gtao(g.depth, g.normal, g.intrinsics, **opts)
+            fast = gtao(g.depth, g.normal, g.intrinsics, backend="torch", **opts)
         depth = g.depth.clone().requires_grad_(True)
         slow = gtao(depth, g.normal, g.intrinsics, **opts)
         assert torch.equal(fast.visibility, slow.visibility.detach()), opts

@@ -485,8 +485,8 @@ def side_measure(c: torch.Tensor, frame: SliceFrame, opts: ScanOptions) -> torch
     ``u = measure_sin2 sin²θ + measure_arc (θ - sinθ cosθ)`` with both factors per pixel and side
     in the frame. Uniform weighting: ``u = (1 - c) / (1 - low)``.
     """
-    if opts.weighting == "uniform":
-        return (1.0 - c) * frame.measure_sin2
+    if opts.weighting == "uniform":  # clamped too: a slab's front widened by its footprint may pass V (c > 1)
+        return ((1.0 - c) * frame.measure_sin2).clamp(0.0, 1.0)
     sin2 = (1.0 - c * c).clamp_min(0.0)
     arc = torch.acos(c.clamp(-1.0, 1.0)) - c * torch.sqrt(sin2)
     return torch.addcmul(frame.measure_sin2 * sin2, frame.measure_arc, arc).clamp(0.0, 1.0)

@@ -37,6 +37,7 @@ import dataclasses
 import difflib
 import inspect
 import math
+import warnings
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Optional, Union
@@ -44,6 +45,7 @@ from typing import Optional, Union
 import torch
 import torch.nn as nn
 
+from . import _kernel
 from ._checks import (
     InputError,
     _is_compiling,
@@ -255,11 +257,12 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     directions = sector_directions(o["sectors"], o["weighting"], work, depth.device) \
         if o["occlusion"] == "bitmask" and o["bent_normals"] else None
     compiled = bool(o["compile"]) and not _is_compiling()
+    kernel = _use_kernel(o["backend"], compiled, depth, normal, intrinsics, back_depth)
     scan = (texture, back, z_safe, n, valid, k, dir_noise, step_noise)
-    parts = _scan_image(*scan, opts, directions, o["chunk_samples"], compiled)
+    parts = _scan_image(*scan, opts, directions, o["chunk_samples"], compiled, kernel)
     visibility = _cat_rows_of(parts, "visibility", work)
     bent = _cat_rows_of(parts, "bent_normal", work) if o["bent_normals"] else None
-    record = _slice_visibility(parts, scan, opts, o, frame, compiled, out_dtype) if o["return_slices"] else None
+    record = _slice_visibility(parts, scan, opts, o, frame, compiled, kernel, out_dtype) if o["return_slices"] else None
     if o["spatial_filter"]:
         visibility, bent = _spatial_filter(visibility, bent, z, n, frame, bool(o["clamp"]))
     return GTAOResult(visibility.to(out_dtype), None if bent is None else bent.to(out_dtype), record)
@@ -308,7 +311,7 @@ def _scan_options(o: dict, h: int, w: int) -> ScanOptions:
     )
 
 
-def _slice_visibility(parts: list, scan: tuple, opts: ScanOptions, o: dict, frame, compiled: bool, out_dtype):
+def _slice_visibility(parts: list, scan: tuple, opts: ScanOptions, o: dict, frame, compiled: bool, kernel: bool, out_dtype):
     """The :class:`SliceVisibility` of the chunks' slice records, with the incidence slice where asked."""
     fields = [_cat_rows_of(parts, name, out_dtype) for name in ("tangent", "horizon", "sectors")]
     incidence = [None, None]
@@ -320,7 +323,7 @@ def _slice_visibility(parts: list, scan: tuple, opts: ScanOptions, o: dict, fram
         plane = dataclasses.replace(opts, slices=1, bent_normals=False, step_count=plane_steps)
         texture, back, z, n, valid, k, dir_noise, step_noise = scan
         extra = _scan_image(texture, back, z, n, valid, k, torch.zeros_like(dir_noise[:, :1, :1, :1]), step_noise, plane,
-                            None, o["chunk_samples"], compiled)
+                            None, o["chunk_samples"], compiled, kernel)
         incidence = [_cat_rows_of(extra, "horizon", out_dtype), _cat_rows_of(extra, "sectors", out_dtype)]
     return SliceVisibility(*fields, sector_count=int(o["sectors"]) if o["occlusion"] == "bitmask" else 0,
                            weighting=o["weighting"],
@@ -356,9 +359,34 @@ def _spatial_filter(visibility, bent, z, n, frame, clamp: bool):
     return visibility, bent
 
 
+def _use_kernel(backend: str, compiled: bool, *inputs) -> bool:
+    """Whether the scan runs in the kernel (the ``backend`` option; docs/kernel.md)."""
+    if backend == "torch" or compiled or _is_compiling():
+        return False
+    if torch.is_grad_enabled() and any(isinstance(x, torch.Tensor) and x.requires_grad for x in inputs):
+        return False  # the torch path is the differentiable one
+    depth = inputs[0]
+    reason = _kernel.unavailable_reason(depth.device, compute_dtype(depth.dtype))
+    if reason is None:
+        return True
+    if backend == "kernel":
+        raise InputError(f"gtao: backend='kernel' cannot run here: {reason}")
+    if reason not in _WARNED:
+        _WARNED.add(reason)
+        warnings.warn(f"torchocc.gtao: the scan runs on the torch path (slower) because {reason}; "
+                      "backend='torch' chooses it without this warning", RuntimeWarning, stacklevel=3)
+    return False
+
+
+_WARNED: set = set()  # the reasons already warned about (once per process each)
+
+
 def _scan_image(texture, back, z, n, valid, k, dir_noise, step_noise, opts: ScanOptions, directions, chunk_samples: int,
-                compiled: bool) -> list:
-    """Every chunk of rows through :func:`run_chunk` (or its compiled form): their outputs."""
+                compiled: bool, kernel: bool = False) -> list:
+    """Every chunk of rows through :func:`run_chunk` (or its compiled form), or the whole image
+    through the kernel: their outputs."""
+    if kernel:
+        return [_kernel.scan_image(texture, back, z, n, valid, k, dir_noise, step_noise, opts, directions)]
     run = chunk_runner(opts, compiled)
     b, _, h, w = z.shape
     # Every per-sample temporary holds one step of a block of rows (about `chunk_samples` / 8 pixel-

@@ -16,7 +16,7 @@ from ._errors import InputError
 
 __all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "INPUT_OPTIONS", "check_gtao_options", "defaults",
            "LAYOUTS", "DEPTH_KINDS", "NORMAL_FRAMES", "NORMAL_ENCODINGS", "VIEW_FRAMES", "FOV_AXES",
-           "DEPTH_SAMPLING", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "OUTPUTS", "MAX_SECTORS",
+           "DEPTH_SAMPLING", "BACKENDS", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "OUTPUTS", "MAX_SECTORS",
            "THICKNESS_PER_RADIUS", "CHUNK_SAMPLES", "SCENE_FRAMES", "SCENE_SIZE", "PRESETS", "PRESET_OPTION"]
 
 DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv")
@@ -24,6 +24,7 @@ NOISE = ("none", "paper", "r2")
 WEIGHTING = ("cosine", "uniform")
 FALLOFF_SHAPES = ("linear", "smooth")
 OCCLUSION = ("horizon", "bitmask")
+BACKENDS = ("auto", "kernel", "torch")
 DOWNSAMPLE_MODES = ("nearest", "mean_inv", "min", "max")
 METHODS = ("cone_lobe", "cone_lobe_3d", "bitmask", "cone_cone", "cone_cone_exact", "lagarde", "ao")  # GTSO's methods (torchocc.gtso)
 APERTURES = ("filament", "uludag")  # the reflection cone's aperture models (torchocc.gtso)
@@ -214,10 +215,15 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "clamp the visibility to [0,1]. The estimate never exceeds 1, but a few noisy slices of a heavily "
         "occluded pixel can fall below 0; denoisers that average noisy estimates (``clamp=False``) clamp "
         "after averaging to stay unbiased. Set by the pipeline.")),
+    Option("backend", "choice", "auto", choices=BACKENDS, doc=(
+        "what runs the scan: ``\"kernel\"`` the per-pixel kernel (Dr.Jit, the ``kernel`` extra; CPU and CUDA "
+        "from one source, docs/kernel.md), ``\"torch\"`` the tensor-op reference path, ``\"auto\"`` the kernel "
+        "where Dr.Jit imports and supports the device, else the torch path with one warning saying why. Inputs "
+        "that require grad, ``compile=True`` and calls inside ``torch.compile`` always run the torch path.")),
     Option("compile", "bool", False, doc=(
-        "run each chunk through ``torch.compile`` (compiled once per process and option set, for any "
-        "resolution): the texture reads and the arithmetic of a pass fuse into one loop. Falls back to eager "
-        "mode, with a warning, where compiling fails.")),
+        "run the torch path's chunks through ``torch.compile`` (compiled once per process and option set, for "
+        "any resolution): the texture reads and the arithmetic of a pass fuse into one loop. Selects the torch "
+        "path; falls back to eager mode, with a warning, where compiling fails.")),
     Option("chunk_samples", "int", CHUNK_SAMPLES, low=0, high=1 << 40, doc=(
         "depth samples evaluated at once in eager mode (rows of pixels x slices x 2 sides x steps; 0 = "
         "everything at once; compiled chunks hold this many pixel-slice sides): bounds the peak memory at any "

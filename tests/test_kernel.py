@@ -1,0 +1,239 @@
+"""The scan kernel (backend="kernel", Dr.Jit) against the torch path it must reproduce, on every
+built-in scene and both occlusion models, and the backend option's choices (docs/kernel.md).
+
+The two paths compute the same formulas in a different order (the kernel per pixel, with fused
+multiply-adds; the torch path per tensor op), so in float64 they agree to rounding, and in float32
+the horizon model agrees to a few 1e-5 while the bitmask's sector and surface decisions, being
+thresholds, flip on some pixels (the figures are measured by this file's float32 test and stated
+there)."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import math
+import warnings
+
+import pytest
+import torch
+from conftest import needs_render, render_cached
+
+import torchocc
+from torchocc import _kernel, scenes
+from torchocc.camera import intrinsics_from_fov
+
+pytestmark = pytest.mark.skipif(_kernel.unavailable_reason(torch.device("cpu"), torch.float32) is not None,
+                                reason="the kernel needs the 'kernel' extra (drjit with an LLVM library)")
+gtao_module = importlib.import_module("torchocc.gtao")
+
+SIZE = (96, 72)
+# every option the kernel implements, in as few configurations as exercise each branch
+HORIZON_CASES = [
+    dict(bent_normals=True, return_slices=True),  # the defaults: bilinear 1/z, linear falloff
+    dict(noise="paper", depth_sampling="nearest", falloff=0.0, weighting="uniform", bent_normals=True),
+    dict(depth_sampling="bilinear", falloff_shape="smooth", thickness=0.5, step_power=2.0, return_slices=True,
+         incidence_slice=True),
+    dict(radius=math.inf, steps=6),
+    dict(steps="all", radius=0.4, slices=2),
+]
+BITMASK_CASES = [
+    dict(occlusion="bitmask", bent_normals=True, return_slices=True, incidence_slice=True),
+    dict(occlusion="bitmask", depth_sampling="nearest", weighting="uniform", bent_normals=True, sectors=62),
+    dict(occlusion="bitmask", depth_sampling="bilinear", object_thickness=math.inf, return_slices=True),
+    dict(occlusion="bitmask", steps="all", radius=0.4, slices=2, step_power=2.0),
+]
+
+
+def _scene_names() -> list[str]:
+    return scenes.names()  # the procedural scenes, and the test meshes where the folder is present
+
+
+def _both(gb, dtype, back: bool, **options):
+    depth, normal, k = gb.depth.to(dtype), gb.normal.to(dtype), gb.intrinsics.to(dtype)
+    back_depth = gb.back_depth.to(dtype) if back and gb.back_depth is not None else None
+    ref = torchocc.gtao(depth, normal, k, back_depth=back_depth, backend="torch", **options)
+    out = torchocc.gtao(depth, normal, k, back_depth=back_depth, backend="kernel", **options)
+    return ref, out
+
+
+def _differences(ref, out) -> dict:
+    """The largest difference of each output, and the share of pixels whose visibility differs by more than 1e-4."""
+    diff = (ref.visibility - out.visibility).abs()
+    figures = {"visibility": float(diff.max()), "mean": float(diff.mean()), "flipped": float((diff > 1e-4).double().mean())}
+    if ref.bent_normal is not None:
+        figures["bent_normal"] = float((ref.bent_normal - out.bent_normal).abs().max())
+    if ref.slices is not None:
+        s, t = ref.slices, out.slices
+        figures["horizon"] = float((s.horizon - t.horizon).abs().max())
+        figures["tangent"] = float((s.tangent - t.tangent).abs().max())
+        if s.sectors is not None:
+            figures["sectors"] = float((s.sectors != t.sectors).double().mean())
+        if s.incidence_horizon is not None:
+            figures["incidence"] = float((s.incidence_horizon - t.incidence_horizon).abs().max())
+    return figures
+
+
+# float64: the paths differ by rounding, which a few configurations amplify. Measured worst over
+# every built-in scene and case (scripts/kernel_equality.py has the float32 figures): 2.3e-7 of
+# visibility with radius=inf, where a slice along a screen axis divides by a direction component
+# of ~1e-17 whose sign decides the side it searches; 9.5e-11 of the horizon measure and 1.3e-5 of
+# the incidence slice's (acos near 1 amplifies rounding, and the incidence plane is ill-defined
+# where N ~ V); the rest is rounding: <= 3.5e-13 (bent normal), 6.2e-13 (tangent), 7.5e-13
+# (bitmask horizon). Limits: 1.5x the amplified figures; 1e-9 for the pure rounding figures (another
+# CPU's fused multiply-adds and math library move them by orders, not by 1.5x). A formula or index
+# error is >= 1e-4 (one texel or one sector of one slice); a float64 sector flip was not measured
+# and the test allows none.
+F64_LIMITS = {"visibility": 3.5e-7, "horizon": 1.5e-10, "incidence": 2e-5, "bent_normal": 1e-9, "tangent": 1e-9}
+# the full sweep (13 scenes x 9 cases x two paths, ~4 min) is marked slow; these three scenes
+# (thin slats, tall pillars, a floating table top) run by default
+QUICK_SCENES = ("slats", "pillars", "table")
+
+
+def _float64_sweep(name: str) -> None:
+    gb, _ = render_cached(name, *SIZE)
+    for back in (False, True):
+        for options in HORIZON_CASES + BITMASK_CASES:
+            if back and options.get("occlusion") != "bitmask":
+                continue
+            ref, out = _both(gb, torch.float64, back, **options)
+            figures = _differences(ref, out)
+            where = f"{name}, back layer {back}, {options}: {figures}"
+            for key, limit in F64_LIMITS.items():
+                if key in figures:
+                    assert figures[key] < limit, where
+            if "sectors" in figures:
+                assert figures["sectors"] == 0.0, where
+
+
+@needs_render
+@pytest.mark.parametrize("name", QUICK_SCENES)
+def test_kernel_equals_the_torch_path_in_float64(name):
+    _float64_sweep(name)
+
+
+@pytest.mark.slow
+@needs_render
+@pytest.mark.parametrize("name", [n for n in _scene_names() if n not in QUICK_SCENES])
+def test_kernel_equals_the_torch_path_in_float64_on_every_scene(name):
+    _float64_sweep(name)
+
+
+# float32, horizon model: measured worst over every built-in scene at 96x72: mean difference
+# 2.6e-7, max 1.3e-4 (bilinear reads at a depth edge, where a 1e-7 change of the position moves
+# the read across the edge). The issue's bar is a mean of 1e-5; the max limit is 1.5x.
+F32_HORIZON_MEAN, F32_HORIZON_MAX = 1e-5, 2e-4
+# float32, bitmask: a sector boundary, a join or a "reaches the tangent plane" decision flips on
+# some pixels (the model's thresholds; tests/test_bitmask.py measures the same sensitivity to a 1e-7
+# change of depth). Measured worst share of pixels off by more than 1e-4: 6.6% (the box with its
+# second layer, whose back faces rest on the floor: their slabs end exactly at the tangent plane),
+# by at most 0.048; the limits are 1.5x.
+F32_BITMASK_FLIPPED, F32_BITMASK_MAX = 0.099, 0.073
+
+
+@needs_render
+@pytest.mark.parametrize("name", _scene_names())
+def test_kernel_matches_the_torch_path_in_float32(name):
+    gb, _ = render_cached(name, *SIZE)
+    for options in (dict(bent_normals=True), dict(occlusion="bitmask", bent_normals=True)):
+        for back in (False, True) if options.get("occlusion") == "bitmask" else (False,):
+            ref, out = _both(gb, torch.float32, back, **options)
+            figures = _differences(ref, out)
+            where = f"{name}, back layer {back}, {options}: {figures}"
+            if options.get("occlusion") == "bitmask":
+                assert figures["flipped"] <= F32_BITMASK_FLIPPED and figures["visibility"] <= F32_BITMASK_MAX, where
+            else:
+                assert figures["mean"] <= F32_HORIZON_MEAN and figures["visibility"] <= F32_HORIZON_MAX, where
+
+
+def _plane(h=24, w=32, dtype=torch.float32):
+    depth = torch.full((1, 1, h, w), 2.0, dtype=dtype)
+    normal = torch.tensor([0.0, 0.0, -1.0], dtype=dtype).view(1, 3, 1, 1).expand(1, 3, h, w).contiguous()
+    return depth, normal, intrinsics_from_fov(1.0, w, h).to(dtype)
+
+
+def test_backend_choice(monkeypatch):
+    """'torch' never runs the kernel; 'auto' and 'kernel' do; inputs that require grad and
+    compile=True run the torch path (the gradient exists)."""
+    calls = []
+    real = _kernel.scan_image
+    monkeypatch.setattr(_kernel, "scan_image", lambda *a, **k: calls.append(1) or real(*a, **k))
+    depth, normal, k = _plane()
+    torchocc.gtao(depth, normal, k, backend="torch")
+    assert calls == []
+    torchocc.gtao(depth, normal, k)  # the default is auto
+    torchocc.gtao(depth, normal, k, backend="kernel")
+    assert len(calls) == 2
+    d = depth.clone().requires_grad_(True)
+    out = torchocc.gtao(d, normal, k, backend="kernel", radius=0.5)
+    assert len(calls) == 2
+    out.visibility.sum().backward()
+    assert d.grad is not None and torch.isfinite(d.grad).all()
+
+
+def test_backend_falls_back_with_one_warning_or_refuses(monkeypatch):
+    depth, normal, k = _plane()
+    monkeypatch.setattr(_kernel, "unavailable_reason", lambda device, dtype: "drjit does not import (test)")
+    monkeypatch.setattr(gtao_module, "_WARNED", set())
+    with pytest.warns(RuntimeWarning, match="drjit does not import"):
+        first = torchocc.gtao(depth, normal, k)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once per process and reason
+        second = torchocc.gtao(depth, normal, k)
+    assert torch.equal(first.visibility, second.visibility)
+    with pytest.raises(torchocc.InputError, match="backend='kernel' cannot run here: drjit does not import"):
+        torchocc.gtao(depth, normal, k, backend="kernel")
+
+
+def test_unsupported_dtype_and_device_are_named():
+    assert "float16" in _kernel.unavailable_reason(torch.device("cpu"), torch.float16)
+    assert "meta" in _kernel.unavailable_reason(torch.device("meta"), torch.float32)
+
+
+def test_open_plane_is_one_in_the_kernel():
+    depth, normal, k = _plane(dtype=torch.float64)
+    for options in ({}, dict(occlusion="bitmask"), dict(occlusion="bitmask", object_thickness=0.01, bent_normals=True)):
+        out = torchocc.gtao(depth, normal, k, backend="kernel", **options)
+        assert float((out.visibility - 1).abs().max()) < 1e-12, options
+
+
+def test_a_second_resolution_compiles_nothing():
+    """The image size and the float options are kernel parameters: another resolution or radius
+    reuses the compiled kernel (Dr.Jit's kernel history records a cache hit)."""
+    dr = _kernel._drjit()
+    torchocc.gtao(*_plane(24, 32), backend="kernel", radius=0.7)
+    with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+        dr.kernel_history()  # clears it
+        torchocc.gtao(*_plane(40, 56), backend="kernel", radius=0.3)
+        history = [e for e in dr.kernel_history() if e["type"] == dr.KernelType.JIT]
+    assert history and all(e["cache_hit"] for e in history), history
+
+
+@needs_render
+def test_batches_and_broadcast_noise():
+    """A batch of two different frames gives each frame's own result (per-batch intrinsics and
+    noise indices), with the temporal noise per batch element."""
+    gb, _ = render_cached("table", 48, 36)
+    depth = torch.cat([gb.depth, gb.depth.flip(-1)])
+    normal = torch.cat([gb.normal, gb.normal.flip(-1) * torch.tensor([-1.0, 1, 1]).view(1, 3, 1, 1)])
+    k = torch.stack([gb.intrinsics[0], gb.intrinsics[0]])
+    k[1, 0, 2] = 47 - k[1, 0, 2]
+    frames = torch.tensor([3, 5])
+    both = torchocc.gtao(depth, normal, k, frame=frames, backend="kernel", noise="r2", bent_normals=True)
+    for i in range(2):
+        one = torchocc.gtao(depth[i:i + 1], normal[i:i + 1], k[i], frame=int(frames[i]), backend="kernel", noise="r2",
+                            bent_normals=True)
+        assert torch.equal(both.visibility[i:i + 1], one.visibility)
+        assert torch.equal(both.bent_normal[i:i + 1], one.bent_normal)
+
+
+def test_cases_cover_every_kernel_branch():
+    """The equality tests above exercise each option value the kernel branches on."""
+    cases = HORIZON_CASES + BITMASK_CASES
+    seen = {key: {c.get(key, torchocc.options.GTAO_OPTIONS[key].default) for c in cases}
+            for key in ("depth_sampling", "weighting", "falloff_shape", "occlusion", "bent_normals", "noise")}
+    assert seen["depth_sampling"] == {"nearest", "bilinear", "bilinear_inv"}
+    assert seen["weighting"] == {"cosine", "uniform"} and seen["falloff_shape"] == {"linear", "smooth"}
+    assert seen["occlusion"] == {"horizon", "bitmask"} and seen["bent_normals"] == {True, False}
+    assert any(c.get("steps") == "all" for c in cases) and any(c.get("thickness", 0) > 0 for c in cases)
+    assert any(math.isinf(c.get("radius", 1.0)) for c in cases) and any(c.get("falloff") == 0.0 for c in cases)
+    assert dataclasses.is_dataclass(torchocc.gtao(*_plane(), backend="kernel"))

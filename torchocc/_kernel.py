@@ -1,0 +1,602 @@
+"""The scan as one per-pixel kernel: Dr.Jit traces this Python once and compiles it for the CPU
+(LLVM: SIMD over pixels, all cores) or CUDA, from the same source (docs/kernel.md).
+
+:func:`scan_image` computes what :func:`torchocc._scan.run_chunk` computes for a whole image, in
+one pass: per pixel, the slice frame (Algorithm 1, lines 5-11), then per slice and side the march
+over the steps with the running state kept in registers (the horizon model's maximum, the paper's
+thickness heuristic, or the bitmask's lift, sectors and previous sample), then the slice integral
+and the bent normal (lines 18-26). The torch path in :mod:`torchocc._scan` stays the reference
+and the differentiable path; tests/test_kernel.py holds the two equal on every built-in scene.
+
+The loops over slices and steps are symbolic (``dr.while_loop``): the kernel's code does not grow
+with their counts, and the counts, the image size and the float options are kernel parameters
+(``dr.opaque``), so one compiled kernel serves every resolution and every value; only the
+options that change the code (the model, the depth sampling, the falloff's shape, ...) give
+another kernel. Dr.Jit caches compiled kernels on disk between processes.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Optional
+
+import torch
+
+from ._scan import _TABLE_GAMMAS, BLEND_LIMIT, SURFACE_LIMIT, ChunkOutput, ScanOptions, Texture
+
+__all__ = ["unavailable_reason", "scan_image"]
+
+_STATE: dict = {"drjit": None, "error": None}
+
+
+def _drjit():
+    """The ``drjit`` module, imported once (``None`` with the reason kept where it does not import)."""
+    if _STATE["drjit"] is None and _STATE["error"] is None:
+        try:
+            import drjit
+
+            _STATE["drjit"] = drjit
+        except Exception as exc:  # ImportError, or a broken native library
+            _STATE["error"] = f"drjit does not import ({type(exc).__name__}: {exc}); install the 'kernel' extra"
+    return _STATE["drjit"]
+
+
+def unavailable_reason(device: torch.device, dtype: torch.dtype) -> Optional[str]:
+    """``None`` where the kernel runs on ``device`` for ``dtype``, else why not (one line)."""
+    dr = _drjit()
+    if dr is None:
+        return _STATE["error"]
+    if dtype not in (torch.float32, torch.float64):
+        return f"the kernel computes in float32 or float64, not {dtype}"
+    if device.type == "cpu":
+        if not dr.has_backend(dr.JitBackend.LLVM):
+            return "Dr.Jit found no LLVM library for its CPU back end (set DRJIT_LIBLLVM_PATH to a libLLVM >= 11)"
+        return None
+    if device.type == "cuda":
+        if not dr.has_backend(dr.JitBackend.CUDA):
+            return "Dr.Jit found no CUDA driver"
+        return None
+    return f"the kernel runs on CPU and CUDA devices, not {device.type}"
+
+
+class _Types(NamedTuple):
+    """The Dr.Jit array types of one back end and precision."""
+
+    F: type  # float
+    U: type  # uint32 (indices)
+    U64: type  # the bitmask's sectors
+    B: type  # mask
+
+
+def _types(device: torch.device, dtype: torch.dtype) -> _Types:
+    dr = _drjit()
+    mod = dr.cuda if device.type == "cuda" else dr.llvm
+    return _Types(mod.Float64 if dtype == torch.float64 else mod.Float32, mod.UInt32, mod.UInt64, mod.Bool)
+
+
+def _flat(x: torch.Tensor, tp):
+    """A torch tensor as a flat Dr.Jit array of type ``tp`` (shares memory where the layout allows)."""
+    return tp(x.detach().contiguous().reshape(-1))
+
+
+def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, normal: torch.Tensor, valid: torch.Tensor,
+               k: torch.Tensor, dir_noise: torch.Tensor, step_noise: torch.Tensor, opts: ScanOptions,
+               directions: Optional[torch.Tensor] = None) -> ChunkOutput:
+    """The whole image's :class:`~torchocc._scan.ChunkOutput` (the arguments as for
+    :func:`torchocc._scan.run_chunk`, all rows at once), computed by the kernel."""
+    dr = _drjit()
+    b, _, h, w = z.shape
+    tp = _types(z.device, z.dtype)
+    F, U = tp.F, tp.U
+    threads = torch.get_num_threads()
+    if z.device.type == "cpu" and dr.thread_count() != threads:
+        dr.set_thread_count(threads)  # as many threads as torch (OMP_NUM_THREADS, torch.set_num_threads)
+
+    def noise(x):
+        x = x.to(z.dtype)
+        sb, sy, sx = (x.shape[2] * x.shape[3] if x.shape[0] == b and b > 1 else 0,
+                      x.shape[3] if x.shape[2] == h and h > 1 else 0, 1 if x.shape[3] == w and w > 1 else 0)
+        return _flat(x, F), sb, sy, sx
+
+    inputs = _Inputs(
+        tex=_flat(texture.image, F), surface=None if texture.surface is None else _flat(texture.surface, F),
+        back=None if back is None else _flat(back.image, F),
+        z=_flat(z, F), normal=_flat(normal, F), valid=_flat(valid.to(z.dtype), F),
+        k=_flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), F),
+        dir_noise=noise(dir_noise), step_noise=noise(step_noise),
+        directions=None if directions is None else _flat(_cumulative(directions), F),
+    )
+    n_pix = b * h * w
+    size = _Size(*(dr.opaque(U, v) for v in (w, h, h * w, w + 2, (h + 2) * (w + 2))), *(dr.opaque(F, v) for v in (w + 2, h + 2)))
+    params = _params(dr, F, U, opts)
+    record = opts.slices_out
+    out = _Outputs(
+        visibility=dr.zeros(F, n_pix), bent=dr.zeros(F, 3 * n_pix) if opts.bent_normals else None,
+        tangent=dr.zeros(F, 3 * n_pix) if record else None,
+        horizon=dr.zeros(F, 2 * opts.slices * n_pix) if record else None,
+        sectors=dr.zeros(tp.U64, 2 * opts.slices * n_pix) if record and opts.occlusion == "bitmask" else None,
+    )
+    for field in out:
+        if field is not None:
+            dr.make_opaque(field)
+    _kernel(dr, tp, inputs, size, params, out, opts, n_pix)
+    dr.eval(*[f for f in out if f is not None])
+
+    def back_to_torch(x, channels):
+        if x is None:
+            return None
+        t = x.torch() if z.device.type == "cpu" else x.torch().to(z.device)
+        return t.reshape(b, channels, h, w)
+
+    sectors = back_to_torch(out.sectors, 2 * opts.slices)
+    return ChunkOutput(back_to_torch(out.visibility, 1), back_to_torch(out.bent, 3), back_to_torch(out.tangent, 3),
+                       back_to_torch(out.horizon, 2 * opts.slices), None if sectors is None else sectors.to(torch.int64))
+
+
+def _cumulative(directions: torch.Tensor) -> torch.Tensor:
+    """``(G, N+1, 2)``: the sector integrals of :func:`torchocc._scan.sector_directions` summed from
+    V to each sector boundary (a run of occluded sectors is then one difference; float64 sums)."""
+    total = directions.to(torch.float64).cumsum(dim=1)
+    return torch.cat([torch.zeros_like(total[:, :1]), total], dim=1).to(directions.dtype)
+
+
+class _Inputs(NamedTuple):
+    tex: object
+    surface: object
+    back: object
+    z: object
+    normal: object
+    valid: object
+    k: object  # (B, 4): fx, fy, cx, cy
+    dir_noise: tuple  # (values, batch stride, row stride, column stride)
+    step_noise: tuple
+    directions: object
+
+
+class _Size(NamedTuple):
+    w: object
+    h: object
+    hw: object
+    tw: object  # framed width W + 2
+    thw: object  # framed size (H + 2) (W + 2)
+    twf: object  # the framed width and height as floats
+    thf: object
+
+
+class _Outputs(NamedTuple):
+    visibility: object
+    bent: object
+    tangent: object
+    horizon: object
+    sectors: object
+
+
+def _params(dr, F, U, opts: ScanOptions) -> dict:
+    """The options that are numbers, as kernel parameters (one compiled kernel for every value)."""
+    finite = math.isfinite(opts.radius)
+    thickness_log = math.log1p(-opts.thickness) if 0 < opts.thickness < 1 else -math.inf
+    return dict(
+        slices=dr.opaque(U, opts.slices), steps=dr.opaque(U, opts.step_count),
+        inv_slices=dr.opaque(F, 1.0 / opts.slices), inv_steps=dr.opaque(F, 1.0 / opts.step_count),
+        radius=dr.opaque(F, opts.radius if finite else 0.0), max_radius_px=dr.opaque(F, opts.max_radius_px),
+        inv_falloff=dr.opaque(F, 1.0 / opts.falloff if opts.falloff > 0 else 0.0),
+        inv_falloff_radius=dr.opaque(F, 1.0 / (opts.falloff * opts.radius) if opts.falloff > 0 and finite and opts.radius > 0 else 0.0),
+        step_power=dr.opaque(F, opts.step_power), thickness_log=dr.opaque(F, thickness_log),
+        object_thickness=dr.opaque(F, opts.object_thickness if math.isfinite(opts.object_thickness) else 0.0),
+        sectors=dr.opaque(F, float(opts.sectors)), sector_count=dr.opaque(U, opts.sectors),
+    )
+
+
+def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs, opts: ScanOptions, n_pix: int) -> None:
+    """Trace the pass over every pixel (one lane each) and schedule its outputs' scatters."""
+    F, U = tp.F, tp.U
+    tiny = 1e-24 if F.__name__.endswith("64") else 1e-12
+    acos_eps = 1e-7 if F.__name__.endswith("64") else 1e-6
+    pi = math.pi
+    idx = dr.arange(U, n_pix)
+    bi = idx // size.hw
+    p = idx - bi * size.hw
+    y = p // size.w
+    x = p - y * size.w
+    fx, fy = dr.gather(F, inp.k, bi * 4), dr.gather(F, inp.k, bi * 4 + 1)
+    cx, cy = dr.gather(F, inp.k, bi * 4 + 2), dr.gather(F, inp.k, bi * 4 + 3)
+    xf, yf = F(x), F(y)
+    rx, ry = (xf - cx) / fx, (yf - cy) / fy
+    zp = dr.gather(F, inp.z, idx)
+    nbase = bi * (3 * size.hw) + p
+    nx, ny, nz = (dr.gather(F, inp.normal, nbase + c * size.hw) for c in range(3))
+    valid = dr.gather(F, inp.valid, idx) > 0.5
+
+    def noise_at(spec):
+        values, sb, sy, sx = spec
+        return dr.gather(F, values, bi * sb + y * sy + x * sx)
+
+    dir_noise, step_noise = noise_at(inp.dir_noise), noise_at(inp.step_noise)
+
+    # Per pixel (slice_frame): V, the azimuth frame (e_x, e_y) around it aligned with the normal.
+    ray_len = dr.sqrt(rx * rx + ry * ry + 1.0)
+    vx, vy, vz = -rx / ray_len, -ry / ray_len, -1.0 / ray_len
+    sxx, sxy, sxz = 1.0 - vx * vx, -vx * vy, -vx * vz
+    inv = dr.rsqrt(sxx * sxx + sxy * sxy + sxz * sxz + tiny)
+    ndv = nx * vx + ny * vy + nz * vz
+    ex, ey, ez = nx - vx * ndv + 1e-3 * sxx * inv, ny - vy * ndv + 1e-3 * sxy * inv, nz - vz * ndv + 1e-3 * sxz * inv
+    inv = dr.rsqrt(ex * ex + ey * ey + ez * ez + tiny)
+    ex, ey, ez = ex * inv, ey * inv, ez * inv
+    fx_, fy_, fz_ = ey * vz - ez * vy, ez * vx - ex * vz, ex * vy - ey * vx  # e_y = e_x × V
+    point_len = zp * ray_len
+    base_u, base_v = xf + 1.0, yf + 1.0  # the pixel's framed texel
+    tex_base = bi * size.thw
+    finite = math.isfinite(opts.radius)
+    wf, hf = F(size.w), F(size.h)
+
+    def tangent_of(s):
+        psi = (F(s) + dir_noise) * (pi * prm["inv_slices"])
+        c, sn = dr.cos(psi), dr.sin(psi)
+        return c * ex + sn * fx_, c * ey + sn * fy_, c * ez + sn * fz_
+
+    if out.tangent is not None:
+        tx0, ty0, tz0 = tangent_of(U(0))
+        for c, comp in enumerate((tx0, ty0, tz0)):
+            dr.scatter(out.tangent, comp, nbase + c * size.hw)
+
+    # Every gather index is clamped into its array: a NaN or infinite coordinate (inputs read with the
+    # checks off) converts to an arbitrary integer, and an out-of-bounds gather would crash the process.
+    last_texel = size.thw - 1
+    last_quad = size.thw - size.tw - 2
+
+    def read(image, u, v, nearest):
+        """A framed texture at framed texel coordinates (u, v), clamped onto the frame (which reads
+        negative: no surface), bilinear or nearest (as torchocc._scan.read_texture's flat reads)."""
+        tw, th = size.twf, size.thf
+        u = dr.clip(u, 0.0, tw - 1.0)
+        v = dr.clip(v, 0.0, th - 1.0)
+        if nearest:
+            return dr.gather(F, image, tex_base + dr.minimum(U(dr.round(v)) * size.tw + U(dr.round(u)), last_texel))
+        u0 = dr.minimum(dr.floor(u), tw - 2.0)
+        v0 = dr.minimum(dr.floor(v), th - 2.0)
+        au, av = u - u0, v - v0
+        i = tex_base + dr.minimum(U(v0) * size.tw + U(u0), last_quad)
+        t00, t01 = dr.gather(F, image, i), dr.gather(F, image, i + 1)
+        t10, t11 = dr.gather(F, image, i + size.tw), dr.gather(F, image, i + size.tw + 1)
+        return (1.0 - av) * ((1.0 - au) * t00 + au * t01) + av * ((1.0 - au) * t10 + au * t11)
+
+    def falloff_weight(dist, iz, hit):
+        if not finite:
+            return dr.select(hit, F(1.0), F(0.0))
+        if opts.radius == 0:
+            return F(0.0)
+        if opts.falloff == 0:
+            return dr.select((dist <= prm["radius"] * iz) & hit, F(1.0), F(0.0))
+        miss = dr.select(hit, F(0.0), F(1.0))
+        wgt = dr.clip(prm["inv_falloff"] - dist / (iz + miss) * prm["inv_falloff_radius"], 0.0, 1.0) * (1.0 - miss)
+        if opts.falloff_shape == "smooth":
+            wgt = wgt * wgt * (3.0 - 2.0 * wgt)
+        return wgt
+
+    nearest = opts.depth_sampling == "nearest"
+
+    surfaces = inp.surface is not None
+    object_inf = math.isinf(opts.object_thickness)
+    iz_pixel = ray_len / point_len  # 1/z
+
+    def surface_at(su_, sv_):
+        """The nearest texel's 1/z and screen gradient, and the offsets to (su_, sv_) (read_surface)."""
+        tw, th = size.twf, size.thf
+        i = tex_base * 3 + dr.minimum(U(dr.round(dr.clip(sv_, 0.0, th - 1.0))) * size.tw + U(dr.round(dr.clip(su_, 0.0, tw - 1.0))),
+                                      last_texel)
+        return (dr.gather(F, inp.surface, i), dr.gather(F, inp.surface, i + size.thw),
+                dr.gather(F, inp.surface, i + 2 * size.thw), su_ - dr.round(su_), sv_ - dr.round(sv_))
+
+    def march_bitmask(distance, sample, measure, low, slope, across2, du, dv):
+        """The bitmask model's march over the steps of one side (torchocc._scan.reduce_bitmask, its
+        start bitmask_start): the lift of the slabs that reach the tangent plane and the sectors
+        of the thinner ones."""
+        n_sec = prm["sectors"]
+
+        def rate_of(t, cos_num, inv_dist):  # d cos / dt at constant inverse depth (_cosine_rate)
+            return t * across2 * (slope * t - cos_num) * (inv_dist * inv_dist * inv_dist)
+
+        def step(j, lift, sectors, front, front_iz, front_slope, front_t):
+            jf = F(j)
+            t = distance(jf)
+            smp = sample(t)
+            hit = smp.hit
+            if surfaces:
+                iz_read = smp.value if opts.depth_sampling != "bilinear" else 1.0 / dr.select(smp.value > 0, smp.value, F(1.0))
+                iz_near, g_u, g_v, off_u, off_v = surface_at(smp.u, smp.v)
+                blended = dr.abs(iz_read - (iz_near + g_u * off_u + g_v * off_v)) > BLEND_LIMIT * dr.abs(iz_read)
+                iz_slope = g_u * du + g_v * dv
+                solid = hit & ~blended
+            else:
+                solid = hit
+            weight = dr.select(solid, smp.weight, 0.0)
+            iz = smp.iz
+            pushed = F(0.0) if object_inf else iz / (1.0 + prm["object_thickness"] * iz)
+            if inp.back is not None:
+                value = read(inp.back, smp.u, smp.v, nearest)
+                if opts.depth_sampling == "bilinear":
+                    value = dr.select(value > 0, 1.0 / dr.select(value > 0, value, F(1.0)), F(-1.0))
+                iz_back = dr.select(value > 0, dr.minimum(value, iz), pushed)
+            else:
+                iz_back = pushed
+            cos_num_back = smp.cos_num + (iz_back - iz) * point_len
+            inv_back = dr.rsqrt(smp.across + cos_num_back * cos_num_back)
+            cos_back = cos_num_back * inv_back
+            known = solid & (front_iz > 0)
+            if object_inf:
+                joined = known
+            else:
+                tol = prm["object_thickness"]
+                joined = known & (iz * (1.0 + tol * front_iz) >= front_iz) & (front_iz * (1.0 + tol * iz) >= iz)
+            if surfaces:
+                predicted = front_iz + 0.5 * (front_slope + iz_slope) * (t - front_t)
+                joined = joined | (known & (dr.abs(iz - predicted) <= SURFACE_LIMIT * dr.maximum(iz, front_iz)))
+            back_c = dr.select(joined, dr.minimum(cos_back, front), cos_back)
+            reaches = back_c <= low
+            lift = dr.maximum(lift, dr.select(reaches, weight * (dr.maximum(smp.cosine, low) - low), 0.0))
+            # the slab over its footprint, to the midpoints to the neighbouring steps
+            below = dr.maximum(dr.minimum(dr.maximum(t - distance(jf - 0.5), 0.0), t - 1.0), 0.0)
+            above = distance(jf + 0.5) - t
+            top = dr.select(joined, dr.maximum(smp.cosine, front), smp.cosine)
+            rate = rate_of(t, smp.cos_num, smp.inv_dist)
+            top = top + dr.maximum(rate * above, -rate * below)
+            rate = rate_of(t, cos_num_back, inv_back)
+            back_c = dr.minimum(back_c, cos_back + dr.minimum(rate * above, -rate * below))
+            top = dr.maximum(top, low)
+            back_c = dr.minimum(dr.maximum(back_c, low), top)
+            top = back_c + weight * (top - back_c)
+            first = U(dr.floor(measure(top) * n_sec + 0.5))
+            last = dr.maximum(U(dr.floor(measure(back_c) * n_sec + 0.5)), first)
+            one = tp.U64(1)
+            bits = (dr.select(solid & ~reaches, (one << tp.U64(last)) - (one << tp.U64(first)), tp.U64(0)))
+            sectors = sectors | bits
+            if surfaces:  # a blended read keeps the previous sample as the one the next may join
+                return (j + 1, lift, sectors, dr.select(blended, front, smp.cosine), dr.select(blended, front_iz, iz),
+                        dr.select(blended, front_slope, iz_slope), dr.select(blended, front_t, t))
+            return j + 1, lift, sectors, smp.cosine, iz, front_slope, front_t
+
+        if surfaces:  # the pixel's own gradient, at its texel
+            _, g_u, g_v, _, _ = surface_at(base_u, base_v)
+            start_slope = g_u * du + g_v * dv
+        else:
+            start_slope = F(0.0)
+        state = (U(0), F(0.0), tp.U64(0), F(low), F(iz_pixel), F(start_slope), F(0.0))
+        _, lift, sectors, _, _, _, _ = dr.while_loop(state, lambda j, *_: j < prm["steps"], step)
+        return lift, sectors
+
+    def sectors_above(horizons, gamma, sin_g, cos_g, n_len):
+        """The occluded measure of the sectors above the horizon and their bent-normal components
+        (torchocc._scan.integrate_bitmask and _sectors_bent)."""
+        n_sec = prm["sectors"]
+
+        def half_sectors(half: int, c, lo, sectors):
+            measure = _Measure(dr, F, lo, half, gamma, sin_g, cos_g, opts.weighting, tiny)
+            edge = measure(c)
+            cut = dr.minimum(U(dr.floor(edge * n_sec)), prm["sector_count"])
+            one = tp.U64(1)
+            below = sectors & ((one << tp.U64(cut)) - one)
+            straddle = dr.select(((sectors >> tp.U64(cut)) & one) > 0, edge - F(cut) / n_sec, 0.0)
+            occluded = F(dr.popcnt(below)) / n_sec + straddle
+            if not opts.bent_normals:
+                return occluded, None
+            sign = 1.0 if half == 0 else -1.0
+            g = _TABLE_GAMMAS - 1
+            pos = dr.clip((sign * gamma) / math.pi + 0.5, 0.0, 1.0) * g
+            i0 = dr.minimum(dr.floor(pos), g - 1.0)
+            f = pos - i0
+            row = dr.minimum(U(i0), g - 1) * (prm["sector_count"] + 1)
+
+            def at_boundary(k, c):  # the integral from V to sector boundary k at this gamma, component c
+                a = dr.gather(F, inp.directions, (row + k) * 2 + c)
+                b = dr.gather(F, inp.directions, (row + prm["sector_count"] + 1 + k) * 2 + c)
+                return a + f * (b - a)
+
+            def run(rest, p0, p1):  # one run of consecutive occluded sectors [first, end)
+                first = tp.U64(dr.tzcnt(rest))
+                end = first + tp.U64(dr.tzcnt(~(rest >> first)))
+                rest = rest & ~((one << end) - (one << first))
+                k0, k1 = U(first), U(end)
+                return rest, p0 + at_boundary(k1, 0) - at_boundary(k0, 0), p1 + at_boundary(k1, 1) - at_boundary(k0, 1)
+
+            _, p0, p1 = dr.while_loop((tp.U64(below), F(0.0), F(0.0)), lambda rest, *_: rest != tp.U64(0), run)
+            # the sector the horizon cuts, with the part of it above the horizon
+            k_cut = dr.minimum(cut, prm["sector_count"] - 1)
+            frac = dr.select(cut < prm["sector_count"], straddle * n_sec, 0.0)
+            p0 = p0 + frac * (at_boundary(k_cut + 1, 0) - at_boundary(k_cut, 0))
+            p1 = p1 + frac * (at_boundary(k_cut + 1, 1) - at_boundary(k_cut, 1))
+            return occluded, (sign * p0, p1)
+
+        parts = [half_sectors(half, *h) for half, h in enumerate(horizons)]
+        total = [part[0] for part in parts]
+        (_, low_pos, _), (_, low_neg, _) = horizons
+        if opts.weighting == "cosine":
+            open_pos = 0.25 * (2.0 * cos_g + (2.0 * gamma + math.pi) * sin_g)
+            open_neg = 0.25 * (2.0 * cos_g + (2.0 * gamma - math.pi) * sin_g)
+            extra = n_len * (open_pos * total[0] + open_neg * total[1])
+        else:
+            extra = 0.5 * ((1.0 - low_pos) * total[0] + (1.0 - low_neg) * total[1])
+        if not opts.bent_normals:
+            return extra, None
+        return extra, (parts[0][1][0] + parts[1][1][0], parts[0][1][1] + parts[1][1][1])
+
+    def slice_body(s, occluded, bt_x, bt_y, bt_z, bv):
+        tx, ty, tz = tangent_of(s)
+        # the image-plane direction spanning the slice with V, on screen (w_u, w_v) unit
+        ratio = tz / vz
+        d_x, d_y = tx - ratio * vx, ty - ratio * vy
+        su, sv = fx * d_x, fy * d_y
+        screen_len = dr.sqrt(su * su + sv * sv + tiny)
+        w_u, w_v = su / screen_len, sv / screen_len
+        x_g = ndv
+        y_g = tx * nx + ty * ny + tz * nz
+        n_len = dr.sqrt(x_g * x_g + y_g * y_g + tiny)
+        gamma = dr.atan2(y_g, dr.select((dr.abs(x_g) + dr.abs(y_g)) > 0, x_g, F(1.0)))
+        sin_g, cos_g = y_g / n_len, x_g / n_len
+        e_u, e_v = w_u / fx, w_v / fy
+        along = (e_u * rx + e_v * ry) / ray_len
+        across2 = (e_u * e_u + e_v * e_v + (e_u * ry - e_v * rx) ** 2) / (ray_len * ray_len)
+        if finite:
+            d_len = dr.sqrt(d_x * d_x + d_y * d_y + tiny)
+            reach_both = dr.minimum(prm["radius"] * (screen_len / (d_len * zp)), prm["max_radius_px"])
+
+        def one_side(side_index: int, side: float):
+            """March one side of the slice: its horizon cosine, its low end and its sectors (or None)."""
+            du, dv = side * w_u, side * w_v
+            if finite:
+                reach = reach_both
+            else:  # to the last texel centres along the side's direction
+                bu = dr.select(du > 0, (wf - 1.0 - xf) / dr.maximum(du, tiny), xf / dr.maximum(-du, tiny))
+                bv_ = dr.select(dv > 0, (hf - 1.0 - yf) / dr.maximum(dv, tiny), yf / dr.maximum(-dv, tiny))
+                reach = dr.minimum(bu, bv_)
+            slope = -side * along
+            low = -side * sin_g
+
+            def distance(jf):
+                """Screen distance of (fractional) step ``jf`` (torchocc._scan.sample_distance)."""
+                if opts.all_steps:
+                    return jf + 1.0
+                frac = dr.maximum((jf + step_noise) * prm["inv_steps"], 0.0)
+                if opts.step_power != 1.0:
+                    frac = dr.power(frac, prm["step_power"])
+                return dr.maximum(frac * reach, 1.0)
+
+            def sample(t):
+                """The read at distance ``t`` and its horizon cosine (torchocc._scan.sample_cosines)."""
+                su_, sv_ = base_u + t * du, base_v + t * dv
+                value = read(inp.tex, su_, sv_, nearest)
+                hit = value > 0
+                if opts.depth_sampling == "bilinear":
+                    iz = dr.select(hit, 1.0 / dr.select(hit, value, F(1.0)), F(0.0))
+                else:
+                    iz = dr.maximum(value, 0.0)
+                if nearest:
+                    o_x = (dr.round(dr.clip(su_, 0.0, size.twf - 1.0)) - base_u) / fx
+                    o_y = (dr.round(dr.clip(sv_, 0.0, size.thf - 1.0)) - base_v) / fy
+                    cos_num = iz * point_len - ray_len - (o_x * rx + o_y * ry) / ray_len
+                    across = (o_x * o_x + o_y * o_y + (o_x * ry - o_y * rx) ** 2) / (ray_len * ray_len)
+                else:
+                    cos_num = -ray_len + t * slope + iz * point_len
+                    across = t * t * across2
+                dist2 = across + cos_num * cos_num
+                inv_dist = dr.rsqrt(dist2)
+                return _Sample(su_, sv_, value, iz, hit, cos_num, across, inv_dist, cos_num * inv_dist,
+                               falloff_weight(dist2 * inv_dist, iz, hit))
+
+            if opts.occlusion == "horizon" and opts.thickness > 0:
+                log_keep = prm["thickness_log"] / dr.maximum(reach, 1.0)
+
+                def step(j, horizon, prev_t):
+                    t = distance(F(j))
+                    smp = sample(t)
+                    inside = (smp.weight > 0) & smp.hit
+                    candidate = low + smp.weight * (smp.cosine - low)
+                    blend = 1.0 - dr.exp(log_keep * dr.maximum(t - prev_t, 0.0))
+                    updated = dr.select(candidate > horizon, candidate, horizon + blend * (candidate - horizon))
+                    return j + 1, dr.select(inside, dr.maximum(updated, low), horizon), t
+
+                _, horizon, _ = dr.while_loop((U(0), F(low), F(0.0)), lambda j, hz, pt: j < prm["steps"], step)
+                sectors = None
+            elif opts.occlusion == "horizon":
+                def step(j, best):
+                    smp = sample(distance(F(j)))
+                    return j + 1, dr.maximum(best, smp.weight * (smp.cosine - low))
+
+                _, best = dr.while_loop((U(0), F(-math.inf)), lambda j, bst: j < prm["steps"], step)
+                horizon = low + dr.maximum(best, 0.0)
+                sectors = None
+            else:
+                measure = _Measure(dr, F, low, side_index, gamma, sin_g, cos_g, opts.weighting, tiny)
+                lift, sectors = march_bitmask(distance, sample, measure, low, slope, across2, du, dv)
+                horizon = low + lift
+            return horizon, low, sectors
+
+        horizons = [one_side(0, 1.0), one_side(1, -1.0)]
+
+        (c_pos, low_pos, _), (c_neg, low_neg, _) = horizons
+        extra = bent_extra = None
+        if opts.occlusion == "bitmask":
+            extra, bent_extra = sectors_above(horizons, gamma, sin_g, cos_g, n_len)
+        raised_pos, raised_neg = c_pos > low_pos, c_neg > low_neg
+        h_pos = dr.acos(dr.clip(c_pos, -1 + acos_eps, 1 - acos_eps))
+        h_neg = -dr.acos(dr.clip(c_neg, -1 + acos_eps, 1 - acos_eps))
+        if opts.weighting == "cosine":
+            open_pos = 0.25 * (2.0 * cos_g + (2.0 * gamma + pi) * sin_g)
+            open_neg = 0.25 * (2.0 * cos_g + (2.0 * gamma - pi) * sin_g)
+
+            def arc(hh):
+                return 0.25 * (-dr.cos(2.0 * hh - gamma) + cos_g + 2.0 * hh * sin_g)
+
+            occ = n_len * (dr.select(raised_pos, open_pos - arc(h_pos), 0.0) + dr.select(raised_neg, open_neg - arc(h_neg), 0.0))
+        else:
+            occ = 0.5 * (dr.select(raised_pos, c_pos - low_pos, 0.0) + dr.select(raised_neg, c_neg - low_neg, 0.0))
+        if extra is not None:
+            occ = occ + extra
+        if opts.bent_normals:
+            h0, h1, g = h_neg, h_pos, gamma
+            t0 = (6 * dr.sin(h0 - g) - dr.sin(3 * h0 - g) + 6 * dr.sin(h1 - g) - dr.sin(3 * h1 - g)
+                  + 16 * dr.sin(g) - 3 * (dr.sin(h0 + g) + dr.sin(h1 + g))) / 12
+            t1 = (-dr.cos(3 * h0 - g) - dr.cos(3 * h1 - g) + 8 * dr.cos(g) - 3 * (dr.cos(h0 + g) + dr.cos(h1 + g))) / 12
+            if bent_extra is not None:
+                t0, t1 = t0 - bent_extra[0], t1 - bent_extra[1]
+            bt_x, bt_y, bt_z = bt_x + n_len * t0 * tx, bt_y + n_len * t0 * ty, bt_z + n_len * t0 * tz
+            bv = bv + n_len * t1
+        if out.horizon is not None:
+            for half, (c, lo, sec) in enumerate(horizons):
+                measure = _Measure(dr, F, lo, half, gamma, sin_g, cos_g, opts.weighting, tiny)
+                at = (bi * (2 * prm["slices"]) + s + half * prm["slices"]) * size.hw + p
+                dr.scatter(out.horizon, dr.select(c > lo, measure(c), 1.0), at)
+                if out.sectors is not None:
+                    dr.scatter(out.sectors, sec, at)
+        return s + 1, occluded + occ, bt_x, bt_y, bt_z, bv
+
+    zero = F(0.0)
+    _, occluded, bt_x, bt_y, bt_z, bv = dr.while_loop(
+        (U(0), F(0.0), F(zero), F(zero), F(zero), F(zero)), lambda s, *_: s < prm["slices"], slice_body)
+    visibility = 1.0 - occluded * prm["inv_slices"]
+    if opts.clamp:
+        visibility = dr.clip(visibility, 0.0, 1.0)
+    dr.scatter(out.visibility, dr.select(valid, visibility, 1.0), idx)
+    if out.bent is not None:
+        gx, gy, gz = bt_x + bv * vx, bt_y + bv * vy, bt_z + bv * vz
+        length2 = gx * gx + gy * gy + gz * gz
+        inv = dr.rsqrt(length2 + tiny)
+        keep = (length2 > tiny) & valid
+        for c, (comp, fallback) in enumerate(((gx, nx), (gy, ny), (gz, nz))):
+            dr.scatter(out.bent, dr.select(keep, comp * inv, fallback), nbase + c * size.hw)
+
+
+class _Sample(NamedTuple):
+    """One step's read on one side (torchocc._scan.Samples, per lane)."""
+
+    u: object  # framed texel coordinates of the read
+    v: object
+    value: object  # the texture's value there
+    iz: object
+    hit: object
+    cos_num: object
+    across: object
+    inv_dist: object
+    cosine: object
+    weight: object
+
+
+class _Measure:
+    """The cumulative measure ``u(c)`` of one side (torchocc._scan.side_measure), its per-pixel
+    factors computed once."""
+
+    def __init__(self, dr, F, low, half: int, gamma, sin_g, cos_g, weighting: str, tiny: float):
+        self.dr, self.uniform = dr, weighting == "uniform"
+        if self.uniform:
+            self.scale = 1.0 / dr.maximum(1.0 - low, tiny)
+            return
+        side = 1.0 if half == 0 else -1.0
+        inv_edge = 1.0 / dr.maximum(0.25 * (2.0 * cos_g + side * (2.0 * side * gamma + math.pi) * sin_g), tiny)
+        self.sin2_factor, self.arc_factor = 0.5 * cos_g * inv_edge, 0.5 * side * sin_g * inv_edge
+
+    def __call__(self, c):
+        dr = self.dr
+        if self.uniform:
+            return dr.clip((1.0 - c) * self.scale, 0.0, 1.0)
+        sin2 = dr.maximum(1.0 - c * c, 0.0)
+        arc = dr.acos(dr.clip(c, -1.0, 1.0)) - c * dr.sqrt(sin2)
+        return dr.clip(self.sin2_factor * sin2 + self.arc_factor * arc, 0.0, 1.0)
