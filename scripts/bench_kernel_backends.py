@@ -176,14 +176,15 @@ def main(argv=None) -> None:
         rows.append(measure("numba (parallel)", numba_sketch, depth, args.repeats))
     except ImportError as error:
         print(f"numba: skipped ({error})")
-    agree = None
+    agree = share = None
     if len(rows) == 2:
-        agree = float(np.abs(rows[0]["out"] - rows[1]["out"]).max())
+        difference = np.abs(rows[0]["out"] - rows[1]["out"])
+        agree, share = float(difference.max()), float((difference > 1e-3).mean())
     for row in rows:
         row.pop("out")
     from torchocc.evaluation import machine
 
-    result = {"size": args.size, "slices": SLICES, "steps": STEPS, "rows": rows, "max_abs_difference": agree,
+    result = {"size": args.size, "slices": SLICES, "steps": STEPS, "rows": rows, "max_abs_difference": agree, "share_above_1e-3": share,
               "machine": machine("cpu"), "command": "python scripts/bench_kernel_backends.py " + " ".join(argv or sys.argv[1:])}
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "bench_kernel_backends.json"), "w") as fh:
@@ -193,7 +194,9 @@ def main(argv=None) -> None:
              "| back end | first call (compile), s | warm, ms | Msamples/s |", "|---|---|---|---|"]
     lines += [f"| {r['backend']} | {r['first_call_s']:.2f} | {r['warm_ms']:.1f} | {r['msamples_per_s']:.0f} |" for r in rows]
     if agree is not None:
-        lines += ["", f"The two agree to {agree:.2e} (largest difference of the per-pixel sum of 8 cosines, float32)."]
+        lines += ["", f"The per-pixel sums of 8 cosines differ by more than 1e-3 on {100 * share:.3f}% of the pixels, by "
+                  f"{agree:.2e} at most: numba computes the sample positions in float64 (Python floats promote), Dr.Jit "
+                  "in float32, so at a depth edge the two can read different texel quads."]
     with open(os.path.join(args.out, "bench_kernel_backends.md"), "w") as fh:
         fh.write("\n".join(lines) + "\n")
     print("\n".join(lines))

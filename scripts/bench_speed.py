@@ -10,15 +10,18 @@ bilinear in 1/z). Rows, for the "high" preset's 4 slices x 8 steps with fixed sl
 (the scan; the preset as it runs, with its R2 noise and 4x4 filter, and the filter alone have
 rows of their own at the first size):
 
-* ``gtao`` eager, and ``gtao`` with ``compile=True`` (the fast path: the chunk setup and the scan
-  through torch.compile, dynamic shapes), for the horizon and the bitmask model;
+* ``gtao`` in three modes, for the horizon and the bitmask model: ``kernel`` (``backend="kernel"``,
+  the default where Dr.Jit runs: the per-pixel kernel of docs/kernel.md), ``torch`` (the tensor-op
+  reference path, eager) and ``compile=True`` (the torch path through torch.compile);
 * two floors of the same sample count: ``floor`` does the same reads along each slice direction
   and step offset (the index arithmetic included) and nothing else; ``sequential gather`` reads
   that many values at consecutive addresses (the memory system's best case). Both eager and
   compiled, in the same process.
 
 The first compile=True call runs in a fresh inductor cache (a cold compile); a second resolution
-is then timed from its first call, and the number of compiled graphs is checked not to grow.
+is then timed from its first call, and the number of compiled graphs is checked not to grow. The
+kernel's cold first call runs in a fresh process with an empty Dr.Jit cache; its first call at each
+size in this process is recorded too.
 Timing: torch.utils.benchmark (median of blocked_autorange). Peak memory: the resident-set
 growth of a fresh subprocess running one call (CPU), or the caching allocator's peak (CUDA).
 Writes bench_speed.json and bench_speed.md.
@@ -42,6 +45,7 @@ import torch
 import torch.utils.benchmark as tb
 
 import torchocc
+from torchocc import _kernel
 from torchocc.evaluation import machine, synthetic_inputs, write_report
 from torchocc.gtao import CHUNK_SAMPLES, PRESETS
 from torchocc.resample import tile_filter
@@ -89,6 +93,29 @@ def sequential_gather_fused(depth: torch.Tensor, count: int) -> torch.Tensor:
     return flat[torch.arange(count, device=depth.device) % flat.numel()].sum(dtype=torch.float64)
 
 
+def ao_and_specular(depth, normal, k, options: dict):
+    """The AO with its slice record, then GTSO from the slices (what a renderer that wants both runs)."""
+    result = torchocc.gtao(depth, normal, k, return_slices=True, **options)
+    roughness = torch.full_like(depth, 0.3)
+    bent = normal if result.bent_normal is None else result.bent_normal  # (the bitmask method reads the slices)
+    return torchocc.gtso(result.visibility, bent, normal, roughness, depth, k, method="bitmask", slices=result.slices)
+
+
+def cold_kernel_call(width: int, height: int) -> float:
+    """Seconds of the first kernel call ("high", 4 x 8) in a fresh process whose kernel cache is
+    empty (Dr.Jit keeps its cache under $HOME): tracing and compiling included, not the imports."""
+    code = ("import time, torch, torchocc\n"
+            "from torchocc.evaluation import synthetic_inputs\n"
+            f"d, n, k, _ = synthetic_inputs({width}, {height}, 1, torch.float32, 'cpu')\n"
+            "torchocc.gtao(*synthetic_inputs(16, 16)[:3], backend='torch')  # torch's own first-call costs\n"
+            "start = time.perf_counter()\n"
+            "torchocc.gtao(d, n, k, backend='kernel', slices=4, steps=8)\n"
+            "print(time.perf_counter() - start)\n")
+    env = dict(os.environ, HOME=tempfile.mkdtemp(prefix="torchocc-drjit-home-"))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
 def time_it(fn, min_run_time: float) -> dict:
     m = tb.Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads()).blocked_autorange(min_run_time=min_run_time)
     return {"median_s": m.median, "iqr_s": m.iqr, "runs": len(m.times)}
@@ -102,7 +129,7 @@ def _status_kb(field: str) -> int:
     raise RuntimeError(f"{field} not in /proc/self/status")
 
 
-def memory_probe(width: int, height: int, slices: int, steps: int, chunk: int, occlusion: str, compiled: bool,
+def memory_probe(width: int, height: int, slices: int, steps: int, chunk: int, occlusion: str, mode: str,
                  device: str = "cpu") -> None:
     """Peak memory growth of one GTAO call. CPU: the resident-set high-water mark, reset (Linux
     /proc/self/clear_refs) after the inputs exist (and, compiled, after a first call that
@@ -110,13 +137,19 @@ def memory_probe(width: int, height: int, slices: int, steps: int, chunk: int, o
     what was allocated before the call."""
     depth, normal, k, _ = synthetic_inputs(width, height, 1, torch.float32, device)
     torch.set_grad_enabled(False)
+    compiled = mode == "compile=True"
+    backend = "kernel" if mode == "kernel" else "torch"
 
     def call():
-        torchocc.gtao(depth, normal, k, slices=slices, steps=steps, chunk_samples=chunk, occlusion=occlusion, compile=compiled)
+        torchocc.gtao(depth, normal, k, slices=slices, steps=steps, chunk_samples=chunk, occlusion=occlusion, compile=compiled,
+                      backend=backend)
 
-    torchocc.gtao(depth[..., :8, :8], normal[..., :8, :8], k, occlusion=occlusion, compile=compiled)  # warm up
-    if compiled:
+    small = synthetic_inputs(16, 16, 1, torch.float32, device)[:3]  # (a crop would not match the intrinsics)
+    torchocc.gtao(*small, occlusion=occlusion, compile=compiled, backend=backend)  # warm up
+    if compiled or backend == "kernel":
         call()
+    if backend == "kernel":  # Dr.Jit pools freed memory: release it, so that the call's own allocations count
+        _kernel._drjit().flush_malloc_cache()
     if device.startswith("cuda"):
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
@@ -144,12 +177,12 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true",
                         help="print torch.profiler's top operators of one 'high' call at the first size, and exit")
     parser.add_argument("--memory-only", action="store_true", help="rerun only the memory probes, keeping the timings in --out")
-    parser.add_argument("--memory-probe", nargs=7, metavar=("W", "H", "SLICES", "STEPS", "CHUNK", "OCCLUSION", "COMPILE"),
+    parser.add_argument("--memory-probe", nargs=7, metavar=("W", "H", "SLICES", "STEPS", "CHUNK", "OCCLUSION", "MODE"),
                         help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.memory_probe:
-        w, h, sl, st, chunk, occlusion, compiled = args.memory_probe
-        memory_probe(int(w), int(h), int(sl), int(st), int(chunk), occlusion, compiled == "1", device=args.device)
+        w, h, sl, st, chunk, occlusion, mode = args.memory_probe
+        memory_probe(int(w), int(h), int(sl), int(st), int(chunk), occlusion, mode, device=args.device)
         return
     torch.set_grad_enabled(False)
     # a fresh inductor cache, so the recorded compile time is a cold compile's
@@ -171,7 +204,10 @@ def main() -> None:
         return
     min_time = 1.0 if not args.quick else 0.1
     compiled = not args.no_compile
-    rows, compile_info = [], {}
+    rows, compile_info, kernel_info = [], {}, {}
+    kernel_ok = _kernel.unavailable_reason(torch.device(args.device), torch.float32) is None
+    if not kernel_ok:
+        print(f"kernel rows skipped: {_kernel.unavailable_reason(torch.device(args.device), torch.float32)}", flush=True)
 
     def record(label, width, height, batch, dtype, mode, fn, samples):
         t = time_it(fn, min_time)
@@ -198,8 +234,21 @@ def main() -> None:
             seq_index = torch.arange(depth.numel(), device=depth.device)
             sequential = record("sequential gather", width, height, batch, dtype, "eager",
                                 lambda: sequential_gather(depth, samples, seq_index), samples)
-            eager = record("gtao", width, height, batch, dtype, "eager",
-                           lambda: torchocc.gtao(depth, normal, k, **high), samples)
+            eager = record("gtao", width, height, batch, dtype, "torch",
+                           lambda: torchocc.gtao(depth, normal, k, backend="torch", **high), samples)
+            if kernel_ok and batch == 1 and dtype == torch.float32:
+                label = f"{width}x{height}"
+                if index == 0:  # a cold compile: a fresh process with an empty kernel cache
+                    kernel_info["cold_first_call_s"] = cold_kernel_call(width, height)
+                start = time.perf_counter()
+                torchocc.gtao(depth, normal, k, backend="kernel", **high)
+                kernel_info.setdefault("first_call_s", {})[label] = time.perf_counter() - start
+            if kernel_ok:
+                kern = record("gtao", width, height, batch, dtype, "kernel",
+                              lambda: torchocc.gtao(depth, normal, k, backend="kernel", **high), samples)
+                kern["fraction_of_floor"] = kern["samples_per_s"] / floor["samples_per_s"]
+                kern["fraction_of_sequential"] = kern["samples_per_s"] / sequential["samples_per_s"]
+                kern["speedup_over_eager"] = eager["median_s"] / kern["median_s"]
             eager["fraction_of_floor"] = eager["samples_per_s"] / floor["samples_per_s"]
             eager["fraction_of_sequential"] = eager["samples_per_s"] / sequential["samples_per_s"]
             if compiled and batch == 1 and dtype == torch.float32:
@@ -229,8 +278,13 @@ def main() -> None:
                     fast["speedup_over_eager"] = eager["median_s"] / fast["median_s"]
             if first:
                 preset = PRESETS["high"]
-                record("high preset (filter)", width, height, batch, dtype, "eager",
-                       lambda: torchocc.gtao(depth, normal, k, **preset), samples)
+                record("high preset (filter)", width, height, batch, dtype, "torch",
+                       lambda: torchocc.gtao(depth, normal, k, backend="torch", **preset), samples)
+                if kernel_ok:
+                    record("high preset (filter)", width, height, batch, dtype, "kernel",
+                           lambda: torchocc.gtao(depth, normal, k, backend="kernel", **preset), samples)
+                    record("high preset + slices + gtso bitmask", width, height, batch, dtype, "kernel",
+                           lambda: ao_and_specular(depth, normal, k, dict(preset, backend="kernel")), samples)
                 if compiled:
                     torchocc.gtao(depth, normal, k, compile=True, **preset)
                     record("high preset (filter)", width, height, batch, dtype, "compile=True",
@@ -241,7 +295,11 @@ def main() -> None:
                 paper_rows(record, width, height, args.device, compiled)
                 for label, opts in (("gtao bitmask", dict(occlusion="bitmask")),
                                     ("gtao bitmask+layer", dict(occlusion="bitmask", back_depth=back))):
-                    record(label, width, height, batch, dtype, "eager", lambda: torchocc.gtao(depth, normal, k, **high, **opts), samples)
+                    record(label, width, height, batch, dtype, "torch",
+                           lambda: torchocc.gtao(depth, normal, k, backend="torch", **high, **opts), samples)
+                    if kernel_ok:
+                        record(label, width, height, batch, dtype, "kernel",
+                               lambda: torchocc.gtao(depth, normal, k, backend="kernel", **high, **opts), samples)
                     if compiled:
                         torchocc.gtao(depth, normal, k, compile=True, **high, **opts)
                         record(label, width, height, batch, dtype, "compile=True",
@@ -252,9 +310,11 @@ def main() -> None:
     depth, normal, k, _ = synthetic_inputs(width, height, 1, torch.float32, args.device)
     scaling = []
     for slices, steps in ((1, 4), (2, 4), (4, 4), (4, 8), (4, 16)):
-        t = time_it(lambda: torchocc.gtao(depth, normal, k, slices=slices, steps=steps), min_time)
-        scaling.append({"slices": slices, "steps": steps, "median_s": t["median_s"], "size": f"{width}x{height}"})
-        print(f"scaling {slices}x{steps}: {t['median_s'] * 1000:.1f} ms", flush=True)
+        for backend in ("torch", "kernel") if kernel_ok else ("torch",):
+            t = time_it(lambda: torchocc.gtao(depth, normal, k, slices=slices, steps=steps, backend=backend), min_time)
+            scaling.append({"slices": slices, "steps": steps, "median_s": t["median_s"], "size": f"{width}x{height}",
+                            "backend": backend})
+            print(f"scaling {slices}x{steps} {backend}: {t['median_s'] * 1000:.1f} ms", flush=True)
 
     memory = memory_rows(sizes, args.device, compiled)
 
@@ -263,7 +323,7 @@ def main() -> None:
                    + (f"--device {args.device} " if args.device != "cpu" else "") + (f"--sizes {args.sizes} " if args.sizes else "")
                    + f"--out {args.out}",
         "machine": machine(args.device),
-        "preset": "high", "rows": rows, "compile": compile_info, "scaling": scaling, "memory": memory,
+        "preset": "high", "rows": rows, "compile": compile_info, "kernel": kernel_info, "scaling": scaling, "memory": memory,
     }
     write(report, args.out)
 
@@ -318,16 +378,17 @@ def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:
     smallest = min(sizes, key=lambda s: s[0] * s[1])
     # compiled at 8 steps only: the compiled scan unrolls its steps, so 32 steps would be a new
     # graph that takes minutes to compile (the eager rows show what the step count does)
+    kernel = ("kernel",) if _kernel.unavailable_reason(torch.device(device), torch.float32) is None else ()
     runs = [(largest, steps, CHUNK_SAMPLES, occlusion, mode) for steps in (8, 32) for occlusion in ("horizon", "bitmask")
-            for mode in ((0, 1) if compiled and steps == 8 else (0,))]
-    runs += [(smallest, 8, 0, "horizon", 0), (smallest, 8, CHUNK_SAMPLES, "horizon", 0)]
+            for mode in (("torch", "compile=True") if compiled and steps == 8 else ("torch",)) + kernel]
+    runs += [(smallest, 8, 0, "horizon", "torch"), (smallest, 8, CHUNK_SAMPLES, "horizon", "torch")]
     for (width, height), steps, chunk, occlusion, mode in runs:
         out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), "4", str(steps), str(chunk),
-                              occlusion, str(mode), "--device", device], capture_output=True, text=True, check=True)
+                              occlusion, mode, "--device", device], capture_output=True, text=True, check=True)
         mb = json.loads(out.stdout.strip().splitlines()[-1])["peak_extra_mb"]
         rows.append({"size": f"{width}x{height}", "slices": 4, "steps": steps, "chunk_samples": chunk, "occlusion": occlusion,
-                     "mode": "compile=True" if mode else "eager", "peak_extra_mb": mb})
-        print(f"memory {width}x{height} 4x{steps} {occlusion} {'compiled' if mode else 'eager'} chunk {chunk}: {mb:.0f} MB", flush=True)
+                     "mode": mode, "peak_extra_mb": mb})
+        print(f"memory {width}x{height} 4x{steps} {occlusion} {mode} chunk {chunk}: {mb:.0f} MB", flush=True)
     return rows
 
 
@@ -353,8 +414,15 @@ def markdown(r: dict) -> str:
                   f"{r['rows'][0]['size']}; graphs compiled then: {c['graphs_after_first_size']}."]
         for size, seconds in c.get("first_call_s_other_sizes", {}).items():
             lines.append(f"First call at {size}: {seconds:.1f} s, new graphs: {c['new_graphs_other_sizes'][size]}.")
-    lines += ["", "| slices x steps | median (eager) |", "|---|---|"]
-    lines += [f"| {s['slices']} x {s['steps']} ({s.get('size', '')}) | {s['median_s'] * 1000:.1f} ms |" for s in r["scaling"]]
+    kern = r.get("kernel") or {}
+    if kern:
+        lines += ["", f"backend=\"kernel\": first call in a fresh process with an empty kernel cache (tracing, compiling "
+                  f"and importing Dr.Jit) {kern['cold_first_call_s']:.1f} s at {r['rows'][0]['size']}; first call in this "
+                  "process at each size (the kernel compiled or found in the cache): "
+                  + ", ".join(f"{size} {sec:.2f} s" for size, sec in kern.get("first_call_s", {}).items()) + "."]
+    lines += ["", "| slices x steps | backend | median |", "|---|---|---|"]
+    lines += [f"| {s['slices']} x {s['steps']} ({s.get('size', '')}) | {s.get('backend', 'torch')} | {s['median_s'] * 1000:.1f} ms |"
+              for s in r["scaling"]]
     lines += ["", "| size | model | mode | slices x steps | rows in chunks | peak extra memory |", "|---|---|---|---|---|---|"]
     lines += [f"| {m['size']} | {m.get('occlusion', 'horizon')} | {m.get('mode', 'eager')} | {m['slices']} x {m['steps']} | "
               f"{'blocks of ' + str(m['chunk_samples']) if m.get('chunk_samples') else 'whole image'} | {m['peak_extra_mb']:.0f} MB |"

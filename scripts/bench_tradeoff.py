@@ -19,9 +19,9 @@ Errors (MAE, RMSE, PSNR, bias, and SSIM and FLIP against the mesh, over the comp
 heightfield reference: GTAO's exhaustive quadrature (32 slices, every pixel to the border,
 no radius heuristic or falloff), which agrees with the independent Monte Carlo marcher to MAE
 0.0045 (docs/results/gtao_report.md). Times per frame: ``torch.utils.benchmark`` (median and
-interquartile range of ``blocked_autorange``) for GTAO and the pipeline, with ``compile=True``
-(the fast path; ``--eager`` times eager mode instead, and the eager times are recorded beside
-them); one run each for Monte Carlo (its runs are long and their spread is small next to the
+interquartile range of ``blocked_autorange``) for GTAO and the pipeline, with the default
+backend, the kernel (``--timing compile`` times the torch path through torch.compile, ``--timing
+torch`` the eager torch path; the eager torch path's times are recorded beside the others); one run each for Monte Carlo (its runs are long and their spread is small next to the
 differences measured).
 
 Headline: for each GTAO method, the Monte Carlo time that reaches the same mean MAE against
@@ -66,14 +66,14 @@ METHODS = {
 }
 
 
-def pipeline_configs(compiled: bool = False) -> dict:
+def pipeline_configs(mode: dict | None = None) -> dict:
     """slices x steps x resolution factor x denoising."""
     out = {}
     for slices, steps in ((1, 6), (2, 8), (4, 8)):
         for resolution in (1, 2):
             for denoise in ("none", "spatial", "spatial+temporal"):
                 noise = "none" if denoise == "none" else "paper"
-                cfg = PipelineConfig(gtao=dict(slices=slices, steps=steps, noise=noise, radius=RADIUS, compile=compiled),
+                cfg = PipelineConfig(gtao=dict(slices=slices, steps=steps, noise=noise, radius=RADIUS, **(mode or {})),
                                      resolution=resolution,
                                      spatial=denoise != "none", temporal=denoise == "spatial+temporal", outputs=("visibility",))
                 out[f"{slices}x{steps} 1/{resolution} {denoise}"] = cfg
@@ -139,8 +139,14 @@ def main() -> None:
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: the procedural ones)")
     parser.add_argument("--tag", default="", help="suffix of the output files (e.g. _meshes for a run on --scenes mesh:...)")
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--eager", action="store_true", help="time GTAO and the pipeline in eager mode (default: compile=True)")
+    parser.add_argument("--timing", choices=("kernel", "compile", "torch"), default="kernel",
+                        help="what times GTAO and the pipeline: the kernel (the default backend), the torch path through "
+                        "torch.compile, or the eager torch path (recorded beside the others as 'eager')")
+    parser.add_argument("--eager", action="store_true", help="the same as --timing torch")
     parser.add_argument("--replot", action="store_true", help="rewrite the summaries, table and figure from --out's JSON")
+    parser.add_argument("--keep-heightfield", action="store_true",
+                        help="take the depth-buffer Monte Carlo curve from --out's JSON instead of measuring it again "
+                        "(it does not depend on how GTAO is run, and at 64 rays/px it is most of the run)")
     parser.add_argument("--only-heightfield", action="store_true",
                         help="rerun only the depth-buffer Monte Carlo curve (up to --hf-spp) into --out's JSON")
     args = parser.parse_args()
@@ -210,10 +216,12 @@ def main() -> None:
 
     results = {"presets": {}, "pipeline": {}, "mc_embree": [], "mc_heightfield": []}
 
-    compiled = not args.eager
+    timing = "torch" if args.eager else args.timing
+    mode = {"kernel": dict(backend="kernel"), "compile": dict(compile=True), "torch": dict(backend="torch")}[timing]
+    compiled = timing != "torch"  # (a faster mode than the eager torch path: time that too)
     for label, (preset, extra, layered) in METHODS.items():
-        module = torchocc.GTAO.preset(preset, radius=RADIUS, compile=compiled, **extra)
-        eager_module = torchocc.GTAO.preset(preset, radius=RADIUS, **extra)
+        module = torchocc.GTAO.preset(preset, radius=RADIUS, **mode, **extra)
+        eager_module = torchocc.GTAO.preset(preset, radius=RADIUS, backend="torch", **extra)
         per_scene = {}
         for name in names:
             g = frames[name][0].gbuffer
@@ -228,7 +236,7 @@ def main() -> None:
         print(f"preset {label}: MAE {results['presets'][label]['mesh']['mae']:.4f}, "
               f"{results['presets'][label]['time_s'] * 1000:.1f} ms", flush=True)
 
-    for label, cfg in pipeline_configs(compiled).items():
+    for label, cfg in pipeline_configs(mode).items():
         per_scene = {}
         for name in names:
             g = frames[name][0].gbuffer
@@ -251,14 +259,26 @@ def main() -> None:
         print(f"Embree MC {spp} spp: MAE {results['mc_embree'][-1]['mesh']['mae']:.4f}, "
               f"{results['mc_embree'][-1]['time_s'] * 1000:.1f} ms", flush=True)
 
-    results["mc_heightfield"] = heightfield_curve()
+    if args.keep_heightfield:
+        with open(os.path.join(args.out, f"bench_tradeoff{args.tag}.json")) as f:
+            kept = json.load(f)
+        results["mc_heightfield"] = kept["mc_heightfield"]
+        kept_setup = kept.get("setup", {})
+        heightfield_from = kept_setup.get("heightfield_command", kept_setup.get("command"))
+    else:
+        results["mc_heightfield"] = heightfield_curve()
+        heightfield_from = None
 
     results["machine"] = machine()
     results["setup"] = {"size": args.size, "radius": RADIUS, "scenes": names, "ref_spp": args.ref_spp, "frames": args.frames,
-                        "timing": "eager" if args.eager else "compile=True",
-                        "command": "python scripts/bench_tradeoff.py " + ("--quick " if args.quick else "") + ("--eager " if args.eager else "")
+                        "timing": {"kernel": "backend=kernel", "compile": "compile=True", "torch": "eager (torch path)"}[timing],
+                        "command": "python scripts/bench_tradeoff.py " + ("--quick " if args.quick else "")
+                                   + (f"--timing {timing} " if timing != "kernel" else "")
+                                   + ("--keep-heightfield " if args.keep_heightfield else "")
                                    + (f"--scenes {args.scenes} --tag {args.tag} " if args.tag else "")
                                    + (f"--hf-spp {args.hf_spp} " if args.hf_spp != 8 and not args.quick else "") + f"--out {args.out}"}
+    if heightfield_from:
+        results["setup"]["heightfield_command"] = heightfield_from
     write(results, args.out, args.tag)
 
 

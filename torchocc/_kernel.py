@@ -27,6 +27,8 @@ from ._scan import _TABLE_GAMMAS, BLEND_LIMIT, SURFACE_LIMIT, ChunkOutput, ScanO
 __all__ = ["unavailable_reason", "scan_image"]
 
 _STATE: dict = {"drjit": None, "error": None}
+TILE_W, TILE_H = 16, 16  # the lanes' tiles (powers of two)
+_TILE_W_SHIFT, _TILE_SHIFT = TILE_W.bit_length() - 1, (TILE_W * TILE_H).bit_length() - 1
 
 
 def _drjit():
@@ -99,7 +101,7 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         return _flat(x, F), sb, sy, sx
 
     inputs = _Inputs(
-        tex=_flat(texture.image, F), surface=None if texture.surface is None else _flat(texture.surface, F),
+        tex=_flat(texture.image, F), surface=None if texture.surface is None else _flat(texture.surface.permute(0, 2, 3, 1), F),  # texel-interleaved
         back=None if back is None else _flat(back.image, F),
         z=_flat(z, F), normal=_flat(normal, F), valid=_flat(valid.to(z.dtype), F),
         k=_flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), F),
@@ -119,7 +121,9 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     for field in out:
         if field is not None:
             dr.make_opaque(field)
-    _kernel(dr, tp, inputs, size, params, out, opts, n_pix)
+    tiles_x, tiles_y = -(-w // TILE_W), -(-h // TILE_H)
+    _kernel(dr, tp, inputs, size._replace(tiles_x=dr.opaque(U, tiles_x), lanes=dr.opaque(U, tiles_x * tiles_y * TILE_W * TILE_H)),
+            params, out, opts, b * tiles_x * tiles_y * TILE_W * TILE_H)
     dr.eval(*[f for f in out if f is not None])
 
     def back_to_torch(x, channels):
@@ -161,6 +165,8 @@ class _Size(NamedTuple):
     thw: object  # framed size (H + 2) (W + 2)
     twf: object  # the framed width and height as floats
     thf: object
+    tiles_x: object = None  # tiles per image row, and lanes per image (whole tiles)
+    lanes: object = None
 
 
 class _Outputs(NamedTuple):
@@ -187,17 +193,28 @@ def _params(dr, F, U, opts: ScanOptions) -> dict:
     )
 
 
-def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs, opts: ScanOptions, n_pix: int) -> None:
+def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs, opts: ScanOptions, n_lanes: int) -> None:
     """Trace the pass over every pixel (one lane each) and schedule its outputs' scatters."""
     F, U = tp.F, tp.U
     tiny = 1e-24 if F.__name__.endswith("64") else 1e-12
     acos_eps = 1e-7 if F.__name__.endswith("64") else 1e-6
     pi = math.pi
-    idx = dr.arange(U, n_pix)
-    bi = idx // size.hw
-    p = idx - bi * size.hw
-    y = p // size.w
-    x = p - y * size.w
+    # Lanes run over tiles of TILE_W x TILE_H pixels, row-major inside a tile: a SIMD packet is a
+    # run of pixels along a row, and the samples of a tile's rows, which read nearby texels, run
+    # close together in time (faster than raster order in development runs; docs/kernel.md, "Speed").
+    # Lanes beyond the image's right or bottom edge compute on its last pixel and write nothing.
+    lane = dr.arange(U, n_lanes)
+    bi = lane // size.lanes
+    tile_lane = lane - bi * size.lanes
+    tile = tile_lane >> _TILE_SHIFT
+    within = tile_lane & (TILE_W * TILE_H - 1)
+    tile_y = tile // size.tiles_x
+    x = (tile - tile_y * size.tiles_x) * TILE_W + (within & (TILE_W - 1))
+    y = tile_y * TILE_H + (within >> _TILE_W_SHIFT)
+    active = (x < size.w) & (y < size.h)
+    x, y = dr.minimum(x, size.w - 1), dr.minimum(y, size.h - 1)
+    p = y * size.w + x
+    idx = bi * size.hw + p
     fx, fy = dr.gather(F, inp.k, bi * 4), dr.gather(F, inp.k, bi * 4 + 1)
     cx, cy = dr.gather(F, inp.k, bi * 4 + 2), dr.gather(F, inp.k, bi * 4 + 3)
     xf, yf = F(x), F(y)
@@ -237,7 +254,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     if out.tangent is not None:
         tx0, ty0, tz0 = tangent_of(U(0))
         for c, comp in enumerate((tx0, ty0, tz0)):
-            dr.scatter(out.tangent, comp, nbase + c * size.hw)
+            dr.scatter(out.tangent, comp, nbase + c * size.hw, active)
 
     # Every gather index is clamped into its array: a NaN or infinite coordinate (inputs read with the
     # checks off) converts to an arbitrary integer, and an out-of-bounds gather would crash the process.
@@ -282,10 +299,11 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     def surface_at(su_, sv_):
         """The nearest texel's 1/z and screen gradient, and the offsets to (su_, sv_) (read_surface)."""
         tw, th = size.twf, size.thf
-        i = tex_base * 3 + dr.minimum(U(dr.round(dr.clip(sv_, 0.0, th - 1.0))) * size.tw + U(dr.round(dr.clip(su_, 0.0, tw - 1.0))),
-                                      last_texel)
-        return (dr.gather(F, inp.surface, i), dr.gather(F, inp.surface, i + size.thw),
-                dr.gather(F, inp.surface, i + 2 * size.thw), su_ - dr.round(su_), sv_ - dr.round(sv_))
+        i = 3 * (tex_base + dr.minimum(U(dr.round(dr.clip(sv_, 0.0, th - 1.0))) * size.tw
+                                       + U(dr.round(dr.clip(su_, 0.0, tw - 1.0))), last_texel))
+        # the three values of a texel are adjacent (one cache line)
+        return (dr.gather(F, inp.surface, i), dr.gather(F, inp.surface, i + 1), dr.gather(F, inp.surface, i + 2),
+                su_ - dr.round(su_), sv_ - dr.round(sv_))
 
     def march_bitmask(distance, sample, measure, low, slope, across2, du, dv):
         """The bitmask model's march over the steps of one side (torchocc._scan.reduce_bitmask, its
@@ -296,9 +314,10 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         def rate_of(t, cos_num, inv_dist):  # d cos / dt at constant inverse depth (_cosine_rate)
             return t * across2 * (slope * t - cos_num) * (inv_dist * inv_dist * inv_dist)
 
-        def step(j, lift, sectors, front, front_iz, front_slope, front_t):
+        def step(j, lift, sectors, front, front_iz, front_slope, front_t, mid_before):
             jf = F(j)
             t = distance(jf)
+            mid_after = distance(jf + 0.5)
             smp = sample(t)
             hit = smp.hit
             if surfaces:
@@ -335,8 +354,8 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             reaches = back_c <= low
             lift = dr.maximum(lift, dr.select(reaches, weight * (dr.maximum(smp.cosine, low) - low), 0.0))
             # the slab over its footprint, to the midpoints to the neighbouring steps
-            below = dr.maximum(dr.minimum(dr.maximum(t - distance(jf - 0.5), 0.0), t - 1.0), 0.0)
-            above = distance(jf + 0.5) - t
+            below = dr.maximum(dr.minimum(dr.maximum(t - mid_before, 0.0), t - 1.0), 0.0)
+            above = mid_after - t
             top = dr.select(joined, dr.maximum(smp.cosine, front), smp.cosine)
             rate = rate_of(t, smp.cos_num, smp.inv_dist)
             top = top + dr.maximum(rate * above, -rate * below)
@@ -352,16 +371,18 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             sectors = sectors | bits
             if surfaces:  # a blended read keeps the previous sample as the one the next may join
                 return (j + 1, lift, sectors, dr.select(blended, front, smp.cosine), dr.select(blended, front_iz, iz),
-                        dr.select(blended, front_slope, iz_slope), dr.select(blended, front_t, t))
-            return j + 1, lift, sectors, smp.cosine, iz, front_slope, front_t
+                        dr.select(blended, front_slope, iz_slope), dr.select(blended, front_t, t), mid_after)
+            return j + 1, lift, sectors, smp.cosine, iz, front_slope, front_t, mid_after
 
         if surfaces:  # the pixel's own gradient, at its texel
             _, g_u, g_v, _, _ = surface_at(base_u, base_v)
             start_slope = g_u * du + g_v * dv
         else:
             start_slope = F(0.0)
-        state = (U(0), F(0.0), tp.U64(0), F(low), F(iz_pixel), F(start_slope), F(0.0))
-        _, lift, sectors, _, _, _, _ = dr.while_loop(state, lambda j, *_: j < prm["steps"], step)
+        # the midpoints between steps bound each slab's footprint; the one after step j is the one
+        # before step j + 1
+        state = (U(0), F(0.0), tp.U64(0), F(low), F(iz_pixel), F(start_slope), F(0.0), distance(F(-0.5)))
+        _, lift, sectors, *_ = dr.while_loop(state, lambda j, *_: j < prm["steps"], step)
         return lift, sectors
 
     def sectors_above(horizons, gamma, sin_g, cos_g, n_len):
@@ -544,9 +565,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             for half, (c, lo, sec) in enumerate(horizons):
                 measure = _Measure(dr, F, lo, half, gamma, sin_g, cos_g, opts.weighting, tiny)
                 at = (bi * (2 * prm["slices"]) + s + half * prm["slices"]) * size.hw + p
-                dr.scatter(out.horizon, dr.select(c > lo, measure(c), 1.0), at)
+                dr.scatter(out.horizon, dr.select(c > lo, measure(c), 1.0), at, active)
                 if out.sectors is not None:
-                    dr.scatter(out.sectors, sec, at)
+                    dr.scatter(out.sectors, sec, at, active)
         return s + 1, occluded + occ, bt_x, bt_y, bt_z, bv
 
     zero = F(0.0)
@@ -555,14 +576,14 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     visibility = 1.0 - occluded * prm["inv_slices"]
     if opts.clamp:
         visibility = dr.clip(visibility, 0.0, 1.0)
-    dr.scatter(out.visibility, dr.select(valid, visibility, 1.0), idx)
+    dr.scatter(out.visibility, dr.select(valid, visibility, 1.0), idx, active)
     if out.bent is not None:
         gx, gy, gz = bt_x + bv * vx, bt_y + bv * vy, bt_z + bv * vz
         length2 = gx * gx + gy * gy + gz * gz
         inv = dr.rsqrt(length2 + tiny)
         keep = (length2 > tiny) & valid
         for c, (comp, fallback) in enumerate(((gx, nx), (gy, ny), (gz, nz))):
-            dr.scatter(out.bent, dr.select(keep, comp * inv, fallback), nbase + c * size.hw)
+            dr.scatter(out.bent, dr.select(keep, comp * inv, fallback), nbase + c * size.hw, active)
 
 
 class _Sample(NamedTuple):
@@ -600,3 +621,4 @@ class _Measure:
         sin2 = dr.maximum(1.0 - c * c, 0.0)
         arc = dr.acos(dr.clip(c, -1.0, 1.0)) - c * dr.sqrt(sin2)
         return dr.clip(self.sin2_factor * sin2 + self.arc_factor * arc, 0.0, 1.0)
+

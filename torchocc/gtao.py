@@ -25,9 +25,12 @@ Where torchocc departs from the engines (each is measured, see the README):
   or reaching to a second depth layer (``back_depth``), with sectors of equal cosine-weighted
   measure so that counting them is exact up to the sector quantisation (docs/bitmask.md).
 
-Speed and memory: the image is processed in chunks of rows and every chunk in blocks of about
-``chunk_samples`` samples, so the peak memory is bounded at any resolution and step count.
-``compile=True`` runs each chunk through ``torch.compile``, which fuses the reads and the
+Speed and memory: by default (``backend="auto"``) the scan runs as one compiled per-pixel kernel
+(:mod:`torchocc._kernel`, Dr.Jit: SIMD lanes and threads on the CPU, or CUDA; docs/kernel.md)
+that keeps each pixel's running state in registers. The torch path, the reference and the
+differentiable one, processes the image in chunks of rows and every chunk in blocks of about
+``chunk_samples`` samples, so its peak memory is bounded at any resolution and step count;
+``compile=True`` runs its chunks through ``torch.compile``, which fuses the reads and the
 arithmetic of a pass into one loop.
 """
 
