@@ -375,7 +375,7 @@ def test_compile_option_equals_eager_and_does_not_recompile(scene_cache):
         compiles = None
         for name, size in (("stairs", (80, 60)), ("pillars", (128, 96)), ("table", (128, 96))):
             g, _ = scene_cache(name, *size)
-            eager = gtao(g.depth, g.normal, g.intrinsics, **opts)
+            eager = gtao(g.depth, g.normal, g.intrinsics, backend="torch", **opts)  # the torch path, eager
             limit = limits[opts.get("occlusion", "horizon")] or _noise_floor(g, eager, opts)
             fast = gtao(g.depth, g.normal, g.intrinsics, compile=True, **opts)
             diff = (fast.visibility - eager.visibility).abs()
@@ -394,7 +394,7 @@ def _noise_floor(g, eager, opts) -> dict:
     worst = dict(mean=0.0, max=0.0, share=0.0, bent=0.0, level=1e-3)
     for seed in range(2):
         eps = 1 + 1e-7 * torch.randn(g.depth.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-        noisy = gtao((g.depth.double() * eps).float(), g.normal, g.intrinsics, **opts)
+        noisy = gtao((g.depth.double() * eps).float(), g.normal, g.intrinsics, backend="torch", **opts)
         d = (noisy.visibility - eager.visibility).abs()
         worst = dict(mean=max(worst["mean"], float(d.mean())), max=max(worst["max"], float(d.max())),
                      share=max(worst["share"], float((d > 1e-3).float().mean())),

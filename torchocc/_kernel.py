@@ -6,7 +6,8 @@ one pass: per pixel, the slice frame (Algorithm 1, lines 5-11), then per slice a
 over the steps with the running state kept in registers (the horizon model's maximum, the paper's
 thickness heuristic, or the bitmask's lift, sectors and previous sample), then the slice integral
 and the bent normal (lines 18-26). The torch path in :mod:`torchocc._scan` stays the reference
-and the differentiable path; tests/test_kernel.py holds the two equal on every built-in scene.
+and the differentiable path; tests/test_kernel.py holds the two equal on the built-in scenes
+(three by default, all of them in its slow sweep).
 
 The loops over slices and steps are symbolic (``dr.while_loop``): the kernel's code does not grow
 with their counts, and the counts, the image size and the float options are kernel parameters
@@ -67,13 +68,12 @@ class _Types(NamedTuple):
     F: type  # float
     U: type  # uint32 (indices)
     U64: type  # the bitmask's sectors
-    B: type  # mask
 
 
 def _types(device: torch.device, dtype: torch.dtype) -> _Types:
     dr = _drjit()
     mod = dr.cuda if device.type == "cuda" else dr.llvm
-    return _Types(mod.Float64 if dtype == torch.float64 else mod.Float32, mod.UInt32, mod.UInt64, mod.Bool)
+    return _Types(mod.Float64 if dtype == torch.float64 else mod.Float32, mod.UInt32, mod.UInt64)
 
 
 def _flat(x: torch.Tensor, tp):
@@ -101,7 +101,9 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         return _flat(x, F), sb, sy, sx
 
     inputs = _Inputs(
-        tex=_flat(texture.image, F), surface=None if texture.surface is None else _flat(texture.surface.permute(0, 2, 3, 1), F),  # texel-interleaved
+        tex=_flat(texture.image, F),
+        # the surface texture texel-interleaved: a read's three values share a cache line
+        surface=None if texture.surface is None else _flat(texture.surface.permute(0, 2, 3, 1), F),
         back=None if back is None else _flat(back.image, F),
         z=_flat(z, F), normal=_flat(normal, F), valid=_flat(valid.to(z.dtype), F),
         k=_flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), F),
@@ -301,7 +303,6 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         tw, th = size.twf, size.thf
         i = 3 * (tex_base + dr.minimum(U(dr.round(dr.clip(sv_, 0.0, th - 1.0))) * size.tw
                                        + U(dr.round(dr.clip(su_, 0.0, tw - 1.0))), last_texel))
-        # the three values of a texel are adjacent (one cache line)
         return (dr.gather(F, inp.surface, i), dr.gather(F, inp.surface, i + 1), dr.gather(F, inp.surface, i + 2),
                 su_ - dr.round(su_), sv_ - dr.round(sv_))
 
