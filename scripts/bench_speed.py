@@ -4,6 +4,7 @@
     python scripts/bench_speed.py --quick --out /tmp/bench       # smoke run
     python scripts/bench_speed.py --device cuda --out docs/results/cuda   # on a GPU
     python scripts/bench_speed.py --profile --sizes 1920x1080    # where the time goes, by operator
+    python scripts/bench_speed.py --sections --sizes 1920x1080   # ... by stage of gtao
 
 Throughput is in depth samples per second: B*H*W*slices*steps*2 (each sample is one depth read,
 bilinear in 1/z). Rows, for the "high" preset's 4 slices x 8 steps with fixed slice directions
@@ -176,6 +177,9 @@ def main() -> None:
     parser.add_argument("--no-compile", action="store_true", help="skip the compile=True rows")
     parser.add_argument("--profile", action="store_true",
                         help="print torch.profiler's top operators of one 'high' call at the first size, and exit")
+    parser.add_argument("--sections", action="store_true",
+                        help="print where one call of the 'high' preset as it runs (default backend) spends its time, by "
+                        "stage of gtao (input checks, normals, texture, noise, scan, filter), at the first size, and exit")
     parser.add_argument("--memory-only", action="store_true", help="rerun only the memory probes, keeping the timings in --out")
     parser.add_argument("--memory-probe", nargs=7, metavar=("W", "H", "SLICES", "STEPS", "CHUNK", "OCCLUSION", "MODE"),
                         help=argparse.SUPPRESS)
@@ -195,6 +199,9 @@ def main() -> None:
         sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     if args.profile:
         profile(sizes[0], args.device)
+        return
+    if args.sections:
+        sections(sizes[0], args.device)
         return
     if args.memory_only:
         with open(os.path.join(args.out, "bench_speed.json")) as f:
@@ -367,6 +374,42 @@ def profile(size, device: str) -> None:
     with run_profiler() as prof:
         module(depth, normal, k)
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20))
+
+
+def sections(size, device: str, calls: int = 3) -> None:
+    """Seconds per stage of the "high" preset's gtao call, each stage timed around the function
+    gtao calls for it (the rest is option handling and small tensor work), for ``calls`` calls
+    after a warm-up."""
+    import functools
+    import importlib
+
+    gtao_module = importlib.import_module("torchocc.gtao")
+    stages = {"check_frame": "input checks", "prepare_normals": "normals", "build_texture": "1/z texture",
+              "_noise": "noise", "_scan_image": "scan", "_spatial_filter": "4x4 filter"}
+    spent: dict = {}
+    for name in stages:
+        original = getattr(gtao_module, name)
+
+        def timed_stage(*a, _f=original, _n=name, **kw):
+            start = time.perf_counter()
+            out = _f(*a, **kw)
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            spent[_n] = spent.get(_n, 0.0) + time.perf_counter() - start
+            return out
+
+        setattr(gtao_module, name, functools.wraps(original)(timed_stage))
+    depth, normal, k = scene_inputs(size[0], size[1], 1, torch.float32, device)
+    preset = PRESETS["high"]
+    torchocc.gtao(depth, normal, k, **preset)
+    for call in range(calls):
+        spent.clear()
+        start = time.perf_counter()
+        torchocc.gtao(depth, normal, k, **preset)
+        total = time.perf_counter() - start
+        print(f"call {call + 1} at {size[0]}x{size[1]}: " + ", ".join(f"{label} {spent.get(name, 0.0) * 1000:.0f} ms"
+                                                                      for name, label in stages.items())
+              + f"; total {total * 1000:.0f} ms", flush=True)
 
 
 def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:

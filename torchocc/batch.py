@@ -208,10 +208,12 @@ def _write_outputs(item: FrameItem, gbuffer: GBuffer, outputs: dict, config: Run
 
 def _write_frame(item: FrameItem, gbuffer: GBuffer, outputs: dict, config: RunConfig, state: Optional[dict],
                  stale: Optional[Path]) -> None:
-    """A frame's outputs, then (with temporal filtering) its lane's checkpoint."""
-    _write_outputs(item, gbuffer, outputs, config)
+    """With temporal filtering its lane's checkpoint first, then a frame's outputs: an output on disk
+    implies its checkpoint, so a run killed between the two writes (or with another frame's write in
+    flight on the second writer thread) resumes after the last complete output instead of further back."""
     if state is not None:
         _write_state(item, state, stale)
+    _write_outputs(item, gbuffer, outputs, config)
 
 
 def _signature(g: GBuffer) -> tuple:
@@ -235,7 +237,7 @@ class _Lane:
 
 # ------------------------------------------------------------------ checkpoints (resume)
 # With temporal accumulation a frame's output depends on every earlier frame of its sequence, so
-# each output is followed by a checkpoint of its lane's accumulator (history, depth, pose,
+# each output is preceded by a checkpoint of its lane's accumulator (history, depth, pose,
 # intrinsics, sample count), written atomically beside the outputs; ``--resume`` loads the
 # checkpoint of the frame before the first missing output and goes on from there, which gives
 # what the uninterrupted run gives. A frame without temporal filtering (no poses) checkpoints
