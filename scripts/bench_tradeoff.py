@@ -218,7 +218,7 @@ def main() -> None:
 
     timing = "torch" if args.eager else args.timing
     mode = {"kernel": dict(backend="kernel"), "compile": dict(compile=True), "torch": dict(backend="torch")}[timing]
-    compiled = timing != "torch"  # (a faster mode than the eager torch path: time that too)
+    time_eager = timing != "torch"  # the eager torch path's time beside a faster mode's
     for label, (preset, extra, layered) in METHODS.items():
         module = torchocc.GTAO.preset(preset, radius=RADIUS, **mode, **extra)
         eager_module = torchocc.GTAO.preset(preset, radius=RADIUS, backend="torch", **extra)
@@ -230,7 +230,7 @@ def main() -> None:
             per_scene[name] = {**errors(est, name),
                                "time": timed(lambda: module(g.depth, g.normal, g.intrinsics, back_depth=back), args.min_run_time),
                                "time_eager": timed(lambda: eager_module(g.depth, g.normal, g.intrinsics, back_depth=back),
-                                                   args.min_run_time) if compiled else None}
+                                                   args.min_run_time) if time_eager else None}
         results["presets"][label] = {"per_scene": per_scene, **summarise(per_scene),
                                      "options": {**PRESETS[preset], **extra, "second_layer": layered}}
         print(f"preset {label}: MAE {results['presets'][label]['mesh']['mae']:.4f}, "

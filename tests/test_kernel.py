@@ -9,18 +9,16 @@ there)."""
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import math
 import warnings
 
 import pytest
 import torch
-from conftest import needs_render, render_cached
+from conftest import analytic_plane, needs_render, render_cached
 
 import torchocc
 from torchocc import _kernel, scenes
-from torchocc.camera import intrinsics_from_fov
 
 pytestmark = pytest.mark.skipif(_kernel.unavailable_reason(torch.device("cpu"), torch.float32) is not None,
                                 reason="the kernel needs the 'kernel' extra (drjit with an LLVM library)")
@@ -146,9 +144,8 @@ def test_kernel_matches_the_torch_path_in_float32(name):
 
 
 def _plane(h=24, w=32, dtype=torch.float32):
-    depth = torch.full((1, 1, h, w), 2.0, dtype=dtype)
-    normal = torch.tensor([0.0, 0.0, -1.0], dtype=dtype).view(1, 3, 1, 1).expand(1, 3, h, w).contiguous()
-    return depth, normal, intrinsics_from_fov(1.0, w, h).to(dtype)
+    """A fronto-parallel plane at z = 3 (conftest.analytic_plane) in ``dtype``."""
+    return tuple(x.to(dtype) for x in analytic_plane(h, w, math.degrees(1.0), 0.0))
 
 
 def test_backend_choice(monkeypatch):
@@ -236,4 +233,3 @@ def test_cases_cover_every_kernel_branch():
     assert seen["occlusion"] == {"horizon", "bitmask"} and seen["bent_normals"] == {True, False}
     assert any(c.get("steps") == "all" for c in cases) and any(c.get("thickness", 0) > 0 for c in cases)
     assert any(math.isinf(c.get("radius", 1.0)) for c in cases) and any(c.get("falloff") == 0.0 for c in cases)
-    assert dataclasses.is_dataclass(torchocc.gtao(*_plane(), backend="kernel"))

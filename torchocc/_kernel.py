@@ -68,12 +68,13 @@ class _Types(NamedTuple):
     F: type  # float
     U: type  # uint32 (indices)
     U64: type  # the bitmask's sectors
+    B: type  # masks
 
 
 def _types(device: torch.device, dtype: torch.dtype) -> _Types:
     dr = _drjit()
     mod = dr.cuda if device.type == "cuda" else dr.llvm
-    return _Types(mod.Float64 if dtype == torch.float64 else mod.Float32, mod.UInt32, mod.UInt64)
+    return _Types(mod.Float64 if dtype == torch.float64 else mod.Float32, mod.UInt32, mod.UInt64, mod.Bool)
 
 
 def _flat(x: torch.Tensor, tp):
@@ -105,13 +106,16 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         # the surface texture texel-interleaved: a read's three values share a cache line
         surface=None if texture.surface is None else _flat(texture.surface.permute(0, 2, 3, 1), F),
         back=None if back is None else _flat(back.image, F),
-        z=_flat(z, F), normal=_flat(normal, F), valid=_flat(valid.to(z.dtype), F),
+        z=_flat(z, F), normal=_flat(normal, F), valid=_flat(valid, tp.B),
         k=_flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), F),
         dir_noise=noise(dir_noise), step_noise=noise(step_noise),
         directions=None if directions is None else _flat(_cumulative(directions), F),
     )
     n_pix = b * h * w
-    size = _Size(*(dr.opaque(U, v) for v in (w, h, h * w, w + 2, (h + 2) * (w + 2))), *(dr.opaque(F, v) for v in (w + 2, h + 2)))
+    tiles_x, tiles_y = -(-w // TILE_W), -(-h // TILE_H)
+    lanes = tiles_x * tiles_y * TILE_W * TILE_H  # per image: whole tiles
+    size = _Size(*(dr.opaque(U, v) for v in (w, h, h * w, w + 2, (h + 2) * (w + 2))), *(dr.opaque(F, v) for v in (w + 2, h + 2)),
+                 dr.opaque(U, tiles_x), dr.opaque(U, lanes))
     params = _params(dr, F, U, opts)
     record = opts.slices_out
     out = _Outputs(
@@ -123,9 +127,7 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     for field in out:
         if field is not None:
             dr.make_opaque(field)
-    tiles_x, tiles_y = -(-w // TILE_W), -(-h // TILE_H)
-    _kernel(dr, tp, inputs, size._replace(tiles_x=dr.opaque(U, tiles_x), lanes=dr.opaque(U, tiles_x * tiles_y * TILE_W * TILE_H)),
-            params, out, opts, b * tiles_x * tiles_y * TILE_W * TILE_H)
+    _kernel(dr, tp, inputs, size, params, out, opts, b * lanes)
     dr.eval(*[f for f in out if f is not None])
 
     def back_to_torch(x, channels):
@@ -167,8 +169,8 @@ class _Size(NamedTuple):
     thw: object  # framed size (H + 2) (W + 2)
     twf: object  # the framed width and height as floats
     thf: object
-    tiles_x: object = None  # tiles per image row, and lanes per image (whole tiles)
-    lanes: object = None
+    tiles_x: object  # tiles per image row, and lanes per image (whole tiles)
+    lanes: object
 
 
 class _Outputs(NamedTuple):
@@ -191,7 +193,7 @@ def _params(dr, F, U, opts: ScanOptions) -> dict:
         inv_falloff_radius=dr.opaque(F, 1.0 / (opts.falloff * opts.radius) if opts.falloff > 0 and finite and opts.radius > 0 else 0.0),
         step_power=dr.opaque(F, opts.step_power), thickness_log=dr.opaque(F, thickness_log),
         object_thickness=dr.opaque(F, opts.object_thickness if math.isfinite(opts.object_thickness) else 0.0),
-        sectors=dr.opaque(F, float(opts.sectors)), sector_count=dr.opaque(U, opts.sectors),
+        sector_count=dr.opaque(U, opts.sectors),
     )
 
 
@@ -224,7 +226,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     zp = dr.gather(F, inp.z, idx)
     nbase = bi * (3 * size.hw) + p
     nx, ny, nz = (dr.gather(F, inp.normal, nbase + c * size.hw) for c in range(3))
-    valid = dr.gather(F, inp.valid, idx) > 0.5
+    valid = dr.gather(tp.B, inp.valid, idx)
 
     def noise_at(spec):
         values, sb, sy, sx = spec
@@ -310,7 +312,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         """The bitmask model's march over the steps of one side (torchocc._scan.reduce_bitmask, its
         start bitmask_start): the lift of the slabs that reach the tangent plane and the sectors
         of the thinner ones."""
-        n_sec = prm["sectors"]
+        n_sec = F(prm["sector_count"])
 
         def rate_of(t, cos_num, inv_dist):  # d cos / dt at constant inverse depth (_cosine_rate)
             return t * across2 * (slope * t - cos_num) * (inv_dist * inv_dist * inv_dist)
@@ -386,13 +388,12 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         _, lift, sectors, *_ = dr.while_loop(state, lambda j, *_: j < prm["steps"], step)
         return lift, sectors
 
-    def sectors_above(horizons, gamma, sin_g, cos_g, n_len):
+    def sectors_above(horizons, gamma, n_len, open_sides):
         """The occluded measure of the sectors above the horizon and their bent-normal components
         (torchocc._scan.integrate_bitmask and _sectors_bent)."""
-        n_sec = prm["sectors"]
+        n_sec = F(prm["sector_count"])
 
-        def half_sectors(half: int, c, lo, sectors):
-            measure = _Measure(dr, F, lo, half, gamma, sin_g, cos_g, opts.weighting, tiny)
+        def half_sectors(half: int, c, lo, sectors, measure):
             edge = measure(c)
             cut = dr.minimum(U(dr.floor(edge * n_sec)), prm["sector_count"])
             one = tp.U64(1)
@@ -430,10 +431,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
 
         parts = [half_sectors(half, *h) for half, h in enumerate(horizons)]
         total = [part[0] for part in parts]
-        (_, low_pos, _), (_, low_neg, _) = horizons
+        (_, low_pos, _, _), (_, low_neg, _, _) = horizons
         if opts.weighting == "cosine":
-            open_pos = 0.25 * (2.0 * cos_g + (2.0 * gamma + math.pi) * sin_g)
-            open_neg = 0.25 * (2.0 * cos_g + (2.0 * gamma - math.pi) * sin_g)
+            open_pos, open_neg = open_sides
             extra = n_len * (open_pos * total[0] + open_neg * total[1])
         else:
             extra = 0.5 * ((1.0 - low_pos) * total[0] + (1.0 - low_neg) * total[1])
@@ -462,7 +462,8 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             reach_both = dr.minimum(prm["radius"] * (screen_len / (d_len * zp)), prm["max_radius_px"])
 
         def one_side(side_index: int, side: float):
-            """March one side of the slice: its horizon cosine, its low end and its sectors (or None)."""
+            """March one side of the slice: its horizon cosine, its low end, its sectors (or None) and its
+            cumulative measure."""
             du, dv = side * w_u, side * w_v
             if finite:
                 reach = reach_both
@@ -472,6 +473,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 reach = dr.minimum(bu, bv_)
             slope = -side * along
             low = -side * sin_g
+            measure = _Measure(dr, F, low, side_index, gamma, sin_g, cos_g, opts.weighting, tiny)
 
             def distance(jf):
                 """Screen distance of (fractional) step ``jf`` (torchocc._scan.sample_distance)."""
@@ -527,23 +529,23 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 horizon = low + dr.maximum(best, 0.0)
                 sectors = None
             else:
-                measure = _Measure(dr, F, low, side_index, gamma, sin_g, cos_g, opts.weighting, tiny)
                 lift, sectors = march_bitmask(distance, sample, measure, low, slope, across2, du, dv)
                 horizon = low + lift
-            return horizon, low, sectors
+            return horizon, low, sectors, measure
 
         horizons = [one_side(0, 1.0), one_side(1, -1.0)]
 
-        (c_pos, low_pos, _), (c_neg, low_neg, _) = horizons
+        (c_pos, low_pos, _, _), (c_neg, low_neg, _, _) = horizons
+        # the unoccluded sides, arc(gamma ± pi/2) (torchocc._scan._open_sides)
+        open_pos = 0.25 * (2.0 * cos_g + (2.0 * gamma + pi) * sin_g)
+        open_neg = 0.25 * (2.0 * cos_g + (2.0 * gamma - pi) * sin_g)
         extra = bent_extra = None
         if opts.occlusion == "bitmask":
-            extra, bent_extra = sectors_above(horizons, gamma, sin_g, cos_g, n_len)
+            extra, bent_extra = sectors_above(horizons, gamma, n_len, (open_pos, open_neg))
         raised_pos, raised_neg = c_pos > low_pos, c_neg > low_neg
         h_pos = dr.acos(dr.clip(c_pos, -1 + acos_eps, 1 - acos_eps))
         h_neg = -dr.acos(dr.clip(c_neg, -1 + acos_eps, 1 - acos_eps))
         if opts.weighting == "cosine":
-            open_pos = 0.25 * (2.0 * cos_g + (2.0 * gamma + pi) * sin_g)
-            open_neg = 0.25 * (2.0 * cos_g + (2.0 * gamma - pi) * sin_g)
 
             def arc(hh):
                 return 0.25 * (-dr.cos(2.0 * hh - gamma) + cos_g + 2.0 * hh * sin_g)
@@ -563,17 +565,15 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             bt_x, bt_y, bt_z = bt_x + n_len * t0 * tx, bt_y + n_len * t0 * ty, bt_z + n_len * t0 * tz
             bv = bv + n_len * t1
         if out.horizon is not None:
-            for half, (c, lo, sec) in enumerate(horizons):
-                measure = _Measure(dr, F, lo, half, gamma, sin_g, cos_g, opts.weighting, tiny)
+            for half, (c, lo, sec, measure) in enumerate(horizons):
                 at = (bi * (2 * prm["slices"]) + s + half * prm["slices"]) * size.hw + p
                 dr.scatter(out.horizon, dr.select(c > lo, measure(c), 1.0), at, active)
                 if out.sectors is not None:
                     dr.scatter(out.sectors, sec, at, active)
         return s + 1, occluded + occ, bt_x, bt_y, bt_z, bv
 
-    zero = F(0.0)
     _, occluded, bt_x, bt_y, bt_z, bv = dr.while_loop(
-        (U(0), F(0.0), F(zero), F(zero), F(zero), F(zero)), lambda s, *_: s < prm["slices"], slice_body)
+        (U(0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0)), lambda s, *_: s < prm["slices"], slice_body)
     visibility = 1.0 - occluded * prm["inv_slices"]
     if opts.clamp:
         visibility = dr.clip(visibility, 0.0, 1.0)
