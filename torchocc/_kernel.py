@@ -129,6 +129,9 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
             dr.make_opaque(field)
     _kernel(dr, tp, inputs, size, params, out, opts, b * lanes)
     dr.eval(*[f for f in out if f is not None])
+    # Dr.Jit launches kernels asynchronously (a thread pool on the CPU, its own stream on CUDA): wait,
+    # so that the torch ops that read the outputs (and any timing of the call) see a finished pass
+    dr.sync_thread()
 
     def back_to_torch(x, channels):
         if x is None:
