@@ -193,7 +193,7 @@ def main() -> None:
     os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="torchocc-inductor-")
     # the estimator's scan at the "high" preset's 4 slices x 8 steps, fixed directions: the
     # throughput rows; the preset as it runs (R2 noise + the 4x4 filter) has rows of its own
-    high = dict(slices=PRESETS["high"]["slices"], steps=PRESETS["high"]["steps"])
+    high = dict(slices=PRESETS["high"]["slices"], steps=PRESETS["high"]["steps"], occlusion="horizon")
     sizes = [(1920, 1080), (640, 480), (3840, 2160)] if not args.quick else [(128, 96), (64, 48)]
     if args.sizes:
         sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
@@ -284,7 +284,7 @@ def main() -> None:
                     fast["fraction_of_sequential"] = fast["samples_per_s"] / cseq["samples_per_s"]
                     fast["speedup_over_eager"] = eager["median_s"] / fast["median_s"]
             if first:
-                preset = PRESETS["high"]
+                preset = dict(PRESETS["high"], occlusion="horizon")
                 record("high preset (filter)", width, height, batch, dtype, "torch",
                        lambda: torchocc.gtao(depth, normal, k, backend="torch", **preset), samples)
                 if kernel_ok:
@@ -303,14 +303,14 @@ def main() -> None:
                 for label, opts in (("gtao bitmask", dict(occlusion="bitmask")),
                                     ("gtao bitmask+layer", dict(occlusion="bitmask", back_depth=back))):
                     record(label, width, height, batch, dtype, "torch",
-                           lambda: torchocc.gtao(depth, normal, k, backend="torch", **high, **opts), samples)
+                           lambda: torchocc.gtao(depth, normal, k, backend="torch", **{**high, **opts}), samples)
                     if kernel_ok:
                         record(label, width, height, batch, dtype, "kernel",
-                               lambda: torchocc.gtao(depth, normal, k, backend="kernel", **high, **opts), samples)
+                               lambda: torchocc.gtao(depth, normal, k, backend="kernel", **{**high, **opts}), samples)
                     if compiled:
-                        torchocc.gtao(depth, normal, k, compile=True, **high, **opts)
+                        torchocc.gtao(depth, normal, k, compile=True, **{**high, **opts})
                         record(label, width, height, batch, dtype, "compile=True",
-                               lambda: torchocc.gtao(depth, normal, k, compile=True, **high, **opts), samples)
+                               lambda: torchocc.gtao(depth, normal, k, compile=True, **{**high, **opts}), samples)
 
     # cost against slices x steps (640x480 or the second size)
     width, height = sizes[1] if len(sizes) > 1 else sizes[0]
@@ -318,7 +318,8 @@ def main() -> None:
     scaling = []
     for slices, steps in ((1, 4), (2, 4), (4, 4), (4, 8), (4, 16)):
         for backend in ("torch", "kernel") if kernel_ok else ("torch",):
-            t = time_it(lambda: torchocc.gtao(depth, normal, k, slices=slices, steps=steps, backend=backend), min_time)
+            t = time_it(lambda: torchocc.gtao(depth, normal, k, slices=slices, steps=steps, backend=backend,
+                                                  occlusion="horizon"), min_time)
             scaling.append({"slices": slices, "steps": steps, "median_s": t["median_s"], "size": f"{width}x{height}",
                             "backend": backend})
             print(f"scaling {slices}x{steps} {backend}: {t['median_s'] * 1000:.1f} ms", flush=True)
@@ -400,7 +401,7 @@ def sections(size, device: str, calls: int = 3) -> None:
 
         setattr(gtao_module, name, functools.wraps(original)(timed_stage))
     depth, normal, k = scene_inputs(size[0], size[1], 1, torch.float32, device)
-    preset = PRESETS["high"]
+    preset = dict(PRESETS["high"], occlusion="horizon")
     torchocc.gtao(depth, normal, k, **preset)
     for call in range(calls):
         spent.clear()

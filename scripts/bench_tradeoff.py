@@ -56,9 +56,10 @@ from torchocc.reference import heightfield_ao, raytraced_ao
 RADIUS = 1.0
 # label -> (preset, extra options, pass the second depth layer)
 METHODS = {
-    "low": ("low", {}, False), "medium": ("medium", {}, False), "high": ("high", {}, False), "ultra": ("ultra", {}, False),
-    "paper": ("paper", {}, False),
-    "high, noise none": ("high", dict(noise="none", spatial_filter=False), False),
+    "low": ("low", dict(occlusion="horizon"), False), "medium": ("medium", dict(occlusion="horizon"), False),
+    "high": ("high", dict(occlusion="horizon"), False), "ultra": ("ultra", dict(occlusion="horizon"), False),
+    "paper": ("paper", {}, False),  # the paper's horizon model
+    "high, noise none": ("high", dict(occlusion="horizon", noise="none", spatial_filter=False), False),
     "high bitmask": ("high", dict(occlusion="bitmask"), False),
     "high bitmask + layer": ("high", dict(occlusion="bitmask"), True),
     "ultra bitmask": ("ultra", dict(occlusion="bitmask"), False),

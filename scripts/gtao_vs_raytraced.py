@@ -5,13 +5,16 @@
     python scripts/gtao_vs_raytraced.py --thickness --out docs/results  # thin and floating geometry, ~25 min
 
 ``--thickness``: the occlusion models on every built-in scene and mesh at radii 0.5 and 1 (at
-``--size``, 256x192 by default): the horizon model (the default), with the paper's thickness
-heuristic, the visibility bitmask with a constant thickness (a sweep) and with the tuned default
-(a fraction of the radius, tuned by search on the procedural scenes only; the meshes held out),
+``--size``, 256x192 by default): the horizon model (the paper's), with the paper's thickness
+heuristic, the visibility bitmask (the default model) with a constant thickness (a sweep) and with
+the tuned default (a fraction of the radius, tuned by search on the procedural scenes only; the meshes held out),
 and the bitmask with the second depth layer, at the "high" preset and with more slices and
 steps. MAE, RMSE, bias, and the MAE inside the halo mask (pixels whose true AO is above 0.9
-while the default horizon model says below 0.8), per scene; and the time of each model at
+while the horizon model at "high" says below 0.8), per scene; and the time of each model at
 1920x1080 (eager and ``compile=True``, synthetic inputs). Writes gtao_thickness.json/.md.
+
+Without ``--thickness``, the horizon model (``occlusion="horizon"``; the shared options it tunes are
+the bitmask's defaults too):
 
 1. Tunes falloff range and shape, radius scale, thickness and depth sampling for the "high"
    preset by coordinate search, minimising the mean MAE over six procedural scenes (plane,
@@ -52,6 +55,8 @@ XEGTAO = dict(radius_scale=1.457, falloff=0.615, step_power=2.0, final_power=2.2
 
 
 def run(frames, radius, final_power=1.0, perceptual=False, **opts):
+    opts.setdefault("occlusion", "horizon")  # this study tunes the horizon model (--thickness: the bitmask)
+
     def fn(g):
         v = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=radius, **opts).visibility
         return v.pow(final_power) if final_power != 1.0 else v
@@ -173,8 +178,8 @@ def _write(result: dict, md: str, out_dir: str, stem: str) -> None:
 
 # ------------------------------------------------------------------------------------ thickness study
 STUDY_MODELS = {
-    "horizon (default)": {},
-    "horizon + thickness heuristic 0.5": dict(thickness=0.5),
+    "horizon": dict(occlusion="horizon"),
+    "horizon + thickness heuristic 0.5": dict(occlusion="horizon", thickness=0.5),
     "bitmask, thickness 0.05": dict(occlusion="bitmask", object_thickness=0.05),
     "bitmask, thickness 0.1": dict(occlusion="bitmask", object_thickness=0.1),
     "bitmask, thickness 0.2": dict(occlusion="bitmask", object_thickness=0.2),
@@ -216,7 +221,7 @@ def _study_timings(min_time: float) -> dict:
     from torchocc.evaluation import synthetic_inputs
 
     depth, normal, k, back = synthetic_inputs(1920, 1080)
-    models = {"horizon": {}, "bitmask": dict(occlusion="bitmask"), "bitmask + second layer": dict(occlusion="bitmask", back=True)}
+    models = {"horizon": dict(occlusion="horizon"), "bitmask": dict(occlusion="bitmask"), "bitmask + second layer": dict(occlusion="bitmask", back=True)}
     out = {}
     for label, opts in models.items():
         opts = dict(opts)
@@ -241,12 +246,12 @@ def thickness_study(args) -> None:
     proc = scenes.procedural_names()
     meshes = [n for n in scenes.names() if n.startswith("mesh:")]
     frames = load_frames(proc + meshes, width, height, spp=args.spp, seed=5)
-    # the halo mask: true AO above 0.9 where the default horizon model says below 0.8
+    # the halo mask: true AO above 0.9 where the horizon model says below 0.8
     halo = {}
     for fr in frames:
         g = fr.gbuffer
         for r in radii:
-            horizon = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=r).visibility
+            horizon = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=r, occlusion="horizon").visibility
             halo[(fr.name, r)] = (fr.reference(r) > 0.9) & (horizon < 0.8)
 
     def score(opts):
@@ -275,7 +280,7 @@ def thickness_study(args) -> None:
     models[f"bitmask, thickness {tuned['per_radius']} x radius (default)"] = dict(occlusion="bitmask", **tuned)
     models["bitmask + second layer"] = dict(occlusion="bitmask", back=True, **tuned)
     for slices, steps in ((8, 16), (8, 32)):
-        models[f"horizon, {slices}x{steps}"] = dict(slices=slices, steps=steps)
+        models[f"horizon, {slices}x{steps}"] = dict(occlusion="horizon", slices=slices, steps=steps)
         models[f"bitmask, {slices}x{steps}"] = dict(occlusion="bitmask", slices=slices, steps=steps, **tuned)
         models[f"bitmask + second layer, {slices}x{steps}"] = dict(occlusion="bitmask", back=True, slices=slices, steps=steps, **tuned)
     rows = {}

@@ -55,7 +55,7 @@ VARIANTS = {
 }
 FEEDS = {  # GTAO options, and whether the call gets the G-buffer's second depth layer
     "ray-traced": None,
-    "GTAO horizon": (dict(PRESETS["high"]), False),
+    "GTAO horizon": (dict(PRESETS["high"], occlusion="horizon"), False),
     "GTAO bitmask": (dict(PRESETS["high"], occlusion="bitmask"), False),
     "GTAO bitmask + back layer": (dict(PRESETS["high"], occlusion="bitmask"), True),
 }

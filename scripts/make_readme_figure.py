@@ -20,6 +20,7 @@ import torch
 
 from torchocc import OcclusionPipeline, scenes
 from torchocc.config import load_config
+from torchocc.options import GTAO_OPTIONS
 from torchocc.sheets import comparison_grid, palette_png
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,7 +47,7 @@ def main() -> None:
         rows.append((name, g, geometry, {"visibility": vis}))
     g_opts = cfg.gtao
     title = (f"{Path(args.config).name}: GTAO {g_opts.get('slices')}x{g_opts.get('steps')}, "
-             f"{g_opts.get('occlusion', 'horizon')}, noise {g_opts.get('noise', 'none')}"
+             f"{g_opts.get('occlusion', GTAO_OPTIONS['occlusion'].default)}, noise {g_opts.get('noise', 'none')}"
              f"{', 4x4 filter' if OcclusionPipeline(cfg).spatial else ''}; {w}x{h}, AO radius {radius:g}")
     out = comparison_grid(rows, args.out, title, w, h, radius=radius, spp=args.spp)
     palette_png(out)  # a 256-colour palette keeps the figure small

@@ -53,7 +53,7 @@ def test_floating_slab_matches_the_form_factor():
     slab = mae(occlusion="bitmask", object_thickness=0.02)
     assert layered <= 0.017, layered  # 1.5 x 0.0114
     assert slab <= 0.029, slab  # 1.5 x 0.0193
-    assert mae() > 10 * layered  # the case discriminates: the horizon model is far off
+    assert mae(occlusion="horizon") > 10 * layered  # the case discriminates: the horizon model is far off
 
 
 def test_infinite_thickness_is_the_horizon_model(scene_cache):
@@ -63,7 +63,7 @@ def test_infinite_thickness_is_the_horizon_model(scene_cache):
     to 1.0e-4 (box), at most 0.63% of the pixels above 1e-4 (box); bent normals within 0.015 deg."""
     for name in THIN:
         g, _ = scene_cache(name, 80, 60)
-        horizon = gtao(g.depth, g.normal, g.intrinsics, bent_normals=True)
+        horizon = gtao(g.depth, g.normal, g.intrinsics, occlusion="horizon", bent_normals=True)
         bitmask = gtao(g.depth, g.normal, g.intrinsics, occlusion="bitmask", object_thickness=math.inf, bent_normals=True)
         diff = (bitmask.visibility - horizon.visibility).abs()
         assert float(diff.mean()) <= 1.5e-4, name
@@ -90,7 +90,7 @@ def test_bitmask_beats_the_horizon_model_on_floating_geometry():
     for frame in load_frames(["pillars", "table"], 64, 48, spp=128, seed=3):
         g, ref, mask = frame.gbuffer, frame.reference(1.0), frame.mask
         err = {label: float((gtao(g.depth, g.normal, g.intrinsics, radius=1.0, **opts).visibility - ref).abs()[mask].mean())
-               for label, opts in (("horizon", {}), ("bitmask", dict(occlusion="bitmask")),
+               for label, opts in (("horizon", dict(occlusion="horizon")), ("bitmask", dict(occlusion="bitmask")),
                                    ("layered", dict(occlusion="bitmask", back_depth=g.back_depth)))}
         assert err["bitmask"] < 0.75 * err["horizon"], (frame.name, err)
         assert err["layered"] < 0.9 * err["horizon"], (frame.name, err)
@@ -187,9 +187,9 @@ def test_bad_bitmask_options_name_the_option():
     with pytest.raises(InputError, match="sectors"):
         gtao(z, n, k, occlusion="bitmask", sectors=63)
     with pytest.raises(InputError, match="thickness"):
-        gtao(z, n, k, occlusion="bitmask", thickness=0.5)
+        gtao(z, n, k, thickness=0.5)  # the horizon model's heuristic, and the default model is the bitmask
     with pytest.raises(InputError, match="back_depth"):
-        gtao(z, n, k, back_depth=z)  # the horizon model has no use for it
+        gtao(z, n, k, occlusion="horizon", back_depth=z)  # the horizon model has no use for it
     with pytest.raises(InputError, match="back_depth"):
         gtao(z, n, k, occlusion="bitmask", back_depth=z[..., :4])
     bad = z.clone()

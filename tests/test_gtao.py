@@ -121,8 +121,8 @@ def test_radius_limits_occlusion(scene_cache):
 def test_thickness_heuristic_lightens_thin_occluders(scene_cache):
     g, _ = scene_cache("pillars", 40, 32)
     args = (g.depth, g.normal, g.intrinsics)
-    thick = gtao(*args, radius=1.0, thickness=0.0).visibility
-    thin = gtao(*args, radius=1.0, thickness=0.5).visibility
+    thick = gtao(*args, radius=1.0, occlusion="horizon", thickness=0.0).visibility
+    thin = gtao(*args, radius=1.0, occlusion="horizon", thickness=0.5).visibility
     assert bool((thin >= thick - 1e-6).all()) and float(thin.mean()) > float(thick.mean())
 
 
@@ -329,8 +329,8 @@ def test_bad_inputs_name_the_tensor():
 def test_row_chunking_does_not_change_the_result(scene_cache):
     g, _ = scene_cache("stairs", 40, 32)
     args = (g.depth, g.normal, g.intrinsics)
-    for opts in (dict(noise="paper", frame=3), dict(radius=math.inf, steps="all", slices=4), dict(thickness=0.4),
-                 dict(thickness=0.4, steps="all", radius=0.5)):
+    for opts in (dict(noise="paper", frame=3), dict(radius=math.inf, steps="all", slices=4), dict(occlusion="horizon", thickness=0.4),
+                 dict(occlusion="horizon", thickness=0.4, steps="all", radius=0.5)):
         whole = gtao(*args, bent_normals=True, chunk_samples=0, **opts)
         chunked = gtao(*args, bent_normals=True, chunk_samples=40 * 3 * 4 * 2 * 8, **opts)  # 3 rows (8 steps) or 24-step blocks of one row ("all")
         # equal up to float32 rounding (vectorised math kernels round a tensor's tail differently)
@@ -342,7 +342,7 @@ def test_grid_written_in_place_equals_the_autograd_path(scene_cache):
     """Without gradients the sample grid's two channels are written in place (out=); with gradients
     they are stacked. Both must give the same result, bit for bit (the same arithmetic)."""
     g, _ = scene_cache("pillars", 40, 32)
-    for opts in (dict(), dict(noise="r2", frame=5, bent_normals=True), dict(depth_sampling="nearest"), dict(thickness=0.3),
+    for opts in (dict(), dict(noise="r2", frame=5, bent_normals=True), dict(depth_sampling="nearest"), dict(occlusion="horizon", thickness=0.3),
                  dict(occlusion="bitmask", bent_normals=True)):
         with torch.no_grad():
             fast = gtao(g.depth, g.normal, g.intrinsics, backend="torch", **opts)
@@ -414,8 +414,16 @@ def test_compile_option_gradients_equal_eager():
     assert torch.allclose(grads[1], grads[0], atol=1e-4, rtol=1e-3)
 
 
-@pytest.mark.parametrize("opts", [dict(), dict(depth_sampling="bilinear", bent_normals=True), dict(thickness=0.5, noise="r2")],
-                         ids=["default", "bilinear_z", "thickness"])
+# The bitmask (the default model) decides sectors and joins by thresholds, and scaling a float32
+# depth buffer rounds it: measured on this scene, 0.23-0.39% of the pixels (3 to 5 of 1280) move by
+# more than 2e-4, by at most 0.0088 (two sectors); the limits are 1.5x the share, rounded up to 1%,
+# and 1.5x the size. An absolute epsilon deciding a hit would move most pixels at some scale.
+BITMASK_SCALE_SHARE, BITMASK_SCALE_MAX = 0.01, 0.0132
+
+
+@pytest.mark.parametrize("opts", [dict(occlusion="horizon"), dict(occlusion="horizon", depth_sampling="bilinear", bent_normals=True),
+                                  dict(occlusion="horizon", thickness=0.5, noise="r2"), dict(bent_normals=True)],
+                         ids=["horizon", "bilinear_z", "thickness", "bitmask"])
 def test_scale_invariance_over_the_float32_range(scene_cache, opts):
     """Scaling the scene and the radius together leaves the visibility unchanged, from micrometre
     to astronomical depths (no absolute epsilon may decide what is a hit)."""
@@ -424,8 +432,13 @@ def test_scale_invariance_over_the_float32_range(scene_cache, opts):
     assert (base.visibility < 0.9).any()
     for scale in (1e-6, 1e-3, 1e3, 1e8, 1e14):
         scaled = gtao(g.depth * scale, g.normal, g.intrinsics, radius=scale, **opts)
-        assert torch.allclose(scaled.visibility, base.visibility, atol=2e-4, rtol=0), scale
-        if base.bent_normal is not None:
+        if opts.get("occlusion") == "horizon":
+            assert torch.allclose(scaled.visibility, base.visibility, atol=2e-4, rtol=0), scale
+        else:
+            diff = (scaled.visibility - base.visibility).abs()
+            assert float((diff > 2e-4).double().mean()) <= BITMASK_SCALE_SHARE, scale
+            assert float(diff.max()) <= BITMASK_SCALE_MAX, scale
+        if base.bent_normal is not None and opts.get("occlusion") == "horizon":
             assert torch.allclose(scaled.bent_normal, base.bent_normal, atol=2e-3, rtol=0), scale
 
 
@@ -433,26 +446,32 @@ def test_scale_invariance_over_the_float32_range(scene_cache, opts):
 # gtao() exactly as a user calls it (radius 1, every other option at its default: 4 slices x 8 steps,
 # search radius 1.2x, falloff 0.2, bilinear 1/z reads) against the Embree ground truth of the mesh at
 # radius 1 (64x48, 128 rays per pixel, comparison mask of torchocc.reference.comparison_mask).
-# Measured MAE / bias per scene; the tolerances are 1.5x those. A change of any default that makes
-# the library less accurate on these scenes fails here.
+# Measured MAE / bias per scene, for the default model (the bitmask) and the horizon model; the
+# tolerances are 1.5x those. A change of any default that makes the library less accurate on these
+# scenes fails here.
 DEFAULT_PATH = {  # measured (MAE, bias)
-    "corner": (0.01388, 0.01307),
-    "spheres": (0.01821, -0.01000),
-    "stairs": (0.02249, 0.00064),
-    "box": (0.02711, 0.00610),
+    ("corner", "bitmask"): (0.01081, 0.00474),
+    ("spheres", "bitmask"): (0.01894, 0.01544),
+    ("stairs", "bitmask"): (0.00982, 0.00326),
+    ("box", "bitmask"): (0.03450, 0.03079),
+    ("corner", "horizon"): (0.01388, 0.01307),
+    ("spheres", "horizon"): (0.01821, -0.01000),
+    ("stairs", "horizon"): (0.02249, 0.00064),
+    ("box", "horizon"): (0.02711, 0.00610),
 }
 
 
 @needs_embree
 @needs_render
-@pytest.mark.parametrize("name", list(DEFAULT_PATH))
-def test_the_default_path_against_the_mesh_ground_truth(name):
+@pytest.mark.parametrize("name,model", list(DEFAULT_PATH))
+def test_the_default_path_against_the_mesh_ground_truth(name, model):
     from torchocc.evaluation import load_frame
 
     frame = load_frame(name, 64, 48, spp=128, seed=3)
     g, ref, mask = frame.gbuffer, frame.reference(1.0), frame.mask
-    diff = (gtao(g.depth, g.normal, g.intrinsics, radius=1.0).visibility - ref)[mask]
-    mae, bias = DEFAULT_PATH[name]
+    opts = {} if model == "bitmask" else dict(occlusion=model)
+    diff = (gtao(g.depth, g.normal, g.intrinsics, radius=1.0, **opts).visibility - ref)[mask]
+    mae, bias = DEFAULT_PATH[name, model]
     assert float(diff.abs().mean()) <= 1.5 * mae
     assert abs(float(diff.mean())) <= 1.5 * abs(bias)
 
@@ -483,7 +502,8 @@ def test_the_presets_spatial_filter_keeps_an_open_plane_at_one_and_runs_once_in_
         assert float((v[z > 0] - 1).abs().max()) < 1e-6, name
     g, _ = scene_cache("spheres", 64, 48)
     for frame in (0, 1):  # both placements of the 4x4 window
-        module = GTAO.preset("high", radius=1.0, bent_normals=True)(g.depth, g.normal, g.intrinsics, frame=frame)
+        module = GTAO.preset("high", radius=1.0, bent_normals=True)(g.depth, g.normal, g.intrinsics, frame=frame,
+                                                                    back_depth=g.back_depth)  # the pipeline reads the layer
         pipe = OcclusionPipeline(PipelineConfig(gtao=dict(PRESETS["high"], radius=1.0), outputs=("visibility", "bent_normal")))
         out = pipe(g, frame=frame)
         assert pipe.stages == ["gtao", "spatial"]

@@ -27,12 +27,12 @@ gtao_module = importlib.import_module("torchocc.gtao")
 SIZE = (96, 72)
 # every option the kernel implements, in as few configurations as exercise each branch
 HORIZON_CASES = [
-    dict(bent_normals=True, return_slices=True),  # the defaults: bilinear 1/z, linear falloff
-    dict(noise="paper", depth_sampling="nearest", falloff=0.0, weighting="uniform", bent_normals=True),
-    dict(depth_sampling="bilinear", falloff_shape="smooth", thickness=0.5, step_power=2.0, return_slices=True,
+    dict(occlusion="horizon", bent_normals=True, return_slices=True),  # the defaults: bilinear 1/z, linear falloff
+    dict(occlusion="horizon", noise="paper", depth_sampling="nearest", falloff=0.0, weighting="uniform", bent_normals=True),
+    dict(occlusion="horizon", depth_sampling="bilinear", falloff_shape="smooth", thickness=0.5, step_power=2.0, return_slices=True,
          incidence_slice=True),
-    dict(radius=math.inf, steps=6),
-    dict(steps="all", radius=0.4, slices=2),
+    dict(occlusion="horizon", radius=math.inf, steps=6),
+    dict(occlusion="horizon", steps="all", radius=0.4, slices=2),
 ]
 BITMASK_CASES = [
     dict(occlusion="bitmask", bent_normals=True, return_slices=True, incidence_slice=True),
@@ -132,7 +132,7 @@ F32_BITMASK_FLIPPED, F32_BITMASK_MAX = 0.099, 0.073
 @pytest.mark.parametrize("name", _scene_names())
 def test_kernel_matches_the_torch_path_in_float32(name):
     gb, _ = render_cached(name, *SIZE)
-    for options in (dict(bent_normals=True), dict(occlusion="bitmask", bent_normals=True)):
+    for options in (dict(occlusion="horizon", bent_normals=True), dict(occlusion="bitmask", bent_normals=True)):
         for back in (False, True) if options.get("occlusion") == "bitmask" else (False,):
             ref, out = _both(gb, torch.float32, back, **options)
             figures = _differences(ref, out)
@@ -233,3 +233,26 @@ def test_cases_cover_every_kernel_branch():
     assert seen["occlusion"] == {"horizon", "bitmask"} and seen["bent_normals"] == {True, False}
     assert any(c.get("steps") == "all" for c in cases) and any(c.get("thickness", 0) > 0 for c in cases)
     assert any(math.isinf(c.get("radius", 1.0)) for c in cases) and any(c.get("falloff") == 0.0 for c in cases)
+
+
+def test_an_interrupt_inside_the_kernel_stays_an_interrupt(monkeypatch):
+    """Dr.Jit wraps an exception raised while it traces a loop in a RuntimeError; a Ctrl-C that
+    lands there must reach the caller as KeyboardInterrupt (a batch run stops and can resume,
+    instead of recording the frame as failed and going on), and other errors stay errors."""
+    import drjit as dr
+
+    z, n, k = analytic_plane(8, 8, 60.0, 20, 0)
+
+    def tracing_raises(error):
+        def fake_kernel(dr_, tp, *args):
+            def body(j):
+                raise error
+            dr.while_loop((tp.U(0),), lambda j: j < 3, body)
+        return fake_kernel
+
+    monkeypatch.setattr(_kernel, "_kernel", tracing_raises(KeyboardInterrupt()))
+    with pytest.raises(KeyboardInterrupt):
+        torchocc.gtao(z, n, k, backend="kernel")
+    monkeypatch.setattr(_kernel, "_kernel", tracing_raises(ValueError("a bug")))
+    with pytest.raises(RuntimeError):
+        torchocc.gtao(z, n, k, backend="kernel")

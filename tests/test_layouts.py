@@ -43,8 +43,10 @@ def _assert_matches(g, native, depth_tol=1e-5):
     assert float(rel.max()) <= depth_tol
     assert float((g.normal - native.normal).abs().expand_as(native.normal)[valid.expand_as(native.normal)].max()) <= 1e-5
     assert torch.allclose(g.intrinsics, native.intrinsics, rtol=1e-5, atol=1e-4)
-    ours = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=1.0).visibility
-    theirs = torchocc.gtao(native.depth, native.normal, native.intrinsics, radius=1.0).visibility
+    # the horizon model: continuous in its inputs (the bitmask's thresholds would amplify the
+    # 1e-5 rounding of a file's depth into a sector flip, which says nothing about the layout)
+    ours = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=1.0, occlusion="horizon").visibility
+    theirs = torchocc.gtao(native.depth, native.normal, native.intrinsics, radius=1.0, occlusion="horizon").visibility
     assert float((ours - theirs).abs().max()) <= 1e-4
 
 
@@ -182,7 +184,9 @@ def test_run_and_inspect_read_a_vray_folder(tmp_path, scene_cache, capsys):
     write_vray(frames, z, n, k, name="shot_0001")
     write_vray(frames, z, n, k, name="shot_0002")
     cfg = tmp_path / "cfg.yaml"
-    cfg.write_text("gtao:\n  preset: low\n  radius: 1.0\noutputs: [visibility, bent_normal]\nsheets: true\n"
+    # the horizon model: the bitmask's thresholds would turn the files' half-float rounding into
+    # sector flips, which say nothing about the layout
+    cfg.write_text("gtao:\n  preset: low\n  radius: 1.0\n  occlusion: horizon\noutputs: [visibility, bent_normal]\nsheets: true\n"
                    "input:\n  layout: vray\n")
     out = tmp_path / "out"
     assert main(["run", str(cfg), "--input", str(frames), "--out", str(out), "--no-progress"]) == 0
@@ -192,7 +196,7 @@ def test_run_and_inspect_read_a_vray_folder(tmp_path, scene_cache, capsys):
         png = (out / "renders" / "shot_0001_sheet.png").read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and int.from_bytes(png[16:20], "big") == 3 * 320
     vis = io.read_layers(out / "renders" / "shot_0001.exr", ("visibility",))["visibility"]
-    cfg_low = torchocc.PipelineConfig(gtao=dict(PRESETS["low"], radius=1.0), outputs=("visibility",))
+    cfg_low = torchocc.PipelineConfig(gtao=dict(PRESETS["low"], radius=1.0, occlusion="horizon"), outputs=("visibility",))
     expected = torchocc.OcclusionPipeline(cfg_low)(native, frame=1)["visibility"]
     assert float((vis - expected).abs().max()) <= 1e-3  # half-float outputs
     assert main(["inspect", str(frames / "shot_0001_normal.exr")]) == 0

@@ -107,8 +107,10 @@ def test_bounds_are_accepted_where_closed():
 
 
 def test_the_rule_between_options():
-    with pytest.raises(InputError, match=r"thickness = 0.3: the horizon model's heuristic; occlusion='bitmask'"):
-        gtao(_Z, _N, _K, occlusion="bitmask", thickness=0.3)
+    for opts in (dict(occlusion="bitmask"), {}):  # the bitmask is the default model
+        with pytest.raises(InputError, match=r"thickness = 0.3: the horizon model's heuristic, which needs occlusion = 'horizon'"):
+            gtao(_Z, _N, _K, thickness=0.3, **opts)
+    assert gtao(_Z, _N, _K, occlusion="horizon", thickness=0.3).visibility.shape == _Z.shape
 
 
 def test_docs_options_md_is_current():

@@ -40,14 +40,15 @@ def test_static_camera_converges_to_the_96_direction_average(scene_cache):
     pipe = OcclusionPipeline(cfg)
     for f in range(24):
         out = pipe(g, frame=f)
+    # the pipeline's default model (the bitmask) reads the G-buffer's second depth layer
     mean = sum(torchocc.gtao(g.depth, g.normal, g.intrinsics, slices=1, steps=6, noise="paper", radius=1.0, frame=f,
-                             clamp=False).visibility for f in range(24)) / 24
+                             clamp=False, back_depth=g.back_depth).visibility for f in range(24)) / 24
     assert torch.allclose(out["visibility"], mean.clamp(0, 1), atol=1e-5)
     # with the 4x4 filter the 16 x 6 directions approach a many-slice estimate
     spatial = OcclusionPipeline(cfg.replace(spatial=True))
     for f in range(24):
         out = spatial(g, frame=f)
-    dense = torchocc.gtao(g.depth, g.normal, g.intrinsics, slices=48, steps=6, radius=1.0).visibility
+    dense = torchocc.gtao(g.depth, g.normal, g.intrinsics, slices=48, steps=6, radius=1.0, back_depth=g.back_depth).visibility
     valid = g.depth > 0
     assert float((out["visibility"] - dense).abs()[valid].mean()) < 0.02
     assert spatial.stages == ["gtao", "spatial", "temporal"]

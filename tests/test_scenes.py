@@ -61,7 +61,7 @@ def test_every_procedural_scene_renders(name, scene_cache):
 
 
 @needs_embree
-@pytest.mark.parametrize("name", ["plane", "corner", "spheres", "pillars", "stairs", "box", "table", "slats"])
+@pytest.mark.parametrize("name", ["plane", "corner", "spheres", "pillars", "stairs", "box", "table", "slats", "shelves"])
 def test_scene_depth_matches_ray_traced_geometry(name):
     """pyrender's depth of every pixel centre against Embree's primary hit of the same triangles
     through the same camera (an independent rasteriser and ray tracer): both see a surface at the

@@ -82,6 +82,17 @@ def _flat(x: torch.Tensor, tp):
     return tp(x.detach().contiguous().reshape(-1))
 
 
+def _interrupt_in(error: BaseException) -> Optional[BaseException]:
+    """The ``KeyboardInterrupt`` among an exception's causes, if any."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, KeyboardInterrupt):
+            return error
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return None
+
+
 def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, normal: torch.Tensor, valid: torch.Tensor,
                k: torch.Tensor, dir_noise: torch.Tensor, step_noise: torch.Tensor, opts: ScanOptions,
                directions: Optional[torch.Tensor] = None) -> ChunkOutput:
@@ -127,8 +138,16 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     for field in out:
         if field is not None:
             dr.make_opaque(field)
-    _kernel(dr, tp, inputs, size, params, out, opts, b * lanes)
-    dr.eval(*[f for f in out if f is not None])
+    try:
+        _kernel(dr, tp, inputs, size, params, out, opts, b * lanes)
+        dr.eval(*[f for f in out if f is not None])
+    except RuntimeError as e:
+        # Dr.Jit wraps an exception raised while it traces a loop (a Ctrl-C lands there as often as
+        # anywhere) in a RuntimeError: hand an interrupt back as the interrupt it is
+        interrupt = _interrupt_in(e)
+        if interrupt is not None:
+            raise interrupt from e
+        raise
     # Dr.Jit launches kernels asynchronously (a thread pool on the CPU, its own stream on CUDA): wait,
     # so that the torch ops that read the outputs (and any timing of the call) see a finished pass
     dr.sync_thread()

@@ -487,8 +487,13 @@ def side_measure(c: torch.Tensor, frame: SliceFrame, opts: ScanOptions) -> torch
     """
     if opts.weighting == "uniform":  # clamped too: a slab's front widened by its footprint may pass V (c > 1)
         return ((1.0 - c) * frame.measure_sin2).clamp(0.0, 1.0)
+    # the derivative of arc is -2 sin(theta), finite, but those of its two terms are infinite at
+    # |c| = 1 (and their sum's NaN): keep c inside by one rounding step, which moves u by ~1e-10
+    # (always, so that a call with gradients computes what one without them does)
+    lim = 1.0 - torch.finfo(c.dtype).eps
+    c = c.clamp(-lim, lim)
     sin2 = (1.0 - c * c).clamp_min(0.0)
-    arc = torch.acos(c.clamp(-1.0, 1.0)) - c * torch.sqrt(sin2)
+    arc = torch.acos(c) - c * torch.sqrt(sin2)
     return torch.addcmul(frame.measure_sin2 * sin2, frame.measure_arc, arc).clamp(0.0, 1.0)
 
 

@@ -6,7 +6,7 @@ from torchocc/options.py, the declaration that the library validates with too). 
     gtao:                 # torchocc.gtao options, on top of an optional preset
       preset: high        # low | medium | high | ultra | paper | reference
       radius: 1.0
-      occlusion: bitmask  # uses the files' Z.back layer when present
+      occlusion: bitmask  # the default; reads the files' Z.back layer when present (horizon: the paper's model)
     resolution: 2         # integer downsample factor for GTAO
     spatial: true         # 4x4 edge-aware filter
     temporal: true        # reprojection (sequences with poses only)
@@ -102,7 +102,8 @@ def config_from_dict(data: dict | None, source: str = "<dict>") -> RunConfig:
 
     Example:
         >>> cfg = config_from_dict({"gtao": {"preset": "paper", "radius": 0.5}, "resolution": 2}, "my.yaml")
-        >>> cfg.pipeline.gtao == {"slices": 1, "steps": 6, "noise": "paper", "spatial_filter": True, "radius": 0.5}
+        >>> cfg.pipeline.gtao == {"slices": 1, "steps": 6, "noise": "paper", "spatial_filter": True,
+        ...                       "occlusion": "horizon", "radius": 0.5}
         True
         >>> config_from_dict({"gtao": {"slises": 2}}, "my.yaml")
         Traceback (most recent call last):

@@ -199,10 +199,11 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "compensates the heightfield's missing geometry, tuned against the mesh ground truth (docs/results/README.md).")),
     Option("falloff_shape", "choice", "linear", choices=FALLOFF_SHAPES, doc=(
         "``\"linear\"`` ramp of the falloff weight (XeGTAO) or ``\"smooth\"`` (its smoothstep).")),
-    Option("occlusion", "choice", "horizon", choices=OCCLUSION, doc=(
-        "``\"horizon\"`` (the paper: everything behind the depth buffer is solid) or ``\"bitmask\"`` "
-        "(visibility bitmask, Therrien et al. 2023: each sample is a slab from its front to its back that "
-        "occludes only the directions between them; docs/bitmask.md).")),
+    Option("occlusion", "choice", "bitmask", choices=OCCLUSION, doc=(
+        "``\"bitmask\"`` (the default; visibility bitmask, Therrien et al. 2023: each sample is a slab from its "
+        "front to its back that occludes only the directions between them, so light passes behind and under "
+        "thin objects; docs/bitmask.md) or ``\"horizon\"`` (the paper's model: everything behind the depth "
+        "buffer is solid; faster, and haloed around thin and floating geometry).")),
     Option("object_thickness", "float", None, low=0.0, low_open=True, high=INF, extra=(None,), doc=(
         "bitmask only: view-z distance from a sample's front to its back where no second layer is given, and "
         "the largest depth step between two samples of one surface (world units; ``math.inf`` reproduces "
@@ -242,7 +243,7 @@ PRESETS: dict[str, dict] = {
     "medium": dict(slices=3, steps=6, noise="r2", spatial_filter=True),
     "high": dict(slices=4, steps=8, noise="r2", spatial_filter=True),
     "ultra": dict(slices=8, steps=16, noise="r2", spatial_filter=True),
-    "paper": dict(slices=1, steps=6, noise="paper", spatial_filter=True),
+    "paper": dict(slices=1, steps=6, noise="paper", spatial_filter=True, occlusion="horizon"),
     "reference": dict(slices=32, steps=64),
 }
 PRESET_OPTION = Option("preset", "choice", None, choices=tuple(PRESETS), doc="named slices x steps, applied first.")
@@ -348,8 +349,9 @@ def check_gtao_options(options: dict, where: str = "", prefix: str = "") -> None
         GTAO_OPTIONS[key].check(value, prefix + key, where)
     if options.get("occlusion", GTAO_OPTIONS["occlusion"].default) == "bitmask" and \
             options.get("thickness", GTAO_OPTIONS["thickness"].default) > 0:
-        raise InputError(f"{where}{prefix}thickness = {options['thickness']!r}: the horizon model's heuristic; "
-                         "occlusion='bitmask' takes object_thickness instead")
+        raise InputError(f"{where}{prefix}thickness = {options['thickness']!r}: the horizon model's heuristic, which "
+                         f"needs {prefix}occlusion = 'horizon'; the bitmask model (the default) takes "
+                         f"{prefix}object_thickness instead")
 
 
 def option_docs(table: dict, indent: str = "        ") -> str:

@@ -254,6 +254,24 @@ def _scene_slats() -> _SceneDef:
     return _SceneDef(objs, cam, "slats in front of a wall (thin occluders with gaps)")
 
 
+def _scene_shelves() -> _SceneDef:
+    # A wall of thin shelf boards (3 cm) seen nearly edge-on, with boxes standing on them: sparse
+    # steps skip the boards and the box edges (the boards are a pixel or two tall on screen).
+    objs = [_Object(_floor(30.0), (0.7, 0.7, 0.7), 0.6),
+            _Object(_box((3.2, 2.4, 0.1), (0.0, 1.2, -0.45)), (0.65, 0.65, 0.62), 0.5)]
+    wood = (0.72, 0.55, 0.38)
+    for i, y in enumerate((0.45, 0.9, 1.35, 1.8)):
+        objs.append(_Object(_box((2.6, 0.03, 0.36), (0.0, y, -0.22)), wood, 0.4))
+        for j, (x, w, h, d) in enumerate(((-0.9, 0.3, 0.25, 0.25), (-0.3, 0.18, 0.32, 0.2), (0.35, 0.4, 0.2, 0.3),
+                                          (0.95, 0.22, 0.28, 0.22))):
+            x = x + 0.15 * ((i + j) % 3 - 1)
+            objs.append(_Object(_box((w, h, d), (x, y + 0.015 + h / 2, -0.38 + d / 2)), (0.55 + 0.1 * (j % 2), 0.5, 0.45 + 0.1 * (i % 2)), 0.5))
+    for x in (-1.3, 1.3):
+        objs.append(_Object(_box((0.03, 2.0, 0.36), (x, 1.0, -0.22)), wood, 0.4))
+    cam = CameraPath(target=(0.0, 1.1, -0.3), distance=2.9, azimuth=-38.0, elevation=9.0)
+    return _SceneDef(objs, cam, "thin shelf boards seen nearly edge-on, with boxes on them")
+
+
 _PROCEDURAL: dict[str, Callable[[], _SceneDef]] = {
     "plane": _scene_plane,
     "corner": _scene_corner,
@@ -263,6 +281,7 @@ _PROCEDURAL: dict[str, Callable[[], _SceneDef]] = {
     "box": _scene_box,
     "table": _scene_table,
     "slats": _scene_slats,
+    "shelves": _scene_shelves,
 }
 
 # Up axis of the shared test meshes whose files are not y-up (checked by rendering them).
