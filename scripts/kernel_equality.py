@@ -24,7 +24,7 @@ from torchocc import scenes
 from torchocc.evaluation import machine, write_report
 
 CONFIGS = {
-    "horizon": dict(bent_normals=True),
+    "horizon": dict(occlusion="horizon", bent_normals=True),
     "bitmask": dict(occlusion="bitmask", bent_normals=True),
     "bitmask + layer": dict(occlusion="bitmask", bent_normals=True),
 }

@@ -33,20 +33,27 @@ RADIUS = 1.0
 
 
 def configs() -> dict:
-    paper = dict(gtao=dict(slices=1, steps=6, noise="paper", radius=RADIUS), resolution=2, outputs=("visibility",))
+    # the paper's path and the horizon rows name the horizon model; the last two rows are the
+    # default model (the bitmask, with the scenes' second depth layer, as the pipeline reads it)
+    horizon = dict(occlusion="horizon", radius=RADIUS)
+    paper = dict(gtao=dict(slices=1, steps=6, noise="paper", **horizon), resolution=2, outputs=("visibility",))
     return {
         "paper: nothing": PipelineConfig(**paper),
         "paper: spatial": PipelineConfig(**paper, spatial=True),
         "paper: temporal": PipelineConfig(**paper, temporal=True),
         "paper: spatial + temporal": PipelineConfig(**paper, spatial=True, temporal=True),
-        "r2 noise: spatial + temporal": PipelineConfig(**{**paper, "gtao": dict(slices=1, steps=6, noise="r2", radius=RADIUS)},
+        "r2 noise: spatial + temporal": PipelineConfig(**{**paper, "gtao": dict(slices=1, steps=6, noise="r2", **horizon)},
                                                        spatial=True, temporal=True),
-        "high, noise none, full resolution": PipelineConfig(gtao=dict(slices=4, steps=8, radius=RADIUS),
+        "high, noise none, full resolution": PipelineConfig(gtao=dict(slices=4, steps=8, **horizon),
                                                            outputs=("visibility",)),
-        "high preset (noise + 4x4 filter), full resolution": PipelineConfig(gtao=dict(PRESETS["high"], radius=RADIUS),
+        "high preset (noise + 4x4 filter), full resolution": PipelineConfig(gtao=dict(PRESETS["high"], **horizon),
                                                                             outputs=("visibility",)),
-        "high preset + temporal, full resolution": PipelineConfig(gtao=dict(PRESETS["high"], radius=RADIUS), temporal=True,
+        "high preset + temporal, full resolution": PipelineConfig(gtao=dict(PRESETS["high"], **horizon), temporal=True,
                                                                   outputs=("visibility",)),
+        "bitmask (default): high preset, full resolution": PipelineConfig(gtao=dict(PRESETS["high"], radius=RADIUS),
+                                                                         outputs=("visibility",)),
+        "bitmask (default): high preset + temporal, full resolution": PipelineConfig(
+            gtao=dict(PRESETS["high"], radius=RADIUS), temporal=True, outputs=("visibility",)),
     }
 
 

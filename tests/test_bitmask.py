@@ -198,14 +198,44 @@ def test_bad_bitmask_options_name_the_option():
         gtao(z, n, k, occlusion="bitmask", back_depth=bad)
 
 
+# The model's decisions are continuous (docs/bitmask.md, "Stability"): a relative depth noise of
+# 1e-6, far below anything a renderer means, moved 0.64% (slats), 2.15% (table) and 1.30% (pillars)
+# of the pixels by more than 0.005, by up to 0.33, while they were thresholds; measured since:
+# 0.012%, 0.022% and 0.052% (one to four pixels), by at most 0.0107 (about a sector of a slice). The
+# limits: 0.2% of the pixels (a margin for the few flips float rounding moves from one machine to
+# another, still 3x below the smallest old figure) and 0.02.
+STABILITY_SHARE, STABILITY_MAX = 0.002, 0.02
+
+
+@pytest.mark.parametrize("backend", ["kernel", "torch"])
+def test_a_depth_change_far_below_rendering_precision_barely_moves_the_occlusion(scene_cache, backend):
+    from torchocc import _kernel
+
+    if backend == "kernel" and _kernel.unavailable_reason(torch.device("cpu"), torch.float32) is not None:
+        pytest.skip("the kernel needs the 'kernel' extra")
+    for name in ("slats", "table", "pillars"):
+        g, _ = scene_cache(name, 96, 72)
+        valid = g.depth > 0
+        opts = dict(radius=1.0, slices=4, steps=8, backend=backend)
+        base = gtao(g.depth, g.normal, g.intrinsics, **opts).visibility
+        assert (base < 0.8).any(), name
+        for seed in range(4):
+            noise = torch.randn(g.depth.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+            depth = (g.depth.double() * (1.0 + 1e-6 * noise)).float()
+            moved = (gtao(depth, g.normal, g.intrinsics, **opts).visibility - base).abs()
+            assert float((moved > 0.005)[valid].double().mean()) <= STABILITY_SHARE, (name, seed)
+            assert float(moved.max()) <= STABILITY_MAX, (name, seed)
+
+
 def test_scale_invariance_with_the_default_thickness(scene_cache):
     """The default thickness is a fraction of the radius: scaling a scene and its radius together
     keeps the bitmask's occlusion (a thickness in fixed world units would not). The model's sector
     and surface decisions are thresholds, so float rounding flips some of them, and how many
     depends on the CPU and the thread count: the bound is therefore the flicker that a relative
-    depth noise of 1e-7 (seeded) causes in the same run, not a pinned figure. Measured here: the
-    noise moves the mean by 1.0e-3 to 3.2e-3 (6-12% of the pixels by more than 1e-3); the two
-    scalings by 1.4e-4 and 1.2e-4 (2.2%); a thickness fixed in world units by 0.037."""
+    depth noise of 1e-7 (seeded) causes in the same run, not a pinned figure: 1.5x its largest
+    draw. Measured here: the noise moves the mean by 3.7e-5 to 5.4e-5 (it moved it by 1.0e-3 to
+    3.2e-3 before the model's decisions were made continuous); the two scalings by 4.8e-5 and
+    3.6e-5; a thickness fixed in world units by 0.033."""
     g, _ = scene_cache("table", 40, 32)
 
     def ao(depth, radius, back, **kw):
@@ -219,7 +249,7 @@ def test_scale_invariance_with_the_default_thickness(scene_cache):
         d = (ao((g.depth.double() * eps).float(), 1.0, g.back_depth) - base).abs()
         noise_mean.append(float(d.mean()))
         noise_frac.append(float((d > 1e-3).float().mean()))
-    floor_mean, floor_frac = sum(noise_mean) / 4, sum(noise_frac) / 4
+    floor_mean, floor_frac = 1.5 * max(noise_mean), 1.5 * max(noise_frac)
     for scale in (1e-4, 1e6):
         diff = (ao(g.depth * scale, scale, g.back_depth * scale) - base).abs()
         assert float(diff.mean()) <= floor_mean, (scale, float(diff.mean()), noise_mean)

@@ -120,11 +120,12 @@ def test_kernel_equals_the_torch_path_in_float64_on_every_scene(name):
 # 2.6e-7, max 1.3e-4 (bilinear reads at a depth edge, where a 1e-7 change of the position moves
 # the read across the edge). The bar is a mean of 1e-5; the max limit is 1.5x.
 F32_HORIZON_MEAN, F32_HORIZON_MAX = 1e-5, 2e-4
-# float32, bitmask: a sector boundary, a join or a "reaches the tangent plane" decision flips on
-# some pixels (the model's thresholds; tests/test_bitmask.py measures the same sensitivity to a 1e-7
-# change of depth). Measured worst share of pixels off by more than 1e-4: 6.6% (the box with its
-# second layer, whose back faces rest on the floor: their slabs end exactly at the tangent plane),
-# by at most 0.048; the limits are 1.5x.
+# float32, bitmask: a sector boundary flips on some pixels, and the continuous decisions (joins,
+# blends, reaching the tangent plane) pass float32 rounding on (scripts/kernel_equality.py).
+# Measured worst share of pixels off by more than 1e-4: 6.6% (the box with its second layer, whose
+# back faces rest on the floor: their slabs end exactly at the tangent plane, a tie in the scene),
+# by at most 0.056; without the layer 2.6%, by at most 0.005. The limits are 1.5x the share and
+# 1.3x the size.
 F32_BITMASK_FLIPPED, F32_BITMASK_MAX = 0.099, 0.073
 
 

@@ -23,7 +23,7 @@ from typing import NamedTuple, Optional
 
 import torch
 
-from ._scan import _TABLE_GAMMAS, BLEND_LIMIT, SURFACE_LIMIT, ChunkOutput, ScanOptions, Texture
+from ._scan import _TABLE_GAMMAS, BLEND_LIMIT, JOIN_RAMP, REACH_RAMP, SURFACE_LIMIT, ChunkOutput, ScanOptions, Texture
 
 __all__ = ["unavailable_reason", "scan_image"]
 
@@ -223,6 +223,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     """Trace the pass over every pixel (one lane each) and schedule its outputs' scatters."""
     F, U = tp.F, tp.U
     tiny = 1e-24 if F.__name__.endswith("64") else 1e-12
+    guard = torch.finfo(torch.float64 if F.__name__.endswith("64") else torch.float32).tiny  # the torch path's clamps
     acos_eps = 1e-7 if F.__name__.endswith("64") else 1e-6
     pi = math.pi
     # Lanes run over tiles of TILE_W x TILE_H pixels, row-major inside a tile: a SIMD packet is a
@@ -330,11 +331,39 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         return (dr.gather(F, inp.surface, i), dr.gather(F, inp.surface, i + 1), dr.gather(F, inp.surface, i + 2),
                 su_ - dr.round(su_), sv_ - dr.round(sv_))
 
+    def surface_fit(su_, sv_, iz_read):
+        """How far a read is off the planes of its quad's four texels, weighted bilinearly, in units
+        of BLEND_LIMIT of itself, and the weighted gradient (torchocc._scan.blended_read)."""
+        tw, th = size.twf, size.thf
+        u = dr.clip(su_, 0.0, tw - 1.0)
+        v = dr.clip(sv_, 0.0, th - 1.0)
+        u0 = dr.minimum(dr.floor(u), tw - 2.0)
+        v0 = dr.minimum(dr.floor(v), th - 2.0)
+        au, av = u - u0, v - v0
+        i00 = tex_base + dr.minimum(U(v0) * size.tw + U(u0), last_quad)
+        deviation, g_u, g_v = F(0.0), F(0.0), F(0.0)
+        for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+            w = (au if dx else 1.0 - au) * (av if dy else 1.0 - av)
+            i = 3 * (i00 + (size.tw if dy else 0) + dx)
+            iz_c, gu, gv = dr.gather(F, inp.surface, i), dr.gather(F, inp.surface, i + 1), dr.gather(F, inp.surface, i + 2)
+            predicted = iz_c + gu * (au - dx) + gv * (av - dy)
+            if k == 0:
+                deviation, g_u, g_v = w * dr.abs(iz_read - predicted), w * gu, w * gv
+            else:
+                deviation, g_u, g_v = deviation + w * dr.abs(iz_read - predicted), g_u + w * gu, g_v + w * gv
+        return deviation / dr.maximum(BLEND_LIMIT * dr.abs(iz_read), guard), g_u, g_v
+
     def march_bitmask(distance, sample, measure, low, slope, across2, du, dv):
         """The bitmask model's march over the steps of one side (torchocc._scan.reduce_bitmask, its
         start bitmask_start): the lift of the slabs that reach the tangent plane and the sectors
         of the thinner ones."""
         n_sec = F(prm["sector_count"])
+
+        def ramp(ratio):  # _scan._ramp: a threshold at 1 made continuous
+            return dr.clip((1.0 + JOIN_RAMP - ratio) * (0.5 / JOIN_RAMP), 0.0, 1.0)
+
+        def mix(a, b, w):  # _scan._mix: exact at w = 0 and w = 1
+            return a * (1.0 - w) + b * w
 
         def rate_of(t, cos_num, inv_dist):  # d cos / dt at constant inverse depth (_cosine_rate)
             return t * across2 * (slope * t - cos_num) * (inv_dist * inv_dist * inv_dist)
@@ -347,13 +376,14 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             hit = smp.hit
             if surfaces:
                 iz_read = smp.value if opts.depth_sampling != "bilinear" else 1.0 / dr.select(smp.value > 0, smp.value, F(1.0))
-                iz_near, g_u, g_v, off_u, off_v = surface_at(smp.u, smp.v)
-                blended = dr.abs(iz_read - (iz_near + g_u * off_u + g_v * off_v)) > BLEND_LIMIT * dr.abs(iz_read)
+                off_plane, g_u, g_v = surface_fit(smp.u, smp.v, iz_read)
+                surface = ramp(off_plane)
                 iz_slope = g_u * du + g_v * dv
-                solid = hit & ~blended
+                solid = hit & (surface > 0)
+                weight = dr.select(solid, smp.weight * surface, 0.0)
             else:
                 solid = hit
-            weight = dr.select(solid, smp.weight, 0.0)
+                weight = dr.select(solid, smp.weight, 0.0)
             iz = smp.iz
             pushed = F(0.0) if object_inf else iz / (1.0 + prm["object_thickness"] * iz)
             if inp.back is not None:
@@ -368,22 +398,24 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             cos_back = cos_num_back * inv_back
             known = solid & (front_iz > 0)
             if object_inf:
-                joined = known
+                join = dr.select(known, F(1.0), F(0.0))
             else:
-                tol = prm["object_thickness"]
-                joined = known & (iz * (1.0 + tol * front_iz) >= front_iz) & (front_iz * (1.0 + tol * iz) >= iz)
+                steps_apart = dr.abs(iz - front_iz) / dr.maximum(prm["object_thickness"] * iz * front_iz, guard)
+                join = dr.select(known, ramp(steps_apart), F(0.0))
             if surfaces:
                 predicted = front_iz + 0.5 * (front_slope + iz_slope) * (t - front_t)
-                joined = joined | (known & (dr.abs(iz - predicted) <= SURFACE_LIMIT * dr.maximum(iz, front_iz)))
-            back_c = dr.select(joined, dr.minimum(cos_back, front), cos_back)
+                along = dr.abs(iz - predicted) / dr.maximum(SURFACE_LIMIT * dr.maximum(iz, front_iz), guard)
+                join = dr.select(known, dr.maximum(join, ramp(along)), F(0.0)) * surface
+            back_c = mix(cos_back, dr.minimum(cos_back, front), join)
             reaches = back_c <= low
             lift = dr.maximum(lift, dr.select(reaches, weight * (dr.maximum(smp.cosine, low) - low), 0.0))
             # the slab over its footprint, to the midpoints to the neighbouring steps
             below = dr.maximum(dr.minimum(dr.maximum(t - mid_before, 0.0), t - 1.0), 0.0)
             above = mid_after - t
-            top = dr.select(joined, dr.maximum(smp.cosine, front), smp.cosine)
+            top = mix(smp.cosine, dr.maximum(smp.cosine, front), join)
             rate = rate_of(t, smp.cos_num, smp.inv_dist)
-            top = top + dr.maximum(rate * above, -rate * below)
+            fade = dr.clip((back_c - low) * (n_sec / REACH_RAMP) / dr.maximum(1.0 - low, guard), 0.0, 1.0)
+            top = top + fade * dr.maximum(rate * above, -rate * below)
             rate = rate_of(t, cos_num_back, inv_back)
             back_c = dr.minimum(back_c, cos_back + dr.minimum(rate * above, -rate * below))
             top = dr.maximum(top, low)
@@ -395,8 +427,13 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             bits = (dr.select(solid & ~reaches, (one << tp.U64(last)) - (one << tp.U64(first)), tp.U64(0)))
             sectors = sectors | bits
             if surfaces:  # a blended read keeps the previous sample as the one the next may join
-                return (j + 1, lift, sectors, dr.select(blended, front, smp.cosine), dr.select(blended, front_iz, iz),
-                        dr.select(blended, front_slope, iz_slope), dr.select(blended, front_t, t), mid_after)
+                keep = 1.0 - surface
+
+                def kept(previous, current):
+                    return mix(current, previous, keep)
+
+                return (j + 1, lift, sectors, kept(front, smp.cosine), kept(front_iz, iz), kept(front_slope, iz_slope),
+                        kept(front_t, t), mid_after)
             return j + 1, lift, sectors, smp.cosine, iz, front_slope, front_t, mid_after
 
         if surfaces:  # the pixel's own gradient, at its texel

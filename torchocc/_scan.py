@@ -110,21 +110,34 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
 
 
 def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
-    """Per-pixel derivative of ``iz`` along image dimension ``dim`` (3: u, 2: v): of the two one-sided
-    differences to surface neighbours, the one of smaller magnitude."""
+    """Per-pixel derivative of ``iz`` along image dimension ``dim`` (3: u, 2: v): the two one-sided
+    differences to surface neighbours, weighted by the eighth power of the other's magnitude, so
+    that the smaller one wins (beside a depth edge, the difference across it weighs ``(small /
+    large)^8`` of the other: nothing) while the choice stays continuous in the depth (where both are
+    alike, as on a plane, they average; a hard choice of the smaller one flips between them at a
+    tie). A side without a surface neighbour has no weight; 0 where neither side has one."""
     n = iz.shape[dim]
     if n < 2:
         return torch.zeros_like(iz)
     fwd = iz.narrow(dim, 1, n - 1) - iz.narrow(dim, 0, n - 1)
     ok = valid.narrow(dim, 1, n - 1) & valid.narrow(dim, 0, n - 1)
-    big = torch.full_like(fwd, torch.finfo(iz.dtype).max)
-    fwd = torch.where(ok, fwd, big)
+    fwd = torch.where(ok, fwd, torch.zeros_like(fwd))
     pad_shape = list(iz.shape)
     pad_shape[dim] = 1
-    pad = torch.full(pad_shape, torch.finfo(iz.dtype).max, dtype=iz.dtype, device=iz.device)
-    ahead, behind = torch.cat([fwd, pad], dim=dim), torch.cat([pad, fwd], dim=dim)
-    best = torch.where(ahead.abs() <= behind.abs(), ahead, behind)
-    return torch.where(best.abs() < torch.finfo(iz.dtype).max / 2, best, torch.zeros_like(best))
+    zero = torch.zeros(pad_shape, dtype=iz.dtype, device=iz.device)
+    no = torch.zeros(pad_shape, dtype=torch.bool, device=iz.device)
+    ahead, behind = torch.cat([fwd, zero], dim=dim), torch.cat([zero, fwd], dim=dim)
+    ok_ahead, ok_behind = torch.cat([ok, no], dim=dim), torch.cat([no, ok], dim=dim)
+    scale = torch.maximum(ahead.abs(), behind.abs())
+    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+    wa = torch.where(ok_ahead, (behind / scale) ** 8, torch.zeros_like(iz))  # the weight of ahead: behind's size
+    wb = torch.where(ok_behind, (ahead / scale) ** 8, torch.zeros_like(iz))
+    # one side only: that side; two alike zero-size sides (a flat plane in this direction): 0
+    wa = torch.where(ok_ahead & ~ok_behind, torch.ones_like(wa), wa)
+    wb = torch.where(ok_behind & ~ok_ahead, torch.ones_like(wb), wb)
+    both_flat = ok_ahead & ok_behind & (wa + wb == 0)
+    total = torch.where(both_flat, torch.ones_like(wa), wa + wb)
+    return torch.where(ok_ahead | ok_behind, (wa * ahead + wb * behind) / total, torch.zeros_like(iz))
 
 
 # A bilinear read mixes two surfaces (a quad across a depth edge) where its 1/z is off the nearest
@@ -133,6 +146,13 @@ def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.
 # within this fraction (docs/bitmask.md, "Joining samples of one surface").
 BLEND_LIMIT = 0.03
 SURFACE_LIMIT = 0.02
+# Continuous decisions (docs/bitmask.md, "Stability"): two fronts join by depth with a weight that
+# falls from 1 to 0 as their depth step goes from (1 - JOIN_RAMP) to (1 + JOIN_RAMP) thicknesses; a
+# slab's footprint widens its front fully once its back lies REACH_RAMP sectors' worth of cosine
+# above the tangent plane, and not at all where it reaches it (where it becomes a horizon, which has
+# no footprint), so that a slab crossing either threshold moves the occlusion by a fraction of a sector.
+JOIN_RAMP = 0.25
+REACH_RAMP = 2.0
 
 
 class SliceFrame(NamedTuple):
@@ -353,13 +373,38 @@ def read_surface(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Opt
 
 def blended_read(texture: Texture, iz_read: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor,
                  grid: Optional[torch.Tensor], flat_reads: bool):
-    """Whether a read's ``1/z`` mixes two surfaces: it is off the plane of the nearest texel (its
-    ``1/z`` extended by its gradient to the read position) by more than ``BLEND_LIMIT`` of itself.
-    Exact on any plane however steep, since ``1/z`` is affine on screen there. Returns
-    ``(blended, d_u, d_v)``, the gradient being that of the surface under the read."""
-    iz_near, d_u, d_v, off_u, off_v = read_surface(texture, gx, gy, grid, flat_reads)
-    predicted = torch.addcmul(torch.addcmul(iz_near, d_u, off_u), d_v, off_v)
-    return (iz_read - predicted).abs() > BLEND_LIMIT * iz_read.abs(), d_u, d_v
+    """How far a read's ``1/z`` is off the planes of the texels it interpolates, in units of
+    ``BLEND_LIMIT`` of itself: each of the four texels of the bilinear quad predicts the read by its
+    ``1/z`` extended by its gradient to the read position, and the deviations are averaged with the
+    bilinear weights. Above 1 the read mixes two surfaces. Exact on any plane however steep, since
+    ``1/z`` is affine on screen there; and continuous in the read position (a texel enters the quad
+    with weight 0), where the nearest texel alone would jump from one surface to the other halfway.
+    Returns ``(off_plane, d_u, d_v)``, the gradient (weighted alike) being that of the surface under
+    the read. ``grid`` and ``flat_reads`` are unused: the four texels are gathered by flat index."""
+    tw, th = texture.width, texture.height
+    x = ((gx + 1.0) * ((tw - 1) / 2)).clamp(0.0, tw - 1.0)
+    y = ((gy + 1.0) * ((th - 1) / 2)).clamp(0.0, th - 1.0)
+    x0 = x.floor().clamp(max=tw - 2.0)
+    y0 = y.floor().clamp(max=th - 2.0)
+    ax, ay = x - x0, y - y0
+    b = gx.shape[0]
+    plane = th * tw
+    flat = texture.surface.reshape(-1)
+    base = (torch.arange(b, device=gx.device) * (3 * plane)).view((b,) + (1,) * (gx.dim() - 1))
+    i00 = base + y0.to(torch.int64).clamp(0, th - 2) * tw + x0.to(torch.int64).clamp(0, tw - 2)
+    deviation = d_u = d_v = None
+    for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1)):
+        w = (ax if dx else 1.0 - ax) * (ay if dy else 1.0 - ay)
+        i = i00 + (dy * tw + dx)
+        iz_c, gu, gv = flat[i], flat[i + plane], flat[i + 2 * plane]
+        predicted = iz_c + gu * (ax - dx) + gv * (ay - dy)
+        terms = (w * (iz_read - predicted).abs(), w * gu, w * gv)
+        if deviation is None:
+            deviation, d_u, d_v = terms
+        else:
+            deviation, d_u, d_v = deviation + terms[0], d_u + terms[1], d_v + terms[2]
+    limit = (BLEND_LIMIT * iz_read.abs()).clamp_min(torch.finfo(iz_read.dtype).tiny)
+    return deviation / limit, d_u, d_v
 
 
 def _grid_base(texture: Texture, rows: int, w: int, r0: int, dtype, device):
@@ -385,7 +430,7 @@ class Samples(NamedTuple):
     cosine: torch.Tensor  # cos of the angle between V and S - P
     inv_dist: torch.Tensor  # 1 / (iz |S-P|)
     weight: torch.Tensor  # distance falloff in [0,1] (0 for a miss or beyond the radius)
-    blended: Optional[torch.Tensor]  # the read mixed texels across a depth edge (surface textures)
+    off_plane: Optional[torch.Tensor]  # above 1: the read mixed texels across a depth edge (surface textures)
     iz_slope: Optional[torch.Tensor]  # d(iz)/dt of the surface under the sample, along the slice
 
 
@@ -540,6 +585,18 @@ def _cosine_rate(frame: SliceFrame, t: torch.Tensor, cos_num: torch.Tensor, inv_
     return t * frame.across2 * torch.addcmul(-cos_num, frame.slope, t) * inv3
 
 
+def _ramp(ratio: torch.Tensor) -> torch.Tensor:
+    """1 where ``ratio <= 1 - JOIN_RAMP``, 0 where ``ratio >= 1 + JOIN_RAMP``, linear between: a
+    threshold at 1 made continuous."""
+    return ((1.0 + JOIN_RAMP - ratio) * (0.5 / JOIN_RAMP)).clamp(0.0, 1.0)
+
+
+def _mix(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``a (1 - w) + b w``: exactly ``a`` at ``w = 0`` and ``b`` at ``w = 1`` (with or without fused
+    multiply-adds), so that a continuous decision at its ends is the discrete one, to the bit."""
+    return a * (1.0 - w) + b * w
+
+
 def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Tensor], state: BitmaskState,
                    span: tuple, opts: ScanOptions) -> BitmaskState:
     """Add one step's samples to the bitmask state (docs/bitmask.md).
@@ -563,9 +620,13 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
     """
     low = frame.low
     # A read that blended a near and a far texel is no surface: it neither occludes nor joins (the
-    # previous sample stays the one the next may join).
-    solid = samples.hit if samples.blended is None else samples.hit & ~samples.blended
-    weight = samples.weight * solid
+    # previous sample stays the one the next may join); the slab fades out over the threshold.
+    if samples.off_plane is None:
+        solid, surface = samples.hit, None
+    else:
+        surface = _ramp(samples.off_plane)
+        solid = samples.hit & (surface > 0)
+    weight = samples.weight * solid if surface is None else samples.weight * solid * surface
     iz_back = back_inverse_depth(samples.iz, back, opts)
     cos_num_back = samples.cos_num + (iz_back - samples.iz) * frame.point_len
     inv_back = torch.rsqrt(samples.across + cos_num_back * cos_num_back)
@@ -574,26 +635,34 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
     # or the surface's own slope carries one onto the other (1/z is affine in screen space on a
     # plane, so this joins a plane seen at any angle and never a depth edge); the surface between
     # them then extends this slab to the previous front, on either side of it.
+    known = solid & (state.front_iz > 0)
+    zero = torch.zeros((), dtype=low.dtype, device=low.device)
     if math.isinf(opts.object_thickness):
-        joined = solid & (state.front_iz > 0)
+        join = known.to(low.dtype)
     else:
-        tol = opts.object_thickness
-        joined = solid & (state.front_iz > 0) & (samples.iz * (1.0 + tol * state.front_iz) >= state.front_iz) \
-            & (state.front_iz * (1.0 + tol * samples.iz) >= samples.iz)
+        # the depth step between the fronts in thicknesses: |1/iz - 1/front_iz| / tol
+        steps_apart = (samples.iz - state.front_iz).abs() / (opts.object_thickness * samples.iz * state.front_iz).clamp_min(
+            torch.finfo(low.dtype).tiny)
+        join = torch.where(known, _ramp(steps_apart), zero)
     if samples.iz_slope is not None:
         step = samples.t - state.t
         predicted = state.front_iz + 0.5 * (state.iz_slope + samples.iz_slope) * step
-        along = (samples.iz - predicted).abs() <= SURFACE_LIMIT * torch.maximum(samples.iz, state.front_iz)
-        joined = joined | (solid & (state.front_iz > 0) & along)
-    back_c = torch.where(joined, torch.minimum(cos_back, state.front), cos_back)
+        along = (samples.iz - predicted).abs() / (SURFACE_LIMIT * torch.maximum(samples.iz, state.front_iz)).clamp_min(
+            torch.finfo(low.dtype).tiny)
+        join = torch.where(known, torch.maximum(join, _ramp(along)), zero)
+    if surface is not None:
+        join = join * surface
+    back_c = _mix(cos_back, torch.minimum(cos_back, state.front), join)
     reaches = back_c <= low
     lift = weight * (torch.maximum(samples.cosine, low) - low) * reaches
     # the thin slab over its footprint [t - below, t + above]: the cosine along a line of constant
-    # depth is monotone in t, so its extremes are at the ends, here to first order
+    # depth is monotone in t, so its extremes are at the ends, here to first order; the front's
+    # widening fades out as the back comes down to the tangent plane
     below, above = span
-    front = torch.where(joined, torch.maximum(samples.cosine, state.front), samples.cosine)
+    front = _mix(samples.cosine, torch.maximum(samples.cosine, state.front), join)
     rate = _cosine_rate(frame, samples.t, samples.cos_num, samples.inv_dist)
-    front = front + torch.maximum(rate * above, -rate * below)
+    fade = ((back_c - low) * (opts.sectors / REACH_RAMP) / (1.0 - low).clamp_min(torch.finfo(low.dtype).tiny)).clamp(0.0, 1.0)
+    front = front + fade * torch.maximum(rate * above, -rate * below)
     rate = _cosine_rate(frame, samples.t, cos_num_back, inv_back)
     back_c = torch.minimum(back_c, cos_back + torch.minimum(rate * above, -rate * below))
     front = torch.maximum(front, low)
@@ -604,12 +673,18 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
     last = torch.maximum(torch.floor(side_measure(back_c, frame, opts) * n + 0.5).to(torch.int64), first)
     one = torch.ones((), dtype=torch.int64, device=first.device)
     bits = (torch.bitwise_left_shift(one, last) - torch.bitwise_left_shift(one, first)) * (solid & ~reaches)  # first..last-1
-    if samples.blended is None:
+    if samples.off_plane is None:
         return BitmaskState(torch.maximum(state.lift, lift), state.sectors | bits, samples.cosine, samples.iz, None, None)
-    keep = samples.blended
-    return BitmaskState(torch.maximum(state.lift, lift), state.sectors | bits, torch.where(keep, state.front, samples.cosine),
-                        torch.where(keep, state.front_iz, samples.iz), torch.where(keep, state.iz_slope, samples.iz_slope),
-                        torch.where(keep, state.t, samples.t.expand_as(samples.iz)))
+    # the previous sample stays where the read is off its plane, the new one takes over where it is
+    # on it, and between the two the state moves continuously from one to the other
+    keep = 1.0 - surface
+
+    def kept(previous, current):
+        return _mix(current, previous, keep)
+
+    return BitmaskState(torch.maximum(state.lift, lift), state.sectors | bits, kept(state.front, samples.cosine),
+                        kept(state.front_iz, samples.iz), kept(state.iz_slope, samples.iz_slope),
+                        kept(state.t, samples.t.expand_as(samples.iz)))
 
 
 def bitmask_start(frame: SliceFrame, texture: Texture, base, opts: ScanOptions) -> BitmaskState:
