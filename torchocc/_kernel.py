@@ -23,7 +23,16 @@ from typing import NamedTuple, Optional
 
 import torch
 
-from ._scan import _TABLE_GAMMAS, BLEND_LIMIT, JOIN_RAMP, REACH_RAMP, SURFACE_LIMIT, ChunkOutput, ScanOptions, Texture
+from ._scan import (
+    _TABLE_GAMMAS,
+    BLEND_LIMIT,
+    JOIN_RAMP,
+    REACH_RAMP,
+    SURFACE_LIMIT,
+    ChunkOutput,
+    ScanOptions,
+    Texture,
+)
 
 __all__ = ["unavailable_reason", "scan_image"]
 
