@@ -200,8 +200,9 @@ def test_bad_bitmask_options_name_the_option():
 
 # The model's decisions are continuous (docs/bitmask.md, "Stability"): a relative depth noise of
 # 1e-6, far below anything a renderer means, moved 0.64% (slats), 2.15% (table) and 1.30% (pillars)
-# of the pixels by more than 0.005, by up to 0.33, while they were thresholds; measured since:
-# 0.012%, 0.022% and 0.052% (one to four pixels), by at most 0.0107 (about a sector of a slice). The
+# of the pixels by more than 0.005, by up to 0.33, while they were thresholds; measured since (at
+# the default thickness 0.3 x radius): 0%, 0.013% and 0.047% (none to four pixels), by at most
+# 0.0098 (about a sector of a slice). The
 # limits: 0.2% of the pixels (a margin for the few flips float rounding moves from one machine to
 # another, still 3x below the smallest old figure) and 0.02.
 STABILITY_SHARE, STABILITY_MAX = 0.002, 0.02

@@ -450,10 +450,10 @@ def test_scale_invariance_over_the_float32_range(scene_cache, opts):
 # tolerances are 1.5x those. A change of any default that makes the library less accurate on these
 # scenes fails here.
 DEFAULT_PATH = {  # measured (MAE, bias)
-    ("corner", "bitmask"): (0.01081, 0.00474),
-    ("spheres", "bitmask"): (0.01894, 0.01544),
-    ("stairs", "bitmask"): (0.00982, 0.00326),
-    ("box", "bitmask"): (0.03450, 0.03079),
+    ("corner", "bitmask"): (0.01101, 0.00653),
+    ("spheres", "bitmask"): (0.01583, 0.01156),
+    ("stairs", "bitmask"): (0.01069, 0.00448),
+    ("box", "bitmask"): (0.03372, 0.02888),
     ("corner", "horizon"): (0.01388, 0.01307),
     ("spheres", "horizon"): (0.01821, -0.01000),
     ("stairs", "horizon"): (0.02249, 0.00064),

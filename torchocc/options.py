@@ -38,10 +38,13 @@ VIEW_FRAMES = ("view_opencv", "view_opengl")
 FOV_AXES = ("x", "y")
 MAX_SECTORS = 62  # bits of one int64 per side, below its sign bit
 # The bitmask model's default object thickness, as a fraction of the radius (scale-free: a scene
-# and its radius scaled together keep their occlusion). Tuned against the mesh ground truth
-# (`python scripts/gtao_vs_raytraced.py --thickness`, docs/results/gtao_thickness.md): the best
-# constant thickness was about 0.2 at radius 1 and 0.1 at radius 0.5.
-THICKNESS_PER_RADIUS = 0.2
+# and its radius scaled together keep their occlusion). Tuned against the mesh ground truth on the
+# procedural scenes, the meshes held out (`python scripts/gtao_vs_raytraced.py --thickness`,
+# docs/results/gtao_thickness.md): 0.3 since the shelves scene joined the procedural set and the
+# bitmask's decisions became continuous. At "high", 0.3 against 0.2: mean MAE over the procedural
+# scenes 0.0208 against 0.0210 at radius 1 and 0.0144 against 0.0160 at 0.5; over the held-out
+# meshes 0.0121 against 0.0129 and 0.0091 against 0.0110. (The thin slats and pillars prefer 0.2.)
+THICKNESS_PER_RADIUS = 0.3
 # Samples per block of the horizon search (bench_speed.py measured 2^18..2^22 on 2 cores).
 CHUNK_SAMPLES = 1 << 20
 # `torchocc run`'s built-in scene inputs (scene:NAME): frames of the camera path, and their size
