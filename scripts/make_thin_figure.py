@@ -37,7 +37,7 @@ def main() -> None:
         frame = load_frame(name, w, h, spp=args.spp)
         g = frame.gbuffer
         images = [frame.reference(radius)]
-        for opts in (dict(), dict(occlusion="bitmask"), dict(occlusion="bitmask", back_depth=g.back_depth)):
+        for opts in (dict(occlusion="horizon"), dict(occlusion="bitmask"), dict(occlusion="bitmask", back_depth=g.back_depth)):
             images.append(torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=radius, **{**PRESETS["high"], **opts}).visibility)
         # background (no surface) shows white in every column, as the estimators return 1 there
         tiles = [io.visibility_preview(torch.where(g.depth > 0, v, torch.ones_like(v))) for v in images]

@@ -78,12 +78,15 @@ class _Types(NamedTuple):
     U: type  # uint32 (indices)
     U64: type  # the bitmask's sectors
     B: type  # masks
+    F4: type  # four floats, read by one packet gather (the surface texture's texels)
 
 
 def _types(device: torch.device, dtype: torch.dtype) -> _Types:
     dr = _drjit()
     mod = dr.cuda if device.type == "cuda" else dr.llvm
-    return _Types(mod.Float64 if dtype == torch.float64 else mod.Float32, mod.UInt32, mod.UInt64, mod.Bool)
+    double = dtype == torch.float64
+    return _Types(mod.Float64 if double else mod.Float32, mod.UInt32, mod.UInt64, mod.Bool,
+                  mod.Array4f64 if double else mod.Array4f)
 
 
 def _flat(x: torch.Tensor, tp):
@@ -123,8 +126,9 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
 
     inputs = _Inputs(
         tex=_flat(texture.image, F),
-        # the surface texture texel-interleaved: a read's three values share a cache line
-        surface=None if texture.surface is None else _flat(texture.surface.permute(0, 2, 3, 1), F),
+        # the surface texture texel-interleaved and padded to four values: one packet gather reads a texel
+        surface=None if texture.surface is None else _flat(
+            torch.nn.functional.pad(texture.surface, (0, 0, 0, 0, 0, 1)).permute(0, 2, 3, 1), F),
         back=None if back is None else _flat(back.image, F),
         z=_flat(z, F), normal=_flat(normal, F), valid=_flat(valid, tp.B),
         k=_flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), F),
@@ -335,10 +339,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     def surface_at(su_, sv_):
         """The nearest texel's 1/z and screen gradient, and the offsets to (su_, sv_) (read_surface)."""
         tw, th = size.twf, size.thf
-        i = 3 * (tex_base + dr.minimum(U(dr.round(dr.clip(sv_, 0.0, th - 1.0))) * size.tw
-                                       + U(dr.round(dr.clip(su_, 0.0, tw - 1.0))), last_texel))
-        return (dr.gather(F, inp.surface, i), dr.gather(F, inp.surface, i + 1), dr.gather(F, inp.surface, i + 2),
-                su_ - dr.round(su_), sv_ - dr.round(sv_))
+        texel = dr.gather(tp.F4, inp.surface, tex_base + dr.minimum(U(dr.round(dr.clip(sv_, 0.0, th - 1.0))) * size.tw
+                                                                    + U(dr.round(dr.clip(su_, 0.0, tw - 1.0))), last_texel))
+        return texel.x, texel.y, texel.z, su_ - dr.round(su_), sv_ - dr.round(sv_)
 
     def surface_fit(su_, sv_, iz_read):
         """How far a read is off the planes of its quad's four texels, weighted bilinearly, in units
@@ -353,8 +356,8 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         deviation, g_u, g_v = F(0.0), F(0.0), F(0.0)
         for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
             w = (au if dx else 1.0 - au) * (av if dy else 1.0 - av)
-            i = 3 * (i00 + (size.tw if dy else 0) + dx)
-            iz_c, gu, gv = dr.gather(F, inp.surface, i), dr.gather(F, inp.surface, i + 1), dr.gather(F, inp.surface, i + 2)
+            texel = dr.gather(tp.F4, inp.surface, i00 + (size.tw if dy else 0) + dx)  # one packet: 1/z, d/du, d/dv
+            iz_c, gu, gv = texel.x, texel.y, texel.z
             predicted = iz_c + gu * (au - dx) + gv * (av - dy)
             if k == 0:
                 deviation, g_u, g_v = w * dr.abs(iz_read - predicted), w * gu, w * gv
