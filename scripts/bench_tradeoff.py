@@ -260,9 +260,15 @@ def main() -> None:
         print(f"Embree MC {spp} spp: MAE {results['mc_embree'][-1]['mesh']['mae']:.4f}, "
               f"{results['mc_embree'][-1]['time_s'] * 1000:.1f} ms", flush=True)
 
+    kept = None
     if args.keep_heightfield:
         with open(os.path.join(args.out, f"bench_tradeoff{args.tag}.json")) as f:
             kept = json.load(f)
+        if kept.get("setup", {}).get("scenes") != names or kept["setup"].get("size") != args.size:
+            # a curve averaged over other scenes or another size is not comparable: measure it
+            print("the kept depth-buffer curve was measured on other scenes or another size: measuring it again", flush=True)
+            kept = None
+    if kept is not None:
         results["mc_heightfield"] = kept["mc_heightfield"]
         kept_setup = kept.get("setup", {})
         heightfield_from = kept_setup.get("heightfield_command", kept_setup.get("command"))
