@@ -117,8 +117,8 @@ def test_blended_reads_are_flagged_at_depth_edges_only():
         for flat in (False, True):
             grid = torch.stack([gx, gy], -1)
             iz = read_texture(tex, gx, gy, grid, False, flat)
-            blend, _, _ = blended_read(tex, iz, gx, gy, grid, flat)
-            assert bool(blend) == flagged, (at, flat)
+            blend, _, _ = blended_read(tex, iz, gx, gy)
+            assert bool(blend > 1.0) == flagged, (at, flat)  # off its planes by more than BLEND_LIMIT
 
 
 def test_surface_gradient_is_exact_on_a_plane_and_one_sided_at_edges():

@@ -339,19 +339,14 @@ def read_texture(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Opt
             return value.view(grid.shape[:-1])
         return tuple(value[:, c].reshape(grid.shape[:-1]) for c in range(channels))
     tw, th = texture.width, texture.height
-    x = ((gx + 1.0) * ((tw - 1) / 2)).clamp(0.0, tw - 1.0)
-    y = ((gy + 1.0) * ((th - 1) / 2)).clamp(0.0, th - 1.0)
     flat = texture.image.reshape(-1)
-    base = (torch.arange(b, device=gx.device) * (channels * th * tw)).view((b,) + (1,) * (gx.dim() - 1))
     if nearest:
+        x, y, base = _unnormalised(texture, gx, gy, channels)
         xi = torch.round(x).to(torch.int64).clamp(0, tw - 1)
         yi = torch.round(y).to(torch.int64).clamp(0, th - 1)
         values = tuple(flat[base + c * th * tw + yi * tw + xi] for c in range(channels))
     else:
-        x0 = x.floor().clamp(max=tw - 2.0)
-        y0 = y.floor().clamp(max=th - 2.0)
-        fx, fy = x - x0, y - y0
-        i00 = base + y0.to(torch.int64).clamp(0, th - 2) * tw + x0.to(torch.int64).clamp(0, tw - 2)
+        i00, fx, fy = _quad(texture, gx, gy, channels)
         values = []
         for c in range(channels):
             i = i00 + c * th * tw
@@ -371,8 +366,29 @@ def read_surface(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Opt
     return iz, d_u, d_v, x - torch.round(x), y - torch.round(y)
 
 
-def blended_read(texture: Texture, iz_read: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor,
-                 grid: Optional[torch.Tensor], flat_reads: bool):
+def _unnormalised(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, channels: int):
+    """``grid_sample`` coordinates as framed texel coordinates, clamped onto the frame, and each batch
+    element's offset into the flat texture of ``channels`` planes."""
+    tw, th = texture.width, texture.height
+    x = ((gx + 1.0) * ((tw - 1) / 2)).clamp(0.0, tw - 1.0)
+    y = ((gy + 1.0) * ((th - 1) / 2)).clamp(0.0, th - 1.0)
+    b = gx.shape[0]
+    base = (torch.arange(b, device=gx.device) * (channels * th * tw)).view((b,) + (1,) * (gx.dim() - 1))
+    return x, y, base
+
+
+def _quad(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, channels: int):
+    """The flat index of the top-left texel of each read's bilinear quad, and the read's offsets
+    ``(fx, fy)`` in [0, 1] from it."""
+    tw, th = texture.width, texture.height
+    x, y, base = _unnormalised(texture, gx, gy, channels)
+    x0 = x.floor().clamp(max=tw - 2.0)
+    y0 = y.floor().clamp(max=th - 2.0)
+    i00 = base + y0.to(torch.int64).clamp(0, th - 2) * tw + x0.to(torch.int64).clamp(0, tw - 2)
+    return i00, x - x0, y - y0
+
+
+def blended_read(texture: Texture, iz_read: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor):
     """How far a read's ``1/z`` is off the planes of the texels it interpolates, in units of
     ``BLEND_LIMIT`` of itself: each of the four texels of the bilinear quad predicts the read by its
     ``1/z`` extended by its gradient to the read position, and the deviations are averaged with the
@@ -380,18 +396,10 @@ def blended_read(texture: Texture, iz_read: torch.Tensor, gx: torch.Tensor, gy: 
     ``1/z`` is affine on screen there; and continuous in the read position (a texel enters the quad
     with weight 0), where the nearest texel alone would jump from one surface to the other halfway.
     Returns ``(off_plane, d_u, d_v)``, the gradient (weighted alike) being that of the surface under
-    the read. ``grid`` and ``flat_reads`` are unused: the four texels are gathered by flat index."""
-    tw, th = texture.width, texture.height
-    x = ((gx + 1.0) * ((tw - 1) / 2)).clamp(0.0, tw - 1.0)
-    y = ((gy + 1.0) * ((th - 1) / 2)).clamp(0.0, th - 1.0)
-    x0 = x.floor().clamp(max=tw - 2.0)
-    y0 = y.floor().clamp(max=th - 2.0)
-    ax, ay = x - x0, y - y0
-    b = gx.shape[0]
-    plane = th * tw
+    the read. The four texels are gathered by flat index, in eager and compiled runs alike."""
+    tw, plane = texture.width, texture.height * texture.width
+    i00, ax, ay = _quad(texture, gx, gy, 3)
     flat = texture.surface.reshape(-1)
-    base = (torch.arange(b, device=gx.device) * (3 * plane)).view((b,) + (1,) * (gx.dim() - 1))
-    i00 = base + y0.to(torch.int64).clamp(0, th - 2) * tw + x0.to(torch.int64).clamp(0, tw - 2)
     deviation = d_u = d_v = None
     for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1)):
         w = (ax if dx else 1.0 - ax) * (ay if dy else 1.0 - ay)
@@ -445,7 +453,7 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, ba
     blend = iz_slope = None
     if texture.surface is not None:
         iz_read = value if opts.depth_sampling != "bilinear" else 1.0 / torch.where(value > 0, value, torch.ones_like(value))
-        blend, d_u, d_v = blended_read(texture, iz_read, gx, gy, grid, opts.flat_reads)
+        blend, d_u, d_v = blended_read(texture, iz_read, gx, gy)
         iz_slope = _along_slice(d_u, d_v, frame, texture)
     hit = value > 0  # a quad touching the background or the frame reads negative
     if opts.depth_sampling == "bilinear":
