@@ -301,6 +301,13 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     last_texel = size.thw - 1
     last_quad = size.thw - size.tw - 2
 
+    def quad_at(u, v):
+        """The texel index of the top-left corner of the bilinear quad at clamped framed coordinates
+        (u, v), and the offsets from it (torchocc._scan._quad)."""
+        u0 = dr.minimum(dr.floor(u), size.twf - 2.0)
+        v0 = dr.minimum(dr.floor(v), size.thf - 2.0)
+        return tex_base + dr.minimum(U(v0) * size.tw + U(u0), last_quad), u - u0, v - v0
+
     def read(image, u, v, nearest):
         """A framed texture at framed texel coordinates (u, v), clamped onto the frame (which reads
         negative: no surface), bilinear or nearest (as torchocc._scan.read_texture's flat reads)."""
@@ -309,10 +316,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         v = dr.clip(v, 0.0, th - 1.0)
         if nearest:
             return dr.gather(F, image, tex_base + dr.minimum(U(dr.round(v)) * size.tw + U(dr.round(u)), last_texel))
-        u0 = dr.minimum(dr.floor(u), tw - 2.0)
-        v0 = dr.minimum(dr.floor(v), th - 2.0)
-        au, av = u - u0, v - v0
-        i = tex_base + dr.minimum(U(v0) * size.tw + U(u0), last_quad)
+        i, au, av = quad_at(u, v)
         t00, t01 = dr.gather(F, image, i), dr.gather(F, image, i + 1)
         t10, t11 = dr.gather(F, image, i + size.tw), dr.gather(F, image, i + size.tw + 1)
         return (1.0 - av) * ((1.0 - au) * t00 + au * t01) + av * ((1.0 - au) * t10 + au * t11)
@@ -346,13 +350,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     def surface_fit(su_, sv_, iz_read):
         """How far a read is off the planes of its quad's four texels, weighted bilinearly, in units
         of BLEND_LIMIT of itself, and the weighted gradient (torchocc._scan.blended_read)."""
-        tw, th = size.twf, size.thf
-        u = dr.clip(su_, 0.0, tw - 1.0)
-        v = dr.clip(sv_, 0.0, th - 1.0)
-        u0 = dr.minimum(dr.floor(u), tw - 2.0)
-        v0 = dr.minimum(dr.floor(v), th - 2.0)
-        au, av = u - u0, v - v0
-        i00 = tex_base + dr.minimum(U(v0) * size.tw + U(u0), last_quad)
+        i00, au, av = quad_at(dr.clip(su_, 0.0, size.twf - 1.0), dr.clip(sv_, 0.0, size.thf - 1.0))
         deviation, g_u, g_v = F(0.0), F(0.0), F(0.0)
         for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
             w = (au if dx else 1.0 - au) * (av if dy else 1.0 - av)
