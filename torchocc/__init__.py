@@ -17,8 +17,9 @@ _LAZY = {
     "GTAO": ".gtao", "GTAOResult": ".gtao", "gtao": ".gtao", "GTSO": ".gtso", "env_brdf": ".gtso", "gtso": ".gtso",
     "MultiBounce": ".multibounce", "multibounce": ".multibounce", "OcclusionPipeline": ".pipeline",
     "PipelineConfig": ".pipeline", "TemporalAccumulator": ".temporal", "read_gbuffer": ".layouts",
+    "DeferredShading": ".shading", "EnvironmentLight": ".shading",
 }
-_SUBMODULES = ("camera", "io", "scenes", "reference", "layouts", "metrics", "evaluation", "options", "config", "batch")
+_SUBMODULES = ("camera", "io", "scenes", "reference", "layouts", "metrics", "evaluation", "options", "config", "batch", "shading", "sh")
 
 __version__ = "0.1.0"
 
@@ -40,6 +41,8 @@ __all__ = [
     "OcclusionPipeline",
     "TemporalAccumulator",
     "read_gbuffer",
+    "DeferredShading",
+    "EnvironmentLight",
     "io",
     "scenes",
     "reference",

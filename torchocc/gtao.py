@@ -62,7 +62,8 @@ from ._checks import (
 )
 from ._compile import chunk_runner
 from ._scan import ScanOptions, build_texture, sector_directions
-from .camera import batch_intrinsics, prepare_normals, valid_depth
+from ._transfer import transfer_rows
+from .camera import batch_intrinsics, prepare_normals, valid_depth, view_vectors
 from .options import (  # noqa: F401  (re-exported: the option values are part of this module's API)
     CHUNK_SAMPLES,
     DEPTH_SAMPLING,
@@ -97,11 +98,15 @@ class GTAOResult:
     Attributes:
         visibility: ``(B,1,H,W)`` in [0,1]; 1 = unoccluded, also at background pixels.
         bent_normal: ``(B,3,H,W)`` unit view-space bent normal, or ``None`` when not requested.
+        slices: the :class:`SliceVisibility` (``return_slices=True``), else ``None``.
+        transfer: ``(B,9,H,W)`` view-space SH transfer vector (``transfer="sh2"``; 0 at background
+            pixels), else ``None``.
     """
 
     visibility: torch.Tensor
     bent_normal: Optional[torch.Tensor] = None
     slices: Optional["SliceVisibility"] = None
+    transfer: Optional[torch.Tensor] = None
 
 
 @dataclass(frozen=True)
@@ -265,10 +270,50 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     parts = _scan_image(*scan, opts, directions, o["chunk_samples"], compiled, kernel)
     visibility = _cat_rows_of(parts, "visibility", work)
     bent = _cat_rows_of(parts, "bent_normal", work) if o["bent_normals"] else None
-    record = _slice_visibility(parts, scan, opts, o, frame, compiled, kernel, out_dtype) if o["return_slices"] else None
+    record = _slice_visibility(parts, scan, opts, o, frame, compiled, kernel, work) if opts.slices_out else None
+    transfer = None
+    if o["transfer"] != "none":
+        transfer = _transfer_image(record, n, k, valid)
+        if o["spatial_filter"]:
+            transfer = tile_filter(transfer, z, n, size=4, shift=_filter_shift(frame, z.device))
     if o["spatial_filter"]:
         visibility, bent = _spatial_filter(visibility, bent, z, n, frame, bool(o["clamp"]))
-    return GTAOResult(visibility.to(out_dtype), None if bent is None else bent.to(out_dtype), record)
+    if record is not None and o["return_slices"]:
+        record = _record_in(record, out_dtype)
+    else:
+        record = None
+    return GTAOResult(visibility.to(out_dtype), None if bent is None else bent.to(out_dtype), record,
+                      None if transfer is None else transfer.to(out_dtype))
+
+
+def _record_in(record: "SliceVisibility", dtype) -> "SliceVisibility":
+    """The slice record with its float fields in ``dtype``."""
+    def cast(x):
+        return x if x is None or x.dtype == torch.int64 else x.to(dtype)
+    return dataclasses.replace(record, tangent=cast(record.tangent), horizon=cast(record.horizon),
+                               incidence_horizon=cast(record.incidence_horizon))
+
+
+def _transfer_image(record: "SliceVisibility", n: torch.Tensor, k: torch.Tensor, valid: torch.Tensor,
+                    chunk: int = 1 << 16) -> torch.Tensor:
+    """``(B,9,H,W)``: the SH transfer of every surface pixel from its slices (torchocc/_transfer.py)."""
+    b, _, h, w = n.shape
+    view = view_vectors(k, h, w)
+    mask = valid[:, 0]
+
+    def rows(x):
+        return x.permute(0, 2, 3, 1)[mask]
+
+    tangent, horizon, nr, vr = rows(record.tangent), rows(record.horizon), rows(n), rows(view)
+    sectors = rows(record.sectors) if record.sectors is not None else None
+    out = torch.zeros(b, h, w, 9, device=n.device, dtype=n.dtype)
+    values = torch.empty(nr.shape[0], 9, device=n.device, dtype=n.dtype)
+    for p0 in range(0, nr.shape[0], chunk):
+        p1 = min(p0 + chunk, nr.shape[0])
+        values[p0:p1] = transfer_rows(tangent[p0:p1], horizon[p0:p1], None if sectors is None else sectors[p0:p1],
+                                      record.sector_count, record.weighting, nr[p0:p1], vr[p0:p1])
+    out[mask] = values
+    return out.permute(0, 3, 1, 2)
 
 
 def resolve_options(options: dict, where: str, caller: str | None = None) -> dict:
@@ -310,7 +355,7 @@ def _scan_options(o: dict, h: int, w: int) -> ScanOptions:
         max_radius_px=float(o["max_radius_px"]), depth_sampling=o["depth_sampling"], step_power=float(o["step_power"]),
         occlusion=o["occlusion"], object_thickness=float(thickness), sectors=int(o["sectors"]),
         bent_normals=bool(o["bent_normals"]), clamp=bool(o["clamp"]) and not o["spatial_filter"],
-        flat_reads=bool(o["compile"]) or _is_compiling(), slices_out=bool(o["return_slices"]),
+        flat_reads=bool(o["compile"]) or _is_compiling(), slices_out=bool(o["return_slices"]) or o["transfer"] != "none",
     )
 
 
@@ -318,7 +363,7 @@ def _slice_visibility(parts: list, scan: tuple, opts: ScanOptions, o: dict, fram
     """The :class:`SliceVisibility` of the chunks' slice records, with the incidence slice where asked."""
     fields = [_cat_rows_of(parts, name, out_dtype) for name in ("tangent", "horizon", "sectors")]
     incidence = [None, None]
-    if o["incidence_slice"]:
+    if o["incidence_slice"] and o["return_slices"]:
         # one more slice per pixel, in the plane of V and N (slice azimuth 0: the mirror direction R
         # lies in it), for the specular occlusion only (docs/gtso.md)
         steps = o["incidence_steps"]

@@ -16,7 +16,7 @@ from ._errors import InputError
 
 __all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "INPUT_OPTIONS", "check_gtao_options", "defaults",
            "LAYOUTS", "DEPTH_KINDS", "NORMAL_FRAMES", "NORMAL_ENCODINGS", "VIEW_FRAMES", "FOV_AXES",
-           "DEPTH_SAMPLING", "BACKENDS", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "OUTPUTS", "MAX_SECTORS",
+           "DEPTH_SAMPLING", "BACKENDS", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "TRANSFER", "OUTPUTS", "MAX_SECTORS",
            "THICKNESS_PER_RADIUS", "CHUNK_SAMPLES", "SCENE_FRAMES", "SCENE_SIZE", "PRESETS", "PRESET_OPTION"]
 
 DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv")
@@ -24,6 +24,7 @@ NOISE = ("none", "paper", "r2")
 WEIGHTING = ("cosine", "uniform")
 FALLOFF_SHAPES = ("linear", "smooth")
 OCCLUSION = ("horizon", "bitmask")
+TRANSFER = ("none", "sh2")
 BACKENDS = ("auto", "kernel", "torch")
 DOWNSAMPLE_MODES = ("nearest", "mean_inv", "min", "max")
 METHODS = ("cone_lobe", "cone_lobe_3d", "bitmask", "cone_cone", "cone_cone_exact", "lagarde", "ao")  # GTSO's methods (torchocc.gtso)
@@ -184,6 +185,12 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "also return each slice's visibility (``GTAOResult.slices``: horizons and, for the bitmask, its "
         "sectors), what ``gtso(method=\"bitmask\")`` integrates the reflection lobe over; unfiltered "
         "(the 4x4 filter acts on the averages only). Set by the pipeline from its GTSO method.")),
+    Option("transfer", "choice", "none", choices=TRANSFER, doc=(
+        "``\"sh2\"``: also return the SH transfer vector (``GTAOResult.transfer``, ``(B,9,H,W)`` in view space): "
+        "the projection of ``V(w) max(0, n.w)`` onto the real spherical harmonics of bands 0..2, integrated "
+        "exactly over each slice's visible directions (docs/shading.md). Its dot product with a light's SH "
+        "is the occluded irradiance under that light, which a scalar AO gets wrong wherever the light is "
+        "directional. Filtered with the visibility where ``spatial_filter`` is on.")),
     Option("incidence_slice", "bool", True, doc=(
         "with ``return_slices``: also scan one slice per pixel in the plane of the view vector and the normal, "
         "which holds the mirror direction, for ``gtso(method=\"bitmask\")`` only (not in the AO average; one "

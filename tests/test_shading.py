@@ -1,0 +1,337 @@
+"""Spherical harmonics, the SH transfer from the slices, the environment light, deferred shading and
+its ray-traced ground truth (docs/shading.md). Tolerances are 1.5x the measured values unless a
+comment says otherwise."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from conftest import analytic_plane, needs_embree, needs_exr
+
+import torchocc
+from torchocc import GBuffer, sh, shading
+from torchocc._transfer import angle_of_measure, transfer_rows
+from torchocc.gtso import _own_measure
+
+DT = torch.float64
+
+
+def _open_transfer(n: torch.Tensor) -> torch.Tensor:
+    """Funk-Hecke: the unoccluded transfer of normal ``n (..., 3)`` is ``A_l Y_lm(n)``."""
+    bands = torch.tensor([sh.COSINE_BANDS[sh.band_of(i)] for i in range(9)], dtype=n.dtype)
+    return sh.basis(n) * bands
+
+
+def _unit(x):
+    return torch.nn.functional.normalize(x, dim=-1)
+
+
+# ------------------------------------------------------------------------------------ basis
+def test_basis_is_orthonormal_over_the_sphere():
+    # exact per-row solid angles of a fine lat-long grid: the Gram matrix is the identity up to the
+    # midpoint rule's error (measured 1.7e-5 at 256 x 512)
+    d = shading.latlong_directions(256, 512, dtype=DT).reshape(-1, 3)
+    omega = shading._texel_solid_angles(256, 512, None, DT).expand(256, 512).reshape(-1)
+    y = sh.basis(d)
+    gram = (y * omega[:, None]).T @ y
+    assert float((gram - torch.eye(9, dtype=DT)).abs().max()) < 2.6e-5
+
+
+def test_linear_quadratic_form_reproduces_the_basis():
+    d = _unit(torch.randn(500, 3, dtype=DT))
+    g, q = sh.linear_quadratic(dtype=DT)
+    form = d @ g.T + torch.einsum("ki,nij,kj->kn", d, q, d)
+    assert float((form - sh.basis(d)).abs().max()) < 1e-13
+
+
+def test_rotation_moves_a_function_with_its_frame():
+    torch.manual_seed(0)
+    r = torch.linalg.qr(torch.randn(3, 3, 3, dtype=DT))[0]
+    c = torch.randn(3, 9, 2, 2, dtype=DT)
+    rotated = sh.rotate(c, r)
+    d = _unit(torch.randn(100, 3, dtype=DT))
+    for b in range(3):
+        # f'(w) = f(R^T w): the row form of R^T w is w R
+        moved = torch.einsum("kn,nhw->khw", sh.basis(d), rotated[b])
+        original = torch.einsum("kn,nhw->khw", sh.basis(d @ r[b]), c[b])
+        assert float((moved - original).abs().max()) < 1e-12
+    # and back: the inverse rotation undoes it
+    back = sh.rotate(rotated, r.transpose(1, 2))
+    assert float((back - c).abs().max()) < 1e-12
+
+
+def test_irradiance_of_a_band_limited_light_is_closed_form():
+    # L(w) = 1 + w_y + w_x w_z has bands 0..2 only: E(n) = pi + (2 pi / 3) n_y + (pi / 4) n_x n_z;
+    # what remains is the lat-long quadrature's (measured 8.1e-4 at 64 x 128)
+    d = shading.latlong_directions(64, 128, dtype=DT)
+    radiance = (1.0 + d[..., 1] + d[..., 0] * d[..., 2])[None].expand(3, 64, 128).contiguous()
+    light = shading.EnvironmentLight(radiance)
+    n = _unit(torch.randn(300, 3, dtype=DT, generator=torch.Generator().manual_seed(0)))
+    exact = math.pi + 2.0 * math.pi / 3.0 * n[:, 1] + math.pi / 4.0 * n[:, 0] * n[:, 2]
+    assert float((light.irradiance(n)[:, 0] - exact).abs().max()) < 1.2e-3
+
+
+# ------------------------------------------------------------------------------------ transfer
+def _measure(theta, g):
+    """The cumulative cosine-weighted measure ``u(theta)`` of a half slice whose projected normal is at
+    ``gamma = g``, written directly (float64): ``∫_0^theta sin t cos(t - g) dt`` over its value at the
+    tangent plane ``theta = pi/2 + g``."""
+    def covered(t):
+        return 0.5 * torch.cos(g) * torch.sin(t) ** 2 + 0.5 * torch.sin(g) * (t - torch.sin(t) * torch.cos(t))
+    return covered(theta) / covered(0.5 * math.pi + g)
+
+
+def test_measure_inversion_round_trips():
+    torch.manual_seed(2)
+    g = (torch.rand(200000, dtype=DT) - 0.5) * math.pi * 0.999
+    u = torch.rand(200000, dtype=DT)
+    u[:500] *= 1e-4
+    u[500:1000] = 1.0 - u[500:1000] * 1e-4
+    # float64: measured 1.1e-9 worst; float32, where the scan runs: 3.0e-6
+    theta = angle_of_measure(u, torch.cos(g), torch.sin(g), "cosine")
+    assert float((_measure(theta, g) - u).abs().max()) < 1.7e-9
+    theta = angle_of_measure(u.float(), torch.cos(g).float(), torch.sin(g).float(), "cosine").double()
+    assert float((_measure(theta, g) - u).abs().max()) < 4.5e-6
+    # uniform weighting: u = (1 - cos theta) / (1 + sin gamma), in closed form
+    theta = angle_of_measure(u, torch.cos(g), torch.sin(g), "uniform")
+    assert float(((1.0 - torch.cos(theta)) / (1.0 + torch.sin(g)) - u).abs().max()) < 1e-9
+    # the ends are exact
+    ends = angle_of_measure(torch.tensor([0.0, 1.0], dtype=DT), torch.cos(g[:2]), torch.sin(g[:2]), "cosine")
+    assert float(ends[0]) == 0.0 and float(ends[1]) == pytest.approx(0.5 * math.pi + float(g[1]), abs=1e-15)
+
+
+def _record(points: int, halves: int, count: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    view = _unit(torch.randn(points, 3, generator=g, dtype=DT) * 0.3 + torch.tensor([0.0, 0.0, 1.0], dtype=DT))
+    n = _unit(view + 0.8 * torch.randn(points, 3, generator=g, dtype=DT))
+    n = torch.where((n * view).sum(-1, keepdim=True) > 0.05, n, view)
+    tangent = _unit(torch.linalg.cross(view, torch.randn(points, 3, generator=g, dtype=DT), dim=-1))
+    horizon = torch.rand(points, halves, generator=g, dtype=DT)
+    horizon[:, ::3] = 1.0
+    sectors = None
+    if count:
+        sectors = torch.randint(0, 2 ** 62, (points, halves), generator=g) & torch.randint(0, 2 ** 62, (points, halves), generator=g)
+    return tangent, horizon, sectors, n, view
+
+
+@pytest.mark.parametrize("weighting", ["cosine", "uniform"])
+@pytest.mark.parametrize("count", [0, 32])
+def test_transfer_integrates_the_slice_record_exactly(weighting, count):
+    """Against a brute-force midpoint rule along each half slice (20000 points, each placed in the
+    record by the estimator's own measure ``u``): measured 2.2e-5..9.1e-5 worst, the brute force's
+    own error at the visibility steps."""
+    halves = 8
+    tangent, horizon, sectors, n, view = _record(48, halves, count)
+    t = transfer_rows(tangent, horizon, sectors, count, weighting, n, view, open_exact=False)
+    psi = torch.arange(halves, dtype=DT) * (2.0 * math.pi / halves)
+    side = torch.linalg.cross(tangent, view, dim=-1)
+    ref = torch.zeros_like(t)
+    k = 20000
+    for j in range(halves):
+        tj = math.cos(psi[j]) * tangent + math.sin(psi[j]) * side
+        a, b = (n * view).sum(-1), (n * tj).sum(-1)
+        top = 0.5 * math.pi + torch.atan2(b, a)
+        theta = (torch.arange(k, dtype=DT) + 0.5)[None] / k * top[:, None]
+        w = torch.cos(theta)[..., None] * view[:, None] + torch.sin(theta)[..., None] * tj[:, None]
+        n_dot_w = (w * n[:, None]).sum(-1)
+        u = _own_measure(torch.cos(theta), n_dot_w, a[:, None], weighting)
+        visible = (u < horizon[:, j:j + 1]) | (horizon[:, j:j + 1] >= 1)
+        if sectors is not None:
+            bit = torch.floor(u * count).long().clamp(0, count - 1)
+            visible &= ((sectors[:, j:j + 1] >> bit) & 1) == 0
+        f = visible * n_dot_w.clamp_min(0) * torch.sin(theta)
+        ref += (f[..., None] * sh.basis(w)).sum(1) * (top / k)[:, None] * (2.0 * math.pi / halves)
+    assert float((t - ref).abs().max()) < 1.4e-4
+
+
+@pytest.mark.parametrize("occlusion", ["horizon", "bitmask"])
+@pytest.mark.parametrize("tilt", [0.0, 40.0, 75.0])
+def test_open_plane_transfer_is_the_cosine_lobe(occlusion, tilt):
+    """An unoccluded plane's transfer is ``A_l Y_lm(n)`` at every pixel, with two fixed slices
+    (the open part is in closed form): measured 1.5e-7 worst."""
+    z, normal, k = analytic_plane(24, 32, 60.0, tilt, 20.0)
+    r = torchocc.gtao(z, normal, k, occlusion=occlusion, transfer="sh2", slices=2, steps=4)
+    valid = (z > 0).expand(-1, 9, -1, -1)
+    exact = _open_transfer(normal.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+    assert float((r.transfer - exact)[valid].abs().max()) < 1e-6  # float64 rounding: 1.5e-7
+    assert float(r.transfer[~valid].abs().sum()) == 0.0  # background (at the steepest tilt)
+
+
+@pytest.mark.parametrize("occlusion", ["horizon", "bitmask"])
+def test_transfer_band_zero_is_the_occlusion(occlusion, scene_cache):
+    """``T_0 = Y_0 ∫ V cos = pi Y_0 AO``: the transfer's moments against the scan's own AO integral
+    (independent code), unfiltered. Measured 4.1e-7 (horizon) and 3.0e-7 (bitmask) worst in float32."""
+    g, _ = scene_cache("table", 64, 48)
+    r = torchocc.gtao(g.depth, g.normal, g.intrinsics, occlusion=occlusion, transfer="sh2", clamp=False)
+    valid = g.depth > 0
+    y0 = 0.5 / math.sqrt(math.pi)
+    assert float((r.transfer[:, :1] - math.pi * y0 * r.visibility)[valid].abs().max()) < 1e-6  # float32 rounding: 2.5x
+
+
+def test_transfer_runs_the_same_on_the_kernel_and_the_torch_path(scene_cache):
+    """The kernel's slice record gives the torch path's transfer up to the sectors that flip between
+    the two (as their AO does: on this frame 1.9% of the pixels differ by more than 1e-3 in the AO,
+    by up to 0.0085). Measured for the transfer: 1.9% of the pixels, worst coefficient 0.011."""
+    pytest.importorskip("drjit")
+    g, _ = scene_cache("table", 64, 48)
+    out = {be: torchocc.gtao(g.depth, g.normal, g.intrinsics, transfer="sh2", backend=be, noise="r2").transfer
+           for be in ("kernel", "torch")}
+    diff = (out["kernel"] - out["torch"]).abs().amax(1)
+    assert float((diff > 1e-3).double().mean()) < 0.028
+    assert float(diff.max()) < 0.0165
+
+
+# ------------------------------------------------------------------------------------ the light
+def test_procedural_lights_and_their_projection():
+    white = shading.EnvironmentLight.procedural("white", dtype=DT)
+    c = white.sh()
+    assert float(c[0, 0]) == pytest.approx(4.0 * math.pi * 0.5 / math.sqrt(math.pi), rel=1e-12)
+    assert float(c[1:].abs().max()) < 2.6e-4  # the rows' midpoint rule on band 2: measured 1.7e-4
+    sky = shading.EnvironmentLight.procedural("sky", dtype=DT)
+    assert float(sky.irradiance(torch.tensor([[0.0, 1.0, 0.0]], dtype=DT))[0, 2]) > \
+        float(sky.irradiance(torch.tensor([[0.0, -1.0, 0.0]], dtype=DT))[0, 2]) * 3  # brighter toward the zenith
+    with pytest.raises(torchocc.InputError, match="unknown procedural light 'moon'"):
+        shading.EnvironmentLight.procedural("moon")
+    with pytest.raises(torchocc.InputError, match=r"expected a \(3, H, W\)"):
+        shading.EnvironmentLight(torch.ones(4, 8, 16))
+    bad = torch.ones(3, 8, 16)
+    bad[0, 2, 3] = float("nan")
+    with pytest.raises(torchocc.InputError, match="1 values are negative or not finite"):
+        shading.EnvironmentLight(bad)
+
+
+def test_latlong_lookup_matches_the_reference_reader():
+    from torchocc.reference.shading import latlong_radiance
+
+    light = shading.EnvironmentLight.procedural("sky_sun", dtype=DT)
+    d = _unit(torch.randn(2000, 3, dtype=DT))
+    ours = light.radiance_at(d)
+    theirs = torch.from_numpy(latlong_radiance(light.radiance.numpy(), d.numpy()))
+    assert float((ours - theirs).abs().max()) < 1e-12
+    # the texel centres read back their own values
+    centres = shading.latlong_directions(128, 256, dtype=DT)
+    assert float((light.radiance_at(centres).permute(2, 0, 1) - light.radiance).abs().max()) < 1e-10
+
+
+@pytest.mark.parametrize("level", [2, 4, 8])
+def test_prefiltered_maps_against_direct_convolution(level):
+    """Each level against the GGX lobe ``D(h) (n.l)`` summed over every texel of a 256 x 512 map of
+    the same light: measured relative MAE 0.0087 / 0.010 / 0.022 (the 128 samples' and the mip
+    reads' error)."""
+    light = shading.EnvironmentLight.procedural("sky_sun", dtype=DT)
+    fine = shading._procedural("sky_sun", 256, 512, DT)
+    dirs = shading.latlong_directions(256, 512, dtype=DT).reshape(-1, 3)
+    omega = shading._texel_solid_angles(256, 512, None, DT).expand(256, 512).reshape(-1)
+    rough = level / (light.levels - 1)
+    a2 = rough ** 4
+    q = _unit(torch.randn(60, 3, generator=torch.Generator().manual_seed(level), dtype=DT))
+    half = _unit(q[:, None] + dirs[None])
+    cos_h = (half * q[:, None]).sum(-1)
+    weight = a2 / (math.pi * (cos_h * cos_h * (a2 - 1) + 1) ** 2) * (q @ dirs.T).clamp_min(0) * omega
+    ref = (weight @ fine.reshape(3, -1).T) / weight.sum(1, keepdim=True)
+    est = light.specular(q, torch.full((60,), rough, dtype=DT))
+    rel = float((est - ref).abs().mean() / ref.abs().mean())
+    assert rel < {2: 0.013, 4: 0.015, 8: 0.033}[level]
+
+
+@needs_exr
+def test_light_from_an_exr_file(tmp_path):
+    from torchocc import io
+
+    light = shading.EnvironmentLight.procedural("studio")
+    rgb = light.radiance.numpy()
+    io.write_exr(tmp_path / "env.exr", {"R": rgb[0], "G": rgb[1], "B": rgb[2]})
+    back = shading.EnvironmentLight.from_exr(tmp_path / "env.exr")
+    assert torch.equal(back.radiance, light.radiance)
+    io.write_exr(tmp_path / "grey.exr", {"Y": rgb[0]})
+    with pytest.raises(torchocc.InputError, match="needs R, G, B channels; the file has Y"):
+        shading.EnvironmentLight.from_exr(tmp_path / "grey.exr")
+
+
+# ------------------------------------------------------------------------------------ shading
+def _plane_gbuffer(h=6, w=8, tilt=35.0, rough=0.4, dtype=DT):
+    z, normal, k = analytic_plane(h, w, 60.0, tilt, 10.0, dtype=dtype)
+    albedo = torch.stack([torch.full_like(z[:, 0], 0.8), torch.full_like(z[:, 0], 0.5), torch.full_like(z[:, 0], 0.2)], 1)
+    pose = torch.eye(4, dtype=dtype)[None]
+    pose[0, :3, :3] = torch.tensor([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]], dtype=dtype)  # y down in view = y up in world
+    return GBuffer(z, normal, k, albedo, torch.full_like(z, rough), pose)
+
+
+def test_modes_agree_on_an_open_plane():
+    """Unoccluded, every diffuse mode gives the SH irradiance (``sh_transfer`` exactly, from the
+    closed-form open part), and the specular modes their unoccluded value."""
+    g = _plane_gbuffer()
+    light = shading.EnvironmentLight.procedural("sky", dtype=DT)
+    r = torchocc.gtao(g.depth, g.normal, g.intrinsics, transfer="sh2", bent_normals=True, return_slices=True)
+    base = shading.DeferredShading("none", "none")(g, light, r)
+    for mode in shading.DIFFUSE_MODES:
+        out = shading.DeferredShading(mode, "none")(g, light, r)
+        tol = 1e-7  # the scan's horizons of an open plane sit within rounding of 1: measured 3e-8
+        assert float((out.diffuse - base.diffuse).abs().max()) < tol * float(base.diffuse.max()), mode
+    for method in ("bitmask", "lagarde", "cone_lobe"):
+        out = shading.DeferredShading("none", method)(g, light, r)
+        assert float((out.specular - base.specular).abs().max()) < 1e-3 * float(base.specular.max()), method
+
+
+def test_shading_is_differentiable_in_the_light_the_albedo_and_the_roughness():
+    g = _plane_gbuffer(h=3, w=4)
+    radiance = (0.5 + torch.rand(3, 8, 16, dtype=DT)).requires_grad_()
+    albedo = g.albedo.clone().requires_grad_()
+    rough = torch.full_like(g.depth, 0.37).requires_grad_()
+    occ = torchocc.GTAOResult(torch.full_like(g.depth, 0.7))
+
+    def frame(radiance, albedo, rough):
+        light = shading.EnvironmentLight(radiance, levels=3, prefilter_size=(8, 16), samples=8)
+        gb = GBuffer(g.depth, g.normal, g.intrinsics, albedo, rough, g.world_from_view)
+        return shading.DeferredShading("ao", "lagarde")(gb, light, occ).radiance
+
+    assert torch.autograd.gradcheck(frame, (radiance, albedo, rough), eps=1e-6, atol=1e-6)
+
+
+def test_shading_names_what_is_missing():
+    g = _plane_gbuffer()
+    light = shading.EnvironmentLight.procedural("white", dtype=DT)
+    with pytest.raises(torchocc.InputError, match=r"occlusion.transfer is missing; run gtao with .*'transfer': 'sh2'"):
+        shading.DeferredShading("sh_transfer", "none")(g, light, torchocc.GTAOResult(torch.ones_like(g.depth)))
+    with pytest.raises(torchocc.InputError, match="needs world_from_view"):
+        shading.DeferredShading("none", "none")(GBuffer(g.depth, g.normal, g.intrinsics, g.albedo), light)
+    with pytest.raises(torchocc.InputError, match="diffuse = 'sh3'"):
+        shading.DeferredShading("sh3")
+    with pytest.raises(torchocc.InputError, match="specular = 'mirror'"):
+        shading.DeferredShading("ao", "mirror")
+
+
+# ------------------------------------------------------------------------------------ ground truth
+@needs_embree
+def test_traced_transfer_of_an_open_plane(scene_cache):
+    """Monte Carlo of the open plane's transfer against ``A_l Y_lm(n)``: measured mean 6.4e-4, worst
+    3.0e-3 at 1024 rays."""
+    from torchocc import reference
+
+    g, geo = scene_cache("plane", 32, 24)
+    t = reference.raytraced_transfer(geo, g, spp=1024)
+    mask = reference.comparison_mask(geo, g).expand(-1, 9, -1, -1)
+    exact = _open_transfer(g.normal.permute(0, 2, 3, 1).double()).permute(0, 3, 1, 2)
+    err = (t.double() - exact).abs()[mask]
+    assert float(err.mean()) < 1e-3 and float(err.max()) < 4.5e-3
+
+
+@needs_embree
+@pytest.mark.parametrize("light_name", ["white", "sky", "sky_sun"])
+def test_module_against_the_traced_frame_of_an_open_plane(light_name, scene_cache):
+    """Nothing occludes the plane, so the module's frame differs from the traced one by its own
+    approximations only: the SH truncation of the light (diffuse; measured 7e-5 white, 0.33% sky,
+    1.3% sun) and the split sum (specular, relative MAE measured 0.1% white, 4.2% sky, 4.6% sun)."""
+    from torchocc import reference
+
+    g, geo = scene_cache("plane", 32, 24)
+    light = shading.EnvironmentLight.procedural(light_name)
+    truth = reference.raytraced_shading(geo, g, light, spp=1024)
+    out = shading.DeferredShading("none", "none")(g, light)
+    mask = reference.comparison_mask(geo, g).expand(-1, 3, -1, -1)
+    bars = {"white": (2e-4, 0.0016), "sky": (0.005, 0.063), "sky_sun": (0.02, 0.07)}[light_name]
+    for part, bar in zip(("diffuse", "specular"), bars):
+        a, b = getattr(out, part)[mask], truth[part][mask]
+        assert float((a - b).abs().mean() / b.mean()) < bar, part
