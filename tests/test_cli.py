@@ -33,12 +33,16 @@ def test_demo_runs_the_demo_config_and_writes_sheets(tmp_path):
     assert float(corner["visibility"].mean()) < 0.99
     # the rendered G-buffers are kept, and pass inspect's checks
     assert cli.main(["inspect", str(tmp_path / "gbuffers" / "corner" / "frame_0000.exr")]) == 0
+    # the lit frame of the demo's shading block: linear HDR (the sky and the sun above 1), and its PNG
+    lit = io.read_layers(tmp_path / "corner" / "frame_0000.exr", ("radiance",))["radiance"]
+    assert lit.shape == (1, 3, 24, 32) and float(lit.min()) >= 0 and float(lit.max()) > 1.0
+    assert (tmp_path / "corner" / "frame_0000_lit.png").stat().st_size > 0
     # the labelled sheet: 320 pixels of width per panel whatever the render size (normals, albedo, GTAO,
-    # multi-bounce, GTSO, ground truth, error map with its colour bar)
+    # multi-bounce, GTSO, the lit frame, ground truth, error map with its colour bar)
     from PIL import Image
 
     with Image.open(tmp_path / "corner" / "frame_0000_sheet.png") as sheet:
-        assert sheet.size[0] == (7 if HAS_EMBREE else 5) * 320 and sheet.size[1] > 240
+        assert sheet.size[0] == (8 if HAS_EMBREE else 6) * 320 and sheet.size[1] > 240
 
 
 def test_bad_arguments(tmp_path):

@@ -19,7 +19,9 @@ def test_every_config_in_configs_loads_with_every_key_applied():
         cfg = load_config(f)
         resolved = cfg.resolved()
         for key, value in raw.items():
-            if key != "gtao":
+            if key == "shading":  # the block's keys, the rest at their defaults
+                assert {k: resolved[key][k] for k in value} == value, (f.name, key)
+            elif key != "gtao":
                 assert resolved[key] == value, (f.name, key)
         gtao = dict(raw.get("gtao") or {})
         expected = {**PRESETS.get(gtao.pop("preset", None), {}), **gtao}

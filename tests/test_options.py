@@ -12,7 +12,7 @@ from conftest import ROOT
 import torchocc
 from torchocc import GTAO, InputError, PipelineConfig, gtao
 from torchocc.config import ConfigError, RunConfig, config_from_dict
-from torchocc.options import GTAO_OPTIONS, PER_CALL, PIPELINE_OPTIONS, RUN_OPTIONS, markdown
+from torchocc.options import GTAO_OPTIONS, PER_CALL, PIPELINE_OPTIONS, RUN_OPTIONS, SHADING_OPTIONS, markdown
 
 _INPUTS = ("frame", "back_depth")  # per-frame inputs of gtao(), not options
 
@@ -32,8 +32,11 @@ def test_estimator_signatures_are_the_table(entry):
 
 
 def test_pipeline_and_run_configs_are_the_table():
-    fields = {f.name: f.default for f in dataclasses.fields(PipelineConfig) if f.name != "gtao"}
+    fields = {f.name: f.default for f in dataclasses.fields(PipelineConfig) if f.name not in ("gtao", "shading")}
     assert fields == {n: o.default for n, o in PIPELINE_OPTIONS.items()}
+    # the shading block is a table of its own, absent by default, filled from SHADING_OPTIONS when given
+    assert PipelineConfig().shading is None
+    assert PipelineConfig(shading={}).shading == {n: o.default for n, o in SHADING_OPTIONS.items()}
     run = {f.name: f.default for f in dataclasses.fields(RunConfig) if f.name in RUN_OPTIONS}
     assert run == {n: o.default for n, o in RUN_OPTIONS.items()}
 

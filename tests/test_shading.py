@@ -5,6 +5,7 @@ comment says otherwise."""
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import pytest
 import torch
@@ -215,12 +216,19 @@ def test_latlong_lookup_matches_the_reference_reader():
     assert float((light.radiance_at(centres).permute(2, 0, 1) - light.radiance).abs().max()) < 1e-10
 
 
+@lru_cache(maxsize=1)
+def _sky_sun64():
+    light = shading.EnvironmentLight.procedural("sky_sun", dtype=DT)
+    light.prefiltered()  # once for the three levels below
+    return light
+
+
 @pytest.mark.parametrize("level", [2, 4, 8])
 def test_prefiltered_maps_against_direct_convolution(level):
     """Each level against the GGX lobe ``D(h) (n.l)`` summed over every texel of a 256 x 512 map of
     the same light: measured relative MAE 0.0087 / 0.010 / 0.022 (the 128 samples' and the mip
     reads' error)."""
-    light = shading.EnvironmentLight.procedural("sky_sun", dtype=DT)
+    light = _sky_sun64()
     fine = shading._procedural("sky_sun", 256, 512, DT)
     dirs = shading.latlong_directions(256, 512, dtype=DT).reshape(-1, 3)
     omega = shading._texel_solid_angles(256, 512, None, DT).expand(256, 512).reshape(-1)
@@ -277,13 +285,13 @@ def test_modes_agree_on_an_open_plane():
 
 def test_shading_is_differentiable_in_the_light_the_albedo_and_the_roughness():
     g = _plane_gbuffer(h=3, w=4)
-    radiance = (0.5 + torch.rand(3, 8, 16, dtype=DT)).requires_grad_()
+    radiance = (0.5 + torch.rand(3, 4, 8, dtype=DT)).requires_grad_()
     albedo = g.albedo.clone().requires_grad_()
     rough = torch.full_like(g.depth, 0.37).requires_grad_()
     occ = torchocc.GTAOResult(torch.full_like(g.depth, 0.7))
 
     def frame(radiance, albedo, rough):
-        light = shading.EnvironmentLight(radiance, levels=3, prefilter_size=(8, 16), samples=8)
+        light = shading.EnvironmentLight(radiance, levels=3, prefilter_size=(4, 8), samples=8)
         gb = GBuffer(g.depth, g.normal, g.intrinsics, albedo, rough, g.world_from_view)
         return shading.DeferredShading("ao", "lagarde")(gb, light, occ).radiance
 
@@ -335,3 +343,87 @@ def test_module_against_the_traced_frame_of_an_open_plane(light_name, scene_cach
     for part, bar in zip(("diffuse", "specular"), bars):
         a, b = getattr(out, part)[mask], truth[part][mask]
         assert float((a - b).abs().mean() / b.mean()) < bar, part
+
+
+# ------------------------------------------------------------------------------------ pipeline and run
+def test_shading_block_is_checked_where_it_is_written():
+    from torchocc.config import ConfigError, config_from_dict
+
+    with pytest.raises(torchocc.InputError, match=r"unknown key 'shading.ligth' \(did you mean 'shading.light'\?\)"):
+        torchocc.PipelineConfig(shading={"ligth": "sky"})
+    with pytest.raises(torchocc.InputError, match="'radiance' .* needs a shading block"):
+        torchocc.PipelineConfig(outputs=("radiance",))
+    with pytest.raises(ConfigError, match=r"my.yaml: key 'shading.diffuse' = 'sh3': expected one of"):
+        config_from_dict({"shading": {"diffuse": "sh3"}}, "my.yaml")
+    with pytest.raises(torchocc.InputError, match=r"shading.light = 'nowhere.exr': .*no such file"):
+        torchocc.OcclusionPipeline(torchocc.PipelineConfig(shading={"light": "nowhere.exr"}))
+    cfg = config_from_dict({"shading": None}, "my.yaml").pipeline  # `shading:` with nothing under it
+    assert cfg.shading["light"] == "sky" and "radiance" in cfg.outputs
+    with pytest.raises(torchocc.InputError, match="needs GBuffer.world_from_view"):
+        g = _plane_gbuffer(dtype=torch.float32)
+        torchocc.OcclusionPipeline(cfg)(GBuffer(g.depth, g.normal, g.intrinsics, g.albedo))
+
+
+@needs_embree
+def test_pipeline_lit_frame_against_the_traced_frame(scene_cache):
+    """The shading stage of configs/shading.yaml's pipeline (SH transfer, GTSO from the slices) under
+    the sky: relative MAE of the frame measured 0.052 against the traced frame, the unoccluded
+    frame's 0.106 (radius 1, both)."""
+    from conftest import ROOT
+
+    from torchocc import reference
+    from torchocc.config import load_config
+
+    g, geo = scene_cache("table", 64, 48)
+    cfg = load_config(ROOT / "configs" / "shading.yaml").pipeline.replace(shading={"light": "sky"})
+    out = torchocc.OcclusionPipeline(cfg)(g, frame=0)
+    light = shading.EnvironmentLight.procedural("sky")
+    truth = reference.raytraced_shading(geo, g, light, radius=1.0, spp=256)["radiance"]
+    mask = reference.comparison_mask(geo, g).expand(-1, 3, -1, -1)
+    scale = float(truth[mask].mean())
+    err = float((out["radiance"] - truth).abs()[mask].mean()) / scale
+    open_err = float((shading.DeferredShading("none", "none")(g, light).radiance - truth).abs()[mask].mean()) / scale
+    assert err < 0.078 and err < 0.6 * open_err
+
+
+def test_temporal_accumulates_the_transfer_in_world_space(scene_cache):
+    """Two frames of a moving camera (frames 0 and 12 of the table's path): with temporal
+    accumulation the transfer of the second stays near its single-frame estimate, since the history
+    is accumulated in world space. Measured MAE against that estimate: 0.0063; accumulated in view
+    space (the coefficients not turned with the camera) 0.0106, turned the wrong way 0.0161."""
+    g0, _ = scene_cache("table", 64, 48, 0)
+    g1, _ = scene_cache("table", 64, 48, 12)
+    cfg = torchocc.PipelineConfig(temporal=True, outputs=("visibility", "transfer"))
+    pipe = torchocc.OcclusionPipeline(cfg)
+    pipe(g0, frame=0)
+    accumulated = pipe(g1, frame=1)["transfer"]
+    single = torchocc.OcclusionPipeline(cfg.replace(temporal=False))(g1, frame=1)["transfer"]
+    valid = (g1.depth > 0).expand(-1, 9, -1, -1)
+    assert float((accumulated - single).abs()[valid].mean()) < 0.0094
+
+
+@needs_exr
+def test_run_writes_the_lit_frame_and_its_png(tmp_path, scene_cache):
+    """configs/shading.yaml through ``torchocc run``: the radiance layer is the pipeline's lit frame of
+    the G-buffer read back (within the half-float storage: 2^-11 relative), the PNG its tone map."""
+    from conftest import ROOT
+
+    from torchocc import OcclusionPipeline, cli, io
+    from torchocc.config import load_config
+
+    g, _ = scene_cache("table", 48, 36)
+    src = tmp_path / "in" / "table" / "frame_0000.exr"
+    io.write_gbuffer(src, g, frame=0)
+    assert cli.main(["run", str(ROOT / "configs" / "shading.yaml"), "--input", str(tmp_path / "in"),
+                     "--out", str(tmp_path / "out")]) == 0
+    got = io.read_layers(tmp_path / "out" / "table" / "frame_0000.exr", ("radiance", "visibility"))
+    expected = OcclusionPipeline(load_config(ROOT / "configs" / "shading.yaml").pipeline)(torchocc.read_gbuffer(src), frame=0)
+    assert torch.allclose(got["radiance"], expected["radiance"], rtol=1e-3, atol=1e-3)
+    from PIL import Image
+
+    with Image.open(tmp_path / "out" / "table" / "frame_0000_lit.png") as png:
+        assert png.size == (48, 36)
+        import numpy as np
+
+        pixels = torch.from_numpy(np.asarray(png.convert("RGB"), dtype=np.float64))
+    assert 20 < float(pixels.mean()) < 235  # exposed: neither black nor blown out

@@ -15,6 +15,7 @@ those ends by their cumulative measure ``u``; :func:`angle_of_measure` inverts `
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import torch
 
@@ -22,7 +23,7 @@ from .sh import COEFFICIENTS, COSINE_BANDS, band_of, basis, linear_quadratic
 
 __all__ = ["angle_of_measure", "transfer_rows"]
 
-_NEWTON = 12  # iterations; the bracket halves at least every other one (measured: 1e-7 worst in float32)
+_NEWTON = 12  # iterations; the bracket halves at least every other one (a frame of the table scene needs 10-12)
 
 
 def _antiderivatives(theta: torch.Tensor) -> torch.Tensor:
@@ -80,75 +81,99 @@ def angle_of_measure(u: torch.Tensor, cos_g: torch.Tensor, sin_g: torch.Tensor, 
     return torch.where(u >= 1, theta_max, theta.clamp(max=theta_max))
 
 
+@lru_cache(maxsize=4)
+def _byte_bits(device) -> torch.Tensor:
+    # (256, 8) bool: bit i of byte value b
+    b = torch.arange(256, device=device)
+    return ((b[:, None] >> torch.arange(8, device=device)) & 1).bool()
+
+
+def _bits(x: torch.Tensor, count: int) -> torch.Tensor:
+    """``(A, count)`` bool: the low ``count`` bits of int64 ``x (A,)``, bit ``k`` in column ``k`` (a byte
+    table read: far cheaper than ``count`` shifts of int64)."""
+    byte = torch.stack([(x >> (8 * i)) & 255 for i in range((count + 7) // 8)], dim=1)  # (A, bytes), low first
+    return _byte_bits(x.device)[byte].reshape(x.shape[0], -1)[:, :count]
+
+
 def _ends(horizon: torch.Tensor, sectors, count: int):
-    """The visible runs of each half slice ``(P, 2S)`` as signed ends ``(index, u, sign)``: +1 where a
-    run ends, -1 where one starts (the integral over the runs is ``sum sign G(theta(u))``)."""
-    cut = torch.where(horizon >= 1.0, torch.ones_like(horizon), horizon.clamp_min(0.0)).reshape(-1)
+    """The visible runs of each half slice (``horizon (A,)``, ``sectors (A,)`` int64 or ``None``) as
+    signed ends ``(index, u, sign)``: +1 where a run ends, -1 where one starts (the integral over
+    the runs is ``sum sign G(theta(u))``). Bit ``k`` of a mask is cell ``[k/N, (k+1)/N)``."""
+    cut = torch.where(horizon >= 1.0, torch.ones_like(horizon), horizon.clamp_min(0.0))
     if sectors is None:
-        some = cut > 0
-        idx = torch.nonzero(some).squeeze(1)
+        idx = torch.nonzero(cut > 0).squeeze(1)
         zeros = torch.zeros_like(cut[idx])
         return (torch.cat([idx, idx]), torch.cat([zeros, cut[idx]]),
                 torch.cat([-torch.ones_like(zeros), torch.ones_like(zeros)]))
-    bits = sectors.reshape(-1, 1)
-    k = torch.arange(count, device=bits.device)
-    free = ((bits >> k) & 1) == 0  # (M, N)
-    u_k = torch.arange(count + 1, device=cut.device, dtype=cut.dtype) / count  # (N+1,)
-    no = torch.zeros_like(free[:, :1])
-    left = torch.cat([no, free], dim=1) & (u_k <= cut[:, None])
-    right = torch.cat([free, no], dim=1) & (u_k < cut[:, None])
-    start, end = right & ~left, left & ~right
-    cell = torch.floor(cut * count).long().clamp(0, count - 1)
-    inside = (cut > cell.to(cut.dtype) / count) & (cut < 1.0) & free.gather(1, cell[:, None]).squeeze(1)
-    i_s, k_s = torch.nonzero(start, as_tuple=True)
-    i_e, k_e = torch.nonzero(end, as_tuple=True)
-    i_h = torch.nonzero(inside).squeeze(1)
-    idx = torch.cat([i_s, i_e, i_h])
-    u = torch.cat([u_k[k_s], u_k[k_e], cut[i_h]])
-    sign = torch.cat([-torch.ones_like(u_k[k_s]), torch.ones_like(u_k[k_e]), torch.ones_like(cut[i_h])])
-    return idx, u, sign
+    one = torch.ones((), dtype=torch.int64, device=sectors.device)
+    free = ~sectors & ((one << count) - 1)
+    # the cells wholly below the horizon, and the one it cuts (visible up to the horizon if free)
+    cell = torch.floor(cut * count).long().clamp(0, count)
+    below = free & ((one << cell) - 1)
+    partial = (cell < count) & (cut > cell.to(cut.dtype) / count) & (((free >> cell.clamp(max=count - 1)) & 1) == 1)
+    runs = below | torch.where(partial, one << cell.clamp(max=count - 1), torch.zeros_like(below))
+    starts = runs & ~(runs << 1)
+    ends = runs & ~(runs >> 1)
+    i_s, k_s = torch.nonzero(_bits(starts, count), as_tuple=True)
+    i_e, k_e = torch.nonzero(_bits(ends, count), as_tuple=True)
+    u_s = k_s.to(cut.dtype) / count
+    # a run ends at its last cell's top, or at the horizon in the cell that the horizon cuts
+    u_e = torch.where(partial[i_e] & (k_e == cell[i_e]), cut[i_e], (k_e + 1).to(cut.dtype) / count)
+    return (torch.cat([i_s, i_e]), torch.cat([u_s, u_e]),
+            torch.cat([-torch.ones_like(u_s), torch.ones_like(u_e)]))
 
 
 def transfer_rows(tangent: torch.Tensor, horizon: torch.Tensor, sectors, count: int, weighting: str, n: torch.Tensor,
                   view: torch.Tensor, open_exact: bool = True) -> torch.Tensor:
     """``(P, 9)`` transfer of pixels given as rows: the slice record's ``tangent (P,3)``, ``horizon
     (P,2S)``, ``sectors (P,2S)`` int64 or ``None`` (``count`` sectors), the normal and ``V (P,3)``.
-    ``open_exact``: the open hemisphere's part in closed form, the slices' for the blocked part."""
+    ``open_exact``: the open hemisphere's part in closed form, the slices' for the blocked part; the
+    half slices that nothing blocks then cancel out and are skipped."""
     p, halves = horizon.shape
     dtype = n.dtype
-    psi = torch.arange(halves, device=n.device, dtype=dtype) * (2.0 * math.pi / halves)
-    side = torch.linalg.cross(tangent, view, dim=-1)
-    t = torch.cos(psi)[None, :, None] * tangent[:, None] + torch.sin(psi)[None, :, None] * side[:, None]  # (P,2S,3)
-    a = (n * view).sum(-1, keepdim=True).expand(p, halves)
-    b = (t * n[:, None]).sum(-1)
+    out = torch.zeros(p, COEFFICIENTS, device=n.device, dtype=dtype)
+    if open_exact:
+        bands = torch.tensor([COSINE_BANDS[band_of(i)] for i in range(COEFFICIENTS)], device=n.device, dtype=dtype)
+        out = basis(n) * bands
+        active = horizon < 1.0
+        if sectors is not None:
+            active = active | (sectors != 0)
+        half = torch.nonzero(active.reshape(-1)).squeeze(1)
+    else:
+        half = torch.arange(p * halves, device=n.device)
+    if half.numel() == 0:
+        return out
+    pixel, j = half // halves, half % halves
+    psi = j.to(dtype) * (2.0 * math.pi / halves)
+    v, nn_ = view[pixel], n[pixel]
+    side = torch.linalg.cross(tangent[pixel], v, dim=-1)
+    t = torch.cos(psi)[:, None] * tangent[pixel] + torch.sin(psi)[:, None] * side  # (A,3): each half's t_j
+    a = (nn_ * v).sum(-1)
+    b = (nn_ * t).sum(-1)
     r = torch.sqrt(a * a + b * b).clamp_min(1e-30)
-    idx, u, sign = _ends(horizon, sectors, count)
-    cos_g, sin_g = (a / r).reshape(-1)[idx], (b / r).reshape(-1)[idx]
-    theta = angle_of_measure(u, cos_g, sin_g, weighting)
-    moments = torch.zeros(p * halves, 7, device=n.device, dtype=dtype)
+    cos_g, sin_g = a / r, b / r
+    idx, u, sign = _ends(horizon.reshape(-1)[half], None if sectors is None else sectors.reshape(-1)[half], count)
+    theta_max = 0.5 * math.pi + torch.atan2(sin_g, cos_g)
+    theta = torch.where(u >= 1.0, theta_max[idx], torch.zeros_like(u))
+    inner = torch.nonzero((u > 0.0) & (u < 1.0)).squeeze(1)  # the ends that need the inversion
+    theta[inner] = angle_of_measure(u[inner], cos_g[idx[inner]], sin_g[idx[inner]], weighting)
+    moments = torch.zeros(half.numel(), 7, device=n.device, dtype=dtype)
     moments.index_add_(0, idx, sign[:, None] * _antiderivatives(theta))
-    moments = moments.reshape(p, halves, 7)
     if open_exact:
         # T = T_open - (quadrature of the open half slices - quadrature of their visible part): the
         # closed-form open value (Funk-Hecke) carries the azimuth quadrature's error of the blocked
         # directions only, so an unoccluded pixel is exact at any slice count (still unbiased under
         # rotated slices: the correction averages to zero)
-        theta_max = 0.5 * math.pi + torch.atan2(b, a)
         moments = moments - (_antiderivatives(theta_max) - _antiderivatives(torch.zeros_like(theta_max)))
     g, q = linear_quadratic(n.device, dtype)
-    v = view[:, None].expand(p, halves, 3)
-    l_c, l_s = view @ g.T, torch.einsum("phk,ik->phi", t, g)  # (P,9), (P,2S,9)
-    l_c = l_c[:, None].expand(p, halves, COEFFICIENTS)
-    q_cc = torch.einsum("phj,ijk,phk->phi", v, q, v)
-    q_cs = 2.0 * torch.einsum("phj,ijk,phk->phi", v, q, t)
-    q_ss = torch.einsum("phj,ijk,phk->phi", t, q, t)
-    a, b = a[..., None], b[..., None]
-    m = moments[..., None, :]  # (P,2S,1,7)
+    l_c, l_s = v @ g.T, t @ g.T  # (A,9)
+    qv, qt = torch.einsum("ijk,ak->aij", q, v), torch.einsum("ijk,ak->aij", q, t)  # (A,9,3)
+    q_cc = (qv * v[:, None]).sum(-1)
+    q_cs = 2.0 * (qv * t[:, None]).sum(-1)
+    q_ss = (qt * t[:, None]).sum(-1)
+    a, b = a[:, None], b[:, None]
+    m = moments[:, None, :]  # (A,1,7)
     per_half = (a * l_c * m[..., 0] + (a * l_s + b * l_c) * m[..., 1] + b * l_s * m[..., 2]
                 + a * q_cc * m[..., 3] + (a * q_cs + b * q_cc) * m[..., 4] + (a * q_ss + b * q_cs) * m[..., 5]
                 + b * q_ss * m[..., 6])
-    out = per_half.sum(1) * (2.0 * math.pi / halves)
-    if open_exact:
-        bands = torch.tensor([COSINE_BANDS[band_of(i)] for i in range(COEFFICIENTS)], device=n.device, dtype=dtype)
-        out = out + basis(n) * bands
-    return out
+    return out.index_add(0, pixel, per_half * (2.0 * math.pi / halves))

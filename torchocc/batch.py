@@ -36,7 +36,9 @@ from .io import (
     EXRError,
     atomic_write_bytes,
     read_exr,
+    tonemap,
     write_outputs,
+    write_png,
     write_previews,
     written_layers,
 )
@@ -195,6 +197,9 @@ def _write_outputs(item: FrameItem, gbuffer: GBuffer, outputs: dict, config: Run
             value = outputs[name][0].detach().float().cpu()
             layers[name] = value.half() if config.half_outputs else value
     write_outputs(item.output, layers, gbuffer.intrinsics[0], frame=item.frame)
+    shade = config.pipeline.shading
+    if "radiance" in layers and shade is not None and shade["png"]:
+        write_png(item.output.with_name(item.output.stem + "_lit.png"), tonemap(outputs["radiance"][0], shade["exposure"]))
     if config.previews:
         write_previews(str(item.output.with_suffix("")), gbuffer, {k: outputs[k][:1].float().cpu() for k in layers})
     if config.sheets:

@@ -34,6 +34,7 @@ from .layouts import Layout
 from .options import (
     GTAO_OPTIONS,
     INPUT_OPTIONS,
+    LIGHTS,
     PER_CALL,
     PIPELINE_OPTIONS,
     PRESET_OPTION,
@@ -41,6 +42,7 @@ from .options import (
     RUN_OPTIONS,
     Option,
     check_gtao_options,
+    check_shading_options,
 )
 from .pipeline import PipelineConfig
 
@@ -55,7 +57,7 @@ class ConfigError(InputError):
 # less those the pipeline sets per call), and the config-only ``gtao.preset``.
 _PRESET = PRESET_OPTION
 _GTAO_KEYS: dict[str, Option] = {"preset": _PRESET, **{k: o for k, o in GTAO_OPTIONS.items() if k not in PER_CALL}}
-_TOP_KEYS: dict[str, Option | None] = {"gtao": None, **PIPELINE_OPTIONS, **RUN_OPTIONS, "input": None}
+_TOP_KEYS: dict[str, Option | None] = {"gtao": None, **PIPELINE_OPTIONS, **RUN_OPTIONS, "input": None, "shading": None}
 
 
 def _unknown(source: str, key: str, allowed: list) -> ConfigError:
@@ -126,7 +128,7 @@ def config_from_dict(data: dict | None, source: str = "<dict>") -> RunConfig:
     for key, value in data.items():
         if key not in _TOP_KEYS:
             errors.append(str(_unknown(source, key, list(_TOP_KEYS))))
-        elif key not in ("gtao", "input"):
+        elif key not in ("gtao", "input", "shading"):
             check(_TOP_KEYS[key], value, key)
     input_in = data.get("input")
     if input_in is not None and not isinstance(input_in, dict):
@@ -147,8 +149,19 @@ def config_from_dict(data: dict | None, source: str = "<dict>") -> RunConfig:
             errors.append(str(_unknown(source, f"gtao.{key}", [f"gtao.{k}" for k in _GTAO_KEYS])))
         else:
             check(_GTAO_KEYS[key], value, f"gtao.{key}")
+    shading_in = data.get("shading", None) if "shading" in data else None
+    if "shading" in data:
+        shading_in = {} if shading_in is None else shading_in
+        try:
+            shading_in = check_shading_options(shading_in, f"{source}: ", as_key=True)
+        except InputError as exc:
+            errors.append(str(exc))
+            shading_in = None
     if errors:
         raise ConfigError("\n".join(errors))
+    if shading_in is not None and shading_in["light"] not in LIGHTS and not Path(shading_in["light"]).is_absolute() \
+            and Path(source).is_file():
+        shading_in["light"] = str(Path(source).parent / shading_in["light"])  # relative to the config's folder
     preset = gtao_in.pop("preset", None)
     gtao_opts = {**(PRESETS[preset] if preset else {}), **gtao_in}
     try:
@@ -159,7 +172,7 @@ def config_from_dict(data: dict | None, source: str = "<dict>") -> RunConfig:
     if "outputs" in pipe_kwargs:
         pipe_kwargs["outputs"] = tuple(pipe_kwargs["outputs"])
     try:
-        pipeline = PipelineConfig(gtao=gtao_opts, **pipe_kwargs)
+        pipeline = PipelineConfig(gtao=gtao_opts, shading=shading_in, **pipe_kwargs)
     except InputError as exc:
         raise ConfigError(f"{source}: {exc}") from exc
     run = {k: data.get(k, o.default) for k, o in RUN_OPTIONS.items()}

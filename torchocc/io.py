@@ -12,8 +12,9 @@ channel             type     meaning
 ``roughness``       half     perceptual roughness (optional)
 ==================  =======  =====================================================
 
-Output layers use ``visibility`` (1 channel), ``bent_normal.x/y/z``, ``multibounce.R/G/B`` and
-``specular_occlusion``. Header attributes: ``torchocc.intrinsics`` (3x3 float64),
+Output layers use ``visibility`` (1 channel), ``bent_normal.x/y/z``, ``multibounce.R/G/B``,
+``specular_occlusion``, ``transfer.0`` .. ``transfer.8`` (SH transfer, view space) and
+``radiance.R/G/B`` (the lit frame, linear). Header attributes: ``torchocc.intrinsics`` (3x3 float64),
 ``torchocc.world_from_view`` (4x4 float64, optional), ``torchocc.layout`` (layout version) and
 ``torchocc.frame`` (int, optional).
 
@@ -54,6 +55,7 @@ __all__ = [
     "torchocc_header",
     "write_png",
     "linear_to_srgb",
+    "tonemap",
     "read_layers",
     "normal_preview",
     "depth_preview",
@@ -75,6 +77,8 @@ LAYER_CHANNELS: dict[str, tuple[str, ...]] = {
     "bent_normal": ("bent_normal.x", "bent_normal.y", "bent_normal.z"),
     "multibounce": ("multibounce.R", "multibounce.G", "multibounce.B"),
     "specular_occlusion": ("specular_occlusion",),
+    "transfer": tuple(f"transfer.{i}" for i in range(9)),
+    "radiance": ("radiance.R", "radiance.G", "radiance.B"),
 }
 
 
@@ -413,6 +417,15 @@ def linear_to_srgb(a: np.ndarray) -> np.ndarray:
     return np.where(a <= 0.0031308, 12.92 * a, 1.055 * np.power(a, 1 / 2.4) - 0.055)
 
 
+def tonemap(radiance: torch.Tensor, exposure: float = 1.0, white: float = 4.0):
+    """A display image ``(H,W,3)`` numpy array in [0,1] (sRGB-encoded) of one frame's linear radiance
+    ``(3,H,W)``: times ``exposure``, extended Reinhard ``x (1 + x / white^2) / (1 + x)`` (Reinhard et
+    al. 2002; ``white`` maps to 1), then the sRGB curve."""
+    x = radiance.detach().double().cpu().clamp_min(0.0).permute(1, 2, 0).numpy() * float(exposure)
+    x = x * (1.0 + x / (white * white)) / (1.0 + x)
+    return linear_to_srgb(x.clip(0.0, 1.0))
+
+
 def write_png(path: str | os.PathLike, image, *, srgb: bool = False) -> None:
     """Write a float image in [0,1] (``(H,W)``, ``(H,W,3)`` or a ``(1,C,H,W)``/``(C,H,W)`` tensor) as PNG."""
     a = np.nan_to_num(_as_hwc(image), nan=0.0)
@@ -462,7 +475,12 @@ def write_previews(prefix: str | os.PathLike, gbuffer: GBuffer, outputs: Mapping
             items["albedo"] = _as_hwc(g.albedo)
         for name, value in (outputs or {}).items():
             v = value[i : i + 1]
-            items[name] = normal_preview(v, g.depth) if name == "bent_normal" else _as_hwc(v)
+            if name == "transfer":
+                continue  # nine SH coefficients, no picture (band 0 is the visibility's)
+            if name == "radiance":
+                items[name] = tonemap(v[0])  # already sRGB-encoded
+            else:
+                items[name] = normal_preview(v, g.depth) if name == "bent_normal" else _as_hwc(v)
         for name, img in items.items():
             p = f"{prefix}{tag}_{name}.png"
             write_png(p, img, srgb=name in ("albedo", "multibounce"))

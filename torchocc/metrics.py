@@ -15,7 +15,7 @@ import torch
 
 from ._checks import InputError
 
-__all__ = ["error_metrics", "ssim", "flip"]
+__all__ = ["error_metrics", "ssim", "flip", "hdr_flip"]
 
 
 def error_metrics(estimate: torch.Tensor, reference: torch.Tensor, mask: Optional[torch.Tensor] = None,
@@ -85,4 +85,26 @@ def flip(estimate: torch.Tensor, reference: torch.Tensor, mask: Optional[torch.T
         rgb = [x.float().numpy()[..., None].repeat(3, axis=2) for x in (r, e)]
         error_map, _, _ = flip_evaluator.evaluate(rgb[0], rgb[1], "LDR", applyMagma=False, parameters={"ppd": float(ppd)})
         maps.append(torch.from_numpy(error_map[..., 0].copy()).double())
+    return _masked_mean(torch.stack(maps)[:, None], None if mask is None else mask.cpu())
+
+
+def hdr_flip(estimate: torch.Tensor, reference: torch.Tensor, mask: Optional[torch.Tensor] = None, ppd: float = 67.0) -> float:
+    """Mean HDR-FLIP error (Andersson et al. 2021, NVIDIA's ``flip-evaluator``) of two linear HDR
+    colour images ``(B,3,H,W)`` (linear sRGB primaries), over ``mask (B,1,H,W)``: 0 for identical
+    images. FLIP tone-maps both over a range of exposures that it derives from the reference
+    (ACES), so every estimate of one reference is judged at the same exposures."""
+    try:
+        import flip_evaluator
+    except ImportError as exc:
+        raise ImportError("torchocc.metrics.hdr_flip needs flip-evaluator: install the 'perceptual' extra "
+                          "(pip install 'torchocc[perceptual]')") from exc
+    if estimate.shape != reference.shape or estimate.dim() != 4 or estimate.shape[1] != 3:
+        raise InputError(f"hdr_flip: expected two (B,3,H,W) images of one shape, got {tuple(estimate.shape)} "
+                         f"and {tuple(reference.shape)}")
+    maps = []
+    for e, r in zip(estimate, reference):
+        rgb = [x.detach().float().clamp_min(0.0).permute(1, 2, 0).cpu().numpy().copy() for x in (r, e)]
+        error_map, _, _ = flip_evaluator.evaluate(rgb[0], rgb[1], "HDR", applyMagma=False, parameters={"ppd": float(ppd)})
+        error_map = error_map if error_map.ndim == 2 else error_map[..., 0]
+        maps.append(torch.from_numpy(error_map.copy()).double())
     return _masked_mean(torch.stack(maps)[:, None], None if mask is None else mask.cpu())

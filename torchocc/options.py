@@ -14,9 +14,9 @@ from typing import Any, Optional
 
 from ._errors import InputError
 
-__all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "INPUT_OPTIONS", "check_gtao_options", "defaults",
+__all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "INPUT_OPTIONS", "check_gtao_options", "check_shading_options", "defaults",
            "LAYOUTS", "DEPTH_KINDS", "NORMAL_FRAMES", "NORMAL_ENCODINGS", "VIEW_FRAMES", "FOV_AXES",
-           "DEPTH_SAMPLING", "BACKENDS", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "TRANSFER", "OUTPUTS", "MAX_SECTORS",
+           "DEPTH_SAMPLING", "BACKENDS", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "TRANSFER", "OUTPUTS", "LIGHTS", "SHADING_DIFFUSE", "SHADING_SPECULAR", "SHADING_OPTIONS", "MAX_SECTORS",
            "THICKNESS_PER_RADIUS", "CHUNK_SAMPLES", "SCENE_FRAMES", "SCENE_SIZE", "PRESETS", "PRESET_OPTION"]
 
 DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv")
@@ -29,7 +29,10 @@ BACKENDS = ("auto", "kernel", "torch")
 DOWNSAMPLE_MODES = ("nearest", "mean_inv", "min", "max")
 METHODS = ("cone_lobe", "cone_lobe_3d", "bitmask", "cone_cone", "cone_cone_exact", "lagarde", "ao")  # GTSO's methods (torchocc.gtso)
 APERTURES = ("filament", "uludag")  # the reflection cone's aperture models (torchocc.gtso)
-OUTPUTS = ("visibility", "bent_normal", "multibounce", "specular_occlusion")
+OUTPUTS = ("visibility", "bent_normal", "multibounce", "specular_occlusion", "transfer", "radiance")
+LIGHTS = ("white", "sky", "sky_sun", "studio")  # the procedural environment lights (torchocc.shading)
+SHADING_DIFFUSE = ("none", "ao", "multibounce", "bent_normal", "sh_transfer")  # torchocc.shading's diffuse modes
+SHADING_SPECULAR = ("none", "gtso")
 # G-buffer layouts and conventions (torchocc.layouts, docs/gbuffers.md)
 LAYOUTS = ("torchocc", "vray", "blender", "opengl", "nerf")
 DEPTH_KINDS = ("z", "ray_distance", "position", "ndc")
@@ -259,7 +262,7 @@ PRESETS: dict[str, dict] = {
 PRESET_OPTION = Option("preset", "choice", None, choices=tuple(PRESETS), doc="named slices x steps, applied first.")
 
 # set by OcclusionPipeline per call, not by a config
-PER_CALL = ("bent_normals", "return_slices", "clamp")
+PER_CALL = ("bent_normals", "return_slices", "clamp", "transfer")
 
 # The pipeline's stages (PipelineConfig and the top level of a config; ``gtao`` is the dict above).
 PIPELINE_OPTIONS: dict[str, Option] = _table(
@@ -291,8 +294,28 @@ PIPELINE_OPTIONS: dict[str, Option] = _table(
     Option("gtso_lobe_samples", "int", 32, low=1, high=4096, doc=(
         "GGX lobe samples per pixel of ``gtso_method: bitmask`` (one Sobol set for every pixel).")),
     Option("outputs", "subset", ("visibility", "multibounce"), choices=OUTPUTS, doc=(
-        "what to return / write (``specular_occlusion`` needs roughness, ``multibounce`` albedo).")),
+        "what to return / write (``specular_occlusion`` needs roughness, ``multibounce`` albedo; ``transfer`` the "
+        "nine SH transfer coefficients in view space; ``radiance`` the lit frame, which needs a ``shading`` block "
+        "and is added by it).")),
     Option("temporal_required", "bool", False, doc="raise instead of skipping temporal when a G-buffer has no pose."),
+)
+
+# The lit frame (PipelineConfig.shading, the ``shading:`` block of a config; torchocc.shading).
+SHADING_OPTIONS: dict[str, Option] = _table(
+    Option("light", "str", "sky", doc=(
+        f"the environment: a procedural light ({', '.join(LIGHTS)}) or the path of a lat-long EXR (R, G, B; "
+        "docs/shading.md; in a config, relative to the config's folder).")),
+    Option("diffuse", "choice", "sh_transfer", choices=SHADING_DIFFUSE, doc=(
+        "how the occlusion darkens the diffuse light: ``none``, ``ao`` (times the visibility), ``multibounce`` "
+        "(times the multi-bounce fit), ``bent_normal`` (the irradiance along the bent normal times the visibility) "
+        "or ``sh_transfer`` (the SH transfer vector: directional, docs/shading.md).")),
+    Option("specular", "choice", "gtso", choices=SHADING_SPECULAR, doc=(
+        "``gtso``: the specular light times the pipeline's specular occlusion (``gtso_method``); ``none``: unoccluded.")),
+    Option("exposure", "float", 1.0, low=0.0, low_open=True, high=1e6, doc=(
+        "scale of the radiance in the tone-mapped PNG (the EXR keeps the linear radiance).")),
+    Option("metalness", "float", 0.0, low=0.0, high=1.0, doc="the metalness of every surface (0: dielectrics, F0 = 0.04)."),
+    Option("roughness", "float", 0.5, low=0.0, high=1.0, doc="the perceptual roughness where the G-buffer has none."),
+    Option("png", "bool", True, doc="``torchocc run``: also write the tone-mapped sRGB frame as ``<frame>_lit.png``."),
 )
 
 # ``torchocc run`` only (written files).
@@ -350,6 +373,23 @@ def defaults(table: dict) -> dict:
     return {name: o.default for name, o in table.items()}
 
 
+def check_shading_options(options: dict, where: str = "", prefix: str = "shading.", as_key: bool = False) -> dict:
+    """Validate a ``shading`` block (unknown keys and values, naming ``{where}{prefix}{key}``, as
+    ``key '...'`` with ``as_key``, a config's form) and return it with every key at its value or
+    default."""
+    if not isinstance(options, dict):
+        raise InputError(f"{where}{prefix.rstrip('.')} = {options!r}: expected a mapping of shading options")
+    for key, value in options.items():
+        if key not in SHADING_OPTIONS:
+            import difflib
+
+            hint = difflib.get_close_matches(key, list(SHADING_OPTIONS), n=1)
+            raise InputError(f"{where}unknown key '{prefix}{key}'" + (f" (did you mean '{prefix}{hint[0]}'?)" if hint else "")
+                             + f"; the shading keys are {', '.join(SHADING_OPTIONS)}")
+        SHADING_OPTIONS[key].check(value, f"key '{prefix}{key}'" if as_key else prefix + key, where)
+    return {name: options.get(name, o.default) for name, o in SHADING_OPTIONS.items()}
+
+
 def check_gtao_options(options: dict, where: str = "", prefix: str = "") -> None:
     """Validate estimator options (every value, then the rules between them); raise
     :class:`~torchocc.InputError` naming the first bad key as ``{where}{prefix}{key}``."""
@@ -387,6 +427,9 @@ def markdown() -> str:
                  "A config's `gtao:` block also takes `preset:` (the named slices x steps of `torchocc.gtao.PRESETS`), "
                  "applied before the other keys."),
                 ("Pipeline: `PipelineConfig(...)`, the top level of a config", PIPELINE_OPTIONS, ""),
+                ("The lit frame: `PipelineConfig(shading={...})`, the `shading:` block of a config", SHADING_OPTIONS,
+                 "Present (even empty: `shading: {}`), it adds the `radiance` output: the G-buffer's lit frame under the "
+                 "light (torchocc.shading.DeferredShading, docs/shading.md); the G-buffer needs albedo and a camera pose."),
                 ("`torchocc run` only", RUN_OPTIONS, ""),
                 ("Input G-buffers: `read_gbuffer(path, layout=...)`, the `input:` block of a config", INPUT_OPTIONS,
                  "`None` leaves a convention to the layout; docs/gbuffers.md gives each layout's."))

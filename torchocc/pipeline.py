@@ -1,6 +1,6 @@
 """The occlusion pipeline: the paper's production path as composable stages.
 
-``[downsample] -> gtao -> [spatial 4x4 filter] -> [temporal] -> [upsample] -> [multibounce] -> [gtso]``
+``[downsample] -> gtao -> [spatial 4x4 filter] -> [temporal] -> [upsample] -> [multibounce] -> [gtso] -> [shading]``
 
 Multi-bounce runs last, at full resolution with the full-resolution albedo: the cubic is
 nonlinear, so applying it to single-slice noise before the filters average it would bias the
@@ -10,8 +10,10 @@ visibility is clamped to [0,1] at the end.
 Only the stages the config asks for and the scene supports are built and run:
 no albedo -> no multi-bounce; no roughness -> no specular occlusion; no poses -> no temporal (an
 error when the config requires it); bent normals are computed only when they are an output or
-the GTSO stage consumes them.
-``pipe.stages`` names the stages of the last call.
+the GTSO stage consumes them; the SH transfer only when it is an output or the shading reads it.
+With a ``shading`` block the last stage lights the G-buffer (:class:`torchocc.shading.DeferredShading`)
+with the pipeline's own outputs: the ``radiance`` output. ``pipe.stages`` names the stages of the
+last call.
 """
 
 from __future__ import annotations
@@ -29,7 +31,15 @@ from .gbuffer import GBuffer
 from .gtao import _filter_shift, gtao
 from .gtso import GTSO
 from .multibounce import MultiBounce
-from .options import GTAO_OPTIONS, PER_CALL, PIPELINE_OPTIONS, PRESETS, check_gtao_options, defaults
+from .options import (
+    GTAO_OPTIONS,
+    PER_CALL,
+    PIPELINE_OPTIONS,
+    PRESETS,
+    check_gtao_options,
+    check_shading_options,
+    defaults,
+)
 from .resample import (
     depth_aware_upsample,
     downsample_back_depth,
@@ -72,6 +82,7 @@ class PipelineConfig:
     gtso_lobe_samples: int = _P["gtso_lobe_samples"]
     outputs: tuple = _P["outputs"]
     temporal_required: bool = _P["temporal_required"]
+    shading: Optional[dict] = None  # the lit frame's options (torchocc.options.SHADING_OPTIONS); None: no lit frame
 
     def __post_init__(self) -> None:
         self.validate()
@@ -87,6 +98,13 @@ class PipelineConfig:
         check_gtao_options(self.gtao, where="PipelineConfig.", prefix="gtao.")
         for name, option in PIPELINE_OPTIONS.items():
             option.check(getattr(self, name), name, "PipelineConfig.")
+        if self.shading is not None:
+            self.shading = check_shading_options(self.shading, "PipelineConfig: ")
+            if "radiance" not in self.outputs:
+                self.outputs = tuple(self.outputs) + ("radiance",)
+        elif "radiance" in self.outputs:
+            raise InputError("PipelineConfig.outputs: 'radiance' (the lit frame) needs a shading block "
+                             "(PipelineConfig(shading={...}), `shading:` in a config)")
 
     @classmethod
     def paper(cls, **overrides) -> "PipelineConfig":
@@ -128,9 +146,21 @@ class OcclusionPipeline(nn.Module):
                                             self.config.temporal_cut_translation, self.config.temporal_cut_rotation_deg) \
             if self.config.temporal else None
         self.multibounce_stage = MultiBounce() if self.config.multibounce else None
+        shade = self.config.shading
         self.gtso_stage = GTSO(self.config.gtso_method, self.config.gtso_cone_aperture, self.config.gtso_normalize,
                                lobe_samples=self.config.gtso_lobe_samples) \
-            if "specular_occlusion" in self.config.outputs else None
+            if "specular_occlusion" in self.config.outputs or (shade is not None and shade["specular"] == "gtso") else None
+        self.shading_stage, self.light, self._lights = None, None, {}
+        if shade is not None:
+            from .shading import DeferredShading, EnvironmentLight
+
+            self.shading_stage = DeferredShading(shade["diffuse"], "none", metalness=shade["metalness"],
+                                                 roughness=shade["roughness"])
+            try:
+                self.light = EnvironmentLight.procedural(shade["light"]) if shade["light"] in EnvironmentLight.names() \
+                    else EnvironmentLight.from_exr(shade["light"])
+            except OSError as exc:  # a missing or unreadable file: say which key named it
+                raise InputError(f"shading.light = {shade['light']!r}: {exc}") from exc
         self.stages: list[str] = []
         self._frame = 0
 
@@ -166,6 +196,11 @@ class OcclusionPipeline(nn.Module):
             stages.append("multibounce")
         if self.gtso_stage is not None and gbuffer.has_roughness:
             stages.append("gtso")
+        if self.shading_stage is not None:
+            missing = [name for name, ok in (("albedo", gbuffer.has_albedo), ("world_from_view", gbuffer.has_pose)) if not ok]
+            if missing:
+                raise InputError(f"OcclusionPipeline: the shading stage (the lit frame) needs GBuffer.{' and GBuffer.'.join(missing)}")
+            stages.append("shading")
         return stages
 
     @property
@@ -190,7 +225,9 @@ class OcclusionPipeline(nn.Module):
         self._frame = (frame if isinstance(frame, int) else int(torch.as_tensor(frame).max())) + 1
         # GTSO from the slices reads no bent normal; the cone methods do
         from_slices = "gtso" in stages and cfg.gtso_method == "bitmask"
-        want_bent = "bent_normal" in cfg.outputs or ("gtso" in stages and not from_slices)
+        mode = cfg.shading["diffuse"] if cfg.shading is not None else None
+        want_bent = "bent_normal" in cfg.outputs or ("gtso" in stages and not from_slices) or mode == "bent_normal"
+        want_transfer = "transfer" in cfg.outputs or mode == "sh_transfer"
         depth, normal, k = gbuffer.depth, gbuffer.normal, gbuffer.intrinsics
         # the bitmask model takes the second depth layer where the G-buffer has one
         back = gbuffer.back_depth if cfg.gtao.get("occlusion", GTAO_OPTIONS["occlusion"].default) == "bitmask" else None
@@ -202,8 +239,11 @@ class OcclusionPipeline(nn.Module):
         options = {**cfg.gtao, "spatial_filter": False}
         with validation(False):  # checked above, at full resolution
             result = gtao(depth, normal, k, frame=frame, bent_normals=want_bent, clamp=False, back_depth=back,
-                          return_slices=from_slices, **options)
+                          return_slices=from_slices, transfer="sh2" if want_transfer else "none", **options)
         channels = [result.visibility] + ([result.bent_normal] if want_bent else [])
+        if want_transfer:
+            channels.append(result.transfer)
+        at = 1 + 3 * want_bent  # where the transfer's nine channels start
         if from_slices:
             # the lobe over the slices, where they are (at the estimator's resolution, with the
             # roughness averaged over each block), then filtered and upsampled like the AO
@@ -218,7 +258,11 @@ class OcclusionPipeline(nn.Module):
                                  normal_power=cfg.spatial_normal_power, shift=shift)
         if "temporal" in stages:
             pose = gbuffer.world_from_view
+            if want_transfer:  # accumulated in world space: the view-space coefficients turn with the camera
+                values = _turn_transfer(values, at, pose[:, :3, :3])
             values = self.temporal(values, depth, k, pose, reset=reset)
+            if want_transfer:
+                values = _turn_transfer(values, at, pose[:, :3, :3].transpose(1, 2))
         if "upsample" in stages:
             values = depth_aware_upsample(values, depth, gbuffer.depth, cfg.resolution, depth_sigma=cfg.upsample_depth_sigma)
         visibility = values[:, :1].clamp(0.0, 1.0)
@@ -231,6 +275,11 @@ class OcclusionPipeline(nn.Module):
             bent = torch.where(bent.norm(dim=1, keepdim=True) > 0.5, bent, gbuffer.normal)
             if "bent_normal" in cfg.outputs:
                 out["bent_normal"] = bent
+        transfer = None
+        if want_transfer:
+            transfer = torch.where(valid_depth(gbuffer.depth), values[:, at:at + 9], torch.zeros_like(values[:, at:at + 9]))
+            if "transfer" in cfg.outputs:
+                out["transfer"] = transfer
         if "multibounce" in stages:
             out["multibounce"] = self.multibounce_stage(visibility, gbuffer.albedo)
         if "gtso" in stages:
@@ -240,4 +289,25 @@ class OcclusionPipeline(nn.Module):
             else:
                 out["specular_occlusion"] = self.gtso_stage(visibility, bent, gbuffer.normal, gbuffer.roughness,
                                                             gbuffer.depth, gbuffer.intrinsics)
+        if "shading" in stages:
+            from .gtao import GTAOResult
+
+            occ = GTAOResult(visibility, bent if want_bent else None, None, transfer)
+            so = out.get("specular_occlusion") if cfg.shading["specular"] == "gtso" else None
+            key = (gbuffer.depth.device, visibility.dtype)
+            if key not in self._lights:  # each converted light keeps its SH and prefiltered maps
+                self._lights[key] = self.light.to(device=key[0], dtype=key[1])
+            light = self._lights[key]
+            lit = self.shading_stage(gbuffer, light, occ, specular_occlusion=so)
+            out["radiance"] = lit.radiance
+        if "specular_occlusion" not in cfg.outputs:
+            out.pop("specular_occlusion", None)
         return out
+
+
+def _turn_transfer(values: torch.Tensor, at: int, rotation: torch.Tensor) -> torch.Tensor:
+    """The nine SH channels from ``at`` rotated by ``rotation (B,3,3)`` (torchocc.sh.rotate)."""
+    from .sh import rotate
+
+    turned = rotate(values[:, at:at + 9], rotation.to(values.dtype))
+    return torch.cat([values[:, :at], turned, values[:, at + 9:]], dim=1)

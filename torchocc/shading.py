@@ -34,14 +34,14 @@ from . import sh as _sh
 from ._checks import InputError, check_tensor
 from .camera import valid_depth, view_vectors
 from .ggx import alpha_from_roughness
+from .options import LIGHTS, METHODS, SHADING_DIFFUSE
 
 __all__ = ["EnvironmentLight", "DeferredShading", "ShadingResult", "PROCEDURAL_LIGHTS", "DIFFUSE_MODES",
            "SPECULAR_MODES", "latlong_directions", "directions_to_latlong"]
 
-PROCEDURAL_LIGHTS = ("white", "sky", "sky_sun", "studio")
-DIFFUSE_MODES = ("none", "ao", "multibounce", "bent_normal", "sh_transfer")
-_GTSO_METHODS = ("cone_lobe", "cone_lobe_3d", "bitmask", "cone_cone", "cone_cone_exact", "lagarde", "ao")
-SPECULAR_MODES = ("none",) + _GTSO_METHODS
+PROCEDURAL_LIGHTS = LIGHTS
+DIFFUSE_MODES = SHADING_DIFFUSE
+SPECULAR_MODES = ("none",) + METHODS  # or a GTSO method
 DIELECTRIC_F0 = 0.04  # the common default reflectance of non-metals (Karis 2013; Lagarde and de Rousiers 2014)
 
 
@@ -108,13 +108,13 @@ def _lobe(d: torch.Tensor, axis, power: float) -> torch.Tensor:
 
 
 def _sky(d: torch.Tensor) -> torch.Tensor:
-    # brighter toward the zenith: horizon 1.0 (warm white) to zenith 2.0 (blue), a dark ground below
+    # the CIE standard overcast sky (Moon and Spencer 1942): L = L_z (1 + 2 cos theta) / 3, three
+    # times brighter at the zenith than at the horizon; L_z = 3 (a slightly blue tint), a dark
+    # ground (0.2) below the horizon
     y = d[..., 1:2]
-    zenith = torch.tensor([1.2, 1.6, 2.4], dtype=d.dtype, device=d.device)
-    horizon = torch.tensor([1.0, 1.0, 0.95], dtype=d.dtype, device=d.device)
-    ground = torch.tensor([0.3, 0.27, 0.24], dtype=d.dtype, device=d.device)
-    up = y.clamp_min(0.0)
-    sky = horizon + (zenith - horizon) * torch.sqrt(up)
+    zenith = torch.tensor([2.8, 3.0, 3.3], dtype=d.dtype, device=d.device)
+    ground = torch.tensor([0.2, 0.19, 0.18], dtype=d.dtype, device=d.device)
+    sky = zenith * (1.0 + 2.0 * y.clamp_min(0.0)) / 3.0
     return torch.where(y >= 0, sky, ground.expand_as(sky))
 
 
@@ -126,7 +126,7 @@ def _procedural(name: str, height: int, width: int, dtype) -> torch.Tensor:
         out = _sky(d)
     elif name == "sky_sun":
         # the sky plus a soft sun: a cosine lobe of power 8 at 35 degrees elevation, 12 times the
-        # horizon's radiance at its centre
+        # sky's horizon radiance at its centre
         sun = (math.cos(math.radians(35.0)) * math.sin(math.radians(40.0)), math.sin(math.radians(35.0)),
                -math.cos(math.radians(35.0)) * math.cos(math.radians(40.0)))
         out = _sky(d) + 12.0 * _lobe(d, sun, 8.0)[..., None] * torch.tensor([1.0, 0.92, 0.8], dtype=torch.float64)
@@ -175,7 +175,7 @@ class EnvironmentLight:
     @classmethod
     def procedural(cls, name: str, height: int = 128, width: int = 256, dtype=torch.float32, **kwargs) -> "EnvironmentLight":
         """One of :data:`PROCEDURAL_LIGHTS`: ``"white"`` (uniform radiance 1), ``"sky"`` (brighter
-        toward the zenith, a dark ground), ``"sky_sun"`` (the sky and a soft sun), ``"studio"`` (a key
+        toward the zenith: the CIE overcast sky over a dark ground), ``"sky_sun"`` (the sky and a soft sun), ``"studio"`` (a key
         and a fill light over a faint ambient)."""
         return cls(_procedural(name, height, width, dtype), name=name, **kwargs)
 
@@ -194,7 +194,15 @@ class EnvironmentLight:
                 return cls(torch.from_numpy(rgb), name=Path(path).stem, **kwargs)
         raise InputError(f"{path}: an environment light needs R, G, B channels; the file has {', '.join(sorted(channels))}")
 
+    @staticmethod
+    def names() -> tuple:
+        """The procedural lights' names."""
+        return PROCEDURAL_LIGHTS
+
     def to(self, device=None, dtype=None) -> "EnvironmentLight":
+        """This light on ``device`` in ``dtype`` (itself, with its caches, where nothing changes)."""
+        if (device is None or self.radiance.device == torch.device(device)) and (dtype is None or self.radiance.dtype == dtype):
+            return self
         return EnvironmentLight(self.radiance.to(device=device, dtype=dtype), name=self.name, levels=self.levels,
                                 prefilter_size=self.prefilter_size, samples=self.samples)
 

@@ -1,7 +1,7 @@
 """Comparison sheets for people to look at: one labelled PNG per scene.
 
 Panels: normals, albedo, GTAO visibility, multi-bounce (albedo x multi-bounce visibility, sRGB),
-GTSO specular occlusion, then, where the scene's mesh is known and the ``reference`` extra is
+GTSO specular occlusion, the lit frame (where the config has a ``shading`` block), then, where the scene's mesh is known and the ``reference`` extra is
 installed, the Embree ground-truth AO at the same radius and the error map ``|GTAO - ground
 truth|`` with its colour bar. Each panel has a title; the GTAO panel carries its MAE and FLIP
 against the ground truth (over the comparison mask); the sheet's title names the scene and the
@@ -28,7 +28,7 @@ def _rgb(img: np.ndarray) -> np.ndarray:
     return np.repeat(img[..., None], 3, axis=2) if img.ndim == 2 else img
 
 
-PANELS = ("normals", "albedo", "gtao", "bent_normal", "multibounce", "gtso", "ground_truth", "error")
+PANELS = ("normals", "albedo", "gtao", "bent_normal", "multibounce", "gtso", "lit", "ground_truth", "error")
 
 
 def _row(scene: str, g, geometry, layers: dict, *, radius: float, spp: int, ground_truth: bool, panels=PANELS,
@@ -50,6 +50,11 @@ def _row(scene: str, g, geometry, layers: dict, *, radius: float, spp: int, grou
         shown.append(("multi-bounce x albedo", io.linear_to_srgb(io._as_hwc(layers["multibounce"] * g.albedo))))
     if "gtso" in panels and "specular_occlusion" in layers:
         shown.append(("GTSO specular occlusion", _rgb(io.visibility_preview(layers["specular_occlusion"]))))
+    if "lit" in panels and "radiance" in layers:
+        lit = layers["radiance"][0]
+        surface = (g.depth[0, 0] > 0) & (g.depth[0, 0].isfinite())
+        mean = float(lit[:, surface].mean()) if bool(surface.any()) else 1.0
+        shown.append(("lit frame (exposure: surface mean 0.6)", io.tonemap(lit, 0.6 / max(mean, 1e-6))))
     error = None
     scores = ""
     if ground_truth and vis is not None and ("ground_truth" in panels or "error" in panels):
@@ -81,7 +86,7 @@ def comparison_sheet(scene: str, exr_path, width: int, height: int, *, radius: f
 
     exr_path = Path(exr_path)
     g, geometry = scenes.render(scene, width, height)
-    layers = io.read_layers(exr_path, ("visibility", "multibounce", "specular_occlusion"), missing_ok=True)
+    layers = io.read_layers(exr_path, ("visibility", "multibounce", "specular_occlusion", "radiance"), missing_ok=True)
     row = _row(scene, g, geometry, layers, radius=radius, spp=spp, ground_truth=ground_truth)
     out = exr_path.with_name(exr_path.stem + "_sheet.png")
     title = f"{scene}, {width}x{height}, AO radius {radius:g}" + (f"  |  {config}" if config else "")

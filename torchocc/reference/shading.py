@@ -69,10 +69,11 @@ def _radiance_map(light) -> np.ndarray:
     return image
 
 
-def _paths(tracer, origin, direction, face_albedo, bounces, tfar, rng, env) -> np.ndarray:
-    """Radiance arriving along each ray: the environment where it escapes, after diffuse bounces
-    over the faces' albedos (``bounces`` of them; 0: a ray that hits brings nothing)."""
-    result = np.zeros((len(origin), 3))
+def _paths(tracer, origin, direction, face_albedo, bounces, tfar, rng, envs) -> np.ndarray:
+    """``(L, N, 3)``: radiance arriving along each ray under each of the ``L`` maps: the environment
+    where it escapes, after diffuse bounces over the faces' albedos (``bounces`` of them; 0: a ray
+    that hits brings nothing). The paths are the same for every map."""
+    result = np.zeros((len(envs), len(origin), 3))
     throughput = np.ones((len(origin), 3))
     alive = np.arange(len(origin))
     o, d = origin, direction
@@ -80,7 +81,8 @@ def _paths(tracer, origin, direction, face_albedo, bounces, tfar, rng, env) -> n
     while len(alive):
         t, face, ng = tracer.intersect(o, d, np.full(len(o), tfar))
         escaped = face < 0
-        result[alive[escaped]] += throughput[escaped] * latlong_radiance(env, d[escaped])
+        for i, env in enumerate(envs):
+            result[i, alive[escaped]] += throughput[escaped] * latlong_radiance(env, d[escaped])
         if depth >= bounces:
             break
         keep = ~escaped
@@ -101,7 +103,8 @@ def _paths(tracer, origin, direction, face_albedo, bounces, tfar, rng, env) -> n
 def raytraced_shading(geometry, gbuffer, light, *, radius: float = math.inf, bounces: int = 0, spp: int = 256,
                       seed: int = 0, roughness: Optional[float] = None, metalness: float = 0.0,
                       chunk_rays: int = 1 << 20, progress: Optional[bool] = None) -> dict:
-    """The lit frame of ``gbuffer``'s camera over the real scene under ``light`` (module docstring).
+    """The lit frame of ``gbuffer``'s camera over the real scene under ``light`` (module docstring);
+    ``light`` may be a list of lights, traced with the same rays (one result per light).
 
     Args:
         geometry: the scene the G-buffer was rendered from (its faces' albedo and roughness).
@@ -125,7 +128,8 @@ def raytraced_shading(geometry, gbuffer, light, *, radius: float = math.inf, bou
         raise InputError(f"raytraced_shading: bounces = {bounces!r}: expected an integer >= 0")
     if not 0.0 <= metalness <= 1.0:
         raise InputError(f"raytraced_shading: metalness = {metalness!r}: expected a value in [0, 1]")
-    env = _radiance_map(light)
+    several = isinstance(light, (list, tuple))
+    envs = [_radiance_map(x) for x in (light if several else [light])]
     tracer, (b, h, w), idx, positions, normals, faces = _surface_points(geometry, gbuffer, radius)
     pose = gbuffer.world_from_view.double().cpu().numpy()
     cams = np.repeat(pose[:, :3, 3], h * w, axis=0)[idx]
@@ -136,8 +140,8 @@ def raytraced_shading(geometry, gbuffer, light, *, radius: float = math.inf, bou
     rough = np.full(len(idx), float(roughness)) if roughness is not None else \
         np.asarray(tracer.geometry.face_roughness, dtype=np.float64)[faces]
     f0 = 0.04 * (1.0 - metalness) + albedo * metalness
-    diffuse = np.zeros((b * h * w, 3))
-    specular = np.zeros((b * h * w, 3))
+    diffuse = np.zeros((len(envs), b * h * w, 3))
+    specular = np.zeros((len(envs), b * h * w, 3))
     tfar = min(radius, _FAR)
     rng = np.random.default_rng(seed + 11)
     per_chunk = max(1, chunk_rays // spp)
@@ -150,8 +154,8 @@ def raytraced_shading(geometry, gbuffer, light, *, radius: float = math.inf, bou
         origin = _offset(tracer, p, n)
         u1, u2 = sobol_uniforms(m, spp, seed + start, dims=2)
         d = _cosine_world(n, u1.reshape(-1).numpy(), u2.reshape(-1).numpy())
-        incoming = _paths(tracer, origin, d, face_albedo, bounces, tfar, rng, env).reshape(m, spp, 3).mean(axis=1)
-        diffuse[idx[start:stop]] = albedo[start:stop] * (1.0 - metalness) * incoming
+        incoming = _paths(tracer, origin, d, face_albedo, bounces, tfar, rng, envs).reshape(len(envs), m, spp, 3).mean(axis=2)
+        diffuse[:, idx[start:stop]] = albedo[start:stop] * (1.0 - metalness) * incoming
         # the specular lobe, in each pixel's frame about its geometric normal
         nt = torch.from_numpy(normals[start:stop])
         t1, t2 = (x.numpy() for x in orthonormal_basis(nt))
@@ -168,8 +172,9 @@ def raytraced_shading(geometry, gbuffer, light, *, radius: float = math.inf, bou
         l_world = (l_local[..., 0:1] * t1[:, None] + l_local[..., 1:2] * t2[:, None]
                    + l_local[..., 2:3] * normals[start:stop, None]).reshape(-1, 3)
         blocked = tracer.occluded(origin, l_world, np.full(len(l_world), tfar))
-        seen = np.where(blocked[:, None], 0.0, latlong_radiance(env, l_world)).reshape(m, spp, 3)
-        specular[idx[start:stop]] = (weight[..., None] * schlick * seen).mean(axis=1)
+        for i, env in enumerate(envs):
+            seen = np.where(blocked[:, None], 0.0, latlong_radiance(env, l_world)).reshape(m, spp, 3)
+            specular[i, idx[start:stop]] = (weight[..., None] * schlick * seen).mean(axis=1)
         if bar is not None:
             bar.update(m)
     if bar is not None:
@@ -180,13 +185,16 @@ def raytraced_shading(geometry, gbuffer, light, *, radius: float = math.inf, bou
     rays = pixel_rays(gbuffer.intrinsics.double().cpu(), h, w)
     dirs = torch.einsum("bij,bjhw->bhwi", torch.from_numpy(pose[:, :3, :3]), rays).numpy().reshape(-1, 3)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    radiance = latlong_radiance(env, dirs)
-    radiance[idx] = diffuse[idx] + specular[idx]
 
     def image(a):
         return torch.from_numpy(a.reshape(b, h, w, 3)).permute(0, 3, 1, 2).float().to(gbuffer.device)
 
-    return {"radiance": image(radiance), "diffuse": image(diffuse), "specular": image(specular)}
+    out = []
+    for i, env in enumerate(envs):
+        radiance = latlong_radiance(env, dirs)
+        radiance[idx] = diffuse[i, idx] + specular[i, idx]
+        out.append({"radiance": image(radiance), "diffuse": image(diffuse[i]), "specular": image(specular[i])})
+    return out if several else out[0]
 
 
 @torch.no_grad()
