@@ -292,7 +292,7 @@ def main(argv=None) -> None:
 
         result = json.loads(open(a.from_json).read())
         result["targets"] = _targets(result)
-        write_report(a.out, "shading_report", result, _markdown(result))
+        write_report(a.out, "shading_report", result, _markdown(result), indent=None)
         return
     w, h = (int(x) for x in a.size.split("x"))
     names = a.scenes or scenes.names()
@@ -307,7 +307,7 @@ def main(argv=None) -> None:
     if not (a.no_cost or a.quick):
         result["cost"] = _cost()
     result["targets"] = _targets(result)
-    write_report(a.out, "shading_report", result, _markdown(result))
+    write_report(a.out, "shading_report", result, _markdown(result), indent=None)
     if a.figure and not a.quick:
         _figure(a.figure, ["table", "shelves"], "sky_sun", 256, 192, 256, a.preset)
 
