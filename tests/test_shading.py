@@ -90,11 +90,11 @@ def test_measure_inversion_round_trips():
     u = torch.rand(200000, dtype=DT)
     u[:500] *= 1e-4
     u[500:1000] = 1.0 - u[500:1000] * 1e-4
-    # float64: measured 1.1e-9 worst; float32, where the scan runs: 3.0e-6
+    # float64: measured 9.2e-10 worst; float32, where the scan runs: 3.2e-6
     theta = angle_of_measure(u, torch.cos(g), torch.sin(g), "cosine")
-    assert float((_measure(theta, g) - u).abs().max()) < 1.7e-9
+    assert float((_measure(theta, g) - u).abs().max()) < 1.4e-9
     theta = angle_of_measure(u.float(), torch.cos(g).float(), torch.sin(g).float(), "cosine").double()
-    assert float((_measure(theta, g) - u).abs().max()) < 4.5e-6
+    assert float((_measure(theta, g) - u).abs().max()) < 4.8e-6
     # uniform weighting: u = (1 - cos theta) / (1 + sin gamma), in closed form
     theta = angle_of_measure(u, torch.cos(g), torch.sin(g), "uniform")
     assert float(((1.0 - torch.cos(theta)) / (1.0 + torch.sin(g)) - u).abs().max()) < 1e-9

@@ -23,7 +23,10 @@ from .sh import COEFFICIENTS, COSINE_BANDS, band_of, basis, linear_quadratic
 
 __all__ = ["angle_of_measure", "transfer_rows"]
 
-_NEWTON = 12  # iterations; the bracket halves at least every other one (a frame of the table scene needs 10-12)
+_NEWTON = 8  # iterations from the first guess below: float32's precision (measured 3.5e-6 worst in u, as with 12)
+# a horizon within this of the tangent plane is open: the float32 rounding of a half slice that
+# nothing blocks (40% of the inversions of a frame were such, each worth under 1e-6 of a half slice)
+_OPEN = 1.0 - 1e-6
 
 
 def _antiderivatives(theta: torch.Tensor) -> torch.Tensor:
@@ -67,7 +70,21 @@ def angle_of_measure(u: torch.Tensor, cos_g: torch.Tensor, sin_g: torch.Tensor, 
         edge = 0.5 * cos_g * s_max * s_max + 0.5 * sin_g * _theta_minus_sin_cos(theta_max)
         target = u * edge
         lo, hi = torch.zeros_like(u), theta_max.clone()
-        theta = torch.asin(torch.sqrt(u.clamp(0.0, 1.0))) * (theta_max / (0.5 * math.pi))  # exact for gamma = 0
+        # first guess: the better of the gamma = 0 solution, scaled, and either end's quadratic: covered ~ cos(gamma) theta^2 / 2 near V, and
+        # edge - covered ~ cos(gamma) (theta_max - theta)^2 / 2 near the tangent plane (the slope
+        # vanishes at both ends, where a plain Newton start converges slowly)
+        k = 2.0 * edge / cos_g.clamp_min(1e-6)
+        near_v = torch.sqrt(k * u.clamp(0.0, 1.0))
+        near_plane = theta_max - torch.sqrt(k * (1.0 - u).clamp(0.0, 1.0))
+        ends = torch.where(u < 0.5, near_v, near_plane).clamp(torch.zeros_like(theta_max), theta_max)
+        scaled = torch.asin(torch.sqrt(u.clamp(0.0, 1.0))) * (theta_max / (0.5 * math.pi))  # exact for gamma = 0
+
+        def residual(x):
+            sx = torch.sin(x)
+            return (0.5 * cos_g * sx * sx + 0.5 * sin_g * _theta_minus_sin_cos(x) - target).abs()
+
+        # the closer of the two; within 5% of an end the quadratic (float32 residuals cannot tell there)
+        theta = torch.where((residual(ends) < residual(scaled)) | (u < 0.05) | (u > 0.95), ends, scaled)
         for _ in range(_NEWTON):
             s, c = torch.sin(theta), torch.cos(theta)
             f = 0.5 * cos_g * s * s + 0.5 * sin_g * _theta_minus_sin_cos(theta) - target
@@ -99,7 +116,7 @@ def _ends(horizon: torch.Tensor, sectors, count: int):
     """The visible runs of each half slice (``horizon (A,)``, ``sectors (A,)`` int64 or ``None``) as
     signed ends ``(index, u, sign)``: +1 where a run ends, -1 where one starts (the integral over
     the runs is ``sum sign G(theta(u))``). Bit ``k`` of a mask is cell ``[k/N, (k+1)/N)``."""
-    cut = torch.where(horizon >= 1.0, torch.ones_like(horizon), horizon.clamp_min(0.0))
+    cut = torch.where(horizon >= _OPEN, torch.ones_like(horizon), horizon.clamp_min(0.0))
     if sectors is None:
         idx = torch.nonzero(cut > 0).squeeze(1)
         zeros = torch.zeros_like(cut[idx])
@@ -135,7 +152,7 @@ def transfer_rows(tangent: torch.Tensor, horizon: torch.Tensor, sectors, count: 
     if open_exact:
         bands = torch.tensor([COSINE_BANDS[band_of(i)] for i in range(COEFFICIENTS)], device=n.device, dtype=dtype)
         out = basis(n) * bands
-        active = horizon < 1.0
+        active = horizon < _OPEN
         if sectors is not None:
             active = active | (sectors != 0)
         half = torch.nonzero(active.reshape(-1)).squeeze(1)
@@ -165,15 +182,17 @@ def transfer_rows(tangent: torch.Tensor, horizon: torch.Tensor, sectors, count: 
         # directions only, so an unoccluded pixel is exact at any slice count (still unbiased under
         # rotated slices: the correction averages to zero)
         moments = moments - (_antiderivatives(theta_max) - _antiderivatives(torch.zeros_like(theta_max)))
+    # per half: sum_m coefficient_m M_m regrouped by the basis' parts, so that the nine functions
+    # enter once per pixel: (n.w) Y sin = g.(v w_c + t w_s) + Q : (w_cc v v + w_cs (v t + t v) + w_ss t t)
+    m = moments
+    w_c, w_s = a * m[:, 0] + b * m[:, 1], a * m[:, 1] + b * m[:, 2]
+    w_cc, w_cs, w_ss = a * m[:, 3] + b * m[:, 4], a * m[:, 4] + b * m[:, 5], a * m[:, 5] + b * m[:, 6]
+    linear = v * w_c[:, None] + t * w_s[:, None]  # (A,3)
+    vt = v[:, :, None] * t[:, None, :]
+    quad = (w_cc[:, None, None] * (v[:, :, None] * v[:, None, :]) + w_cs[:, None, None] * (vt + vt.transpose(1, 2))
+            + w_ss[:, None, None] * (t[:, :, None] * t[:, None, :]))  # (A,3,3)
+    per_pixel = torch.zeros(p, 12, device=n.device, dtype=dtype)
+    per_pixel.index_add_(0, pixel, torch.cat([linear, quad.reshape(-1, 9)], dim=1))
     g, q = linear_quadratic(n.device, dtype)
-    l_c, l_s = v @ g.T, t @ g.T  # (A,9)
-    qv, qt = torch.einsum("ijk,ak->aij", q, v), torch.einsum("ijk,ak->aij", q, t)  # (A,9,3)
-    q_cc = (qv * v[:, None]).sum(-1)
-    q_cs = 2.0 * (qv * t[:, None]).sum(-1)
-    q_ss = (qt * t[:, None]).sum(-1)
-    a, b = a[:, None], b[:, None]
-    m = moments[:, None, :]  # (A,1,7)
-    per_half = (a * l_c * m[..., 0] + (a * l_s + b * l_c) * m[..., 1] + b * l_s * m[..., 2]
-                + a * q_cc * m[..., 3] + (a * q_cs + b * q_cc) * m[..., 4] + (a * q_ss + b * q_cs) * m[..., 5]
-                + b * q_ss * m[..., 6])
-    return out.index_add(0, pixel, per_half * (2.0 * math.pi / halves))
+    weights = torch.cat([g.T, q.reshape(COEFFICIENTS, 9).T], dim=0)  # (12, 9)
+    return out + (per_pixel @ weights) * (2.0 * math.pi / halves)
