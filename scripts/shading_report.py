@@ -3,6 +3,7 @@ occlusion mode of ``DeferredShading``.
 
     python scripts/shading_report.py --out docs/results --figure docs/shading.png   # ~15 min on 2 cores
     python scripts/shading_report.py --quick --out out/shading                       # smoke run
+    python scripts/shading_report.py --from-json docs/results/shading_report.json --cost-only --out docs/results
 
 Per scene (128 x 96, radius 1 for the estimator and the rays alike) and light (``white``, ``sky``,
 ``sky_sun``, ``studio``), the truth is ``raytraced_shading`` (256 rays per pixel for the diffuse
@@ -286,11 +287,14 @@ def main(argv=None) -> None:
     p.add_argument("--no-cost", action="store_true")
     p.add_argument("--quick", action="store_true", help="two scenes at 48x36, 32 rays, no cost, no figure")
     p.add_argument("--from-json", default=None, help="rewrite the targets and the markdown of a written report")
+    p.add_argument("--cost-only", action="store_true", help="with --from-json: measure the cost section again")
     a = p.parse_args(argv)
     if a.from_json:
         import json
 
         result = json.loads(open(a.from_json).read())
+        if a.cost_only:
+            result["cost"] = _cost()
         result["targets"] = _targets(result)
         write_report(a.out, "shading_report", result, _markdown(result), indent=None)
         return

@@ -271,13 +271,9 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     visibility = _cat_rows_of(parts, "visibility", work)
     bent = _cat_rows_of(parts, "bent_normal", work) if o["bent_normals"] else None
     record = _slice_visibility(parts, scan, opts, o, frame, compiled, kernel, work) if opts.slices_out else None
-    transfer = None
-    if o["transfer"] != "none":
-        transfer = _transfer_image(record, n, k, valid)
-        if o["spatial_filter"]:
-            transfer = tile_filter(transfer, z, n, size=4, shift=_filter_shift(frame, z.device))
+    transfer = _transfer_image(record, n, k, valid) if o["transfer"] != "none" else None
     if o["spatial_filter"]:
-        visibility, bent = _spatial_filter(visibility, bent, z, n, frame, bool(o["clamp"]))
+        visibility, bent, transfer = _spatial_filter(visibility, bent, z, n, frame, bool(o["clamp"]), transfer)
     if record is not None and o["return_slices"]:
         record = _record_in(record, out_dtype)
     else:
@@ -393,18 +389,20 @@ if gtao.__doc__:  # the options' docs come from their one declaration (torchocc/
     gtao.__doc__ = gtao.__doc__.replace("{options}", option_docs(GTAO_OPTIONS))
 
 
-def _spatial_filter(visibility, bent, z, n, frame, clamp: bool):
+def _spatial_filter(visibility, bent, z, n, frame, clamp: bool, transfer=None):
     """The 4x4 edge-aware average of the unclamped estimate (and the bent normal, renormalised;
-    the shading normal where the average cancels out), clamped after averaging so that it stays
-    unbiased. The window alternates every other frame, per batch element."""
-    values = visibility if bent is None else torch.cat([visibility, bent], dim=1)
+    the shading normal where the average cancels out; and the SH transfer), clamped after averaging
+    so that it stays unbiased. The window alternates every other frame, per batch element."""
+    values = torch.cat([x for x in (visibility, bent, transfer) if x is not None], dim=1)
     values = tile_filter(values, z, n, size=4, shift=_filter_shift(frame, z.device))
     visibility = values[:, :1].clamp(0.0, 1.0) if clamp else values[:, :1]
     if bent is not None:
         bent = values[:, 1:4]
         length = bent.norm(dim=1, keepdim=True)
         bent = torch.where(length > 0.5, bent / length.clamp_min(1e-12), n)
-    return visibility, bent
+    if transfer is not None:
+        transfer = values[:, -transfer.shape[1]:]
+    return visibility, bent, transfer
 
 
 def _use_kernel(backend: str, compiled: bool, *inputs) -> bool:
