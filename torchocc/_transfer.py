@@ -19,7 +19,7 @@ from functools import lru_cache
 
 import torch
 
-from .sh import COEFFICIENTS, COSINE_BANDS, band_of, basis, linear_quadratic
+from .sh import COEFFICIENTS, cosine_lobe, linear_quadratic
 
 __all__ = ["angle_of_measure", "transfer_rows"]
 
@@ -79,15 +79,15 @@ def angle_of_measure(u: torch.Tensor, cos_g: torch.Tensor, sin_g: torch.Tensor, 
         ends = torch.where(u < 0.5, near_v, near_plane).clamp(torch.zeros_like(theta_max), theta_max)
         scaled = torch.asin(torch.sqrt(u.clamp(0.0, 1.0))) * (theta_max / (0.5 * math.pi))  # exact for gamma = 0
 
-        def residual(x):
+        def excess(x):  # covered(x) - target
             sx = torch.sin(x)
-            return (0.5 * cos_g * sx * sx + 0.5 * sin_g * _theta_minus_sin_cos(x) - target).abs()
+            return 0.5 * cos_g * sx * sx + 0.5 * sin_g * _theta_minus_sin_cos(x) - target
 
         # the closer of the two; within 5% of an end the quadratic (float32 residuals cannot tell there)
-        theta = torch.where((residual(ends) < residual(scaled)) | (u < 0.05) | (u > 0.95), ends, scaled)
+        theta = torch.where((excess(ends).abs() < excess(scaled).abs()) | (u < 0.05) | (u > 0.95), ends, scaled)
         for _ in range(_NEWTON):
             s, c = torch.sin(theta), torch.cos(theta)
-            f = 0.5 * cos_g * s * s + 0.5 * sin_g * _theta_minus_sin_cos(theta) - target
+            f = excess(theta)
             lo = torch.where(f < 0, theta, lo)
             hi = torch.where(f >= 0, theta, hi)
             slope = s * (c * cos_g + s * sin_g)
@@ -150,8 +150,7 @@ def transfer_rows(tangent: torch.Tensor, horizon: torch.Tensor, sectors, count: 
     dtype = n.dtype
     out = torch.zeros(p, COEFFICIENTS, device=n.device, dtype=dtype)
     if open_exact:
-        bands = torch.tensor([COSINE_BANDS[band_of(i)] for i in range(COEFFICIENTS)], device=n.device, dtype=dtype)
-        out = basis(n) * bands
+        out = cosine_lobe(n)
         active = horizon < _OPEN
         if sectors is not None:
             active = active | (sectors != 0)

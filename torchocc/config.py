@@ -149,14 +149,13 @@ def config_from_dict(data: dict | None, source: str = "<dict>") -> RunConfig:
             errors.append(str(_unknown(source, f"gtao.{key}", [f"gtao.{k}" for k in _GTAO_KEYS])))
         else:
             check(_GTAO_KEYS[key], value, f"gtao.{key}")
-    shading_in = data.get("shading", None) if "shading" in data else None
-    if "shading" in data:
-        shading_in = {} if shading_in is None else shading_in
+    shading_in = None
+    if "shading" in data:  # `shading:` with nothing under it is the block at its defaults
         try:
-            shading_in = check_shading_options(shading_in, f"{source}: ", as_key=True)
+            shading_in = check_shading_options({} if data["shading"] is None else data["shading"], f"{source}: ",
+                                               as_key=True)
         except InputError as exc:
             errors.append(str(exc))
-            shading_in = None
     if errors:
         raise ConfigError("\n".join(errors))
     if shading_in is not None and shading_in["light"] not in LIGHTS and not Path(shading_in["light"]).is_absolute() \

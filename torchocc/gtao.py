@@ -393,7 +393,8 @@ def _spatial_filter(visibility, bent, z, n, frame, clamp: bool, transfer=None):
     """The 4x4 edge-aware average of the unclamped estimate (and the bent normal, renormalised;
     the shading normal where the average cancels out; and the SH transfer), clamped after averaging
     so that it stays unbiased. The window alternates every other frame, per batch element."""
-    values = torch.cat([x for x in (visibility, bent, transfer) if x is not None], dim=1)
+    parts = [x for x in (visibility, bent, transfer) if x is not None]
+    values = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
     values = tile_filter(values, z, n, size=4, shift=_filter_shift(frame, z.device))
     visibility = values[:, :1].clamp(0.0, 1.0) if clamp else values[:, :1]
     if bent is not None:

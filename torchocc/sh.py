@@ -22,8 +22,8 @@ import torch
 
 from ._checks import InputError
 
-__all__ = ["COEFFICIENTS", "COSINE_BANDS", "basis", "linear_quadratic", "irradiance", "rotation", "rotate",
-           "band_of"]
+__all__ = ["COEFFICIENTS", "COSINE_BANDS", "basis", "linear_quadratic", "cosine_lobe", "irradiance", "rotation",
+           "rotate", "band_of"]
 
 COEFFICIENTS = 9  # bands l = 0, 1, 2
 
@@ -76,8 +76,13 @@ def linear_quadratic(device=None, dtype=torch.float32) -> tuple[torch.Tensor, to
     return g.to(device=device, dtype=dtype), q.to(device=device, dtype=dtype)
 
 
-def _cosine_bands(device, dtype) -> torch.Tensor:
-    return torch.tensor([COSINE_BANDS[band_of(i)] for i in range(COEFFICIENTS)], device=device, dtype=dtype)
+def cosine_lobe(normal: torch.Tensor) -> torch.Tensor:
+    """``(..., 9)``: the clamped cosine ``max(0, n.w)`` about unit normals ``(..., 3)``, projected:
+    ``A_l Y_i(n)`` (Funk-Hecke). It is the transfer of an unoccluded point, and its dot product with
+    a light's coefficients the light's irradiance."""
+    bands = torch.tensor([COSINE_BANDS[band_of(i)] for i in range(COEFFICIENTS)], device=normal.device,
+                         dtype=normal.dtype)
+    return basis(normal) * bands
 
 
 def irradiance(coefficients: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
@@ -86,8 +91,7 @@ def irradiance(coefficients: torch.Tensor, normal: torch.Tensor) -> torch.Tensor
     ``l <= 2``; the clamped cosine's own bands above 2 are what it leaves out (docs/shading.md)."""
     if coefficients.shape[0] != COEFFICIENTS:
         raise InputError(f"irradiance: coefficients: expected ({COEFFICIENTS}, C), got {tuple(coefficients.shape)}")
-    y = basis(normal) * _cosine_bands(normal.device, normal.dtype)
-    return y @ coefficients.to(normal.dtype)
+    return cosine_lobe(normal) @ coefficients.to(normal.dtype)
 
 
 @lru_cache(maxsize=4)

@@ -33,7 +33,7 @@ import torch.nn as nn
 from . import sh as _sh
 from ._checks import InputError, check_tensor
 from .camera import valid_depth, view_vectors
-from .ggx import alpha_from_roughness
+from .ggx import alpha_from_roughness, ggx_d, orthonormal_basis
 from .options import LIGHTS, METHODS, SHADING_DIFFUSE
 
 __all__ = ["EnvironmentLight", "DeferredShading", "ShadingResult", "PROCEDURAL_LIGHTS", "DIFFUSE_MODES",
@@ -246,14 +246,13 @@ class EnvironmentLight:
         u = _hammersley(self.samples, src.device, src.dtype)  # (K,2)
         out = [src]
         for k in range(1, self.levels):
-            alpha_k = (k / (self.levels - 1)) ** 2
+            alpha = alpha_from_roughness(torch.tensor(k / (self.levels - 1), dtype=src.dtype, device=src.device))
             # the map's resolution follows the lobe's width (about alpha radians): a texel per
             # alpha / 2, between 16 rows and prefilter_size
-            h = int(min(self.prefilter_size[0], max(16, 2 ** math.ceil(math.log2(2.0 / alpha_k)))))
+            h = int(min(self.prefilter_size[0], max(16, 2 ** math.ceil(math.log2(2.0 / float(alpha))))))
             w = int(min(self.prefilter_size[1], 2 * h))
             d = latlong_directions(h, w, src.device, src.dtype).reshape(-1, 3)  # normal = view = reflection
-            t1, t2 = _basis(d)
-            alpha = alpha_from_roughness(torch.tensor(k / (self.levels - 1), dtype=src.dtype, device=src.device))
+            t1, t2 = orthonormal_basis(d)
             a2 = alpha * alpha
             # GGX half vectors about the normal (D(h) cos(h) sampling), reflected about them
             cos_h = torch.sqrt((1.0 - u[:, 0]) / (1.0 + (a2 - 1.0) * u[:, 0]))
@@ -264,8 +263,7 @@ class EnvironmentLight:
             light = 2.0 * cos_h[None, :, None] * half - d[:, None]  # (N,K,3): v = n, so v.h = cos_h
             n_dot_l = (2.0 * cos_h * cos_h - 1.0)[None, :].expand(d.shape[0], -1)
             # the sample's solid angle 1/(K pdf), pdf = D/4 for v = n; its mip level by texel solid angle
-            denom = cos_h * cos_h * (a2 - 1.0) + 1.0
-            pdf = a2 / (math.pi * denom * denom) / 4.0
+            pdf = ggx_d(cos_h, alpha) / 4.0
             omega_s = 1.0 / (self.samples * pdf)
             weight = n_dot_l.clamp_min(0.0)
             radiance = self._mip_read(mips, light, omega_s[None, :].expand_as(weight))
@@ -308,16 +306,6 @@ class EnvironmentLight:
 
     def __repr__(self) -> str:
         return f"EnvironmentLight({self.name!r}, {tuple(self.radiance.shape)})"
-
-
-def _basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Two unit tangents completing ``n (N,3)`` (Frisvad's construction, Duff et al. 2017's branchless form)."""
-    sign = torch.where(n[:, 2] >= 0, torch.ones_like(n[:, 2]), -torch.ones_like(n[:, 2]))
-    a = -1.0 / (sign + n[:, 2])
-    b = n[:, 0] * n[:, 1] * a
-    t1 = torch.stack([1.0 + sign * n[:, 0] * n[:, 0] * a, sign * b, -sign * n[:, 0]], dim=-1)
-    t2 = torch.stack([b, sign + n[:, 1] * n[:, 1] * a, -n[:, 1]], dim=-1)
-    return t1, t2
 
 
 @lru_cache(maxsize=8)

@@ -235,15 +235,16 @@ def raytraced_ao(
     return vis, bent
 
 
-def _trace_paths(tracer, origin, direction, face_albedo, bounces, tfar_value, rng) -> np.ndarray:
-    """Radiance arriving along each ray under a white dome, after diffuse interreflections.
+def _trace_paths(tracer, origin, direction, face_albedo, bounces, tfar_value, rng, skies=None) -> np.ndarray:
+    """Radiance arriving along each ray after diffuse interreflections.
 
-    Returns ``(N,3)``: 1 for a ray that escapes, else the product of the albedos of the
-    surfaces the path bounces off before escaping (Russian roulette after three bounces when
-    unbounded).
+    Returns ``(N,3)`` under a white dome: 1 for a ray that escapes, else the product of the albedos
+    of the surfaces the path bounces off before escaping (Russian roulette after three bounces
+    when unbounded). With ``skies``, a list of functions from escape directions ``(M,3)`` to their
+    radiance ``(M,3)``, the same paths under each of them: ``(L,N,3)``.
     """
     count = len(origin)
-    result = np.zeros((count, 3))
+    result = np.zeros((1 if skies is None else len(skies), count, 3))
     throughput = np.ones((count, 3))
     alive = np.arange(count)
     o, d = origin, direction
@@ -251,7 +252,11 @@ def _trace_paths(tracer, origin, direction, face_albedo, bounces, tfar_value, rn
     while len(alive):
         t, face, ng = tracer.intersect(o, d, np.full(len(o), tfar_value))
         escaped = face < 0
-        result[alive[escaped]] += throughput[escaped]
+        if skies is None:
+            result[0, alive[escaped]] += throughput[escaped]
+        else:
+            for i, sky in enumerate(skies):
+                result[i, alive[escaped]] += throughput[escaped] * sky(d[escaped])
         keep = ~escaped
         if bounces != -1 and depth >= bounces:
             break  # truncated: paths still inside contribute nothing more
@@ -270,7 +275,7 @@ def _trace_paths(tracer, origin, direction, face_albedo, bounces, tfar_value, rn
         d = _cosine_world(ng, rng.random(len(alive)), rng.random(len(alive)))
         o = _offset(tracer, hit, ng)
         depth += 1
-    return result
+    return result[0] if skies is None else result
 
 
 def comparison_mask(geometry, gbuffer, rel_tol: float = 1e-3) -> torch.Tensor:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from .._checks import InputError
-from .raytrace import _FAR, _cosine_world, _offset, _surface_points
+from .raytrace import _FAR, _cosine_world, _offset, _surface_points, _trace_paths
 from .sampling import orthonormal_basis, progress_bar, sobol_uniforms
 
 __all__ = ["raytraced_shading", "raytraced_transfer", "latlong_radiance", "sh_basis"]
@@ -67,36 +67,6 @@ def _radiance_map(light) -> np.ndarray:
     if image.ndim != 3 or image.shape[0] != 3:
         raise InputError(f"raytraced_shading: light: expected an EnvironmentLight or a (3, H, W) map, got {image.shape}")
     return image
-
-
-def _paths(tracer, origin, direction, face_albedo, bounces, tfar, rng, envs) -> np.ndarray:
-    """``(L, N, 3)``: radiance arriving along each ray under each of the ``L`` maps: the environment
-    where it escapes, after diffuse bounces over the faces' albedos (``bounces`` of them; 0: a ray
-    that hits brings nothing). The paths are the same for every map."""
-    result = np.zeros((len(envs), len(origin), 3))
-    throughput = np.ones((len(origin), 3))
-    alive = np.arange(len(origin))
-    o, d = origin, direction
-    depth = 0
-    while len(alive):
-        t, face, ng = tracer.intersect(o, d, np.full(len(o), tfar))
-        escaped = face < 0
-        for i, env in enumerate(envs):
-            result[i, alive[escaped]] += throughput[escaped] * latlong_radiance(env, d[escaped])
-        if depth >= bounces:
-            break
-        keep = ~escaped
-        alive, o, d, t, face, ng = alive[keep], o[keep], d[keep], t[keep], face[keep], ng[keep]
-        throughput = throughput[keep] * face_albedo[face]
-        if not len(alive):
-            break
-        hit = o + t[:, None] * d
-        ng = ng / np.maximum(np.linalg.norm(ng, axis=1, keepdims=True), 1e-300)
-        ng = np.where(np.sum(ng * d, axis=1, keepdims=True) > 0, -ng, ng)
-        d = _cosine_world(ng, rng.random(len(alive)), rng.random(len(alive)))
-        o = _offset(tracer, hit, ng)
-        depth += 1
-    return result
 
 
 @torch.no_grad()
@@ -154,7 +124,8 @@ def raytraced_shading(geometry, gbuffer, light, *, radius: float = math.inf, bou
         origin = _offset(tracer, p, n)
         u1, u2 = sobol_uniforms(m, spp, seed + start, dims=2)
         d = _cosine_world(n, u1.reshape(-1).numpy(), u2.reshape(-1).numpy())
-        incoming = _paths(tracer, origin, d, face_albedo, bounces, tfar, rng, envs).reshape(len(envs), m, spp, 3).mean(axis=2)
+        skies = [lambda dirs, env=env: latlong_radiance(env, dirs) for env in envs]
+        incoming = _trace_paths(tracer, origin, d, face_albedo, bounces, tfar, rng, skies).reshape(len(envs), m, spp, 3).mean(axis=2)
         diffuse[:, idx[start:stop]] = albedo[start:stop] * (1.0 - metalness) * incoming
         # the specular lobe, in each pixel's frame about its geometric normal
         nt = torch.from_numpy(normals[start:stop])
