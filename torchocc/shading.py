@@ -31,7 +31,7 @@ import torch
 import torch.nn as nn
 
 from . import sh as _sh
-from ._checks import InputError, check_tensor
+from ._checks import InputError, check_tensor, compute_dtype
 from .camera import valid_depth, view_vectors
 from .ggx import alpha_from_roughness, ggx_d, orthonormal_basis
 from .options import LIGHTS, METHODS, SHADING_DIFFUSE
@@ -383,7 +383,7 @@ class DeferredShading(nn.Module):
             raise InputError("DeferredShading: the GBuffer needs world_from_view (the camera pose): the light is in world space")
         if gbuffer.albedo is None:
             raise InputError("DeferredShading: the GBuffer needs albedo")
-        work = torch.float64 if depth.dtype == torch.float64 else torch.float32
+        work = compute_dtype(depth.dtype)
         pose = gbuffer.world_from_view.to(device=depth.device, dtype=work)
         rot = pose[:, :3, :3]
         valid = valid_depth(depth)
@@ -425,18 +425,14 @@ class DeferredShading(nn.Module):
         coefficients = light.sh().to(device=n.device, dtype=work)
 
         def need(name):
-            value = None if occlusion is None else getattr(occlusion, name, None)
-            if value is None:
-                raise InputError(f"DeferredShading(diffuse={mode!r}): occlusion.{name} is missing; run gtao with "
-                                 f"{self.needs()} (DeferredShading.needs())")
-            return value.to(work)
+            return self._needed(occlusion, name, f"diffuse={mode!r}").to(work)
 
         if mode == "sh_transfer":
             transfer = _sh.rotate(need("transfer"), rot)  # (B,9,H,W), world
             return torch.einsum("bihw,ic->bchw", transfer, coefficients)
         if mode == "bent_normal":
-            return light.irradiance(world(torch.nn.functional.normalize(need("bent_normal"), dim=1))).permute(0, 3, 1, 2) \
-                * need("visibility")
+            bent = world(torch.nn.functional.normalize(need("bent_normal"), dim=1))
+            return _sh.irradiance(coefficients, bent).permute(0, 3, 1, 2) * need("visibility")
         e = _sh.irradiance(coefficients, world(n)).permute(0, 3, 1, 2)
         if mode == "none":
             return e
@@ -447,19 +443,23 @@ class DeferredShading(nn.Module):
 
         return e * multibounce(ao, albedo)
 
+    def _needed(self, occlusion, name: str, what: str):
+        """``occlusion.<name>``, or an error that says which ``gtao`` options produce it."""
+        value = None if occlusion is None else getattr(occlusion, name, None)
+        if value is None:
+            raise InputError(f"DeferredShading({what}): occlusion.{name} is missing; run gtao with "
+                             f"{self.needs()} (DeferredShading.needs())")
+        return value
+
     def _specular_occlusion(self, occlusion, gbuffer, n, rough, work) -> torch.Tensor:
         from .gtso import gtso
 
-        if occlusion is None:
-            raise InputError(f"DeferredShading(specular={self.specular_mode!r}): needs the occlusion outputs (a GTAOResult)")
         method = self.specular_mode
-        bent = occlusion.bent_normal
-        if bent is None and method.startswith("cone"):
-            raise InputError(f"DeferredShading(specular={method!r}): occlusion.bent_normal is missing; run gtao with "
-                             f"{self.needs()} (DeferredShading.needs())")
-        if method == "bitmask" and occlusion.slices is None:
-            raise InputError(f"DeferredShading(specular='bitmask'): occlusion.slices is missing; run gtao with "
-                             f"{self.needs()} (DeferredShading.needs())")
-        bent = n if bent is None else bent.to(work)  # lagarde and ao read the visibility only
-        return gtso(occlusion.visibility.to(work), bent, n, rough, gbuffer.depth.to(work), gbuffer.intrinsics.to(work),
-                    method=method, slices=occlusion.slices)
+        what = f"specular={method!r}"
+        visibility = self._needed(occlusion, "visibility", what).to(work)
+        # the cone methods read the bent normal, the lobe over the slices the slices; lagarde and ao
+        # the visibility only
+        bent = self._needed(occlusion, "bent_normal", what).to(work) if method.startswith("cone") else n
+        slices = self._needed(occlusion, "slices", what) if method == "bitmask" else None
+        return gtso(visibility, bent, n, rough, gbuffer.depth.to(work), gbuffer.intrinsics.to(work),
+                    method=method, slices=slices)
