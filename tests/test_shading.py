@@ -12,7 +12,7 @@ import torch
 from conftest import analytic_plane, needs_embree, needs_exr
 
 import torchocc
-from torchocc import GBuffer, sh, shading
+from torchocc import GBuffer, scenes, sh, shading
 from torchocc._transfer import angle_of_measure, transfer_rows
 from torchocc.gtso import _own_measure
 
@@ -171,17 +171,21 @@ def test_transfer_band_zero_is_the_occlusion(occlusion, scene_cache):
     assert float((r.transfer[:, :1] - math.pi * y0 * r.visibility)[valid].abs().max()) < 1e-6  # float32 rounding: 2.5x
 
 
-def test_transfer_runs_the_same_on_the_kernel_and_the_torch_path(scene_cache):
-    """The kernel's slice record gives the torch path's transfer up to the sectors that flip between
-    the two (as their AO does: on this frame 1.9% of the pixels differ by more than 1e-3 in the AO,
-    by up to 0.0085). Measured for the transfer: 1.9% of the pixels, worst coefficient 0.011."""
+@pytest.mark.parametrize("name", scenes.names())
+def test_transfer_runs_the_same_on_the_kernel_and_the_torch_path(name, scene_cache):
+    """The kernel's slice record gives the torch path's transfer on every built-in scene, up to the
+    sectors that flip between the two (as their AO does: on the table 1.9% of the pixels differ by
+    more than 1e-3 in the AO, by up to 0.0085). Measured for the transfer at 64x48, worst over the
+    scenes: 1.9% of the pixels above 1e-3 (table), worst coefficient 0.0136 (stairs), mean 7.2e-5
+    (table)."""
     pytest.importorskip("drjit")
-    g, _ = scene_cache("table", 64, 48)
+    g, _ = scene_cache(name, 64, 48)
     out = {be: torchocc.gtao(g.depth, g.normal, g.intrinsics, transfer="sh2", backend=be, noise="r2").transfer
            for be in ("kernel", "torch")}
     diff = (out["kernel"] - out["torch"]).abs().amax(1)
     assert float((diff > 1e-3).double().mean()) < 0.028
-    assert float(diff.max()) < 0.0165
+    assert float(diff.max()) < 0.0205
+    assert float(diff.mean()) < 1.1e-4
 
 
 # ------------------------------------------------------------------------------------ the light
