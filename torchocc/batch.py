@@ -198,10 +198,12 @@ def _write_outputs(item: FrameItem, gbuffer: GBuffer, outputs: dict, config: Run
             layers[name] = value.half() if config.half_outputs else value
     write_outputs(item.output, layers, gbuffer.intrinsics[0], frame=item.frame)
     shade = config.pipeline.shading
-    if "radiance" in layers and shade is not None and shade["png"]:
+    lit_png = "radiance" in layers and shade is not None and shade["png"]
+    if lit_png:
         write_png(item.output.with_name(item.output.stem + "_lit.png"), tonemap(outputs["radiance"][0], shade["exposure"]))
-    if config.previews:
-        write_previews(str(item.output.with_suffix("")), gbuffer, {k: outputs[k][:1].float().cpu() for k in layers})
+    if config.previews:  # the lit frame's picture is the _lit.png where that is written
+        write_previews(str(item.output.with_suffix("")), gbuffer,
+                       {k: outputs[k][:1].float().cpu() for k in layers if not (lit_png and k == "radiance")})
     if config.sheets:
         from .sheets import output_sheet
 
