@@ -173,8 +173,8 @@ def test_transfer_band_zero_is_the_occlusion(occlusion, scene_cache):
 
 @pytest.mark.parametrize("name", scenes.names())
 def test_transfer_runs_the_same_on_the_kernel_and_the_torch_path(name, scene_cache):
-    """The kernel's slice record gives the torch path's transfer on every built-in scene, up to the
-    sectors that flip between the two (as their AO does: on the table 1.9% of the pixels differ by
+    """The kernel's transfer (integrated in its pass) is the torch path's (integrated from the slice
+    record) on every built-in scene, up to the float32 sectors that flip between the two (as their AO does: on the table 1.9% of the pixels differ by
     more than 1e-3 in the AO, by up to 0.0085). Measured for the transfer at 64x48, worst over the
     scenes: 1.9% of the pixels above 1e-3 (table), worst coefficient 0.0136 (stairs), mean 7.2e-5
     (table)."""
@@ -186,6 +186,22 @@ def test_transfer_runs_the_same_on_the_kernel_and_the_torch_path(name, scene_cac
     assert float((diff > 1e-3).double().mean()) < 0.028
     assert float(diff.max()) < 0.0205
     assert float(diff.mean()) < 1.1e-4
+
+
+@pytest.mark.parametrize("occlusion", ["bitmask", "horizon"])
+@pytest.mark.parametrize("weighting", ["cosine", "uniform"])
+def test_kernel_transfer_is_the_torch_paths_in_float64(occlusion, weighting, scene_cache):
+    """In float64 no sector flips: the kernel (sector boundaries from a table over gamma, horizon
+    angles as acos) and the torch path (both by inverting the measure) agree to the inversions'
+    own precision. Measured at 64x48 over every built-in scene, worst 5.9e-7 (bitmask, cosine,
+    pillars); these three scenes hold the worst of each combination."""
+    pytest.importorskip("drjit")
+    for name in ("pillars", "slats", "spheres"):
+        g, _ = scene_cache(name, 64, 48)
+        inputs = (g.depth.double(), g.normal.double(), g.intrinsics.double())
+        kw = dict(transfer="sh2", noise="r2", occlusion=occlusion, weighting=weighting)
+        out = {be: torchocc.gtao(*inputs, backend=be, **kw).transfer for be in ("kernel", "torch")}
+        assert float((out["kernel"] - out["torch"]).abs().max()) < 9e-7, name
 
 
 # ------------------------------------------------------------------------------------ the light

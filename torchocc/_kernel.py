@@ -19,6 +19,7 @@ another kernel. Dr.Jit caches compiled kernels on disk between processes.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import NamedTuple, Optional
 
 import torch
@@ -32,7 +33,10 @@ from ._scan import (
     ChunkOutput,
     ScanOptions,
     Texture,
+    _sector_directions_cpu,
+    sector_angles,
 )
+from .sh import COEFFICIENTS, COSINE_BANDS, band_of, linear_quadratic
 
 __all__ = ["unavailable_reason", "scan_image"]
 
@@ -106,10 +110,11 @@ def _interrupt_in(error: BaseException) -> Optional[BaseException]:
 
 
 def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, normal: torch.Tensor, valid: torch.Tensor,
-               k: torch.Tensor, dir_noise: torch.Tensor, step_noise: torch.Tensor, opts: ScanOptions,
-               directions: Optional[torch.Tensor] = None) -> ChunkOutput:
+               k: torch.Tensor, dir_noise: torch.Tensor, step_noise: torch.Tensor, opts: ScanOptions) -> ChunkOutput:
     """The whole image's :class:`~torchocc._scan.ChunkOutput` (the arguments as for
-    :func:`torchocc._scan.run_chunk`, all rows at once), computed by the kernel."""
+    :func:`torchocc._scan.run_chunk`, all rows at once, the sector tables its own), computed by the
+    kernel; with ``opts.transfer`` also the SH transfer (as :func:`torchocc._transfer.transfer_rows`
+    computes it from the slice record)."""
     dr = _drjit()
     b, _, h, w = z.shape
     tp = _types(z.device, z.dtype)
@@ -133,7 +138,8 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         z=_flat(z, F), normal=_flat(normal, F), valid=_flat(valid, tp.B),
         k=_flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), F),
         dir_noise=noise(dir_noise), step_noise=noise(step_noise),
-        directions=None if directions is None else _flat(_cumulative(directions), F),
+        boundaries=_flat(_boundaries(opts.sectors, opts.weighting).to(device=z.device, dtype=z.dtype), F)
+        if opts.occlusion == "bitmask" and (opts.bent_normals or opts.transfer) else None,
     )
     n_pix = b * h * w
     tiles_x, tiles_y = -(-w // TILE_W), -(-h // TILE_H)
@@ -142,18 +148,26 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
                  dr.opaque(U, tiles_x), dr.opaque(U, lanes))
     params = _params(dr, F, U, opts)
     record = opts.slices_out
-    out = _Outputs(
-        visibility=dr.zeros(F, n_pix), bent=dr.zeros(F, 3 * n_pix) if opts.bent_normals else None,
-        tangent=dr.zeros(F, 3 * n_pix) if record else None,
-        horizon=dr.zeros(F, 2 * opts.slices * n_pix) if record else None,
-        sectors=dr.zeros(tp.U64, 2 * opts.slices * n_pix) if record and opts.occlusion == "bitmask" else None,
-    )
-    for field in out:
-        if field is not None:
+
+    def arrays(count, length, tp_=F):
+        # One array per channel: each array takes one scatter per kernel, since Dr.Jit ends the
+        # kernel at a second scatter into the same array and starts another that computes everything
+        # again (three channels in one array took three passes; docs/kernel.md, "Speed")
+        fields = tuple(dr.zeros(tp_, length) for _ in range(count))
+        for field in fields:
             dr.make_opaque(field)
+        return fields
+
+    out = _Outputs(
+        visibility=arrays(1, n_pix)[0], bent=arrays(3, n_pix) if opts.bent_normals else None,
+        tangent=arrays(3, n_pix) if record else None,
+        horizon=arrays(2, opts.slices * n_pix) if record else None,  # per half: (B, S, H, W)
+        sectors=arrays(2, opts.slices * n_pix, tp.U64) if record and opts.occlusion == "bitmask" else None,
+        transfer=arrays(COEFFICIENTS, n_pix) if opts.transfer else None,
+    )
     try:
         _kernel(dr, tp, inputs, size, params, out, opts, b * lanes)
-        dr.eval(*[f for f in out if f is not None])
+        dr.eval(out.visibility, *[a for f in out[1:] if f is not None for a in f])
     except RuntimeError as e:
         # Dr.Jit wraps an exception raised while it traces a loop (a Ctrl-C lands there as often as
         # anywhere) in a RuntimeError: hand an interrupt back as the interrupt it is
@@ -165,22 +179,29 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     # so that the torch ops that read the outputs (and any timing of the call) see a finished pass
     dr.sync_thread()
 
-    def back_to_torch(x, channels):
-        if x is None:
+    def back_to_torch(fields):
+        """``(B, C, H, W)`` of the channels' arrays (each ``(B, H, W)``, or ``(B, S, H, W)`` per half)."""
+        if fields is None:
             return None
-        t = x.torch() if z.device.type == "cpu" else x.torch().to(z.device)
-        return t.reshape(b, channels, h, w)
+        parts = [(x.torch() if z.device.type == "cpu" else x.torch().to(z.device)).reshape(b, -1, h, w) for x in fields]
+        return torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
 
-    sectors = back_to_torch(out.sectors, 2 * opts.slices)
-    return ChunkOutput(back_to_torch(out.visibility, 1), back_to_torch(out.bent, 3), back_to_torch(out.tangent, 3),
-                       back_to_torch(out.horizon, 2 * opts.slices), None if sectors is None else sectors.to(torch.int64))
+    sectors = back_to_torch(out.sectors)
+    return ChunkOutput(back_to_torch((out.visibility,)), back_to_torch(out.bent), back_to_torch(out.tangent),
+                       back_to_torch(out.horizon), None if sectors is None else sectors.to(torch.int64),
+                       back_to_torch(out.transfer))
 
 
-def _cumulative(directions: torch.Tensor) -> torch.Tensor:
-    """``(G, N+1, 2)``: the sector integrals of :func:`torchocc._scan.sector_directions` summed from
-    V to each sector boundary (a run of occluded sectors is then one difference; float64 sums)."""
-    total = directions.to(torch.float64).cumsum(dim=1)
-    return torch.cat([torch.zeros_like(total[:, :1]), total], dim=1).to(directions.dtype)
+@lru_cache(maxsize=8)
+def _boundaries(sectors: int, weighting: str) -> torch.Tensor:
+    """``(G, N+1, 4)`` float64, per gamma and sector boundary of the + side: the bent normal's sector
+    integrals of :func:`torchocc._scan.sector_directions` summed from V to the boundary (a run of
+    occluded sectors is then one difference), the boundary's angle from V
+    (:func:`torchocc._scan.sector_angles`, for the transfer) and a zero: one packet read a boundary."""
+    total = _sector_directions_cpu(sectors, weighting).cumsum(dim=1)
+    cumulative = torch.cat([torch.zeros_like(total[:, :1]), total], dim=1)
+    angles = sector_angles(sectors, weighting).unsqueeze(-1)
+    return torch.cat([cumulative, angles, torch.zeros_like(angles)], dim=-1)
 
 
 class _Inputs(NamedTuple):
@@ -193,7 +214,7 @@ class _Inputs(NamedTuple):
     k: object  # (B, 4): fx, fy, cx, cy
     dir_noise: tuple  # (values, batch stride, row stride, column stride)
     step_noise: tuple
-    directions: object
+    boundaries: object  # (G, N+1, 4): _boundaries
 
 
 class _Size(NamedTuple):
@@ -214,6 +235,7 @@ class _Outputs(NamedTuple):
     tangent: object
     horizon: object
     sectors: object
+    transfer: object
 
 
 def _params(dr, F, U, opts: ScanOptions) -> dict:
@@ -294,7 +316,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     if out.tangent is not None:
         tx0, ty0, tz0 = tangent_of(U(0))
         for c, comp in enumerate((tx0, ty0, tz0)):
-            dr.scatter(out.tangent, comp, nbase + c * size.hw, active)
+            dr.scatter(out.tangent[c], comp, idx, active)
 
     # Every gather index is clamped into its array: a NaN or infinite coordinate (inputs read with the
     # checks off) converts to an arbitrary integer, and an out-of-bounds gather would crash the process.
@@ -457,9 +479,32 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         _, lift, sectors, *_ = dr.while_loop(state, lambda j, *_: j < prm["steps"], step)
         return lift, sectors
 
+    transfer = opts.transfer
+    bent = opts.bent_normals
+
+    def moments_at(theta, c, s):
+        """The antiderivatives of the transfer's seven monomials ``c^2 s, c s^2, s^3, c^3 s, c^2 s^2,
+        c s^3, s^4`` at ``theta`` (``c, s`` its cosine and sine; torchocc._transfer._antiderivatives)."""
+        c2, s2 = c * c, s * s
+        sin2 = 2.0 * s * c
+        sin4 = 2.0 * sin2 * (c2 - s2)
+        return (-c2 * c * (1.0 / 3.0), s2 * s * (1.0 / 3.0), c2 * c * (1.0 / 3.0) - c, -0.25 * c2 * c2,
+                0.125 * theta - sin4 * (1.0 / 32.0), 0.25 * s2 * s2, 0.375 * theta - 0.25 * sin2 + sin4 * (1.0 / 32.0))
+
+    def moments_of_angle(theta):
+        s, c = dr.sincos(theta)
+        return moments_at(theta, c, s)
+
+    def moments_of_cosine(c):
+        c = dr.clip(c, -1.0, 1.0)
+        return moments_at(dr.acos(c), c, dr.sqrt(dr.maximum(1.0 - c * c, 0.0)))
+
+    def between(hi, lo):  # the moments over [lo, hi]
+        return tuple(a - b for a, b in zip(hi, lo))
+
     def sectors_above(horizons, gamma, n_len, open_sides):
         """The occluded measure of the sectors above the horizon and their bent-normal components
-        (torchocc._scan.integrate_bitmask and _sectors_bent)."""
+        (torchocc._scan.integrate_bitmask and _sectors_bent), and their transfer moments per side."""
         n_sec = F(prm["sector_count"])
 
         def half_sectors(half: int, c, lo, sectors, measure):
@@ -467,10 +512,12 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             cut = dr.minimum(U(dr.floor(edge * n_sec)), prm["sector_count"])
             one = tp.U64(1)
             below = sectors & ((one << tp.U64(cut)) - one)
-            straddle = dr.select(((sectors >> tp.U64(cut)) & one) > 0, edge - F(cut) / n_sec, 0.0)
+            cut_inside = cut < prm["sector_count"]
+            cut_occupied = cut_inside & (((sectors >> tp.U64(dr.minimum(cut, prm["sector_count"] - 1))) & one) > 0)
+            straddle = dr.select(cut_occupied, edge - F(cut) / n_sec, 0.0)
             occluded = F(dr.popcnt(below)) / n_sec + straddle
-            if not opts.bent_normals:
-                return occluded, None
+            if not (bent or transfer):
+                return occluded, None, None
             sign = 1.0 if half == 0 else -1.0
             g = _TABLE_GAMMAS - 1
             pos = dr.clip((sign * gamma) / math.pi + 0.5, 0.0, 1.0) * g
@@ -478,25 +525,43 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             f = pos - i0
             row = dr.minimum(U(i0), g - 1) * (prm["sector_count"] + 1)
 
-            def at_boundary(k, c):  # the integral from V to sector boundary k at this gamma, component c
-                a = dr.gather(F, inp.directions, (row + k) * 2 + c)
-                b = dr.gather(F, inp.directions, (row + prm["sector_count"] + 1 + k) * 2 + c)
-                return a + f * (b - a)
+            def at_boundary(k):
+                """Sector boundary ``k`` at this gamma: the bent-normal integrals from V to it (two
+                components) and its angle from V, as ``.x, .y, .z`` (one packet read per table row)."""
+                a = dr.gather(tp.F4, inp.boundaries, row + k)
+                b = dr.gather(tp.F4, inp.boundaries, row + prm["sector_count"] + 1 + k)
+                return a + (b - a) * f
 
-            def run(rest, p0, p1):  # one run of consecutive occluded sectors [first, end)
+            def run(rest, *acc):  # one run of consecutive occluded sectors [first, end)
                 first = tp.U64(dr.tzcnt(rest))
                 end = first + tp.U64(dr.tzcnt(~(rest >> first)))
                 rest = rest & ~((one << end) - (one << first))
-                k0, k1 = U(first), U(end)
-                return rest, p0 + at_boundary(k1, 0) - at_boundary(k0, 0), p1 + at_boundary(k1, 1) - at_boundary(k0, 1)
+                b0, b1 = at_boundary(U(first)), at_boundary(U(end))
+                new = []
+                if bent:
+                    new += [acc[0] + b1.x - b0.x, acc[1] + b1.y - b0.y]
+                if transfer:
+                    run_moments = between(moments_of_angle(b1.z), moments_of_angle(b0.z))
+                    new += [a + m for a, m in zip(acc[len(new):], run_moments)]
+                return (rest, *new)
 
-            _, p0, p1 = dr.while_loop((tp.U64(below), F(0.0), F(0.0)), lambda rest, *_: rest != tp.U64(0), run)
-            # the sector the horizon cuts, with the part of it above the horizon
+            start = (tp.U64(below),) + (F(0.0),) * ((2 if bent else 0) + (7 if transfer else 0))
+            _, *acc = dr.while_loop(start, lambda rest, *_: rest != tp.U64(0), run)
             k_cut = dr.minimum(cut, prm["sector_count"] - 1)
-            frac = dr.select(cut < prm["sector_count"], straddle * n_sec, 0.0)
-            p0 = p0 + frac * (at_boundary(k_cut + 1, 0) - at_boundary(k_cut, 0))
-            p1 = p1 + frac * (at_boundary(k_cut + 1, 1) - at_boundary(k_cut, 1))
-            return occluded, (sign * p0, p1)
+            b_cut = at_boundary(k_cut)
+            directions = moments = None
+            if bent:
+                # the sector the horizon cuts, with the part of it above the horizon
+                frac = dr.select(cut_inside, straddle * n_sec, 0.0)
+                b_next = at_boundary(k_cut + 1)
+                p0 = acc[0] + frac * (b_next.x - b_cut.x)
+                p1 = acc[1] + frac * (b_next.y - b_cut.y)
+                directions = (sign * p0, p1)
+            if transfer:
+                # ... and in the transfer: from its lower boundary to the horizon where it is occupied
+                cut_moments = between(moments_of_cosine(c), moments_of_angle(b_cut.z))
+                moments = tuple(a + dr.select(cut_occupied, m, 0.0) for a, m in zip(acc[-7:], cut_moments))
+            return occluded, directions, moments
 
         parts = [half_sectors(half, *h) for half, h in enumerate(horizons)]
         total = [part[0] for part in parts]
@@ -506,11 +571,10 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             extra = n_len * (open_pos * total[0] + open_neg * total[1])
         else:
             extra = 0.5 * ((1.0 - low_pos) * total[0] + (1.0 - low_neg) * total[1])
-        if not opts.bent_normals:
-            return extra, None
-        return extra, (parts[0][1][0] + parts[1][1][0], parts[0][1][1] + parts[1][1][1])
+        bent_extra = (parts[0][1][0] + parts[1][1][0], parts[0][1][1] + parts[1][1][1]) if bent else None
+        return extra, bent_extra, [part[2] for part in parts]
 
-    def slice_body(s, occluded, bt_x, bt_y, bt_z, bv):
+    def slice_body(s, occluded, bt_x, bt_y, bt_z, bv, *acc):
         tx, ty, tz = tangent_of(s)
         # the image-plane direction spanning the slice with V, on screen (w_u, w_v) unit
         ratio = tz / vz
@@ -609,8 +673,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         open_pos = 0.25 * (2.0 * cos_g + (2.0 * gamma + pi) * sin_g)
         open_neg = 0.25 * (2.0 * cos_g + (2.0 * gamma - pi) * sin_g)
         extra = bent_extra = None
+        below_moments = [None, None]
         if opts.occlusion == "bitmask":
-            extra, bent_extra = sectors_above(horizons, gamma, n_len, (open_pos, open_neg))
+            extra, bent_extra, below_moments = sectors_above(horizons, gamma, n_len, (open_pos, open_neg))
         raised_pos, raised_neg = c_pos > low_pos, c_neg > low_neg
         h_pos = dr.acos(dr.clip(c_pos, -1 + acos_eps, 1 - acos_eps))
         h_neg = -dr.acos(dr.clip(c_neg, -1 + acos_eps, 1 - acos_eps))
@@ -624,7 +689,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             occ = 0.5 * (dr.select(raised_pos, c_pos - low_pos, 0.0) + dr.select(raised_neg, c_neg - low_neg, 0.0))
         if extra is not None:
             occ = occ + extra
-        if opts.bent_normals:
+        if bent:
             h0, h1, g = h_neg, h_pos, gamma
             t0 = (6 * dr.sin(h0 - g) - dr.sin(3 * h0 - g) + 6 * dr.sin(h1 - g) - dr.sin(3 * h1 - g)
                   + 16 * dr.sin(g) - 3 * (dr.sin(h0 + g) + dr.sin(h1 + g))) / 12
@@ -633,16 +698,43 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 t0, t1 = t0 - bent_extra[0], t1 - bent_extra[1]
             bt_x, bt_y, bt_z = bt_x + n_len * t0 * tx, bt_y + n_len * t0 * ty, bt_z + n_len * t0 * tz
             bv = bv + n_len * t1
+        if transfer:
+            acc = blocked_transfer(acc, horizons, below_moments, (raised_pos, raised_neg), (tx, ty, tz), y_g, sin_g, cos_g)
         if out.horizon is not None:
             for half, (c, lo, sec, measure) in enumerate(horizons):
-                at = (bi * (2 * prm["slices"]) + s + half * prm["slices"]) * size.hw + p
-                dr.scatter(out.horizon, dr.select(c > lo, measure(c), 1.0), at, active)
+                at = (bi * prm["slices"] + s) * size.hw + p
+                dr.scatter(out.horizon[half], dr.select(c > lo, measure(c), 1.0), at, active)
                 if out.sectors is not None:
-                    dr.scatter(out.sectors, sec, at, active)
-        return s + 1, occluded + occ, bt_x, bt_y, bt_z, bv
+                    dr.scatter(out.sectors[half], sec, at, active)
+        return (s + 1, occluded + occ, bt_x, bt_y, bt_z, bv, *acc)
 
-    _, occluded, bt_x, bt_y, bt_z, bv = dr.while_loop(
-        (U(0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0)), lambda s, *_: s < prm["slices"], slice_body)
+    def blocked_transfer(acc, horizons, below_moments, raised, t, y_g, sin_g, cos_g):
+        """Add one slice's blocked directions to the transfer's sums (torchocc._transfer.transfer_rows,
+        regrouped so that V enters once per pixel): per half, its moments from the horizon to the
+        tangent plane and over the occupied sectors below the horizon, weighted by
+        ``n.w = a cos + b sin``, as ``A = sum w_c``, ``L = sum w_s t``, ``Qcc = sum w_cc``,
+        ``C = sum w_cs t`` and the six entries of ``S = sum w_ss t t^T``."""
+        w = []
+        for half, side in ((0, 1.0), (1, -1.0)):
+            c, low = horizons[half][0], horizons[half][1]
+            # the tangent plane: theta_max = pi/2 + side gamma, whose cosine is the side's low end
+            top = moments_at(0.5 * pi + side * dr.atan2(sin_g, cos_g), low, cos_g)
+            m = tuple(dr.select(raised[half], value, 0.0) for value in between(top, moments_of_cosine(c)))
+            if below_moments[half] is not None:
+                m = tuple(a + b for a, b in zip(m, below_moments[half]))
+            a, b = ndv, side * y_g
+            w.append((a * m[0] + b * m[1], a * m[1] + b * m[2], a * m[3] + b * m[4], a * m[4] + b * m[5],
+                      a * m[5] + b * m[6]))
+        (c_p, s_p, cc_p, cs_p, ss_p), (c_n, s_n, cc_n, cs_n, ss_n) = w
+        lin_t, cross_t, ss = s_p - s_n, cs_p - cs_n, ss_p + ss_n
+        a_sum, l_x, l_y, l_z, qcc, c_x, c_y, c_z, *s6 = acc
+        tt = (t[0] * t[0], t[1] * t[1], t[2] * t[2], t[0] * t[1], t[0] * t[2], t[1] * t[2])
+        return (a_sum + c_p + c_n, l_x + lin_t * t[0], l_y + lin_t * t[1], l_z + lin_t * t[2], qcc + cc_p + cc_n,
+                c_x + cross_t * t[0], c_y + cross_t * t[1], c_z + cross_t * t[2],
+                *(entry + ss * value for entry, value in zip(s6, tt)))
+
+    start = (U(0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0)) + ((F(0.0),) * 14 if transfer else ())
+    _, occluded, bt_x, bt_y, bt_z, bv, *acc = dr.while_loop(start, lambda s, *_: s < prm["slices"], slice_body)
     visibility = 1.0 - occluded * prm["inv_slices"]
     if opts.clamp:
         visibility = dr.clip(visibility, 0.0, 1.0)
@@ -653,7 +745,36 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         inv = dr.rsqrt(length2 + tiny)
         keep = (length2 > tiny) & valid
         for c, (comp, fallback) in enumerate(((gx, nx), (gy, ny), (gz, nz))):
-            dr.scatter(out.bent, dr.select(keep, comp * inv, fallback), nbase + c * size.hw, active)
+            dr.scatter(out.bent[c], dr.select(keep, comp * inv, fallback), idx, active)
+    if out.transfer is not None:
+        # T = A_l Y(n) (the open hemisphere, closed form) - pi / S * Y(blocked sums), with
+        # Y_i(w) = g_i . w + w^T Q_i w applied to the sums' linear and quadratic parts
+        a_sum, l_x, l_y, l_z, qcc, c_x, c_y, c_z, s_xx, s_yy, s_zz, s_xy, s_xz, s_yz = acc
+        v = (vx, vy, vz)
+        linear = (a_sum * vx + l_x, a_sum * vy + l_y, a_sum * vz + l_z)
+        cross = (c_x, c_y, c_z)
+        s_of = {(0, 0): s_xx, (1, 1): s_yy, (2, 2): s_zz, (0, 1): s_xy, (0, 2): s_xz, (1, 2): s_yz}
+
+        def quad(i, j):
+            return qcc * v[i] * v[j] + v[i] * cross[j] + cross[i] * v[j] + s_of[(min(i, j), max(i, j))]
+
+        normal = (nx, ny, nz)
+        g_sh, q_sh = (x.tolist() for x in linear_quadratic(dtype=torch.float64))
+        scale = pi * prm["inv_slices"]
+        for i in range(COEFFICIENTS):
+            lobe = F(0.0)
+            blocked = F(0.0)
+            for r in range(3):
+                if g_sh[i][r] != 0.0:
+                    lobe = lobe + g_sh[i][r] * normal[r]
+                    blocked = blocked + g_sh[i][r] * linear[r]
+                for col in range(r, 3):
+                    weight = q_sh[i][r][col] * (1.0 if col == r else 2.0)  # Q symmetric: each pair once
+                    if weight != 0.0:
+                        lobe = lobe + weight * normal[r] * normal[col]
+                        blocked = blocked + weight * quad(r, col)
+            value = COSINE_BANDS[band_of(i)] * lobe - scale * blocked
+            dr.scatter(out.transfer[i], dr.select(valid, value, 0.0), idx, active)
 
 
 class _Sample(NamedTuple):

@@ -64,6 +64,7 @@ class ScanOptions:
     clamp: bool
     flat_reads: bool  # flat-index gathers (compiled) instead of grid_sample (eager)
     slices_out: bool = False  # also return each slice's visibility (:func:`slice_record`)
+    transfer: bool = False  # the kernel also integrates the SH transfer (torchocc/_transfer.py; kernel only)
 
 
 class Texture(NamedTuple):
@@ -818,7 +819,11 @@ _TABLE_GAMMAS = 1025
 
 
 @lru_cache(maxsize=16)
-def _sector_directions_cpu(sectors: int, weighting: str) -> torch.Tensor:
+def sector_angles(sectors: int, weighting: str) -> torch.Tensor:
+    """``(G, sectors + 1)`` float64 on the CPU: the angles ``θ_k`` from ``V`` of the + side's sector
+    boundaries, ``u(θ_k) = k / N`` (the weighting's measure), for ``G`` values of gamma in
+    ``[-π/2, π/2]``; solved by bisection, once per process and sector count. The − side is the + side
+    of ``-gamma``."""
     gamma = torch.linspace(-math.pi / 2, math.pi / 2, _TABLE_GAMMAS, dtype=torch.float64).view(-1, 1)
     sin_g, cos_g = torch.sin(gamma), torch.cos(gamma)
     edge = math.pi / 2 + gamma
@@ -834,7 +839,14 @@ def _sector_directions_cpu(sectors: int, weighting: str) -> torch.Tensor:
         mid = 0.5 * (lo + hi)
         below = measure(mid) < target
         lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
-    theta = 0.5 * (lo + hi)
+    return 0.5 * (lo + hi)
+
+
+@lru_cache(maxsize=16)
+def _sector_directions_cpu(sectors: int, weighting: str) -> torch.Tensor:
+    gamma = torch.linspace(-math.pi / 2, math.pi / 2, _TABLE_GAMMAS, dtype=torch.float64).view(-1, 1)
+    sin_g, cos_g = torch.sin(gamma), torch.cos(gamma)
+    theta = sector_angles(sectors, weighting)
     s, c = torch.sin(theta), torch.cos(theta)
     g_t = cos_g * s ** 3 / 3 + sin_g * (c ** 3 / 3 - c)
     g_v = -cos_g * c ** 3 / 3 + sin_g * s ** 3 / 3
@@ -846,8 +858,7 @@ def sector_directions(sectors: int, weighting: str, dtype, device) -> torch.Tens
     (the bent normal's integrand, as in Algorithm 2) over the sector, for ``G`` values of gamma in
     ``[-π/2, π/2]`` (docs/bitmask.md); the − side is the + side of ``-gamma``, mirrored.
 
-    Sector boundaries solve ``u(θ_k) = k / N`` (the weighting's measure) by bisection, in float64,
-    once per process and sector count; the integrals are closed forms:
+    Sector boundaries are :func:`sector_angles`; the integrals are closed forms:
     ``∫ sin²θ cos(θ-γ) = cos γ sin³θ/3 + sin γ (cos³θ/3 - cos θ)`` and
     ``∫ sinθ cosθ cos(θ-γ) = -cos γ cos³θ/3 + sin γ sin³θ/3``.
     """
@@ -937,6 +948,7 @@ class ChunkOutput(NamedTuple):
     tangent: Optional[torch.Tensor] = None
     horizon: Optional[torch.Tensor] = None
     sectors: Optional[torch.Tensor] = None
+    transfer: Optional[torch.Tensor] = None  # (B,9,R,W), the kernel's (``opts.transfer``)
 
 
 def slice_record(frame: SliceFrame, horizon: torch.Tensor, sectors: Optional[torch.Tensor], opts: ScanOptions) -> tuple:

@@ -266,12 +266,18 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
         if o["occlusion"] == "bitmask" and o["bent_normals"] else None
     compiled = bool(o["compile"]) and not _is_compiling()
     kernel = _use_kernel(o["backend"], compiled, depth, normal, intrinsics, back_depth)
+    if kernel and o["transfer"] != "none":  # the kernel integrates the transfer in the same pass
+        opts = dataclasses.replace(opts, transfer=True, slices_out=bool(o["return_slices"]))
     scan = (texture, back, z_safe, n, valid, k, dir_noise, step_noise)
     parts = _scan_image(*scan, opts, directions, o["chunk_samples"], compiled, kernel)
     visibility = _cat_rows_of(parts, "visibility", work)
     bent = _cat_rows_of(parts, "bent_normal", work) if o["bent_normals"] else None
     record = _slice_visibility(parts, scan, opts, o, frame, compiled, kernel, work) if opts.slices_out else None
-    transfer = _transfer_image(record, n, k, valid) if o["transfer"] != "none" else None
+    transfer = None
+    if opts.transfer:
+        transfer = _cat_rows_of(parts, "transfer", work)
+    elif o["transfer"] != "none":  # the torch path: from the slice record
+        transfer = _transfer_image(record, n, k, valid)
     if o["spatial_filter"]:
         visibility, bent, transfer = _spatial_filter(visibility, bent, z, n, frame, bool(o["clamp"]), transfer)
     if record is not None and o["return_slices"]:
@@ -364,7 +370,7 @@ def _slice_visibility(parts: list, scan: tuple, opts: ScanOptions, o: dict, fram
         # lies in it), for the specular occlusion only (docs/gtso.md)
         steps = o["incidence_steps"]
         plane_steps = opts.step_count if opts.all_steps else (2 * opts.step_count if steps is None else int(steps))
-        plane = dataclasses.replace(opts, slices=1, bent_normals=False, step_count=plane_steps)
+        plane = dataclasses.replace(opts, slices=1, bent_normals=False, step_count=plane_steps, transfer=False)
         texture, back, z, n, valid, k, dir_noise, step_noise = scan
         extra = _scan_image(texture, back, z, n, valid, k, torch.zeros_like(dir_noise[:, :1, :1, :1]), step_noise, plane,
                             None, o["chunk_samples"], compiled, kernel)
@@ -433,7 +439,7 @@ def _scan_image(texture, back, z, n, valid, k, dir_noise, step_noise, opts: Scan
     """Every chunk of rows through :func:`run_chunk` (or its compiled form), or the whole image
     through the kernel: their outputs."""
     if kernel:
-        return [_kernel.scan_image(texture, back, z, n, valid, k, dir_noise, step_noise, opts, directions)]
+        return [_kernel.scan_image(texture, back, z, n, valid, k, dir_noise, step_noise, opts)]
     run = chunk_runner(opts, compiled)
     b, _, h, w = z.shape
     # Every per-sample temporary holds one step of a block of rows (about `chunk_samples` / 8 pixel-
