@@ -274,18 +274,22 @@ def _slices(horizon, sectors=None, count=0, weighting="cosine", halves=8):
     return SliceVisibility(t0, h, s, count, weighting)
 
 
+@pytest.mark.parametrize("backend", ["kernel", "torch"])
 @pytest.mark.parametrize("rough", [0.3, 0.6])
-def test_bitmask_method_integrates_the_lobe_over_the_slices(rough):
+def test_bitmask_method_integrates_the_lobe_over_the_slices(rough, backend):
     """At normal incidence a horizon at cos θ0 in every half slice leaves the cone of θ0 around
     N = R visible, whose lobe fraction the quadrature gives (cosine weighting: the horizon's
     measure is sin² θ0; uniform: 1 − cos θ0); occupied sectors k1..k2 (of N, equal in sin² θ) hide
     the ring between asin(sqrt(k1/N)) and asin(sqrt((k2+1)/N)); a fully occluded half slice of
     four hides a quarter of an azimuthally symmetric lobe (its wedge of azimuths). 4096 lobe
-    samples; measured differences <= 5.7e-4, tolerance 1.5x."""
+    samples; measured differences <= 5.7e-4 on both backends, tolerance 1.5x."""
+    if backend == "kernel":
+        pytest.importorskip("drjit")
     n, r, depth, k = _normal_incidence_pixel(rough)
 
     def so(slices):
-        return float(torchocc.gtso(None, None, n, r, depth, k, method="bitmask", slices=slices, lobe_samples=4096))
+        return float(torchocc.gtso(None, None, n, r, depth, k, method="bitmask", slices=slices, lobe_samples=4096,
+                                   backend=backend))
 
     for c0 in (0.3, 0.7, 0.9):
         expected = _direct_integral(c0, 0.0, rough)
@@ -298,6 +302,33 @@ def test_bitmask_method_integrates_the_lobe_over_the_slices(rough):
     quarter[:, 1] = 0.0
     assert so(_slices(quarter)) == pytest.approx(0.75, abs=8.5e-4)
     assert so(_slices(0.0)) == 0.0 and so(_slices(1.0)) == 1.0
+
+
+GTSO_KERNEL_CASES = [dict(), dict(occlusion="horizon"), dict(incidence_slice=False), dict(spatial_filter=False, noise="r2")]
+
+
+@pytest.mark.parametrize("name", ["table", "shelves", "mesh:spot"])
+def test_bitmask_method_runs_the_same_on_the_kernel_and_the_torch_path(name, scene_cache):
+    """The kernel's lobe over the slices (torchocc/_kernel_gtso.py) is the tensor ops' sample for
+    sample: in float64 to rounding (measured at 64x48 over every built-in scene and these four
+    configurations, worst 8.9e-16; a sample that changed sides of a horizon would move its pixel
+    by about 1e-3 or more, so 1e-12 still catches any), in float32 up to the samples that float32
+    rounding moves across a horizon (measured: none above 1e-3, worst 1.8e-4 on the open plane's
+    filtered edge; the bar allows 0.2% of the pixels)."""
+    pytest.importorskip("drjit")
+    g, _ = scene_cache(name, 64, 48)
+    rough = torch.linspace(0.05, 1.0, 64).view(1, 1, 1, 64).expand_as(g.depth).contiguous()
+    for dtype in (torch.float64, torch.float32):
+        inputs = (g.depth.to(dtype), g.normal.to(dtype), g.intrinsics.to(dtype))
+        for case in GTSO_KERNEL_CASES:
+            est = torchocc.gtao(*inputs, return_slices=True, **case)
+            so = {be: torchocc.gtso(None, None, inputs[1], rough.to(dtype), inputs[0], inputs[2], method="bitmask",
+                                    slices=est.slices, backend=be) for be in ("kernel", "torch")}
+            diff = (so["kernel"] - so["torch"]).abs()
+            if dtype == torch.float64:
+                assert float(diff.max()) < 1e-12, case
+            else:
+                assert float((diff > 1e-3).double().mean()) <= 0.002, case
 
 
 @pytest.mark.parametrize("occlusion", ["horizon", "bitmask"])
@@ -320,6 +351,8 @@ def test_bitmask_method_refuses_bad_slices():
     est = torchocc.gtao(z[..., :4], n[..., :4], k, return_slices=True)
     with pytest.raises(ValueError, match="same resolution"):
         torchocc.gtso(ao, bent, n, r, z, k, method="bitmask", slices=est.slices)
+    with pytest.raises(ValueError, match=r"gtso: backend = 'cuda': expected one of 'auto', 'kernel', 'torch'"):
+        torchocc.gtso(ao, bent, n, r, z, k, method="bitmask", slices=est.slices, backend="cuda")
     with pytest.raises(ValueError, match="lobe_samples"):
         torchocc.gtso(ao, bent, n, r, z, k, method="bitmask", slices=torchocc.gtao(z, n, k, return_slices=True).slices,
                       lobe_samples=0)

@@ -229,7 +229,11 @@ def prepare_normals(
     unit = normal * torch.rsqrt(torch.where(degenerate, torch.ones_like(length_sq), length_sq))
     view = view_vectors(batch_intrinsics(intrinsics, b).to(normal.dtype), h, w)
     unit = orient_normals(unit, view)
-    if _any(degenerate):
+    # the view vector where a normal is missing (what the reconstruction gives at background), and
+    # the reconstruction from depth only where a surface pixel lacks its normal: G-buffers leave the
+    # background's normals zero, and the reconstruction is most of this function's time
+    unit = torch.where(degenerate, view, unit)
+    if _any(degenerate & valid_depth(depth)):
         rebuilt = normals_from_depth(depth.to(normal.dtype), intrinsics.to(normal.dtype))
         rebuilt = torch.where((rebuilt * rebuilt).sum(1, keepdim=True) > 0.5, rebuilt, view)
         unit = torch.where(degenerate, rebuilt, unit)

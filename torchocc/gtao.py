@@ -412,8 +412,9 @@ def _spatial_filter(visibility, bent, z, n, frame, clamp: bool, transfer=None):
     return visibility, bent, transfer
 
 
-def _use_kernel(backend: str, compiled: bool, *inputs) -> bool:
-    """Whether the scan runs in the kernel (the ``backend`` option; docs/kernel.md)."""
+def _use_kernel(backend: str, compiled: bool, *inputs, caller: str = "gtao", what: str = "the scan") -> bool:
+    """Whether ``what`` runs in its kernel (the ``backend`` option; docs/kernel.md): not for inputs
+    that require grad, nor compiled; the first input names the device and dtype."""
     if backend == "torch" or compiled or _is_compiling():
         return False
     if torch.is_grad_enabled() and any(isinstance(x, torch.Tensor) and x.requires_grad for x in inputs):
@@ -423,15 +424,15 @@ def _use_kernel(backend: str, compiled: bool, *inputs) -> bool:
     if reason is None:
         return True
     if backend == "kernel":
-        raise InputError(f"gtao: backend='kernel' cannot run here: {reason}")
-    if reason not in _WARNED:
-        _WARNED.add(reason)
-        warnings.warn(f"torchocc.gtao: the scan runs on the torch path (slower) because {reason}; "
+        raise InputError(f"{caller}: backend='kernel' cannot run here: {reason}")
+    if (caller, reason) not in _WARNED:
+        _WARNED.add((caller, reason))
+        warnings.warn(f"torchocc.{caller}: {what} runs on the torch path (slower) because {reason}; "
                       "backend='torch' chooses it without this warning", RuntimeWarning, stacklevel=3)
     return False
 
 
-_WARNED: set = set()  # the reasons already warned about (once per process each)
+_WARNED: set = set()  # the (caller, reason) pairs already warned about (once per process each)
 
 
 def _scan_image(texture, back, z, n, valid, k, dir_noise, step_noise, opts: ScanOptions, directions, chunk_samples: int,

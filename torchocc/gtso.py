@@ -44,7 +44,7 @@ import torch.nn.functional as F
 from ._checks import InputError, check_same, check_shape, check_tensor, compute_dtype
 from .camera import batch_intrinsics, prepare_normals, valid_depth, view_vectors
 from .ggx import alpha_from_roughness, orthonormal_basis, reflected_samples
-from .options import APERTURES, METHODS, PIPELINE_OPTIONS, defaults
+from .options import APERTURES, BACKENDS, METHODS, PIPELINE_OPTIONS, defaults
 
 _P = defaults(PIPELINE_OPTIONS)  # the defaults of gtso() and GTSO are the options table's
 
@@ -322,6 +322,7 @@ def gtso(
     normalize: bool = _P["gtso_normalize"],
     slices=None,
     lobe_samples: int = _P["gtso_lobe_samples"],
+    backend: str = "auto",
 ) -> torch.Tensor:
     """Specular occlusion ``(B,1,H,W)`` in [0,1] (1 at background pixels).
 
@@ -343,9 +344,14 @@ def gtso(
             (``visibility`` and ``bent_normal`` may then be ``None``).
         lobe_samples: ``method="bitmask"``: reflection-lobe samples per pixel (the same
             deterministic set at every pixel).
+        backend: ``method="bitmask"``: what integrates the lobe over the slices, as gtao's option
+            of that name: ``"kernel"`` (Dr.Jit, docs/kernel.md), ``"torch"`` (tensor ops, the
+            reference and the differentiable path), ``"auto"`` the kernel where it runs and no
+            input requires grad.
     """
     PIPELINE_OPTIONS["gtso_method"].check(method, "method", "gtso: ")
     PIPELINE_OPTIONS["gtso_cone_aperture"].check(cone_aperture, "cone_aperture", "gtso: ")
+    _check_backend(backend, "gtso: ")
     from_slices = method == "bitmask"
     inputs = [(normal, "normal"), (roughness, "roughness"), (depth, "depth")]
     if not from_slices or visibility is not None:
@@ -367,7 +373,7 @@ def gtso(
     view = view_vectors(k, h, w)
     n = prepare_normals(normal.to(work), depth.to(work), k)
     if from_slices:
-        so = _gtso_from_slices(slices, n, view, rough, depth, int(lobe_samples))
+        so = _gtso_from_slices(slices, n, view, rough, depth, int(lobe_samples), backend)
         return so.to(out_dtype)
     so = _from_cone(method, visibility, bent_normal, n, view, rough, depth, cone_aperture, normalize, work)
     so = torch.nan_to_num(so, nan=1.0).clamp(0.0, 1.0)
@@ -375,9 +381,15 @@ def gtso(
     return so.to(out_dtype)
 
 
-def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int) -> torch.Tensor:
-    """``method="bitmask"``: the lobe integrated over each pixel's slices (docs/gtso.md)."""
-    from .gtao import SliceVisibility
+def _check_backend(backend, where: str) -> None:
+    if backend not in BACKENDS:
+        raise InputError(f"{where}backend = {backend!r}: expected one of {', '.join(map(repr, BACKENDS))}")
+
+
+def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, backend: str = "auto") -> torch.Tensor:
+    """``method="bitmask"``: the lobe integrated over each pixel's slices (docs/gtso.md), by the
+    kernel (torchocc/_kernel_gtso.py) or by tensor ops (:func:`_slices_so`)."""
+    from .gtao import SliceVisibility, _use_kernel
 
     if not isinstance(slices, SliceVisibility):
         raise InputError("gtso(method='bitmask'): slices: expected the SliceVisibility of "
@@ -390,6 +402,17 @@ def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int) -> torch
                          "(the slices must come from gtao on the same G-buffer, at the same resolution)")
     work = n.dtype
     valid = valid_depth(depth)[:, 0]  # (B,H,W)
+    if _use_kernel(backend, False, n, rough, slices.horizon, caller="gtso", what="the lobe over the slices"):
+        from . import _kernel_gtso
+
+        def field(x):
+            return None if x is None else (x.to(n.device) if x.dtype == torch.int64 else x.to(device=n.device, dtype=work))
+
+        so = _kernel_gtso.slices_so(
+            field(slices.tangent), field(slices.horizon), field(slices.sectors), field(slices.incidence_horizon),
+            field(slices.incidence_sectors), slices.sector_count, slices.weighting, n, view.expand_as(n), rough,
+            valid[:, None], _lobe_points(lobe_samples, 3))
+        return _filtered_like_the_estimate(so, slices, depth, n, valid)
 
     def rows(x):
         if x is None:
@@ -403,11 +426,15 @@ def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int) -> torch
     values = _slices_so(fields, rows(n), rows(view), rows(rough)[:, 0], lobe_samples, max(1, (1 << 18) // lobe_samples))
     so = torch.ones(b, h, w, dtype=work, device=n.device)
     so[valid] = values
-    so = so[:, None]
-    if slices.filter_shift is not None:  # the estimator averaged its AO over the 4x4 tile: the same here
+    return _filtered_like_the_estimate(so[:, None], slices, depth, n, valid)
+
+
+def _filtered_like_the_estimate(so, slices, depth, n, valid) -> torch.Tensor:
+    """Where the estimator averaged its AO over the 4x4 tile, the same average of ``so``."""
+    if slices.filter_shift is not None:
         from .resample import tile_filter
 
-        so = tile_filter(so, depth.to(work), n, size=4, shift=slices.filter_shift)
+        so = tile_filter(so, depth.to(n.dtype), n, size=4, shift=slices.filter_shift)
         so = torch.where(valid[:, None], so, torch.ones_like(so))
     return so.clamp(0.0, 1.0)
 
@@ -416,18 +443,21 @@ class GTSO(nn.Module):
     """Module form of :func:`gtso`."""
 
     def __init__(self, method: str = _P["gtso_method"], cone_aperture: str = _P["gtso_cone_aperture"],
-                 normalize: bool = _P["gtso_normalize"], lobe_samples: int = _P["gtso_lobe_samples"]) -> None:
+                 normalize: bool = _P["gtso_normalize"], lobe_samples: int = _P["gtso_lobe_samples"],
+                 backend: str = "auto") -> None:
         super().__init__()
         PIPELINE_OPTIONS["gtso_method"].check(method, "method", "GTSO: ")
         PIPELINE_OPTIONS["gtso_cone_aperture"].check(cone_aperture, "cone_aperture", "GTSO: ")
         PIPELINE_OPTIONS["gtso_lobe_samples"].check(lobe_samples, "lobe_samples", "GTSO: ")
+        _check_backend(backend, "GTSO: ")
         self.method, self.cone_aperture, self.normalize, self.lobe_samples = method, cone_aperture, normalize, lobe_samples
+        self.backend = backend
 
     def forward(self, visibility, bent_normal, normal, roughness, depth, intrinsics, slices=None) -> torch.Tensor:
         return gtso(visibility, bent_normal, normal, roughness, depth, intrinsics, method=self.method,
                     cone_aperture=self.cone_aperture, normalize=self.normalize, slices=slices,
-                    lobe_samples=self.lobe_samples)
+                    lobe_samples=self.lobe_samples, backend=self.backend)
 
     def extra_repr(self) -> str:
         return (f"method={self.method!r}, cone_aperture={self.cone_aperture!r}, normalize={self.normalize}, "
-                f"lobe_samples={self.lobe_samples}")
+                f"lobe_samples={self.lobe_samples}, backend={self.backend!r}")

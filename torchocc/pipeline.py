@@ -148,7 +148,8 @@ class OcclusionPipeline(nn.Module):
         self.multibounce_stage = MultiBounce() if self.config.multibounce else None
         shade = self.config.shading
         self.gtso_stage = GTSO(self.config.gtso_method, self.config.gtso_cone_aperture, self.config.gtso_normalize,
-                               lobe_samples=self.config.gtso_lobe_samples) \
+                               lobe_samples=self.config.gtso_lobe_samples,
+                               backend=self.config.gtao.get("backend", GTAO_OPTIONS["backend"].default)) \
             if "specular_occlusion" in self.config.outputs or (shade is not None and shade["specular"] == "gtso") else None
         self.shading_stage, self.light, self._lights = None, None, {}
         if shade is not None:
