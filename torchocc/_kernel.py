@@ -132,8 +132,7 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     inputs = _Inputs(
         tex=_flat(texture.image, F),
         # the surface texture texel-interleaved and padded to four values: one packet gather reads a texel
-        surface=None if texture.surface is None else _flat(
-            torch.nn.functional.pad(texture.surface, (0, 0, 0, 0, 0, 1)).permute(0, 2, 3, 1), F),
+        surface=None if texture.surface is None else _flat(_texels(texture.surface), F),
         back=None if back is None else _flat(back.image, F),
         z=_flat(z, F), normal=_flat(normal, F), valid=_flat(valid, tp.B),
         k=_flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), F),
@@ -190,6 +189,15 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     return ChunkOutput(back_to_torch((out.visibility,)), back_to_torch(out.bent), back_to_torch(out.tangent),
                        back_to_torch(out.horizon), None if sectors is None else sectors.to(torch.int64),
                        back_to_torch(out.transfer))
+
+
+def _texels(planes: torch.Tensor) -> torch.Tensor:
+    """``(B, H, W, 4)``: the ``(B, 3, H, W)`` surface planes texel-interleaved and padded with a zero,
+    written once into their new layout (no padded copy in between: 133 MB at 3840x2160)."""
+    b, c, h, w = planes.shape
+    out = planes.new_zeros(b, h, w, 4)
+    out[..., :c] = planes.permute(0, 2, 3, 1)
+    return out
 
 
 @lru_cache(maxsize=8)

@@ -105,8 +105,11 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     planes = None
     if surface:
         iz = torch.where(valid, 1.0 / z_safe, torch.zeros_like(z))
-        planes = torch.cat([iz, _surface_gradient(iz, valid, 3), _surface_gradient(iz, valid, 2)], dim=1)
-        planes = torch.nn.functional.pad(planes, (1, 1, 1, 1), value=0.0).contiguous()
+        # written into the framed planes one at a time (no unframed copy of all three)
+        planes = iz.new_zeros(iz.shape[0], 3, h + 2, w + 2)
+        planes[:, 0:1, 1:-1, 1:-1] = iz
+        planes[:, 1:2, 1:-1, 1:-1] = _surface_gradient(iz, valid, 3)
+        planes[:, 2:3, 1:-1, 1:-1] = _surface_gradient(iz, valid, 2)
     return Texture(framed.contiguous(), h + 2, w + 2, planes)
 
 
@@ -120,25 +123,28 @@ def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.
     n = iz.shape[dim]
     if n < 2:
         return torch.zeros_like(iz)
+    # (in place where it can be: at 3840x2160 each temporary here is 33 MB)
     fwd = iz.narrow(dim, 1, n - 1) - iz.narrow(dim, 0, n - 1)
     ok = valid.narrow(dim, 1, n - 1) & valid.narrow(dim, 0, n - 1)
-    fwd = torch.where(ok, fwd, torch.zeros_like(fwd))
+    fwd.masked_fill_(~ok, 0.0)
     pad_shape = list(iz.shape)
     pad_shape[dim] = 1
     zero = torch.zeros(pad_shape, dtype=iz.dtype, device=iz.device)
     no = torch.zeros(pad_shape, dtype=torch.bool, device=iz.device)
     ahead, behind = torch.cat([fwd, zero], dim=dim), torch.cat([zero, fwd], dim=dim)
+    del fwd
     ok_ahead, ok_behind = torch.cat([ok, no], dim=dim), torch.cat([no, ok], dim=dim)
     scale = torch.maximum(ahead.abs(), behind.abs())
-    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
-    wa = torch.where(ok_ahead, (behind / scale) ** 8, torch.zeros_like(iz))  # the weight of ahead: behind's size
-    wb = torch.where(ok_behind, (ahead / scale) ** 8, torch.zeros_like(iz))
+    scale.masked_fill_(scale == 0, 1.0)  # (it is >= 0)
+    wa = behind.div(scale).pow_(8).masked_fill_(~ok_ahead, 0.0)  # the weight of ahead: behind's size
+    wb = ahead.div(scale).pow_(8).masked_fill_(~ok_behind, 0.0)
+    del scale
     # one side only: that side; two alike zero-size sides (a flat plane in this direction): 0
-    wa = torch.where(ok_ahead & ~ok_behind, torch.ones_like(wa), wa)
-    wb = torch.where(ok_behind & ~ok_ahead, torch.ones_like(wb), wb)
-    both_flat = ok_ahead & ok_behind & (wa + wb == 0)
-    total = torch.where(both_flat, torch.ones_like(wa), wa + wb)
-    return torch.where(ok_ahead | ok_behind, (wa * ahead + wb * behind) / total, torch.zeros_like(iz))
+    wa.masked_fill_(ok_ahead & ~ok_behind, 1.0)
+    wb.masked_fill_(ok_behind & ~ok_ahead, 1.0)
+    total = wa + wb
+    total.masked_fill_(ok_ahead & ok_behind & (total == 0), 1.0)
+    return wa.mul_(ahead).add_(wb.mul_(behind)).div_(total).masked_fill_(~(ok_ahead | ok_behind), 0.0)
 
 
 # A bilinear read mixes two surfaces (a quad across a depth edge) where its 1/z is off the nearest

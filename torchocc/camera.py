@@ -217,27 +217,51 @@ def orient_normals(normal: torch.Tensor, view: torch.Tensor) -> torch.Tensor:
 def prepare_normals(
     normal: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor, eps: float = 1e-12
 ) -> torch.Tensor:
-    """The normal policy of docs/conventions.md: normalise, flip back-facing, and reconstruct zero-length ones from depth.
+    """The normal policy of docs/conventions.md: normalise, flip back-facing, and reconstruct zero-length (and
+    non-finite) ones from depth.
 
     Computes in the normal's dtype (call with float32/float64). Background pixels keep whatever the
     policy produces; callers mask them by depth.
     """
     b, _, h, w = depth.shape
-    normal = torch.where(torch.isfinite(normal), normal, torch.zeros_like(normal))  # NaN/inf -> rebuilt
-    length_sq = (normal * normal).sum(dim=1, keepdim=True)
-    degenerate = ~(length_sq > eps)  # also catches NaN lengths
-    unit = normal * torch.rsqrt(torch.where(degenerate, torch.ones_like(length_sq), length_sq))
-    view = view_vectors(batch_intrinsics(intrinsics, b).to(normal.dtype), h, w)
-    unit = orient_normals(unit, view)
-    # the view vector where a normal is missing (what the reconstruction gives at background), and
-    # the reconstruction from depth only where a surface pixel lacks its normal: G-buffers leave the
-    # background's normals zero, and the reconstruction is most of this function's time
-    unit = torch.where(degenerate, view, unit)
-    if _any(degenerate & valid_depth(depth)):
-        rebuilt = normals_from_depth(depth.to(normal.dtype), intrinsics.to(normal.dtype))
-        rebuilt = torch.where((rebuilt * rebuilt).sum(1, keepdim=True) > 0.5, rebuilt, view)
-        unit = torch.where(degenerate, rebuilt, unit)
+    # Per-channel work on (B,1,H,W) planes, in place where it can be: at 3840x2160 each full
+    # (B,3,H,W) temporary is 100 MB, and the straightforward version held five of them at once.
+    k = batch_intrinsics(intrinsics, b).to(device=normal.device, dtype=normal.dtype)
+    finite = torch.isfinite(normal)
+    if not _all(finite):  # NaN/inf components -> 0 (rebuilt below; and no NaN reaches a gradient)
+        normal = torch.where(finite, normal, torch.zeros_like(normal))
+    n0, n1, n2 = normal[:, 0:1], normal[:, 1:2], normal[:, 2:3]
+    length_sq = n0 * n0
+    length_sq.addcmul_(n1, n1).addcmul_(n2, n2)
+    # lengths too small to normalise (and the non-finite normals, zero now): rebuilt
+    degenerate = ~(length_sq > eps) | ~finite.all(dim=1, keepdim=True)
+    scale = torch.rsqrt(length_sq.masked_fill_(degenerate, 1.0))
+    # back-facing ones flipped (orient_normals): n.V < 0 with V = -ray / |ray|, i.e. n.ray > 0
+    rx = (torch.arange(w, dtype=k.dtype, device=k.device).view(1, 1, 1, w) - k[:, 0, 2].view(-1, 1, 1, 1)) / k[:, 0, 0].view(-1, 1, 1, 1)
+    ry = (torch.arange(h, dtype=k.dtype, device=k.device).view(1, 1, h, 1) - k[:, 1, 2].view(-1, 1, 1, 1)) / k[:, 1, 1].view(-1, 1, 1, 1)
+    away = (n0 * rx).addcmul_(n1, ry).add_(n2) > 0
+    unit = normal * torch.where(away, -scale, scale)
+    if _any(degenerate):
+        # the view vector where a normal is missing (what the reconstruction gives at background; as
+        # view_vectors computes it, a plane at a time), and the reconstruction from depth only where a
+        # surface pixel lacks its normal: G-buffers leave the background's normals zero, and the
+        # reconstruction is most of this function's time
+        inv = torch.rsqrt((rx * rx).add(ry * ry).add_(1.0)).neg_()
+        for c, part in enumerate((rx * inv, ry * inv, inv)):
+            unit[:, c:c + 1] = torch.where(degenerate, part, unit[:, c:c + 1])
+        if _any(degenerate & valid_depth(depth)):
+            view = view_vectors(k, h, w)
+            rebuilt = normals_from_depth(depth.to(normal.dtype), intrinsics.to(normal.dtype))
+            rebuilt = torch.where((rebuilt * rebuilt).sum(1, keepdim=True) > 0.5, rebuilt, view)
+            unit = torch.where(degenerate, rebuilt, unit)
     return unit
+
+
+def _all(mask: torch.Tensor) -> bool:
+    """``mask.all()``, as a Python bool (``False`` under torch.compile: the branch-free path)."""
+    from ._checks import _is_compiling
+
+    return False if _is_compiling() else bool(mask.all())
 
 
 def _any(mask: torch.Tensor) -> bool:
