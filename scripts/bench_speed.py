@@ -292,6 +292,16 @@ def main() -> None:
                            lambda: torchocc.gtao(depth, normal, k, backend="kernel", **preset), samples)
                     record("high preset + slices + gtso bitmask", width, height, batch, dtype, "kernel",
                            lambda: ao_and_specular(depth, normal, k, dict(preset, backend="kernel")), samples)
+                    # the same with the default model (the bitmask), and with the bent normal and the SH transfer
+                    default = dict(PRESETS["high"], backend="kernel")
+                    record("high preset, bitmask (filter)", width, height, batch, dtype, "kernel",
+                           lambda: torchocc.gtao(depth, normal, k, **default), samples)
+                    record("high preset, bitmask + slices + gtso bitmask", width, height, batch, dtype, "kernel",
+                           lambda: ao_and_specular(depth, normal, k, default), samples)
+                    record("high preset, bitmask + bent normal", width, height, batch, dtype, "kernel",
+                           lambda: torchocc.gtao(depth, normal, k, bent_normals=True, **default), samples)
+                    record("high preset, bitmask + transfer sh2", width, height, batch, dtype, "kernel",
+                           lambda: torchocc.gtao(depth, normal, k, transfer="sh2", **default), samples)
                 if compiled:
                     torchocc.gtao(depth, normal, k, compile=True, **preset)
                     record("high preset (filter)", width, height, batch, dtype, "compile=True",
