@@ -98,6 +98,33 @@ def _flat(x: torch.Tensor, tp):
     return tp(x.detach().contiguous().reshape(-1))
 
 
+def _backend(device: torch.device, dtype: torch.dtype):
+    """``(drjit, its array types for device and dtype)``, with as many CPU threads as torch's
+    (OMP_NUM_THREADS, torch.set_num_threads)."""
+    dr = _drjit()
+    threads = torch.get_num_threads()
+    if device.type == "cpu" and dr.thread_count() != threads:
+        dr.set_thread_count(threads)
+    return dr, _types(device, dtype)
+
+
+def _run(dr, trace, outputs: list) -> None:
+    """Trace a kernel (``trace()`` schedules its scatters), evaluate ``outputs`` and wait for them."""
+    try:
+        trace()
+        dr.eval(*outputs)
+    except RuntimeError as e:
+        # Dr.Jit wraps an exception raised while it traces a loop (a Ctrl-C lands there as often as
+        # anywhere) in a RuntimeError: hand an interrupt back as the interrupt it is
+        interrupt = _interrupt_in(e)
+        if interrupt is not None:
+            raise interrupt from e
+        raise
+    # Dr.Jit launches kernels asynchronously (a thread pool on the CPU, its own stream on CUDA): wait,
+    # so that the torch ops that read the outputs (and any timing of the call) see a finished pass
+    dr.sync_thread()
+
+
 def _interrupt_in(error: BaseException) -> Optional[BaseException]:
     """The ``KeyboardInterrupt`` among an exception's causes, if any."""
     seen = set()
@@ -115,13 +142,9 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     :func:`torchocc._scan.run_chunk`, all rows at once, the sector tables its own), computed by the
     kernel; with ``opts.transfer`` also the SH transfer (as :func:`torchocc._transfer.transfer_rows`
     computes it from the slice record)."""
-    dr = _drjit()
+    dr, tp = _backend(z.device, z.dtype)
     b, _, h, w = z.shape
-    tp = _types(z.device, z.dtype)
     F, U = tp.F, tp.U
-    threads = torch.get_num_threads()
-    if z.device.type == "cpu" and dr.thread_count() != threads:
-        dr.set_thread_count(threads)  # as many threads as torch (OMP_NUM_THREADS, torch.set_num_threads)
 
     def noise(x):
         x = x.to(z.dtype)
@@ -164,19 +187,8 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         sectors=arrays(2, opts.slices * n_pix, tp.U64) if record and opts.occlusion == "bitmask" else None,
         transfer=arrays(COEFFICIENTS, n_pix) if opts.transfer else None,
     )
-    try:
-        _kernel(dr, tp, inputs, size, params, out, opts, b * lanes)
-        dr.eval(out.visibility, *[a for f in out[1:] if f is not None for a in f])
-    except RuntimeError as e:
-        # Dr.Jit wraps an exception raised while it traces a loop (a Ctrl-C lands there as often as
-        # anywhere) in a RuntimeError: hand an interrupt back as the interrupt it is
-        interrupt = _interrupt_in(e)
-        if interrupt is not None:
-            raise interrupt from e
-        raise
-    # Dr.Jit launches kernels asynchronously (a thread pool on the CPU, its own stream on CUDA): wait,
-    # so that the torch ops that read the outputs (and any timing of the call) see a finished pass
-    dr.sync_thread()
+    _run(dr, lambda: _kernel(dr, tp, inputs, size, params, out, opts, b * lanes),
+         [out.visibility, *[a for f in out[1:] if f is not None for a in f]])
 
     def back_to_torch(fields):
         """``(B, C, H, W)`` of the channels' arrays (each ``(B, H, W)``, or ``(B, S, H, W)`` per half)."""

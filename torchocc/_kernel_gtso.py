@@ -17,7 +17,7 @@ from typing import Optional
 
 import torch
 
-from ._kernel import _drjit, _flat, _interrupt_in, _types
+from ._kernel import _backend, _flat, _run
 from .ggx import MIN_ALPHA
 
 __all__ = ["slices_so"]
@@ -31,13 +31,9 @@ def slices_so(tangent: torch.Tensor, horizon: torch.Tensor, sectors: Optional[to
     (1 where ``valid (B,1,H,W)`` is false or no sample is above the horizon). The record's fields
     as :class:`torchocc.gtao.SliceVisibility` holds them, ``(B,C,H,W)``; ``n``, ``view`` the
     view-space normal and view vector, ``rough`` the perceptual roughness, all in one float dtype."""
-    dr = _drjit()
+    dr, tp = _backend(n.device, n.dtype)
     b, halves, h, w = horizon.shape
-    tp = _types(n.device, n.dtype)
     F, U = tp.F, tp.U
-    threads = torch.get_num_threads()
-    if n.device.type == "cpu" and dr.thread_count() != threads:
-        dr.set_thread_count(threads)
 
     def bits(x):  # int64 sector masks as Dr.Jit's uint64
         return None if x is None else tp.U64(x.detach().contiguous().reshape(-1).view(torch.uint64))
@@ -50,18 +46,9 @@ def slices_so(tangent: torch.Tensor, horizon: torch.Tensor, sectors: Optional[to
         inc_sectors=bits(incidence_sectors), n=_flat(n, F), view=_flat(view, F), rough=_flat(rough, F),
         valid=_flat(valid, tp.B), points=_flat(points.to(n.dtype), F),
     )
-    try:
-        _kernel(dr, tp, args, out, dict(hw=dr.opaque(U, h * w), halves=dr.opaque(U, halves),
-                                        inv_halves=dr.opaque(F, 1.0 / halves), count=dr.opaque(U, max(count, 1)),
-                                        samples=dr.opaque(U, points.shape[0])),
-                weighting, b * h * w)
-        dr.eval(out)
-    except RuntimeError as e:
-        interrupt = _interrupt_in(e)
-        if interrupt is not None:
-            raise interrupt from e
-        raise
-    dr.sync_thread()
+    prm = dict(hw=dr.opaque(U, h * w), halves=dr.opaque(U, halves), inv_halves=dr.opaque(F, 1.0 / halves),
+               count=dr.opaque(U, max(count, 1)), samples=dr.opaque(U, points.shape[0]))
+    _run(dr, lambda: _kernel(dr, tp, args, out, prm, weighting, b * h * w), [out])
     result = out.torch() if n.device.type == "cpu" else out.torch().to(n.device)
     return result.reshape(b, 1, h, w)
 
