@@ -111,6 +111,25 @@ def test_prepare_normals_policy():
     assert torch.allclose(out.norm(dim=1), torch.ones(1, 8, 8, dtype=torch.float64))
     assert torch.allclose(out[:, :, 0, 0], n[:, :, 0, 0])
     assert float((out[:, :, 4, 4] * n[:, :, 4, 4]).sum()) > 1 - 1e-9  # rebuilt from depth
+    # a non-finite component is rebuilt like a zero-length normal (not the other two renormalised,
+    # which would be a wrong direction): with the checks off only; and a gradient stays finite
+    for bad in (float("nan"), float("inf")):
+        raw = n.clone()
+        raw[:, 1, 3, 5] = bad
+        out = camera.prepare_normals(raw, z, k)
+        assert float((out[:, :, 3, 5] * n[:, :, 3, 5]).sum()) > 1 - 1e-9, bad
+    leaf = n.clone()
+    leaf[:, 0, 2, 2] = float("nan")
+    leaf.requires_grad_(True)
+    camera.prepare_normals(leaf, z, k).sum().backward()
+    assert torch.isfinite(leaf.grad).all()
+    # the background keeps the view vector where its normal is missing (as the reconstruction gives)
+    z_bg = z.clone()
+    z_bg[:, :, 6, 6] = 0.0
+    raw = n.clone()
+    raw[:, :, 6, 6] = 0.0
+    out = camera.prepare_normals(raw, z_bg, k)
+    assert torch.allclose(out[:, :, 6, 6], camera.view_vectors(k, 8, 8)[:, :, 6, 6], atol=1e-15)
 
 
 def test_scale_intrinsics_pixel_centres():
