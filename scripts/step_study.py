@@ -1,0 +1,91 @@
+"""Step count against the slab thickness: the default model ("high", the bitmask) at 8, 16 and 32
+steps per side, with the constant thickness at 0.15, 0.2 and 0.3 (the default) x the radius and with
+the second depth layer, against the ray-traced AO of the mesh on every built-in scene (R = 1).
+
+    python scripts/step_study.py --out docs/results          # ~6 min on 2 cores
+    python scripts/step_study.py --quick --out /tmp/steps     # smoke run
+
+It asks one question: does sampling a slice more densely (what a thin occluder needs) help or hurt
+with each thickness model? Writes step_study.json and step_study.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import torch
+
+import torchocc
+from torchocc import scenes
+from torchocc.evaluation import load_frames, machine, write_report
+from torchocc.gtao import PRESETS
+from torchocc.metrics import error_metrics
+
+RADIUS = 1.0
+STEPS = (8, 16, 32)
+THICKNESS = (("0.15 x R", dict(object_thickness=0.15 * RADIUS)), ("0.2 x R", dict(object_thickness=0.2 * RADIUS)),
+             ("0.3 x R (default)", {}), ("second layer", dict(back=True)))
+
+
+def run(frames, steps: int, opts: dict) -> dict:
+    opts = dict(opts)
+    back = opts.pop("back", False)
+    out = {}
+    for fr in frames:
+        g = fr.gbuffer
+        est = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=RADIUS, back_depth=g.back_depth if back else None,
+                            **{**PRESETS["high"], "steps": steps, **opts}).visibility
+        m = error_metrics(est, fr.reference(RADIUS), fr.mask)
+        out[fr.name] = {"mae": m["mae"], "bias": m["bias"]}
+    return out
+
+
+def markdown(r: dict) -> str:
+    names = r["scenes"]
+    lines = [f"Command: `{r['command']}`; machine {r['machine']['platform']}, {r['machine']['threads']} threads, torch "
+             f"{r['machine']['torch']}; {r['size'][0]}x{r['size'][1]}, R = {RADIUS}, the \"high\" preset (4 slices, "
+             f"the bitmask) with the steps and thickness of each row, against Embree ({r['spp']} rays per pixel).", "",
+             "| thickness | steps | mean MAE | worst scene (MAE, bias) |", "|---|---|---|---|"]
+    for row in r["rows"]:
+        per = row["scenes"]
+        worst = max(names, key=lambda n: per[n]["mae"])
+        mean = sum(per[n]["mae"] for n in names) / len(names)
+        lines.append(f"| {row['thickness']} | {row['steps']} | {mean:.4f} | {worst} ({per[worst]['mae']:.3f}, "
+                     f"{per[worst]['bias']:+.3f}) |")
+    lines += ["", "MAE (bias) per scene:", "",
+              "| thickness | steps | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for row in r["rows"]:
+        per = row["scenes"]
+        lines.append(f"| {row['thickness']} | {row['steps']} | "
+                     + " | ".join(f"{per[n]['mae']:.3f} ({per[n]['bias']:+.3f})" for n in names) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True)
+    p.add_argument("--size", default="256x192")
+    p.add_argument("--spp", type=int, default=256)
+    p.add_argument("--quick", action="store_true", help="three scenes at 64x48, 32 rays, two step counts")
+    a = p.parse_args()
+    torch.set_grad_enabled(False)
+    width, height = (int(v) for v in a.size.split("x"))
+    names, steps, spp = scenes.names(), STEPS, a.spp
+    if a.quick:
+        names, steps, (width, height), spp = ["plane", "table", "shelves"], STEPS[:2], (64, 48), 32
+    frames = load_frames(names, width, height, spp=spp, seed=5)
+    rows = []
+    for label, opts in THICKNESS:
+        for n in steps:
+            rows.append({"thickness": label, "steps": n, "scenes": run(frames, n, opts)})
+            print(f"{label}, {n} steps done", flush=True)
+    result = {"command": "python scripts/step_study.py " + ("--quick " if a.quick else "") + f"--out {a.out}",
+              "machine": machine(), "size": [width, height], "spp": spp, "scenes": names, "rows": rows}
+    write_report(a.out, "step_study", result, markdown(result))
+
+
+if __name__ == "__main__":
+    main()
