@@ -522,9 +522,10 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     def between(hi, lo):  # the moments over [lo, hi]
         return tuple(a - b for a, b in zip(hi, lo))
 
-    def sectors_above(horizons, gamma, n_len, open_sides):
+    def sectors_above(horizons, gamma, n_len, open_sides, at_horizons):
         """The occluded measure of the sectors above the horizon and their bent-normal components
-        (torchocc._scan.integrate_bitmask and _sectors_bent), and their transfer moments per side."""
+        (torchocc._scan.integrate_bitmask and _sectors_bent), and their transfer moments per side
+        (``at_horizons``: each side's moments at its horizon)."""
         n_sec = F(prm["sector_count"])
 
         def half_sectors(half: int, c, lo, sectors, measure):
@@ -579,7 +580,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 directions = (sign * p0, p1)
             if transfer:
                 # ... and in the transfer: from its lower boundary to the horizon where it is occupied
-                cut_moments = between(moments_of_cosine(c), moments_of_angle(b_cut.z))
+                cut_moments = between(at_horizons[half], moments_of_angle(b_cut.z))
                 moments = tuple(a + dr.select(cut_occupied, m, 0.0) for a, m in zip(acc[-7:], cut_moments))
             return occluded, directions, moments
 
@@ -694,8 +695,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         open_neg = 0.25 * (2.0 * cos_g + (2.0 * gamma - pi) * sin_g)
         extra = bent_extra = None
         below_moments = [None, None]
+        at_horizons = [moments_of_cosine(h[0]) for h in horizons] if transfer else None
         if opts.occlusion == "bitmask":
-            extra, bent_extra, below_moments = sectors_above(horizons, gamma, n_len, (open_pos, open_neg))
+            extra, bent_extra, below_moments = sectors_above(horizons, gamma, n_len, (open_pos, open_neg), at_horizons)
         raised_pos, raised_neg = c_pos > low_pos, c_neg > low_neg
         h_pos = dr.acos(dr.clip(c_pos, -1 + acos_eps, 1 - acos_eps))
         h_neg = -dr.acos(dr.clip(c_neg, -1 + acos_eps, 1 - acos_eps))
@@ -719,7 +721,8 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             bt_x, bt_y, bt_z = bt_x + n_len * t0 * tx, bt_y + n_len * t0 * ty, bt_z + n_len * t0 * tz
             bv = bv + n_len * t1
         if transfer:
-            acc = blocked_transfer(acc, horizons, below_moments, (raised_pos, raised_neg), (tx, ty, tz), y_g, sin_g, cos_g)
+            acc = blocked_transfer(acc, horizons, at_horizons, below_moments, (raised_pos, raised_neg), (tx, ty, tz), y_g,
+                                   gamma, cos_g)
         if out.horizon is not None:
             for half, (c, lo, sec, measure) in enumerate(horizons):
                 at = (bi * prm["slices"] + s) * size.hw + p
@@ -728,7 +731,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                     dr.scatter(out.sectors[half], sec, at, active)
         return (s + 1, occluded + occ, bt_x, bt_y, bt_z, bv, *acc)
 
-    def blocked_transfer(acc, horizons, below_moments, raised, t, y_g, sin_g, cos_g):
+    def blocked_transfer(acc, horizons, at_horizons, below_moments, raised, t, y_g, gamma, cos_g):
         """Add one slice's blocked directions to the transfer's sums (torchocc._transfer.transfer_rows,
         regrouped so that V enters once per pixel): per half, its moments from the horizon to the
         tangent plane and over the occupied sectors below the horizon, weighted by
@@ -736,10 +739,10 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         ``C = sum w_cs t`` and the six entries of ``S = sum w_ss t t^T``."""
         w = []
         for half, side in ((0, 1.0), (1, -1.0)):
-            c, low = horizons[half][0], horizons[half][1]
+            low = horizons[half][1]
             # the tangent plane: theta_max = pi/2 + side gamma, whose cosine is the side's low end
-            top = moments_at(0.5 * pi + side * dr.atan2(sin_g, cos_g), low, cos_g)
-            m = tuple(dr.select(raised[half], value, 0.0) for value in between(top, moments_of_cosine(c)))
+            top = moments_at(0.5 * pi + side * gamma, low, cos_g)
+            m = tuple(dr.select(raised[half], value, 0.0) for value in between(top, at_horizons[half]))
             if below_moments[half] is not None:
                 m = tuple(a + b for a, b in zip(m, below_moments[half]))
             a, b = ndv, side * y_g
