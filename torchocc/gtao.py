@@ -262,10 +262,11 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     n = prepare_normals(normal.to(work), z, k)
     z_safe = torch.where(valid, z, torch.ones_like(z))
     dir_noise, step_noise = _noise(o["noise"], h, w, frame, depth.device, work)
-    directions = sector_directions(o["sectors"], o["weighting"], work, depth.device) \
-        if o["occlusion"] == "bitmask" and o["bent_normals"] else None
     compiled = bool(o["compile"]) and not _is_compiling()
     kernel = _use_kernel(o["backend"], compiled, depth, normal, intrinsics, back_depth)
+    # the torch path's bent-normal table (the kernel builds its own, with the boundaries' angles)
+    directions = sector_directions(o["sectors"], o["weighting"], work, depth.device) \
+        if o["occlusion"] == "bitmask" and o["bent_normals"] and not kernel else None
     if kernel and o["transfer"] != "none":  # the kernel integrates the transfer in the same pass
         opts = dataclasses.replace(opts, transfer=True, slices_out=bool(o["return_slices"]))
     scan = (texture, back, z_safe, n, valid, k, dir_noise, step_noise)

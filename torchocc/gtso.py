@@ -44,9 +44,10 @@ import torch.nn.functional as F
 from ._checks import InputError, check_same, check_shape, check_tensor, compute_dtype
 from .camera import batch_intrinsics, prepare_normals, valid_depth, view_vectors
 from .ggx import alpha_from_roughness, orthonormal_basis, reflected_samples
-from .options import APERTURES, BACKENDS, METHODS, PIPELINE_OPTIONS, defaults
+from .options import APERTURES, GTAO_OPTIONS, METHODS, PIPELINE_OPTIONS, defaults
 
 _P = defaults(PIPELINE_OPTIONS)  # the defaults of gtso() and GTSO are the options table's
+_BACKEND = GTAO_OPTIONS["backend"]  # gtso's backend is gtao's option of that name
 
 __all__ = ["METHODS", "APERTURES", "gtso", "GTSO", "env_brdf", "load_tables", "Tables",
            "cap_intersection", "cap_intersection_oat_sander", "reflection_cone_cos", "TABLE_FILE", "TABLE_SHA256"]
@@ -322,7 +323,7 @@ def gtso(
     normalize: bool = _P["gtso_normalize"],
     slices=None,
     lobe_samples: int = _P["gtso_lobe_samples"],
-    backend: str = "auto",
+    backend: str = _BACKEND.default,
 ) -> torch.Tensor:
     """Specular occlusion ``(B,1,H,W)`` in [0,1] (1 at background pixels).
 
@@ -351,7 +352,7 @@ def gtso(
     """
     PIPELINE_OPTIONS["gtso_method"].check(method, "method", "gtso: ")
     PIPELINE_OPTIONS["gtso_cone_aperture"].check(cone_aperture, "cone_aperture", "gtso: ")
-    _check_backend(backend, "gtso: ")
+    _BACKEND.check(backend, "backend", "gtso: ")
     from_slices = method == "bitmask"
     inputs = [(normal, "normal"), (roughness, "roughness"), (depth, "depth")]
     if not from_slices or visibility is not None:
@@ -381,12 +382,7 @@ def gtso(
     return so.to(out_dtype)
 
 
-def _check_backend(backend, where: str) -> None:
-    if backend not in BACKENDS:
-        raise InputError(f"{where}backend = {backend!r}: expected one of {', '.join(map(repr, BACKENDS))}")
-
-
-def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, backend: str = "auto") -> torch.Tensor:
+def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, backend: str = _BACKEND.default) -> torch.Tensor:
     """``method="bitmask"``: the lobe integrated over each pixel's slices (docs/gtso.md), by the
     kernel (torchocc/_kernel_gtso.py) or by tensor ops (:func:`_slices_so`)."""
     from .gtao import SliceVisibility, _use_kernel
@@ -444,12 +440,12 @@ class GTSO(nn.Module):
 
     def __init__(self, method: str = _P["gtso_method"], cone_aperture: str = _P["gtso_cone_aperture"],
                  normalize: bool = _P["gtso_normalize"], lobe_samples: int = _P["gtso_lobe_samples"],
-                 backend: str = "auto") -> None:
+                 backend: str = _BACKEND.default) -> None:
         super().__init__()
         PIPELINE_OPTIONS["gtso_method"].check(method, "method", "GTSO: ")
         PIPELINE_OPTIONS["gtso_cone_aperture"].check(cone_aperture, "cone_aperture", "GTSO: ")
         PIPELINE_OPTIONS["gtso_lobe_samples"].check(lobe_samples, "lobe_samples", "GTSO: ")
-        _check_backend(backend, "GTSO: ")
+        _BACKEND.check(backend, "backend", "GTSO: ")
         self.method, self.cone_aperture, self.normalize, self.lobe_samples = method, cone_aperture, normalize, lobe_samples
         self.backend = backend
 
