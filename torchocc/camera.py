@@ -138,17 +138,21 @@ def pixel_rays(intrinsics: torch.Tensor, height: int, width: int, rows: tuple[in
 
     ``rows=(r0, r1)`` returns only image rows ``r0 <= v < r1`` (``(B,3,r1-r0,W)``).
     """
+    r0, r1 = rows if rows is not None else (0, height)
+    x, y = _ray_axes(intrinsics, r1 - r0, width, r0)
+    x, y = x.expand(-1, 1, r1 - r0, width), y.expand(-1, 1, r1 - r0, width)
+    return torch.cat([x, y, torch.ones_like(x)], dim=1)
+
+
+def _ray_axes(intrinsics: torch.Tensor, height: int, width: int, r0: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The x and y of :func:`pixel_rays` without expanding them: ``(B,1,1,W)`` (a column's) and
+    ``(B,1,H,1)`` (a row's), for image rows ``r0 <= v < r0 + height``."""
     k = intrinsics if intrinsics.dim() == 3 else intrinsics.unsqueeze(0)
     dtype, device = k.dtype, k.device
-    r0, r1 = rows if rows is not None else (0, height)
-    height = r1 - r0
-    u = torch.arange(width, dtype=dtype, device=device).view(1, 1, width)
-    v = torch.arange(r0, r1, dtype=dtype, device=device).view(1, height, 1)
-    fx, fy = k[:, 0, 0].view(-1, 1, 1), k[:, 1, 1].view(-1, 1, 1)
-    cx, cy = k[:, 0, 2].view(-1, 1, 1), k[:, 1, 2].view(-1, 1, 1)
-    x = ((u - cx) / fx).expand(-1, height, width)
-    y = ((v - cy) / fy).expand(-1, height, width)
-    return torch.stack([x, y, torch.ones_like(x)], dim=1)
+    u = torch.arange(width, dtype=dtype, device=device).view(1, 1, 1, width)
+    v = torch.arange(r0, r0 + height, dtype=dtype, device=device).view(1, 1, height, 1)
+    return (u - k[:, 0, 2].view(-1, 1, 1, 1)) / k[:, 0, 0].view(-1, 1, 1, 1), \
+        (v - k[:, 1, 2].view(-1, 1, 1, 1)) / k[:, 1, 1].view(-1, 1, 1, 1)
 
 
 def valid_depth(depth: torch.Tensor) -> torch.Tensor:
@@ -237,8 +241,7 @@ def prepare_normals(
     degenerate = ~(length_sq > eps) | ~finite.all(dim=1, keepdim=True)
     scale = torch.rsqrt(length_sq.masked_fill_(degenerate, 1.0))
     # back-facing ones flipped (orient_normals): n.V < 0 with V = -ray / |ray|, i.e. n.ray > 0
-    rx = (torch.arange(w, dtype=k.dtype, device=k.device).view(1, 1, 1, w) - k[:, 0, 2].view(-1, 1, 1, 1)) / k[:, 0, 0].view(-1, 1, 1, 1)
-    ry = (torch.arange(h, dtype=k.dtype, device=k.device).view(1, 1, h, 1) - k[:, 1, 2].view(-1, 1, 1, 1)) / k[:, 1, 1].view(-1, 1, 1, 1)
+    rx, ry = _ray_axes(k, h, w)
     away = (n0 * rx).addcmul_(n1, ry).add_(n2) > 0
     unit = normal * torch.where(away, -scale, scale)
     if _any(degenerate):
