@@ -20,9 +20,8 @@ import torch
 
 import torchocc
 from torchocc import scenes
-from torchocc.evaluation import load_frames, machine, write_report
+from torchocc.evaluation import evaluate, load_frames, machine, write_report
 from torchocc.gtao import PRESETS
-from torchocc.metrics import error_metrics
 
 RADIUS = 1.0
 STEPS = (8, 16, 32)
@@ -33,14 +32,12 @@ THICKNESS = (("0.15 x R", dict(object_thickness=0.15 * RADIUS)), ("0.2 x R", dic
 def run(frames, steps: int, opts: dict) -> dict:
     opts = dict(opts)
     back = opts.pop("back", False)
-    out = {}
-    for fr in frames:
-        g = fr.gbuffer
-        est = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=RADIUS, back_depth=g.back_depth if back else None,
-                            **{**PRESETS["high"], "steps": steps, **opts}).visibility
-        m = error_metrics(est, fr.reference(RADIUS), fr.mask)
-        out[fr.name] = {"mae": m["mae"], "bias": m["bias"]}
-    return out
+
+    def estimate(g):
+        return torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=RADIUS, back_depth=g.back_depth if back else None,
+                             **{**PRESETS["high"], "steps": steps, **opts}).visibility
+
+    return {name: {"mae": m["mae"], "bias": m["bias"]} for name, m in evaluate(frames, RADIUS, estimate).items()}
 
 
 def markdown(r: dict) -> str:
