@@ -7,7 +7,7 @@ import torch
 from conftest import analytic_plane, needs_embree
 
 import torchocc
-from torchocc import camera
+from torchocc import camera, scenes
 from torchocc.ggx import alpha_from_roughness, g2, ggx_d
 from torchocc.gtso import (
     METHODS,
@@ -307,7 +307,7 @@ def test_bitmask_method_integrates_the_lobe_over_the_slices(rough, backend):
 GTSO_KERNEL_CASES = [dict(), dict(occlusion="horizon"), dict(incidence_slice=False), dict(spatial_filter=False, noise="r2")]
 
 
-@pytest.mark.parametrize("name", ["table", "shelves", "mesh:spot"])
+@pytest.mark.parametrize("name", scenes.names())
 def test_bitmask_method_runs_the_same_on_the_kernel_and_the_torch_path(name, scene_cache):
     """The kernel's lobe over the slices (torchocc/_kernel_gtso.py) is the tensor ops' sample for
     sample: in float64 to rounding (measured at 64x48 over every built-in scene and these four
