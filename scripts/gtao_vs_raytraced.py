@@ -180,11 +180,11 @@ def _write(result: dict, md: str, out_dir: str, stem: str) -> None:
 STUDY_MODELS = {
     "horizon": dict(occlusion="horizon"),
     "horizon + thickness heuristic 0.5": dict(occlusion="horizon", thickness=0.5),
-    "bitmask, thickness 0.05": dict(occlusion="bitmask", object_thickness=0.05),
-    "bitmask, thickness 0.1": dict(occlusion="bitmask", object_thickness=0.1),
-    "bitmask, thickness 0.2": dict(occlusion="bitmask", object_thickness=0.2),
-    "bitmask, thickness 0.3": dict(occlusion="bitmask", object_thickness=0.3),
-    "bitmask, thickness 0.5": dict(occlusion="bitmask", object_thickness=0.5),
+    "bitmask, constant thickness 0.05": dict(occlusion="bitmask", thickness_model="constant", object_thickness=0.05),
+    "bitmask, constant thickness 0.1": dict(occlusion="bitmask", thickness_model="constant", object_thickness=0.1),
+    "bitmask, constant thickness 0.2": dict(occlusion="bitmask", thickness_model="constant", object_thickness=0.2),
+    "bitmask, constant thickness 0.3": dict(occlusion="bitmask", thickness_model="constant", object_thickness=0.3),
+    "bitmask, constant thickness 0.5": dict(occlusion="bitmask", thickness_model="constant", object_thickness=0.5),
 }
 
 
@@ -257,12 +257,13 @@ def thickness_study(args) -> None:
     def score(opts):
         return sum(_study_mean(_study_run([f for f in frames if f.name in proc], r, opts, halo), proc) for r in radii) / len(radii)
 
-    # tune the bitmask's thickness as a fraction of the radius (and its radius scale and falloff)
-    # on the procedural scenes only, by coordinate search
-    best = dict(occlusion="bitmask", per_radius=0.2, radius_scale=1.2, falloff=0.2)
+    # tune the bitmask's thickness cap as a fraction of the radius (and its radius scale and
+    # falloff), with the default extent model, on the procedural scenes only, by coordinate search
+    best = dict(occlusion="bitmask", per_radius=0.3, radius_scale=1.2, falloff=0.2)
     best_score, history = score(best), []
-    for key, values in (("per_radius", (0.1, 0.15, 0.2, 0.3, 0.5)), ("radius_scale", (1.0, 1.1, 1.2, 1.35)),
-                        ("falloff", (0.0, 0.1, 0.2, 0.4)), ("per_radius", (0.1, 0.15, 0.2, 0.3, 0.5))):
+    caps = (0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0)
+    for key, values in (("per_radius", caps), ("radius_scale", (1.0, 1.1, 1.2, 1.35)),
+                        ("falloff", (0.0, 0.1, 0.2, 0.4)), ("per_radius", caps)):
         for v in values:
             cand = {**best, key: v}
             if cand == best:
@@ -277,9 +278,10 @@ def thickness_study(args) -> None:
 
     tuned = {k: best[k] for k in ("per_radius", "radius_scale", "falloff")}
     models = dict(STUDY_MODELS)
-    models[f"bitmask, thickness {tuned['per_radius']} x radius (default)"] = dict(occlusion="bitmask", **tuned)
+    models[f"bitmask, extent thickness capped at {tuned['per_radius']} x radius (default)"] = dict(occlusion="bitmask", **tuned)
+    models[f"bitmask, constant thickness {tuned['per_radius']} x radius"] = dict(occlusion="bitmask", thickness_model="constant", **tuned)
     models["bitmask + second layer"] = dict(occlusion="bitmask", back=True, **tuned)
-    for slices, steps in ((8, 16), (8, 32)):
+    for slices, steps in ((4, 32), (8, 32)):
         models[f"horizon, {slices}x{steps}"] = dict(occlusion="horizon", slices=slices, steps=steps)
         models[f"bitmask, {slices}x{steps}"] = dict(occlusion="bitmask", slices=slices, steps=steps, **tuned)
         models[f"bitmask + second layer, {slices}x{steps}"] = dict(occlusion="bitmask", back=True, slices=slices, steps=steps, **tuned)
@@ -293,6 +295,7 @@ def thickness_study(args) -> None:
         "machine": machine(),
         "size": [width, height], "spp": args.spp, "radii": radii, "tuning_scenes": proc, "held_out_scenes": meshes,
         "chosen": chosen, "tuning_history": history, "rows": rows, "models": models,
+        "high": f"{PRESETS['high']['slices']} slices x {PRESETS['high']['steps']} steps",
         "timings_1080p": {} if args.quick or args.no_timings else _study_timings(1.0),
     }
     _write(result, thickness_markdown(result), args.out, "gtao_thickness")
@@ -302,9 +305,10 @@ def thickness_markdown(r: dict) -> str:
     proc, meshes = r["tuning_scenes"], r["held_out_scenes"]
     names = proc + meshes
     short = [n.replace("mesh:", "") for n in names]
+    r = {"high": "4 slices x 8 steps", **r}  # runs from before the field
     lines = [f"Command: `{r['command']}`; {r['size'][0]}x{r['size'][1]}, ground truth {r['spp']} rays/px; machine "
-             f"{r['machine']['platform']}, {r['machine']['threads']} threads. Every row is the \"high\" preset (4 slices x 8 "
-             "steps) unless it says otherwise.", "",
+             f"{r['machine']['platform']}, {r['machine']['threads']} threads. Every row is the \"high\" preset ({r['high']}) unless it says "
+             "otherwise.", "",
              f"Bitmask defaults tuned on the procedural scenes ({', '.join(proc)}; meshes held out): `{r['chosen']}` "
              "(`per_radius`: object thickness as a fraction of the radius).", ""]
     for radius in r["radii"]:

@@ -1,16 +1,25 @@
-"""What the presets look like: noise-free slices against rotated slices + the 4x4 spatial filter.
+"""How the presets spend their samples, and what their slice layouts look like.
 
     python scripts/preset_study.py --out docs/results          # ~15 min on 2 cores (ground truth cached)
     python scripts/preset_study.py --quick --out /tmp/presets  # smoke run
 
-With a fixed set of slice directions (``noise: none``) every pixel looks along the same few
-azimuths, so the error is structured: wedges across curved surfaces, fans and bands on floors.
-Rotating the slices per pixel (the paper's 4x4 noise tile, or the R2 sequence in the same strata)
-and averaging the tile with the edge-aware 4x4 filter turns it into a 16x larger set of
-directions per neighbourhood. This script measures both on every built-in scene (and the test
-meshes when present) at AO radius 1 against the Embree ground truth: MAE, bias, SSIM and FLIP
-(FLIP on the AO shown as a grey image, the metric that sees the wedges) for each preset, and
-writes preset_study.json/.md. The presets' defaults (torchocc.gtao.PRESETS) were chosen from it.
+Two questions, on every built-in scene (and the test meshes when present) at AO radius 1 against
+the Embree ground truth, with the default model, each preset's slices rotated per pixel (R2 noise)
+and the 4x4 filter:
+
+1. Slices or steps: at each preset's budget of samples per pixel (slices x steps per side), which
+   split is the most accurate? Rotated slices and the 4x4 filter already give a neighbourhood 16
+   azimuths per slice, while a thin occluder between two steps is missed by every slice alike, so
+   the split is measured, not assumed. MAE, bias, worst scene and FLIP for every split.
+2. Layouts: with a fixed set of slice directions (``noise: none``) every pixel looks along the same
+   few azimuths, so the error is structured (wedges across curved surfaces, fans and bands on
+   floors); rotating the slices per pixel (the paper's 4x4 noise tile, or the R2 sequence in the
+   same strata) and averaging the tile with the edge-aware filter turns it into a 16x larger set of
+   directions per neighbourhood. MAE, bias, SSIM and FLIP (on the AO shown as a grey image, the
+   metric that sees the wedges) for each preset as it is.
+
+The presets (torchocc.options.PRESETS) were chosen from it: at each budget the split of lowest mean
+MAE, unless its FLIP is over 5% worse than another split's.
 """
 
 from __future__ import annotations
@@ -26,11 +35,14 @@ import torch
 from torchocc import scenes
 from torchocc.evaluation import load_frames, machine, write_report
 from torchocc.metrics import error_metrics
+from torchocc.options import PRESETS
 from torchocc.pipeline import OcclusionPipeline, PipelineConfig
 
 RADIUS = 1.0
-# the slice counts and step counts of the named presets, each with the three slice layouts
-SHAPES = {"low": (2, 4), "medium": (3, 6), "high": (4, 8), "ultra": (8, 16)}
+NAMED = ("low", "medium", "high", "ultra")
+# the splits of each budget (samples per pixel and side of a slice, summed over the slices) measured
+BUDGETS = {8: ((1, 8), (2, 4)), 16: ((1, 16), (2, 8), (4, 4)), 32: ((1, 32), (2, 16), (4, 8)),
+           128: ((2, 64), (4, 32), (8, 16))}
 LAYOUTS = {
     "none": dict(noise="none", spatial=False),  # fixed directions, no filter
     "paper+filter": dict(noise="paper", spatial=True),
@@ -58,42 +70,68 @@ def main() -> None:
     if args.quick:
         width, height, args.spp, names = 160, 120, 128, ["spheres", "box"]
     frames = load_frames(names, width, height, spp=args.spp, seed=11)
-    rows = []
+    splits, layouts = [], []
     for fr in frames:
         t0 = time.perf_counter()
         ref = fr.reference(RADIUS)
         print(f"{fr.name}: ground truth {time.perf_counter() - t0:.1f} s", flush=True)
-        for preset, (slices, steps) in SHAPES.items():
+        for budget, shapes in BUDGETS.items():
+            for slices, steps in shapes:
+                m = error_metrics(estimate(fr, slices, steps, **LAYOUTS["r2+filter"]), ref, fr.mask, perceptual=True)
+                splits.append(dict(scene=fr.name, budget=budget, slices=slices, steps=steps,
+                                   **{k: m[k] for k in ("mae", "bias", "flip")}))
+        for preset in NAMED:
+            shape = PRESETS[preset]
             for layout, opts in LAYOUTS.items():
-                m = error_metrics(estimate(fr, slices, steps, **opts), ref, fr.mask, perceptual=True)
-                rows.append(dict(scene=fr.name, preset=preset, layout=layout, **{k: m[k] for k in ("mae", "bias", "ssim", "flip")}))
-        high = {r["layout"]: r for r in rows if r["scene"] == fr.name and r["preset"] == "high"}
+                m = error_metrics(estimate(fr, shape["slices"], shape["steps"], **opts), ref, fr.mask, perceptual=True)
+                layouts.append(dict(scene=fr.name, preset=preset, layout=layout, **{k: m[k] for k in ("mae", "bias", "ssim", "flip")}))
+        high = {r["layout"]: r for r in layouts if r["scene"] == fr.name and r["preset"] == "high"}
         print("  high: " + "  ".join(f"{k} MAE {v['mae']:.4f} FLIP {v['flip']:.4f}" for k, v in high.items()), flush=True)
 
-    def mean(preset, layout, key):
-        vals = [r[key] for r in rows if r["preset"] == preset and r["layout"] == layout]
+    def mean(rows, key, **where):
+        vals = [r[key] for r in rows if all(r[k] == v for k, v in where.items())]
         return sum(vals) / len(vals)
 
-    summary = {p: {lay: {k: mean(p, lay, k) for k in ("mae", "bias", "ssim", "flip")} for lay in LAYOUTS} for p in SHAPES}
+    def worst(rows, **where):
+        return max((r for r in rows if all(r[k] == v for k, v in where.items())), key=lambda r: r["mae"])
+
+    split_summary = []
+    for budget, shapes in BUDGETS.items():
+        for slices, steps in shapes:
+            w = worst(splits, budget=budget, slices=slices, steps=steps)
+            split_summary.append(dict(budget=budget, slices=slices, steps=steps,
+                                      **{k: mean(splits, k, budget=budget, slices=slices, steps=steps) for k in ("mae", "bias", "flip")},
+                                      worst_scene=w["scene"], worst_mae=w["mae"], worst_bias=w["bias"]))
+    summary = {p: {lay: {k: mean(layouts, k, preset=p, layout=lay) for k in ("mae", "bias", "ssim", "flip")} for lay in LAYOUTS}
+               for p in NAMED}
     result = dict(machine=machine(), size=[width, height], radius=RADIUS, ground_truth_spp=args.spp,
-                  scenes=[f.name for f in frames], rows=rows, summary=summary)
-    md = ["# Preset layouts: fixed slices vs rotated slices + 4x4 filter\n",
-          f"`python scripts/preset_study.py --out docs/results`: {width}x{height}, AO radius {RADIUS:g}, against "
-          f"Embree ({args.spp} rays/px), {len(frames)} scenes, one frame (frame 0: no temporal accumulation). "
-          "FLIP: LDR-FLIP of the AO as a grey image (lower is better); SSIM (higher is better).\n",
-          "## Mean over the scenes\n",
-          "| preset | layout | MAE | bias | SSIM | FLIP | FLIP vs none |", "|---|---|---|---|---|---|---|"]
-    for p in SHAPES:
+                  scenes=[f.name for f in frames], presets={p: dict(PRESETS[p]) for p in NAMED}, splits=splits,
+                  split_summary=split_summary, layouts=layouts, summary=summary)
+    md = ["# Presets: slices against steps, and slice layouts\n",
+          f"`python scripts/preset_study.py --out docs/results`: {width}x{height}, AO radius {RADIUS:g}, the default "
+          f"model, against Embree ({args.spp} rays/px), {len(frames)} scenes, one frame (frame 0: no temporal "
+          "accumulation). FLIP: LDR-FLIP of the AO as a grey image (lower is better); SSIM (higher is better).\n",
+          "## Slices against steps at each budget (R2 noise + 4x4 filter)\n",
+          "Budget: slices x steps per side. The presets now: " + ", ".join(
+              f"{p} {PRESETS[p]['slices']}x{PRESETS[p]['steps']}" for p in NAMED) + ".\n",
+          "| budget | slices x steps | MAE | bias | FLIP | worst scene (MAE, bias) |", "|---|---|---|---|---|---|"]
+    for r in split_summary:
+        md.append(f"| {r['budget']} | {r['slices']}x{r['steps']} | {r['mae']:.4f} | {r['bias']:+.4f} | {r['flip']:.4f} | "
+                  f"{r['worst_scene']} ({r['worst_mae']:.3f}, {r['worst_bias']:+.3f}) |")
+    md += ["", "## Layouts: mean over the scenes\n",
+           "| preset | layout | MAE | bias | SSIM | FLIP | FLIP vs none |", "|---|---|---|---|---|---|---|"]
+    for p in NAMED:
         for lay in LAYOUTS:
-            s = summary[p][lay]
-            md.append(f"| {p} | {lay} | {s['mae']:.4f} | {s['bias']:+.4f} | {s['ssim']:.4f} | {s['flip']:.4f} | "
-                      f"{s['flip'] / summary[p]['none']['flip']:.2f}x |")
-    md += ["", "## Per scene (\"high\", 4 slices x 8 steps)\n", "| scene | " + " | ".join(
+            s_ = summary[p][lay]
+            md.append(f"| {p} | {lay} | {s_['mae']:.4f} | {s_['bias']:+.4f} | {s_['ssim']:.4f} | {s_['flip']:.4f} | "
+                      f"{s_['flip'] / summary[p]['none']['flip']:.2f}x |")
+    shape = PRESETS["high"]
+    md += ["", f"## Per scene (\"high\", {shape['slices']} slices x {shape['steps']} steps)\n", "| scene | " + " | ".join(
         f"{lay} MAE | {lay} FLIP" for lay in LAYOUTS) + " |", "|---|" + "---|---|" * len(LAYOUTS)]
     for fr in frames:
         cells = []
         for lay in LAYOUTS:
-            r = next(r for r in rows if r["scene"] == fr.name and r["preset"] == "high" and r["layout"] == lay)
+            r = next(r for r in layouts if r["scene"] == fr.name and r["preset"] == "high" and r["layout"] == lay)
             cells += [f"{r['mae']:.4f}", f"{r['flip']:.4f}"]
         md.append(f"| {fr.name} | " + " | ".join(cells) + " |")
     write_report(args.out, "preset_study", result, "\n".join(md) + "\n")

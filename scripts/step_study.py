@@ -1,6 +1,7 @@
-"""Step count against the slab thickness: the default model ("high", the bitmask) at 8, 16 and 32
-steps per side, with the constant thickness at 0.15, 0.2 and 0.3 (the default) x the radius and with
-the second depth layer, against the ray-traced AO of the mesh on every built-in scene (R = 1).
+"""Step count against the slab thickness: the default model ("high"'s slices, the bitmask) at 8, 16 and
+32 steps per side, with the constant thickness at 0.15, 0.2 and 0.3 x the radius, with the thickness
+estimated from each object's visible extent (the default, capped at 0.3 x the radius) and with the
+second depth layer, against the ray-traced AO of the mesh on every built-in scene (R = 1).
 
     python scripts/step_study.py --out docs/results          # ~6 min on 2 cores
     python scripts/step_study.py --quick --out /tmp/steps     # smoke run
@@ -25,8 +26,10 @@ from torchocc.gtao import PRESETS
 
 RADIUS = 1.0
 STEPS = (8, 16, 32)
-THICKNESS = (("0.15 x R", dict(object_thickness=0.15 * RADIUS)), ("0.2 x R", dict(object_thickness=0.2 * RADIUS)),
-             ("0.3 x R (default)", {}), ("second layer", dict(back=True)))
+THICKNESS = (("constant 0.15 x R", dict(thickness_model="constant", object_thickness=0.15 * RADIUS)),
+             ("constant 0.2 x R", dict(thickness_model="constant", object_thickness=0.2 * RADIUS)),
+             ("constant 0.3 x R", dict(thickness_model="constant")),
+             ("extent, at most 0.3 x R (default)", {}), ("second layer", dict(back=True)))
 
 
 def run(frames, steps: int, opts: dict) -> dict:
@@ -43,7 +46,7 @@ def run(frames, steps: int, opts: dict) -> dict:
 def markdown(r: dict) -> str:
     names = r["scenes"]
     lines = [f"Command: `{r['command']}`; machine {r['machine']['platform']}, {r['machine']['threads']} threads, torch "
-             f"{r['machine']['torch']}; {r['size'][0]}x{r['size'][1]}, R = {RADIUS}, the \"high\" preset (4 slices, "
+             f"{r['machine']['torch']}; {r['size'][0]}x{r['size'][1]}, R = {RADIUS}, the \"high\" preset ({r['slices']} slices, "
              f"the bitmask) with the steps and thickness of each row, against Embree ({r['spp']} rays per pixel).", "",
              "| thickness | steps | mean MAE | worst scene (MAE, bias) |", "|---|---|---|---|"]
     for row in r["rows"]:
@@ -80,7 +83,8 @@ def main() -> None:
             rows.append({"thickness": label, "steps": n, "scenes": run(frames, n, opts)})
             print(f"{label}, {n} steps done", flush=True)
     result = {"command": "python scripts/step_study.py " + ("--quick " if a.quick else "") + f"--out {a.out}",
-              "machine": machine(), "size": [width, height], "spp": spp, "scenes": names, "rows": rows}
+              "machine": machine(), "size": [width, height], "spp": spp, "scenes": names, "rows": rows,
+              "slices": PRESETS["high"]["slices"]}
     write_report(a.out, "step_study", result, markdown(result))
 
 

@@ -117,7 +117,7 @@ def test_blended_reads_are_flagged_at_depth_edges_only():
         for flat in (False, True):
             grid = torch.stack([gx, gy], -1)
             iz = read_texture(tex, gx, gy, grid, False, flat)
-            blend, _, _ = blended_read(tex, iz, gx, gy)
+            blend, _, _, _ = blended_read(tex, iz, gx, gy)
             assert bool(blend > 1.0) == flagged, (at, flat)  # off its planes by more than BLEND_LIMIT
 
 

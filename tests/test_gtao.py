@@ -301,11 +301,11 @@ def test_presets_and_the_module_options():
     keeps its options and passes the per-call frame and back depth through (with noise, another frame
     must give another image; with a second layer, the bitmask must see it)."""
     assert {name: (p["slices"], p["steps"]) for name, p in PRESETS.items()} == {
-        "low": (2, 4), "medium": (3, 6), "high": (4, 8), "ultra": (8, 16), "paper": (1, 6), "reference": (32, 64)}
+        "low": (1, 8), "medium": (1, 16), "high": (2, 16), "ultra": (4, 32), "paper": (1, 6), "reference": (32, 64)}
     module = GTAO.preset("medium", radius=0.7, steps=5)
-    assert (module.slices, module.steps, module.radius) == (3, 5, 0.7)
+    assert (module.slices, module.steps, module.radius) == (1, 5, 0.7)
     assert GTAO.preset("paper", noise="r2").noise == "r2"
-    assert repr(module) == "GTAO(radius=0.7, slices=3, steps=5, noise='r2', spatial_filter=True)"
+    assert repr(module) == "GTAO(radius=0.7, slices=1, steps=5, noise='r2', spatial_filter=True)"
     z, n, k = _scene()
     noisy = GTAO.preset("paper")
     assert not torch.equal(noisy(z, n, k, frame=0).visibility, noisy(z, n, k, frame=1).visibility)

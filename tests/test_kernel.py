@@ -39,6 +39,7 @@ BITMASK_CASES = [
     dict(occlusion="bitmask", depth_sampling="nearest", weighting="uniform", bent_normals=True, sectors=62),
     dict(occlusion="bitmask", depth_sampling="bilinear", object_thickness=math.inf, return_slices=True),
     dict(occlusion="bitmask", steps="all", radius=0.4, slices=2, step_power=2.0),
+    dict(occlusion="bitmask", thickness_model="constant", bent_normals=True),  # the constant slab (no thickness plane)
 ]
 
 
@@ -228,7 +229,9 @@ def test_cases_cover_every_kernel_branch():
     """The equality tests above exercise each option value the kernel branches on."""
     cases = HORIZON_CASES + BITMASK_CASES
     seen = {key: {c.get(key, torchocc.options.GTAO_OPTIONS[key].default) for c in cases}
-            for key in ("depth_sampling", "weighting", "falloff_shape", "occlusion", "bent_normals", "noise")}
+            for key in ("depth_sampling", "weighting", "falloff_shape", "occlusion", "bent_normals", "noise",
+                        "thickness_model")}
+    assert seen["thickness_model"] == {"extent", "constant"}
     assert seen["depth_sampling"] == {"nearest", "bilinear", "bilinear_inv"}
     assert seen["weighting"] == {"cosine", "uniform"} and seen["falloff_shape"] == {"linear", "smooth"}
     assert seen["occlusion"] == {"horizon", "bitmask"} and seen["bent_normals"] == {True, False}

@@ -204,8 +204,8 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
 
 
 def _texels(planes: torch.Tensor) -> torch.Tensor:
-    """``(B, H, W, 4)``: the ``(B, 3, H, W)`` surface planes texel-interleaved and padded with a zero,
-    written once into their new layout (no padded copy in between: 133 MB at 3840x2160)."""
+    """``(B, H, W, 4)``: the ``(B, 3|4, H, W)`` surface planes texel-interleaved (three padded with a
+    zero), written once into their new layout (no padded copy in between: 133 MB at 3840x2160)."""
     b, c, h, w = planes.shape
     out = planes.new_zeros(b, h, w, 4)
     out[..., :c] = planes.permute(0, 2, 3, 1)
@@ -379,6 +379,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     nearest = opts.depth_sampling == "nearest"
 
     surfaces = inp.surface is not None
+    thickness_plane = surfaces and opts.thickness_plane  # each texel's object thickness in the packet's fourth lane
     object_inf = math.isinf(opts.object_thickness)
     iz_pixel = ray_len / point_len  # 1/z
 
@@ -393,17 +394,20 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         """How far a read is off the planes of its quad's four texels, weighted bilinearly, in units
         of BLEND_LIMIT of itself, and the weighted gradient (torchocc._scan.blended_read)."""
         i00, au, av = quad_at(dr.clip(su_, 0.0, size.twf - 1.0), dr.clip(sv_, 0.0, size.thf - 1.0))
-        deviation, g_u, g_v = F(0.0), F(0.0), F(0.0)
+        deviation, g_u, g_v, thick = F(0.0), F(0.0), F(0.0), None
         for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
             w = (au if dx else 1.0 - au) * (av if dy else 1.0 - av)
-            texel = dr.gather(tp.F4, inp.surface, i00 + (size.tw if dy else 0) + dx)  # one packet: 1/z, d/du, d/dv
+            # one packet: 1/z, d/du, d/dv and the thickness plane (or a zero)
+            texel = dr.gather(tp.F4, inp.surface, i00 + (size.tw if dy else 0) + dx)
             iz_c, gu, gv = texel.x, texel.y, texel.z
             predicted = iz_c + gu * (au - dx) + gv * (av - dy)
             if k == 0:
                 deviation, g_u, g_v = w * dr.abs(iz_read - predicted), w * gu, w * gv
             else:
                 deviation, g_u, g_v = deviation + w * dr.abs(iz_read - predicted), g_u + w * gu, g_v + w * gv
-        return deviation / dr.maximum(BLEND_LIMIT * dr.abs(iz_read), guard), g_u, g_v
+            if thickness_plane:
+                thick = w * texel.w if k == 0 else thick + w * texel.w
+        return deviation / dr.maximum(BLEND_LIMIT * dr.abs(iz_read), guard), g_u, g_v, thick
 
     def march_bitmask(distance, sample, measure, low, slope, across2, du, dv):
         """The bitmask model's march over the steps of one side (torchocc._scan.reduce_bitmask, its
@@ -428,7 +432,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             hit = smp.hit
             if surfaces:
                 iz_read = smp.value if opts.depth_sampling != "bilinear" else 1.0 / dr.select(smp.value > 0, smp.value, F(1.0))
-                off_plane, g_u, g_v = surface_fit(smp.u, smp.v, iz_read)
+                off_plane, g_u, g_v, thick = surface_fit(smp.u, smp.v, iz_read)
                 surface = ramp(off_plane)
                 iz_slope = g_u * du + g_v * dv
                 solid = hit & (surface > 0)
@@ -437,7 +441,10 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 solid = hit
                 weight = dr.select(solid, smp.weight, 0.0)
             iz = smp.iz
-            pushed = F(0.0) if object_inf else iz / (1.0 + prm["object_thickness"] * iz)
+            if thickness_plane:
+                pushed = iz / (1.0 + thick * iz)
+            else:
+                pushed = F(0.0) if object_inf else iz / (1.0 + prm["object_thickness"] * iz)
             if inp.back is not None:
                 value = read(inp.back, smp.u, smp.v, nearest)
                 if opts.depth_sampling == "bilinear":

@@ -65,12 +65,14 @@ class ScanOptions:
     flat_reads: bool  # flat-index gathers (compiled) instead of grid_sample (eager)
     slices_out: bool = False  # also return each slice's visibility (:func:`slice_record`)
     transfer: bool = False  # the kernel also integrates the SH transfer (torchocc/_transfer.py; kernel only)
+    thickness_plane: bool = False  # the surface texture carries each texel's object thickness (a fourth plane)
 
 
 class Texture(NamedTuple):
     """A depth layer as the scan reads it, framed by one texel on every side: ``image (B,1,H+2,W+2)``,
-    what the estimator interpolates (``1/z``, or ``z``), and optionally ``surface (B,3,H+2,W+2)``,
-    read at the nearest texel: ``1/z`` and its screen gradient (see :func:`build_texture`)."""
+    what the estimator interpolates (``1/z``, or ``z``), and optionally ``surface (B,3|4,H+2,W+2)``,
+    read at the nearest texel: ``1/z``, its screen gradient and, as a fourth plane where the
+    thickness is estimated per pixel, each texel's object thickness (see :func:`build_texture`)."""
 
     image: torch.Tensor
     height: int  # H + 2
@@ -78,7 +80,8 @@ class Texture(NamedTuple):
     surface: Optional[torch.Tensor] = None
 
 
-def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool = False) -> Texture:
+def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool = False,
+                  thickness: Optional[torch.Tensor] = None) -> Texture:
     """The buffer the horizon search samples: ``1/z`` (``bilinear_inv``, ``nearest``) or ``z``
     (``bilinear``), inside a one-texel frame.
 
@@ -93,6 +96,8 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     the texel's own surface on one side of a depth edge, never across it; 0 where the texel has no
     surface neighbour). On a plane ``1/z`` is affine in screen space, so the nearest texel and its
     gradient predict a bilinear read exactly, and a read that mixes two surfaces does not match.
+    ``thickness`` ``(B,1,H,W)``: with ``surface``, the fourth plane, each texel's object thickness
+    (view z; :func:`torchocc.thickness.extent_thickness`), read where the samples read their surface.
     """
     _, _, h, w = z.shape
     z_safe = torch.where(valid, z, torch.ones_like(z))
@@ -106,8 +111,10 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     if surface:
         iz = torch.where(valid, 1.0 / z_safe, torch.zeros_like(z))
         # written into the framed planes one at a time (no unframed copy of all three)
-        planes = iz.new_zeros(iz.shape[0], 3, h + 2, w + 2)
+        planes = iz.new_zeros(iz.shape[0], 3 if thickness is None else 4, h + 2, w + 2)
         planes[:, 0:1, 1:-1, 1:-1] = iz
+        if thickness is not None:
+            planes[:, 3:4, 1:-1, 1:-1] = thickness
         planes[:, 1:2, 1:-1, 1:-1] = _surface_gradient(iz, valid, 3)
         planes[:, 2:3, 1:-1, 1:-1] = _surface_gradient(iz, valid, 2)
     return Texture(framed.contiguous(), h + 2, w + 2, planes)
@@ -366,7 +373,7 @@ def read_texture(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Opt
 def read_surface(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Optional[torch.Tensor], flat_reads: bool):
     """The nearest texel's ``1/z`` and gradient at the read positions, and the offsets (pixels)
     from that texel's centre to them: ``(iz, d_u, d_v, off_u, off_v)``."""
-    planes = Texture(texture.surface, texture.height, texture.width)
+    planes = Texture(texture.surface[:, :3], texture.height, texture.width)
     iz, d_u, d_v = read_texture(planes, gx, gy, grid, True, flat_reads)
     x = (gx + 1.0) * ((texture.width - 1) / 2)
     y = (gy + 1.0) * ((texture.height - 1) / 2)
@@ -402,12 +409,14 @@ def blended_read(texture: Texture, iz_read: torch.Tensor, gx: torch.Tensor, gy: 
     bilinear weights. Above 1 the read mixes two surfaces. Exact on any plane however steep, since
     ``1/z`` is affine on screen there; and continuous in the read position (a texel enters the quad
     with weight 0), where the nearest texel alone would jump from one surface to the other halfway.
-    Returns ``(off_plane, d_u, d_v)``, the gradient (weighted alike) being that of the surface under
-    the read. The four texels are gathered by flat index, in eager and compiled runs alike."""
+    Returns ``(off_plane, d_u, d_v, thickness)``, the gradient (weighted alike) being that of the
+    surface under the read, and the thickness plane weighted alike (``None`` without one). The four
+    texels are gathered by flat index, in eager and compiled runs alike."""
     tw, plane = texture.width, texture.height * texture.width
-    i00, ax, ay = _quad(texture, gx, gy, 3)
+    channels = texture.surface.shape[1]
+    i00, ax, ay = _quad(texture, gx, gy, channels)
     flat = texture.surface.reshape(-1)
-    deviation = d_u = d_v = None
+    deviation = d_u = d_v = thick = None
     for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1)):
         w = (ax if dx else 1.0 - ax) * (ay if dy else 1.0 - ay)
         i = i00 + (dy * tw + dx)
@@ -418,8 +427,10 @@ def blended_read(texture: Texture, iz_read: torch.Tensor, gx: torch.Tensor, gy: 
             deviation, d_u, d_v = terms
         else:
             deviation, d_u, d_v = deviation + terms[0], d_u + terms[1], d_v + terms[2]
+        if channels == 4:
+            thick = w * flat[i + 3 * plane] if thick is None else thick + w * flat[i + 3 * plane]
     limit = (BLEND_LIMIT * iz_read.abs()).clamp_min(torch.finfo(iz_read.dtype).tiny)
-    return deviation / limit, d_u, d_v
+    return deviation / limit, d_u, d_v, thick
 
 
 def _grid_base(texture: Texture, rows: int, w: int, r0: int, dtype, device):
@@ -447,6 +458,7 @@ class Samples(NamedTuple):
     weight: torch.Tensor  # distance falloff in [0,1] (0 for a miss or beyond the radius)
     off_plane: Optional[torch.Tensor]  # above 1: the read mixed texels across a depth edge (surface textures)
     iz_slope: Optional[torch.Tensor]  # d(iz)/dt of the surface under the sample, along the slice
+    thickness: Optional[torch.Tensor] = None  # the object's thickness under the sample (a thickness plane)
 
 
 def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, base, positions, opts: ScanOptions) -> Samples:
@@ -457,10 +469,10 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, ba
     gx, gy, grid = positions
     nearest = opts.depth_sampling == "nearest"
     value = read_texture(texture, gx, gy, grid, nearest, opts.flat_reads)
-    blend = iz_slope = None
+    blend = iz_slope = thick = None
     if texture.surface is not None:
         iz_read = value if opts.depth_sampling != "bilinear" else 1.0 / torch.where(value > 0, value, torch.ones_like(value))
-        blend, d_u, d_v = blended_read(texture, iz_read, gx, gy)
+        blend, d_u, d_v, thick = blended_read(texture, iz_read, gx, gy)
         iz_slope = _along_slice(d_u, d_v, frame, texture)
     hit = value > 0  # a quad touching the background or the frame reads negative
     if opts.depth_sampling == "bilinear":
@@ -486,7 +498,7 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, ba
     inv_dist = torch.rsqrt(dist2)
     cosine = cos_num * inv_dist
     return Samples(t, iz, hit, cos_num, across, cosine, inv_dist, falloff_weight(dist2 * inv_dist, iz, hit, opts), blend,
-                   iz_slope)
+                   iz_slope, thick)
 
 
 def _along_slice(d_u: torch.Tensor, d_v: torch.Tensor, frame: SliceFrame, texture: Texture) -> torch.Tensor:
@@ -568,11 +580,14 @@ def _measure_factors(gamma, sin_g, cos_g, low, weighting: str, tiny: float):
     return 0.5 * cos_g * inv_edge, 0.5 * side * sin_g * inv_edge
 
 
-def back_inverse_depth(iz: torch.Tensor, back: Optional[torch.Tensor], opts: ScanOptions) -> torch.Tensor:
+def back_inverse_depth(iz: torch.Tensor, back: Optional[torch.Tensor], opts: ScanOptions,
+                       thickness: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Inverse depth of the back point of a front at inverse depth ``iz``: the second depth layer
-    where it has a surface behind the front, else the front pushed ``object_thickness`` (view z)
-    away from the camera."""
-    if math.isinf(opts.object_thickness):
+    where it has a surface behind the front, else the front pushed away from the camera by
+    ``thickness`` (the sample's from a thickness plane) or ``object_thickness`` (view z)."""
+    if thickness is not None:
+        pushed = iz / (1.0 + thickness * iz)
+    elif math.isinf(opts.object_thickness):
         pushed = torch.zeros_like(iz)
     else:
         pushed = iz / (1.0 + opts.object_thickness * iz)
@@ -642,7 +657,7 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
         surface = _ramp(samples.off_plane)
         solid = samples.hit & (surface > 0)
     weight = samples.weight * solid if surface is None else samples.weight * solid * surface
-    iz_back = back_inverse_depth(samples.iz, back, opts)
+    iz_back = back_inverse_depth(samples.iz, back, opts, samples.thickness)
     cos_num_back = samples.cos_num + (iz_back - samples.iz) * frame.point_len
     inv_back = torch.rsqrt(samples.across + cos_num_back * cos_num_back)
     cos_back = cos_num_back * inv_back

@@ -80,6 +80,7 @@ from .options import (  # noqa: F401  (re-exported: the option values are part o
     option_docs,
 )
 from .resample import tile_filter
+from .thickness import extent_thickness
 
 __all__ = ["GTAOResult", "SliceVisibility", "gtao", "GTAO", "PRESETS", "paper_noise", "r2_noise", "DEPTH_SAMPLING", "NOISE", "WEIGHTING", "OCCLUSION"]
 
@@ -254,10 +255,19 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     # reads that blend across depth edges and to join samples of one surface (an infinitely thick
     # scene is the heightfield, where such reads are part of the surface).
     finite_slabs = o["occlusion"] == "bitmask" and (back_depth is not None or math.isfinite(opts.object_thickness))
-    texture = build_texture(z, valid, o["depth_sampling"], surface=finite_slabs and o["depth_sampling"] != "nearest")
+    surface = finite_slabs and o["depth_sampling"] != "nearest"
+    # the thickness of each object's visible width (torchocc/thickness.py), where the slabs are
+    # finite: a fourth plane of the surface texture, read with it (no second layer's reads; with
+    # nearest reads, which have no surface texture, the second layer it gives)
+    extent = o["occlusion"] == "bitmask" and o["thickness_model"] == "extent" and math.isfinite(opts.object_thickness)
+    thickness = extent_thickness(z, valid, k, opts.object_thickness) if extent else None
+    texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=thickness if surface else None)
+    opts = dataclasses.replace(opts, thickness_plane=surface and thickness is not None)
     back = None
-    if back_depth is not None:
-        zb = back_depth.to(work)
+    zb = None if back_depth is None else back_depth.to(work)
+    if zb is None and thickness is not None and not surface:
+        zb = z + thickness
+    if zb is not None:
         back = build_texture(zb, valid_depth(zb) & valid & (zb > z), o["depth_sampling"])  # behind the first only
     n = prepare_normals(normal.to(work), z, k)
     z_safe = torch.where(valid, z, torch.ones_like(z))

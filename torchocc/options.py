@@ -16,7 +16,7 @@ from ._errors import InputError
 
 __all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "INPUT_OPTIONS", "check_gtao_options", "check_shading_options", "defaults",
            "LAYOUTS", "DEPTH_KINDS", "NORMAL_FRAMES", "NORMAL_ENCODINGS", "VIEW_FRAMES", "FOV_AXES",
-           "DEPTH_SAMPLING", "BACKENDS", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "TRANSFER", "OUTPUTS", "LIGHTS", "SHADING_DIFFUSE", "SHADING_SPECULAR", "SHADING_OPTIONS", "MAX_SECTORS",
+           "DEPTH_SAMPLING", "BACKENDS", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "THICKNESS_MODELS", "TRANSFER", "OUTPUTS", "LIGHTS", "SHADING_DIFFUSE", "SHADING_SPECULAR", "SHADING_OPTIONS", "MAX_SECTORS",
            "THICKNESS_PER_RADIUS", "CHUNK_SAMPLES", "SCENE_FRAMES", "SCENE_SIZE", "PRESETS", "PRESET_OPTION"]
 
 DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv")
@@ -24,6 +24,7 @@ NOISE = ("none", "paper", "r2")
 WEIGHTING = ("cosine", "uniform")
 FALLOFF_SHAPES = ("linear", "smooth")
 OCCLUSION = ("horizon", "bitmask")
+THICKNESS_MODELS = ("extent", "constant")
 TRANSFER = ("none", "sh2")
 BACKENDS = ("auto", "kernel", "torch")
 DOWNSAMPLE_MODES = ("nearest", "mean_inv", "min", "max")
@@ -221,7 +222,13 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "bitmask only: view-z distance from a sample's front to its back where no second layer is given, and "
         "the largest depth step between two samples of one surface (world units; ``math.inf`` reproduces "
         f"the horizon model). ``None``: ``{THICKNESS_PER_RADIUS} * radius`` (tuned against the mesh ground "
-        "truth; infinite for an infinite radius).")),
+        "truth; infinite for an infinite radius). With ``thickness_model=\"extent\"`` (the default) the cap of "
+        "each pixel's estimated thickness.")),
+    Option("thickness_model", "choice", "extent", choices=THICKNESS_MODELS, doc=(
+        "bitmask only, where no second layer is given: ``\"extent\"`` (the default) gives each pixel the thickness "
+        "of its object's visible width (the smaller world extent of its surface along the image row and column, "
+        "plus a pixel, at most ``object_thickness``), so that slats, posts and rails let light through behind "
+        "them; ``\"constant\"``: ``object_thickness`` everywhere (docs/bitmask.md).")),
     Option("sectors", "int", 32, low=1, high=MAX_SECTORS, doc=(
         "bitmask only: sectors per side of a slice, each carrying the same cosine-weighted measure "
         "(at most the bits of one int64 below its sign bit).")),
@@ -245,17 +252,21 @@ GTAO_OPTIONS: dict[str, Option] = _table(
 )
 # Named presets: slices x steps per side, each slice rotated per pixel (R2 noise in the paper's
 # 4x4 strata) and the 4x4 tile averaged by the edge-aware filter, so that no preset shows the
-# wedges of a few fixed slice directions. Measured on every built-in scene against the mesh
-# ground truth (`python scripts/preset_study.py`, docs/results/preset_study.md): at "high" the
-# mean MAE drops from 0.031 to 0.027 and FLIP from 0.112 to 0.096 against noise="none".
+# wedges of a few fixed slice directions. The split of each budget of samples between slices and
+# steps is measured on every built-in scene against the mesh ground truth (`python
+# scripts/preset_study.py`, docs/results/preset_study.md, 320x240, R = 1): with 16 rotations per
+# slice in a filtered tile, steps buy more than slices, since a thin occluder between two steps is
+# missed by every slice alike. Mean MAE at 8 samples 0.0180 (1x8) against 0.0277 (2x4); at 16
+# 0.0130 (1x16) against 0.0169 (2x8); at 32 0.0119 (2x16, FLIP within 1% of 1x32's 0.0123)
+# against 0.0167 (4x8, the old "high"); at 128 0.0110 (4x32) against 0.0116 (8x16).
 # "paper" is the paper's production setting (1 slice, 6 steps per side, its spatio-temporal
 # noise; meant for half resolution + temporal accumulation, XeGTAO README). "reference" keeps
 # 32 fixed directions and no filter: an exhaustive quadrature for studies, not for pictures.
 PRESETS: dict[str, dict] = {
-    "low": dict(slices=2, steps=4, noise="r2", spatial_filter=True),
-    "medium": dict(slices=3, steps=6, noise="r2", spatial_filter=True),
-    "high": dict(slices=4, steps=8, noise="r2", spatial_filter=True),
-    "ultra": dict(slices=8, steps=16, noise="r2", spatial_filter=True),
+    "low": dict(slices=1, steps=8, noise="r2", spatial_filter=True),
+    "medium": dict(slices=1, steps=16, noise="r2", spatial_filter=True),
+    "high": dict(slices=2, steps=16, noise="r2", spatial_filter=True),
+    "ultra": dict(slices=4, steps=32, noise="r2", spatial_filter=True),
     "paper": dict(slices=1, steps=6, noise="paper", spatial_filter=True, occlusion="horizon"),
     "reference": dict(slices=32, steps=64),
 }
