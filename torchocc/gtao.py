@@ -501,7 +501,7 @@ class GTAO(nn.Module):
     Example:
         >>> module = GTAO.preset("high")
         >>> module.slices, module.steps
-        (4, 8)
+        (2, 16)
         >>> GTAO.preset("high", occlusion="bitmask").occlusion
         'bitmask'
     """
