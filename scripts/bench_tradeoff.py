@@ -5,7 +5,8 @@
 
 On each built-in procedural scene (one frame, ``--size``, AO radius 1):
 
-* every GTAO preset, the bitmask model at "high" and "ultra" (with a constant thickness and with
+* every GTAO preset, the bitmask model at "high" and "ultra" (with its default thickness, at "high" also the
+  constant one, and with
   the scene's second depth layer), and pipeline configs over slices x steps x resolution factor x denoising
   (none / the 4x4 spatial filter / spatial + temporal, the temporal ones after ``--frames``
   frames of a static camera, the steady state a still shot converges to);
@@ -61,6 +62,7 @@ METHODS = {
     "paper": ("paper", {}, False),  # the paper's horizon model
     "high, noise none": ("high", dict(occlusion="horizon", noise="none", spatial_filter=False), False),
     "high bitmask": ("high", dict(occlusion="bitmask"), False),
+    "high bitmask, constant thickness": ("high", dict(occlusion="bitmask", thickness_model="constant"), False),
     "high bitmask + layer": ("high", dict(occlusion="bitmask"), True),
     "ultra bitmask": ("ultra", dict(occlusion="bitmask"), False),
     "ultra bitmask + layer": ("ultra", dict(occlusion="bitmask"), True),
@@ -70,7 +72,7 @@ METHODS = {
 def pipeline_configs(mode: dict | None = None) -> dict:
     """slices x steps x resolution factor x denoising."""
     out = {}
-    for slices, steps in ((1, 6), (2, 8), (4, 8)):
+    for slices, steps in ((1, 6), (1, 16), (2, 16), (4, 8)):
         for resolution in (1, 2):
             for denoise in ("none", "spatial", "spatial+temporal"):
                 noise = "none" if denoise == "none" else "paper"

@@ -1,6 +1,6 @@
 """Render the thin-geometry picture of docs/results/README.md: per scene (rows), the Embree ground truth, the
 horizon model, the bitmask with its default thickness and the bitmask with the second depth
-layer (columns), all the "high" preset (4 rotated slices x 8 steps, the 4x4 filter) at AO radius 1.
+layer (columns), all the "high" preset (its rotated slices and steps, the 4x4 filter) at AO radius 1.
 
     python scripts/make_thin_figure.py --out docs/thin.png
 """

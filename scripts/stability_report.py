@@ -30,7 +30,8 @@ from torchocc.gtao import PRESETS
 
 MODELS = {
     "horizon": dict(occlusion="horizon"),
-    "bitmask (default)": dict(occlusion="bitmask"),
+    "bitmask (default: extent thickness)": dict(occlusion="bitmask"),
+    "bitmask, constant thickness": dict(occlusion="bitmask", thickness_model="constant"),
     "bitmask + second layer": dict(occlusion="bitmask", back=True),
 }
 THRESHOLD = 0.005

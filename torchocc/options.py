@@ -42,13 +42,14 @@ NORMAL_ENCODINGS = ("signed", "unit")
 VIEW_FRAMES = ("view_opencv", "view_opengl")
 FOV_AXES = ("x", "y")
 MAX_SECTORS = 62  # bits of one int64 per side, below its sign bit
-# The bitmask model's default object thickness, as a fraction of the radius (scale-free: a scene
-# and its radius scaled together keep their occlusion). Tuned against the mesh ground truth on the
-# procedural scenes, the meshes held out (`python scripts/gtao_vs_raytraced.py --thickness`,
-# docs/results/gtao_thickness.md): 0.3 since the shelves scene joined the procedural set and the
-# bitmask's decisions became continuous. At "high", 0.3 against 0.2: mean MAE over the procedural
-# scenes 0.0208 against 0.0210 at radius 1 and 0.0144 against 0.0160 at 0.5; over the held-out
-# meshes 0.0121 against 0.0129 and 0.0091 against 0.0110. (The thin slats and pillars prefer 0.2.)
+# The bitmask model's default object thickness cap, as a fraction of the radius (scale-free: a
+# scene and its radius scaled together keep their occlusion): each slab is as thick as its
+# object's visible width, at most this (thickness_model="extent"), or exactly this with
+# thickness_model="constant". Tuned against the mesh ground truth on the procedural scenes, the
+# meshes held out (`python scripts/gtao_vs_raytraced.py --thickness`, docs/results/gtao_thickness.md,
+# 256x192, "high" = 2x16): 0.3 of 0.1 ... 1.0, with mean MAE 0.0165 (procedural) / 0.0113 (meshes)
+# at radius 1 and 0.0123 / 0.0087 at 0.5. The best constant, 0.2, gets 0.0182 / 0.0116 and 0.0150 /
+# 0.0082.
 THICKNESS_PER_RADIUS = 0.3
 # Samples per block of the horizon search (bench_speed.py measured 2^18..2^22 on 2 cores).
 CHUNK_SAMPLES = 1 << 20
