@@ -44,7 +44,7 @@ def configs() -> dict:
         "paper: spatial + temporal": PipelineConfig(**paper, spatial=True, temporal=True),
         "r2 noise: spatial + temporal": PipelineConfig(**{**paper, "gtao": dict(slices=1, steps=6, noise="r2", **horizon)},
                                                        spatial=True, temporal=True),
-        "high, noise none, full resolution": PipelineConfig(gtao=dict(slices=4, steps=8, **horizon),
+        "4x8, noise none, full resolution": PipelineConfig(gtao=dict(slices=4, steps=8, **horizon),
                                                            outputs=("visibility",)),
         "high preset (noise + 4x4 filter), full resolution": PipelineConfig(gtao=dict(PRESETS["high"], **horizon),
                                                                             outputs=("visibility",)),
