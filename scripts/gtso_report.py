@@ -244,7 +244,8 @@ def markdown(r: dict) -> str:
         lines.append(f"| {count} | " + " | ".join(f"{_mean(per, names, [x]):.4f}" for x in rough) + " |")
     if "incidence_study" in r:
         lines += ["", "**The incidence slice** (one more slice per pixel in the plane of V and N, GTAO bitmask input, "
-                  "8 steps per side for the others): MAE of the bitmask method per roughness, mean over scenes (largest)", "",
+                  f"{PRESETS['high']['steps']} steps per side for the others): MAE of the bitmask method per roughness, mean "
+                  "over scenes (largest)", "",
                   "| variant | " + " | ".join(f"r={x}" for x in rough) + " |", "|---" * (1 + len(rough)) + "|"]
         for label, per in r["incidence_study"].items():
             cells = [f"{_mean(per, names, [x]):.4f} ({max(per[n][str(x)] for n in names):.4f})" for x in rough]
