@@ -206,7 +206,7 @@ def main() -> None:
     if args.memory_only:
         with open(os.path.join(args.out, "bench_speed.json")) as f:
             report = json.load(f)
-        report["memory"] = memory_rows(sizes, args.device)
+        report["memory"] = memory_rows(sizes, args.device, not args.no_compile)
         write(report, args.out)
         return
     min_time = 1.0 if not args.quick else 0.1
@@ -424,25 +424,26 @@ def sections(size, device: str, calls: int = 3) -> None:
 
 
 def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:
-    """Peak memory of the "high" preset's 4 slices at 8 and 32 steps (compiled: 8), in the default
-    blocks, at the largest size, for each model and mode; the whole image at once (chunk_samples=0) at the
-    smallest size, for contrast (at 4K it would need tens of GB)."""
+    """Peak memory of the "high" and "ultra" presets' slices x steps (compiled: "high" only), in the
+    default blocks, at the largest size, for each model and mode; the whole image at once
+    (chunk_samples=0) at the smallest size, for contrast (at 4K it would need tens of GB)."""
     rows = []
     largest = max(sizes, key=lambda s: s[0] * s[1])
     smallest = min(sizes, key=lambda s: s[0] * s[1])
-    # compiled at 8 steps only: the compiled scan unrolls its steps, so 32 steps would be a new
+    shapes = [(PRESETS[p]["slices"], PRESETS[p]["steps"]) for p in ("high", "ultra")]
+    # compiled at "high" only: the compiled scan unrolls its steps, so every step count is a new
     # graph that takes minutes to compile (the eager rows show what the step count does)
     kernel = ("kernel",) if _kernel.unavailable_reason(torch.device(device), torch.float32) is None else ()
-    runs = [(largest, steps, CHUNK_SAMPLES, occlusion, mode) for steps in (8, 32) for occlusion in ("horizon", "bitmask")
-            for mode in (("torch", "compile=True") if compiled and steps == 8 else ("torch",)) + kernel]
-    runs += [(smallest, 8, 0, "horizon", "torch"), (smallest, 8, CHUNK_SAMPLES, "horizon", "torch")]
-    for (width, height), steps, chunk, occlusion, mode in runs:
-        out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), "4", str(steps), str(chunk),
-                              occlusion, mode, "--device", device], capture_output=True, text=True, check=True)
+    runs = [(largest, shape, CHUNK_SAMPLES, occlusion, mode) for shape in shapes for occlusion in ("horizon", "bitmask")
+            for mode in (("torch", "compile=True") if compiled and shape == shapes[0] else ("torch",)) + kernel]
+    runs += [(smallest, shapes[0], 0, "horizon", "torch"), (smallest, shapes[0], CHUNK_SAMPLES, "horizon", "torch")]
+    for (width, height), (slices, steps), chunk, occlusion, mode in runs:
+        out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), str(slices), str(steps),
+                              str(chunk), occlusion, mode, "--device", device], capture_output=True, text=True, check=True)
         mb = json.loads(out.stdout.strip().splitlines()[-1])["peak_extra_mb"]
-        rows.append({"size": f"{width}x{height}", "slices": 4, "steps": steps, "chunk_samples": chunk, "occlusion": occlusion,
-                     "mode": mode, "peak_extra_mb": mb})
-        print(f"memory {width}x{height} 4x{steps} {occlusion} {mode} chunk {chunk}: {mb:.0f} MB", flush=True)
+        rows.append({"size": f"{width}x{height}", "slices": slices, "steps": steps, "chunk_samples": chunk,
+                     "occlusion": occlusion, "mode": mode, "peak_extra_mb": mb})
+        print(f"memory {width}x{height} {slices}x{steps} {occlusion} {mode} chunk {chunk}: {mb:.0f} MB", flush=True)
     return rows
 
 

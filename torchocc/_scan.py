@@ -81,7 +81,7 @@ class Texture(NamedTuple):
 
 
 def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool = False,
-                  thickness: Optional[torch.Tensor] = None) -> Texture:
+                  thickness=None) -> Texture:
     """The buffer the horizon search samples: ``1/z`` (``bilinear_inv``, ``nearest``) or ``z``
     (``bilinear``), inside a one-texel frame.
 
@@ -96,8 +96,9 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     the texel's own surface on one side of a depth edge, never across it; 0 where the texel has no
     surface neighbour). On a plane ``1/z`` is affine in screen space, so the nearest texel and its
     gradient predict a bilinear read exactly, and a read that mixes two surfaces does not match.
-    ``thickness`` ``(B,1,H,W)``: with ``surface``, the fourth plane, each texel's object thickness
-    (view z; :func:`torchocc.thickness.extent_thickness`), read where the samples read their surface.
+    ``thickness``: with ``surface``, the fourth plane, each texel's object thickness (view z;
+    :func:`torchocc.thickness.extent_thickness`), read where the samples read their surface: a
+    ``(B,1,H,W)`` tensor, or a function that writes it into the ``(B,1,H,W)`` view it is given.
     """
     _, _, h, w = z.shape
     z_safe = torch.where(valid, z, torch.ones_like(z))
@@ -113,7 +114,9 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
         # written into the framed planes one at a time (no unframed copy of all three)
         planes = iz.new_zeros(iz.shape[0], 3 if thickness is None else 4, h + 2, w + 2)
         planes[:, 0:1, 1:-1, 1:-1] = iz
-        if thickness is not None:
+        if callable(thickness):  # written straight into its plane (no full-size copy)
+            thickness(planes[:, 3:4, 1:-1, 1:-1])
+        elif thickness is not None:
             planes[:, 3:4, 1:-1, 1:-1] = thickness
         planes[:, 1:2, 1:-1, 1:-1] = _surface_gradient(iz, valid, 3)
         planes[:, 2:3, 1:-1, 1:-1] = _surface_gradient(iz, valid, 2)

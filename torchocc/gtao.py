@@ -260,13 +260,16 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     # finite: a fourth plane of the surface texture, read with it (no second layer's reads; with
     # nearest reads, which have no surface texture, the second layer it gives)
     extent = o["occlusion"] == "bitmask" and o["thickness_model"] == "extent" and math.isfinite(opts.object_thickness)
-    thickness = extent_thickness(z, valid, k, opts.object_thickness) if extent else None
-    texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=thickness if surface else None)
-    opts = dataclasses.replace(opts, thickness_plane=surface and thickness is not None)
+
+    def fill(plane):
+        extent_thickness(z, valid, k, opts.object_thickness, out=plane)
+
+    texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=fill if extent and surface else None)
+    opts = dataclasses.replace(opts, thickness_plane=surface and extent)
     back = None
     zb = None if back_depth is None else back_depth.to(work)
-    if zb is None and thickness is not None and not surface:
-        zb = z + thickness
+    if zb is None and extent and not surface:
+        zb = z + extent_thickness(z, valid, k, opts.object_thickness)
     if zb is not None:
         back = build_texture(zb, valid_depth(zb) & valid & (zb > z), o["depth_sampling"])  # behind the first only
     n = prepare_normals(normal.to(work), z, k)

@@ -20,6 +20,7 @@ planes unless the slopes differ by much, while a step in depth is.
 from __future__ import annotations
 
 import math
+from typing import Optional
 
 import torch
 
@@ -32,7 +33,7 @@ __all__ = ["EDGE_TOLERANCE", "extent_thickness", "extent_back_depth"]
 # 0.02, 0.05 and 0.1: docs/bitmask.md).
 EDGE_TOLERANCE = 0.05
 # pixels per block of the run search (bounds the peak memory at any resolution)
-_BLOCK = 1 << 20
+_BLOCK = 1 << 18
 
 
 def _cuts(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
@@ -82,36 +83,47 @@ def _run_width(z: torch.Tensor, iz: torch.Tensor, valid: torch.Tensor, along: to
 
 
 @torch.no_grad()
-def extent_thickness(depth: torch.Tensor, valid: torch.Tensor, intrinsics: torch.Tensor, cap: float) -> torch.Tensor:
+def extent_thickness(depth: torch.Tensor, valid: torch.Tensor, intrinsics: torch.Tensor, cap: float,
+                     out: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Each pixel's object thickness (view z, world units), ``(B,1,H,W)``: the smaller world width of
     its surface's visible run along the image row and column, plus one pixel's footprint, at most
     ``cap`` (0 where ``valid`` is false).
 
-    ``depth`` is view z; ``valid`` where it holds a surface; ``intrinsics (3,3)`` or ``(B,3,3)``. The estimate is
-    a prior, not a function of the inputs to differentiate, so it carries no gradient.
+    ``depth`` is view z; ``valid`` where it holds a surface; ``intrinsics (3,3)`` or ``(B,3,3)``.
+    ``out``: a ``(B,1,H,W)`` tensor (or view) to write into, e.g. a plane of a texture, so that no
+    full-size copy is made. The estimate is a prior, not a function of the inputs to
+    differentiate, so it carries no gradient. Every intermediate is one block of rows or columns
+    (``_BLOCK`` pixels), so the peak memory beyond ``out`` stays small at any resolution.
     """
     b, _, h, w = depth.shape
     k = batch_intrinsics(intrinsics, b).to(device=depth.device, dtype=depth.dtype)
-    z = torch.where(valid, depth, torch.ones_like(depth))
-    iz = torch.where(valid, 1.0 / z, torch.zeros_like(z))
     x, y = _ray_axes(k, h, w)  # (B,1,1,W), (B,1,H,1)
+    inv_f = torch.rsqrt(k[:, 0, 0] * k[:, 1, 1]).view(b, 1, 1, 1)
+    if out is None:
+        out = torch.empty_like(depth)
 
-    out = torch.empty_like(z)
+    def block(rs: slice, cs: slice):
+        ok = valid[:, :, rs, cs]
+        z = torch.where(ok, depth[:, :, rs, cs], 1.0)
+        return z, torch.where(ok, 1.0 / z, 0.0), ok
+
     # runs along W in blocks of rows, then runs along H in blocks of columns
     step = max(1, _BLOCK // max(w, 1))
     for r0 in range(0, h, step):
         rs = slice(r0, min(h, r0 + step))
-        out[:, :, rs] = _run_width(z[:, :, rs], iz[:, :, rs], valid[:, :, rs], x, y[:, :, rs], 3)
+        z, iz, ok = block(rs, slice(None))
+        out[:, :, rs] = _run_width(z, iz, ok, x, y[:, :, rs], 3)
     step = max(1, _BLOCK // max(h, 1))
     for c0 in range(0, w, step):
         cs = slice(c0, min(w, c0 + step))
-        width = _run_width(z[:, :, :, cs], iz[:, :, :, cs], valid[:, :, :, cs], y, x[:, :, :, cs], 2)
-        out[:, :, :, cs] = torch.minimum(out[:, :, :, cs], width)
-    footprint = z / torch.sqrt(k[:, 0, 0] * k[:, 1, 1]).view(b, 1, 1, 1)
-    out.add_(footprint)
-    if math.isfinite(cap):
-        out.clamp_(max=cap)
-    return torch.where(valid, out, torch.zeros_like(out))
+        z, iz, ok = block(slice(None), cs)
+        width = _run_width(z, iz, ok, y, x[:, :, :, cs], 2)
+        # plus one pixel's footprint, at most the cap, and 0 without a surface
+        width = torch.minimum(out[:, :, :, cs], width).add_(z * inv_f)
+        if math.isfinite(cap):
+            width.clamp_(max=cap)
+        out[:, :, :, cs] = torch.where(ok, width, 0.0)
+    return out
 
 
 def extent_back_depth(depth: torch.Tensor, valid: torch.Tensor, intrinsics: torch.Tensor, cap: float) -> torch.Tensor:
