@@ -7,7 +7,7 @@
     python scripts/bench_speed.py --sections --sizes 1920x1080   # ... by stage of gtao
 
 Throughput is in depth samples per second: B*H*W*slices*steps*2 (each sample is one depth read,
-bilinear in 1/z). Rows, for the "high" preset's 4 slices x 8 steps with fixed slice directions
+bilinear in 1/z). Rows, for the "high" preset's slices x steps with fixed slice directions
 (the scan; the preset as it runs, with its R2 noise and 4x4 filter, and the filter alone have
 rows of their own at the first size):
 
@@ -191,7 +191,7 @@ def main() -> None:
     torch.set_grad_enabled(False)
     # a fresh inductor cache, so the recorded compile time is a cold compile's
     os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="torchocc-inductor-")
-    # the estimator's scan at the "high" preset's 4 slices x 8 steps, fixed directions: the
+    # the estimator's scan at the "high" preset's slices x steps, fixed directions: the
     # throughput rows; the preset as it runs (R2 noise + the 4x4 filter) has rows of its own
     high = dict(slices=PRESETS["high"]["slices"], steps=PRESETS["high"]["steps"], occlusion="horizon")
     sizes = [(1920, 1080), (640, 480), (3840, 2160)] if not args.quick else [(128, 96), (64, 48)]
@@ -453,7 +453,8 @@ def write(report: dict, out_dir: str) -> None:
 
 def markdown(r: dict) -> str:
     lines = [f"Command: `{r['command']}`; machine {r['machine']['platform']}, {r['machine']['threads']} threads, "
-             f"torch {r['machine']['torch']}, device {r['machine']['device']}; GTAO at the \"high\" preset's 4 slices x 8 steps, "
+             f"torch {r['machine']['torch']}, device {r['machine']['device']}; GTAO at the \"high\" preset's "
+             f"{PRESETS['high']['slices']} slices x {PRESETS['high']['steps']} steps, "
              "fixed directions (the 'high preset (filter)' rows: the preset as it runs, noise and 4x4 filter).", "",
              "| what | size | batch | dtype | mode | median | IQR | Msamples/s | fraction of floor (same mode) | "
              "fraction of sequential gather (same mode) |", "|---|---|---|---|---|---|---|---|---|---|"]
