@@ -129,8 +129,7 @@ def test_the_thickness_plane_acts_as_the_second_layer_of_an_object_as_thick_as_w
     n = torch.zeros(1, 3, h, w, dtype=torch.float64)
     n[:, 2] = -1.0
     k = _k(h, w)
-    assert torch.equal(extent_thickness(z, valid_depth(z), k, 0.3), torch.where(z < 3.1, 0.12, 0.3).to(z.dtype)) or \
-        torch.allclose(extent_thickness(z, valid_depth(z), k, 0.3), torch.where(z < 3.1, 0.12, 0.3).to(z.dtype), atol=1e-12)
+    assert torch.allclose(extent_thickness(z, valid_depth(z), k, 0.3), torch.where(z < 3.1, 0.12, 0.3).to(z.dtype), atol=1e-12)
     opts = dict(radius=1.0, slices=8, steps=32, occlusion="bitmask", backend=backend)
     layer = torchocc.gtao(z, n, k, thickness_model="constant", back_depth=z + torch.where(z < 3.1, 0.12, 0.3), **opts).visibility
     extent = torchocc.gtao(z, n, k, **opts).visibility

@@ -169,6 +169,8 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     size = _Size(*(dr.opaque(U, v) for v in (w, h, h * w, w + 2, (h + 2) * (w + 2))), *(dr.opaque(F, v) for v in (w + 2, h + 2)),
                  dr.opaque(U, tiles_x), dr.opaque(U, lanes))
     params = _params(dr, F, U, opts)
+    # the surface texture's fourth plane, where there is one, is each texel's object thickness
+    params["thickness_plane"] = texture.surface is not None and texture.surface.shape[1] == 4
     record = opts.slices_out
 
     def arrays(count, length, tp_=F):
@@ -379,7 +381,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     nearest = opts.depth_sampling == "nearest"
 
     surfaces = inp.surface is not None
-    thickness_plane = surfaces and opts.thickness_plane  # each texel's object thickness in the packet's fourth lane
+    thickness_plane = prm["thickness_plane"]  # each texel's object thickness in the packet's fourth lane
     object_inf = math.isinf(opts.object_thickness)
     iz_pixel = ray_len / point_len  # 1/z
 

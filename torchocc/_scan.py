@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional
 
 import torch
 
@@ -65,7 +65,6 @@ class ScanOptions:
     flat_reads: bool  # flat-index gathers (compiled) instead of grid_sample (eager)
     slices_out: bool = False  # also return each slice's visibility (:func:`slice_record`)
     transfer: bool = False  # the kernel also integrates the SH transfer (torchocc/_transfer.py; kernel only)
-    thickness_plane: bool = False  # the surface texture carries each texel's object thickness (a fourth plane)
 
 
 class Texture(NamedTuple):
@@ -81,7 +80,7 @@ class Texture(NamedTuple):
 
 
 def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool = False,
-                  thickness=None) -> Texture:
+                  thickness: Optional[Callable[[torch.Tensor], object]] = None) -> Texture:
     """The buffer the horizon search samples: ``1/z`` (``bilinear_inv``, ``nearest``) or ``z``
     (``bilinear``), inside a one-texel frame.
 
@@ -96,9 +95,9 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     the texel's own surface on one side of a depth edge, never across it; 0 where the texel has no
     surface neighbour). On a plane ``1/z`` is affine in screen space, so the nearest texel and its
     gradient predict a bilinear read exactly, and a read that mixes two surfaces does not match.
-    ``thickness``: with ``surface``, the fourth plane, each texel's object thickness (view z;
-    :func:`torchocc.thickness.extent_thickness`), read where the samples read their surface: a
-    ``(B,1,H,W)`` tensor, or a function that writes it into the ``(B,1,H,W)`` view it is given.
+    ``thickness``: with ``surface``, a function that writes the fourth plane, each texel's object
+    thickness (view z; :func:`torchocc.thickness.extent_thickness`), into the ``(B,1,H,W)`` view it
+    is given (no full-size copy); the samples read it where they read their surface.
     """
     _, _, h, w = z.shape
     z_safe = torch.where(valid, z, torch.ones_like(z))
@@ -114,10 +113,8 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
         # written into the framed planes one at a time (no unframed copy of all three)
         planes = iz.new_zeros(iz.shape[0], 3 if thickness is None else 4, h + 2, w + 2)
         planes[:, 0:1, 1:-1, 1:-1] = iz
-        if callable(thickness):  # written straight into its plane (no full-size copy)
+        if thickness is not None:
             thickness(planes[:, 3:4, 1:-1, 1:-1])
-        elif thickness is not None:
-            planes[:, 3:4, 1:-1, 1:-1] = thickness
         planes[:, 1:2, 1:-1, 1:-1] = _surface_gradient(iz, valid, 3)
         planes[:, 2:3, 1:-1, 1:-1] = _surface_gradient(iz, valid, 2)
     return Texture(framed.contiguous(), h + 2, w + 2, planes)
@@ -376,8 +373,9 @@ def read_texture(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Opt
 def read_surface(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Optional[torch.Tensor], flat_reads: bool):
     """The nearest texel's ``1/z`` and gradient at the read positions, and the offsets (pixels)
     from that texel's centre to them: ``(iz, d_u, d_v, off_u, off_v)``."""
-    planes = Texture(texture.surface[:, :3], texture.height, texture.width)
-    iz, d_u, d_v = read_texture(planes, gx, gy, grid, True, flat_reads)
+    planes = Texture(texture.surface, texture.height, texture.width)
+    # every plane is read (a thickness plane too, unused here): slicing the planes would copy them
+    iz, d_u, d_v = read_texture(planes, gx, gy, grid, True, flat_reads)[:3]
     x = (gx + 1.0) * ((texture.width - 1) / 2)
     y = (gy + 1.0) * ((texture.height - 1) / 2)
     return iz, d_u, d_v, x - torch.round(x), y - torch.round(y)

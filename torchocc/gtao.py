@@ -80,7 +80,7 @@ from .options import (  # noqa: F401  (re-exported: the option values are part o
     option_docs,
 )
 from .resample import tile_filter
-from .thickness import extent_thickness
+from .thickness import extent_back_depth, extent_thickness
 
 __all__ = ["GTAOResult", "SliceVisibility", "gtao", "GTAO", "PRESETS", "paper_noise", "r2_noise", "DEPTH_SAMPLING", "NOISE", "WEIGHTING", "OCCLUSION"]
 
@@ -265,11 +265,10 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
         extent_thickness(z, valid, k, opts.object_thickness, out=plane)
 
     texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=fill if extent and surface else None)
-    opts = dataclasses.replace(opts, thickness_plane=surface and extent)
     back = None
     zb = None if back_depth is None else back_depth.to(work)
     if zb is None and extent and not surface:
-        zb = z + extent_thickness(z, valid, k, opts.object_thickness)
+        zb = extent_back_depth(z, valid, k, opts.object_thickness)
     if zb is not None:
         back = build_texture(zb, valid_depth(zb) & valid & (zb > z), o["depth_sampling"])  # behind the first only
     n = prepare_normals(normal.to(work), z, k)
