@@ -24,7 +24,8 @@ is then timed from its first call, and the number of compiled graphs is checked 
 kernel's cold first call runs in a fresh process with an empty Dr.Jit cache; its first call at each
 size in this process is recorded too.
 Timing: torch.utils.benchmark (median of blocked_autorange). Peak memory: the resident-set
-growth of a fresh subprocess running one call (CPU), or the caching allocator's peak (CUDA).
+growth of a fresh subprocess running one call (CPU; glibc's mmap threshold fixed, see PROBE_ENV),
+or the caching allocator's peak (CUDA).
 Writes bench_speed.json and bench_speed.md.
 """
 
@@ -423,6 +424,13 @@ def sections(size, device: str, calls: int = 3) -> None:
               + f"; total {total * 1000:.0f} ms", flush=True)
 
 
+# glibc raises its mmap threshold as large blocks are freed, so that later ones come from the heap,
+# which keeps freed pages: the resident-set growth of a call then depends on what earlier calls left
+# (one probe of the same call read 51-451 MB in three runs). A fixed threshold gives every block of
+# 128 KiB or more its own mapping, returned when freed, and the probe reads the same to 0.1 MB.
+PROBE_ENV = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "131072"}
+
+
 def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:
     """Peak memory of the "high" and "ultra" presets' slices x steps (compiled: "high" only), in the
     default blocks, at the largest size, for each model and mode; the whole image at once
@@ -439,7 +447,8 @@ def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:
     runs += [(smallest, shapes[0], 0, "horizon", "torch"), (smallest, shapes[0], CHUNK_SAMPLES, "horizon", "torch")]
     for (width, height), (slices, steps), chunk, occlusion, mode in runs:
         out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), str(slices), str(steps),
-                              str(chunk), occlusion, mode, "--device", device], capture_output=True, text=True, check=True)
+                              str(chunk), occlusion, mode, "--device", device], capture_output=True, text=True, check=True,
+                             env=PROBE_ENV)
         mb = json.loads(out.stdout.strip().splitlines()[-1])["peak_extra_mb"]
         rows.append({"size": f"{width}x{height}", "slices": slices, "steps": steps, "chunk_samples": chunk,
                      "occlusion": occlusion, "mode": mode, "peak_extra_mb": mb})

@@ -268,3 +268,50 @@ def test_texture_framing_reads_the_frame_beyond_the_image():
     assert isinstance(tex, Texture) and tex.image.shape == (1, 1, 6, 6) and tex.surface.shape == (1, 3, 6, 6)
     assert float(tex.image[0, 0, 0, 0]) < 0 and float(tex.image[0, 0, 1, 1]) == pytest.approx(0.5)
     assert float(tex.surface[:, :, 0].abs().max()) == 0.0 and float(tex.surface[0, 0, 1, 1]) == pytest.approx(0.5)
+
+
+def test_surface_gradient_in_blocks_of_rows_is_the_whole_image_computation(monkeypatch):
+    # _surface_gradient works in blocks of rows (the v gradient with one row of context on either
+    # side): every block size must give the whole-image result bit for bit, the frame rows included
+    # (a block edge that dropped its context row would give a one-sided difference there)
+    from torchocc import _scan
+
+    g = torch.Generator().manual_seed(3)
+    z = 1.0 + torch.rand(2, 1, 23, 17, generator=g, dtype=torch.float64)
+    z[:, :, 5:9, 4:11] += 3.0  # depth edges inside and across block boundaries
+    z[0, 0, 12, :] = float("inf")  # a background row
+    valid = torch.isfinite(z)
+    iz = torch.where(valid, 1.0 / z, 0.0)
+    whole = [_scan._gradient_block(iz, valid, dim) for dim in (3, 2)]
+    for rows in (1, 2, 5, 22):
+        monkeypatch.setattr(_scan, "_GRADIENT_BLOCK", rows * 17 * 2)
+        for dim, expected in zip((3, 2), whole):
+            assert torch.equal(_scan._surface_gradient(iz, valid, dim), expected), (rows, dim)
+
+
+@pytest.mark.parametrize("mode", ["bilinear_inv", "bilinear"])
+def test_the_kernel_layout_is_the_same_texture_without_copies(mode):
+    # build_texture(for_kernel=True): the same planes as the torch path's, stored texel by texel so
+    # that the kernel's texel view is the buffer itself (no 133 MB copy at 4K); in bilinear_inv the
+    # kernel reads 1/z from the planes, so there is no separate image, and far_below is the value
+    # the image holds off the surfaces
+    from torchocc._kernel import _texels
+
+    g = torch.Generator().manual_seed(4)
+    z = 1.0 + torch.rand(2, 1, 9, 13, generator=g)
+    z[1, 0, 2:4, 3:6] = 0.0  # background
+    valid = z > 0
+    for thickness in (None, lambda plane: plane.fill_(0.25)):
+        plain = build_texture(z, valid, mode, surface=True, thickness=thickness)
+        lean = build_texture(z, valid, mode, surface=True, thickness=thickness, for_kernel=True)
+        assert torch.equal(plain.surface, lean.surface)
+        texels = _texels(lean.surface)
+        assert texels.data_ptr() == lean.surface.data_ptr() and texels.shape == (2, 11, 15, 4)
+        assert torch.equal(texels[..., :plain.surface.shape[1]], plain.surface.permute(0, 2, 3, 1))
+        assert torch.equal(_texels(plain.surface), texels)  # the copying path gives the same layout
+        if mode == "bilinear_inv":
+            assert lean.image is None
+            off = plain.image[:, :, 0, 0].reshape(-1)  # the frame
+            assert torch.equal(lean.far_below.reshape(-1), off) and bool((off < 0).all())
+        else:
+            assert torch.equal(plain.image, lean.image)

@@ -218,7 +218,9 @@ def frame_figures(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics: 
         return figures
     n = normal.detach()
     n = n if n.dtype in (torch.float32, torch.float64) else n.float()
-    length2 = (n * n).sum(dim=1, keepdim=True)  # NaN or inf wherever a component is
+    # per channel, in place (at 3840x2160 a (B,3,H,W) temporary is 100 MB)
+    length2 = n[:, 0:1] * n[:, 0:1]
+    length2.addcmul_(n[:, 1:2], n[:, 1:2]).addcmul_(n[:, 2:3], n[:, 2:3])  # NaN or inf wherever a component is
     finite = torch.isfinite(length2)
     present = length2 > 1e-12  # false for NaN
     has = surface & present & finite
@@ -238,9 +240,11 @@ def frame_figures(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics: 
     rx = (jj - k[:, 0, 2].view(b, 1, 1, 1)) / k[:, 0, 0].view(b, 1, 1, 1)
     ry = (ii - k[:, 1, 2].view(b, 1, 1, 1)) / k[:, 1, 1].view(b, 1, 1, 1)
     # n . ray < 0: the normal faces the camera (V = -ray / |ray|)
-    facing = ((n[:, 0:1] * rx + n[:, 1:2] * ry + n[:, 2:3]) < 0) & has
+    facing = (n[:, 0:1] * rx).addcmul_(n[:, 1:2], ry).add_(n[:, 2:3]) < 0
+    facing &= has
     figures["facing_fraction"] = float((facing.flatten(1).sum(1)[ok].double() / per[ok]).min())
-    deviation = (torch.sqrt(length2) - 1.0).abs()
+    del facing
+    deviation = length2.sqrt_().sub_(1.0).abs_()  # (length2 is not needed beyond this)
     if not exact:
         off = ((deviation > FRAME_LIMITS["unit_deviation"]) & has).flatten(1).sum(1)
         if not bool((2 * off[ok] > per[ok]).any()):

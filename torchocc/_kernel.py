@@ -153,7 +153,9 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         return _flat(x, F), sb, sy, sx
 
     inputs = _Inputs(
-        tex=_flat(texture.image, F),
+        # (no image where the kernel reads 1/z from the surface texels: build_texture(for_kernel=True))
+        tex=None if texture.image is None else _flat(texture.image, F),
+        far_below=None if texture.image is not None else _flat(texture.far_below.reshape(-1), F),
         # the surface texture texel-interleaved and padded to four values: one packet gather reads a texel
         surface=None if texture.surface is None else _flat(_texels(texture.surface), F),
         back=None if back is None else _flat(back.image, F),
@@ -207,8 +209,13 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
 
 def _texels(planes: torch.Tensor) -> torch.Tensor:
     """``(B, H, W, 4)``: the ``(B, 3|4, H, W)`` surface planes texel-interleaved (three padded with a
-    zero), written once into their new layout (no padded copy in between: 133 MB at 3840x2160)."""
+    zero). Planes that are already a view of such a buffer (``build_texture(for_kernel=True)``)
+    give it back as it is; others are written once into the new layout (133 MB at 3840x2160)."""
     b, c, h, w = planes.shape
+    if planes.stride() == (h * w * 4, 1, w * 4, 4) and planes.storage_offset() == 0 \
+            and planes.untyped_storage().nbytes() >= b * h * w * 4 * planes.element_size():
+        # (a fourth lane beyond three planes is the buffer's zero padding)
+        return torch.as_strided(planes, (b, h, w, 4), (h * w * 4, w * 4, 4, 1))
     out = planes.new_zeros(b, h, w, 4)
     out[..., :c] = planes.permute(0, 2, 3, 1)
     return out
@@ -227,7 +234,8 @@ def _boundaries(sectors: int, weighting: str) -> torch.Tensor:
 
 
 class _Inputs(NamedTuple):
-    tex: object
+    tex: object  # None: 1/z from the surface texels' first lane, far_below where they have none
+    far_below: object  # (B,): the image's value off the surfaces (build_texture), where tex is None
     surface: object
     back: object
     z: object
@@ -303,10 +311,10 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     cx, cy = dr.gather(F, inp.k, bi * 4 + 2), dr.gather(F, inp.k, bi * 4 + 3)
     xf, yf = F(x), F(y)
     rx, ry = (xf - cx) / fx, (yf - cy) / fy
-    zp = dr.gather(F, inp.z, idx)
+    valid = dr.gather(tp.B, inp.valid, idx)
+    zp = dr.select(valid, dr.gather(F, inp.z, idx), 1.0)  # (the depth as given: any value off the surfaces)
     nbase = bi * (3 * size.hw) + p
     nx, ny, nz = (dr.gather(F, inp.normal, nbase + c * size.hw) for c in range(3))
-    valid = dr.gather(tp.B, inp.valid, idx)
 
     def noise_at(spec):
         values, sb, sy, sx = spec
@@ -381,6 +389,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     nearest = opts.depth_sampling == "nearest"
 
     surfaces = inp.surface is not None
+    far_below = None if inp.far_below is None else dr.gather(F, inp.far_below, bi)
     thickness_plane = prm["thickness_plane"]  # each texel's object thickness in the packet's fourth lane
     object_inf = math.isinf(opts.object_thickness)
     iz_pixel = ray_len / point_len  # 1/z
@@ -392,15 +401,22 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                                                                     + U(dr.round(dr.clip(su_, 0.0, tw - 1.0))), last_texel))
         return texel.x, texel.y, texel.z, su_ - dr.round(su_), sv_ - dr.round(sv_)
 
-    def surface_fit(su_, sv_, iz_read):
-        """How far a read is off the planes of its quad's four texels, weighted bilinearly, in units
-        of BLEND_LIMIT of itself, and the weighted gradient (torchocc._scan.blended_read)."""
+    def quad_texels(su_, sv_):
+        """The surface texels of the bilinear quad at (su_, sv_), one packet each (1/z, d/du, d/dv
+        and the thickness plane or a zero), and the offsets into the quad."""
         i00, au, av = quad_at(dr.clip(su_, 0.0, size.twf - 1.0), dr.clip(sv_, 0.0, size.thf - 1.0))
+        return tuple(dr.gather(tp.F4, inp.surface, i00 + (size.tw if dy else 0) + dx)
+                     for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1))), au, av
+
+    def surface_fit(su_, sv_, iz_read, quad=None):
+        """How far a read is off the planes of its quad's four texels, weighted bilinearly, in units
+        of BLEND_LIMIT of itself, and the weighted gradient (torchocc._scan.blended_read); ``quad``:
+        :func:`quad_texels` at (su_, sv_), where the read already gathered them."""
+        texels, au, av = quad_texels(su_, sv_) if quad is None else quad
         deviation, g_u, g_v, thick = F(0.0), F(0.0), F(0.0), None
         for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
             w = (au if dx else 1.0 - au) * (av if dy else 1.0 - av)
-            # one packet: 1/z, d/du, d/dv and the thickness plane (or a zero)
-            texel = dr.gather(tp.F4, inp.surface, i00 + (size.tw if dy else 0) + dx)
+            texel = texels[k]
             iz_c, gu, gv = texel.x, texel.y, texel.z
             predicted = iz_c + gu * (au - dx) + gv * (av - dy)
             if k == 0:
@@ -434,7 +450,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             hit = smp.hit
             if surfaces:
                 iz_read = smp.value if opts.depth_sampling != "bilinear" else 1.0 / dr.select(smp.value > 0, smp.value, F(1.0))
-                off_plane, g_u, g_v, thick = surface_fit(smp.u, smp.v, iz_read)
+                off_plane, g_u, g_v, thick = surface_fit(smp.u, smp.v, iz_read, smp.quad)
                 surface = ramp(off_plane)
                 iz_slope = g_u * du + g_v * dv
                 solid = hit & (surface > 0)
@@ -650,7 +666,14 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             def sample(t):
                 """The read at distance ``t`` and its horizon cosine (torchocc._scan.sample_cosines)."""
                 su_, sv_ = base_u + t * du, base_v + t * dv
-                value = read(inp.tex, su_, sv_, nearest)
+                quad = None
+                if inp.tex is None:  # 1/z from the surface texels, which surface_fit reads too
+                    quad = quad_texels(su_, sv_)
+                    (t00, t01, t10, t11), au, av = quad[0], quad[1], quad[2]
+                    t00, t01, t10, t11 = (dr.select(c.x > 0, c.x, far_below) for c in (t00, t01, t10, t11))
+                    value = (1.0 - av) * ((1.0 - au) * t00 + au * t01) + av * ((1.0 - au) * t10 + au * t11)
+                else:
+                    value = read(inp.tex, su_, sv_, nearest)
                 hit = value > 0
                 if opts.depth_sampling == "bilinear":
                     iz = dr.select(hit, 1.0 / dr.select(hit, value, F(1.0)), F(0.0))
@@ -667,7 +690,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 dist2 = across + cos_num * cos_num
                 inv_dist = dr.rsqrt(dist2)
                 return _Sample(su_, sv_, value, iz, hit, cos_num, across, inv_dist, cos_num * inv_dist,
-                               falloff_weight(dist2 * inv_dist, iz, hit))
+                               falloff_weight(dist2 * inv_dist, iz, hit), quad)
 
             if opts.occlusion == "horizon" and opts.thickness > 0:
                 log_keep = prm["thickness_log"] / dr.maximum(reach, 1.0)
@@ -822,6 +845,7 @@ class _Sample(NamedTuple):
     inv_dist: object
     cosine: object
     weight: object
+    quad: object  # the surface texels the read gathered (quad_texels), or None
 
 
 class _Measure:

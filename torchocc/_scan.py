@@ -77,10 +77,11 @@ class Texture(NamedTuple):
     height: int  # H + 2
     width: int  # W + 2
     surface: Optional[torch.Tensor] = None
+    far_below: Optional[torch.Tensor] = None  # (B,1,1,1): the image's value off the surfaces
 
 
 def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool = False,
-                  thickness: Optional[Callable[[torch.Tensor], object]] = None) -> Texture:
+                  thickness: Optional[Callable[[torch.Tensor], object]] = None, for_kernel: bool = False) -> Texture:
     """The buffer the horizon search samples: ``1/z`` (``bilinear_inv``, ``nearest``) or ``z``
     (``bilinear``), inside a one-texel frame.
 
@@ -98,39 +99,76 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     ``thickness``: with ``surface``, a function that writes the fourth plane, each texel's object
     thickness (view z; :func:`torchocc.thickness.extent_thickness`), into the ``(B,1,H,W)`` view it
     is given (no full-size copy); the samples read it where they read their surface.
+    ``for_kernel``: the layout the kernel reads, with no copy (docs/kernel.md, "Memory"). The surface
+    planes are a view of one ``(B,H+2,W+2,4)`` buffer, texel by texel (133 MB at 3840x2160). And with
+    ``surface`` in ``bilinear_inv``, where the kernel reads ``1/z`` from the surface texels (their
+    first plane, with ``far_below`` where it holds no surface), ``image`` is ``None``.
+
+    Every full-size temporary is one plane at most (docs/kernel.md, "Memory").
     """
-    _, _, h, w = z.shape
-    z_safe = torch.where(valid, z, torch.ones_like(z))
-    value = 1.0 / z_safe if mode != "bilinear" else z
-    value = torch.where(valid, value, torch.zeros_like(value))
+    b, _, h, w = z.shape
+    z_safe = torch.where(valid, z, 1.0)
+    value = torch.reciprocal(z_safe) if mode != "bilinear" else z_safe
+    del z_safe
+    value = torch.where(valid, value, 0.0)
     largest = value.detach().amax(dim=(1, 2, 3), keepdim=True).clamp_min(1.0 if mode == "bilinear" else 1e-30)
     far_below = (-1e8 * largest).clamp_min(-torch.finfo(z.dtype).max / 64)
-    framed_valid = torch.nn.functional.pad(valid.to(value.dtype), (1, 1, 1, 1), value=0.0) > 0.5
-    framed = torch.where(framed_valid, torch.nn.functional.pad(value, (1, 1, 1, 1), value=0.0), far_below)
+    framed = None
+    if not (for_kernel and surface and mode == "bilinear_inv"):
+        framed = far_below.expand(b, 1, h + 2, w + 2).contiguous()
+        framed[:, :, 1:-1, 1:-1] = torch.where(valid, value, far_below)
     planes = None
     if surface:
-        iz = torch.where(valid, 1.0 / z_safe, torch.zeros_like(z))
-        # written into the framed planes one at a time (no unframed copy of all three)
-        planes = iz.new_zeros(iz.shape[0], 3 if thickness is None else 4, h + 2, w + 2)
-        planes[:, 0:1, 1:-1, 1:-1] = iz
+        count = 3 if thickness is None else 4
+        if for_kernel:
+            planes = value.new_zeros(b, h + 2, w + 2, 4).permute(0, 3, 1, 2)[:, :count]
+        else:
+            planes = value.new_zeros(b, count, h + 2, w + 2)
+        if mode == "bilinear":
+            value = torch.where(valid, torch.reciprocal(torch.where(valid, z, 1.0)), 0.0)
+        planes[:, 0:1, 1:-1, 1:-1] = value
+        del value
+        iz = planes[:, 0:1, 1:-1, 1:-1]
         if thickness is not None:
             thickness(planes[:, 3:4, 1:-1, 1:-1])
-        planes[:, 1:2, 1:-1, 1:-1] = _surface_gradient(iz, valid, 3)
-        planes[:, 2:3, 1:-1, 1:-1] = _surface_gradient(iz, valid, 2)
-    return Texture(framed.contiguous(), h + 2, w + 2, planes)
+        _surface_gradient(iz, valid, 3, out=planes[:, 1:2, 1:-1, 1:-1])
+        _surface_gradient(iz, valid, 2, out=planes[:, 2:3, 1:-1, 1:-1])
+    return Texture(framed, h + 2, w + 2, planes, far_below)
 
 
-def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
+def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int, out: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Per-pixel derivative of ``iz`` along image dimension ``dim`` (3: u, 2: v): the two one-sided
     differences to surface neighbours, weighted by the eighth power of the other's magnitude, so
     that the smaller one wins (beside a depth edge, the difference across it weighs ``(small /
     large)^8`` of the other: nothing) while the choice stays continuous in the depth (where both are
     alike, as on a plane, they average; a hard choice of the smaller one flips between them at a
-    tie). A side without a surface neighbour has no weight; 0 where neither side has one."""
+    tie). A side without a surface neighbour has no weight; 0 where neither side has one.
+
+    Written into ``out`` (a ``(B,1,H,W)`` tensor or view; a new one if ``None``) in blocks of rows,
+    each with the row above and below it, so that the temporaries stay small at any size."""
+    if out is None:
+        out = torch.empty_like(iz)
+    h, w = iz.shape[2], iz.shape[3]
+    rows = max(1, _GRADIENT_BLOCK // max(w * iz.shape[0], 1))
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        if dim == 3:  # along u: rows are independent
+            out[:, :, r0:r1] = _gradient_block(iz[:, :, r0:r1], valid[:, :, r0:r1], 3)
+        else:  # along v: the block and its neighbouring rows, of which the block's own come back
+            a, e = max(0, r0 - 1), min(h, r1 + 1)
+            out[:, :, r0:r1] = _gradient_block(iz[:, :, a:e], valid[:, :, a:e], 2)[:, :, r0 - a:r0 - a + r1 - r0]
+    return out
+
+
+# rows of this many pixels per block of _surface_gradient
+_GRADIENT_BLOCK = 1 << 18
+
+
+def _gradient_block(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
+    """:func:`_surface_gradient` of a whole (block of the) image at once."""
     n = iz.shape[dim]
     if n < 2:
         return torch.zeros_like(iz)
-    # (in place where it can be: at 3840x2160 each temporary here is 33 MB)
     fwd = iz.narrow(dim, 1, n - 1) - iz.narrow(dim, 0, n - 1)
     ok = valid.narrow(dim, 1, n - 1) & valid.narrow(dim, 0, n - 1)
     fwd.masked_fill_(~ok, 0.0)

@@ -232,18 +232,28 @@ def prepare_normals(
     # (B,3,H,W) temporary is 100 MB, and the straightforward version held five of them at once.
     k = batch_intrinsics(intrinsics, b).to(device=normal.device, dtype=normal.dtype)
     finite = torch.isfinite(normal)
+    broken = None  # pixels with a non-finite component
     if not _all(finite):  # NaN/inf components -> 0 (rebuilt below; and no NaN reaches a gradient)
         normal = torch.where(finite, normal, torch.zeros_like(normal))
+        broken = ~finite.all(dim=1, keepdim=True)
+    del finite
     n0, n1, n2 = normal[:, 0:1], normal[:, 1:2], normal[:, 2:3]
     length_sq = n0 * n0
     length_sq.addcmul_(n1, n1).addcmul_(n2, n2)
     # lengths too small to normalise (and the non-finite normals, zero now): rebuilt
-    degenerate = ~(length_sq > eps) | ~finite.all(dim=1, keepdim=True)
-    scale = torch.rsqrt(length_sq.masked_fill_(degenerate, 1.0))
+    degenerate = ~(length_sq > eps)
+    if broken is not None:
+        degenerate |= broken
     # back-facing ones flipped (orient_normals): n.V < 0 with V = -ray / |ray|, i.e. n.ray > 0
     rx, ry = _ray_axes(k, h, w)
     away = (n0 * rx).addcmul_(n1, ry).add_(n2) > 0
-    unit = normal * torch.where(away, -scale, scale)
+    length_sq.masked_fill_(degenerate, 1.0)
+    if torch.is_grad_enabled() and normal.requires_grad:
+        scale = torch.rsqrt(length_sq)
+        unit = normal * torch.where(away, -scale, scale)
+    else:  # in place (length_sq is not needed again): one plane of temporaries at most
+        unit = normal * length_sq.rsqrt_().mul_(torch.where(away, -1.0, 1.0))
+    del length_sq, away
     if _any(degenerate):
         # the view vector where a normal is missing (what the reconstruction gives at background; as
         # view_vectors computes it, a plane at a time), and the reconstruction from depth only where a

@@ -261,21 +261,26 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     # nearest reads, which have no surface texture, the second layer it gives)
     extent = o["occlusion"] == "bitmask" and o["thickness_model"] == "extent" and math.isfinite(opts.object_thickness)
 
+    # the normals first: their temporaries are gone before the textures exist (peak memory;
+    # docs/kernel.md, "Memory")
+    n = prepare_normals(normal.to(work), z, k)
+
     def fill(plane):
         extent_thickness(z, valid, k, opts.object_thickness, out=plane)
 
-    texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=fill if extent and surface else None)
+    compiled = bool(o["compile"]) and not _is_compiling()
+    kernel = _use_kernel(o["backend"], compiled, depth, normal, intrinsics, back_depth)
+    texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=fill if extent and surface else None,
+                            for_kernel=kernel)
     back = None
     zb = None if back_depth is None else back_depth.to(work)
     if zb is None and extent and not surface:
         zb = extent_back_depth(z, valid, k, opts.object_thickness)
     if zb is not None:
         back = build_texture(zb, valid_depth(zb) & valid & (zb > z), o["depth_sampling"])  # behind the first only
-    n = prepare_normals(normal.to(work), z, k)
-    z_safe = torch.where(valid, z, torch.ones_like(z))
+    # the kernel takes the depth as it is, with the mask (no full-size copy)
+    z_safe = z if kernel else torch.where(valid, z, torch.ones_like(z))
     dir_noise, step_noise = _noise(o["noise"], h, w, frame, depth.device, work)
-    compiled = bool(o["compile"]) and not _is_compiling()
-    kernel = _use_kernel(o["backend"], compiled, depth, normal, intrinsics, back_depth)
     # the torch path's bent-normal table (the kernel builds its own, with the boundaries' angles)
     directions = sector_directions(o["sectors"], o["weighting"], work, depth.device) \
         if o["occlusion"] == "bitmask" and o["bent_normals"] and not kernel else None
