@@ -140,11 +140,13 @@ def memory_probe(width: int, height: int, slices: int, steps: int, chunk: int, o
     depth, normal, k, _ = synthetic_inputs(width, height, 1, torch.float32, device)
     torch.set_grad_enabled(False)
     compiled = mode == "compile=True"
-    backend = "kernel" if mode == "kernel" else "torch"
+    backend = "kernel" if mode in ("kernel", "preset") else "torch"
+    # "preset": the "high" preset as it runs (its noise and 4x4 filter), in the kernel
+    extra = {k_: v for k_, v in PRESETS["high"].items() if k_ not in ("slices", "steps")} if mode == "preset" else {}
 
     def call():
         torchocc.gtao(depth, normal, k, slices=slices, steps=steps, chunk_samples=chunk, occlusion=occlusion, compile=compiled,
-                      backend=backend)
+                      backend=backend, **extra)
 
     small = synthetic_inputs(16, 16, 1, torch.float32, device)[:3]  # (a crop would not match the intrinsics)
     torchocc.gtao(*small, occlusion=occlusion, compile=compiled, backend=backend)  # warm up
@@ -444,6 +446,7 @@ def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:
     kernel = ("kernel",) if _kernel.unavailable_reason(torch.device(device), torch.float32) is None else ()
     runs = [(largest, shape, CHUNK_SAMPLES, occlusion, mode) for shape in shapes for occlusion in ("horizon", "bitmask")
             for mode in (("torch", "compile=True") if compiled and shape == shapes[0] else ("torch",)) + kernel]
+    runs += [(largest, shapes[0], CHUNK_SAMPLES, occlusion, "preset") for occlusion in ("horizon", "bitmask") if kernel]
     runs += [(smallest, shapes[0], 0, "horizon", "torch"), (smallest, shapes[0], CHUNK_SAMPLES, "horizon", "torch")]
     for (width, height), (slices, steps), chunk, occlusion, mode in runs:
         out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), str(slices), str(steps),

@@ -35,7 +35,7 @@ HORIZON_CASES = [
     dict(occlusion="horizon", steps="all", radius=0.4, slices=2),
 ]
 BITMASK_CASES = [
-    dict(occlusion="bitmask", bent_normals=True, return_slices=True, incidence_slice=True),
+    dict(occlusion="bitmask", bent_normals=True, return_slices=True, incidence_slice=True, noise="r2"),
     dict(occlusion="bitmask", depth_sampling="nearest", weighting="uniform", bent_normals=True, sectors=62),
     dict(occlusion="bitmask", depth_sampling="bilinear", object_thickness=math.inf, return_slices=True),
     dict(occlusion="bitmask", steps="all", radius=0.4, slices=2, step_power=2.0),
@@ -223,6 +223,20 @@ def test_batches_and_broadcast_noise():
                             bent_normals=True)
         assert torch.equal(both.visibility[i:i + 1], one.visibility)
         assert torch.equal(both.bent_normal[i:i + 1], one.bent_normal)
+
+
+def test_the_noise_tile_at_an_odd_size():
+    """The kernel reads the 4x4 noise tile at (y mod 4, x mod 4); the torch path reads the full-size
+    noise. At a size that is not a multiple of 4 (a tile cut at the edge) the two agree as on the
+    built-in scenes (horizon: the equality tests' 1e-5 mean), for both noises and a batch."""
+    depth, normal, k = _plane(23, 37)
+    depth = depth * (1.0 + 0.3 * torch.rand(1, 1, 23, 37, generator=torch.Generator().manual_seed(2)))
+    for noise in ("paper", "r2"):
+        opts = dict(noise=noise, occlusion="horizon", frame=torch.tensor([1, 6]))
+        depth2, normal2 = depth.expand(2, -1, -1, -1), normal.expand(2, -1, -1, -1)
+        a = torchocc.gtao(depth2, normal2, k, backend="kernel", **opts).visibility
+        b = torchocc.gtao(depth2, normal2, k, backend="torch", **opts).visibility
+        assert float((a - b).abs().mean()) < 1e-5 and not torch.equal(a[0], a[1]), noise
 
 
 def test_cases_cover_every_kernel_branch():

@@ -197,6 +197,29 @@ def test_tile_filter_window_placement_shift_and_depth_edges():
     assert not torch.allclose(tile_filter(values, depth, normal, shift=0), tile_filter(values, depth, normal, shift=1))
 
 
+def test_tile_filter_in_blocks_of_rows_is_the_whole_image_filter(monkeypatch):
+    """tile_filter works in blocks of rows, each with the window's rows above and below: every block
+    size (down to one row, fewer than the window's context) gives the one-block result bit for bit,
+    for both window placements and with several channels; a block that lost its context rows would
+    filter its edge rows as if they were the image's border."""
+    from torchocc import resample
+
+    g = torch.Generator().manual_seed(1)
+    h, w = 13, 10
+    depth = 2.0 + torch.rand(2, 1, h, w, generator=g, dtype=torch.float64)
+    depth[:, :, 4:7] += 3.0
+    depth[1, 0, 9, 2:5] = float("inf")  # background
+    normal = torch.nn.functional.normalize(torch.randn(2, 3, h, w, generator=g, dtype=torch.float64) + torch.tensor(
+        [0.0, 0.0, -3.0], dtype=torch.float64).view(1, 3, 1, 1), dim=1)
+    values = torch.rand(2, 3, h, w, generator=g, dtype=torch.float64)
+    for shift in (0, 1):
+        whole = tile_filter(values, depth, normal, shift=shift)
+        for rows in (1, 2, 3, 12):
+            monkeypatch.setattr(resample, "_FILTER_BLOCK", rows * 2 * w)
+            assert torch.equal(tile_filter(values, depth, normal, shift=shift), whole), (shift, rows)
+        monkeypatch.undo()
+
+
 def test_upsample_restores_depth_edges():
     g, box = _box_over_plane()
     values = torch.where(box, torch.zeros(1, 1, 32, 40), torch.ones(1, 1, 32, 40))

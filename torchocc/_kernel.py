@@ -147,10 +147,11 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     F, U = tp.F, tp.U
 
     def noise(x):
+        """A noise image that repeats with its own size (the whole image, a 4x4 tile, or one value):
+        the kernel reads it at (y mod its height, x mod its width)."""
         x = x.to(z.dtype)
-        sb, sy, sx = (x.shape[2] * x.shape[3] if x.shape[0] == b and b > 1 else 0,
-                      x.shape[3] if x.shape[2] == h and h > 1 else 0, 1 if x.shape[3] == w and w > 1 else 0)
-        return _flat(x, F), sb, sy, sx
+        sb = x.shape[2] * x.shape[3] if x.shape[0] == b and b > 1 else 0
+        return _flat(x, F), sb, dr.opaque(U, x.shape[2]), dr.opaque(U, x.shape[3])
 
     inputs = _Inputs(
         # (no image where the kernel reads 1/z from the surface texels: build_texture(for_kernel=True))
@@ -317,8 +318,8 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     nx, ny, nz = (dr.gather(F, inp.normal, nbase + c * size.hw) for c in range(3))
 
     def noise_at(spec):
-        values, sb, sy, sx = spec
-        return dr.gather(F, values, bi * sb + y * sy + x * sx)
+        values, sb, nh, nw = spec
+        return dr.gather(F, values, bi * sb + (y % nh) * nw + x % nw)
 
     dir_noise, step_noise = noise_at(inp.dir_noise), noise_at(inp.step_noise)
 

@@ -280,7 +280,9 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
         back = build_texture(zb, valid_depth(zb) & valid & (zb > z), o["depth_sampling"])  # behind the first only
     # the kernel takes the depth as it is, with the mask (no full-size copy)
     z_safe = z if kernel else torch.where(valid, z, torch.ones_like(z))
-    dir_noise, step_noise = _noise(o["noise"], h, w, frame, depth.device, work)
+    # the noise repeats every 4 pixels: the kernel reads one 4x4 tile (no two full-size planes)
+    dir_noise, step_noise = _noise(o["noise"], min(h, 4) if kernel else h, min(w, 4) if kernel else w, frame,
+                                   depth.device, work)
     # the torch path's bent-normal table (the kernel builds its own, with the boundaries' angles)
     directions = sector_directions(o["sectors"], o["weighting"], work, depth.device) \
         if o["occlusion"] == "bitmask" and o["bent_normals"] and not kernel else None
@@ -296,6 +298,7 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
         transfer = _cat_rows_of(parts, "transfer", work)
     elif o["transfer"] != "none":  # the torch path: from the slice record
         transfer = _transfer_image(record, n, k, valid)
+    del scan, texture, back, parts  # (freed before the filter's temporaries exist)
     if o["spatial_filter"]:
         visibility, bent, transfer = _spatial_filter(visibility, bent, z, n, frame, bool(o["clamp"]), transfer)
     if record is not None and o["return_slices"]:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from ._checks import InputError
+from ._checks import InputError, _is_compiling
 from .camera import scale_intrinsics, valid_depth
 from .options import DOWNSAMPLE_MODES, PIPELINE_OPTIONS, defaults
 
@@ -171,9 +171,33 @@ def tile_filter(
                                        depth_sigma=depth_sigma, normal_power=normal_power, shift=s)
             return out
     b, c, h, w = values.shape
+    lo = size // 2 - shift
+    hi = size - 1 - lo
+    rows = max(1, _FILTER_BLOCK // max(b * w, 1))
+    if rows >= h or _is_compiling():  # (traced, the loop would unroll into the graph)
+        return _tile_filter_rows(values, depth, normal, size, depth_sigma, normal_power, lo)
+    # in blocks of rows, each with the window's rows above and below it: the per-tap temporaries
+    # then stay in cache (faster) and small (at 3840x2160 each would be 33 MB a plane); every pixel
+    # is computed as in one block
+    out = torch.empty_like(values)
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        a, e = max(0, r0 - lo), min(h, r1 + hi)
+        part = _tile_filter_rows(values[:, :, a:e], depth[:, :, a:e], None if normal is None else normal[:, :, a:e],
+                                 size, depth_sigma, normal_power, lo)
+        out[:, :, r0:r1] = part[:, :, r0 - a:r1 - a]
+    return out
+
+
+# pixels (of the whole batch) per block of rows of tile_filter
+_FILTER_BLOCK = 1 << 18
+
+
+def _tile_filter_rows(values, depth, normal, size: int, depth_sigma: float, normal_power: float, lo: int) -> torch.Tensor:
+    """:func:`tile_filter` of the given rows, the rows beyond them off the image."""
+    b, c, h, w = values.shape
     valid = valid_depth(depth)
     z = torch.where(valid, depth, torch.zeros_like(depth))
-    lo = size // 2 - shift
     hi = size - 1 - lo
     pad = (lo, hi, lo, hi)
     vp = F.pad(values, pad)
