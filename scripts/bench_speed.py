@@ -24,8 +24,8 @@ is then timed from its first call, and the number of compiled graphs is checked 
 kernel's cold first call runs in a fresh process with an empty Dr.Jit cache; its first call at each
 size in this process is recorded too.
 Timing: torch.utils.benchmark (median of blocked_autorange). Peak memory: the resident-set
-growth of a fresh subprocess running one call (CPU; glibc's mmap threshold fixed, see PROBE_ENV),
-or the caching allocator's peak (CUDA).
+growth of a fresh subprocess running one call (CPU; freed memory handed back first, see
+_release_freed_memory), or the caching allocator's peak (CUDA).
 Writes bench_speed.json and bench_speed.md.
 """
 
@@ -131,6 +131,32 @@ def _status_kb(field: str) -> int:
     raise RuntimeError(f"{field} not in /proc/self/status")
 
 
+# The kernel's rows run with glibc's mmap threshold fixed at 128 KiB: every block that size or
+# larger is its own mapping, returned when freed, so the figure is the peak of what the call holds
+# (three probes agree to 0.1 MB). The default allocator adds heap fragmentation on top, which moves
+# from run to run (the same kernel call read 246-459 MB in six probes). The torch path's rows keep
+# the default allocator: its thousands of chunk-sized temporaries, each a fresh mapping, would take
+# tens of minutes in page faults.
+FIXED_THRESHOLD = {"MALLOC_MMAP_THRESHOLD_": "131072"}
+
+
+def _release_freed_memory() -> None:
+    """Hand the pages that earlier calls freed back to the system (glibc's ``malloc_trim``), so that
+    the call measured next faults in every page it uses. Without it, glibc raises its mmap threshold
+    as large blocks are freed, later blocks come from a heap that keeps freed pages, and the
+    resident-set growth of a call depends on what earlier calls left (one probe of the same call
+    read 51, 451 and 190 MB in three runs)."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name:
+        try:
+            ctypes.CDLL(name).malloc_trim(0)
+        except (OSError, AttributeError):  # not glibc
+            pass
+
+
 def memory_probe(width: int, height: int, slices: int, steps: int, chunk: int, occlusion: str, mode: str,
                  device: str = "cpu") -> None:
     """Peak memory growth of one GTAO call. CPU: the resident-set high-water mark, reset (Linux
@@ -162,6 +188,7 @@ def memory_probe(width: int, height: int, slices: int, steps: int, chunk: int, o
         torch.cuda.synchronize()
         print(json.dumps({"peak_extra_mb": (torch.cuda.max_memory_allocated() - before) / 2**20}))
         return
+    _release_freed_memory()
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # reset VmHWM to the current RSS
     before = _status_kb("VmRSS")
@@ -426,11 +453,6 @@ def sections(size, device: str, calls: int = 3) -> None:
               + f"; total {total * 1000:.0f} ms", flush=True)
 
 
-# glibc raises its mmap threshold as large blocks are freed, so that later ones come from the heap,
-# which keeps freed pages: the resident-set growth of a call then depends on what earlier calls left
-# (one probe of the same call read 51-451 MB in three runs). A fixed threshold gives every block of
-# 128 KiB or more its own mapping, returned when freed, and the probe reads the same to 0.1 MB.
-PROBE_ENV = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "131072"}
 
 
 def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:
@@ -451,10 +473,11 @@ def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:
     for (width, height), (slices, steps), chunk, occlusion, mode in runs:
         out = subprocess.run([sys.executable, __file__, "--memory-probe", str(width), str(height), str(slices), str(steps),
                               str(chunk), occlusion, mode, "--device", device], capture_output=True, text=True, check=True,
-                             env=PROBE_ENV)
+                             env={**os.environ, **(FIXED_THRESHOLD if mode in ("kernel", "preset") else {})})
         mb = json.loads(out.stdout.strip().splitlines()[-1])["peak_extra_mb"]
         rows.append({"size": f"{width}x{height}", "slices": slices, "steps": steps, "chunk_samples": chunk,
-                     "occlusion": occlusion, "mode": mode, "peak_extra_mb": mb})
+                     "occlusion": occlusion, "mode": mode, "peak_extra_mb": mb,
+                     "allocator": "mmap threshold fixed" if mode in ("kernel", "preset") else "default"})
         print(f"memory {width}x{height} {slices}x{steps} {occlusion} {mode} chunk {chunk}: {mb:.0f} MB", flush=True)
     return rows
 
@@ -491,10 +514,11 @@ def markdown(r: dict) -> str:
     lines += ["", "| slices x steps | backend | median |", "|---|---|---|"]
     lines += [f"| {s['slices']} x {s['steps']} ({s.get('size', '')}) | {s.get('backend', 'torch')} | {s['median_s'] * 1000:.1f} ms |"
               for s in r["scaling"]]
-    lines += ["", "| size | model | mode | slices x steps | rows in chunks | peak extra memory |", "|---|---|---|---|---|---|"]
+    lines += ["", "| size | model | mode | slices x steps | rows in chunks | peak extra memory | allocator |",
+              "|---|---|---|---|---|---|---|"]
     lines += [f"| {m['size']} | {m.get('occlusion', 'horizon')} | {m.get('mode', 'eager')} | {m['slices']} x {m['steps']} | "
-              f"{'blocks of ' + str(m['chunk_samples']) if m.get('chunk_samples') else 'whole image'} | {m['peak_extra_mb']:.0f} MB |"
-              for m in r["memory"]]
+              f"{'blocks of ' + str(m['chunk_samples']) if m.get('chunk_samples') else 'whole image'} | {m['peak_extra_mb']:.0f} MB | "
+              f"{m.get('allocator', 'default')} |" for m in r["memory"]]
     return "\n".join(lines) + "\n"
 
 

@@ -7,7 +7,11 @@ second depth layer, against the ray-traced AO of the mesh on every built-in scen
     python scripts/step_study.py --quick --out /tmp/steps     # smoke run
 
 It asks one question: does sampling a slice more densely (what a thin occluder needs) help or hurt
-with each thickness model? Writes step_study.json and step_study.md.
+with each thickness model? And, at the preset's own slices and steps, where along the slice the
+steps should sit: the option ``step_power`` (step k at ``((k + offset) / steps) ** power`` of the
+reach; 1 is even spacing, XeGTAO uses 2) at 1, 1.25, 1.5 and 2 for the default model and at 1 and
+1.5 for the horizon model. The rotated presets' ``step_power`` (options.STEP_POWER) is the power of
+lowest mean MAE for the default model. Writes step_study.json and step_study.md.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from torchocc.gtao import PRESETS
 
 RADIUS = 1.0
 STEPS = (8, 16, 32)
+POWERS = (("bitmask (the default model)", {}, (1.0, 1.25, 1.5, 2.0)), ("horizon", dict(occlusion="horizon"), (1.0, 1.5)))
 THICKNESS = (("constant 0.15 x R", dict(thickness_model="constant", object_thickness=0.15 * RADIUS)),
              ("constant 0.2 x R", dict(thickness_model="constant", object_thickness=0.2 * RADIUS)),
              ("constant 0.3 x R", dict(thickness_model="constant")),
@@ -55,6 +60,18 @@ def markdown(r: dict) -> str:
         mean = sum(per[n]["mae"] for n in names) / len(names)
         lines.append(f"| {row['thickness']} | {row['steps']} | {mean:.4f} | {worst} ({per[worst]['mae']:.3f}, "
                      f"{per[worst]['bias']:+.3f}) |")
+    if r.get("powers"):
+        lines += ["", f"Where the steps sit (the \"high\" preset, {r['slices']} x {r['high_steps']}, thickness as in the "
+                  "model's default), by `step_power`:", "", "| model | step_power | mean MAE | worst scene (MAE, bias) |",
+                  "|---|---|---|---|"]
+        for row in r["powers"]:
+            per = row["scenes"]
+            worst = max(names, key=lambda n: per[n]["mae"])
+            mean = sum(per[n]["mae"] for n in names) / len(names)
+            lines.append(f"| {row['model']} | {row['step_power']:g} | {mean:.4f} | {worst} ({per[worst]['mae']:.3f}, "
+                         f"{per[worst]['bias']:+.3f}) |")
+        lines += ["", f"Lowest mean MAE for the default model: step_power = {r['best_power']:g} (the presets use "
+                  f"{r['preset_power']:g})."]
     lines += ["", "MAE (bias) per scene:", "",
               "| thickness | steps | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for row in r["rows"]:
@@ -82,9 +99,21 @@ def main() -> None:
         for n in steps:
             rows.append({"thickness": label, "steps": n, "scenes": run(frames, n, opts)})
             print(f"{label}, {n} steps done", flush=True)
+    powers = []
+    for label, opts, values in POWERS:
+        for power in values[:2] if a.quick else values:
+            powers.append({"model": label, "step_power": power,
+                           "scenes": run(frames, PRESETS["high"]["steps"], {**opts, "step_power": power})})
+            print(f"{label}, step_power {power} done", flush=True)
+
+    def mean(row):
+        return sum(row["scenes"][n]["mae"] for n in names) / len(names)
+
+    best = min((row for row in powers if row["model"] == POWERS[0][0]), key=mean)
     result = {"command": "python scripts/step_study.py " + ("--quick " if a.quick else "") + f"--out {a.out}",
               "machine": machine(), "size": [width, height], "spp": spp, "scenes": names, "rows": rows,
-              "slices": PRESETS["high"]["slices"]}
+              "slices": PRESETS["high"]["slices"], "high_steps": PRESETS["high"]["steps"], "powers": powers,
+              "best_power": best["step_power"], "preset_power": PRESETS["high"]["step_power"]}
     write_report(a.out, "step_study", result, markdown(result))
 
 

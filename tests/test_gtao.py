@@ -305,7 +305,7 @@ def test_presets_and_the_module_options():
     module = GTAO.preset("medium", radius=0.7, steps=5)
     assert (module.slices, module.steps, module.radius) == (1, 5, 0.7)
     assert GTAO.preset("paper", noise="r2").noise == "r2"
-    assert repr(module) == "GTAO(radius=0.7, slices=1, steps=5, noise='r2', spatial_filter=True)"
+    assert repr(module) == "GTAO(radius=0.7, slices=1, steps=5, noise='r2', spatial_filter=True, step_power=1.5)"
     z, n, k = _scene()
     noisy = GTAO.preset("paper")
     assert not torch.equal(noisy(z, n, k, frame=0).visibility, noisy(z, n, k, frame=1).visibility)
@@ -454,9 +454,9 @@ def test_scale_invariance_over_the_float32_range(scene_cache, opts):
 # scenes fails here.
 DEFAULT_PATH = {  # measured (MAE, bias)
     ("corner", "bitmask"): (0.01101, 0.00653),
-    ("spheres", "bitmask"): (0.01583, 0.01156),
-    ("stairs", "bitmask"): (0.01069, 0.00448),
-    ("box", "bitmask"): (0.03372, 0.02888),
+    ("spheres", "bitmask"): (0.01667, 0.01265),
+    ("stairs", "bitmask"): (0.01084, 0.00505),
+    ("box", "bitmask"): (0.03663, 0.03216),
     ("corner", "horizon"): (0.01388, 0.01307),
     ("spheres", "horizon"): (0.01821, -0.01000),
     ("stairs", "horizon"): (0.02249, 0.00064),

@@ -117,8 +117,9 @@ def test_the_thickness_plane_acts_as_the_second_layer_of_an_object_as_thick_as_w
     bar a thickness of 0.12 and the wall the cap (0.3 at radius 1), which is what a second layer at
     z + 0.12 on the bar and z + 0.3 on the wall states. The two agree but for their interpolation
     at the bar's edges (the plane blends thicknesses, the layer inverse depths): measured max
-    difference 0.0023, mean 3.5e-6 (both paths); the constant slab differs from the layer by
-    0.029, so the case discriminates."""
+    difference 0.0023, mean 6.2e-5 (both paths); the constant slab differs from the layer by
+    0.029, so the case discriminates. (Both join samples by the slope only: a depth join, which
+    only the constant model makes, would close the gap between the bar and the wall.)"""
     from torchocc import _kernel
 
     if backend == "kernel" and _kernel.unavailable_reason(torch.device("cpu"), torch.float64) is not None:
@@ -135,5 +136,5 @@ def test_the_thickness_plane_acts_as_the_second_layer_of_an_object_as_thick_as_w
     extent = torchocc.gtao(z, n, k, **opts).visibility
     const = torchocc.gtao(z, n, k, thickness_model="constant", **opts).visibility
     assert float((extent - layer).abs().max()) <= 0.0035  # 1.5 x 0.0023
-    assert float((extent - layer).abs().mean()) <= 5.3e-6  # 1.5 x 3.5e-6
+    assert float((extent - layer).abs().mean()) <= 9.4e-5  # 1.5 x 6.2e-5
     assert float((const - layer).abs().max()) > 0.02

@@ -477,6 +477,8 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             known = solid & (front_iz > 0)
             if object_inf:
                 join = dr.select(known, F(1.0), F(0.0))
+            elif thickness_plane or inp.back is not None:  # per-pixel slabs join by the slope only (reduce_bitmask)
+                join = F(0.0)
             else:
                 steps_apart = dr.abs(iz - front_iz) / dr.maximum(prm["object_thickness"] * iz * front_iz, guard)
                 join = dr.select(known, ramp(steps_apart), F(0.0))

@@ -708,6 +708,11 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
     zero = torch.zeros((), dtype=low.dtype, device=low.device)
     if math.isinf(opts.object_thickness):
         join = known.to(low.dtype)
+    elif samples.thickness is not None or back is not None:
+        # each sample's own thickness (the extent model, a second layer): fronts join along the
+        # surface's slope only; a depth tolerance of object_thickness would join a thin object to
+        # what lies up to that far behind it, the constant slab again (docs/bitmask.md)
+        join = torch.zeros_like(low)
     else:
         # the depth step between the fronts in thicknesses: |1/iz - 1/front_iz| / tol
         steps_apart = (samples.iz - state.front_iz).abs() / (opts.object_thickness * samples.iz * state.front_iz).clamp_min(

@@ -153,7 +153,8 @@ class SliceVisibility:
 # auto-tuned; the test meshes held out): `python scripts/gtao_vs_raytraced.py`,
 # docs/results/gtao_vs_raytraced.md. A short linear falloff (the last 20% of the radius) with a
 # search radius 1.2x the AO radius, evenly spaced steps (power 1 edged out XeGTAO's quadratic
-# spacing) and no thickness heuristic (its step-invariant form did not lower the mean error).
+# spacing; the rotated presets space theirs by a power of 1.5, options.py says why) and no thickness
+# heuristic (its step-invariant form did not lower the mean error).
 _D = defaults(GTAO_OPTIONS)
 
 # PRESETS: the named option sets, declared with the options (torchocc/options.py)

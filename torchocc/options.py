@@ -263,11 +263,17 @@ GTAO_OPTIONS: dict[str, Option] = _table(
 # "paper" is the paper's production setting (1 slice, 6 steps per side, its spatio-temporal
 # noise; meant for half resolution + temporal accumulation, XeGTAO README). "reference" keeps
 # 32 fixed directions and no filter: an exhaustive quadrature for studies, not for pictures.
+# The rotated presets place their steps at ((k + offset) / steps)^1.5 of the reach, denser near the
+# pixel: at "high" the lowest mean MAE of the default model among powers 1, 1.25, 1.5 and 2 (0.0133
+# against 0.0139 at even spacing; 256x192, R = 1, every built-in scene), and the horizon model
+# within 2% of even spacing (`python scripts/step_study.py`, docs/results/step_study.md). The raw
+# defaults keep even spacing, which the 4 fixed slices x 8 steps measured best with.
+STEP_POWER = 1.5
 PRESETS: dict[str, dict] = {
-    "low": dict(slices=1, steps=8, noise="r2", spatial_filter=True),
-    "medium": dict(slices=1, steps=16, noise="r2", spatial_filter=True),
-    "high": dict(slices=2, steps=16, noise="r2", spatial_filter=True),
-    "ultra": dict(slices=4, steps=32, noise="r2", spatial_filter=True),
+    "low": dict(slices=1, steps=8, noise="r2", spatial_filter=True, step_power=STEP_POWER),
+    "medium": dict(slices=1, steps=16, noise="r2", spatial_filter=True, step_power=STEP_POWER),
+    "high": dict(slices=2, steps=16, noise="r2", spatial_filter=True, step_power=STEP_POWER),
+    "ultra": dict(slices=4, steps=32, noise="r2", spatial_filter=True, step_power=STEP_POWER),
     "paper": dict(slices=1, steps=6, noise="paper", spatial_filter=True, occlusion="horizon"),
     "reference": dict(slices=32, steps=64),
 }
