@@ -277,14 +277,22 @@ def thickness_study(args) -> None:
     log(f"chosen: {chosen} (mean MAE over the procedural scenes and radii {best_score:.5f})")
 
     tuned = {k: best[k] for k in ("per_radius", "radius_scale", "falloff")}
+    # the rows describe the library as it is (its defaults); where the search prefers other values,
+    # a row with those beside it (a default is changed by hand, with the reports that depend on it)
+    from torchocc.options import GTAO_OPTIONS, THICKNESS_PER_RADIUS
+
+    library = {"per_radius": THICKNESS_PER_RADIUS, "radius_scale": GTAO_OPTIONS["radius_scale"].default,
+               "falloff": GTAO_OPTIONS["falloff"].default}
     models = dict(STUDY_MODELS)
-    models[f"bitmask, extent thickness capped at {tuned['per_radius']} x radius (default)"] = dict(occlusion="bitmask", **tuned)
-    models[f"bitmask, constant thickness {tuned['per_radius']} x radius"] = dict(occlusion="bitmask", thickness_model="constant", **tuned)
-    models["bitmask + second layer"] = dict(occlusion="bitmask", back=True, **tuned)
+    models[f"bitmask, extent thickness capped at {library['per_radius']} x radius (default)"] = dict(occlusion="bitmask", **library)
+    if tuned != library:
+        models[f"bitmask, extent thickness, the search's best {tuned}"] = dict(occlusion="bitmask", **tuned)
+    models[f"bitmask, constant thickness {library['per_radius']} x radius"] = dict(occlusion="bitmask", thickness_model="constant", **library)
+    models["bitmask + second layer"] = dict(occlusion="bitmask", back=True, **library)
     for slices, steps in ((4, 32), (8, 32)):
         models[f"horizon, {slices}x{steps}"] = dict(occlusion="horizon", slices=slices, steps=steps)
-        models[f"bitmask, {slices}x{steps}"] = dict(occlusion="bitmask", slices=slices, steps=steps, **tuned)
-        models[f"bitmask + second layer, {slices}x{steps}"] = dict(occlusion="bitmask", back=True, slices=slices, steps=steps, **tuned)
+        models[f"bitmask, {slices}x{steps}"] = dict(occlusion="bitmask", slices=slices, steps=steps, **library)
+        models[f"bitmask + second layer, {slices}x{steps}"] = dict(occlusion="bitmask", back=True, slices=slices, steps=steps, **library)
     rows = {}
     for label, opts in models.items():
         rows[label] = {str(r): _study_run(frames, r, {**PRESETS["high"], **opts}, halo) for r in radii}
@@ -309,8 +317,9 @@ def thickness_markdown(r: dict) -> str:
     lines = [f"Command: `{r['command']}`; {r['size'][0]}x{r['size'][1]}, ground truth {r['spp']} rays/px; machine "
              f"{r['machine']['platform']}, {r['machine']['threads']} threads. Every row is the \"high\" preset ({r['high']}) unless it says "
              "otherwise.", "",
-             f"Bitmask defaults tuned on the procedural scenes ({', '.join(proc)}; meshes held out): `{r['chosen']}` "
-             "(`per_radius`: object thickness as a fraction of the radius).", ""]
+             f"The bitmask's thickness cap, radius scale and falloff searched on the procedural scenes ({', '.join(proc)}; "
+             f"meshes held out), best: `{r['chosen']}` (`per_radius`: the cap as a fraction of the radius); the rows "
+             "marked default use the library's defaults.", ""]
     for radius in r["radii"]:
         for key, title in (("mae", "MAE"), ("bias", "bias (+ = too bright)"), ("halo_mae", "MAE inside the halo mask"),
                            ("ssim", "SSIM (higher is better)"), ("flip", "FLIP (lower is better)")):
