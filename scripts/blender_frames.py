@@ -145,7 +145,7 @@ def report(names, out: Path, width: int, height: int, radius: float, rays: int, 
         row = {"scene": name, "pixels": int(valid.sum()),
                "depth_rel_diff_median": float(((g.depth - ours.depth).abs() / ours.depth.clamp_min(1e-6))[valid].median()),
                "cycles_vs_embree": _mae(cycles, truth, valid), "cycles_vs_embree_bias": _bias(cycles, truth, valid)}
-        for label, options in (("high", dict(PRESETS["high"])), ("high_bitmask", {**PRESETS["high"], "occlusion": "bitmask"})):
+        for label, options in (("high", {**PRESETS["high"], "occlusion": "horizon"}), ("high_bitmask", {**PRESETS["high"], "occlusion": "bitmask"})):
             t0 = time.perf_counter()
             vis = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=radius, **options).visibility
             row[f"{label}_seconds"] = time.perf_counter() - t0
@@ -165,8 +165,8 @@ def report(names, out: Path, width: int, height: int, radius: float, rays: int, 
              f"`{result['command']}`; Cycles' AO pass (world distance = {radius}) beside the Embree ray-traced "
              f"truth of the same triangles ({rays} rays/px); GTAO read from Blender's multi-part EXR with "
              "`layout=\"blender\"`, checks on. MAE over the pixels both renderers see.", "",
-             "| scene | depth vs pyrender (median rel.) | Cycles vs Embree (bias) | high vs Cycles (bias) | high vs Embree "
-             "| high bitmask vs Cycles (bias) | high bitmask vs Embree |", "|---|---|---|---|---|---|---|"]
+             "| scene | depth vs pyrender (median rel.) | Cycles vs Embree (bias) | high horizon vs Cycles (bias) | high horizon vs Embree "
+             "| high bitmask (the default) vs Cycles (bias) | high bitmask vs Embree |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['scene']} | {r['depth_rel_diff_median']:.1e} | {r['cycles_vs_embree']:.4f} "
                      f"({r['cycles_vs_embree_bias']:+.4f}) | {r['high_vs_cycles']:.4f} ({r['high_vs_cycles_bias']:+.4f}) | "
@@ -192,7 +192,7 @@ def main() -> None:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--scenes", nargs="*", default=None, help="default: the eight procedural scenes")
+    parser.add_argument("--scenes", nargs="*", default=None, help="default: the procedural scenes")
     parser.add_argument("--size", default="256x192")
     parser.add_argument("--radius", type=float, default=1.0)
     parser.add_argument("--samples", type=int, default=256, help="Cycles samples per pixel")
