@@ -141,11 +141,10 @@ FIXED_THRESHOLD = {"MALLOC_MMAP_THRESHOLD_": "131072"}
 
 
 def _release_freed_memory() -> None:
-    """Hand the pages that earlier calls freed back to the system (glibc's ``malloc_trim``), so that
-    the call measured next faults in every page it uses. Without it, glibc raises its mmap threshold
-    as large blocks are freed, later blocks come from a heap that keeps freed pages, and the
-    resident-set growth of a call depends on what earlier calls left (one probe of the same call
-    read 51, 451 and 190 MB in three runs)."""
+    """Hand the pages that earlier calls freed back to the system (glibc's ``malloc_trim``) before
+    the measured call, so that fewer of the pages it uses are already resident. This does not make
+    the default allocator's figure repeatable (heap fragmentation still moves it: 246-459 MB in six
+    probes of one kernel call); FIXED_THRESHOLD does that for the kernel's rows."""
     import ctypes
     import ctypes.util
 
@@ -451,8 +450,6 @@ def sections(size, device: str, calls: int = 3) -> None:
         print(f"call {call + 1} at {size[0]}x{size[1]}: " + ", ".join(f"{label} {spent.get(name, 0.0) * 1000:.0f} ms"
                                                                       for name, label in stages.items())
               + f"; total {total * 1000:.0f} ms", flush=True)
-
-
 
 
 def memory_rows(sizes, device: str = "cpu", compiled: bool = True) -> list:

@@ -47,6 +47,7 @@ from torchocc import scenes
 from torchocc.evaluation import evaluate, load_frames, machine, mean_metric, write_report
 from torchocc.gtao import PRESETS
 from torchocc.metrics import error_metrics
+from torchocc.options import GTAO_OPTIONS, THICKNESS_PER_RADIUS
 
 TUNING_SCENES = ("plane", "corner", "spheres", "pillars", "stairs", "box")
 
@@ -279,8 +280,6 @@ def thickness_study(args) -> None:
     tuned = {k: best[k] for k in ("per_radius", "radius_scale", "falloff")}
     # the rows describe the library as it is (its defaults); where the search prefers other values,
     # a row with those beside it (a default is changed by hand, with the reports that depend on it)
-    from torchocc.options import GTAO_OPTIONS, THICKNESS_PER_RADIUS
-
     library = {"per_radius": THICKNESS_PER_RADIUS, "radius_scale": GTAO_OPTIONS["radius_scale"].default,
                "falloff": GTAO_OPTIONS["falloff"].default}
     models = dict(STUDY_MODELS)

@@ -33,6 +33,7 @@ from typing import Callable, NamedTuple, Optional
 
 import torch
 
+from ._blocks import in_row_blocks
 from .camera import pixel_rays
 
 __all__ = ["ScanOptions", "Texture", "build_texture", "run_chunk", "chunk_frame", "scan_chunk", "sector_directions"]
@@ -146,18 +147,11 @@ def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int, out: Opti
 
     Written into ``out`` (a ``(B,1,H,W)`` tensor or view; a new one if ``None``) in blocks of rows,
     each with the row above and below it, so that the temporaries stay small at any size."""
-    if out is None:
-        out = torch.empty_like(iz)
     h, w = iz.shape[2], iz.shape[3]
-    rows = max(1, _GRADIENT_BLOCK // max(w * iz.shape[0], 1))
-    for r0 in range(0, h, rows):
-        r1 = min(h, r0 + rows)
-        if dim == 3:  # along u: rows are independent
-            out[:, :, r0:r1] = _gradient_block(iz[:, :, r0:r1], valid[:, :, r0:r1], 3)
-        else:  # along v: the block and its neighbouring rows, of which the block's own come back
-            a, e = max(0, r0 - 1), min(h, r1 + 1)
-            out[:, :, r0:r1] = _gradient_block(iz[:, :, a:e], valid[:, :, a:e], 2)[:, :, r0 - a:r0 - a + r1 - r0]
-    return out
+    context = 1 if dim == 2 else 0  # along v, the rows above and below; along u, rows are independent
+    return in_row_blocks(lambda a, e: _gradient_block(iz[:, :, a:e], valid[:, :, a:e], dim), h,
+                         _GRADIENT_BLOCK // max(w * iz.shape[0], 1), context, context,
+                         out=torch.empty_like(iz) if out is None else out)
 
 
 # rows of this many pixels per block of _surface_gradient

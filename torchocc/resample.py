@@ -14,6 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from ._blocks import in_row_blocks
 from ._checks import InputError, _is_compiling
 from .camera import scale_intrinsics, valid_depth
 from .options import DOWNSAMPLE_MODES, PIPELINE_OPTIONS, defaults
@@ -172,21 +173,16 @@ def tile_filter(
             return out
     b, c, h, w = values.shape
     lo = size // 2 - shift
-    hi = size - 1 - lo
-    rows = max(1, _FILTER_BLOCK // max(b * w, 1))
-    if rows >= h or _is_compiling():  # (traced, the loop would unroll into the graph)
-        return _tile_filter_rows(values, depth, normal, size, depth_sigma, normal_power, lo)
-    # in blocks of rows, each with the window's rows above and below it: the per-tap temporaries
-    # then stay in cache (faster) and small (at 3840x2160 each would be 33 MB a plane); every pixel
-    # is computed as in one block
-    out = torch.empty_like(values)
-    for r0 in range(0, h, rows):
-        r1 = min(h, r0 + rows)
-        a, e = max(0, r0 - lo), min(h, r1 + hi)
-        part = _tile_filter_rows(values[:, :, a:e], depth[:, :, a:e], None if normal is None else normal[:, :, a:e],
+
+    def rows_of(a: int, e: int) -> torch.Tensor:
+        return _tile_filter_rows(values[:, :, a:e], depth[:, :, a:e], None if normal is None else normal[:, :, a:e],
                                  size, depth_sigma, normal_power, lo)
-        out[:, :, r0:r1] = part[:, :, r0 - a:r1 - a]
-    return out
+
+    # in blocks of rows, each with the window's rows above and below it: the per-tap temporaries
+    # then stay in cache (faster) and small (at 3840x2160 each would be 33 MB a plane); traced, in
+    # one block (the loop would unroll into the graph)
+    rows = h if _is_compiling() else _FILTER_BLOCK // max(b * w, 1)
+    return in_row_blocks(rows_of, h, rows, lo, size - 1 - lo, like=values)
 
 
 # pixels (of the whole batch) per block of rows of tile_filter
