@@ -123,11 +123,13 @@ def test_kernel_equals_the_torch_path_in_float64_on_every_scene(name):
 F32_HORIZON_MEAN, F32_HORIZON_MAX = 1e-5, 2e-4
 # float32, bitmask: a sector boundary flips on some pixels, and the continuous decisions (joins,
 # blends, reaching the tangent plane) pass float32 rounding on (scripts/kernel_equality.py).
-# Measured worst share of pixels off by more than 1e-4: 6.6% (the box with its second layer, whose
-# back faces rest on the floor: their slabs end exactly at the tangent plane, a tie in the scene),
-# by at most 0.056; without the layer 2.6%, by at most 0.005. The limits are 1.5x the share and
-# 1.3x the size.
-F32_BITMASK_FLIPPED, F32_BITMASK_MAX = 0.099, 0.073
+# Measured worst share of pixels off by more than 1e-4: one pixel of the 6912 (0.014%; the teapot,
+# the box and the slats), by at most 0.0048 (about one sector of one side at 4 slices). Before slabs
+# reached the tangent plane within a margin (_scan.REACH_MARGIN) the ties of the scenes themselves
+# (back faces resting on the floor) flipped 6.6% of the pixels, by up to 0.056. The share's limit
+# is the bar, 0.1% (seven pixels: 1.5x the one measured pixel would fail on the next one
+# that rounding flips on another machine); the size's limit is 1.5x the measured.
+F32_BITMASK_FLIPPED, F32_BITMASK_MAX = 0.001, 0.0072
 
 
 @needs_render

@@ -28,6 +28,7 @@ from ._scan import (
     _TABLE_GAMMAS,
     BLEND_LIMIT,
     JOIN_RAMP,
+    REACH_MARGIN,
     REACH_RAMP,
     SURFACE_LIMIT,
     ChunkOutput,
@@ -487,7 +488,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 along = dr.abs(iz - predicted) / dr.maximum(SURFACE_LIMIT * dr.maximum(iz, front_iz), guard)
                 join = dr.select(known, dr.maximum(join, ramp(along)), F(0.0)) * surface
             back_c = mix(cos_back, dr.minimum(cos_back, front), join)
-            reaches = back_c <= low
+            reaches = back_c <= low + (1.0 - low) * (REACH_MARGIN / n_sec)  # (reduce_bitmask)
             lift = dr.maximum(lift, dr.select(reaches, weight * (dr.maximum(smp.cosine, low) - low), 0.0))
             # the slab over its footprint, to the midpoints to the neighbouring steps
             below = dr.maximum(dr.minimum(dr.maximum(t - mid_before, 0.0), t - 1.0), 0.0)

@@ -199,6 +199,11 @@ SURFACE_LIMIT = 0.02
 # no footprint), so that a slab crossing either threshold moves the occlusion by a fraction of a sector.
 JOIN_RAMP = 0.25
 REACH_RAMP = 2.0
+# A slab whose back comes within REACH_MARGIN sectors' worth of cosine of the tangent plane reaches
+# it (becomes a horizon). Objects resting on a surface end their slabs exactly at its tangent plane,
+# a tie in the scene that a threshold at the plane itself would leave to float rounding
+# (docs/bitmask.md, "Stability"); the margin occludes at most 1/20 of a sector more.
+REACH_MARGIN = 0.05
 
 
 class SliceFrame(NamedTuple):
@@ -721,7 +726,7 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
     if surface is not None:
         join = join * surface
     back_c = _mix(cos_back, torch.minimum(cos_back, state.front), join)
-    reaches = back_c <= low
+    reaches = back_c <= low + (1.0 - low) * (REACH_MARGIN / opts.sectors)
     lift = weight * (torch.maximum(samples.cosine, low) - low) * reaches
     # the thin slab over its footprint [t - below, t + above]: the cosine along a line of constant
     # depth is monotone in t, so its extremes are at the ends, here to first order; the front's
