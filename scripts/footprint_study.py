@@ -8,8 +8,9 @@ ray-traced AO of the mesh on every built-in scene (R = 1), with and without the 
 A step of the "high" preset (2 slices x 16 steps) sees one point of the screen interval it stands
 for (its footprint, from the midpoint to the previous step to the midpoint to the next). A thin
 object that lies between two steps is not seen at all: a board a few pixels tall seen edge-on, the
-worst built-in scene (shelves). The known remedy is to read the nearest surface over the footprint,
-as EEVEE's horizon scan does with its min-depth (HiZ) pyramid. This script measures three ways of
+worst built-in scene (shelves). The remedy proposed for it is to read the nearest surface over the
+footprint from a min-depth pyramid (docs/bitmask.md, "Thin occluders between the steps", says what
+EEVEE's HiZ holds instead). This script measures three ways of
 doing that, each adding to every step an extra slab at the step's position with the nearest depth
 found, not widened over the footprint and joined to nothing (the step's own sample is unchanged):
 
