@@ -41,7 +41,7 @@ import torch
 
 import torchocc
 from torchocc import _scan, scenes
-from torchocc.evaluation import evaluate, load_frames, machine, write_report
+from torchocc.evaluation import evaluate, load_frames, machine, mae_bias_cells, mean_and_worst, write_report
 from torchocc.gtao import PRESETS
 
 RADIUS = 1.0
@@ -237,17 +237,12 @@ def markdown(r: dict) -> str:
             if row["layer"] != layer:
                 continue
             per = row["scenes"]
-            worst = max(names, key=lambda n: per[n]["mae"])
-            mean = sum(per[n]["mae"] for n in names) / len(names)
-            cells = [f"{per[n]['mae']:.4f} ({per[n]['bias']:+.4f})" if n in per else "-" for n in ("shelves", "table", "slats", "plane")]
-            lines.append(f"| {row['variant']} | {row['reads']} | {mean:.4f} | {worst} ({per[worst]['mae']:.4f}, "
-                         f"{per[worst]['bias']:+.4f}) | " + " | ".join(cells) + " |")
+            lines.append(f"| {row['variant']} | {row['reads']} | {mean_and_worst(per, names, 4)} | "
+                         + mae_bias_cells(per, ("shelves", "table", "slats", "plane"), 4) + " |")
         lines.append("")
     lines += ["MAE (bias) per scene:", "", "| variant | layer | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for row in r["rows"]:
-        per = row["scenes"]
-        lines.append(f"| {row['variant']} | {'yes' if row['layer'] else 'no'} | "
-                     + " | ".join(f"{per[n]['mae']:.4f} ({per[n]['bias']:+.4f})" for n in names) + " |")
+        lines.append(f"| {row['variant']} | {'yes' if row['layer'] else 'no'} | " + mae_bias_cells(row["scenes"], names, 4) + " |")
     return "\n".join(lines) + "\n"
 
 

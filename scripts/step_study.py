@@ -25,7 +25,7 @@ import torch
 
 import torchocc
 from torchocc import scenes
-from torchocc.evaluation import evaluate, load_frames, machine, write_report
+from torchocc.evaluation import evaluate, load_frames, machine, mae_bias_cells, mean_and_worst, write_report
 from torchocc.gtao import PRESETS
 
 RADIUS = 1.0
@@ -48,13 +48,6 @@ def run(frames, steps: int, opts: dict) -> dict:
     return {name: {"mae": m["mae"], "bias": m["bias"]} for name, m in evaluate(frames, RADIUS, estimate).items()}
 
 
-def _summary(per: dict, names: list) -> str:
-    """``mean MAE | worst scene (MAE, bias)`` of one row's scenes."""
-    worst = max(names, key=lambda n: per[n]["mae"])
-    mean = sum(per[n]["mae"] for n in names) / len(names)
-    return f"{mean:.4f} | {worst} ({per[worst]['mae']:.3f}, {per[worst]['bias']:+.3f})"
-
-
 def markdown(r: dict) -> str:
     names = r["scenes"]
     lines = [f"Command: `{r['command']}`; machine {r['machine']['platform']}, {r['machine']['threads']} threads, torch "
@@ -62,21 +55,20 @@ def markdown(r: dict) -> str:
              f"the bitmask) with the steps and thickness of each row, against Embree ({r['spp']} rays per pixel).", "",
              "| thickness | steps | mean MAE | worst scene (MAE, bias) |", "|---|---|---|---|"]
     for row in r["rows"]:
-        lines.append(f"| {row['thickness']} | {row['steps']} | {_summary(row['scenes'], names)} |")
+        lines.append(f"| {row['thickness']} | {row['steps']} | {mean_and_worst(row['scenes'], names)} |")
     if r.get("powers"):
         lines += ["", f"Where the steps sit (the \"high\" preset, {r['slices']} x {r['high_steps']}, thickness as in the "
                   "model's default), by `step_power`:", "", "| model | step_power | mean MAE | worst scene (MAE, bias) |",
                   "|---|---|---|---|"]
         for row in r["powers"]:
-            lines.append(f"| {row['model']} | {row['step_power']:g} | {_summary(row['scenes'], names)} |")
+            lines.append(f"| {row['model']} | {row['step_power']:g} | {mean_and_worst(row['scenes'], names)} |")
         lines += ["", f"Lowest mean MAE for the default model: step_power = {r['best_power']:g} (the presets use "
                   f"{r['preset_power']:g})."]
     lines += ["", "MAE (bias) per scene:", "",
               "| thickness | steps | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for row in r["rows"]:
         per = row["scenes"]
-        lines.append(f"| {row['thickness']} | {row['steps']} | "
-                     + " | ".join(f"{per[n]['mae']:.3f} ({per[n]['bias']:+.3f})" for n in names) + " |")
+        lines.append(f"| {row['thickness']} | {row['steps']} | " + mae_bias_cells(per, names) + " |")
     return "\n".join(lines) + "\n"
 
 

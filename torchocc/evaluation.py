@@ -20,7 +20,7 @@ import torch
 from .metrics import error_metrics
 
 __all__ = ["EvalFrame", "cache_dir", "load_frame", "load_frames", "ground_truth", "evaluate", "synthetic_inputs",
-           "code_hash", "scene_code_hash", "machine", "write_report"]
+           "code_hash", "scene_code_hash", "machine", "write_report", "mae_bias_cells", "mean_and_worst"]
 
 
 def cache_dir() -> Path:
@@ -145,6 +145,20 @@ def evaluate(frames: list[EvalFrame], radius: float, estimate_fn, perceptual: bo
 def mean_metric(per_scene: dict, key: str = "mae") -> float:
     values = [v[key] for v in per_scene.values() if not math.isnan(v[key])]
     return sum(values) / max(len(values), 1)
+
+
+def mae_bias_cells(per_scene: dict, names: Iterable[str], digits: int = 3) -> str:
+    """Markdown cells ``MAE (bias) | ...`` of ``names`` from ``{name: {"mae", "bias"}}`` ("-" for a
+    name without an entry)."""
+    return " | ".join(f"{per_scene[n]['mae']:.{digits}f} ({per_scene[n]['bias']:+.{digits}f})" if n in per_scene else "-"
+                      for n in names)
+
+
+def mean_and_worst(per_scene: dict, names: list, digits: int = 3) -> str:
+    """Markdown cells ``mean MAE | worst scene (MAE, bias)`` over ``names``."""
+    worst = max(names, key=lambda n: per_scene[n]["mae"])
+    mean = sum(per_scene[n]["mae"] for n in names) / len(names)
+    return f"{mean:.4f} | {worst} ({per_scene[worst]['mae']:.{digits}f}, {per_scene[worst]['bias']:+.{digits}f})"
 
 
 def synthetic_inputs(width: int, height: int, batch: int = 1, dtype=torch.float32, device: str = "cpu"):
