@@ -35,7 +35,7 @@ import torch
 from torchocc import scenes
 from torchocc.evaluation import load_frames, machine, write_report
 from torchocc.metrics import error_metrics
-from torchocc.options import PRESETS
+from torchocc.options import PRESETS, STEP_POWER
 from torchocc.pipeline import OcclusionPipeline, PipelineConfig
 
 RADIUS = 1.0
@@ -77,13 +77,16 @@ def main() -> None:
         print(f"{fr.name}: ground truth {time.perf_counter() - t0:.1f} s", flush=True)
         for budget, shapes in BUDGETS.items():
             for slices, steps in shapes:
-                m = error_metrics(estimate(fr, slices, steps, **LAYOUTS["r2+filter"]), ref, fr.mask, perceptual=True)
+                # each split as a rotated preset would run it, with the presets' step spacing
+                m = error_metrics(estimate(fr, slices, steps, step_power=STEP_POWER, **LAYOUTS["r2+filter"]), ref, fr.mask,
+                                  perceptual=True)
                 splits.append(dict(scene=fr.name, budget=budget, slices=slices, steps=steps,
                                    **{k: m[k] for k in ("mae", "bias", "flip")}))
         for preset in NAMED:
             shape = PRESETS[preset]
             for layout, opts in LAYOUTS.items():
-                m = error_metrics(estimate(fr, shape["slices"], shape["steps"], **opts), ref, fr.mask, perceptual=True)
+                m = error_metrics(estimate(fr, shape["slices"], shape["steps"], step_power=shape.get("step_power", 1.0), **opts),
+                                  ref, fr.mask, perceptual=True)
                 layouts.append(dict(scene=fr.name, preset=preset, layout=layout, **{k: m[k] for k in ("mae", "bias", "ssim", "flip")}))
         high = {r["layout"]: r for r in layouts if r["scene"] == fr.name and r["preset"] == "high"}
         print("  high: " + "  ".join(f"{k} MAE {v['mae']:.4f} FLIP {v['flip']:.4f}" for k, v in high.items()), flush=True)
@@ -111,14 +114,14 @@ def main() -> None:
           f"`python scripts/preset_study.py --out docs/results`: {width}x{height}, AO radius {RADIUS:g}, the default "
           f"model, against Embree ({args.spp} rays/px), {len(frames)} scenes, one frame (frame 0: no temporal "
           "accumulation). FLIP: LDR-FLIP of the AO as a grey image (lower is better); SSIM (higher is better).\n",
-          "## Slices against steps at each budget (R2 noise + 4x4 filter)\n",
+          f"## Slices against steps at each budget (R2 noise + 4x4 filter, step_power {STEP_POWER:g})\n",
           "Budget: slices x steps per side. The presets now: " + ", ".join(
               f"{p} {PRESETS[p]['slices']}x{PRESETS[p]['steps']}" for p in NAMED) + ".\n",
           "| budget | slices x steps | MAE | bias | FLIP | worst scene (MAE, bias) |", "|---|---|---|---|---|---|"]
     for r in split_summary:
         md.append(f"| {r['budget']} | {r['slices']}x{r['steps']} | {r['mae']:.4f} | {r['bias']:+.4f} | {r['flip']:.4f} | "
                   f"{r['worst_scene']} ({r['worst_mae']:.3f}, {r['worst_bias']:+.3f}) |")
-    md += ["", "## Layouts: mean over the scenes\n",
+    md += ["", "## Layouts: mean over the scenes (each preset's own step spacing)\n",
            "| preset | layout | MAE | bias | SSIM | FLIP | FLIP vs none |", "|---|---|---|---|---|---|---|"]
     for p in NAMED:
         for lay in LAYOUTS:
