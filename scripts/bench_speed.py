@@ -210,6 +210,8 @@ def main() -> None:
                         help="print where one call of the 'high' preset as it runs (default backend) spends its time, by "
                         "stage of gtao (input checks, normals, texture, noise, scan, filter), at the first size, and exit")
     parser.add_argument("--memory-only", action="store_true", help="rerun only the memory probes, keeping the timings in --out")
+    parser.add_argument("--timings-only", action="store_true",
+                        help="rerun only the timings, keeping the memory probes in --out (the report names the run they came from)")
     parser.add_argument("--memory-probe", nargs=7, metavar=("W", "H", "SLICES", "STEPS", "CHUNK", "OCCLUSION", "MODE"),
                         help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -236,8 +238,14 @@ def main() -> None:
         with open(os.path.join(args.out, "bench_speed.json")) as f:
             report = json.load(f)
         report["memory"] = memory_rows(sizes, args.device, not args.no_compile)
+        report["memory_command"] = "python scripts/bench_speed.py --memory-only " + ("--no-compile " if args.no_compile else "") + f"--out {args.out}"
         write(report, args.out)
         return
+    kept_memory = None
+    if args.timings_only:
+        with open(os.path.join(args.out, "bench_speed.json")) as f:
+            earlier = json.load(f)
+        kept_memory = (earlier["memory"], earlier.get("memory_command", earlier["command"]))
     min_time = 1.0 if not args.quick else 0.1
     compiled = not args.no_compile
     rows, compile_info, kernel_info = [], {}, {}
@@ -363,15 +371,18 @@ def main() -> None:
                             "backend": backend})
             print(f"scaling {slices}x{steps} {backend}: {t['median_s'] * 1000:.1f} ms", flush=True)
 
-    memory = memory_rows(sizes, args.device, compiled)
+    memory = memory_rows(sizes, args.device, compiled) if kept_memory is None else kept_memory[0]
 
     report = {
         "command": "python scripts/bench_speed.py " + ("--quick " if args.quick else "") + ("--no-compile " if args.no_compile else "")
+                   + ("--timings-only " if args.timings_only else "")
                    + (f"--device {args.device} " if args.device != "cpu" else "") + (f"--sizes {args.sizes} " if args.sizes else "")
                    + f"--out {args.out}",
         "machine": machine(args.device),
         "preset": "high", "rows": rows, "compile": compile_info, "kernel": kernel_info, "scaling": scaling, "memory": memory,
     }
+    if kept_memory is not None:
+        report["memory_command"] = kept_memory[1]
     write(report, args.out)
 
 
@@ -511,6 +522,8 @@ def markdown(r: dict) -> str:
     lines += ["", "| slices x steps | backend | median |", "|---|---|---|"]
     lines += [f"| {s['slices']} x {s['steps']} ({s.get('size', '')}) | {s.get('backend', 'torch')} | {s['median_s'] * 1000:.1f} ms |"
               for s in r["scaling"]]
+    if r.get("memory_command"):
+        lines += ["", f"Peak memory from `{r['memory_command']}`:"]
     lines += ["", "| size | model | mode | slices x steps | rows in chunks | peak extra memory | allocator |",
               "|---|---|---|---|---|---|---|"]
     lines += [f"| {m['size']} | {m.get('occlusion', 'horizon')} | {m.get('mode', 'eager')} | {m['slices']} x {m['steps']} | "

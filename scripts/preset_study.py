@@ -1,16 +1,18 @@
 """How the presets spend their samples, and what their slice layouts look like.
 
-    python scripts/preset_study.py --out docs/results          # ~15 min on 2 cores (ground truth cached)
+    python scripts/preset_study.py --out docs/results          # ~8 min on 2 cores (ground truth cached)
     python scripts/preset_study.py --quick --out /tmp/presets  # smoke run
 
 Two questions, on every built-in scene (and the test meshes when present) at AO radius 1 against
-the Embree ground truth, with the default model, each preset's slices rotated per pixel (R2 noise)
-and the 4x4 filter:
+the Embree ground truth, with the default model through ``OcclusionPipeline`` (which uses the
+G-buffer's second depth layer, as every built-in frame has one), each preset's slices rotated per
+pixel (R2 noise) and the 4x4 filter:
 
 1. Slices or steps: at each preset's budget of samples per pixel (slices x steps per side), which
    split is the most accurate? Rotated slices and the 4x4 filter already give a neighbourhood 16
    azimuths per slice, while a thin occluder between two steps is missed by every slice alike, so
-   the split is measured, not assumed. MAE, bias, worst scene and FLIP for every split.
+   the split is measured, not assumed. MAE, bias, worst scene and FLIP for every split, with the
+   second layer and without it (a depth buffer alone).
 2. Layouts: with a fixed set of slice directions (``noise: none``) every pixel looks along the same
    few azimuths, so the error is structured (wedges across curved surfaces, fans and bands on
    floors); rotating the slices per pixel (the paper's 4x4 noise tile, or the R2 sequence in the
@@ -25,6 +27,7 @@ MAE, unless its FLIP is over 5% worse than another split's.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -50,11 +53,14 @@ LAYOUTS = {
 }
 
 
-def estimate(frame, slices, steps, noise, spatial, **extra):
+def estimate(frame, slices, steps, noise, spatial, layer: bool = True, **extra):
+    """The pipeline's AO as it runs: with the G-buffer's second depth layer (every built-in frame has
+    one), or with ``layer=False`` without it, as a depth buffer alone gives."""
     cfg = PipelineConfig(gtao=dict(slices=slices, steps=steps, noise=noise, radius=RADIUS, **extra), spatial=spatial,
                          outputs=("visibility",))
+    gbuffer = frame.gbuffer if layer else dataclasses.replace(frame.gbuffer, back_depth=None)
     with torch.no_grad():
-        return OcclusionPipeline(cfg)(frame.gbuffer, frame=0)["visibility"]
+        return OcclusionPipeline(cfg)(gbuffer, frame=0)["visibility"]
 
 
 def main() -> None:
@@ -77,11 +83,13 @@ def main() -> None:
         print(f"{fr.name}: ground truth {time.perf_counter() - t0:.1f} s", flush=True)
         for budget, shapes in BUDGETS.items():
             for slices, steps in shapes:
-                # each split as a rotated preset would run it, with the presets' step spacing
-                m = error_metrics(estimate(fr, slices, steps, step_power=STEP_POWER, **LAYOUTS["r2+filter"]), ref, fr.mask,
-                                  perceptual=True)
-                splits.append(dict(scene=fr.name, budget=budget, slices=slices, steps=steps,
-                                   **{k: m[k] for k in ("mae", "bias", "flip")}))
+                # each split as a rotated preset would run it, with the presets' step spacing, with and
+                # without the second layer
+                for layer in (True, False):
+                    m = error_metrics(estimate(fr, slices, steps, layer=layer, step_power=STEP_POWER, **LAYOUTS["r2+filter"]),
+                                      ref, fr.mask, perceptual=True)
+                    splits.append(dict(scene=fr.name, budget=budget, slices=slices, steps=steps, layer=layer,
+                                       **{k: m[k] for k in ("mae", "bias", "flip")}))
         for preset in NAMED:
             shape = PRESETS[preset]
             for layout, opts in LAYOUTS.items():
@@ -99,12 +107,13 @@ def main() -> None:
         return max((r for r in rows if all(r[k] == v for k, v in where.items())), key=lambda r: r["mae"])
 
     split_summary = []
-    for budget, shapes in BUDGETS.items():
-        for slices, steps in shapes:
-            w = worst(splits, budget=budget, slices=slices, steps=steps)
-            split_summary.append(dict(budget=budget, slices=slices, steps=steps,
-                                      **{k: mean(splits, k, budget=budget, slices=slices, steps=steps) for k in ("mae", "bias", "flip")},
-                                      worst_scene=w["scene"], worst_mae=w["mae"], worst_bias=w["bias"]))
+    for layer in (True, False):
+        for budget, shapes in BUDGETS.items():
+            for slices, steps in shapes:
+                where = dict(budget=budget, slices=slices, steps=steps, layer=layer)
+                w = worst(splits, **where)
+                split_summary.append(dict(**where, **{k: mean(splits, k, **where) for k in ("mae", "bias", "flip")},
+                                          worst_scene=w["scene"], worst_mae=w["mae"], worst_bias=w["bias"]))
     summary = {p: {lay: {k: mean(layouts, k, preset=p, layout=lay) for k in ("mae", "bias", "ssim", "flip")} for lay in LAYOUTS}
                for p in NAMED}
     result = dict(machine=machine(), size=[width, height], radius=RADIUS, ground_truth_spp=args.spp,
@@ -113,14 +122,16 @@ def main() -> None:
     md = ["# Presets: slices against steps, and slice layouts\n",
           f"`python scripts/preset_study.py --out docs/results`: {width}x{height}, AO radius {RADIUS:g}, the default "
           f"model, against Embree ({args.spp} rays/px), {len(frames)} scenes, one frame (frame 0: no temporal "
-          "accumulation). FLIP: LDR-FLIP of the AO as a grey image (lower is better); SSIM (higher is better).\n",
+          "accumulation), through `OcclusionPipeline`, which uses the G-buffer's second depth layer where it has one "
+          "(every built-in frame does; the splits are measured without it too). FLIP: LDR-FLIP of the AO as a grey "
+          "image (lower is better); SSIM (higher is better).\n",
           f"## Slices against steps at each budget (R2 noise + 4x4 filter, step_power {STEP_POWER:g})\n",
           "Budget: slices x steps per side. The presets now: " + ", ".join(
               f"{p} {PRESETS[p]['slices']}x{PRESETS[p]['steps']}" for p in NAMED) + ".\n",
-          "| budget | slices x steps | MAE | bias | FLIP | worst scene (MAE, bias) |", "|---|---|---|---|---|---|"]
+          "| budget | slices x steps | second layer | MAE | bias | FLIP | worst scene (MAE, bias) |", "|---|---|---|---|---|---|---|"]
     for r in split_summary:
-        md.append(f"| {r['budget']} | {r['slices']}x{r['steps']} | {r['mae']:.4f} | {r['bias']:+.4f} | {r['flip']:.4f} | "
-                  f"{r['worst_scene']} ({r['worst_mae']:.3f}, {r['worst_bias']:+.3f}) |")
+        md.append(f"| {r['budget']} | {r['slices']}x{r['steps']} | {'yes' if r['layer'] else 'no'} | {r['mae']:.4f} | "
+                  f"{r['bias']:+.4f} | {r['flip']:.4f} | {r['worst_scene']} ({r['worst_mae']:.3f}, {r['worst_bias']:+.3f}) |")
     md += ["", "## Layouts: mean over the scenes (each preset's own step spacing)\n",
            "| preset | layout | MAE | bias | SSIM | FLIP | FLIP vs none |", "|---|---|---|---|---|---|---|"]
     for p in NAMED:
