@@ -228,6 +228,35 @@ def test_a_depth_change_far_below_rendering_precision_barely_moves_the_occlusion
             assert float(moved.max()) <= STABILITY_MAX, (name, seed)
 
 
+# With the second layer, objects resting on the floor or a board end their slabs exactly at the
+# tangent plane: a tie in the scene, which a threshold at the plane left to rounding (docs/bitmask.md,
+# "Stability"). Measured at 96x72, 4x8, the same noise on both layers: with the reach margin at most
+# 0.054% of the pixels (the shelves; one pixel of the box) move by more than 0.005, by at most 0.0113,
+# on both paths; without it (REACH_MARGIN = 0) the box moved 0.17%, by up to 0.057. The limits: the
+# share as above (0.2%), and 1.5x the measured move (0.017).
+LAYER_STABILITY_MAX = 0.017
+
+
+@pytest.mark.parametrize("backend", ["kernel", "torch"])
+def test_slabs_ending_on_the_tangent_plane_do_not_flip_under_depth_noise(scene_cache, backend):
+    from torchocc import _kernel
+
+    if backend == "kernel" and _kernel.unavailable_reason(torch.device("cpu"), torch.float32) is not None:
+        pytest.skip("the kernel needs the 'kernel' extra")
+    for name in ("box", "shelves"):
+        g, _ = scene_cache(name, 96, 72)
+        valid = g.depth > 0
+        opts = dict(radius=1.0, slices=4, steps=8, backend=backend)
+        base = gtao(g.depth, g.normal, g.intrinsics, back_depth=g.back_depth, **opts).visibility
+        assert (base < 0.8).any(), name
+        for seed in range(4):
+            noise = torch.randn(g.depth.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+            depth, back = ((x.double() * (1.0 + 1e-6 * noise)).float() for x in (g.depth, g.back_depth))
+            moved = (gtao(depth, g.normal, g.intrinsics, back_depth=back, **opts).visibility - base).abs()
+            assert float((moved > 0.005)[valid].double().mean()) <= STABILITY_SHARE, (name, seed)
+            assert float(moved.max()) <= LAYER_STABILITY_MAX, (name, seed, float(moved.max()))
+
+
 def test_scale_invariance_with_the_default_thickness(scene_cache):
     """The default thickness is a fraction of the radius: scaling a scene and its radius together
     keeps the bitmask's occlusion (a thickness in fixed world units would not). The model's sector
