@@ -87,10 +87,10 @@ def main() -> None:
         data[name] = (g, ref, g.depth > 0)
         print(f"reference {name} done", flush=True)
 
-    # 1. depth-sampling options, at an exhaustive setting and at "high"
+    # 1. depth-sampling options, at an exhaustive setting and at 4x8 with fixed directions
     for mode in DEPTH_SAMPLING:
         rows = {}
-        for setting, opts in (("exhaustive", dict(slices=32, steps="all")), ("high", dict(slices=4, steps=8))):
+        for setting, opts in (("exhaustive", dict(slices=32, steps="all")), ("4x8, fixed directions", dict(slices=4, steps=8))):
             per_scene = {}
             for name, (g, ref, valid) in data.items():
                 v = torchocc.gtao(g.depth, g.normal, g.intrinsics, radius=args.radius, falloff=0.0,
