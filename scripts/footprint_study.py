@@ -175,8 +175,7 @@ def _scan_rows_with(find):
             positions = _scan.sample_grid(*base, t, frame, opts.flat_reads)
             samples = _scan.sample_cosines(frame, texture, t, fxy, base, positions, opts)
             back_iz = _scan._read_back(back, positions, opts) if back is not None else None
-            below = (t - _scan.sample_distance(frame, step_noise, j - 0.5, opts)).clamp(0.0, None).minimum(t - 1.0).clamp_min(0.0)
-            above = _scan.sample_distance(frame, step_noise, j + 0.5, opts) - t
+            below, above = _scan.footprint(frame, step_noise, j, t, opts)
             state = _scan.reduce_bitmask(samples, frame, back_iz, state, (below, above), opts)
             nearest, nearest_back = find(texture, back, frame, base, t, below, above, fxy, opts, state.front_iz.shape)
             alone = _scan.reduce_bitmask(nearest, frame, nearest_back, state._replace(front_iz=zero), (zero, zero), opts)

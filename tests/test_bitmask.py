@@ -208,24 +208,34 @@ def test_bad_bitmask_options_name_the_option():
 STABILITY_SHARE, STABILITY_MAX = 0.002, 0.02
 
 
-@pytest.mark.parametrize("backend", ["kernel", "torch"])
-def test_a_depth_change_far_below_rendering_precision_barely_moves_the_occlusion(scene_cache, backend):
+def _moves_under_depth_noise(g, backend: str, layer: bool):
+    """Per seed (4 draws), ``(share, largest)``: the share of the surface pixels whose visibility moves
+    by more than 0.005 when the depth (and the second layer with ``layer``) is multiplied by
+    ``1 + 1e-6 n``, ``n`` standard normal per pixel, and the largest move (4x8, radius 1)."""
     from torchocc import _kernel
 
     if backend == "kernel" and _kernel.unavailable_reason(torch.device("cpu"), torch.float32) is not None:
         pytest.skip("the kernel needs the 'kernel' extra")
+    valid = g.depth > 0
+    opts = dict(radius=1.0, slices=4, steps=8, backend=backend)
+    layers = (g.depth, g.back_depth) if layer else (g.depth,)
+    base = gtao(g.depth, g.normal, g.intrinsics, back_depth=g.back_depth if layer else None, **opts).visibility
+    assert (base < 0.8).any()
+    moves = []
+    for seed in range(4):
+        noise = torch.randn(g.depth.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+        noisy = [(x.double() * (1.0 + 1e-6 * noise)).float() for x in layers]
+        moved = (gtao(noisy[0], g.normal, g.intrinsics, back_depth=noisy[1] if layer else None, **opts).visibility - base).abs()
+        moves.append((float((moved > 0.005)[valid].double().mean()), float(moved.max())))
+    return moves
+
+
+@pytest.mark.parametrize("backend", ["kernel", "torch"])
+def test_a_depth_change_far_below_rendering_precision_barely_moves_the_occlusion(scene_cache, backend):
     for name in ("slats", "table", "pillars"):
-        g, _ = scene_cache(name, 96, 72)
-        valid = g.depth > 0
-        opts = dict(radius=1.0, slices=4, steps=8, backend=backend)
-        base = gtao(g.depth, g.normal, g.intrinsics, **opts).visibility
-        assert (base < 0.8).any(), name
-        for seed in range(4):
-            noise = torch.randn(g.depth.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-            depth = (g.depth.double() * (1.0 + 1e-6 * noise)).float()
-            moved = (gtao(depth, g.normal, g.intrinsics, **opts).visibility - base).abs()
-            assert float((moved > 0.005)[valid].double().mean()) <= STABILITY_SHARE, (name, seed)
-            assert float(moved.max()) <= STABILITY_MAX, (name, seed)
+        for seed, (share, largest) in enumerate(_moves_under_depth_noise(scene_cache(name, 96, 72)[0], backend, False)):
+            assert share <= STABILITY_SHARE, (name, seed)
+            assert largest <= STABILITY_MAX, (name, seed)
 
 
 # With the second layer, objects resting on the floor or a board end their slabs exactly at the
@@ -239,22 +249,10 @@ LAYER_STABILITY_MAX = 0.017
 
 @pytest.mark.parametrize("backend", ["kernel", "torch"])
 def test_slabs_ending_on_the_tangent_plane_do_not_flip_under_depth_noise(scene_cache, backend):
-    from torchocc import _kernel
-
-    if backend == "kernel" and _kernel.unavailable_reason(torch.device("cpu"), torch.float32) is not None:
-        pytest.skip("the kernel needs the 'kernel' extra")
     for name in ("box", "shelves"):
-        g, _ = scene_cache(name, 96, 72)
-        valid = g.depth > 0
-        opts = dict(radius=1.0, slices=4, steps=8, backend=backend)
-        base = gtao(g.depth, g.normal, g.intrinsics, back_depth=g.back_depth, **opts).visibility
-        assert (base < 0.8).any(), name
-        for seed in range(4):
-            noise = torch.randn(g.depth.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-            depth, back = ((x.double() * (1.0 + 1e-6 * noise)).float() for x in (g.depth, g.back_depth))
-            moved = (gtao(depth, g.normal, g.intrinsics, back_depth=back, **opts).visibility - base).abs()
-            assert float((moved > 0.005)[valid].double().mean()) <= STABILITY_SHARE, (name, seed)
-            assert float(moved.max()) <= LAYER_STABILITY_MAX, (name, seed, float(moved.max()))
+        for seed, (share, largest) in enumerate(_moves_under_depth_noise(scene_cache(name, 96, 72)[0], backend, True)):
+            assert share <= STABILITY_SHARE, (name, seed)
+            assert largest <= LAYER_STABILITY_MAX, (name, seed, largest)
 
 
 def test_scale_invariance_with_the_default_thickness(scene_cache):

@@ -18,12 +18,13 @@ def in_row_blocks(compute: Callable[[int, int], torch.Tensor], height: int, rows
     ``out`` (a new tensor shaped like ``like`` if ``None``). Every output row is computed exactly as
     in one block, provided that ``compute`` treats the rows beyond its slab as beyond the image only
     at the image's own edges, which the context rows ensure."""
+    rows = max(1, rows)
     if rows >= height and out is None:
         return compute(0, height)
     if out is None:
         out = torch.empty_like(like)
-    for r0 in range(0, height, max(1, rows)):
-        r1 = min(height, r0 + max(1, rows))
+    for r0 in range(0, height, rows):
+        r1 = min(height, r0 + rows)
         a, e = max(0, r0 - before), min(height, r1 + after)
         out[:, :, r0:r1] = compute(a, e)[:, :, r0 - a:r1 - a]
     return out

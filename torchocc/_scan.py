@@ -150,8 +150,7 @@ def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int, out: Opti
     h, w = iz.shape[2], iz.shape[3]
     context = 1 if dim == 2 else 0  # along v, the rows above and below; along u, rows are independent
     return in_row_blocks(lambda a, e: _gradient_block(iz[:, :, a:e], valid[:, :, a:e], dim), h,
-                         _GRADIENT_BLOCK // max(w * iz.shape[0], 1), context, context,
-                         out=torch.empty_like(iz) if out is None else out)
+                         _GRADIENT_BLOCK // max(w * iz.shape[0], 1), context, context, out=out, like=iz)
 
 
 # rows of this many pixels per block of _surface_gradient
@@ -1067,16 +1066,20 @@ def scan_rows(texture: Texture, back: Optional[Texture], frame: SliceFrame, step
         samples = sample_cosines(frame, texture, t, fxy, base, positions, opts)
         if opts.occlusion == "bitmask":
             back_iz = _read_back(back, positions, opts) if back is not None else None
-            # the sample's footprint: from the midpoint to the previous step (never back over the
-            # pixel itself) to the midpoint to the next
-            below = (t - sample_distance(frame, step_noise, j - 0.5, opts)).clamp(0.0, None).minimum(t - 1.0).clamp_min(0.0)
-            span = (below, sample_distance(frame, step_noise, j + 0.5, opts) - t)
-            state = reduce_bitmask(samples, frame, back_iz, state, span, opts)
+            state = reduce_bitmask(samples, frame, back_iz, state, footprint(frame, step_noise, j, t, opts), opts)
         elif opts.thickness > 0:
             state, prev_t = reduce_horizon_thickness(samples, frame, state, prev_t, opts)
         else:
             state = reduce_horizon(samples, frame.low, state)
     return state
+
+
+def footprint(frame: SliceFrame, step_noise: torch.Tensor, j: int, t: torch.Tensor, opts: ScanOptions) -> tuple:
+    """The screen interval ``(below, above)`` pixels around step ``j`` (at distance ``t``) that its
+    slab stands for: from the midpoint to the previous step (never back over the pixel itself) to
+    the midpoint to the next (:func:`reduce_bitmask`'s ``span``)."""
+    below = (t - sample_distance(frame, step_noise, j - 0.5, opts)).clamp(0.0, None).minimum(t - 1.0).clamp_min(0.0)
+    return below, sample_distance(frame, step_noise, j + 0.5, opts) - t
 
 
 def _read_back(back: Texture, positions, opts: ScanOptions) -> torch.Tensor:
