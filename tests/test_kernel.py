@@ -31,15 +31,16 @@ HORIZON_CASES = [
     dict(occlusion="horizon", noise="paper", depth_sampling="nearest", falloff=0.0, weighting="uniform", bent_normals=True),
     dict(occlusion="horizon", depth_sampling="bilinear", falloff_shape="smooth", thickness=0.5, step_power=2.0, return_slices=True,
          incidence_slice=True),
-    dict(occlusion="horizon", radius=math.inf, steps=6),
+    dict(occlusion="horizon", radius=math.inf, steps=6, step_power=1.3),  # a general power (dr.power)
     dict(occlusion="horizon", steps="all", radius=0.4, slices=2),
 ]
 BITMASK_CASES = [
-    dict(occlusion="bitmask", bent_normals=True, return_slices=True, incidence_slice=True, noise="r2"),
+    dict(occlusion="bitmask", bent_normals=True, return_slices=True, incidence_slice=True, noise="r2", step_power=1.5),
     dict(occlusion="bitmask", depth_sampling="nearest", weighting="uniform", bent_normals=True, sectors=62),
     dict(occlusion="bitmask", depth_sampling="bilinear", object_thickness=math.inf, return_slices=True),
     dict(occlusion="bitmask", steps="all", radius=0.4, slices=2, step_power=2.0),
-    dict(occlusion="bitmask", thickness_model="constant", bent_normals=True),  # the constant slab (no thickness plane)
+    # the constant slab (no thickness plane); a power of 2.5 takes _power's square-and-multiply and its root
+    dict(occlusion="bitmask", thickness_model="constant", bent_normals=True, step_power=2.5),
 ]
 
 

@@ -664,7 +664,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                     return jf + 1.0
                 frac = dr.maximum((jf + step_noise) * prm["inv_steps"], 0.0)
                 if opts.step_power != 1.0:
-                    frac = dr.power(frac, prm["step_power"])
+                    frac = _power(dr, frac, opts.step_power, prm["step_power"])
                 return dr.maximum(frac * reach, 1.0)
 
             def sample(t):
@@ -850,6 +850,26 @@ class _Sample(NamedTuple):
     cosine: object
     weight: object
     quad: object  # the surface texels the read gathered (quad_texels), or None
+
+
+def _power(dr, x, exponent: float, opaque_exponent):
+    """``x ** exponent`` for ``x >= 0``: by multiplications and at most one square root where the
+    exponent is a multiple of 1/2 (the presets' 1.5: ``x * sqrt(x)``), else ``dr.power`` with the
+    exponent as a kernel parameter. A general power is an exponential of a logarithm, two polynomial
+    evaluations per call, and the march takes one or two per sample (docs/kernel.md, "Speed")."""
+    twice = 2.0 * exponent
+    if twice != round(twice) or exponent > 16:
+        return dr.power(x, opaque_exponent)
+    whole, result, square = int(exponent), None, x
+    while whole:  # square and multiply
+        if whole & 1:
+            result = square if result is None else result * square
+        whole >>= 1
+        if whole:
+            square = square * square
+    if twice % 2:
+        result = dr.sqrt(x) if result is None else result * dr.sqrt(x)
+    return result
 
 
 class _Measure:
