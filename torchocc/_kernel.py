@@ -288,6 +288,7 @@ def _params(dr, F, U, opts: ScanOptions) -> dict:
 
 def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs, opts: ScanOptions, n_lanes: int) -> None:
     """Trace the pass over every pixel (one lane each) and schedule its outputs' scatters."""
+    dr = SelectMinMax(dr)
     F, U = tp.F, tp.U
     tiny = 1e-24 if F.__name__.endswith("64") else 1e-12
     guard = torch.finfo(torch.float64 if F.__name__.endswith("64") else torch.float32).tiny  # the torch path's clamps
@@ -850,6 +851,35 @@ class _Sample(NamedTuple):
     cosine: object
     weight: object
     quad: object  # the surface texels the read gathered (quad_texels), or None
+
+
+class SelectMinMax:
+    """Dr.Jit, with ``maximum``, ``minimum`` and ``clip`` of floats as a comparison and a select.
+    ``dr.maximum`` lowers to LLVM's IEEE 754-2019 maximum, which orders signed zeros and propagates
+    NaN, several instructions each on AVX2; the march takes about ten per sample, and the select
+    form made the 1080p scans about 5% faster (docs/kernel.md, "Speed"). The two differ only for a
+    NaN (the select returns the other operand) and for the sign of a zero result."""
+
+    def __init__(self, dr):
+        self._dr = dr
+
+    def __getattr__(self, name):
+        return getattr(self._dr, name)
+
+    def maximum(self, a, b):
+        dr = self._dr
+        if not (dr.is_float_v(a) and dr.is_float_v(b)) or isinstance(a, float) and isinstance(b, float):
+            return dr.maximum(a, b)
+        return dr.select(a > b, a, b)
+
+    def minimum(self, a, b):
+        dr = self._dr
+        if not (dr.is_float_v(a) and dr.is_float_v(b)) or isinstance(a, float) and isinstance(b, float):
+            return dr.minimum(a, b)
+        return dr.select(a < b, a, b)
+
+    def clip(self, x, lo, hi):
+        return self.minimum(self.maximum(x, lo), hi)
 
 
 def _power(dr, x, exponent: float, opaque_exponent):

@@ -17,7 +17,7 @@ from typing import Optional
 
 import torch
 
-from ._kernel import _backend, _flat, _run
+from ._kernel import SelectMinMax, _backend, _flat, _run
 from .ggx import MIN_ALPHA
 
 __all__ = ["slices_so"]
@@ -54,6 +54,7 @@ def slices_so(tangent: torch.Tensor, horizon: torch.Tensor, sectors: Optional[to
 
 
 def _kernel(dr, tp, a: dict, out, prm: dict, weighting: str, n_lanes: int) -> None:
+    dr = SelectMinMax(dr)
     F, U = tp.F, tp.U
     double = F.__name__.endswith("64")
     tiny = 1e-24 if double else 1e-12
