@@ -314,6 +314,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     cx, cy = dr.gather(F, inp.k, bi * 4 + 2), dr.gather(F, inp.k, bi * 4 + 3)
     xf, yf = F(x), F(y)
     rx, ry = (xf - cx) / fx, (yf - cy) / fy
+    # Pixels off the surfaces march no steps: their step loops end at once, and a SIMD packet whose
+    # lanes are all such pixels (the sky) skips the marches; their slice record is "unoccluded"
+    # (a horizon measure of 1, no sectors), as the torch path's (gtao._slice_visibility).
     valid = dr.gather(tp.B, inp.valid, idx)
     zp = dr.select(valid, dr.gather(F, inp.z, idx), 1.0)  # (the depth as given: any value off the surfaces)
     nbase = bi * (3 * size.hw) + p
@@ -526,7 +529,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         # the midpoints between steps bound each slab's footprint; the one after step j is the one
         # before step j + 1
         state = (U(0), F(0.0), tp.U64(0), F(low), F(iz_pixel), F(start_slope), F(0.0), distance(F(-0.5)))
-        _, lift, sectors, *_ = dr.while_loop(state, lambda j, *_: j < prm["steps"], step)
+        _, lift, sectors, *_ = dr.while_loop(state, lambda j, *_: (j < prm["steps"]) & valid, step)
         return lift, sectors
 
     transfer = opts.transfer
@@ -709,14 +712,14 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                     updated = dr.select(candidate > horizon, candidate, horizon + blend * (candidate - horizon))
                     return j + 1, dr.select(inside, dr.maximum(updated, low), horizon), t
 
-                _, horizon, _ = dr.while_loop((U(0), F(low), F(0.0)), lambda j, hz, pt: j < prm["steps"], step)
+                _, horizon, _ = dr.while_loop((U(0), F(low), F(0.0)), lambda j, hz, pt: (j < prm["steps"]) & valid, step)
                 sectors = None
             elif opts.occlusion == "horizon":
                 def step(j, best):
                     smp = sample(distance(F(j)))
                     return j + 1, dr.maximum(best, smp.weight * (smp.cosine - low))
 
-                _, best = dr.while_loop((U(0), F(-math.inf)), lambda j, bst: j < prm["steps"], step)
+                _, best = dr.while_loop((U(0), F(-math.inf)), lambda j, bst: (j < prm["steps"]) & valid, step)
                 horizon = low + dr.maximum(best, 0.0)
                 sectors = None
             else:

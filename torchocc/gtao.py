@@ -386,6 +386,14 @@ def _scan_options(o: dict, h: int, w: int) -> ScanOptions:
 def _slice_visibility(parts: list, scan: tuple, opts: ScanOptions, o: dict, frame, compiled: bool, kernel: bool, out_dtype):
     """The :class:`SliceVisibility` of the chunks' slice records, with the incidence slice where asked."""
     fields = [_cat_rows_of(parts, name, out_dtype) for name in ("tangent", "horizon", "sectors")]
+    valid = scan[4]
+
+    def unoccluded_off_surfaces(horizon, sectors):
+        """The record of the pixels off the surfaces: unoccluded (the kernel marches no steps there)."""
+        horizon = torch.where(valid, horizon, torch.ones_like(horizon))
+        return horizon, None if sectors is None else torch.where(valid, sectors, torch.zeros_like(sectors))
+
+    fields[1], fields[2] = unoccluded_off_surfaces(fields[1], fields[2])
     incidence = [None, None]
     if o["incidence_slice"] and o["return_slices"]:
         # one more slice per pixel, in the plane of V and N (slice azimuth 0: the mirror direction R
@@ -396,7 +404,7 @@ def _slice_visibility(parts: list, scan: tuple, opts: ScanOptions, o: dict, fram
         texture, back, z, n, valid, k, dir_noise, step_noise = scan
         extra = _scan_image(texture, back, z, n, valid, k, torch.zeros_like(dir_noise[:, :1, :1, :1]), step_noise, plane,
                             None, o["chunk_samples"], compiled, kernel)
-        incidence = [_cat_rows_of(extra, "horizon", out_dtype), _cat_rows_of(extra, "sectors", out_dtype)]
+        incidence = list(unoccluded_off_surfaces(_cat_rows_of(extra, "horizon", out_dtype), _cat_rows_of(extra, "sectors", out_dtype)))
     return SliceVisibility(*fields, sector_count=int(o["sectors"]) if o["occlusion"] == "bitmask" else 0,
                            weighting=o["weighting"],
                            filter_shift=_filter_shift(frame, fields[1].device) if o["spatial_filter"] else None,
