@@ -339,6 +339,13 @@ def main() -> None:
                            lambda: torchocc.gtao(depth, normal, k, bent_normals=True, **default), samples)
                     record("high preset, bitmask + transfer sh2", width, height, batch, dtype, "kernel",
                            lambda: torchocc.gtao(depth, normal, k, transfer="sh2", **default), samples)
+                    # the top 40% of the frame off the surfaces (a sky): its pixels march no steps
+                    sky = depth.clone()
+                    sky[:, :, : int(0.4 * height)] = float("inf")
+                    record("high preset, bitmask, 40% sky", width, height, batch, dtype, "kernel",
+                           lambda: torchocc.gtao(sky, normal, k, **default), samples)
+                    record("high preset (filter), 40% sky", width, height, batch, dtype, "kernel",
+                           lambda: torchocc.gtao(sky, normal, k, backend="kernel", **preset), samples)
                 if compiled:
                     torchocc.gtao(depth, normal, k, compile=True, **preset)
                     record("high preset (filter)", width, height, batch, dtype, "compile=True",

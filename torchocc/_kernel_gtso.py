@@ -44,13 +44,24 @@ def slices_so(tangent: torch.Tensor, horizon: torch.Tensor, sectors: Optional[to
         tangent=_flat(tangent, F), horizon=_flat(horizon, F), sectors=bits(sectors),
         inc_horizon=None if incidence_horizon is None else _flat(incidence_horizon, F),
         inc_sectors=bits(incidence_sectors), n=_flat(n, F), view=_flat(view, F), rough=_flat(rough, F),
-        valid=_flat(valid, tp.B), points=_flat(points.to(n.dtype), F),
+        valid=_flat(valid, tp.B), disk=_flat(_disk_points(points.to(n.dtype)), F),
     )
     prm = dict(hw=dr.opaque(U, h * w), halves=dr.opaque(U, halves), inv_halves=dr.opaque(F, 1.0 / halves),
                count=dr.opaque(U, max(count, 1)), samples=dr.opaque(U, points.shape[0]))
     _run(dr, lambda: _kernel(dr, tp, args, out, prm, weighting, b * h * w), [out])
     result = out.torch() if n.device.type == "cpu" else out.torch().to(n.device)
     return result.reshape(b, 1, h, w)
+
+
+def _disk_points(points: torch.Tensor) -> torch.Tensor:
+    """``(K, 3)``: per lobe sample ``(u1, u2)``, the parts of ggx.sample_vndf's disk point that do
+    not depend on the pixel: ``sqrt(u1) cos(2 pi u2)``, ``sqrt(u1) sin(2 pi u2)`` and
+    ``sqrt(1 - p1^2)``, each computed once instead of per pixel (the same operations as
+    sample_vndf's, so the two paths agree to the bit on them)."""
+    r = torch.sqrt(points[:, 0])
+    phi = 2.0 * math.pi * points[:, 1]
+    p1 = r * torch.cos(phi)
+    return torch.stack([p1, r * torch.sin(phi), torch.sqrt((1.0 - p1 * p1).clamp_min(0.0))], dim=1).contiguous()
 
 
 def _kernel(dr, tp, a: dict, out, prm: dict, weighting: str, n_lanes: int) -> None:
@@ -136,11 +147,9 @@ def _kernel(dr, tp, a: dict, out, prm: dict, weighting: str, n_lanes: int) -> No
         return visible
 
     def sample(k, total, seen):
-        u1, u2 = dr.gather(F, a["points"], 2 * k), dr.gather(F, a["points"], 2 * k + 1)
-        r = dr.sqrt(u1)
-        s_phi, c_phi = dr.sincos(2.0 * pi * u2)
-        p1, p2 = r * c_phi, r * s_phi
-        p2 = (1.0 - blend) * dr.sqrt(dr.maximum(1.0 - p1 * p1, 0.0)) + blend * p2
+        # the sample's disk point (the same for every pixel: _disk_points), warped toward the view
+        p1, p2, rim = (dr.gather(F, a["disk"], 3 * k + c) for c in range(3))
+        p2 = (1.0 - blend) * rim + blend * p2
         pz = dr.sqrt(dr.maximum(1.0 - p1 * p1 - p2 * p2, 0.0))
         nh = [p1 * d1[c] + p2 * d2[c] + pz * vh[c] for c in range(3)]
         m = unit([alpha * nh[0], alpha * nh[1], dr.maximum(nh[2], 0.0)])
