@@ -494,23 +494,28 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             back_c = mix(cos_back, dr.minimum(cos_back, front), join)
             reaches = back_c <= low + (1.0 - low) * (REACH_MARGIN / n_sec)  # (reduce_bitmask)
             lift = dr.maximum(lift, dr.select(reaches, weight * (dr.maximum(smp.cosine, low) - low), 0.0))
-            # the slab over its footprint, to the midpoints to the neighbouring steps
-            below = dr.maximum(dr.minimum(dr.maximum(t - mid_before, 0.0), t - 1.0), 0.0)
-            above = mid_after - t
-            top = mix(smp.cosine, dr.maximum(smp.cosine, front), join)
-            rate = rate_of(t, smp.cos_num, smp.inv_dist)
-            fade = dr.clip((back_c - low) * (n_sec / REACH_RAMP) / dr.maximum(1.0 - low, guard), 0.0, 1.0)
-            top = top + fade * dr.maximum(rate * above, -rate * below)
-            rate = rate_of(t, cos_num_back, inv_back)
-            back_c = dr.minimum(back_c, cos_back + dr.minimum(rate * above, -rate * below))
-            top = dr.maximum(top, low)
-            back_c = dr.minimum(dr.maximum(back_c, low), top)
-            top = back_c + weight * (top - back_c)
-            first = U(dr.floor(measure(top) * n_sec + 0.5))
-            last = dr.maximum(U(dr.floor(measure(back_c) * n_sec + 0.5)), first)
-            one = tp.U64(1)
-            bits = (dr.select(solid & ~reaches, (one << tp.U64(last)) - (one << tp.U64(first)), tp.U64(0)))
-            sectors = sectors | bits
+            def set_sectors(sectors):
+                """The slab over its footprint, to the midpoints to the neighbouring steps, as sector
+                bits. Only a slab that does not reach the tangent plane sets sectors; in a symbolic
+                conditional Dr.Jit branches around this where no lane of a SIMD packet does (an open
+                floor, a wall), and runs it masked where some do (docs/kernel.md, "Speed")."""
+                below = dr.maximum(dr.minimum(dr.maximum(t - mid_before, 0.0), t - 1.0), 0.0)
+                above = mid_after - t
+                top = mix(smp.cosine, dr.maximum(smp.cosine, front), join)
+                rate = rate_of(t, smp.cos_num, smp.inv_dist)
+                fade = dr.clip((back_c - low) * (n_sec / REACH_RAMP) / dr.maximum(1.0 - low, guard), 0.0, 1.0)
+                top = top + fade * dr.maximum(rate * above, -rate * below)
+                rate = rate_of(t, cos_num_back, inv_back)
+                back = dr.minimum(back_c, cos_back + dr.minimum(rate * above, -rate * below))
+                top = dr.maximum(top, low)
+                back = dr.minimum(dr.maximum(back, low), top)
+                top = back + weight * (top - back)
+                first = U(dr.floor(measure(top) * n_sec + 0.5))
+                last = dr.maximum(U(dr.floor(measure(back) * n_sec + 0.5)), first)
+                one = tp.U64(1)
+                return sectors | ((one << tp.U64(last)) - (one << tp.U64(first)))
+
+            sectors = dr.if_stmt((sectors,), solid & ~reaches, set_sectors, lambda sectors: sectors)
             if surfaces:  # a blended read keeps the previous sample as the one the next may join
                 keep = 1.0 - surface
 
