@@ -12,7 +12,8 @@ per revision and their ratio.
 
 Each revision other than WORKTREE is checked out (``git worktree add --detach``) into a temporary
 folder that is removed afterwards. The inputs are ``torchocc.evaluation.synthetic_inputs`` (no
-renderer needed), optionally with the top of the frame off the surfaces (``--sky``).
+renderer needed), optionally with the top of the frame off the surfaces (``--sky``), or a built-in
+scene rendered once (``--scene table``).
 """
 from __future__ import annotations
 
@@ -43,7 +44,10 @@ import torchocc
 from torchocc.evaluation import synthetic_inputs
 from torchocc.options import PRESETS
 width, height, sky, calls = {width}, {height}, {sky}, {calls}
-depth, normal, k, _ = synthetic_inputs(width, height)
+if {scene!r}:  # a rendered G-buffer, saved once by the parent
+    depth, normal, k = torch.load({scene_file!r})
+else:
+    depth, normal, k, _ = synthetic_inputs(width, height)
 if sky > 0:
     depth = depth.clone()
     depth[:, :, : int(sky * height)] = float("inf")
@@ -78,9 +82,21 @@ def checkout(rev: str, into: str) -> str:
     return path
 
 
+def render_scene(name: str, width: int, height: int, path: str) -> None:
+    """Render ``name`` with this checkout's renderer and save its depth, normal and intrinsics."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    sys.path.insert(0, ROOT)
+    import torch
+
+    from torchocc import scenes
+
+    gbuffer, _ = scenes.render(name, width, height)
+    torch.save((gbuffer.depth, gbuffer.normal, gbuffer.intrinsics), path)
+
+
 def time_once(path: str, case: str, args) -> float:
     code = CHILD.format(width=args.width, height=args.height, sky=args.sky, calls=args.calls, options=CASES[case],
-                        gtso=case.endswith("-gtso"))
+                        gtso=case.endswith("-gtso"), scene=args.scene or "", scene_file=args.scene_file)
     env = {**os.environ, "PYTHONPATH": path}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True, cwd=path)
     return float(out.stdout.strip().splitlines()[-1])
@@ -94,6 +110,7 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=1920)
     parser.add_argument("--height", type=int, default=1080)
     parser.add_argument("--sky", type=float, default=0.0, help="fraction of the rows, from the top, off the surfaces")
+    parser.add_argument("--scene", help="a built-in scene (rendered once at the size) instead of the synthetic inputs")
     parser.add_argument("--rounds", type=int, default=4)
     parser.add_argument("--calls", type=int, default=5, help="timed calls per process (the median is kept)")
     parser.add_argument("--out", help="a folder: write bench_revisions_<tag>.json and .md there")
@@ -105,7 +122,10 @@ def main() -> None:
     temp = tempfile.mkdtemp(prefix="torchocc-revs-")
     paths = []
     results = []
+    args.scene_file = os.path.join(temp, "scene.pt")
     try:
+        if args.scene:
+            render_scene(args.scene, args.width, args.height, args.scene_file)
         paths = [checkout(rev, temp) for rev in args.revs]
         for case in cases:
             times: dict = {rev: [] for rev in args.revs}
@@ -133,9 +153,11 @@ def main() -> None:
 
         command = "python scripts/bench_revisions.py " + " ".join(sys.argv[1:])
         report = {"command": command, "machine": machine(), "revisions": args.revs, "size": f"{args.width}x{args.height}",
+                  "scene": args.scene,
                   "sky": args.sky, "rounds": args.rounds, "calls": args.calls, "cases": results}
         lines = [f"Command: `{command}`; machine {report['machine']['platform']}, {report['machine']['threads']} threads; "
-                 f"{args.width}x{args.height}" + (f", the top {args.sky:.0%} of the rows off the surfaces" if args.sky else "")
+                 f"{args.width}x{args.height}" + (f", the scene {args.scene}" if args.scene else ", the synthetic inputs")
+                 + (f", the top {args.sky:.0%} of the rows off the surfaces" if args.sky else "")
                  + f"; {args.rounds} rounds, each revision once per round in alternating order, each in a fresh process "
                  f"(the median of {args.calls} calls after a warm-up). Cases: scripts/bench_revisions.py.", "",
                  f"| case | {a} | {b} | {b} / {a} | {a}, each round | {b}, each round |", "|---|---|---|---|---|---|"]

@@ -62,8 +62,12 @@ FEEDS = {  # GTAO options, and whether the call gets the G-buffer's second depth
 END_TO_END = [feed for feed in FEEDS if FEEDS[feed] is not None]
 EXACT_CONE = "cone, exact lobe integral (256 samples)"
 LOBE_STUDY = (8, 16, 32, 64, 128)
-INCIDENCE_STUDY = {"no incidence slice": dict(incidence_slice=False), "incidence slice, 1x steps": dict(incidence_steps=8),
-                   "incidence slice, 2x steps (default)": dict(), "incidence slice, 4x steps": dict(incidence_steps=32)}
+# the incidence slice's steps per side as multiples of the preset's (the labels follow the preset)
+_STEPS = PRESETS["high"]["steps"]
+INCIDENCE_STUDY = {"no incidence slice": dict(incidence_slice=False),
+                   f"incidence slice, 1x steps ({_STEPS})": dict(incidence_steps=_STEPS),
+                   f"incidence slice, 2x steps ({2 * _STEPS}, the default)": dict(),
+                   f"incidence slice, 4x steps ({4 * _STEPS})": dict(incidence_steps=4 * _STEPS)}
 THIN = ("pillars", "table", "slats")  # where visibility is not a cone
 
 
