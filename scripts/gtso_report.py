@@ -65,8 +65,8 @@ LOBE_STUDY = (8, 16, 32, 64, 128)
 # the incidence slice's steps per side as multiples of the preset's (the labels follow the preset)
 _STEPS = PRESETS["high"]["steps"]
 INCIDENCE_STUDY = {"no incidence slice": dict(incidence_slice=False),
-                   f"incidence slice, 1x steps ({_STEPS})": dict(incidence_steps=_STEPS),
-                   f"incidence slice, 2x steps ({2 * _STEPS}, the default)": dict(),
+                   f"incidence slice, 1x steps ({_STEPS}, the default)": dict(),
+                   f"incidence slice, 2x steps ({2 * _STEPS})": dict(incidence_steps=2 * _STEPS),
                    f"incidence slice, 4x steps ({4 * _STEPS})": dict(incidence_steps=4 * _STEPS)}
 THIN = ("pillars", "table", "slats")  # where visibility is not a cone
 

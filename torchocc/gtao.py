@@ -399,7 +399,7 @@ def _slice_visibility(parts: list, scan: tuple, opts: ScanOptions, o: dict, fram
         # one more slice per pixel, in the plane of V and N (slice azimuth 0: the mirror direction R
         # lies in it), for the specular occlusion only (docs/gtso.md)
         steps = o["incidence_steps"]
-        plane_steps = opts.step_count if opts.all_steps else (2 * opts.step_count if steps is None else int(steps))
+        plane_steps = opts.step_count if opts.all_steps or steps is None else int(steps)
         plane = dataclasses.replace(opts, slices=1, bent_normals=False, step_count=plane_steps, transfer=False)
         texture, back, z, n, valid, k, dir_noise, step_noise = scan
         extra = _scan_image(texture, back, z, n, valid, k, torch.zeros_like(dir_noise[:, :1, :1, :1]), step_noise, plane,

@@ -201,9 +201,9 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "which holds the mirror direction, for ``gtso(method=\"bitmask\")`` only (not in the AO average; one "
         "more slice of cost).")),
     Option("incidence_steps", "int", None, low=1, high=4096, extra=(None,), doc=(
-        "samples per side of the incidence slice; ``None``: twice ``steps`` (``steps=\"all\"``: all), since "
-        "the mirror direction's visibility is read from this one slice (``scripts/gtso_report.py`` measures "
-        "1x, 2x and 4x).")),
+        "samples per side of the incidence slice; ``None``: as many as ``steps`` (``steps=\"all\"``: all). "
+        "``scripts/gtso_report.py`` measures 1x, 2x and 4x: twice the steps lowers GTSO's mean error by "
+        "about 1% at twice this slice's cost (docs/gtso.md).")),
     Option("depth_sampling", "choice", "bilinear_inv", choices=DEPTH_SAMPLING, doc=(
         "``\"nearest\"``, ``\"bilinear\"`` (in z) or ``\"bilinear_inv\"`` (in 1/z: exact for planes).")),
     Option("step_power", "float", 1.0, low=1.0, high=16.0, doc=(
