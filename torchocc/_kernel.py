@@ -865,7 +865,7 @@ class SelectMinMax:
     """Dr.Jit, with ``maximum``, ``minimum`` and ``clip`` of floats as a comparison and a select.
     ``dr.maximum`` lowers to LLVM's IEEE 754-2019 maximum, which orders signed zeros and propagates
     NaN, several instructions each on AVX2; the march takes about ten per sample, and the select
-    form made the 1080p scans about 5% faster (docs/kernel.md, "Speed"). The two differ only for a
+    form made the 1080p scans 3-4% faster (docs/kernel.md, "Speed"). The two differ only for a
     NaN (the select returns the other operand) and for the sign of a zero result."""
 
     def __init__(self, dr):

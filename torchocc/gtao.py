@@ -389,7 +389,10 @@ def _slice_visibility(parts: list, scan: tuple, opts: ScanOptions, o: dict, fram
     valid = scan[4]
 
     def unoccluded_off_surfaces(horizon, sectors):
-        """The record of the pixels off the surfaces: unoccluded (the kernel marches no steps there)."""
+        """The record of the pixels off the surfaces: unoccluded, as the kernel writes it (it marches
+        no steps there); the torch path's record is made so."""
+        if kernel:
+            return horizon, sectors
         horizon = torch.where(valid, horizon, torch.ones_like(horizon))
         return horizon, None if sectors is None else torch.where(valid, sectors, torch.zeros_like(sectors))
 
