@@ -36,6 +36,8 @@ CASES = {
     "horizon-fixed": "dict(slices=2, steps=16, occlusion='horizon', step_power=1.5, backend='kernel')",
     # the AO with its slice record, then GTSO from the slices (roughness 0.3)
     "bitmask-preset-gtso": "dict(PRESETS['high'], backend='kernel')",
+    # GTSO from the slices alone (the record computed once, before the timed calls)
+    "gtso-only": "dict(PRESETS['high'], backend='kernel')",
 }
 
 CHILD = """
@@ -54,10 +56,13 @@ if sky > 0:
 options = {options}
 
 
+record = torchocc.gtao(depth, normal, k, return_slices=True, **options) if {gtso_only} else None
+
+
 def call():
     if not {gtso}:
         return torchocc.gtao(depth, normal, k, **options)
-    result = torchocc.gtao(depth, normal, k, return_slices=True, **options)
+    result = record or torchocc.gtao(depth, normal, k, return_slices=True, **options)
     return torchocc.gtso(result.visibility, normal, normal, torch.full_like(depth, 0.3), depth, k, method="bitmask",
                          slices=result.slices)
 
@@ -96,7 +101,8 @@ def render_scene(name: str, width: int, height: int, path: str) -> None:
 
 def time_once(path: str, case: str, args) -> float:
     code = CHILD.format(width=args.width, height=args.height, sky=args.sky, calls=args.calls, options=CASES[case],
-                        gtso=case.endswith("-gtso"), scene=args.scene or "", scene_file=args.scene_file)
+                        gtso=case.endswith("-gtso") or case == "gtso-only", gtso_only=case == "gtso-only",
+                        scene=args.scene or "", scene_file=args.scene_file)
     env = {**os.environ, "PYTHONPATH": path}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True, cwd=path)
     return float(out.stdout.strip().splitlines()[-1])
