@@ -69,6 +69,7 @@ def _kernel(dr, tp, a: dict, out, prm: dict, weighting: str, n_lanes: int) -> No
     F, U = tp.F, tp.U
     double = F.__name__.endswith("64")
     tiny = 1e-24 if double else 1e-12
+    edge_guard = torch.finfo(torch.float64 if double else torch.float32).tiny  # gtso._own_measure's clamp
     pi = math.pi
     lane = dr.arange(U, n_lanes)
     bi = lane // prm["hw"]
@@ -126,16 +127,16 @@ def _kernel(dr, tp, a: dict, out, prm: dict, weighting: str, n_lanes: int) -> No
 
     def own_measure(c, n_dot_l):  # gtso._own_measure
         sin_t = dr.sqrt(dr.maximum(1.0 - c * c, 0.0))
-        y_g = (n_dot_l - c * ndv) / dr.maximum(sin_t, 1e-12)
-        n_len = dr.maximum(dr.sqrt(ndv * ndv + y_g * y_g), 1e-12)
-        sin_g, cos_g = y_g / n_len, ndv / n_len
         if weighting == "uniform":
+            y_g = (n_dot_l - c * ndv) / dr.maximum(sin_t, 1e-12)
+            sin_g = y_g / dr.maximum(dr.sqrt(ndv * ndv + y_g * y_g), 1e-12)
             return dr.clip((1.0 - c) / dr.maximum(1.0 + sin_g, 1e-12), 0.0, 1.0)
-        gamma = dr.atan2(y_g, ndv)
+        x, y = ndv * sin_t, n_dot_l - c * ndv  # the normal's slice components times sin_t |n_s|
+        gamma = dr.atan2(y, x)
         theta = dr.acos(dr.clip(c, -1.0, 1.0))
-        covered = 0.5 * cos_g * sin_t * sin_t + 0.5 * sin_g * (theta - sin_t * c)
-        edge = 0.25 * (2.0 * cos_g + (2.0 * gamma + pi) * sin_g)
-        return dr.clip(covered / dr.maximum(edge, 1e-12), 0.0, 1.0)
+        covered = 0.5 * x * sin_t * sin_t + 0.5 * y * (theta - sin_t * c)
+        edge = 0.25 * (2.0 * x + (2.0 * gamma + pi) * y)
+        return dr.clip(covered / dr.maximum(edge, edge_guard), 0.0, 1.0)
 
     def sees(horizons, masks, index, u):  # gtso._slice_visible of one half slice
         at = (bi * index[1] + index[0]) * prm["hw"] + p

@@ -191,16 +191,19 @@ def _own_measure(c: torch.Tensor, n_dot_l: torch.Tensor, n_dot_v: torch.Tensor, 
     (docs/gtso.md; the estimator's sectors use the same measure)."""
     sin_t = torch.sqrt((1.0 - c * c).clamp_min(0.0))
     x_g = n_dot_v.expand_as(c)
-    y_g = (n_dot_l - c * x_g) / sin_t.clamp_min(1e-12)  # the normal's component along the azimuth
-    n_len = torch.sqrt(x_g * x_g + y_g * y_g).clamp_min(1e-12)
-    sin_g, cos_g = y_g / n_len, x_g / n_len
     if weighting == "uniform":
+        y_g = (n_dot_l - c * x_g) / sin_t.clamp_min(1e-12)  # the normal's component along the azimuth
+        sin_g = y_g / torch.sqrt(x_g * x_g + y_g * y_g).clamp_min(1e-12)
         return ((1.0 - c) / (1.0 + sin_g).clamp_min(1e-12)).clamp(0.0, 1.0)
-    gamma = torch.atan2(y_g, x_g)
+    # The ratio below is homogeneous in the normal's two components in the slice (cos_g, sin_g) =
+    # (x_g, y_g) / |n_s|, with y_g = (n.l - c n.v) / sin_t, and gamma is their angle: scaled by
+    # sin_t |n_s| they are (n.v sin_t, n.l - c n.v), with no square root or division
+    x, y = x_g * sin_t, n_dot_l - c * x_g
+    gamma = torch.atan2(y, x)
     theta = torch.acos(c.clamp(-1.0, 1.0))
-    covered = 0.5 * cos_g * sin_t * sin_t + 0.5 * sin_g * (theta - sin_t * c)
-    edge = 0.25 * (2.0 * cos_g + (2.0 * gamma + math.pi) * sin_g)
-    return (covered / edge.clamp_min(1e-12)).clamp(0.0, 1.0)
+    covered = 0.5 * x * sin_t * sin_t + 0.5 * y * (theta - sin_t * c)
+    edge = 0.25 * (2.0 * x + (2.0 * gamma + math.pi) * y)
+    return (covered / edge.clamp_min(torch.finfo(c.dtype).tiny)).clamp(0.0, 1.0)
 
 
 def _slice_visible(part: dict, j: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
