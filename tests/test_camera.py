@@ -137,3 +137,15 @@ def test_scale_intrinsics_pixel_centres():
     half = camera.scale_intrinsics(k, 2)
     assert half[0, 2].item() == pytest.approx((31.5 + 0.5) / 2 - 0.5)
     assert torch.allclose(half, camera.intrinsics_from_fov(1.0, 32, 24, dtype=torch.float64))
+
+
+def test_channel_norm_is_the_length_and_has_a_finite_gradient_at_zero():
+    from torchocc.camera import channel_norm
+
+    wide = torch.randn(2, 4, 5, 6, dtype=torch.float64)
+    view = wide[:, 1:4]  # three channels of a wider tensor: the strided case it exists for
+    expected = torch.linalg.vector_norm(view, dim=1, keepdim=True)
+    assert torch.allclose(channel_norm(view), expected, rtol=1e-12, atol=0)
+    zero = torch.zeros(1, 3, 1, 1, dtype=torch.float64, requires_grad=True)
+    channel_norm(zero).sum().backward()
+    assert torch.isfinite(zero.grad).all()  # a bare sqrt of the sum would give NaN here

@@ -180,6 +180,15 @@ def view_vectors(intrinsics: torch.Tensor, height: int, width: int) -> torch.Ten
     return rays * -torch.rsqrt((rays * rays).sum(dim=1, keepdim=True))
 
 
+def channel_norm(x: torch.Tensor) -> torch.Tensor:
+    """``|x|`` over dim 1 (the channels of ``(B,C,H,W)``), kept: the square root of the channel sum.
+    ``torch.linalg.vector_norm`` over a strided channel dim (a view of three channels of a wider
+    tensor) is ~20x slower on CPU: 366 ms for a 1080p bent normal, in a profile of the default preset.
+    The sum is clamped to the dtype's tiny before the root, so a zero vector has a finite gradient
+    (its length reads ~1e-19 in float32, which every caller clamps or compares away)."""
+    return torch.sqrt((x * x).sum(dim=1, keepdim=True).clamp_min(torch.finfo(x.dtype).tiny))
+
+
 def gl_from_cv(pose: torch.Tensor) -> torch.Tensor:
     """Convert a camera-to-world pose between the OpenCV and OpenGL camera frames (an involution)."""
     return pose @ _GL_CV.to(dtype=pose.dtype, device=pose.device)

@@ -63,7 +63,7 @@ from ._checks import (
 from ._compile import chunk_runner
 from ._scan import ScanOptions, build_texture, sector_directions
 from ._transfer import transfer_rows
-from .camera import batch_intrinsics, prepare_normals, valid_depth, view_vectors
+from .camera import batch_intrinsics, channel_norm, prepare_normals, valid_depth, view_vectors
 from .options import (  # noqa: F401  (re-exported: the option values are part of this module's API)
     CHUNK_SAMPLES,
     DEPTH_SAMPLING,
@@ -438,7 +438,7 @@ def _spatial_filter(visibility, bent, z, n, frame, clamp: bool, transfer=None):
     visibility = values[:, :1].clamp(0.0, 1.0) if clamp else values[:, :1]
     if bent is not None:
         bent = values[:, 1:4]
-        length = bent.norm(dim=1, keepdim=True)
+        length = channel_norm(bent)
         bent = torch.where(length > 0.5, bent / length.clamp_min(1e-12), n)
     if transfer is not None:
         transfer = values[:, -transfer.shape[1]:]

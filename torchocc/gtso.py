@@ -42,7 +42,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ._checks import InputError, check_same, check_shape, check_tensor, compute_dtype
-from .camera import batch_intrinsics, prepare_normals, valid_depth, view_vectors
+from .camera import batch_intrinsics, channel_norm, prepare_normals, valid_depth, view_vectors
 from .ggx import alpha_from_roughness, orthonormal_basis, reflected_samples
 from .options import APERTURES, GTAO_OPTIONS, METHODS, PIPELINE_OPTIONS, defaults
 
@@ -276,9 +276,9 @@ def _from_cone(method: str, visibility, bent_normal, n, view, rough, depth, cone
     ao = torch.nan_to_num(visibility.to(work), nan=1.0).clamp(0.0, 1.0)
     n_dot_v = (n * view).sum(1, keepdim=True).clamp(0.0, 1.0)
     refl = 2.0 * n_dot_v * n - view
-    refl = refl / refl.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    refl = refl / channel_norm(refl).clamp_min(1e-12)
     bent = torch.nan_to_num(bent_normal.to(work))
-    blen = bent.norm(dim=1, keepdim=True)
+    blen = channel_norm(bent)
     bent = torch.where(blen > 1e-6, bent / blen.clamp_min(1e-12), n)  # degenerate bent normal: the normal
     cos_beta = (bent * refl).sum(1, keepdim=True).clamp(-1.0, 1.0)
     cos_av = torch.sqrt((1.0 - ao).clamp_min(0.0))

@@ -26,7 +26,7 @@ import torch
 import torch.nn as nn
 
 from ._checks import InputError, check_frame, validation
-from .camera import valid_depth
+from .camera import channel_norm, valid_depth
 from .gbuffer import GBuffer
 from .gtao import _filter_shift, gtao
 from .gtso import GTSO
@@ -272,8 +272,8 @@ class OcclusionPipeline(nn.Module):
             out["visibility"] = visibility
         if want_bent:
             bent = values[:, 1:4]
-            bent = bent / bent.norm(dim=1, keepdim=True).clamp_min(1e-12)
-            bent = torch.where(bent.norm(dim=1, keepdim=True) > 0.5, bent, gbuffer.normal)
+            length = channel_norm(bent)  # (a length under 0.5e-12 normalised to under 0.5: the normal)
+            bent = torch.where(length > 0.5e-12, bent / length.clamp_min(1e-12), gbuffer.normal)
             if "bent_normal" in cfg.outputs:
                 out["bent_normal"] = bent
         transfer = None

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from ._blocks import in_row_blocks
 from ._checks import InputError, _is_compiling
-from .camera import scale_intrinsics, valid_depth
+from .camera import channel_norm, scale_intrinsics, valid_depth
 from .options import DOWNSAMPLE_MODES, PIPELINE_OPTIONS, defaults
 
 _P = defaults(PIPELINE_OPTIONS)  # every default of this module is the options table's
@@ -71,7 +71,7 @@ def downsample_gbuffer_tensors(depth: torch.Tensor, normal: torch.Tensor, intrin
     if mode == "mean_inv":
         d = _mean_inverse_depth(zb, vb)
         n = (nb * vb).sum(-1)
-        n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        n = n / channel_norm(n).clamp_min(1e-12)
         return d, n, k_low
     big = torch.finfo(depth.dtype).max
     key = torch.where(vb > 0, zb, torch.full_like(zb, big if mode == "min" else -1.0))
