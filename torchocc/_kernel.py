@@ -874,17 +874,17 @@ class SelectMinMax:
     def __getattr__(self, name):
         return getattr(self._dr, name)
 
-    def maximum(self, a, b):
+    def _selects(self, a, b) -> bool:
+        """Whether ``a`` and ``b`` are floats with at least one a Dr.Jit array (integers keep their
+        single min/max instruction; two Python floats need no select)."""
         dr = self._dr
-        if not (dr.is_float_v(a) and dr.is_float_v(b)) or isinstance(a, float) and isinstance(b, float):
-            return dr.maximum(a, b)
-        return dr.select(a > b, a, b)
+        return dr.is_float_v(a) and dr.is_float_v(b) and not (isinstance(a, float) and isinstance(b, float))
+
+    def maximum(self, a, b):
+        return self._dr.select(a > b, a, b) if self._selects(a, b) else self._dr.maximum(a, b)
 
     def minimum(self, a, b):
-        dr = self._dr
-        if not (dr.is_float_v(a) and dr.is_float_v(b)) or isinstance(a, float) and isinstance(b, float):
-            return dr.minimum(a, b)
-        return dr.select(a < b, a, b)
+        return self._dr.select(a < b, a, b) if self._selects(a, b) else self._dr.minimum(a, b)
 
     def clip(self, x, lo, hi):
         return self.minimum(self.maximum(x, lo), hi)

@@ -183,7 +183,8 @@ def view_vectors(intrinsics: torch.Tensor, height: int, width: int) -> torch.Ten
 def channel_norm(x: torch.Tensor) -> torch.Tensor:
     """``|x|`` over dim 1 (the channels of ``(B,C,H,W)``), kept: the square root of the channel sum.
     ``torch.linalg.vector_norm`` over a strided channel dim (a view of three channels of a wider
-    tensor) is ~20x slower on CPU: 366 ms for a 1080p bent normal, in a profile of the default preset.
+    tensor) is far slower on CPU: the default preset with bent normals took 0.83x the time with this
+    (``scripts/bench_revisions.py``, docs/results/bench_revisions_channel_norm.md).
     The sum is clamped to the dtype's tiny before the root, so a zero vector has a finite gradient
     (its length reads ~1e-19 in float32, which every caller clamps or compares away)."""
     return torch.sqrt((x * x).sum(dim=1, keepdim=True).clamp_min(torch.finfo(x.dtype).tiny))
