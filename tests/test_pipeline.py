@@ -79,6 +79,52 @@ def test_disocclusion_is_rejected_not_smeared():
     assert torch.allclose(out[blended], torch.full_like(out[blended], 0.5))
 
 
+def test_history_read_beside_a_depth_edge_takes_the_points_own_surface():
+    # previous frame: the background (z = 5) holds 1, the box (z = 2) holds 0; the camera then moves
+    # by a fraction of a pixel, so that background points beside the box's silhouette land between
+    # a box texel and a background texel of the previous image
+    first, box = _box_over_plane(0.0)
+    second, _ = _box_over_plane(0.013)
+    values = (~box).to(torch.float32)
+    warped, valid, (u, v) = torchocc.temporal.warp_previous(values, first.depth, first.world_from_view, first.intrinsics,
+                                                           second.depth, second.intrinsics, second.world_from_view)
+    background = second.depth > 4
+    # a plain bilinear read of the previous values at the same coordinates: where it is strictly
+    # between 0 and 1 the read straddles the edge
+    from kornia.geometry.transform import remap
+    plain = remap(values, u[:, 0], v[:, 0], mode="bilinear", padding_mode="border", align_corners=True)
+    straddles = (plain > 1e-3) & (plain < 1 - 1e-3)
+    beside = background & valid & straddles
+    assert beside.sum() >= 10  # such points exist, and they keep their history
+    assert torch.equal(warped[background & valid], torch.ones_like(warped[background & valid]))
+    on_box = ~background & valid
+    assert on_box.sum() > 10 and torch.equal(warped[on_box], torch.zeros_like(warped[on_box]))
+
+
+def test_history_read_on_one_surface_is_the_bilinear_read():
+    # a slanted plane with a smooth ramp of values; a small camera move: every texel around a
+    # reprojected point lies on the plane, so the read is kornia's bilinear remap of the same
+    # coordinates (float64: the two agree to rounding). The plane's depth changes by less than the
+    # 2% tolerance over a texel's diagonal (at 30 degrees on a 24x32 image it would change by more,
+    # and the farther texels would not count)
+    g = _plane_gbuffer(96, 128, tilt=10)
+    z = g.depth.double()
+    k = g.intrinsics.double()
+    pose = torch.eye(4, dtype=torch.float64)[None]
+    moved = pose.clone()
+    moved[0, :3, 3] = torch.tensor([0.021, -0.013, 0.0])
+    h, w = z.shape[-2:]
+    ramp = (torch.arange(w, dtype=torch.float64).view(1, 1, 1, w) * 0.03
+            + torch.arange(h, dtype=torch.float64).view(1, 1, h, 1) * 0.02).expand(1, 2, h, w).contiguous()
+    ramp[:, 1] = ramp[:, 1] ** 2  # a second channel, not linear in the texel coordinates
+    warped, valid, (u, v) = torchocc.temporal.warp_previous(ramp, z, pose, k, z, k, moved)
+    from kornia.geometry.transform import remap
+    plain = remap(ramp, u[:, 0], v[:, 0], mode="bilinear", padding_mode="border", align_corners=True)
+    interior = valid & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    assert interior.sum() > 0.8 * h * w
+    assert float((warped - plain).abs()[interior.expand_as(warped)].max()) < 1e-12
+
+
 def test_accumulator_state_survives_to_and_reset():
     g = _plane_gbuffer()
     acc = TemporalAccumulator(max_frames=4)

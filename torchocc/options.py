@@ -296,7 +296,8 @@ PIPELINE_OPTIONS: dict[str, Option] = _table(
     Option("temporal", "bool", False, doc="accumulate over frames with reprojection (needs poses)."),
     Option("temporal_max_frames", "int", 24, low=1, high=100000, doc="frames of history at most (the exponential average's 1/alpha)."),
     Option("temporal_depth_tolerance", "float", 0.02, low=0.0, low_open=True, high=10.0, doc=(
-        "relative depth difference beyond which reprojected history is rejected.")),
+        "relative depth difference beyond which a texel of the reprojected history does not count (each of the "
+        "four texels around the reprojected point is tested; none counting is a disocclusion: docs/gtao.md).")),
     Option("temporal_cut_rotation_deg", "float", 30.0, low=0.0, high=180.0, doc=(
         "a camera rotation between two frames above this (degrees) is a cut: the history restarts.")),
     Option("temporal_cut_translation", "float", INF, low=0.0, low_open=True, high=INF, doc=(

@@ -2,11 +2,13 @@
 
 The previous frame's accumulated visibility is reprojected into the current frame through the
 current depth, both poses and the intrinsics (kornia's ``transform_points`` and
-``project_points``), sampled with ``kornia.geometry.transform.remap``, and blended by a running
-average whose length is capped at ``max_frames``. kornia returns no validity mask for such
-warps, so one is built here: the reprojected point must be in front
-of the previous camera, inside its image, on a surface there, and at a consistent depth;
-rejected pixels (disocclusions) restart their history instead of being smeared.
+``project_points``, :func:`torchocc.camera.reproject`) and blended by a running average whose
+length is capped at ``max_frames``. The history is read at the four texels around the reprojected
+point with bilinear weights, and a texel counts only where its stored depth is the depth the point
+should have there, so that a read beside a depth edge takes the point's own surface and never
+blends in the one across the edge (docs/gtao.md, "Temporal accumulation"). Where no texel passes
+(the point was hidden, out of view or behind the camera: a disocclusion) the history restarts
+instead of being smeared.
 """
 
 from __future__ import annotations
@@ -26,25 +28,62 @@ __all__ = ["TemporalAccumulator", "reproject", "warp_previous"]  # reproject: to
 
 
 def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics, depth, intrinsics, world_from_view,
-                  depth_tolerance: float = 0.02, padding_mode: str = "border"):
+                  depth_tolerance: float = 0.02, prev_count: Optional[torch.Tensor] = None):
     """The previous frame's ``values (B,C,h,w)`` warped into the current frame, and where they are valid.
 
-    A current pixel takes the previous frame's value where its surface point lands inside the
-    previous image (within half a pixel of its border), in front of that camera, on a surface
-    (previous depth > 0) and at the depth the previous frame saw there, within
-    ``depth_tolerance`` relative (else it was hidden: a disocclusion). Values are read bilinearly,
-    depths at the nearest texel. Returns ``(warped (B,C,H,W), valid (B,1,H,W), (u, v))`` with
-    ``u, v`` the previous-image coordinates.
-    """
-    from kornia.geometry.transform import remap
+    Each current pixel's surface point is projected into the previous image (coordinates ``u, v``,
+    texel centres at integers) and read at the four texels around it, with bilinear weights. A
+    texel counts only where it is inside the previous image, holds a surface (previous depth > 0)
+    and its depth is the depth the point has in the previous view, within ``depth_tolerance``
+    relative; the weights of the texels that count are renormalised. On one surface this is the
+    bilinear read; beside a depth edge it reads the point's own side only (a plain bilinear read
+    would blend the two surfaces' values, and every frame would smear them a little further). A pixel
+    is valid where its point is in front of the previous camera and at least one texel counts (else
+    it was hidden or out of view: a disocclusion).
 
+    Returns ``(warped (B,C,H,W), valid (B,1,H,W), (u, v))``; with ``prev_count (B,1,h,w)``, also the
+    count of the texel that counts with the largest weight, ``(B,1,H,W)`` (0 where none does), as a
+    fourth element.
+    """
     ph, pw = prev_depth.shape[-2:]
+    b, c = prev_values.shape[:2]
     u, v, z_pred, ok = reproject(depth, intrinsics, world_from_view, prev_world_from_view, prev_intrinsics, ph, pw)
-    warped = remap(prev_values, u[:, 0], v[:, 0], mode="bilinear", padding_mode=padding_mode, align_corners=True)
-    seen = remap(prev_depth, u[:, 0], v[:, 0], mode="nearest", padding_mode="zeros", align_corners=True)
-    inside = (u >= -0.5) & (u <= pw - 0.5) & (v >= -0.5) & (v <= ph - 0.5)
-    consistent = (seen - z_pred).abs() <= depth_tolerance * z_pred.abs()
-    return warped, ok & inside & (seen > 0) & consistent, (u, v)
+    h, w = u.shape[-2:]
+    # (a point beyond the previous image, even far beyond, reads no texel: its coordinates are
+    # clamped to just outside the image before the floor, so no index overflows)
+    u = torch.nan_to_num(u, nan=-2.0).clamp(-2.0, pw + 1.0)
+    v = torch.nan_to_num(v, nan=-2.0).clamp(-2.0, ph + 1.0)
+    u0, v0 = torch.floor(u), torch.floor(v)
+    fu, fv = u - u0, v - v0
+    flat_values = prev_values.reshape(b, c, ph * pw)
+    flat_depth = prev_depth.reshape(b, 1, ph * pw)
+    flat_count = None if prev_count is None else prev_count.reshape(b, 1, ph * pw)
+    warped = prev_values.new_zeros(b, c, h, w)
+    total = u.new_zeros(b, 1, h, w)
+    best = torch.zeros_like(total)
+    count = None if prev_count is None else torch.zeros_like(total, dtype=prev_count.dtype)
+    tolerance = depth_tolerance * z_pred.abs()
+    for dy in (0, 1):
+        for dx in (0, 1):
+            x, y = u0 + dx, v0 + dy
+            inside = (x >= 0) & (x <= pw - 1) & (y >= 0) & (y <= ph - 1)
+            index = (y.clamp(0, ph - 1) * pw + x.clamp(0, pw - 1)).long().reshape(b, 1, h * w)
+            seen = flat_depth.gather(2, index).reshape(b, 1, h, w)
+            weight = (fu if dx else 1.0 - fu) * (fv if dy else 1.0 - fv)
+            counts = inside & (seen > 0) & ((seen - z_pred).abs() <= tolerance)
+            weight = torch.where(counts, weight, torch.zeros_like(weight))
+            taps = flat_values.gather(2, index.expand(b, c, h * w)).reshape(b, c, h, w)
+            warped = warped + weight * taps
+            total = total + weight
+            if count is not None:
+                larger = counts & (weight > best)
+                count = torch.where(larger, flat_count.gather(2, index).reshape(b, 1, h, w), count)
+                best = torch.where(larger, weight, best)
+    valid = ok & (total > 0)
+    warped = torch.where(valid, warped / torch.where(valid, total, torch.ones_like(total)), torch.zeros_like(warped))
+    if count is not None:
+        return warped, valid, (u, v), count
+    return warped, valid, (u, v)
 
 
 class TemporalAccumulator(nn.Module):
@@ -149,11 +188,8 @@ class TemporalAccumulator(nn.Module):
         if fresh:
             accumulated, count = values, torch.ones_like(depth, dtype=values.dtype)
         else:
-            from kornia.geometry.transform import remap
-
-            hist, ok, (u, v) = warp_previous(self.history, self.depth, self.pose, self.intrinsics, depth.to(values.dtype), k,
-                                             pose, self.depth_tolerance)
-            hist_count = remap(self.count, u[:, 0], v[:, 0], mode="nearest", padding_mode="zeros", align_corners=True)
+            hist, ok, _, hist_count = warp_previous(self.history, self.depth, self.pose, self.intrinsics,
+                                                    depth.to(values.dtype), k, pose, self.depth_tolerance, self.count)
             cut = self._cuts(pose)
             if reset is not None:
                 cut = cut | reset.to(cut.device)
