@@ -19,6 +19,7 @@ import torch
 import torch.nn as nn
 
 from ._checks import InputError
+from ._scan import _surface_gradient
 from .camera import reproject, valid_depth
 from .options import PIPELINE_OPTIONS, defaults
 
@@ -58,27 +59,40 @@ def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics
     flat_values = prev_values.reshape(b, c, ph * pw)
     flat_depth = prev_depth.reshape(b, 1, ph * pw)
     flat_count = None if prev_count is None else prev_count.reshape(b, 1, ph * pw)
-    warped = prev_values.new_zeros(b, c, h, w)
-    total = u.new_zeros(b, 1, h, w)
-    best = torch.zeros_like(total)
-    count = None if prev_count is None else torch.zeros_like(total, dtype=prev_count.dtype)
-    tolerance = depth_tolerance * z_pred.abs()
+    taps = []
     for dy in (0, 1):
         for dx in (0, 1):
             x, y = u0 + dx, v0 + dy
             inside = (x >= 0) & (x <= pw - 1) & (y >= 0) & (y <= ph - 1)
             index = (y.clamp(0, ph - 1) * pw + x.clamp(0, pw - 1)).long().reshape(b, 1, h * w)
-            seen = flat_depth.gather(2, index).reshape(b, 1, h, w)
-            weight = (fu if dx else 1.0 - fu) * (fv if dy else 1.0 - fv)
-            counts = inside & (seen > 0) & ((seen - z_pred).abs() <= tolerance)
-            weight = torch.where(counts, weight, torch.zeros_like(weight))
-            taps = flat_values.gather(2, index.expand(b, c, h * w)).reshape(b, c, h, w)
-            warped = warped + weight * taps
-            total = total + weight
-            if count is not None:
-                larger = counts & (weight > best)
-                count = torch.where(larger, flat_count.gather(2, index).reshape(b, 1, h, w), count)
-                best = torch.where(larger, weight, best)
+            seen = torch.where(inside, flat_depth.gather(2, index).reshape(b, 1, h, w), torch.zeros_like(u))
+            taps.append((index, seen, (fu if dx else 1.0 - fu) * (fv if dy else 1.0 - fv)))
+    # Each texel is tested against the point's own surface continued to that texel: 1/z is affine in
+    # the image on a plane, so the prediction is the point's 1/z plus its surface's 1/z gradient (the
+    # current frame's, per pixel, from the side of any depth edge the pixel is on: _surface_gradient)
+    # times the texel's offset. A slope of any steepness then keeps all four texels; a depth step
+    # between them drops those across it.
+    valid_now = valid_depth(depth)
+    inv_now = torch.where(valid_now, 1.0 / torch.where(valid_now, depth, torch.ones_like(depth)), torch.zeros_like(depth))
+    grad_u = _surface_gradient(inv_now, valid_now, 3)
+    grad_v = _surface_gradient(inv_now, valid_now, 2)
+    inv_pred = 1.0 / torch.where(z_pred.abs() > 0, z_pred, torch.ones_like(z_pred))
+    limit = depth_tolerance * inv_pred.abs()
+    warped = prev_values.new_zeros(b, c, h, w)
+    total = u.new_zeros(b, 1, h, w)
+    best = torch.zeros_like(total)
+    count = None if prev_count is None else torch.zeros_like(total, dtype=prev_count.dtype)
+    for k, (index, seen, weight) in enumerate(taps):
+        predicted = inv_pred + grad_u * (u0 + (k & 1) - u) + grad_v * (v0 + (k >> 1) - v)
+        inv_seen = 1.0 / torch.where(seen > 0, seen, torch.ones_like(seen))
+        counts = (seen > 0) & ((inv_seen - predicted).abs() <= limit)
+        weight = torch.where(counts, weight, torch.zeros_like(weight))
+        warped = warped + weight * flat_values.gather(2, index.expand(b, c, h * w)).reshape(b, c, h, w)
+        total = total + weight
+        if count is not None:
+            larger = counts & (weight > best)
+            count = torch.where(larger, flat_count.gather(2, index).reshape(b, 1, h, w), count)
+            best = torch.where(larger, weight, best)
     valid = ok & (total > 0)
     warped = torch.where(valid, warped / torch.where(valid, total, torch.ones_like(total)), torch.zeros_like(warped))
     if count is not None:
