@@ -104,10 +104,10 @@ def test_history_read_beside_a_depth_edge_takes_the_points_own_surface():
 def test_history_read_on_one_surface_is_the_bilinear_read():
     # a slanted plane with a smooth ramp of values; a small camera move: every texel around a
     # reprojected point lies on the plane, so the read is kornia's bilinear remap of the same
-    # coordinates (float64: the two agree to rounding). The plane's depth changes by less than the
-    # 2% tolerance over a texel's diagonal (at 30 degrees on a 24x32 image it would change by more,
-    # and the farther texels would not count)
-    g = _plane_gbuffer(96, 128, tilt=10)
+    # coordinates (float64: the two agree to rounding). The plane is steep enough that its depth
+    # changes by more than the 2% tolerance from one texel to the next: a test of each texel's
+    # depth against the point's alone would drop the farther texels here
+    g = _plane_gbuffer(tilt=30)
     z = g.depth.double()
     k = g.intrinsics.double()
     pose = torch.eye(4, dtype=torch.float64)[None]
