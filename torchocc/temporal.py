@@ -19,7 +19,6 @@ import torch
 import torch.nn as nn
 
 from ._checks import InputError
-from ._scan import _surface_gradient
 from .camera import reproject, valid_depth
 from .options import PIPELINE_OPTIONS, defaults
 
@@ -69,13 +68,11 @@ def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics
             taps.append((index, seen, (fu if dx else 1.0 - fu) * (fv if dy else 1.0 - fv)))
     # Each texel is tested against the point's own surface continued to that texel: 1/z is affine in
     # the image on a plane, so the prediction is the point's 1/z plus its surface's 1/z gradient (the
-    # current frame's, per pixel, from the side of any depth edge the pixel is on: _surface_gradient)
-    # times the texel's offset. A slope of any steepness then keeps all four texels; a depth step
-    # between them drops those across it.
+    # current frame's, per pixel: _slope) times the texel's offset. A slope of any steepness then
+    # keeps all four texels; a depth step between them drops those across it.
     valid_now = valid_depth(depth)
     inv_now = torch.where(valid_now, 1.0 / torch.where(valid_now, depth, torch.ones_like(depth)), torch.zeros_like(depth))
-    grad_u = _surface_gradient(inv_now, valid_now, 3)
-    grad_v = _surface_gradient(inv_now, valid_now, 2)
+    grad_u, grad_v = _slope(inv_now, valid_now, 3), _slope(inv_now, valid_now, 2)
     inv_pred = 1.0 / torch.where(z_pred.abs() > 0, z_pred, torch.ones_like(z_pred))
     limit = depth_tolerance * inv_pred.abs()
     warped = prev_values.new_zeros(b, c, h, w)
@@ -98,6 +95,33 @@ def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics
     if count is not None:
         return warped, valid, (u, v), count
     return warped, valid, (u, v)
+
+
+def _slope(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
+    """Per pixel, the slope of ``iz`` along image dimension ``dim`` (3: u, 2: v) for
+    :func:`warp_previous`'s texel test: of the two one-sided differences to surface neighbours the one
+    of smaller magnitude where they have the same sign, 0 where their signs differ (the minmod slope
+    limiter of numerical schemes), the one there is where a side has no surface neighbour. A pixel on
+    a slope gets the slope; a pixel beside a depth step the slope of its own side; a thin object one
+    or two pixels across, whose differences to the surface behind point opposite ways, none (a slope
+    would continue it onto that surface, whose texels would then count)."""
+    n = iz.shape[dim]
+    out = torch.zeros_like(iz)
+    if n < 2:
+        return out
+    d = iz.narrow(dim, 1, n - 1) - iz.narrow(dim, 0, n - 1)
+    ok = valid.narrow(dim, 1, n - 1) & valid.narrow(dim, 0, n - 1)
+    ahead, behind = torch.zeros_like(iz), torch.zeros_like(iz)
+    has_ahead, has_behind = torch.zeros_like(valid), torch.zeros_like(valid)
+    ahead.narrow(dim, 0, n - 1).copy_(d)
+    has_ahead.narrow(dim, 0, n - 1).copy_(ok)
+    behind.narrow(dim, 1, n - 1).copy_(d)
+    has_behind.narrow(dim, 1, n - 1).copy_(ok)
+    both = has_ahead & has_behind
+    smaller = torch.where(ahead.abs() <= behind.abs(), ahead, behind)
+    out = torch.where(both & (ahead * behind > 0), smaller, out)
+    out = torch.where(has_ahead & ~has_behind, ahead, out)
+    return torch.where(has_behind & ~has_ahead, behind, out)
 
 
 class TemporalAccumulator(nn.Module):
