@@ -82,7 +82,8 @@ class Texture(NamedTuple):
 
 
 def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool = False,
-                  thickness: Optional[Callable[[torch.Tensor], object]] = None, for_kernel: bool = False) -> Texture:
+                  thickness: Optional[Callable[[torch.Tensor], object]] = None, for_kernel: bool = False,
+                  texels: Optional[torch.Tensor] = None) -> Texture:
     """The buffer the horizon search samples: ``1/z`` (``bilinear_inv``, ``nearest``) or ``z``
     (``bilinear``), inside a one-texel frame.
 
@@ -100,6 +101,9 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     ``thickness``: with ``surface``, a function that writes the fourth plane, each texel's object
     thickness (view z; :func:`torchocc.thickness.extent_thickness`), into the ``(B,1,H,W)`` view it
     is given (no full-size copy); the samples read it where they read their surface.
+    ``texels``: with ``surface`` and ``for_kernel``, those planes already built, texel by texel
+    ``(B,H+2,W+2,4)`` (:func:`torchocc._kernel_texture.surface_texels`; its fourth lane is the
+    thickness where ``thickness`` is given, else unused), instead of the tensor ops below.
     ``for_kernel``: the layout the kernel reads, with no copy (docs/kernel.md, "Memory"). The surface
     planes are a view of one ``(B,H+2,W+2,4)`` buffer, texel by texel (133 MB at 3840x2160). And with
     ``surface`` in ``bilinear_inv``, where the kernel reads ``1/z`` from the surface texels (their
@@ -119,7 +123,9 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
         framed = far_below.expand(b, 1, h + 2, w + 2).contiguous()
         framed[:, :, 1:-1, 1:-1] = torch.where(valid, value, far_below)
     planes = None
-    if surface:
+    if surface and texels is not None:
+        planes = texels.permute(0, 3, 1, 2)[:, :3 if thickness is None else 4]
+    elif surface:
         count = 3 if thickness is None else 4
         if for_kernel:
             planes = value.new_zeros(b, h + 2, w + 2, 4).permute(0, 3, 1, 2)[:, :count]

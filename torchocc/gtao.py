@@ -271,8 +271,12 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
 
     compiled = bool(o["compile"]) and not _is_compiling()
     kernel = _use_kernel(o["backend"], compiled, depth, normal, intrinsics, back_depth)
+    texels = None
+    if kernel and surface:  # the surface texture by Dr.Jit kernels too (docs/kernel.md, "The surface texture")
+        from ._kernel_texture import surface_texels
+        texels = surface_texels(z, valid, k, opts.object_thickness if extent else None)
     texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=fill if extent and surface else None,
-                            for_kernel=kernel)
+                            for_kernel=kernel, texels=texels)
     back = None
     zb = None if back_depth is None else back_depth.to(work)
     if zb is None and extent and not surface:

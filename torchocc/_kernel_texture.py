@@ -1,0 +1,225 @@
+"""The bitmask's surface texture built by Dr.Jit kernels (docs/kernel.md, "The surface texture").
+
+:func:`surface_texels` computes what :func:`torchocc._scan.build_texture` writes into its surface
+planes for the scan kernel (``for_kernel=True``): per texel of the framed ``(B, H+2, W+2, 4)``
+buffer, ``1/z``, its screen gradient along ``u`` and ``v`` (:func:`torchocc._scan._surface_gradient`)
+and, with a thickness cap, each object's thickness from its visible extent
+(:func:`torchocc.thickness.extent_thickness`). The tensor ops stay the reference and the path for
+inputs that require grad; tests/test_kernel.py holds the two equal.
+
+Three kernels: one lane per image row marches along it and records, per pixel, where its run of one
+surface starts and ends (the cut test of :func:`torchocc.thickness._cuts`, forward then backward);
+one lane per image column does the same down the columns; then one lane per pixel reads the run ends
+for the widths and its neighbours for the gradient, and writes its texel. The marches along rows and
+columns are sequential within a lane, as the tensor path's prefix maxima are.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+
+from ._kernel import _backend, _flat, _run
+from .thickness import EDGE_TOLERANCE
+
+__all__ = ["surface_texels"]
+
+
+def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickness_cap: Optional[float]) -> torch.Tensor:
+    """``(B, H+2, W+2, 4)``: the framed surface texels of depth ``z (B,1,H,W)`` with surface mask
+    ``valid``: ``1/z``, ``d/du``, ``d/dv`` and the thickness (``thickness_cap`` not ``None``: the
+    extent estimate capped there; else 0), all 0 in the frame and where ``valid`` is false.
+    ``k (B,3,3)``."""
+    dr, tp = _backend(z.device, z.dtype)
+    F, U, B = tp.F, tp.U, tp.B
+    b, _, h, w = z.shape
+    zf, vf = _flat(z, F), _flat(valid, B)
+    kf = _flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), F)
+    n_pix = b * h * w
+    hw, wo, ho = dr.opaque(U, h * w), dr.opaque(U, w), dr.opaque(U, h)
+
+    def fresh(tp_):
+        a = dr.zeros(tp_, n_pix)
+        dr.make_opaque(a)
+        return a
+
+    inv = fresh(F)  # 1/z, or -1 where there is no surface
+    extent = thickness_cap is not None
+    if extent:
+        first_r, width_r, first_c, width_c = fresh(U), fresh(F), fresh(U), fresh(F)
+        # (forward and backward are two kernels: the backward march reads what the forward one wrote)
+        def march(rows, n, lines, first, width):
+            lanes = b * (h if rows else w)
+            _run(dr, lambda: _runs(dr, tp, zf, vf, kf, hw, n, lines, lanes, rows, first, width, inv if rows else None, False),
+                 [first, inv] if rows else [first])
+            _run(dr, lambda: _runs(dr, tp, zf, vf, kf, hw, n, lines, lanes, rows, first, width, None, True), [width])
+
+        march(True, wo, ho, first_r, width_r)
+        march(False, ho, wo, first_c, width_c)
+        widths = (width_r, width_c)
+    else:
+        def fill():
+            index = dr.arange(U, n_pix)
+            iz, ok = _inverse(dr, tp, zf, vf, index)
+            dr.scatter(inv, dr.select(ok, iz, F(-1.0)), index)
+
+        _run(dr, fill, [inv])
+        widths = None
+    cap = None if thickness_cap is None or not math.isfinite(thickness_cap) else dr.opaque(F, float(thickness_cap))
+    out = dr.zeros(F, b * (h + 2) * (w + 2) * 4)
+    dr.make_opaque(out)
+    _run(dr, lambda: _texel_pass(dr, tp, zf, inv, kf, out, widths, wo, ho, hw, n_pix, cap), [out])
+    result = out.torch() if z.device.type == "cpu" else out.torch().to(z.device)
+    return result.reshape(b, h + 2, w + 2, 4)
+
+
+def _inverse(dr, tp, zf, vf, index, active=True):
+    """``1/z`` at ``index`` where it holds a surface, else 0 (thickness.extent_thickness's ``block``),
+    and whether it does."""
+    F = tp.F
+    ok = dr.gather(tp.B, vf, index, active) & active
+    zj = dr.select(ok, dr.gather(F, zf, index, ok), F(1.0))
+    return dr.select(ok, 1.0 / zj, F(0.0)), ok
+
+
+def _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q):
+    """thickness._cuts for the pair ``a, bb`` (``1/z`` and surface flags) of a line, with ``p`` the
+    pixel before ``a`` and ``q`` the one after ``bb`` (their flags false where they lie beyond the
+    line): whether the two lie on different surfaces, or either has none."""
+    F = tp.F
+    both = ok_a & ok_b
+    d = bb - a
+    left = dr.select(ok_p & ok_a, a - p, F(0.0))
+    right = dr.select(ok_b & ok_q, q - bb, F(0.0))
+    miss = dr.minimum(dr.abs(d - left), dr.abs(d - right))
+    return ~both | (miss > EDGE_TOLERANCE * dr.maximum(a, bb))
+
+
+def _runs(dr, tp, zf, vf, kf, hw, n, lines_per_image, n_lanes, rows: bool, first, width, inv, backward_pass: bool):
+    """One lane per image row (``rows``) or column: march along it, forward recording where each
+    pixel's run of one surface starts, then backward, where the run's end is known, each pixel's run
+    width (thickness._run_width). The four ``1/z`` that a cut test reads slide along with the march,
+    so each step reads one new pixel. ``inv`` (rows only): also each pixel's ``1/z`` (-1 without a
+    surface) for the texel pass."""
+    F, U = tp.F, tp.U
+    lane = dr.arange(U, n_lanes)
+    bi = lane // lines_per_image
+    line = lane - bi * lines_per_image
+    stride = U(1) if rows else lines_per_image  # along a row: the next pixel; down a column: W further
+    base = bi * hw + (line * n if rows else line)  # a row starts at y * W; a column at x
+    zero, no = F(0.0), dr.zeros(tp.B, n_lanes)
+
+    def read(j, inside):
+        return _inverse(dr, tp, zf, vf, base + dr.minimum(j, n - 1) * stride, inside)
+
+    # forward: at step j the pair (j-1, j) with p = j-2 and q = j+1, the window (j-2, j-1, j) carried
+    iz0, ok0 = read(U(0), dr.full(tp.B, True, n_lanes))
+
+    def forward(j, start, p, ok_p, a, ok_a, bb, ok_b):
+        q, ok_q = read(j + 1, j + 1 < n)
+        starts = (j == 0) | _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q)
+        start = dr.select(starts, j, start)
+        dr.scatter(first, start, base + j * stride)
+        if inv is not None:
+            dr.scatter(inv, dr.select(ok_b, bb, F(-1.0)), base + j * stride)
+        return j + 1, start, a, ok_a, bb, ok_b, q, ok_q
+
+    if not backward_pass:
+        dr.while_loop((U(0), U(0), zero, no, zero, no, iz0, ok0), lambda j, *_: j < n, forward)
+        return
+
+    fx, fy = dr.gather(F, kf, bi * 4), dr.gather(F, kf, bi * 4 + 1)
+    cx, cy = dr.gather(F, kf, bi * 4 + 2), dr.gather(F, kf, bi * 4 + 3)
+    if rows:  # the ray's x varies along a row, its y (the line's) is fixed; down a column the reverse
+        def along(j):
+            return (F(j) - cx) / fx
+        across = (F(line) - cy) / fy
+    else:
+        def along(j):
+            return (F(j) - cy) / fy
+        across = (F(line) - cx) / fx
+
+    def z_at(j):  # the depth of a run's end (a run with a surface has one at both ends)
+        return dr.gather(F, zf, base + j * stride)
+
+    # backward: at step j the pair (j, j+1) with p = j-1 and q = j+2, the window (j, j+1, j+2) carried
+    last_j = n - 1
+    iz_last, ok_last = read(last_j, dr.full(tp.B, True, n_lanes))
+
+    def backward(i, end, z_end, a, ok_a, bb, ok_b, q, ok_q):
+        j = last_j - i
+        p, ok_p = read(dr.select(j > 0, j - 1, U(0)), j > 0)
+        ends = (j == last_j) | _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q)
+        end = dr.select(ends, j, end)
+        z_end = dr.select(ends, dr.select(ok_a, z_at(j), F(1.0)), z_end)
+        start = dr.gather(U, first, base + j * stride)
+        z0 = dr.select(ok_a, z_at(start), F(1.0))
+        dz = z_end - z0
+        d_along = along(end) * z_end - along(start) * z0
+        d_across = across * dz
+        dr.scatter(width, dr.sqrt(d_along * d_along + d_across * d_across + dz * dz), base + j * stride)
+        return i + 1, end, z_end, p, ok_p, a, ok_a, bb, ok_b
+
+    dr.while_loop((U(0), U(0), F(1.0), iz_last, ok_last, zero, no, zero, no), lambda i, *_: i < n, backward)
+
+
+def _texel_pass(dr, tp, zf, inv, kf, out, widths, w, h, hw, n_lanes, cap):
+    """One lane per pixel: its texel's four values, from the ``1/z`` of it and its four neighbours
+    (``inv``, -1 without a surface) and its runs' widths along the row and the column."""
+    F, U = tp.F, tp.U
+    lane = dr.arange(U, n_lanes)
+    bi = lane // hw
+    p = lane - bi * hw
+    y = p // w
+    x = p - y * w
+    own = dr.gather(F, inv, lane)
+    ok = own >= 0
+    iz = dr.select(ok, own, F(0.0))
+
+    def neighbour(index, exists):
+        value = dr.gather(F, inv, index, exists)
+        okn = exists & (value >= 0)
+        return dr.select(okn, value, F(0.0)), okn
+
+    def gradient(prev_index, next_index, has_prev, has_next):
+        """_scan._gradient_block at one pixel: the one-sided differences to surface neighbours, each
+        weighted by the eighth power of the other's magnitude over the larger."""
+        iz_p, ok_p = neighbour(prev_index, has_prev)
+        iz_n, ok_n = neighbour(next_index, has_next)
+        ok_ahead, ok_behind = ok & ok_n, ok & ok_p
+        ahead = dr.select(ok_ahead, iz_n - iz, F(0.0))
+        behind = dr.select(ok_behind, iz - iz_p, F(0.0))
+        scale = dr.maximum(dr.abs(ahead), dr.abs(behind))
+        scale = dr.select(scale == 0, F(1.0), scale)
+
+        def eighth(v):
+            v2 = v * v
+            v4 = v2 * v2
+            return v4 * v4
+
+        wa = dr.select(ok_ahead, eighth(behind / scale), F(0.0))
+        wb = dr.select(ok_behind, eighth(ahead / scale), F(0.0))
+        wa = dr.select(ok_ahead & ~ok_behind, F(1.0), wa)
+        wb = dr.select(ok_behind & ~ok_ahead, F(1.0), wb)
+        total = wa + wb
+        total = dr.select(ok_ahead & ok_behind & (total == 0), F(1.0), total)
+        g = (wa * ahead + wb * behind) / total
+        return dr.select(ok_ahead | ok_behind, g, F(0.0))
+
+    g_u = gradient(lane - 1, lane + 1, x > 0, x + 1 < w)
+    g_v = gradient(lane - w, lane + w, y > 0, y + 1 < h)
+    thick = F(0.0)
+    if widths is not None:
+        # thickness.extent_thickness: the smaller run width plus one pixel's footprint, at most the cap
+        fx, fy = dr.gather(F, kf, bi * 4), dr.gather(F, kf, bi * 4 + 1)
+        zp = dr.select(ok, dr.gather(F, zf, lane, ok), F(1.0))
+        thick = dr.minimum(dr.gather(F, widths[0], lane), dr.gather(F, widths[1], lane)) + zp * dr.rsqrt(fx * fy)
+        if cap is not None:
+            thick = dr.minimum(thick, cap)
+        thick = dr.select(ok, thick, F(0.0))
+    # one packet scatter of the texel's four values (four scalar scatters into one array would end the
+    # kernel at the second and start another that computes everything again: docs/kernel.md)
+    texel = (bi * (h + 2) + y + 1) * (w + 2) + x + 1
+    dr.scatter(out, tp.F4(iz, g_u, g_v, thick), texel)
