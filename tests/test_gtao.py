@@ -164,7 +164,7 @@ def _finite_in_range_with_grads(depth, normal, k, **opts):
     normal = normal.clone().requires_grad_(True)
     r = gtao(depth, normal, k, bent_normals=True, **opts)
     v = r.visibility
-    assert torch.isfinite(v).all() and float(v.min()) >= 0 and float(v.max()) <= 1
+    assert torch.isfinite(v).all() and float(v.detach().min()) >= 0 and float(v.detach().max()) <= 1
     assert torch.isfinite(r.bent_normal).all()
     (v.float().sum() + r.bent_normal.float().sum()).backward()
     assert torch.isfinite(depth.grad).all() and torch.isfinite(normal.grad).all()
