@@ -17,6 +17,7 @@ from typing import Optional
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from ._checks import InputError
 from .camera import reproject, valid_depth
@@ -49,23 +50,12 @@ def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics
     b, c = prev_values.shape[:2]
     u, v, z_pred, ok = reproject(depth, intrinsics, world_from_view, prev_world_from_view, prev_intrinsics, ph, pw)
     h, w = u.shape[-2:]
-    # (a point beyond the previous image, even far beyond, reads no texel: its coordinates are
-    # clamped to just outside the image before the floor, so no index overflows)
-    u = torch.nan_to_num(u, nan=-2.0).clamp(-2.0, pw + 1.0)
-    v = torch.nan_to_num(v, nan=-2.0).clamp(-2.0, ph + 1.0)
-    u0, v0 = torch.floor(u), torch.floor(v)
-    fu, fv = u - u0, v - v0
-    flat_values = prev_values.reshape(b, c, ph * pw)
-    flat_depth = prev_depth.reshape(b, 1, ph * pw)
-    flat_count = None if prev_count is None else prev_count.reshape(b, 1, ph * pw)
-    taps = []
-    for dy in (0, 1):
-        for dx in (0, 1):
-            x, y = u0 + dx, v0 + dy
-            inside = (x >= 0) & (x <= pw - 1) & (y >= 0) & (y <= ph - 1)
-            index = (y.clamp(0, ph - 1) * pw + x.clamp(0, pw - 1)).long().reshape(b, 1, h * w)
-            seen = torch.where(inside, flat_depth.gather(2, index).reshape(b, 1, h, w), torch.zeros_like(u))
-            taps.append((index, seen, (fu if dx else 1.0 - fu) * (fv if dy else 1.0 - fv)))
+    # The previous depth, values and counts inside a frame of one texel with no surface, so that a
+    # texel beyond the image never counts; coordinates beyond it are clamped onto the frame first
+    # (a point far outside, or a NaN, then reads only the frame), so that no index overflows.
+    framed = [F.pad(x, (1, 1, 1, 1)).reshape(x.shape[0], x.shape[1], -1) for x in
+              (prev_depth, prev_values) + (() if prev_count is None else (prev_count,))]
+    wp = pw + 2
     # Each texel is tested against the point's own surface continued to that texel: 1/z is affine in
     # the image on a plane, so the prediction is the point's 1/z plus its surface's 1/z gradient (the
     # current frame's, per pixel: _slope) times the texel's offset. A slope of any steepness then
@@ -73,28 +63,52 @@ def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics
     valid_now = valid_depth(depth)
     inv_now = torch.where(valid_now, 1.0 / torch.where(valid_now, depth, torch.ones_like(depth)), torch.zeros_like(depth))
     grad_u, grad_v = _slope(inv_now, valid_now, 3), _slope(inv_now, valid_now, 2)
-    inv_pred = 1.0 / torch.where(z_pred.abs() > 0, z_pred, torch.ones_like(z_pred))
-    limit = depth_tolerance * inv_pred.abs()
-    warped = prev_values.new_zeros(b, c, h, w)
-    total = u.new_zeros(b, 1, h, w)
-    best = torch.zeros_like(total)
-    count = None if prev_count is None else torch.zeros_like(total, dtype=prev_count.dtype)
-    for k, (index, seen, weight) in enumerate(taps):
-        predicted = inv_pred + grad_u * (u0 + (k & 1) - u) + grad_v * (v0 + (k >> 1) - v)
-        inv_seen = 1.0 / torch.where(seen > 0, seen, torch.ones_like(seen))
-        counts = (seen > 0) & ((inv_seen - predicted).abs() <= limit)
-        weight = torch.where(counts, weight, torch.zeros_like(weight))
-        warped = warped + weight * flat_values.gather(2, index.expand(b, c, h * w)).reshape(b, c, h, w)
-        total = total + weight
-        if count is not None:
-            larger = counts & (weight > best)
-            count = torch.where(larger, flat_count.gather(2, index).reshape(b, 1, h, w), count)
-            best = torch.where(larger, weight, best)
+    del inv_now, valid_now
+
+    def rows(r0: int, r1: int):
+        """The read for current rows ``r0:r1``: the four texels of every pixel at once, ``(B,4,R,W)``."""
+        uu = torch.nan_to_num(u[:, :, r0:r1], nan=-1.0).clamp(-1.0, float(pw))
+        vv = torch.nan_to_num(v[:, :, r0:r1], nan=-1.0).clamp(-1.0, float(ph))
+        x0, y0 = torch.floor(uu).clamp_(max=pw - 1), torch.floor(vv).clamp_(max=ph - 1)
+        fu, fv = uu - x0, vv - y0
+        corner = ((y0 + 1) * wp + (x0 + 1)).long().reshape(b, 1, -1)
+        index = torch.cat([corner, corner + 1, corner + wp, corner + wp + 1], dim=2)  # (B,1,4P): the 2x2 texels
+        shape = (b, 4, r1 - r0, w)
+        seen = framed[0].gather(2, index).reshape(shape)
+        gu, gv = grad_u[:, :, r0:r1], grad_v[:, :, r0:r1]
+        inv_pred = 1.0 / torch.where(z_pred[:, :, r0:r1].abs() > 0, z_pred[:, :, r0:r1], 1.0)
+        base = inv_pred - gu * fu - gv * fv  # the surface's 1/z continued to the texel at (x0, y0)
+        predicted = torch.cat([base, base + gu, base + gv, base + gu + gv], dim=1)
+        # |1/seen - predicted| <= tolerance |1/z|, multiplied through by seen > 0 (no division)
+        counts = (seen > 0) & ((1.0 - seen * predicted).abs() <= (depth_tolerance * inv_pred.abs()) * seen)
+        weight = torch.cat([(1.0 - fu) * (1.0 - fv), fu * (1.0 - fv), (1.0 - fu) * fv, fu * fv], dim=1)
+        weight = torch.where(counts, weight, 0.0)
+        total = weight.sum(1, keepdim=True)
+        taps = framed[1].gather(2, index.expand(b, c, -1)).reshape(b, c, 4, r1 - r0, w)
+        warped = (taps * weight[:, None]).sum(2) / torch.where(total > 0, total, 1.0)
+        out = [warped, total]
+        if prev_count is not None:  # the count of the counting texel of largest weight (the first of equals)
+            counts_at = framed[2].gather(2, index).reshape(shape)
+            best, count = weight[:, 0:1], counts_at[:, 0:1]
+            for k in range(1, 4):  # (argmax over four channels is far slower than three selects)
+                larger = weight[:, k:k + 1] > best
+                best, count = torch.where(larger, weight[:, k:k + 1], best), torch.where(larger, counts_at[:, k:k + 1], count)
+            out.append(torch.where(total > 0, count, 0.0))
+        return torch.cat(out, dim=1)
+
+    # in blocks of rows: the (B,4,R,W) temporaries stay small at any size
+    step = max(1, _WARP_BLOCK // max(b * w, 1))
+    parts = torch.cat([rows(r0, min(h, r0 + step)) for r0 in range(0, h, step)], dim=2)
+    warped, total = parts[:, :c], parts[:, c:c + 1]
     valid = ok & (total > 0)
-    warped = torch.where(valid, warped / torch.where(valid, total, torch.ones_like(total)), torch.zeros_like(warped))
-    if count is not None:
-        return warped, valid, (u, v), count
+    warped = torch.where(valid, warped, 0.0)
+    if prev_count is not None:
+        return warped, valid, (u, v), parts[:, c + 1:c + 2].to(prev_count.dtype)
     return warped, valid, (u, v)
+
+
+# current pixels (of the whole batch) per block of rows of warp_previous
+_WARP_BLOCK = 1 << 18
 
 
 def _slope(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
