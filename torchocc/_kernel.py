@@ -890,26 +890,6 @@ class SelectMinMax:
         return self.minimum(self.maximum(x, lo), hi)
 
 
-# arccos x = sqrt(1 - x) (a0 + a1 x + ... + a7 x^7) on 0 <= x <= 1 with an error of at most 2e-8
-# (Abramowitz and Stegun, Handbook of Mathematical Functions, 4.4.46), Horner's order from a7
-_ACOS_COEFFICIENTS = (-0.0012624911, 0.0066700901, -0.0170881256, 0.0308918810, -0.0501743046, 0.0889789874,
-                      -0.2145988016, 1.5707963050)
-
-
-def acos(dr, x):
-    """``arccos x`` for ``x`` in [-1, 1]. In float32 a polynomial whose error (2e-8) is below the
-    format's resolution of the result, and cheaper than ``dr.acos``; the bitmask's sector measure
-    takes one or two a sample (docs/kernel.md, "Speed"). In float64, ``dr.acos``."""
-    if type(x).__name__.endswith("64"):
-        return dr.acos(x)
-    a = dr.abs(x)
-    poly = type(x)(_ACOS_COEFFICIENTS[0])
-    for coefficient in _ACOS_COEFFICIENTS[1:]:
-        poly = dr.fma(poly, a, coefficient)
-    half = dr.sqrt(dr.maximum(1.0 - a, 0.0)) * poly
-    return dr.select(x < 0, math.pi - half, half)
-
-
 def _power(dr, x, exponent: float, opaque_exponent):
     """``x ** exponent`` for ``x >= 0``: by multiplications and at most one square root where the
     exponent is a multiple of 1/2 (the presets' 1.5: ``x * sqrt(x)``), else ``dr.power`` with the
@@ -948,6 +928,6 @@ class _Measure:
         if self.uniform:
             return dr.clip((1.0 - c) * self.scale, 0.0, 1.0)
         sin2 = dr.maximum(1.0 - c * c, 0.0)
-        arc = acos(dr, dr.clip(c, -1.0, 1.0)) - c * dr.sqrt(sin2)
+        arc = dr.acos(dr.clip(c, -1.0, 1.0)) - c * dr.sqrt(sin2)
         return dr.clip(self.sin2_factor * sin2 + self.arc_factor * arc, 0.0, 1.0)
 

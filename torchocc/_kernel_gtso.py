@@ -17,7 +17,7 @@ from typing import Optional
 
 import torch
 
-from ._kernel import SelectMinMax, _backend, _flat, _run, acos
+from ._kernel import SelectMinMax, _backend, _flat, _run
 from .ggx import MIN_ALPHA
 
 __all__ = ["slices_so"]
@@ -133,7 +133,7 @@ def _kernel(dr, tp, a: dict, out, prm: dict, weighting: str, n_lanes: int) -> No
             return dr.clip((1.0 - c) / dr.maximum(1.0 + sin_g, 1e-12), 0.0, 1.0)
         x, y = ndv * sin_t, n_dot_l - c * ndv  # the normal's slice components times sin_t |n_s|
         gamma = dr.atan2(y, x)
-        theta = acos(dr, dr.clip(c, -1.0, 1.0))
+        theta = dr.acos(dr.clip(c, -1.0, 1.0))
         covered = 0.5 * x * sin_t * sin_t + 0.5 * y * (theta - sin_t * c)
         edge = 0.25 * (2.0 * x + (2.0 * gamma + pi) * y)
         return dr.clip(covered / dr.maximum(edge, edge_guard), 0.0, 1.0)
