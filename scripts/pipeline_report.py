@@ -131,6 +131,19 @@ def main() -> None:
             vals.append(float((b.reference(RADIUS) - warped)[stay].abs().mean()))
         floor[name] = statistics.mean(vals)
 
+    # the temporal stage on its own: the accumulator fed each frame's ground truth, against that
+    # frame's ground truth. The truth is the same from every view, so what this measures is the
+    # reprojection's own error (reads blended within a surface, a texel test that passes the wrong
+    # surface), over the Monte Carlo noise of the current frame's truth
+    drift = {}
+    for name, frames in sequences.items():
+        acc = temporal.TemporalAccumulator()
+        maes = []
+        for fr in frames:
+            g, ref = fr.gbuffer, fr.reference(RADIUS)
+            maes.append(error_metrics(acc(ref, g.depth, g.intrinsics, g.world_from_view), ref, fr.mask)["mae"])
+        drift[name] = {str(k): maes[k - 1] for k in checkpoints}
+
     # downsample modes for the paper configuration (spatial + temporal), error after the last frame
     downsample = {}
     for mode in ("nearest", "mean_inv", "min", "max"):
@@ -163,7 +176,7 @@ def main() -> None:
         "command": "python scripts/pipeline_report.py " + ("--quick " if args.quick else "") + f"--out {args.out}",
         "machine": machine(),
         "size": [width, height], "frames": args.frames, "spp": args.spp, "radius": RADIUS, "timing_size": [tw, th],
-        "results": results, "ground_truth_flicker": floor, "downsample": downsample, "timing": timing,
+        "results": results, "ground_truth_flicker": floor, "temporal_drift": drift, "downsample": downsample, "timing": timing,
     }
     write_report(args.out, "pipeline_report", report, markdown(report, names, checkpoints))
 
@@ -193,6 +206,15 @@ def markdown(r: dict, names: list[str], checkpoints: list[int]) -> str:
               "| configuration | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
     for label, per in r["results"].items():
         lines.append(f"| {label} | " + " | ".join(f"{per[n]['mae_at'][last]:.4f}" for n in names) + " |")
+    drift = r.get("temporal_drift")
+    if drift:
+        lines += ["", "**The temporal stage fed the ground truth** (MAE of the accumulated truth against the current "
+                  "frame's; the truth is the same from every view, so this is the reprojection's own error, on top of the "
+                  "current frame's Monte Carlo noise: the flicker floor above is the change between two frames' truths)", "",
+                  "| frames | " + " | ".join(names) + " | mean |", "|---" * (len(names) + 2) + "|"]
+        for k in checkpoints:
+            values = [drift[n][str(k)] for n in names]
+            lines.append(f"| {k} | " + " | ".join(f"{v:.4f}" for v in values) + f" | {_avg(values):.4f} |")
     lines += ["", "**Depth downsample** (paper, spatial + temporal, MAE after the last frame)", "",
               "| mode | " + " | ".join(names) + " | mean |", "|---" * (len(names) + 2) + "|"]
     for mode, per in r["downsample"].items():
