@@ -59,10 +59,10 @@ def configs() -> dict:
 
 def warp_previous(prev_values, prev_frame, cur_frame, tolerance=0.02):
     """Previous output reprojected into the current frame, and the mask of pixels that stayed visible
-    (the temporal accumulator's own test: torchocc.temporal.warp_previous)."""
+    (the temporal accumulator's own test, with both frames' normals: torchocc.temporal.warp_previous)."""
     g, p = cur_frame.gbuffer, prev_frame.gbuffer
     warped, stayed, _ = temporal.warp_previous(prev_values, p.depth, p.world_from_view, p.intrinsics, g.depth,
-                                               g.intrinsics, g.world_from_view, tolerance)
+                                               g.intrinsics, g.world_from_view, tolerance, None, p.normal, g.normal)
     return warped, stayed
 
 

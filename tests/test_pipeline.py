@@ -125,6 +125,60 @@ def test_history_read_on_one_surface_is_the_bilinear_read():
     assert float((warped - plain).abs()[interior.expand_as(warped)].max()) < 1e-12
 
 
+def _painted_wall(yaw_deg: float, h=48, w=64):
+    """A flat wall at world z = 5 whose normal map turns by 60 degrees at world x = 0 (a crease the
+    depth does not show, as a normal map paints one), seen by a camera at the origin turned by
+    ``yaw_deg`` about the vertical: (depth, view-space normals, intrinsics, pose, world x)."""
+    k = camera.intrinsics_from_fov(math.radians(60), w, h, dtype=torch.float64)[None]
+    a = math.radians(yaw_deg)
+    rot = torch.tensor([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]], dtype=torch.float64)
+    pose = torch.eye(4, dtype=torch.float64)[None].clone()
+    pose[0, :3, :3] = rot
+    rays = camera.pixel_rays(k, h, w)  # (1,3,H,W), z = 1
+    world = torch.einsum("ij,bjhw->bihw", rot, rays)
+    depth = 5.0 / world[:, 2:3]  # the ray's length to z = 5 in units of its view z (which is 1)
+    x = world[:, 0:1] * depth
+    t = math.radians(30)
+    left = torch.tensor([-math.sin(t), 0.0, -math.cos(t)], dtype=torch.float64)
+    right = torch.tensor([math.sin(t), 0.0, -math.cos(t)], dtype=torch.float64)
+    n_world = torch.where(x < 0, left.view(1, 3, 1, 1), right.view(1, 3, 1, 1))
+    return depth, torch.einsum("ji,bjhw->bihw", rot, n_world), k, pose, x
+
+
+def test_history_read_keeps_to_its_face_of_a_crease_the_depth_does_not_show():
+    # the previous frame holds 0 on the left face and 1 on the right; the camera then turns by 4
+    # degrees. With the normals (turned into one frame by the poses: at a tolerance of 3 degrees the
+    # texels of the point's own face would not count without that), every valid pixel of the right
+    # face reads 1 exactly; by depth alone the points beside the crease blend the left face in.
+    z0, n0, k, pose0, x0 = _painted_wall(0.0)
+    z1, n1, _, pose1, x1 = _painted_wall(4.0)
+    values = (x0 >= 0).to(torch.float64)
+    warp = torchocc.temporal.warp_previous
+    with_normals, valid, _ = warp(values, z0, pose0, k, z1, k, pose1, 0.02, None, n0, n1, 3.0)
+    depth_only, valid_d, _ = warp(values, z0, pose0, k, z1, k, pose1, 0.02)
+    right = (x1 >= 0) & valid
+    assert right.sum() > 100 and torch.equal(with_normals[right], torch.ones_like(with_normals[right]))
+    left = (x1 < 0) & valid
+    assert left.sum() > 100 and torch.equal(with_normals[left], torch.zeros_like(with_normals[left]))
+    blended = valid_d & (depth_only > 1e-6) & (depth_only < 1 - 1e-6)
+    assert blended.sum() >= 10  # the crease is invisible to the depth test
+
+
+def test_a_checkpoint_without_normals_restores_and_the_next_frame_tests_depth_only():
+    g = _plane_gbuffer()
+    acc = TemporalAccumulator(max_frames=4)
+    acc(torch.full((1, 1, 24, 32), 0.2), g.depth, g.intrinsics, g.world_from_view, normal=g.normal)
+    state = acc.lane_state(0)
+    assert "normal" in state
+    del state["normal"]  # as written before the accumulator kept normals
+    restored = TemporalAccumulator(max_frames=4)
+    restored.load_lane_state(0, 1, state)
+    assert restored.normal is None
+    out = restored(torch.full((1, 1, 24, 32), 0.6), g.depth, g.intrinsics, g.world_from_view, normal=g.normal)
+    assert torch.allclose(out, torch.full_like(out, 0.4))  # the history carried on
+    assert restored.normal is not None
+
+
 def test_accumulator_state_survives_to_and_reset():
     g = _plane_gbuffer()
     acc = TemporalAccumulator(max_frames=4)

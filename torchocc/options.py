@@ -298,6 +298,9 @@ PIPELINE_OPTIONS: dict[str, Option] = _table(
     Option("temporal_depth_tolerance", "float", 0.02, low=0.0, low_open=True, high=10.0, doc=(
         "relative depth difference beyond which a texel of the reprojected history does not count (each of the "
         "four texels around the reprojected point is tested; none counting is a disocclusion: docs/gtao.md).")),
+    Option("temporal_normal_tolerance_deg", "float", 30.0, low=0.0, high=180.0, doc=(
+        "where the frames have normals, the angle between a reprojected history texel's normal and the point's above "
+        "which the texel does not count (the faces of a crease are two surfaces; 180: depth alone; docs/gtao.md).")),
     Option("temporal_cut_rotation_deg", "float", 30.0, low=0.0, high=180.0, doc=(
         "a camera rotation between two frames above this (degrees) is a cut: the history restarts.")),
     Option("temporal_cut_translation", "float", INF, low=0.0, low_open=True, high=INF, doc=(

@@ -74,6 +74,7 @@ class PipelineConfig:
     temporal_depth_tolerance: float = _P["temporal_depth_tolerance"]
     temporal_cut_rotation_deg: float = _P["temporal_cut_rotation_deg"]
     temporal_cut_translation: float = _P["temporal_cut_translation"]
+    temporal_normal_tolerance_deg: float = _P["temporal_normal_tolerance_deg"]
     upsample_depth_sigma: float = _P["upsample_depth_sigma"]
     multibounce: bool = _P["multibounce"]
     gtso_method: str = _P["gtso_method"]
@@ -143,7 +144,8 @@ class OcclusionPipeline(nn.Module):
         self.config = config or PipelineConfig()
         self.config.validate()
         self.temporal = TemporalAccumulator(self.config.temporal_max_frames, self.config.temporal_depth_tolerance,
-                                            self.config.temporal_cut_translation, self.config.temporal_cut_rotation_deg) \
+                                            self.config.temporal_cut_translation, self.config.temporal_cut_rotation_deg,
+                                            self.config.temporal_normal_tolerance_deg) \
             if self.config.temporal else None
         self.multibounce_stage = MultiBounce() if self.config.multibounce else None
         shade = self.config.shading
@@ -261,7 +263,7 @@ class OcclusionPipeline(nn.Module):
             pose = gbuffer.world_from_view
             if want_transfer:  # accumulated in world space: the view-space coefficients turn with the camera
                 values = _turn_transfer(values, at, pose[:, :3, :3])
-            values = self.temporal(values, depth, k, pose, reset=reset)
+            values = self.temporal(values, depth, k, pose, reset=reset, normal=normal)
             if want_transfer:
                 values = _turn_transfer(values, at, pose[:, :3, :3].transpose(1, 2))
         if "upsample" in stages:

@@ -13,6 +13,7 @@ instead of being smeared.
 
 from __future__ import annotations
 
+import math
 from typing import Optional
 
 import torch
@@ -29,7 +30,9 @@ __all__ = ["TemporalAccumulator", "reproject", "warp_previous"]  # reproject: to
 
 
 def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics, depth, intrinsics, world_from_view,
-                  depth_tolerance: float = 0.02, prev_count: Optional[torch.Tensor] = None):
+                  depth_tolerance: float = 0.02, prev_count: Optional[torch.Tensor] = None,
+                  prev_normal: Optional[torch.Tensor] = None, normal: Optional[torch.Tensor] = None,
+                  normal_tolerance_deg: float = 30.0):
     """The previous frame's ``values (B,C,h,w)`` warped into the current frame, and where they are valid.
 
     Each current pixel's surface point is projected into the previous image (coordinates ``u, v``,
@@ -41,6 +44,11 @@ def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics
     would blend the two surfaces' values, and every frame would smear them a little further). A pixel
     is valid where its point is in front of the previous camera and at least one texel counts (else
     it was hidden or out of view: a disocclusion).
+
+    With both frames' view-space normals (``prev_normal (B,3,h,w)``, ``normal (B,3,H,W)``) a texel
+    also counts only where its normal is within ``normal_tolerance_deg`` of the point's (both turned
+    into world space by their poses): the two faces of a crease, whose depths meet at the edge, are
+    then two surfaces too.
 
     Returns ``(warped (B,C,H,W), valid (B,1,H,W), (u, v))``; with ``prev_count (B,1,h,w)``, also the
     count of the texel that counts with the largest weight, ``(B,1,H,W)`` (0 where none does), as a
@@ -55,6 +63,14 @@ def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics
     # (a point far outside, or a NaN, then reads only the frame), so that no index overflows.
     framed = [F.pad(x, (1, 1, 1, 1)).reshape(x.shape[0], x.shape[1], -1) for x in
               (prev_depth, prev_values) + (() if prev_count is None else (prev_count,))]
+    with_normals = prev_normal is not None and normal is not None
+    if with_normals:
+        # the current normals turned into the previous view (the previous pose's inverse rotation
+        # after the current one's), to compare with the previous frame's view-space normals
+        turn = prev_world_from_view[:, :3, :3].transpose(1, 2).to(normal.dtype) @ world_from_view[:, :3, :3].to(normal.dtype)
+        normal_then = torch.einsum("bij,bjhw->bihw", turn, normal)
+        framed_normal = F.pad(prev_normal, (1, 1, 1, 1)).reshape(b, 3, -1)
+        min_cos = math.cos(math.radians(normal_tolerance_deg))
     wp = pw + 2
     # Each texel is tested against the point's own surface continued to that texel: 1/z is affine in
     # the image on a plane, so the prediction is the point's 1/z plus its surface's 1/z gradient (the
@@ -81,6 +97,9 @@ def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics
         predicted = torch.cat([base, base + gu, base + gv, base + gu + gv], dim=1)
         # |1/seen - predicted| <= tolerance |1/z|, multiplied through by seen > 0 (no division)
         counts = (seen > 0) & ((1.0 - seen * predicted).abs() <= (depth_tolerance * inv_pred.abs()) * seen)
+        if with_normals:
+            tap_normals = framed_normal.gather(2, index.expand(b, 3, -1)).reshape(b, 3, 4, r1 - r0, w)
+            counts &= (tap_normals * normal_then[:, :, None, r0:r1]).sum(1) > min_cos
         weight = torch.cat([(1.0 - fu) * (1.0 - fv), fu * (1.0 - fv), (1.0 - fu) * fv, fu * fv], dim=1)
         weight = torch.where(counts, weight, 0.0)
         total = weight.sum(1, keepdim=True)
@@ -142,33 +161,40 @@ class TemporalAccumulator(nn.Module):
     """Stateful running average of per-pixel visibility across frames, with reprojection.
 
     State (buffers, so ``.to()`` moves it; ``reset()`` clears it): the accumulated
-    ``history (B,C,H,W)``, its ``depth (B,1,H,W)``, ``pose (B,4,4)``, ``intrinsics (B,3,3)`` and
-    per-pixel sample ``count (B,1,H,W)``. Each batch element is its own sequence.
+    ``history (B,C,H,W)``, its ``depth (B,1,H,W)``, ``pose (B,4,4)``, ``intrinsics (B,3,3)``, the
+    per-pixel sample ``count (B,1,H,W)`` and, where the frames come with normals, the view-space
+    ``normal (B,3,H,W)``. Each batch element is its own sequence.
 
     Args:
         max_frames: cap of the running average (24 = the paper's noise cycle).
         depth_tolerance: relative depth difference above which a reprojected sample is rejected.
         cut_translation: camera translation (scene units) between frames treated as a cut.
         cut_rotation_deg: camera rotation between frames treated as a cut.
+        normal_tolerance_deg: where frames come with normals, the angle between a history texel's
+            normal and the point's above which the texel does not count (:func:`warp_previous`).
     """
 
     def __init__(self, max_frames: int = _P["temporal_max_frames"],
                  depth_tolerance: float = _P["temporal_depth_tolerance"],
                  cut_translation: float = _P["temporal_cut_translation"],
-                 cut_rotation_deg: float = _P["temporal_cut_rotation_deg"]) -> None:
+                 cut_rotation_deg: float = _P["temporal_cut_rotation_deg"],
+                 normal_tolerance_deg: float = _P["temporal_normal_tolerance_deg"]) -> None:
         super().__init__()
         PIPELINE_OPTIONS["temporal_max_frames"].check(max_frames, "max_frames", "TemporalAccumulator: ")
         PIPELINE_OPTIONS["temporal_depth_tolerance"].check(depth_tolerance, "depth_tolerance", "TemporalAccumulator: ")
         PIPELINE_OPTIONS["temporal_cut_translation"].check(cut_translation, "cut_translation", "TemporalAccumulator: ")
         PIPELINE_OPTIONS["temporal_cut_rotation_deg"].check(cut_rotation_deg, "cut_rotation_deg", "TemporalAccumulator: ")
+        PIPELINE_OPTIONS["temporal_normal_tolerance_deg"].check(normal_tolerance_deg, "normal_tolerance_deg",
+                                                                "TemporalAccumulator: ")
         self.max_frames = max_frames
         self.depth_tolerance = depth_tolerance
         self.cut_translation = cut_translation
         self.cut_rotation_deg = cut_rotation_deg
+        self.normal_tolerance_deg = normal_tolerance_deg
         for name in self.STATE:
             self.register_buffer(name, None, persistent=False)
 
-    STATE = ("history", "depth", "pose", "intrinsics", "count")  # the buffers that carry a sequence on
+    STATE = ("history", "depth", "pose", "intrinsics", "count", "normal")  # the buffers that carry a sequence on
 
     @property
     def has_history(self) -> bool:
@@ -179,12 +205,18 @@ class TemporalAccumulator(nn.Module):
         without history."""
         if self.history is None:
             return {}
-        return {name: getattr(self, name)[lane: lane + 1].detach().cpu().clone() for name in self.STATE}
+        return {name: getattr(self, name)[lane: lane + 1].detach().cpu().clone() for name in self.STATE
+                if getattr(self, name) is not None}  # (no normal where the frames had none)
 
     def load_lane_state(self, lane: int, batch: int, state: dict) -> None:
         """Put a :meth:`lane_state` back into batch element ``lane`` of a ``batch``-element history
         (the other elements, where there is no history of this shape yet, are empty: they restart)."""
         for name in self.STATE:
+            if name == "normal" and name not in state:
+                # a frame without normals, or a checkpoint written before they were kept: the next
+                # frame's history test uses the depth alone, for every element
+                self.normal = None
+                continue
             value = state[name]
             current = getattr(self, name)
             if current is None or current.shape[0] != batch or current.shape[1:] != value.shape[1:]:
@@ -203,7 +235,8 @@ class TemporalAccumulator(nn.Module):
             setattr(self, name, None)
 
     def extra_repr(self) -> str:
-        return f"max_frames={self.max_frames}, depth_tolerance={self.depth_tolerance}"
+        return (f"max_frames={self.max_frames}, depth_tolerance={self.depth_tolerance}, "
+                f"normal_tolerance_deg={self.normal_tolerance_deg}")
 
     def _cuts(self, pose: torch.Tensor) -> torch.Tensor:
         """(B,) bool: elements whose camera jumped since the last frame."""
@@ -220,11 +253,14 @@ class TemporalAccumulator(nn.Module):
         intrinsics: torch.Tensor,
         world_from_view: Optional[torch.Tensor],
         reset: Optional[torch.Tensor] = None,
+        normal: Optional[torch.Tensor] = None,
     ) -> torch.Tensor:
         """Blend ``values (B,C,H,W)`` into the history and return the accumulated values.
 
         ``reset`` (``(B,)`` bool, optional) restarts the history of chosen batch elements (a
-        sequence whose previous frame was skipped, say).
+        sequence whose previous frame was skipped, say). ``normal`` (``(B,3,H,W)`` view space,
+        optional): with it, and with the previous frame's, history texels on another face of a
+        crease do not count (:func:`warp_previous`).
         """
         if world_from_view is None:
             raise InputError("TemporalAccumulator: world_from_view (camera poses) is required for temporal filtering")
@@ -240,8 +276,12 @@ class TemporalAccumulator(nn.Module):
         if fresh:
             accumulated, count = values, torch.ones_like(depth, dtype=values.dtype)
         else:
+            now_normal = None if normal is None or self.normal is None or self.normal.shape[2:] != normal.shape[2:] \
+                else normal.to(values.dtype)
             hist, ok, _, hist_count = warp_previous(self.history, self.depth, self.pose, self.intrinsics,
-                                                    depth.to(values.dtype), k, pose, self.depth_tolerance, self.count)
+                                                    depth.to(values.dtype), k, pose, self.depth_tolerance, self.count,
+                                                    None if now_normal is None else self.normal, now_normal,
+                                                    self.normal_tolerance_deg)
             cut = self._cuts(pose)
             if reset is not None:
                 cut = cut | reset.to(cut.device)
@@ -255,4 +295,5 @@ class TemporalAccumulator(nn.Module):
         self.pose = pose.detach().clone()
         self.intrinsics = k.detach().clone()
         self.count = count.detach()
+        self.normal = None if normal is None else normal.to(values.dtype).detach().clone()
         return accumulated
