@@ -141,7 +141,7 @@ def main() -> None:
         maes = []
         for fr in frames:
             g, ref = fr.gbuffer, fr.reference(RADIUS)
-            maes.append(error_metrics(acc(ref, g.depth, g.intrinsics, g.world_from_view), ref, fr.mask)["mae"])
+            maes.append(error_metrics(acc(ref, g.depth, g.intrinsics, g.world_from_view, normal=g.normal), ref, fr.mask)["mae"])
         drift[name] = {str(k): maes[k - 1] for k in checkpoints}
 
     # downsample modes for the paper configuration (spatial + temporal), error after the last frame
