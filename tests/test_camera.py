@@ -149,3 +149,31 @@ def test_channel_norm_is_the_length_and_has_a_finite_gradient_at_zero():
     zero = torch.zeros(1, 3, 1, 1, dtype=torch.float64, requires_grad=True)
     channel_norm(zero).sum().backward()
     assert torch.isfinite(zero.grad).all()  # a bare sqrt of the sum would give NaN here
+
+
+def test_reproject_matches_kornias_rigid_transform_and_projection():
+    # camera.reproject moves the points by R p + t in one batched product; kornia's transform_points
+    # and project_points, composed by hand here, are the reference (float64: equal to rounding)
+    from kornia.geometry import project_points, transform_points
+
+    g = torch.Generator().manual_seed(3)
+    b, h, w = 2, 12, 16
+    k = camera.intrinsics_from_fov(math.radians(55), w, h, dtype=torch.float64)[None].expand(b, 3, 3).contiguous()
+    depth = 2.0 + torch.rand(b, 1, h, w, generator=g, dtype=torch.float64)
+
+    def pose(yaw, shift):
+        a = math.radians(yaw)
+        m = torch.eye(4, dtype=torch.float64)
+        m[:3, :3] = torch.tensor([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]], dtype=torch.float64)
+        m[:3, 3] = torch.tensor(shift, dtype=torch.float64)
+        return m
+
+    now = torch.stack([pose(5, [0.1, 0.0, 0.2]), pose(-8, [0.0, 0.05, -0.1])])
+    before = torch.stack([pose(0, [0.0, 0.0, 0.0]), pose(-3, [0.2, 0.0, 0.0])])
+    u, v, z_prev, ok = camera.reproject(depth, k, now, before, k, h, w)
+    points = (camera.pixel_rays(k, h, w) * depth).permute(0, 2, 3, 1).reshape(b, h * w, 3)
+    moved = transform_points(torch.linalg.inv(before) @ now, points)
+    uv = project_points(moved, k[:, None].expand(b, h * w, 3, 3))
+    assert torch.allclose(z_prev.reshape(b, -1), moved[..., 2], atol=1e-12)
+    assert torch.allclose(u.reshape(b, -1), uv[..., 0], atol=1e-9) and torch.allclose(v.reshape(b, -1), uv[..., 1], atol=1e-9)
+    assert bool(ok.all())

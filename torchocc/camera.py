@@ -310,14 +310,21 @@ def reproject(
     Returns ``(u, v, z_prev, in_front)``, each ``(B,1,H,W)``: pixel coordinates in the previous
     image, the point's depth in the previous view, and whether it is in front of that camera.
     """
-    from kornia.geometry import project_points, transform_points
+    from kornia.geometry import project_points
 
     b, _, h, w = depth.shape
     valid = valid_depth(depth)
     z = torch.where(valid, depth, torch.ones_like(depth))
-    points = (pixel_rays(intrinsics, h, w) * z).permute(0, 2, 3, 1).reshape(b, h * w, 3)
+    rays = pixel_rays(intrinsics, h, w)  # (B,3,H,W), z = 1
     prev_from_cur = torch.linalg.inv(prev_world_from_view) @ world_from_view
-    in_prev = transform_points(prev_from_cur, points)  # (B, HW, 3)
+    # R p + t plane by plane (p = ray z): what kornia's transform_points computes for a rigid
+    # transform (tests/test_camera.py holds the two equal), without its homogeneous copy of every
+    # point and its per-point products (the slow part of this call at 1080p)
+    m = prev_from_cur.to(depth.dtype)
+    x, y = rays[:, 0:1] * z, rays[:, 1:2] * z
+    moved = [(x * m[:, i, 0].view(b, 1, 1, 1)).addcmul_(y, m[:, i, 1].view(b, 1, 1, 1).expand_as(y))
+             .addcmul_(z, m[:, i, 2].view(b, 1, 1, 1).expand_as(z)).add_(m[:, i, 3].view(b, 1, 1, 1)) for i in range(3)]
+    in_prev = torch.cat(moved, dim=1).permute(0, 2, 3, 1).reshape(b, h * w, 3)  # (B, HW, 3)
     z_prev = in_prev[..., 2]
     in_front = z_prev > 1e-6
     safe = torch.where(in_front[..., None], in_prev, torch.ones_like(in_prev))
