@@ -7,11 +7,12 @@ and, with a thickness cap, each object's thickness from its visible extent
 (:func:`torchocc.thickness.extent_thickness`). The tensor ops stay the reference and the path for
 inputs that require grad; tests/test_kernel.py holds the two equal.
 
-Three kernels: one lane per image row marches along it and records, per pixel, where its run of one
-surface starts and ends (the cut test of :func:`torchocc.thickness._cuts`, forward then backward);
-one lane per image column does the same down the columns; then one lane per pixel reads the run ends
-for the widths and its neighbours for the gradient, and writes its texel. The marches along rows and
-columns are sequential within a lane, as the tensor path's prefix maxima are.
+Five kernels. One lane per image row marches along it forward, recording where each pixel's run of
+one surface starts (the cut test of :func:`torchocc.thickness._cuts`), then backward, where each
+run's end is known, recording each pixel's run width; one lane per image column does the same down
+the columns; then one lane per pixel reads its neighbours for the gradient and its two widths for
+the thickness, and writes its texel. The marches are sequential within a lane, as the tensor path's
+prefix maxima are.
 """
 
 from __future__ import annotations
@@ -51,10 +52,9 @@ def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickn
         first_r, width_r, first_c, width_c = fresh(U), fresh(F), fresh(U), fresh(F)
         # (forward and backward are two kernels: the backward march reads what the forward one wrote)
         def march(rows, n, lines, first, width):
-            lanes = b * (h if rows else w)
-            _run(dr, lambda: _runs(dr, tp, zf, vf, kf, hw, n, lines, lanes, rows, first, width, inv if rows else None, False),
-                 [first, inv] if rows else [first])
-            _run(dr, lambda: _runs(dr, tp, zf, vf, kf, hw, n, lines, lanes, rows, first, width, None, True), [width])
+            line = _Line(dr, tp, zf, vf, hw, n, lines, b * (h if rows else w), rows)
+            _run(dr, lambda: _march_forward(dr, tp, line, first, inv if rows else None), [first, inv] if rows else [first])
+            _run(dr, lambda: _march_backward(dr, tp, line, kf, first, width), [width])
 
         march(True, wo, ho, first_r, width_r)
         march(False, ho, wo, first_c, width_c)
@@ -97,72 +97,89 @@ def _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q):
     return ~both | (miss > EDGE_TOLERANCE * dr.maximum(a, bb))
 
 
-def _runs(dr, tp, zf, vf, kf, hw, n, lines_per_image, n_lanes, rows: bool, first, width, inv, backward_pass: bool):
-    """One lane per image row (``rows``) or column: march along it, forward recording where each
-    pixel's run of one surface starts, then backward, where the run's end is known, each pixel's run
-    width (thickness._run_width). The four ``1/z`` that a cut test reads slide along with the march,
-    so each step reads one new pixel. ``inv`` (rows only): also each pixel's ``1/z`` (-1 without a
-    surface) for the texel pass."""
+class _Line:
+    """One lane per image row (``rows``) or column: the lane's line and how to read ``1/z`` along it."""
+
+    def __init__(self, dr, tp, zf, vf, hw, n, lines_per_image, n_lanes, rows: bool):
+        U = tp.U
+        lane = dr.arange(U, n_lanes)
+        self.bi = lane // lines_per_image
+        self.line = lane - self.bi * lines_per_image
+        self.n, self.rows = n, rows
+        self.stride = U(1) if rows else lines_per_image  # along a row: the next pixel; down a column: W further
+        self.base = self.bi * hw + (self.line * n if rows else self.line)  # a row starts at y * W; a column at x
+        self.dr, self.tp, self.zf, self.vf, self.n_lanes = dr, tp, zf, vf, n_lanes
+
+    def at(self, j):
+        """The flat pixel index of position ``j`` along the line."""
+        return self.base + j * self.stride
+
+    def read(self, j, inside):
+        """``1/z`` and the surface flag at position ``j`` (clamped into the line; false where not ``inside``)."""
+        return _inverse(self.dr, self.tp, self.zf, self.vf, self.at(self.dr.minimum(j, self.n - 1)), inside)
+
+
+def _march_forward(dr, tp, line: _Line, first, inv):
+    """Along the line, each pixel's run start (``first``); ``inv`` (rows only): also each pixel's
+    ``1/z`` (-1 without a surface) for the texel pass. At step ``j`` the pair ``(j-1, j)`` is tested,
+    with ``p = j-2`` and ``q = j+1``: the window ``(j-2, j-1, j)`` slides along, so a step reads one
+    new pixel."""
     F, U = tp.F, tp.U
-    lane = dr.arange(U, n_lanes)
-    bi = lane // lines_per_image
-    line = lane - bi * lines_per_image
-    stride = U(1) if rows else lines_per_image  # along a row: the next pixel; down a column: W further
-    base = bi * hw + (line * n if rows else line)  # a row starts at y * W; a column at x
-    zero, no = F(0.0), dr.zeros(tp.B, n_lanes)
+    n = line.n
+    zero, no = F(0.0), dr.zeros(tp.B, line.n_lanes)
+    iz0, ok0 = line.read(U(0), dr.full(tp.B, True, line.n_lanes))
 
-    def read(j, inside):
-        return _inverse(dr, tp, zf, vf, base + dr.minimum(j, n - 1) * stride, inside)
-
-    # forward: at step j the pair (j-1, j) with p = j-2 and q = j+1, the window (j-2, j-1, j) carried
-    iz0, ok0 = read(U(0), dr.full(tp.B, True, n_lanes))
-
-    def forward(j, start, p, ok_p, a, ok_a, bb, ok_b):
-        q, ok_q = read(j + 1, j + 1 < n)
+    def step(j, start, p, ok_p, a, ok_a, bb, ok_b):
+        q, ok_q = line.read(j + 1, j + 1 < n)
         starts = (j == 0) | _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q)
         start = dr.select(starts, j, start)
-        dr.scatter(first, start, base + j * stride)
+        dr.scatter(first, start, line.at(j))
         if inv is not None:
-            dr.scatter(inv, dr.select(ok_b, bb, F(-1.0)), base + j * stride)
+            dr.scatter(inv, dr.select(ok_b, bb, F(-1.0)), line.at(j))
         return j + 1, start, a, ok_a, bb, ok_b, q, ok_q
 
-    if not backward_pass:
-        dr.while_loop((U(0), U(0), zero, no, zero, no, iz0, ok0), lambda j, *_: j < n, forward)
-        return
+    dr.while_loop((U(0), U(0), zero, no, zero, no, iz0, ok0), lambda j, *_: j < n, step)
 
+
+def _march_backward(dr, tp, line: _Line, kf, first, width):
+    """Along the line backward, each pixel's run width (thickness._run_width: the world distance
+    between the run's two ends), the run's start read from ``first``. At step ``j`` the pair
+    ``(j, j+1)`` is tested, with ``p = j-1`` and ``q = j+2``; the window ``(j, j+1, j+2)`` slides."""
+    F, U = tp.F, tp.U
+    n, bi = line.n, line.bi
+    zero, no = F(0.0), dr.zeros(tp.B, line.n_lanes)
     fx, fy = dr.gather(F, kf, bi * 4), dr.gather(F, kf, bi * 4 + 1)
     cx, cy = dr.gather(F, kf, bi * 4 + 2), dr.gather(F, kf, bi * 4 + 3)
-    if rows:  # the ray's x varies along a row, its y (the line's) is fixed; down a column the reverse
+    if line.rows:  # the ray's x varies along a row, its y (the line's) is fixed; down a column the reverse
         def along(j):
             return (F(j) - cx) / fx
-        across = (F(line) - cy) / fy
+        across = (F(line.line) - cy) / fy
     else:
         def along(j):
             return (F(j) - cy) / fy
-        across = (F(line) - cx) / fx
+        across = (F(line.line) - cx) / fx
 
     def z_at(j):  # the depth of a run's end (a run with a surface has one at both ends)
-        return dr.gather(F, zf, base + j * stride)
+        return dr.gather(F, line.zf, line.at(j))
 
-    # backward: at step j the pair (j, j+1) with p = j-1 and q = j+2, the window (j, j+1, j+2) carried
     last_j = n - 1
-    iz_last, ok_last = read(last_j, dr.full(tp.B, True, n_lanes))
+    iz_last, ok_last = line.read(last_j, dr.full(tp.B, True, line.n_lanes))
 
-    def backward(i, end, z_end, a, ok_a, bb, ok_b, q, ok_q):
+    def step(i, end, z_end, a, ok_a, bb, ok_b, q, ok_q):
         j = last_j - i
-        p, ok_p = read(dr.select(j > 0, j - 1, U(0)), j > 0)
+        p, ok_p = line.read(dr.select(j > 0, j - 1, U(0)), j > 0)
         ends = (j == last_j) | _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q)
         end = dr.select(ends, j, end)
         z_end = dr.select(ends, dr.select(ok_a, z_at(j), F(1.0)), z_end)
-        start = dr.gather(U, first, base + j * stride)
+        start = dr.gather(U, first, line.at(j))
         z0 = dr.select(ok_a, z_at(start), F(1.0))
         dz = z_end - z0
         d_along = along(end) * z_end - along(start) * z0
         d_across = across * dz
-        dr.scatter(width, dr.sqrt(d_along * d_along + d_across * d_across + dz * dz), base + j * stride)
+        dr.scatter(width, dr.sqrt(d_along * d_along + d_across * d_across + dz * dz), line.at(j))
         return i + 1, end, z_end, p, ok_p, a, ok_a, bb, ok_b
 
-    dr.while_loop((U(0), U(0), F(1.0), iz_last, ok_last, zero, no, zero, no), lambda i, *_: i < n, backward)
+    dr.while_loop((U(0), U(0), F(1.0), iz_last, ok_last, zero, no, zero, no), lambda i, *_: i < n, step)
 
 
 def _texel_pass(dr, tp, zf, inv, kf, out, widths, w, h, hw, n_lanes, cap):
