@@ -163,11 +163,13 @@ def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int, out: Opti
 _GRADIENT_BLOCK = 1 << 18
 
 
-def _gradient_block(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
-    """:func:`_surface_gradient` of a whole (block of the) image at once."""
+def one_sided_differences(iz: torch.Tensor, valid: torch.Tensor, dim: int):
+    """Per pixel along image dimension ``dim`` (3: u, 2: v; ``dim`` at least 2 long): the differences
+    of ``iz`` to the next and from the previous pixel, ``ahead = iz[i+1] - iz[i]`` and ``behind =
+    iz[i] - iz[i-1]``, each 0 where the pair is not two surface pixels, and whether it is
+    (``ok_ahead``, ``ok_behind``). The surface gradient here and the temporal stage's slope
+    (torchocc.temporal._slope) combine them their own ways."""
     n = iz.shape[dim]
-    if n < 2:
-        return torch.zeros_like(iz)
     fwd = iz.narrow(dim, 1, n - 1) - iz.narrow(dim, 0, n - 1)
     ok = valid.narrow(dim, 1, n - 1) & valid.narrow(dim, 0, n - 1)
     fwd.masked_fill_(~ok, 0.0)
@@ -176,8 +178,14 @@ def _gradient_block(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Te
     zero = torch.zeros(pad_shape, dtype=iz.dtype, device=iz.device)
     no = torch.zeros(pad_shape, dtype=torch.bool, device=iz.device)
     ahead, behind = torch.cat([fwd, zero], dim=dim), torch.cat([zero, fwd], dim=dim)
-    del fwd
-    ok_ahead, ok_behind = torch.cat([ok, no], dim=dim), torch.cat([no, ok], dim=dim)
+    return ahead, behind, torch.cat([ok, no], dim=dim), torch.cat([no, ok], dim=dim)
+
+
+def _gradient_block(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
+    """:func:`_surface_gradient` of a whole (block of the) image at once."""
+    if iz.shape[dim] < 2:
+        return torch.zeros_like(iz)
+    ahead, behind, ok_ahead, ok_behind = one_sided_differences(iz, valid, dim)
     scale = torch.maximum(ahead.abs(), behind.abs())
     scale.masked_fill_(scale == 0, 1.0)  # (it is >= 0)
     wa = behind.div(scale).pow_(8).masked_fill_(~ok_ahead, 0.0)  # the weight of ahead: behind's size

@@ -315,13 +315,13 @@ def reproject(
     b, _, h, w = depth.shape
     valid = valid_depth(depth)
     z = torch.where(valid, depth, torch.ones_like(depth))
-    rays = pixel_rays(intrinsics, h, w)  # (B,3,H,W), z = 1
+    ray_x, ray_y = _ray_axes(intrinsics, h, w)  # pixel_rays' x and y, not expanded to full planes
     prev_from_cur = torch.linalg.inv(prev_world_from_view) @ world_from_view
     # R p + t plane by plane (p = ray z): what kornia's transform_points computes for a rigid
     # transform (tests/test_camera.py holds the two equal), without its homogeneous copy of every
     # point and its per-point products (the slow part of this call at 1080p)
     m = prev_from_cur.to(depth.dtype)
-    x, y = rays[:, 0:1] * z, rays[:, 1:2] * z
+    x, y = ray_x * z, ray_y * z
     moved = [(x * m[:, i, 0].view(b, 1, 1, 1)).addcmul_(y, m[:, i, 1].view(b, 1, 1, 1).expand_as(y))
              .addcmul_(z, m[:, i, 2].view(b, 1, 1, 1).expand_as(z)).add_(m[:, i, 3].view(b, 1, 1, 1)) for i in range(3)]
     in_prev = torch.cat(moved, dim=1).permute(0, 2, 3, 1).reshape(b, h * w, 3)  # (B, HW, 3)

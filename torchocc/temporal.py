@@ -21,6 +21,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ._checks import InputError
+from ._scan import one_sided_differences
 from .camera import reproject, valid_depth
 from .options import PIPELINE_OPTIONS, defaults
 
@@ -38,8 +39,10 @@ def warp_previous(prev_values, prev_depth, prev_world_from_view, prev_intrinsics
     Each current pixel's surface point is projected into the previous image (coordinates ``u, v``,
     texel centres at integers) and read at the four texels around it, with bilinear weights. A
     texel counts only where it is inside the previous image, holds a surface (previous depth > 0)
-    and its depth is the depth the point has in the previous view, within ``depth_tolerance``
-    relative; the weights of the texels that count are renormalised. On one surface this is the
+    and its ``1/z`` continues the point's surface to it: the point's ``1/z`` in the previous view
+    plus the current frame's ``1/z`` slope at the pixel (:func:`_slope`) times the texel's offset,
+    within ``depth_tolerance`` of the point's ``1/z``; the weights of the texels that count are
+    renormalised. On one surface this is the
     bilinear read; beside a depth edge it reads the point's own side only (a plain bilinear read
     would blend the two surfaces' values, and every frame would smear them a little further). A pixel
     is valid where its point is in front of the previous camera and at least one texel counts (else
@@ -138,21 +141,11 @@ def _slope(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
     a slope gets the slope; a pixel beside a depth step the slope of its own side; a thin object one
     or two pixels across, whose differences to the surface behind point opposite ways, none (a slope
     would continue it onto that surface, whose texels would then count)."""
-    n = iz.shape[dim]
-    out = torch.zeros_like(iz)
-    if n < 2:
-        return out
-    d = iz.narrow(dim, 1, n - 1) - iz.narrow(dim, 0, n - 1)
-    ok = valid.narrow(dim, 1, n - 1) & valid.narrow(dim, 0, n - 1)
-    ahead, behind = torch.zeros_like(iz), torch.zeros_like(iz)
-    has_ahead, has_behind = torch.zeros_like(valid), torch.zeros_like(valid)
-    ahead.narrow(dim, 0, n - 1).copy_(d)
-    has_ahead.narrow(dim, 0, n - 1).copy_(ok)
-    behind.narrow(dim, 1, n - 1).copy_(d)
-    has_behind.narrow(dim, 1, n - 1).copy_(ok)
-    both = has_ahead & has_behind
+    if iz.shape[dim] < 2:
+        return torch.zeros_like(iz)
+    ahead, behind, has_ahead, has_behind = one_sided_differences(iz, valid, dim)
     smaller = torch.where(ahead.abs() <= behind.abs(), ahead, behind)
-    out = torch.where(both & (ahead * behind > 0), smaller, out)
+    out = torch.where(has_ahead & has_behind & (ahead * behind > 0), smaller, torch.zeros_like(iz))
     out = torch.where(has_ahead & ~has_behind, ahead, out)
     return torch.where(has_behind & ~has_ahead, behind, out)
 
