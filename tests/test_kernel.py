@@ -280,14 +280,14 @@ def test_an_interrupt_inside_the_kernel_stays_an_interrupt(monkeypatch):
 
 
 # The surface texture built by Dr.Jit kernels (torchocc._kernel_texture) against build_texture's
-# tensor ops. Measured on the three quick scenes at 96x72 and on the shelves at 256x192: float64
-# agrees to 1.1e-16 of each plane's largest value (rounding), float32 to 2e-7 (a few units in the
+# tensor ops. Measured on every built-in scene at 96x72: float64 agrees to 4.3e-16 of each plane's
+# largest value (rounding), float32 to 2.4e-7 (a few units in the
 # last place: the kernel fuses multiply-adds), and no cut between runs of one surface flips. Limits:
 # 1e-12 and 2e-6 relative (rounding on another CPU moves these by orders, not by 1.5x: a wrong
 # neighbour, sign or run end is >= 1e-3), and at most 0.1% of texels off by more (a cut test that
 # float32 rounding decides the other way on another machine changes a whole run's thickness).
 @needs_render
-@pytest.mark.parametrize("name", QUICK_SCENES)
+@pytest.mark.parametrize("name", _scene_names())
 def test_kernel_surface_texture_equals_the_tensor_ops(name):
     from torchocc._kernel_texture import surface_texels
     from torchocc._scan import build_texture
