@@ -60,16 +60,18 @@ def test_infinite_thickness_is_the_horizon_model(scene_cache):
     """A slab whose back reaches the tangent plane is the horizon model, without quantisation; at
     infinite thickness only slabs whose camera ray passes above the tangent plane differ (there the
     slab is the more faithful heightfield). Measured at 80x60: mean |difference| 0 (corner, stairs)
-    to 1.0e-4 (box), at most 0.63% of the pixels above 1e-4 (box); bent normals within 0.015 deg."""
+    to 5.5e-5 (box), at most 1.81% of the pixels above 1e-4 (box, 0.46% with off_screen="empty":
+    the floor continued beyond the border adds such slabs); bent normals within 0.0162 deg on
+    average (box). Limits 1.5x those."""
     for name in THIN:
         g, _ = scene_cache(name, 80, 60)
         horizon = gtao(g.depth, g.normal, g.intrinsics, occlusion="horizon", bent_normals=True)
         bitmask = gtao(g.depth, g.normal, g.intrinsics, occlusion="bitmask", object_thickness=math.inf, bent_normals=True)
         diff = (bitmask.visibility - horizon.visibility).abs()
-        assert float(diff.mean()) <= 1.5e-4, name
-        assert float((diff > 1e-4).float().mean()) <= 0.0095, name
+        assert float(diff.mean()) <= 8.3e-5, name
+        assert float((diff > 1e-4).float().mean()) <= 0.027, name
         angle = torch.rad2deg(torch.acos((bitmask.bent_normal * horizon.bent_normal).sum(1).clamp(-1, 1)))
-        assert float(angle.mean()) <= 0.025, name
+        assert float(angle.mean()) <= 0.0243, name
 
 
 def test_thinner_slabs_let_more_light_through(scene_cache):

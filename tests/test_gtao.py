@@ -74,6 +74,61 @@ def test_open_plane_bent_normal_is_the_normal():
     assert float(cos.min()) > math.cos(math.radians(0.5))
 
 
+def _floor_and_wall(width: int, height: int, guard: int, dtype=torch.float64):
+    """A floor (y = 0) meeting a wall (z = 0), ray cast exactly from above and in front: depth and
+    view-space normals of the ``width x height`` frame inside a guard band of ``guard`` pixels on
+    every side, and the intrinsics of both."""
+    big_w, big_h = width + 2 * guard, height + 2 * guard
+    f = 0.9 * width
+    k = torch.tensor([[f, 0.0, (big_w - 1) / 2], [0.0, f, (big_h - 1) / 2], [0.0, 0.0, 1.0]], dtype=dtype)[None]
+    eye = torch.tensor([0.4, 1.1, 2.2], dtype=dtype)
+    forward = torch.tensor([0.0, 0.35, 0.0], dtype=dtype) - eye
+    forward = forward / forward.norm()
+    right = torch.linalg.cross(forward, torch.tensor([0.0, 1.0, 0.0], dtype=dtype))
+    right = right / right.norm()
+    world_from_view = torch.stack([right, torch.linalg.cross(forward, right), forward], dim=1)  # OpenCV axes
+    d = torch.einsum("ij,jhw->ihw", world_from_view, torchocc.camera.pixel_rays(k, big_h, big_w)[0])  # view z = 1
+    inf = torch.full_like(d[0], math.inf)
+    t_floor = torch.where(d[1] < 0, -eye[1] / d[1], inf)
+    t_wall = torch.where(d[2] < 0, -eye[2] / d[2], inf)
+    t_floor = torch.where(eye[2] + t_floor * d[2] >= 0, t_floor, inf)  # the floor in front of the wall
+    t_wall = torch.where(eye[1] + t_wall * d[1] >= 0, t_wall, inf)  # the wall above the floor
+    up, out = torch.tensor([0.0, 1.0, 0.0], dtype=dtype), torch.tensor([0.0, 0.0, 1.0], dtype=dtype)
+    n_world = torch.where((t_wall < t_floor).unsqueeze(0), out.view(3, 1, 1), up.view(3, 1, 1))
+    depth = torch.minimum(t_floor, t_wall)[None, None]  # view z: the ray's parameter, its z being 1
+    normal = torch.einsum("ji,jhw->ihw", world_from_view, n_world)[None]
+    k_frame = k.clone()
+    k_frame[:, 0, 2] -= guard
+    k_frame[:, 1, 2] -= guard
+    return depth, normal, k, k_frame
+
+
+@pytest.mark.parametrize("backend", ["torch", "kernel"])
+def test_samples_beyond_the_border_continue_its_planes(backend):
+    """A floor and a wall, both cut by the frame: with off_screen="extend" the frame alone gives the
+    occlusion that the frame inside a guard band wide enough for every search (max_radius_px below
+    the band) gives, since each border pixel's plane is the scene beyond it. Measured (both models,
+    float32 and float64, both backends): mean |difference| <= 4.2e-6, at most 1.5e-3 (where the
+    floor-wall edge crosses the border, whose continuation is one plane or the other); with
+    off_screen="empty" 0.014 mean (0.35 at most: the wall's foot loses the floor beyond the frame
+    edge). Limits 1.5x; the last, that empty stays above 0.01, shows the case discriminates."""
+    if backend == "kernel" and torchocc._kernel.unavailable_reason(torch.device("cpu"), torch.float32) is not None:
+        pytest.skip("the kernel needs the 'kernel' extra")
+    width, height, guard = 96, 72, 48
+    depth, normal, k, k_frame = _floor_and_wall(width, height, guard)
+    inner = (..., slice(guard, guard + height), slice(guard, guard + width))
+    for dtype in (torch.float64, torch.float32):
+        for occlusion in ("horizon", "bitmask"):
+            opts = dict(radius=1.0, slices=4, steps=16, occlusion=occlusion, backend=backend, max_radius_px=40.0)
+            banded = gtao(depth.to(dtype), normal.to(dtype), k.to(dtype), **opts).visibility[inner]
+            args = (depth[inner].to(dtype), normal[inner].to(dtype), k_frame.to(dtype))
+            extended = (gtao(*args, off_screen="extend", **opts).visibility - banded).abs()
+            empty = (gtao(*args, off_screen="empty", **opts).visibility - banded).abs()
+            where = (dtype, occlusion)
+            assert float(extended.mean()) <= 6.3e-6 and float(extended.max()) <= 2.25e-3, where
+            assert float(empty.mean()) >= 0.01, where
+
+
 # ---------------------------------------------------------------------------------- heightfield MC
 @pytest.mark.parametrize("name", SCENES)
 def test_exhaustive_gtao_matches_heightfield_reference(name, scene_cache):

@@ -127,10 +127,13 @@ F32_HORIZON_MEAN, F32_HORIZON_MAX = 1e-5, 2e-4
 # Measured worst share of pixels off by more than 1e-4: one pixel of the 6912 (0.014%; the teapot,
 # the box and the slats), by at most 0.0048 (about one sector of one side at 4 slices). Before slabs
 # reached the tangent plane within a margin (_scan.REACH_MARGIN) the ties of the scenes themselves
-# (back faces resting on the floor) flipped 6.6% of the pixels, by up to 0.056. The share's limit
-# is the bar, 0.1% (seven pixels: 1.5x the one measured pixel would fail on the next one
-# that rounding flips on another machine); the size's limit is 1.5x the measured.
-F32_BITMASK_FLIPPED, F32_BITMASK_MAX = 0.001, 0.0072
+# (back faces resting on the floor) flipped 6.6% of the pixels, by up to 0.056. Since samples beyond
+# the border continue its surfaces (off_screen="extend"), one border pixel of the corner with the
+# second layer flips one sector of a wide half slice, by 0.0092: the torch path clamps those reads a
+# few ulps beyond the border (_scan.onto_image), the kernel onto it exactly. The share's limit is
+# the bar, 0.1% (seven pixels: 1.5x the one measured pixel would fail on the next one that
+# rounding flips on another machine); the size's limit is 1.5x the measured 0.0092.
+F32_BITMASK_FLIPPED, F32_BITMASK_MAX = 0.001, 0.014
 
 
 @needs_render

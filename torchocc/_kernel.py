@@ -393,6 +393,13 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         return wgt
 
     nearest = opts.depth_sampling == "nearest"
+    extend = opts.off_screen == "extend"
+
+    def inverse_depth(value):
+        """A depth texture's read as 1/z, 0 where it holds no surface (torchocc._scan._inverse_depth)."""
+        if opts.depth_sampling == "bilinear":
+            return dr.select(value > 0, 1.0 / dr.select(value > 0, value, F(1.0)), F(0.0))
+        return dr.maximum(value, 0.0)
 
     surfaces = inp.surface is not None
     far_below = None if inp.far_below is None else dr.gather(F, inp.far_below, bi)
@@ -473,6 +480,10 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 value = read(inp.back, smp.u, smp.v, nearest)
                 if opts.depth_sampling == "bilinear":
                     value = dr.select(value > 0, 1.0 / dr.select(value > 0, value, F(1.0)), F(-1.0))
+                if extend:  # beyond the border: the border's depth gap behind the continued front (_scan._read_back)
+                    beyond = smp.beyond & (value > 0) & (smp.border_iz > 0) & (iz > 0)
+                    gap = 1.0 / dr.select(beyond, value, F(1.0)) - 1.0 / dr.select(beyond, smp.border_iz, F(1.0))
+                    value = dr.select(beyond, 1.0 / (1.0 / dr.select(beyond, iz, F(1.0)) + gap), value)
                 iz_back = dr.select(value > 0, dr.minimum(value, iz), pushed)
             else:
                 iz_back = pushed
@@ -679,6 +690,13 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             def sample(t):
                 """The read at distance ``t`` and its horizon cosine (torchocc._scan.sample_cosines)."""
                 su_, sv_ = base_u + t * du, base_v + t * dv
+                if extend:  # beyond the border: read at the border, continue its surface (_scan.onto_image)
+                    cu, cv = dr.clip(su_, 1.0, wf), dr.clip(sv_, 1.0, hf)
+                    if nearest:
+                        off_u, off_v = dr.round(su_) - dr.round(cu), dr.round(sv_) - dr.round(cv)
+                    else:
+                        off_u, off_v = su_ - cu, sv_ - cv
+                    su_, sv_ = cu, cv
                 quad = None
                 if inp.tex is None:  # 1/z from the surface texels, which surface_fit reads too
                     quad = quad_texels(su_, sv_)
@@ -687,14 +705,35 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                     value = (1.0 - av) * ((1.0 - au) * t00 + au * t01) + av * ((1.0 - au) * t10 + au * t11)
                 else:
                     value = read(inp.tex, su_, sv_, nearest)
-                hit = value > 0
-                if opts.depth_sampling == "bilinear":
-                    iz = dr.select(hit, 1.0 / dr.select(hit, value, F(1.0)), F(0.0))
-                else:
-                    iz = dr.maximum(value, 0.0)
+                iz = inverse_depth(value)
+                border_iz = iz
+                if extend:
+                    if surfaces:  # the surface texture's gradient at the border (as surface_fit weighs it)
+                        if quad is None:
+                            quad = quad_texels(su_, sv_)
+                        texels, au, av = quad
+                        g_u = ((1.0 - av) * ((1.0 - au) * texels[0].y + au * texels[1].y)
+                               + av * ((1.0 - au) * texels[2].y + au * texels[3].y))
+                        g_v = ((1.0 - av) * ((1.0 - au) * texels[0].z + au * texels[1].z)
+                               + av * ((1.0 - au) * texels[2].z + au * texels[3].z))
+                        ext = iz + g_u * off_u + g_v * off_v
+                    else:  # the one-sided differences to the texels inside, read only where a lane is beyond
+                        def continued(iz_c):
+                            s_u, s_v = dr.sign(off_u), dr.sign(off_v)
+                            in_u = inverse_depth(read(inp.tex, su_ - s_u, sv_, nearest))
+                            in_v = inverse_depth(read(inp.tex, su_, sv_ - s_v, nearest))
+                            g_u = dr.select(in_u > 0, (iz_c - in_u) * s_u, 0.0)
+                            g_v = dr.select(in_v > 0, (iz_c - in_v) * s_v, 0.0)
+                            return iz_c + g_u * off_u + g_v * off_v
+
+                        ext = dr.if_stmt((iz,), (off_u != 0.0) | (off_v != 0.0), continued, lambda iz_c: iz_c)
+                    iz = dr.select((iz > 0) & (ext > 0), ext, 0.0)
+                hit = iz > 0
                 if nearest:
                     o_x = (dr.round(dr.clip(su_, 0.0, size.twf - 1.0)) - base_u) / fx
                     o_y = (dr.round(dr.clip(sv_, 0.0, size.thf - 1.0)) - base_v) / fy
+                    if extend:
+                        o_x, o_y = o_x + off_u / fx, o_y + off_v / fy
                     cos_num = iz * point_len - ray_len - (o_x * rx + o_y * ry) / ray_len
                     across = (o_x * o_x + o_y * o_y + (o_x * ry - o_y * rx) ** 2) / (ray_len * ray_len)
                 else:
@@ -703,7 +742,8 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 dist2 = across + cos_num * cos_num
                 inv_dist = dr.rsqrt(dist2)
                 return _Sample(su_, sv_, value, iz, hit, cos_num, across, inv_dist, cos_num * inv_dist,
-                               falloff_weight(dist2 * inv_dist, iz, hit), quad)
+                               falloff_weight(dist2 * inv_dist, iz, hit), quad, border_iz,
+                               ((off_u != 0.0) | (off_v != 0.0)) if extend else None)
 
             if opts.occlusion == "horizon" and opts.thickness > 0:
                 log_keep = prm["thickness_log"] / dr.maximum(reach, 1.0)
@@ -859,6 +899,8 @@ class _Sample(NamedTuple):
     cosine: object
     weight: object
     quad: object  # the surface texels the read gathered (quad_texels), or None
+    border_iz: object  # iz as read (at the border where the sample lies beyond it; off_screen="extend")
+    beyond: object  # the sample lies beyond the border (off_screen="extend"), or None
 
 
 class SelectMinMax:

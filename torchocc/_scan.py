@@ -66,6 +66,7 @@ class ScanOptions:
     flat_reads: bool  # flat-index gathers (compiled) instead of grid_sample (eager)
     slices_out: bool = False  # also return each slice's visibility (:func:`slice_record`)
     transfer: bool = False  # the kernel also integrates the SH transfer (torchocc/_transfer.py; kernel only)
+    off_screen: str = "extend"  # beyond the image's border: "extend" its surfaces as planes, or "empty" (onto_image)
 
 
 class Texture(NamedTuple):
@@ -83,7 +84,7 @@ class Texture(NamedTuple):
 
 def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool = False,
                   thickness: Optional[Callable[[torch.Tensor], object]] = None, for_kernel: bool = False,
-                  texels: Optional[torch.Tensor] = None) -> Texture:
+                  texels: Optional[torch.Tensor] = None, off_screen: str = "empty") -> Texture:
     """The buffer the horizon search samples: ``1/z`` (``bilinear_inv``, ``nearest``) or ``z``
     (``bilinear``), inside a one-texel frame.
 
@@ -104,6 +105,9 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     ``texels``: with ``surface`` and ``for_kernel``, those planes already built, texel by texel
     ``(B,H+2,W+2,4)`` (:func:`torchocc._kernel_texture.surface_texels`; its fourth lane is the
     thickness where ``thickness`` is given, else unused), instead of the tensor ops below.
+    ``off_screen="extend"``: the reads never leave the image (:func:`onto_image`), and the frame holds
+    a copy of the texel beside it instead, so that a read at the border that float rounding moves a
+    hair beyond it still reads the border (a frame of ``far_below`` would weigh in at any weight).
     ``for_kernel``: the layout the kernel reads, with no copy (docs/kernel.md, "Memory"). The surface
     planes are a view of one ``(B,H+2,W+2,4)`` buffer, texel by texel (133 MB at 3840x2160). And with
     ``surface`` in ``bilinear_inv``, where the kernel reads ``1/z`` from the surface texels (their
@@ -122,6 +126,9 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     if not (for_kernel and surface and mode == "bilinear_inv"):
         framed = far_below.expand(b, 1, h + 2, w + 2).contiguous()
         framed[:, :, 1:-1, 1:-1] = torch.where(valid, value, far_below)
+        if off_screen == "extend":
+            framed[:, :, 0], framed[:, :, -1] = framed[:, :, 1], framed[:, :, -2]
+            framed[:, :, :, 0], framed[:, :, :, -1] = framed[:, :, :, 1], framed[:, :, :, -2]
     planes = None
     if surface and texels is not None:
         planes = texels.permute(0, 3, 1, 2)[:, :3 if thickness is None else 4]
@@ -382,6 +389,67 @@ def sample_grid(gx0, gy0, t, frame: SliceFrame, flat_reads: bool):
     return grid[..., 0], grid[..., 1], grid
 
 
+def onto_image(texture: Texture, positions, nearest: bool):
+    """Reads beyond the image's border moved onto it, for ``off_screen="extend"`` (docs/gtao.md,
+    "Beyond the image's border"): each position clamped to the nearest point of the image's outer
+    texel centres, and how far (pixels) the read lay beyond them along u and v (0 inside; for
+    nearest reads, whole texels from the border texel to the one the read would take). The sample
+    keeps its own screen position; only what it reads comes from the border, continued to it by
+    :func:`continue_beyond`. Positions inside the image are returned bitwise unchanged."""
+    gx, gy, grid = positions
+    tw, th = texture.width, texture.height
+    sx, sy = 2.0 / (tw - 1), 2.0 / (th - 1)
+    # The bounds lie a few ulps outward: a read there takes a hair of the frame, which holds a copy of
+    # the border (build_texture), and never a hair of the texel inside, which may be background (a
+    # read with any weight on background reads none); the kernel clamps exactly in texel units.
+    pad = 4.0 * torch.finfo(gx.dtype).eps
+    gxc = gx.clamp(sx - 1.0 - pad, (tw - 2) * sx - 1.0 + pad)
+    gyc = gy.clamp(sy - 1.0 - pad, (th - 2) * sy - 1.0 + pad)
+    half_w, half_h = (tw - 1) / 2, (th - 1) / 2
+    if nearest:
+        off_x = torch.round((gx + 1.0) * half_w) - torch.round((gxc + 1.0) * half_w)
+        off_y = torch.round((gy + 1.0) * half_h) - torch.round((gyc + 1.0) * half_h)
+    else:
+        off_x, off_y = (gx - gxc) * half_w, (gy - gyc) * half_h
+    if grid is not None:
+        grid = torch.stack([gxc, gyc], dim=-1)
+    return (gxc, gyc, grid), (off_x, off_y)
+
+
+def _inverse_depth(value: torch.Tensor, opts: "ScanOptions") -> torch.Tensor:
+    """A depth texture's read as ``1/z``, 0 where it holds no surface (``bilinear`` textures hold z)."""
+    hit = value > 0
+    if opts.depth_sampling == "bilinear":
+        return torch.where(hit, 1.0 / torch.where(hit, value, 1.0), 0.0)
+    return value.clamp_min(0.0)
+
+
+def continue_beyond(texture: Texture, iz: torch.Tensor, positions, beyond, gradient, opts: "ScanOptions") -> torch.Tensor:
+    """The inverse depth of reads beyond the image's border (:func:`onto_image`): the surface at the
+    border continued as a plane, ``1/z`` being affine on screen on a plane (docs/gtao.md, "Beyond the
+    image's border"). ``iz``: the read at the border (0: no surface, which stays none);
+    ``gradient``: the surface texture's ``(d/du, d/dv)`` there, or ``None`` for the one-sided
+    difference to the texel one inside the border along each axis the read left by (the same
+    difference the surface texture holds at the border). A plane that reaches infinity before
+    the read's position gives no surface."""
+    off_x, off_y = beyond
+    if gradient is None:
+        gx, gy, _ = positions
+        sx, sy = 2.0 / (texture.width - 1), 2.0 / (texture.height - 1)
+        nearest = opts.depth_sampling == "nearest"
+        ix, iy = gx - torch.sign(off_x) * sx, gy - torch.sign(off_y) * sy
+        inner = []
+        for qx, qy in ((ix, gy), (gx, iy)):
+            grid = None if opts.flat_reads else torch.stack([qx, qy], dim=-1)
+            inner.append(_inverse_depth(read_texture(texture, qx, qy, grid, nearest, opts.flat_reads), opts))
+        g_x = torch.where(inner[0] > 0, (iz - inner[0]) * torch.sign(off_x), 0.0)
+        g_y = torch.where(inner[1] > 0, (iz - inner[1]) * torch.sign(off_y), 0.0)
+    else:
+        g_x, g_y = gradient
+    extended = iz + g_x * off_x + g_y * off_y
+    return torch.where((iz > 0) & (extended > 0), extended, 0.0)
+
+
 def read_texture(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Optional[torch.Tensor], nearest: bool,
                  flat_reads: bool) -> torch.Tensor:
     """Texture values at ``grid_sample`` coordinates ``(gx, gy)`` (``align_corners=True``: -1 and 1
@@ -510,6 +578,7 @@ class Samples(NamedTuple):
     off_plane: Optional[torch.Tensor]  # above 1: the read mixed texels across a depth edge (surface textures)
     iz_slope: Optional[torch.Tensor]  # d(iz)/dt of the surface under the sample, along the slice
     thickness: Optional[torch.Tensor] = None  # the object's thickness under the sample (a thickness plane)
+    border_iz: Optional[torch.Tensor] = None  # off_screen="extend": iz as read at the border (continue_beyond)
 
 
 def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, base, positions, opts: ScanOptions) -> Samples:
@@ -517,27 +586,35 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, ba
     ``base``: the pixels' own coordinates (:func:`_grid_base`); ``positions``: the samples'
     (:func:`sample_grid` at ``t``)."""
     gx0, gy0 = base
+    beyond = None
+    if opts.off_screen == "extend":  # what lies beyond the border continues the border's surfaces
+        positions, beyond = onto_image(texture, positions, opts.depth_sampling == "nearest")
     gx, gy, grid = positions
     nearest = opts.depth_sampling == "nearest"
     value = read_texture(texture, gx, gy, grid, nearest, opts.flat_reads)
-    blend = iz_slope = thick = None
+    blend = iz_slope = thick = gradient = None
     if texture.surface is not None:
         iz_read = value if opts.depth_sampling != "bilinear" else 1.0 / torch.where(value > 0, value, torch.ones_like(value))
         blend, d_u, d_v, thick = blended_read(texture, iz_read, gx, gy)
         iz_slope = _along_slice(d_u, d_v, frame, texture)
-    hit = value > 0  # a quad touching the background or the frame reads negative
-    if opts.depth_sampling == "bilinear":
-        iz = torch.where(hit, 1.0 / torch.where(hit, value, 1.0), 0.0)
-    else:
-        iz = value.clamp_min(0.0)
+        gradient = (d_u, d_v)
+    iz = _inverse_depth(value, opts)  # a quad touching the background or the frame reads negative: 0
+    border_iz = None
+    if beyond is not None:
+        border_iz = iz
+        iz = continue_beyond(texture, iz, positions, beyond, gradient, opts)
+    hit = iz > 0
     neg_ray_len, point_len = frame.neg_ray_len, frame.point_len
     if nearest:
         # the nearest texel's own centre is the sample (off the slice line): o = its offset on the
-        # image plane, iz (S - P) = (1 - iz z) r + o (docs/gtao.md, "Sample geometry")
+        # image plane, iz (S - P) = (1 - iz z) r + o (docs/gtao.md, "Sample geometry"); beyond the
+        # border, the texel the read would take there
         fx, fy = fxy
         half_w, half_h = (texture.width - 1) / 2, (texture.height - 1) / 2
         o_x = (torch.round(((gx + 1.0) * half_w).clamp(0.0, texture.width - 1.0)) - (gx0 + 1.0) * half_w)
         o_y = (torch.round(((gy + 1.0) * half_h).clamp(0.0, texture.height - 1.0)) - (gy0 + 1.0) * half_h)
+        if beyond is not None:
+            o_x, o_y = o_x + beyond[0], o_y + beyond[1]
         o_x, o_y = o_x / fx.view(-1, 1, 1, 1, 1), o_y / fy.view(-1, 1, 1, 1, 1)
         rx, ry = frame.rays[:, 0:1].unsqueeze(2), frame.rays[:, 1:2].unsqueeze(2)
         cos_num = iz * point_len + neg_ray_len + (o_x * rx + o_y * ry) / neg_ray_len
@@ -549,7 +626,7 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, ba
     inv_dist = torch.rsqrt(dist2)
     cosine = cos_num * inv_dist
     return Samples(t, iz, hit, cos_num, across, cosine, inv_dist, falloff_weight(dist2 * inv_dist, iz, hit, opts), blend,
-                   iz_slope, thick)
+                   iz_slope, thick, border_iz)
 
 
 def _along_slice(d_u: torch.Tensor, d_v: torch.Tensor, frame: SliceFrame, texture: Texture) -> torch.Tensor:
@@ -1079,7 +1156,7 @@ def scan_rows(texture: Texture, back: Optional[Texture], frame: SliceFrame, step
         positions = sample_grid(*base, t, frame, opts.flat_reads)
         samples = sample_cosines(frame, texture, t, fxy, base, positions, opts)
         if opts.occlusion == "bitmask":
-            back_iz = _read_back(back, positions, opts) if back is not None else None
+            back_iz = _read_back(back, positions, opts, samples) if back is not None else None
             state = reduce_bitmask(samples, frame, back_iz, state, footprint(frame, step_noise, j, t, opts), opts)
         elif opts.thickness > 0:
             state, prev_t = reduce_horizon_thickness(samples, frame, state, prev_t, opts)
@@ -1096,10 +1173,20 @@ def footprint(frame: SliceFrame, step_noise: torch.Tensor, j: int, t: torch.Tens
     return below, sample_distance(frame, step_noise, j + 0.5, opts) - t
 
 
-def _read_back(back: Texture, positions, opts: ScanOptions) -> torch.Tensor:
+def _read_back(back: Texture, positions, opts: ScanOptions, samples: Optional[Samples] = None) -> torch.Tensor:
     """The second layer's inverse depth at the samples' ``positions`` (:func:`sample_grid`; the two
-    layers are framed alike), <= 0 where it has no surface."""
+    layers are framed alike), <= 0 where it has no surface. Beyond the image's border
+    (``off_screen="extend"``) it is read at the border, and with the ``samples`` continued there
+    (:func:`sample_cosines`), it keeps the border's depth gap (view z) behind the continued front."""
+    beyond = None
+    if opts.off_screen == "extend":
+        positions, beyond = onto_image(back, positions, opts.depth_sampling == "nearest")
     value = read_texture(back, *positions, opts.depth_sampling == "nearest", opts.flat_reads)
     if opts.depth_sampling == "bilinear":
-        return torch.where(value > 0, 1.0 / torch.where(value > 0, value, 1.0), -1.0)
+        value = torch.where(value > 0, 1.0 / torch.where(value > 0, value, 1.0), -1.0)
+    if samples is not None and samples.border_iz is not None:
+        outside = ((beyond[0] != 0) | (beyond[1] != 0)) & (value > 0) & (samples.border_iz > 0) & (samples.iz > 0)
+        one = torch.ones_like(value)
+        gap = 1.0 / torch.where(outside, value, one) - 1.0 / torch.where(outside, samples.border_iz, one)
+        value = torch.where(outside, 1.0 / (1.0 / torch.where(outside, samples.iz, one) + gap), value)
     return value

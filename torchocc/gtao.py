@@ -276,13 +276,14 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
         from ._kernel_texture import surface_texels
         texels = surface_texels(z, valid, k, opts.object_thickness if extent else None)
     texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=fill if extent and surface else None,
-                            for_kernel=kernel, texels=texels)
+                            for_kernel=kernel, texels=texels, off_screen=opts.off_screen)
     back = None
     zb = None if back_depth is None else back_depth.to(work)
     if zb is None and extent and not surface:
         zb = extent_back_depth(z, valid, k, opts.object_thickness)
     if zb is not None:
-        back = build_texture(zb, valid_depth(zb) & valid & (zb > z), o["depth_sampling"])  # behind the first only
+        back = build_texture(zb, valid_depth(zb) & valid & (zb > z), o["depth_sampling"],  # behind the first only
+                             off_screen=opts.off_screen)
     # the kernel takes the depth as it is, with the mask (no full-size copy)
     z_safe = z if kernel else torch.where(valid, z, torch.ones_like(z))
     # the noise repeats every 4 pixels: the kernel reads one 4x4 tile (no two full-size planes)
@@ -384,6 +385,8 @@ def _scan_options(o: dict, h: int, w: int) -> ScanOptions:
         occlusion=o["occlusion"], object_thickness=float(thickness), sectors=int(o["sectors"]),
         bent_normals=bool(o["bent_normals"]), clamp=bool(o["clamp"]) and not o["spatial_filter"],
         flat_reads=bool(o["compile"]) or _is_compiling(), slices_out=bool(o["return_slices"]) or o["transfer"] != "none",
+        # (an unbounded search ends at the border: nothing beyond it is within its reach)
+        off_screen=o["off_screen"] if math.isfinite(float(o["radius"])) else "empty",
     )
 
 

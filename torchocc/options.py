@@ -16,13 +16,14 @@ from ._errors import InputError
 
 __all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "INPUT_OPTIONS", "check_gtao_options", "check_shading_options", "defaults",
            "LAYOUTS", "DEPTH_KINDS", "NORMAL_FRAMES", "NORMAL_ENCODINGS", "VIEW_FRAMES", "FOV_AXES",
-           "DEPTH_SAMPLING", "BACKENDS", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "THICKNESS_MODELS", "TRANSFER", "OUTPUTS", "LIGHTS", "SHADING_DIFFUSE", "SHADING_SPECULAR", "SHADING_OPTIONS", "MAX_SECTORS",
+           "DEPTH_SAMPLING", "OFF_SCREEN", "BACKENDS", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "THICKNESS_MODELS", "TRANSFER", "OUTPUTS", "LIGHTS", "SHADING_DIFFUSE", "SHADING_SPECULAR", "SHADING_OPTIONS", "MAX_SECTORS",
            "THICKNESS_PER_RADIUS", "CHUNK_SAMPLES", "SCENE_FRAMES", "SCENE_SIZE", "PRESETS", "PRESET_OPTION"]
 
 DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv")
 NOISE = ("none", "paper", "r2")
 WEIGHTING = ("cosine", "uniform")
 FALLOFF_SHAPES = ("linear", "smooth")
+OFF_SCREEN = ("extend", "empty")  # what a sample beyond the image's border reads (torchocc._scan.onto_image)
 OCCLUSION = ("horizon", "bitmask")
 THICKNESS_MODELS = ("extent", "constant")
 TRANSFER = ("none", "sh2")
@@ -206,6 +207,13 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "about 1% at twice this slice's cost (docs/gtso.md).")),
     Option("depth_sampling", "choice", "bilinear_inv", choices=DEPTH_SAMPLING, doc=(
         "``\"nearest\"``, ``\"bilinear\"`` (in z) or ``\"bilinear_inv\"`` (in 1/z: exact for planes).")),
+    Option("off_screen", "choice", "extend", choices=OFF_SCREEN, doc=(
+        "what a sample beyond the image's border reads. ``\"extend\"``: the surface at the nearest border "
+        "point, continued as a plane (``1/z`` is affine on screen on a plane) by its one-sided difference to "
+        "the texel inside: a floor or wall the frame cuts off keeps occluding what stands on it, "
+        "which removed about a sixth of the mean error against the mesh (docs/results/README.md). "
+        "``\"empty\"``: nothing (the previous behaviour; a point near the border loses the occluders beyond it). "
+        "With ``radius=inf`` the search ends at the border either way.")),
     Option("step_power", "float", 1.0, low=1.0, high=16.0, doc=(
         "sample distribution exponent: step k sits at ``((k+offset)/steps)**power`` of the reach "
         "(XeGTAO's SampleDistributionPower); unused for ``steps=\"all\"``.")),
