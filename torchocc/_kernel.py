@@ -717,16 +717,20 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                         g_v = ((1.0 - av) * ((1.0 - au) * texels[0].z + au * texels[1].z)
                                + av * ((1.0 - au) * texels[2].z + au * texels[3].z))
                         ext = iz + g_u * off_u + g_v * off_v
-                    else:  # the one-sided differences to the texels inside, read only where a lane is beyond
-                        def continued(iz_c):
-                            s_u, s_v = dr.sign(off_u), dr.sign(off_v)
-                            in_u = inverse_depth(read(inp.tex, su_ - s_u, sv_, nearest))
-                            in_v = inverse_depth(read(inp.tex, su_, sv_ - s_v, nearest))
-                            g_u = dr.select(in_u > 0, (iz_c - in_u) * s_u, 0.0)
-                            g_v = dr.select(in_v > 0, (iz_c - in_v) * s_v, 0.0)
-                            return iz_c + g_u * off_u + g_v * off_v
+                    else:  # the one-sided difference to the texel inside, per axis the read left by; read only
+                        # where a lane of the packet is beyond that side (in a symbolic conditional)
+                        def along_u(e):
+                            s_u = dr.sign(off_u)
+                            inner = inverse_depth(read(inp.tex, su_ - s_u, sv_, nearest))
+                            return e + dr.select(inner > 0, (iz - inner) * s_u, 0.0) * off_u
 
-                        ext = dr.if_stmt((iz,), (off_u != 0.0) | (off_v != 0.0), continued, lambda iz_c: iz_c)
+                        def along_v(e):
+                            s_v = dr.sign(off_v)
+                            inner = inverse_depth(read(inp.tex, su_, sv_ - s_v, nearest))
+                            return e + dr.select(inner > 0, (iz - inner) * s_v, 0.0) * off_v
+
+                        ext = dr.if_stmt((iz,), off_u != 0.0, along_u, lambda e: e)
+                        ext = dr.if_stmt((ext,), off_v != 0.0, along_v, lambda e: e)
                     iz = dr.select((iz > 0) & (ext > 0), ext, 0.0)
                 hit = iz > 0
                 if nearest:
