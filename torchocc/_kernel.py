@@ -166,6 +166,8 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         dir_noise=noise(dir_noise), step_noise=noise(step_noise),
         boundaries=_flat(_boundaries(opts.sectors, opts.weighting).to(device=z.device, dtype=z.dtype), F)
         if opts.occlusion == "bitmask" and (opts.bent_normals or opts.transfer) else None,
+        # (where the surface texture's gradients serve, the border's slopes are not read)
+        border=_flat(texture.border, F) if texture.border is not None and texture.surface is None else None,
     )
     n_pix = b * h * w
     tiles_x, tiles_y = -(-w // TILE_W), -(-h // TILE_H)
@@ -247,6 +249,7 @@ class _Inputs(NamedTuple):
     dir_noise: tuple  # (values, batch stride, row stride, column stride)
     step_noise: tuple
     boundaries: object  # (G, N+1, 4): _boundaries
+    border: object = None  # (B, 2H + 2W): the border texels' outward 1/z slopes (_scan.border_slopes)
 
 
 class _Size(NamedTuple):
@@ -717,17 +720,27 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                         g_v = ((1.0 - av) * ((1.0 - au) * texels[0].z + au * texels[1].z)
                                + av * ((1.0 - au) * texels[2].z + au * texels[3].z))
                         ext = iz + g_u * off_u + g_v * off_v
-                    else:  # the one-sided difference to the texel inside, per axis the read left by; read only
-                        # where a lane of the packet is beyond that side (in a symbolic conditional)
+                    else:  # the border texels' outward slopes along the border, per axis the read left
+                        # by (_scan.continue_beyond), read only where a lane of the packet is beyond that side
+                        row_base = bi * (2 * size.h + 2 * size.w)
+
+                        def slope_at(start, at, count, count_f):
+                            at = dr.clip(at, 0.0, count_f - 1.0)
+                            if nearest:
+                                return dr.gather(F, inp.border, start + U(dr.round(at)))
+                            i0 = dr.minimum(dr.floor(at), dr.maximum(count_f - 2.0, 0.0))
+                            a = at - i0
+                            i = U(i0)
+                            return ((1.0 - a) * dr.gather(F, inp.border, start + i)
+                                    + a * dr.gather(F, inp.border, start + dr.minimum(i + 1, count - 1)))
+
                         def along_u(e):
-                            s_u = dr.sign(off_u)
-                            inner = inverse_depth(read(inp.tex, su_ - s_u, sv_, nearest))
-                            return e + dr.select(inner > 0, (iz - inner) * s_u, 0.0) * off_u
+                            start = row_base + dr.select(off_u < 0.0, U(0), size.h)
+                            return e + slope_at(start, sv_ - 1.0, size.h, hf) * dr.abs(off_u)
 
                         def along_v(e):
-                            s_v = dr.sign(off_v)
-                            inner = inverse_depth(read(inp.tex, su_, sv_ - s_v, nearest))
-                            return e + dr.select(inner > 0, (iz - inner) * s_v, 0.0) * off_v
+                            start = row_base + 2 * size.h + dr.select(off_v < 0.0, U(0), size.w)
+                            return e + slope_at(start, su_ - 1.0, size.w, wf) * dr.abs(off_v)
 
                         ext = dr.if_stmt((iz,), off_u != 0.0, along_u, lambda e: e)
                         ext = dr.if_stmt((ext,), off_v != 0.0, along_v, lambda e: e)

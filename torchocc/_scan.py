@@ -80,6 +80,8 @@ class Texture(NamedTuple):
     width: int  # W + 2
     surface: Optional[torch.Tensor] = None
     far_below: Optional[torch.Tensor] = None  # (B,1,1,1): the image's value off the surfaces
+    # off_screen="extend": (B, 2H + 2W) outward 1/z slopes of the border texels (border_slopes)
+    border: Optional[torch.Tensor] = None
 
 
 def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool = False,
@@ -147,7 +149,29 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
             thickness(planes[:, 3:4, 1:-1, 1:-1])
         _surface_gradient(iz, valid, 3, out=planes[:, 1:2, 1:-1, 1:-1])
         _surface_gradient(iz, valid, 2, out=planes[:, 2:3, 1:-1, 1:-1])
-    return Texture(framed, h + 2, w + 2, planes, far_below)
+    border = border_slopes(z, valid) if off_screen == "extend" else None
+    return Texture(framed, h + 2, w + 2, planes, far_below, border)
+
+
+def border_slopes(z: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Per border texel, the one-sided difference of ``1/z`` to the texel inside it, taken outward
+    (``iz[border] - iz[inside]``, per pixel), 0 where either is not a surface: ``(B, 2H + 2W)``, the
+    left column's rows, the right column's, the top row's columns, the bottom row's. What a sample
+    beyond that border continues the border's surface by (:func:`continue_beyond`); the same
+    difference the surface texture's gradient holds at a border texel."""
+    b, _, h, w = z.shape
+    iz = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)), torch.zeros_like(z))[:, 0]
+    ok = valid[:, 0]
+
+    def outward(edge, inner, edge_ok, inner_ok):
+        return torch.where(edge_ok & inner_ok, edge - inner, torch.zeros_like(edge))
+
+    zeros_h, zeros_w = iz.new_zeros(b, h), iz.new_zeros(b, w)
+    left = outward(iz[:, :, 0], iz[:, :, 1], ok[:, :, 0], ok[:, :, 1]) if w > 1 else zeros_h
+    right = outward(iz[:, :, -1], iz[:, :, -2], ok[:, :, -1], ok[:, :, -2]) if w > 1 else zeros_h
+    top = outward(iz[:, 0], iz[:, 1], ok[:, 0], ok[:, 1]) if h > 1 else zeros_w
+    bottom = outward(iz[:, -1], iz[:, -2], ok[:, -1], ok[:, -2]) if h > 1 else zeros_w
+    return torch.cat([left, right, top, bottom], dim=1).contiguous()
 
 
 def _surface_gradient(iz: torch.Tensor, valid: torch.Tensor, dim: int, out: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -428,26 +452,38 @@ def continue_beyond(texture: Texture, iz: torch.Tensor, positions, beyond, gradi
     """The inverse depth of reads beyond the image's border (:func:`onto_image`): the surface at the
     border continued as a plane, ``1/z`` being affine on screen on a plane (docs/gtao.md, "Beyond the
     image's border"). ``iz``: the read at the border (0: no surface, which stays none);
-    ``gradient``: the surface texture's ``(d/du, d/dv)`` there, or ``None`` for the one-sided
-    difference to the texel one inside the border along each axis the read left by (the same
-    difference the surface texture holds at the border). A plane that reaches infinity before
-    the read's position gives no surface."""
+    ``gradient``: the surface texture's ``(d/du, d/dv)`` there, or ``None`` for the border texels'
+    outward slopes (:func:`border_slopes`), interpolated along the border as the read is (the
+    same values where the texels are surfaces). A plane that reaches infinity before the read's
+    position gives no surface."""
     off_x, off_y = beyond
     if gradient is None:
         gx, gy, _ = positions
-        sx, sy = 2.0 / (texture.width - 1), 2.0 / (texture.height - 1)
         nearest = opts.depth_sampling == "nearest"
-        ix, iy = gx - torch.sign(off_x) * sx, gy - torch.sign(off_y) * sy
-        inner = []
-        for qx, qy in ((ix, gy), (gx, iy)):
-            grid = None if opts.flat_reads else torch.stack([qx, qy], dim=-1)
-            inner.append(_inverse_depth(read_texture(texture, qx, qy, grid, nearest, opts.flat_reads), opts))
-        g_x = torch.where(inner[0] > 0, (iz - inner[0]) * torch.sign(off_x), 0.0)
-        g_y = torch.where(inner[1] > 0, (iz - inner[1]) * torch.sign(off_y), 0.0)
+        h, w = texture.height - 2, texture.width - 2
+        rows = (gy + 1.0) * ((texture.height - 1) / 2) - 1.0  # image coordinates along the borders
+        cols = (gx + 1.0) * ((texture.width - 1) / 2) - 1.0
+        flat = texture.border.reshape(-1)
+        batch = (torch.arange(gx.shape[0], device=gx.device) * (2 * h + 2 * w)).view((-1,) + (1,) * (gx.dim() - 1))
+        slope_x = _along_border(flat, batch + torch.where(off_x < 0, 0, h), rows, h, nearest)
+        slope_y = _along_border(flat, batch + torch.where(off_y < 0, 2 * h, 2 * h + w), cols, w, nearest)
+        extended = iz + slope_x * off_x.abs() + slope_y * off_y.abs()
     else:
         g_x, g_y = gradient
-    extended = iz + g_x * off_x + g_y * off_y
+        extended = iz + g_x * off_x + g_y * off_y
     return torch.where((iz > 0) & (extended > 0), extended, 0.0)
+
+
+def _along_border(flat: torch.Tensor, start: torch.Tensor, at: torch.Tensor, count: int, nearest: bool) -> torch.Tensor:
+    """A border's slopes (``count`` values from flat index ``start``) at image coordinate ``at``
+    along it, linearly interpolated (nearest for nearest reads), clamped onto the border."""
+    at = at.clamp(0.0, count - 1.0)
+    if nearest:
+        return flat[start + torch.round(at).to(torch.int64)]
+    i0 = at.floor().clamp(max=max(count - 2, 0))
+    a = at - i0
+    i0 = i0.to(torch.int64)
+    return (1.0 - a) * flat[start + i0] + a * flat[start + (i0 + 1).clamp(max=count - 1)]
 
 
 def read_texture(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Optional[torch.Tensor], nearest: bool,
