@@ -166,8 +166,7 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         dir_noise=noise(dir_noise), step_noise=noise(step_noise),
         boundaries=_flat(_boundaries(opts.sectors, opts.weighting).to(device=z.device, dtype=z.dtype), F)
         if opts.occlusion == "bitmask" and (opts.bent_normals or opts.transfer) else None,
-        # (where the surface texture's gradients serve, the border's slopes are not read)
-        border=_flat(texture.border, F) if texture.border is not None and texture.surface is None else None,
+        border=None if texture.border is None else _flat(texture.border, F),
     )
     n_pix = b * h * w
     tiles_x, tiles_y = -(-w // TILE_W), -(-h // TILE_H)
@@ -369,6 +368,10 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         v0 = dr.minimum(dr.floor(v), size.thf - 2.0)
         return tex_base + dr.minimum(U(v0) * size.tw + U(u0), last_quad), u - u0, v - v0
 
+    def lerp2(c00, c01, c10, c11, au, av):
+        """Bilinear interpolation of a quad's four values at offsets (au, av) from its first."""
+        return (1.0 - av) * ((1.0 - au) * c00 + au * c01) + av * ((1.0 - au) * c10 + au * c11)
+
     def read(image, u, v, nearest):
         """A framed texture at framed texel coordinates (u, v), clamped onto the frame (which reads
         negative: no surface), bilinear or nearest (as torchocc._scan.read_texture's flat reads)."""
@@ -380,7 +383,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         i, au, av = quad_at(u, v)
         t00, t01 = dr.gather(F, image, i), dr.gather(F, image, i + 1)
         t10, t11 = dr.gather(F, image, i + size.tw), dr.gather(F, image, i + size.tw + 1)
-        return (1.0 - av) * ((1.0 - au) * t00 + au * t01) + av * ((1.0 - au) * t10 + au * t11)
+        return lerp2(t00, t01, t10, t11, au, av)
 
     def falloff_weight(dist, iz, hit):
         if not finite:
@@ -705,7 +708,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                     quad = quad_texels(su_, sv_)
                     (t00, t01, t10, t11), au, av = quad[0], quad[1], quad[2]
                     t00, t01, t10, t11 = (dr.select(c.x > 0, c.x, far_below) for c in (t00, t01, t10, t11))
-                    value = (1.0 - av) * ((1.0 - au) * t00 + au * t01) + av * ((1.0 - au) * t10 + au * t11)
+                    value = lerp2(t00, t01, t10, t11, au, av)
                 else:
                     value = read(inp.tex, su_, sv_, nearest)
                 iz = inverse_depth(value)
@@ -715,10 +718,8 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                         if quad is None:
                             quad = quad_texels(su_, sv_)
                         texels, au, av = quad
-                        g_u = ((1.0 - av) * ((1.0 - au) * texels[0].y + au * texels[1].y)
-                               + av * ((1.0 - au) * texels[2].y + au * texels[3].y))
-                        g_v = ((1.0 - av) * ((1.0 - au) * texels[0].z + au * texels[1].z)
-                               + av * ((1.0 - au) * texels[2].z + au * texels[3].z))
+                        g_u = lerp2(*(c.y for c in texels), au, av)
+                        g_v = lerp2(*(c.z for c in texels), au, av)
                         ext = iz + g_u * off_u + g_v * off_v
                     else:  # the border texels' outward slopes along the border, per axis the read left
                         # by (_scan.continue_beyond), read only where a lane of the packet is beyond that side

@@ -149,28 +149,29 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
             thickness(planes[:, 3:4, 1:-1, 1:-1])
         _surface_gradient(iz, valid, 3, out=planes[:, 1:2, 1:-1, 1:-1])
         _surface_gradient(iz, valid, 2, out=planes[:, 2:3, 1:-1, 1:-1])
-    border = border_slopes(z, valid) if off_screen == "extend" else None
-    return Texture(framed, h + 2, w + 2, planes, far_below, border)
+    return Texture(framed, h + 2, w + 2, planes, far_below)
 
 
 def border_slopes(z: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Per border texel, the one-sided difference of ``1/z`` to the texel inside it, taken outward
     (``iz[border] - iz[inside]``, per pixel), 0 where either is not a surface: ``(B, 2H + 2W)``, the
     left column's rows, the right column's, the top row's columns, the bottom row's. What a sample
-    beyond that border continues the border's surface by (:func:`continue_beyond`); the same
-    difference the surface texture's gradient holds at a border texel."""
+    beyond that border continues the border's surface by where there is no surface texture
+    (:func:`continue_beyond`); the same difference the surface texture's gradient holds at a border
+    texel. Reads the two outermost rows and columns only."""
     b, _, h, w = z.shape
-    iz = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)), torch.zeros_like(z))[:, 0]
-    ok = valid[:, 0]
+    z, valid = z[:, 0], valid[:, 0]
 
-    def outward(edge, inner, edge_ok, inner_ok):
-        return torch.where(edge_ok & inner_ok, edge - inner, torch.zeros_like(edge))
+    def outward(edge, inner):
+        both = valid[edge] & valid[inner]
+        one = torch.ones_like(z[edge])
+        return torch.where(both, 1.0 / torch.where(both, z[edge], one) - 1.0 / torch.where(both, z[inner], one), 0.0)
 
-    zeros_h, zeros_w = iz.new_zeros(b, h), iz.new_zeros(b, w)
-    left = outward(iz[:, :, 0], iz[:, :, 1], ok[:, :, 0], ok[:, :, 1]) if w > 1 else zeros_h
-    right = outward(iz[:, :, -1], iz[:, :, -2], ok[:, :, -1], ok[:, :, -2]) if w > 1 else zeros_h
-    top = outward(iz[:, 0], iz[:, 1], ok[:, 0], ok[:, 1]) if h > 1 else zeros_w
-    bottom = outward(iz[:, -1], iz[:, -2], ok[:, -1], ok[:, -2]) if h > 1 else zeros_w
+    rows, cols = (slice(None), slice(None)), (slice(None),)
+    left = outward(rows + (0,), rows + (1,)) if w > 1 else z.new_zeros(b, h)
+    right = outward(rows + (-1,), rows + (-2,)) if w > 1 else z.new_zeros(b, h)
+    top = outward(cols + (0,), cols + (1,)) if h > 1 else z.new_zeros(b, w)
+    bottom = outward(cols + (-1,), cols + (-2,)) if h > 1 else z.new_zeros(b, w)
     return torch.cat([left, right, top, bottom], dim=1).contiguous()
 
 

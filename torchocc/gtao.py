@@ -61,7 +61,7 @@ from ._checks import (
     compute_dtype,
 )
 from ._compile import chunk_runner
-from ._scan import ScanOptions, build_texture, sector_directions
+from ._scan import ScanOptions, border_slopes, build_texture, sector_directions
 from ._transfer import transfer_rows
 from .camera import batch_intrinsics, channel_norm, prepare_normals, valid_depth, view_vectors
 from .options import (  # noqa: F401  (re-exported: the option values are part of this module's API)
@@ -277,6 +277,8 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
         texels = surface_texels(z, valid, k, opts.object_thickness if extent else None)
     texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=fill if extent and surface else None,
                             for_kernel=kernel, texels=texels, off_screen=opts.off_screen)
+    if opts.off_screen == "extend" and not surface:  # (with a surface texture, its gradients continue the border)
+        texture = texture._replace(border=border_slopes(z, valid))
     back = None
     zb = None if back_depth is None else back_depth.to(work)
     if zb is None and extent and not surface:
