@@ -2,7 +2,7 @@ import math
 
 import pytest
 import torch
-from conftest import analytic_plane, needs_embree, needs_render
+from conftest import analytic_plane, analytic_slab, needs_embree, needs_render, slab_blocked_fraction
 
 import torchocc
 from torchocc import GTAO, InputError, gtao
@@ -545,6 +545,102 @@ def test_heightfield_reference_skipping_changes_nothing(radius, scene_cache):
         every = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=radius, spp=4, seed=7, return_bent_normal=True,
                                skip_empty=False)
         assert torch.equal(fast[0], every[0]) and torch.equal(fast[1], every[1]), name
+
+
+# ---------------------------------------------------------------------------------- the slabs' reference
+def test_slab_reference_leaves_an_open_plane_at_one():
+    """heightfield_ao with slabs (thickness or a second layer; a zero thickness is a sheet that still
+    blocks the rays that cross it): every ray of a plane leaves it upward. Measured: exactly 1."""
+    z, n, k = analytic_plane(24, 32, 120.0, 55.0, 130.0)
+    valid = z > 0
+    for opts in (dict(thickness=0.05), dict(thickness=0.0), dict(back_depth=torch.where(valid, z + 0.1, z)),
+                 dict(thickness=torch.full_like(z, 0.02), radius=0.8, off_screen="extend")):
+        v = heightfield_ao(z, n, k, spp=32, **opts)
+        assert float((1 - v[valid]).abs().max()) <= 1e-12, opts
+
+
+def test_slab_reference_matches_the_floating_slab_form_factor():
+    """The floor under a thin square board (analytic_slab, the board 0.02 thick) against the closed-form
+    point-to-rectangle form factor, 64 rays per pixel at unbounded radius. Measured MAE (bias): the
+    board's second layer 0.0166 (-0.0042), a 0.02 view-z slab 0.0165 (-0.0002), a sheet (thickness 0)
+    0.0179 (+0.0090), mostly Monte Carlo noise; limits 1.5x. A march that checked only the samples
+    (no crossing within a step) or only one crossing direction lets the rays from the floor through the
+    sheet (+0.36 measured); the heightfield without slabs fills the space under the board (-0.21)."""
+    depth, normal, k, back, floor = analytic_slab()
+    truth = 1 - slab_blocked_fraction(floor[0, 0], floor[0, 2], 0.5, -0.5, 0.5, -0.5, 0.5)
+    under = torch.isfinite(truth) & (floor[0, 0].abs() < 0.6) & (floor[0, 2].abs() < 0.6) & (truth < 0.95)
+    assert int(under.sum()) > 500
+
+    def error(**opts):
+        e = (heightfield_ao(depth, normal, k, spp=64, seed=3, **opts)[0, 0] - truth)[under]
+        return float(e.abs().mean()), float(e.mean())
+
+    for opts, limit in ((dict(back_depth=back), 0.025), (dict(thickness=0.02), 0.025), (dict(thickness=0.0), 0.027)):
+        mae, bias = error(**opts)
+        assert mae <= limit and abs(bias) <= 0.0135, (opts, mae, bias)
+    assert error()[1] < -0.15
+
+
+def test_slab_reference_thinner_slabs_let_more_light_through_and_infinite_ones_are_the_heightfield(scene_cache):
+    """Per pixel, a thinner slab blocks a subset of the rays a thicker one blocks (same seed, so the same
+    rays): visibility never falls as the thickness falls. An unbounded slab is the heightfield where the
+    frame has no depth edge (the corner: a crease of two planes), up to the surface between texel centres
+    (tangent-plane patches here, bilinear quads there): measured mean |difference| 0.0017 at 32 rays,
+    limit 1.5x. Across a depth edge they differ by design: the bilinear quads join a pillar to the floor
+    behind it, the patches do not (0.060 on the pillars at 40x30, the floor behind the pillars brighter)."""
+    for name in ("pillars", "corner"):
+        g, _ = scene_cache(name, 40, 30)
+        runs = [heightfield_ao(g.depth, g.normal, g.intrinsics, radius=1.0, spp=32, seed=4, thickness=t)
+                for t in (0.0, 0.05, 0.3, math.inf)]
+        for thinner, thicker in zip(runs, runs[1:]):
+            assert bool((thinner >= thicker - 1e-12).all()), name
+        if name == "pillars":
+            assert float((runs[0] - runs[-1]).mean()) > 0.01, name  # the thickness matters there
+        else:
+            plain = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=1.0, spp=32, seed=4)
+            assert float((runs[-1] - plain).abs().mean()) <= 0.0025, name
+
+
+def test_slab_reference_beyond_the_border_continues_the_border_patches():
+    """The floor and wall cut by the frame (as for GTAO's off_screen above), 0.3 thick, R = 1, 32 rays:
+    with off_screen="extend" the frame alone gives the banded frame's occlusion on average (each border
+    patch is the plane beyond it). Measured mean difference +0.00014 (limit 1.5x, the rays differ with the
+    pixel count, so single pixels differ by the noise); "empty" +0.0167, the case discriminates."""
+    width, height, guard = 96, 72, 48
+    depth, normal, k, k_frame = _floor_and_wall(width, height, guard)
+    inner = (..., slice(guard, guard + height), slice(guard, guard + width))
+    banded = heightfield_ao(depth, normal, k, radius=1.0, spp=32, seed=2, thickness=0.3)[inner]
+
+    def bias(mode):
+        v = heightfield_ao(depth[inner], normal[inner], k_frame, radius=1.0, spp=32, seed=2, thickness=0.3, off_screen=mode)
+        return float((v - banded).mean())
+
+    assert abs(bias("extend")) <= 0.00021
+    assert bias("empty") >= 0.011
+
+
+@pytest.mark.parametrize("radius", [math.inf, 1.0])
+def test_slab_reference_skipping_changes_nothing(radius, scene_cache):
+    """The skipping's bound for the slabs covers the patches' slopes and the segment from the sample
+    before: visiting every sample gives the same bits (measured: identical on the shelves at 128x96)."""
+    g, _ = scene_cache("table", 40, 30)
+    for opts in (dict(back_depth=g.back_depth, thickness=0.1), dict(thickness=0.0, off_screen="extend")):
+        fast = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=radius, spp=4, seed=7, return_bent_normal=True, **opts)
+        every = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=radius, spp=4, seed=7, return_bent_normal=True,
+                               skip_empty=False, **opts)
+        assert torch.equal(fast[0], every[0]) and torch.equal(fast[1], every[1]), opts
+
+
+def test_slab_reference_bad_thickness_names_the_argument():
+    z, n, k = analytic_plane(8, 8, 60.0, 30.0, 0.0)
+    with pytest.raises(InputError, match="thickness"):
+        heightfield_ao(z, n, k, spp=2, thickness=-0.1)
+    with pytest.raises(InputError, match="thickness"):
+        heightfield_ao(z, n, k, spp=2, thickness=torch.ones(1, 1, 4, 4))
+    with pytest.raises(InputError, match="back_depth"):
+        heightfield_ao(z, n, k, spp=2, back_depth=torch.ones(1, 1, 8, 9))
+    with pytest.raises(InputError, match="off_screen"):
+        heightfield_ao(z, n, k, spp=2, off_screen="extend")  # the bilinear heightfield has no continuation
 
 
 def test_the_presets_spatial_filter_keeps_an_open_plane_at_one_and_runs_once_in_a_pipeline(scene_cache):

@@ -21,18 +21,24 @@ The depth buffer as a surface (the "heightfield"; docs/ground_truth.md):
 
 A ray's screen projection is a straight line along which ``1/z`` is affine, so each ray is
 marched in equal screen steps of ``step_px`` with its inverse depth updated exactly.
+
+With ``thickness`` or ``back_depth`` the solid behind the surface is a *slab* instead, the model
+of the visibility bitmask (docs/ground_truth.md, "Slabs"): each texel's cell of the screen holds a
+patch of its tangent plane (from the G-buffer normal), from the front the camera sees to a back
+``thickness`` (or the second layer) farther in view z, and a ray is blocked only while it is
+inside a slab. Nothing joins the patches across a depth edge.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import NamedTuple, Optional, Union
 
 import torch
 import torch.nn.functional as F
 
 from .._checks import InputError, check_depth_values, check_shape, check_tensor
-from ..camera import batch_intrinsics, pixel_rays, prepare_normals, valid_depth
+from ..camera import _ray_axes, batch_intrinsics, pixel_rays, prepare_normals, valid_depth
 from .sampling import cosine_directions, progress_bar, sobol_uniforms
 
 __all__ = ["heightfield_ao"]
@@ -40,7 +46,7 @@ __all__ = ["heightfield_ao"]
 
 @torch.no_grad()
 def _trace_pixels(p_all, n_all, camera, bi, iz_buffer, spp: int, seed: int, weighting: str, radius: float,
-                  step_px: float, skip_empty: bool, chunk_rays: int, progress):
+                  step_px: float, skip_empty: bool, chunk_rays: int, progress, slabs=None):
     """March ``spp`` hemisphere rays of every surface pixel through the depth buffer, in chunks:
     the fraction that escapes and the sum of the escaping directions, per pixel."""
     f64, device = torch.float64, p_all.device
@@ -63,7 +69,7 @@ def _trace_pixels(p_all, n_all, camera, bi, iz_buffer, spp: int, seed: int, weig
         escaped = _march(
             p_all[sl, None, :].expand(m, spp, 3).reshape(-1, 3), dirs.reshape(-1, 3),
             per_ray(fx_all), per_ray(fy_all), per_ray(cx_all), per_ray(cy_all), per_ray(bi),
-            iz_buffer, radius, step_px, u3[sl].reshape(-1), skip_empty,
+            iz_buffer, radius, step_px, u3[sl].reshape(-1), skip_empty, slabs,
         )
         escaped = escaped.reshape(m, spp).to(f64)
         visible[sl] = escaped.mean(dim=1)
@@ -89,6 +95,9 @@ def heightfield_ao(
     return_bent_normal: bool = False,
     progress: Optional[bool] = None,
     skip_empty: bool = True,
+    thickness: Union[float, torch.Tensor, None] = None,
+    back_depth: Optional[torch.Tensor] = None,
+    off_screen: str = "empty",
 ):
     """Monte Carlo ambient occlusion of the depth buffer's heightfield, ``(B,1,H,W)`` in [0,1].
 
@@ -107,6 +116,18 @@ def heightfield_ao(
         progress: show a tqdm bar over the pixels (default: when stderr is a terminal).
         skip_empty: skip the stretches of a ray that cannot be blocked (docs/ground_truth.md);
             ``False`` visits every sample, for checking that the skipping changes nothing.
+        thickness: with it (or ``back_depth``) the solid is a slab behind each pixel's tangent
+            plane instead of everything behind the bilinear surface (the module notes): a float
+            >= 0 or a ``(B,1,H,W)`` tensor (e.g. :func:`torchocc.thickness.extent_thickness`), in
+            view z; ``math.inf`` is an unbounded slab. Default ``None``: infinite where
+            ``back_depth`` has no back.
+        back_depth: the second depth layer ``(B,1,H,W)`` (view z where each pixel ray leaves its
+            object, as ``GBuffer.back_depth``); where it is not finite and behind the depth, the
+            thickness applies.
+        off_screen: with slabs, ``"extend"`` continues the border texels' patches beyond the image
+            (as GTAO's ``off_screen="extend"`` continues the border's surface), up to the image's
+            diagonal from the pixel; ``"empty"`` (the default) lets a ray that leaves the image
+            escape. At an infinite radius a ray always escapes there.
 
     Returns:
         visibility ``(B,1,H,W)``, or ``(visibility, bent_normal)``. Background pixels are 1.
@@ -121,6 +142,10 @@ def heightfield_ao(
         raise InputError(f"spp: expected >= 1 rays per pixel, got {spp}")
     if not radius >= 0:
         raise InputError(f"radius: expected >= 0, got {radius}")
+    if off_screen not in ("empty", "extend"):
+        raise InputError(f"off_screen: expected 'empty' or 'extend', got {off_screen!r}")
+    if off_screen == "extend" and thickness is None and back_depth is None:
+        raise InputError("off_screen: 'extend' continues the slabs' patches; pass thickness= or back_depth= with it")
     if weighting not in ("cosine", "uniform"):
         raise InputError(f"weighting: expected 'cosine' or 'uniform', got {weighting!r}")
     out_dtype, device = depth.dtype, depth.device
@@ -133,6 +158,11 @@ def heightfield_ao(
     n = prepare_normals(normal.to(f64), z, k)
     iz_buffer = torch.where(valid, 1.0 / z0, torch.zeros_like(z0))[:, 0]  # (B,H,W)
     points = pixel_rays(k, h, w) * z0
+
+    slabs = None
+    if thickness is not None or back_depth is not None:
+        slabs = _slab_patches(z, z0, valid, n, k, thickness, back_depth, step_px,
+                              beyond=off_screen == "extend" and math.isfinite(radius))
 
     idx = valid[:, 0].nonzero(as_tuple=False)  # (M,3): batch, row, col
     result = torch.ones(b, h, w, dtype=f64, device=device)
@@ -147,7 +177,7 @@ def heightfield_ao(
     cx_all, cy_all = k[bi, 0, 2], k[bi, 1, 2]
 
     visible, bent = _trace_pixels(p_all, n_all, (fx_all, fy_all, cx_all, cy_all), bi, iz_buffer, spp, seed, weighting,
-                                  radius, step_px, skip_empty, chunk_rays, progress)
+                                  radius, step_px, skip_empty, chunk_rays, progress, slabs)
     result[bi, yi, xi] = visible
     vis = result[:, None].to(out_dtype)
     if not return_bent_normal:
@@ -175,22 +205,26 @@ def _window_max(iz_buffer: torch.Tensor, steps: int, step_px: float) -> torch.Te
     return F.max_pool2d(iz_buffer[:, None], 2 * reach + 1, stride=1, padding=reach).reshape(-1)
 
 
-def _may_hit(rows, first: int, steps: int, window_max, h: int, w: int, step_px: float) -> torch.Tensor:
+def _may_hit(rows, first: int, steps: int, window_max, h: int, w: int, step_px: float, lead: float = 0.0) -> torch.Tensor:
     """Per ray of ``rows``: whether samples ``first .. first + steps - 1`` can be blocked (False also
-    where the ray has ended before them)."""
+    where the ray has ended before them). ``lead``: the stretch starts that much earlier on the ray
+    (the slabs' test reads the segment from the sample before)."""
     u0, v0, wu, wv, iz0, diz, s_max, jit, base = rows[:9]
     s_first = step_px * (jit + first)
-    length = (steps - 1) * step_px
-    mid = s_first + 0.5 * length
+    s_lo = s_first - lead
+    length = (steps - 1) * step_px + lead
+    mid = s_lo + 0.5 * length
     mu = (u0 + mid * wu).round().clamp(0, w - 1)
     mv = (v0 + mid * wv).round().clamp(0, h - 1)
     nearest_surface = window_max.index_select(0, (base + mv * w + mu).long())
-    ray_far = torch.minimum(iz0 + s_first * diz, iz0 + (s_first + length) * diz)  # 1/z is affine in s
+    ray_far = torch.minimum(iz0 + s_lo * diz, iz0 + (s_lo + length) * diz)  # 1/z is affine in s
     return (s_first < s_max) & (ray_far < nearest_surface)
 
 
-def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter, skip: bool = True) -> torch.Tensor:
-    """March rays ``p + t d`` through the heightfield; return a bool 'escaped' per ray."""
+def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter, skip: bool = True,
+           slabs=None) -> torch.Tensor:
+    """March rays ``p + t d`` through the heightfield (or the slabs of :func:`_slab_patches`);
+    return a bool 'escaped' per ray."""
     _, h, w = iz_buffer.shape
     pz = p[:, 2]
     u0 = fx * p[:, 0] / pz + cx
@@ -206,19 +240,24 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter, skip
     diz = (-d[:, 2] / (pz * pz)) / speed  # d(1/z)/ds
     # limits along the screen line: border of texel centres, vanishing point, radius
     inf = torch.full_like(u0, math.inf)
-    s_max = _box_exit(u0, v0, wu, wv, 0.0, w - 1.0, 0.0, h - 1.0)
-    s_vanish = torch.where(diz < 0, iz0 / -diz, inf)
-    s_max = torch.minimum(s_max, s_vanish)
+    s_max = torch.where(diz < 0, iz0 / -diz, inf)  # the vanishing point
+    if slabs is None or not slabs.beyond:
+        s_max = torch.minimum(s_max, _box_exit(u0, v0, wu, wv, 0.0, w - 1.0, 0.0, h - 1.0))
     if math.isfinite(radius) and skip:
         s_max = torch.minimum(s_max, _radius_limit(p, u0, v0, wu, wv, fx, fy, cx, cy, radius, step_px))
     # a ray along the pixel's own view ray: toward the camera it escapes, away it is blocked
     blocked = still & (d[:, 2] > 0)
     n_steps = int(math.ceil(math.hypot(w, h) / step_px)) + 2
     if skip:
-        windows = [_window_max(iz_buffer, n, step_px) for n in _LEVELS]
+        # the largest front 1/z a read can meet: a texel's (bilinear quads) or its patch's where it is read
+        if slabs is None:
+            windows = [_window_max(iz_buffer, n, step_px) for n in _LEVELS]
+        else:  # a stretch's slab test also reads the sample before it
+            windows = [_window_max(slabs.nearest, n + 1, step_px) for n in _LEVELS]
     else:  # every stretch may hit: every sample is visited
         windows = [torch.full((iz_buffer.numel(),), math.inf, dtype=iz_buffer.dtype, device=iz_buffer.device)] * len(_LEVELS)
-    quads = _quads(iz_buffer)
+    quads = _quads(iz_buffer) if slabs is None else slabs
+    lead = 0.0 if slabs is None else step_px
     base = batch.to(torch.float64) * (h * w)
     # the rays still marching: a list of per-ray quantities, each a contiguous 1-D tensor (compacted as
     # rays end; gathering 1-D tensors one by one is several times faster than the columns of a 2-D one,
@@ -232,8 +271,8 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter, skip
         if ids.numel() == 0:
             break
         going = alive & (step_px * (rows[7] + first) < rows[6])
-        maybe = alive & _may_hit(rows, first, coarse, windows[0], h, w, step_px)
-        hit = _descend(rows, maybe, first, 0, windows, quads, h, w, radius, step_px)
+        maybe = alive & _may_hit(rows, first, coarse, windows[0], h, w, step_px, lead)
+        hit = _descend(rows, maybe, first, 0, windows, quads, h, w, radius, step_px, lead)
         blocked[ids[hit]] = True
         alive = going & ~hit
         if int(alive.sum()) < 0.75 * alive.numel():  # compact (16 gathers) once enough rays have ended
@@ -243,7 +282,7 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter, skip
     return ~blocked
 
 
-def _descend(rows, maybe, first, level, windows, quads, h, w, radius, step_px) -> torch.Tensor:
+def _descend(rows, maybe, first, level, windows, quads, h, w, radius, step_px, lead) -> torch.Tensor:
     """Per ray of ``rows``: blocked within the ``_LEVELS[level]`` samples from ``first``, given that
     only the rays of ``maybe`` can be; each stretch is split into the next level's and those that
     may hit are descended into, down to the samples."""
@@ -258,10 +297,10 @@ def _descend(rows, maybe, first, level, windows, quads, h, w, radius, step_px) -
         sub = _LEVELS[level + 1]
         part_hit = torch.zeros(part[0].shape[0], dtype=torch.bool, device=maybe.device)
         for start in range(first, first + steps, sub):
-            todo = ~part_hit & _may_hit(part, start, sub, windows[level + 1], h, w, step_px)
+            todo = ~part_hit & _may_hit(part, start, sub, windows[level + 1], h, w, step_px, lead)
             if part_of is None:
                 todo = todo & maybe
-            part_hit |= _descend(part, todo, start, level + 1, windows, quads, h, w, radius, step_px)
+            part_hit |= _descend(part, todo, start, level + 1, windows, quads, h, w, radius, step_px, lead)
     if part_of is None:
         return part_hit & maybe
     hit[part_of] = part_hit
@@ -299,25 +338,46 @@ def _quads(iz_buffer: torch.Tensor) -> torch.Tensor:
 
 
 def _march_steps(rows, first, steps, quads, h, w, radius, step_px) -> torch.Tensor:
-    """Samples ``first .. first + steps - 1`` of the rays ``rows``; True where one is blocked."""
+    """Samples ``first .. first + steps - 1`` of the rays ``rows``; True where one is blocked.
+    ``quads`` is the heightfield's table (:func:`_quads`) or the slabs' (:class:`_Patches`)."""
     u0, v0, wu, wv, iz0, diz, s_max, jit, base, fx, fy, cx, cy, px, py, pz = rows
     hit = torch.zeros(u0.shape[0], dtype=torch.bool, device=u0.device)
+    patches = quads if isinstance(quads, _Patches) else None
     for i in range(first, first + steps):
         s = step_px * (jit + i)
         live = s < s_max
         u = u0 + s * wu
         v = v0 + s * wv
         iz_ray = iz0 + s * diz
-        # the surface's inverse depth: bilinear in the quad of texel centres around (u, v)
-        x0 = torch.floor(u).clamp(0, max(w - 2, 0))
-        y0 = torch.floor(v).clamp(0, max(h - 2, 0))
-        ax = (u - x0).clamp(0, 1)
-        ay = (v - y0).clamp(0, 1)
-        c00, c10, c01, c11 = quads.index_select(0, (base + y0 * w + x0).long()).unbind(1)
-        iz_surf = (1 - ay) * ((1 - ax) * c00 + ax * c10) + ay * ((1 - ax) * c01 + ax * c11)
-        # behind the surface (farther from the camera), with a relative tolerance for round-off; a
-        # quad without a surface reads -1, below every ray
-        blocked = live & (iz_ray < iz_surf * (1.0 - 1e-7))
+        if patches is None:
+            # the surface's inverse depth: bilinear in the quad of texel centres around (u, v)
+            x0 = torch.floor(u).clamp(0, max(w - 2, 0))
+            y0 = torch.floor(v).clamp(0, max(h - 2, 0))
+            ax = (u - x0).clamp(0, 1)
+            ay = (v - y0).clamp(0, 1)
+            c00, c10, c01, c11 = quads.index_select(0, (base + y0 * w + x0).long()).unbind(1)
+            iz_surf = (1 - ay) * ((1 - ax) * c00 + ax * c10) + ay * ((1 - ax) * c01 + ax * c11)
+            # behind the surface (farther from the camera), with a relative tolerance for round-off; a
+            # quad without a surface reads -1, below every ray
+            blocked = live & (iz_ray < iz_surf * (1.0 - 1e-7))
+        else:
+            # the tangent-plane patch of the texel whose cell holds (u, v), and its slab
+            xt = torch.round(u).clamp(0, w - 1)
+            yt = torch.round(v).clamp(0, h - 1)
+            iz_t, gu, gv, depth_gap = patches.table.index_select(0, (base + yt * w + xt).long()).unbind(1)
+            # the ray's segment from the sample before (or its start) to this one against the patch's
+            # plane, both ends on the same plane: it is in the slab somewhere when it is behind the front
+            # at one end and not behind the back at one end (1/z is affine along both, so a ray that
+            # crossed the whole slab within one step is caught too, from either side)
+            s_before = (s - step_px).clamp_min(0.0)
+            ends = []
+            for t, iz_at in ((s, iz_ray), (s_before, iz0 + s_before * diz)):
+                front = torch.minimum(iz_t + gu * (u0 + t * wu - xt) + gv * (v0 + t * wv - yt), _PATCH_REACH * iz_t)
+                back = front / (1.0 + depth_gap * front.clamp_min(0.0))
+                # a texel without a surface (iz_t = -1), or beyond where its plane reaches infinity, holds nothing
+                ends.append((front, front > 0, iz_at < front * (1.0 - 1e-7), iz_at < back))
+            (iz_surf, surf, behind_front, behind_back), (_, surf_b, behind_front_b, behind_back_b) = ends
+            blocked = live & surf & surf_b & (behind_front | behind_front_b) & ~(behind_back & behind_back_b)
         if math.isfinite(radius):
             # surface point S at (u, v): S - P ∝ r_q - iz P (times iz), so |S-P| <= R without dividing
             qx = (u - cx) / fx - iz_surf * px
@@ -326,6 +386,68 @@ def _march_steps(rows, first, steps, quads, h, w, radius, step_px) -> torch.Tens
             blocked = blocked & (qx * qx + qy * qy + qz * qz <= (radius * iz_surf) ** 2)
         hit = hit | blocked
     return hit
+
+
+class _Patches(NamedTuple):
+    """The slabs of :func:`heightfield_ao` with a thickness: per texel (flat ``B*H*W`` rows) its
+    ``1/z``, the tangent plane's gradient of ``1/z`` per pixel along u and v, and the slab's depth
+    (view z from front to back, ``inf`` unbounded); ``-1, 0, 0, 0`` without a surface. ``nearest``:
+    ``(B,H,W)``, the largest front ``1/z`` a read of each texel's patch can meet (for the skipping);
+    ``beyond``: reads beyond the image's border read the border texel's patch, extended."""
+
+    table: torch.Tensor
+    nearest: torch.Tensor
+    beyond: bool = False  # the border's patches continue beyond the image (off_screen="extend")
+
+
+# A patch's 1/z is at most this many times its texel's: a plane seen so nearly edge-on that half a
+# pixel brings it twice as close to the camera is cut off there.
+_PATCH_REACH = 2.0
+
+
+def _slab_patches(z, z0, valid, n, k, thickness, back_depth, step_px: float, beyond: bool) -> _Patches:
+    """The table of :class:`_Patches` from the depth, its normals and the slab thickness."""
+    b, _, h, w = z.shape
+    f64 = torch.float64
+    if thickness is None:
+        gap = torch.full_like(z, math.inf)
+    elif isinstance(thickness, torch.Tensor):
+        check_tensor(thickness, "thickness")
+        if tuple(thickness.shape) != (b, 1, h, w):
+            raise InputError(f"thickness: expected a float or a tensor of shape {(b, 1, h, w)} like depth, "
+                             f"got shape {tuple(thickness.shape)}")
+        gap = thickness.to(device=z.device, dtype=f64)
+        if bool((gap[valid] < 0).any()) or bool(torch.isnan(gap[valid]).any()):
+            raise InputError("thickness: expected values >= 0 at every pixel with a surface")
+    else:
+        if not float(thickness) >= 0:
+            raise InputError(f"thickness: expected >= 0, got {thickness}")
+        gap = torch.full_like(z, float(thickness))
+    if back_depth is not None:
+        check_tensor(back_depth, "back_depth")
+        if tuple(back_depth.shape) != (b, 1, h, w):
+            raise InputError(f"back_depth: expected shape {(b, 1, h, w)} like depth, got {tuple(back_depth.shape)}")
+        zb = back_depth.to(device=z.device, dtype=f64)
+        has_back = torch.isfinite(zb) & (zb > z0) & valid
+        gap = torch.where(has_back, zb - z0, gap)
+    # the tangent plane through P = z r with normal n: 1/z(u, v) = (n . r(u, v)) / (n . P), affine in
+    # (u, v) with the gradient (n_x / f_x, n_y / f_y) / (n . P)
+    x, y = _ray_axes(k, h, w)
+    n_dot_p = z0 * (n[:, 0:1] * x + n[:, 1:2] * y + n[:, 2:3])
+    facing = valid & (n_dot_p < 0)
+    safe = torch.where(facing, n_dot_p, -torch.ones_like(n_dot_p))
+    gu = torch.where(facing, n[:, 0:1] / (k[:, 0, 0].view(b, 1, 1, 1) * safe), 0.0)
+    gv = torch.where(facing, n[:, 1:2] / (k[:, 1, 1].view(b, 1, 1, 1) * safe), 0.0)
+    iz = torch.where(valid, 1.0 / z0, -torch.ones_like(z0))
+    gap = torch.where(valid, gap, torch.zeros_like(gap))
+    table = torch.cat([iz, gu, gv, gap], dim=1).permute(0, 2, 3, 1).reshape(-1, 4).contiguous()
+    # a patch is read up to half a texel from its centre, and its plane at the sample before up to one
+    # step farther
+    nearest = torch.minimum(iz + (0.5 + step_px) * (gu.abs() + gv.abs()), _PATCH_REACH * iz)
+    if beyond:  # a border patch is read arbitrarily far out: its cap bounds it
+        nearest[..., [0, -1], :] = _PATCH_REACH * iz[..., [0, -1], :]
+        nearest[..., :, [0, -1]] = _PATCH_REACH * iz[..., :, [0, -1]]
+    return _Patches(table, torch.where(valid, nearest, torch.zeros_like(nearest))[:, 0], beyond)
 
 
 def _radius_limit(p, u0, v0, wu, wv, fx, fy, cx, cy, radius, step_px) -> torch.Tensor:
