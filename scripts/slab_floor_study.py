@@ -2,7 +2,7 @@
 (the depth buffer's slabs, traced exactly, against the mesh) and the estimator's (GTAO against those
 traced slabs), on every built-in scene at R = 1.
 
-    python scripts/slab_floor_study.py --out docs/results        # ~25 min on 2 cores
+    python scripts/slab_floor_study.py --out docs/results        # ~35 min on 2 cores
     python scripts/slab_floor_study.py --quick --out /tmp/sf       # smoke run
 
 The bitmask reads the depth buffer as slabs: each pixel's surface with a back behind it, the second
@@ -60,7 +60,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     torch.set_grad_enabled(False)
-    w, h, spp, mc_spp = (64, 48, 32, 32) if args.quick else (256, 192, 256, 256)
+    w, h, spp, mc_spp = (64, 48, 32, 32) if args.quick else (256, 192, 256, 128)
     names = ["plane", "shelves"] if args.quick else scenes.names()
     frames = load_frames(names, w, h, spp=spp, seed=5)
     labels = [f.name for f in frames]

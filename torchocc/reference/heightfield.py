@@ -216,7 +216,17 @@ def _may_hit(rows, first: int, steps: int, window_max, h: int, w: int, step_px: 
     mid = s_lo + 0.5 * length
     mu = (u0 + mid * wu).round().clamp(0, w - 1)
     mv = (v0 + mid * wv).round().clamp(0, h - 1)
-    nearest_surface = window_max.index_select(0, (base + mv * w + mu).long())
+    at = (base + mv * w + mu).long()
+    if isinstance(window_max, tuple):
+        # reads beyond the border: the border patch's plane that far out, its slope times the distance
+        nearest, slope_u, slope_v, cap = (a.index_select(0, at) for a in window_max)
+        ua, ub = u0 + s_lo * wu, u0 + (s_lo + length) * wu
+        va, vb = v0 + s_lo * wv, v0 + (s_lo + length) * wv
+        out_u = torch.maximum(-torch.minimum(ua, ub), torch.maximum(ua, ub) - (w - 1)).clamp_min(0.0)
+        out_v = torch.maximum(-torch.minimum(va, vb), torch.maximum(va, vb) - (h - 1)).clamp_min(0.0)
+        nearest_surface = torch.minimum(nearest + out_u * slope_u + out_v * slope_v, cap)
+    else:
+        nearest_surface = window_max.index_select(0, at)
     ray_far = torch.minimum(iz0 + s_lo * diz, iz0 + (s_lo + length) * diz)  # 1/z is affine in s
     return (s_first < s_max) & (ray_far < nearest_surface)
 
@@ -252,8 +262,10 @@ def _march(p, d, fx, fy, cx, cy, batch, iz_buffer, radius, step_px, jitter, skip
         # the largest front 1/z a read can meet: a texel's (bilinear quads) or its patch's where it is read
         if slabs is None:
             windows = [_window_max(iz_buffer, n, step_px) for n in _LEVELS]
-        else:  # a stretch's slab test also reads the sample before it
+        elif not slabs.beyond:  # a stretch's slab test also reads the sample before it
             windows = [_window_max(slabs.nearest, n + 1, step_px) for n in _LEVELS]
+        else:  # and reads beyond the border extend the border patches: their slopes bound them there
+            windows = [tuple(_window_max(a, n + 1, step_px) for a in (slabs.nearest, *slabs.slopes)) for n in _LEVELS]
     else:  # every stretch may hit: every sample is visited
         windows = [torch.full((iz_buffer.numel(),), math.inf, dtype=iz_buffer.dtype, device=iz_buffer.device)] * len(_LEVELS)
     quads = _quads(iz_buffer) if slabs is None else slabs
@@ -393,11 +405,13 @@ class _Patches(NamedTuple):
     ``1/z``, the tangent plane's gradient of ``1/z`` per pixel along u and v, and the slab's depth
     (view z from front to back, ``inf`` unbounded); ``-1, 0, 0, 0`` without a surface. ``nearest``:
     ``(B,H,W)``, the largest front ``1/z`` a read of each texel's patch can meet (for the skipping);
-    ``beyond``: reads beyond the image's border read the border texel's patch, extended."""
+    ``beyond``: reads beyond the image's border read the border texel's patch, extended; ``slopes``
+    then bound those reads (each texel's ``|g_u|``, ``|g_v|`` and its largest ``1/z``)."""
 
     table: torch.Tensor
     nearest: torch.Tensor
     beyond: bool = False  # the border's patches continue beyond the image (off_screen="extend")
+    slopes: tuple = ()  # with beyond: (B,H,W) |g_u|, |g_v| and the cap of 1/z, per texel
 
 
 # A patch's 1/z is at most this many times its texel's: a plane seen so nearly edge-on that half a
@@ -444,10 +458,12 @@ def _slab_patches(z, z0, valid, n, k, thickness, back_depth, step_px: float, bey
     # a patch is read up to half a texel from its centre, and its plane at the sample before up to one
     # step farther
     nearest = torch.minimum(iz + (0.5 + step_px) * (gu.abs() + gv.abs()), _PATCH_REACH * iz)
-    if beyond:  # a border patch is read arbitrarily far out: its cap bounds it
-        nearest[..., [0, -1], :] = _PATCH_REACH * iz[..., [0, -1], :]
-        nearest[..., :, [0, -1]] = _PATCH_REACH * iz[..., :, [0, -1]]
-    return _Patches(table, torch.where(valid, nearest, torch.zeros_like(nearest))[:, 0], beyond)
+    valid_plane = valid[:, 0]
+    nearest = torch.where(valid, nearest, torch.zeros_like(nearest))[:, 0]
+    if not beyond:
+        return _Patches(table, nearest)
+    slopes = tuple(torch.where(valid_plane, a[:, 0], 0.0) for a in (gu.abs(), gv.abs(), _PATCH_REACH * iz))
+    return _Patches(table, nearest, True, slopes)
 
 
 def _radius_limit(p, u0, v0, wu, wv, fx, fy, cx, cy, radius, step_px) -> torch.Tensor:
