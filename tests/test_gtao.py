@@ -562,8 +562,8 @@ def test_slab_reference_leaves_an_open_plane_at_one():
 def test_slab_reference_matches_the_floating_slab_form_factor():
     """The floor under a thin square board (analytic_slab, the board 0.02 thick) against the closed-form
     point-to-rectangle form factor, 64 rays per pixel at unbounded radius. Measured MAE (bias): the
-    board's second layer 0.0166 (-0.0042), a 0.02 view-z slab 0.0165 (-0.0002), a sheet (thickness 0)
-    0.0179 (+0.0090), mostly Monte Carlo noise; limits 1.5x. A march that checked only the samples
+    board's second layer 0.0164 (-0.0028), a 0.02 view-z slab 0.0164 (+0.0012), a sheet (thickness 0)
+    0.0183 (+0.0103), mostly Monte Carlo noise; limits 1.5x. A march that checked only the samples
     (no crossing within a step) or only one crossing direction lets the rays from the floor through the
     sheet (+0.36 measured); the heightfield without slabs fills the space under the board (-0.21)."""
     depth, normal, k, back, floor = analytic_slab()
@@ -575,9 +575,9 @@ def test_slab_reference_matches_the_floating_slab_form_factor():
         e = (heightfield_ao(depth, normal, k, spp=64, seed=3, **opts)[0, 0] - truth)[under]
         return float(e.abs().mean()), float(e.mean())
 
-    for opts, limit in ((dict(back_depth=back), 0.025), (dict(thickness=0.02), 0.025), (dict(thickness=0.0), 0.027)):
+    for opts, limit in ((dict(back_depth=back), 0.025), (dict(thickness=0.02), 0.025), (dict(thickness=0.0), 0.0275)):
         mae, bias = error(**opts)
-        assert mae <= limit and abs(bias) <= 0.0135, (opts, mae, bias)
+        assert mae <= limit and abs(bias) <= 0.0155, (opts, mae, bias)
     assert error()[1] < -0.15
 
 
@@ -585,9 +585,9 @@ def test_slab_reference_thinner_slabs_let_more_light_through_and_infinite_ones_a
     """Per pixel, a thinner slab blocks a subset of the rays a thicker one blocks (same seed, so the same
     rays): visibility never falls as the thickness falls. An unbounded slab is the heightfield where the
     frame has no depth edge (the corner: a crease of two planes), up to the surface between texel centres
-    (tangent-plane patches here, bilinear quads there): measured mean |difference| 0.0017 at 32 rays,
+    (tangent-plane patches here, bilinear quads there): measured mean |difference| 0.0026 at 32 rays,
     limit 1.5x. Across a depth edge they differ by design: the bilinear quads join a pillar to the floor
-    behind it, the patches do not (0.060 on the pillars at 40x30, the floor behind the pillars brighter)."""
+    behind it, the patches do not (0.038 on the pillars at 40x30)."""
     for name in ("pillars", "corner"):
         g, _ = scene_cache(name, 40, 30)
         runs = [heightfield_ao(g.depth, g.normal, g.intrinsics, radius=1.0, spp=32, seed=4, thickness=t)
@@ -598,14 +598,14 @@ def test_slab_reference_thinner_slabs_let_more_light_through_and_infinite_ones_a
             assert float((runs[0] - runs[-1]).mean()) > 0.01, name  # the thickness matters there
         else:
             plain = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=1.0, spp=32, seed=4)
-            assert float((runs[-1] - plain).abs().mean()) <= 0.0025, name
+            assert float((runs[-1] - plain).abs().mean()) <= 0.0038, name
 
 
 def test_slab_reference_beyond_the_border_continues_the_border_patches():
     """The floor and wall cut by the frame (as for GTAO's off_screen above), 0.3 thick, R = 1, 32 rays:
     with off_screen="extend" the frame alone gives the banded frame's occlusion on average (each border
-    patch is the plane beyond it). Measured mean difference +0.00014 (limit 1.5x, the rays differ with the
-    pixel count, so single pixels differ by the noise); "empty" +0.0167, the case discriminates."""
+    patch is the plane beyond it). Measured mean difference +0.00006 (limit 1.5x, the rays differ with the
+    pixel count, so single pixels differ by the noise); "empty" +0.0166, the case discriminates."""
     width, height, guard = 96, 72, 48
     depth, normal, k, k_frame = _floor_and_wall(width, height, guard)
     inner = (..., slice(guard, guard + height), slice(guard, guard + width))
@@ -615,7 +615,7 @@ def test_slab_reference_beyond_the_border_continues_the_border_patches():
         v = heightfield_ao(depth[inner], normal[inner], k_frame, radius=1.0, spp=32, seed=2, thickness=0.3, off_screen=mode)
         return float((v - banded).mean())
 
-    assert abs(bias("extend")) <= 0.00021
+    assert abs(bias("extend")) <= 0.00009
     assert bias("empty") >= 0.011
 
 

@@ -376,7 +376,15 @@ def _march_steps(rows, first, steps, quads, h, w, radius, step_px) -> torch.Tens
             # the tangent-plane patch of the texel whose cell holds (u, v), and its slab
             xt = torch.round(u).clamp(0, w - 1)
             yt = torch.round(v).clamp(0, h - 1)
-            iz_t, gu, gv, depth_gap = patches.table.index_select(0, (base + yt * w + xt).long()).unbind(1)
+            row = patches.table.index_select(0, (base + yt * w + xt).long())
+            iz_t, gu, gv, depth_gap = row[:, :4].unbind(1)
+            # the neighbours across the cell's nearer edges, where they continue the surface (see _Patches)
+            side_u = torch.sign(u - xt)
+            side_v = torch.sign(v - yt)
+            join_u = torch.where(side_u > 0, row[:, 5], row[:, 4]) * side_u.abs()
+            join_v = torch.where(side_v > 0, row[:, 7], row[:, 6]) * side_v.abs()
+            n_u = patches.table[:, :3].index_select(0, (base + yt * w + (xt + side_u).clamp(0, w - 1)).long())
+            n_v = patches.table[:, :3].index_select(0, (base + (yt + side_v).clamp(0, h - 1) * w + xt).long())
             # the ray's segment from the sample before (or its start) to this one against the patch's
             # plane, both ends on the same plane: it is in the slab somewhere when it is behind the front
             # at one end and not behind the back at one end (1/z is affine along both, so a ray that
@@ -384,18 +392,28 @@ def _march_steps(rows, first, steps, quads, h, w, radius, step_px) -> torch.Tens
             s_before = (s - step_px).clamp_min(0.0)
             ends = []
             for t, iz_at in ((s, iz_ray), (s_before, iz0 + s_before * diz)):
-                front = torch.minimum(iz_t + gu * (u0 + t * wu - xt) + gv * (v0 + t * wv - yt), _PATCH_REACH * iz_t)
+                ut, vt = u0 + t * wu - xt, v0 + t * wv - yt  # offsets from the texel's centre
+                front = iz_t + gu * ut + gv * vt
+                for join, nb, du, dv in ((join_u, n_u, ut - side_u, vt), (join_v, n_v, ut, vt - side_v)):
+                    other = nb[:, 0] + nb[:, 1] * du + nb[:, 2] * dv
+                    front = torch.where(join < 0, torch.minimum(front, other), torch.where(join > 0, torch.maximum(front, other), front))
+                front = torch.minimum(front, _PATCH_REACH * iz_t)
                 back = front / (1.0 + depth_gap * front.clamp_min(0.0))
                 # a texel without a surface (iz_t = -1), or beyond where its plane reaches infinity, holds nothing
                 ends.append((front, front > 0, iz_at < front * (1.0 - 1e-7), iz_at < back))
             (iz_surf, surf, behind_front, behind_back), (_, surf_b, behind_front_b, behind_back_b) = ends
+            # the ray's start lies on its own patch, not in front of or behind a neighbour's: a neighbour's
+            # plane a rounding error above the pixel's point would otherwise stop every ray entering it
+            behind_front_b = behind_front_b & (s_before > 0)
             blocked = live & surf & surf_b & (behind_front | behind_front_b) & ~(behind_back & behind_back_b)
         if math.isfinite(radius):
-            # surface point S at (u, v): S - P ∝ r_q - iz P (times iz), so |S-P| <= R without dividing
-            qx = (u - cx) / fx - iz_surf * px
-            qy = (v - cy) / fy - iz_surf * py
-            qz = 1.0 - iz_surf * pz
-            blocked = blocked & (qx * qx + qy * qy + qz * qz <= (radius * iz_surf) ** 2)
+            # surface point S at (u, v): S - P ∝ r_q - iz P (times iz), so |S-P| <= R without dividing;
+            # in a slab the ray's own point at the sample instead (_RAY_RADIUS)
+            iz_at = iz_ray if (patches is not None and _RAY_RADIUS) else iz_surf
+            qx = (u - cx) / fx - iz_at * px
+            qy = (v - cy) / fy - iz_at * py
+            qz = 1.0 - iz_at * pz
+            blocked = blocked & (qx * qx + qy * qy + qz * qz <= (radius * iz_at) ** 2)
         hit = hit | blocked
     return hit
 
@@ -403,7 +421,10 @@ def _march_steps(rows, first, steps, quads, h, w, radius, step_px) -> torch.Tens
 class _Patches(NamedTuple):
     """The slabs of :func:`heightfield_ao` with a thickness: per texel (flat ``B*H*W`` rows) its
     ``1/z``, the tangent plane's gradient of ``1/z`` per pixel along u and v, and the slab's depth
-    (view z from front to back, ``inf`` unbounded); ``-1, 0, 0, 0`` without a surface. ``nearest``:
+    (view z from front to back, ``inf`` unbounded); ``-1, 0, 0, 0`` without a surface. Then how the
+    patch meets its left, right, upper and lower neighbour: ``-1`` at a convex edge (the surface is
+    the farther of the two planes there, so neither overhangs the other), ``+1`` at a concave crease
+    (the nearer, which fills the crease), ``0`` where the two are not one surface (a depth edge). ``nearest``:
     ``(B,H,W)``, the largest front ``1/z`` a read of each texel's patch can meet (for the skipping);
     ``beyond``: reads beyond the image's border read the border texel's patch, extended; ``slopes``
     then bound those reads (each texel's ``|g_u|``, ``|g_v|`` and its largest ``1/z``)."""
@@ -413,6 +434,8 @@ class _Patches(NamedTuple):
     beyond: bool = False  # the border's patches continue beyond the image (off_screen="extend")
     slopes: tuple = ()  # with beyond: (B,H,W) |g_u|, |g_v| and the cap of 1/z, per texel
 
+
+_RAY_RADIUS = True
 
 # A patch's 1/z is at most this many times its texel's: a plane seen so nearly edge-on that half a
 # pixel brings it twice as close to the camera is cut off there.
@@ -454,16 +477,46 @@ def _slab_patches(z, z0, valid, n, k, thickness, back_depth, step_px: float, bey
     gv = torch.where(facing, n[:, 1:2] / (k[:, 1, 1].view(b, 1, 1, 1) * safe), 0.0)
     iz = torch.where(valid, 1.0 / z0, -torch.ones_like(z0))
     gap = torch.where(valid, gap, torch.zeros_like(gap))
-    table = torch.cat([iz, gu, gv, gap], dim=1).permute(0, 2, 3, 1).reshape(-1, 4).contiguous()
-    # a patch is read up to half a texel from its centre, and its plane at the sample before up to one
-    # step farther
-    nearest = torch.minimum(iz + (0.5 + step_px) * (gu.abs() + gv.abs()), _PATCH_REACH * iz)
-    valid_plane = valid[:, 0]
-    nearest = torch.where(valid, nearest, torch.zeros_like(nearest))[:, 0]
+    joins = [_join(iz, gu, gv, valid, dim, side) for dim, side in ((3, -1), (3, 1), (2, -1), (2, 1))]
+    table = torch.cat([iz, gu, gv, gap, *joins], dim=1).permute(0, 2, 3, 1).reshape(-1, 8).contiguous()
+    # a patch is read up to half a texel from its centre, its plane at the sample before up to one step
+    # farther, and a neighbour's plane one texel farther still: each texel's bound, then the largest of
+    # it and its neighbours'
+    nearest = torch.minimum(iz + (1.5 + step_px) * (gu.abs() + gv.abs()), _PATCH_REACH * iz)
+    nearest = F.max_pool2d(torch.where(valid, nearest, torch.zeros_like(nearest)), 3, stride=1, padding=1)
+    nearest = nearest[:, 0]
     if not beyond:
         return _Patches(table, nearest)
-    slopes = tuple(torch.where(valid_plane, a[:, 0], 0.0) for a in (gu.abs(), gv.abs(), _PATCH_REACH * iz))
+    slopes = tuple(F.max_pool2d(torch.where(valid, a, 0.0), 3, stride=1, padding=1)[:, 0]
+                   for a in (gu.abs(), gv.abs(), _PATCH_REACH * iz))
     return _Patches(table, nearest, True, slopes)
+
+
+# Two neighbouring patches are one surface where their planes agree at the edge between their cells
+# to within this fraction of 1/z (a crease; a depth edge differs by far more).
+_JOIN_TOLERANCE = 0.05
+
+
+def _join(iz, gu, gv, valid, dim: int, side: int) -> torch.Tensor:
+    """``(B,1,H,W)``: how each texel's patch meets its neighbour ``side`` (-1, +1) along ``dim`` (3: u,
+    2: v), as :class:`_Patches` codes it; 0 at the image's border."""
+    g = gu if dim == 3 else gv
+
+    def neighbour(a):
+        shifted = torch.roll(a, shifts=-side, dims=dim)
+        edge = [slice(None)] * 4
+        edge[dim] = -1 if side > 0 else 0
+        shifted[tuple(edge)] = 0 if a.dtype == torch.bool else -1.0
+        return shifted
+
+    iz_n, gu_n, gv_n, ok_n = neighbour(iz), neighbour(gu), neighbour(gv), neighbour(valid)
+    g_n = gu_n if dim == 3 else gv_n
+    mine = iz + 0.5 * side * g  # both planes at the midpoint of the shared edge
+    theirs = iz_n - 0.5 * side * g_n
+    one = valid & ok_n & (mine > 0) & (theirs > 0) & ((mine - theirs).abs() <= _JOIN_TOLERANCE * torch.maximum(mine, theirs))
+    # convex where the neighbour's point lies beyond this plane (farther from the camera)
+    convex = iz_n < iz + side * g
+    return torch.where(one, torch.where(convex, -1.0, 1.0), 0.0)
 
 
 def _radius_limit(p, u0, v0, wu, wv, fx, fy, cx, cy, radius, step_px) -> torch.Tensor:
