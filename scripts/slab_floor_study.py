@@ -2,7 +2,7 @@
 (the depth buffer's slabs, traced exactly, against the mesh) and the estimator's (GTAO against those
 traced slabs), on every built-in scene at R = 1.
 
-    python scripts/slab_floor_study.py --out docs/results        # ~35 min on 2 cores
+    python scripts/slab_floor_study.py --out docs/results        # ~50 min on 2 cores
     python scripts/slab_floor_study.py --quick --out /tmp/sf       # smoke run
 
 The bitmask reads the depth buffer as slabs: each pixel's surface with a back behind it, the second

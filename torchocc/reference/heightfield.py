@@ -26,7 +26,8 @@ With ``thickness`` or ``back_depth`` the solid behind the surface is a *slab* in
 of the visibility bitmask (docs/ground_truth.md, "Slabs"): each texel's cell of the screen holds a
 patch of its tangent plane (from the G-buffer normal), from the front the camera sees to a back
 ``thickness`` (or the second layer) farther in view z, and a ray is blocked only while it is
-inside a slab. Nothing joins the patches across a depth edge.
+inside a slab (within ``radius`` of the pixel's point along the ray). Neighbouring patches of one
+surface meet at their common edge; nothing joins them across a depth edge.
 """
 
 from __future__ import annotations
@@ -408,8 +409,9 @@ def _march_steps(rows, first, steps, quads, h, w, radius, step_px) -> torch.Tens
             blocked = live & surf & surf_b & (behind_front | behind_front_b) & ~(behind_back & behind_back_b)
         if math.isfinite(radius):
             # surface point S at (u, v): S - P ∝ r_q - iz P (times iz), so |S-P| <= R without dividing;
-            # in a slab the ray's own point at the sample instead (_RAY_RADIUS)
-            iz_at = iz_ray if (patches is not None and _RAY_RADIUS) else iz_surf
+            # in a slab the ray's own point at the sample instead: there the ray meets its occluder, which
+            # is what the mesh's ray length bounds
+            iz_at = iz_surf if patches is None else iz_ray
             qx = (u - cx) / fx - iz_at * px
             qy = (v - cy) / fy - iz_at * py
             qz = 1.0 - iz_at * pz
@@ -434,8 +436,6 @@ class _Patches(NamedTuple):
     beyond: bool = False  # the border's patches continue beyond the image (off_screen="extend")
     slopes: tuple = ()  # with beyond: (B,H,W) |g_u|, |g_v| and the cap of 1/z, per texel
 
-
-_RAY_RADIUS = True
 
 # A patch's 1/z is at most this many times its texel's: a plane seen so nearly edge-on that half a
 # pixel brings it twice as close to the camera is cut off there.
