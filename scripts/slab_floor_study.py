@@ -45,9 +45,8 @@ RADIUS = 1.0
 CAP = 0.3 * RADIUS  # the default object_thickness (docs/bitmask.md, "Parameters")
 
 
-def slab_inputs(g, layer: bool) -> dict:
-    """The backs the bitmask reads: the extent thickness everywhere, and the second layer where it has one."""
-    thickness = extent_thickness(g.depth.double(), valid_depth(g.depth), g.intrinsics.double(), CAP)
+def slab_inputs(g, thickness: torch.Tensor, layer: bool) -> dict:
+    """The backs the bitmask reads: the extent ``thickness`` everywhere, and the second layer where it has one."""
     out = dict(thickness=thickness, off_screen="extend")  # as GTAO's default continues the border
     if layer:
         out["back_depth"] = g.back_depth
@@ -73,6 +72,7 @@ def main() -> None:
     for fr in frames:
         g, mesh, mask = fr.gbuffer, fr.reference(RADIUS), fr.mask
         hf = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=RADIUS, spp=mc_spp, seed=1)
+        thickness = extent_thickness(g.depth.double(), valid_depth(g.depth), g.intrinsics.double(), CAP)
         add(("horizon", "floor"), fr.name, hf, mesh, mask)
         for preset in ("high", "ultra"):
             est = GTAO.preset(preset, radius=RADIUS, occlusion="horizon")(g.depth, g.normal, g.intrinsics).visibility
@@ -82,10 +82,10 @@ def main() -> None:
             source = "second layer" if layer else "extent"
             if layer and g.back_depth is None:
                 continue
-            slabs = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=RADIUS, spp=mc_spp, seed=1, **slab_inputs(g, layer))
+            slabs = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=RADIUS, spp=mc_spp, seed=1, **slab_inputs(g, thickness, layer))
             add((source, "floor"), fr.name, slabs, mesh, mask)
             if not layer:
-                again = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=RADIUS, spp=mc_spp, seed=2, **slab_inputs(g, layer))
+                again = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=RADIUS, spp=mc_spp, seed=2, **slab_inputs(g, thickness, layer))
                 add((source, "second seed"), fr.name, again, slabs, mask)
             for preset in ("high", "ultra"):
                 est = GTAO.preset(preset, radius=RADIUS, occlusion="bitmask")(

@@ -38,7 +38,7 @@ from typing import NamedTuple, Optional, Union
 import torch
 import torch.nn.functional as F
 
-from .._checks import InputError, check_depth_values, check_shape, check_tensor
+from .._checks import InputError, check_depth_values, check_same, check_shape, check_tensor
 from ..camera import _ray_axes, batch_intrinsics, pixel_rays, prepare_normals, valid_depth
 from .sampling import cosine_directions, progress_bar, sobol_uniforms
 
@@ -442,18 +442,20 @@ class _Patches(NamedTuple):
 _PATCH_REACH = 2.0
 
 
+def _like_depth(x: torch.Tensor, z: torch.Tensor, name: str) -> torch.Tensor:
+    """``x`` checked to be a ``(B,1,H,W)`` tensor of ``z``'s sizes, in float64 on its device."""
+    check_tensor(x, name)
+    check_same(check_shape(z, ["B", "1", "H", "W"], "depth"), check_shape(x, ["B", "1", "H", "W"], name), name, "depth")
+    return x.to(device=z.device, dtype=torch.float64)
+
+
 def _slab_patches(z, z0, valid, n, k, thickness, back_depth, step_px: float, beyond: bool) -> _Patches:
     """The table of :class:`_Patches` from the depth, its normals and the slab thickness."""
     b, _, h, w = z.shape
-    f64 = torch.float64
     if thickness is None:
         gap = torch.full_like(z, math.inf)
     elif isinstance(thickness, torch.Tensor):
-        check_tensor(thickness, "thickness")
-        if tuple(thickness.shape) != (b, 1, h, w):
-            raise InputError(f"thickness: expected a float or a tensor of shape {(b, 1, h, w)} like depth, "
-                             f"got shape {tuple(thickness.shape)}")
-        gap = thickness.to(device=z.device, dtype=f64)
+        gap = _like_depth(thickness, z, "thickness")
         if bool((gap[valid] < 0).any()) or bool(torch.isnan(gap[valid]).any()):
             raise InputError("thickness: expected values >= 0 at every pixel with a surface")
     else:
@@ -461,10 +463,7 @@ def _slab_patches(z, z0, valid, n, k, thickness, back_depth, step_px: float, bey
             raise InputError(f"thickness: expected >= 0, got {thickness}")
         gap = torch.full_like(z, float(thickness))
     if back_depth is not None:
-        check_tensor(back_depth, "back_depth")
-        if tuple(back_depth.shape) != (b, 1, h, w):
-            raise InputError(f"back_depth: expected shape {(b, 1, h, w)} like depth, got {tuple(back_depth.shape)}")
-        zb = back_depth.to(device=z.device, dtype=f64)
+        zb = _like_depth(back_depth, z, "back_depth")
         has_back = torch.isfinite(zb) & (zb > z0) & valid
         gap = torch.where(has_back, zb - z0, gap)
     # the tangent plane through P = z r with normal n: 1/z(u, v) = (n . r(u, v)) / (n . P), affine in
@@ -509,8 +508,7 @@ def _join(iz, gu, gv, valid, dim: int, side: int) -> torch.Tensor:
         shifted[tuple(edge)] = 0 if a.dtype == torch.bool else -1.0
         return shifted
 
-    iz_n, gu_n, gv_n, ok_n = neighbour(iz), neighbour(gu), neighbour(gv), neighbour(valid)
-    g_n = gu_n if dim == 3 else gv_n
+    iz_n, g_n, ok_n = neighbour(iz), neighbour(g), neighbour(valid)
     mine = iz + 0.5 * side * g  # both planes at the midpoint of the shared edge
     theirs = iz_n - 0.5 * side * g_n
     one = valid & ok_n & (mine > 0) & (theirs > 0) & ((mine - theirs).abs() <= _JOIN_TOLERANCE * torch.maximum(mine, theirs))
