@@ -41,6 +41,8 @@ BITMASK_CASES = [
     dict(occlusion="bitmask", steps="all", radius=0.4, slices=2, step_power=2.0),
     # the constant slab (no thickness plane); a power of 2.5 takes _power's square-and-multiply and its root
     dict(occlusion="bitmask", thickness_model="constant", bent_normals=True, step_power=2.5),
+    # the faces' thickness, which the tensor ops write into the kernel's texels
+    dict(occlusion="bitmask", thickness_model="faces", steps=24),
 ]
 
 
@@ -84,7 +86,7 @@ def _differences(ref, out) -> dict:
 # error is >= 1e-4 (one texel or one sector of one slice); a float64 sector flip was not measured
 # and the test allows none.
 F64_LIMITS = {"visibility": 3.5e-7, "horizon": 1.5e-10, "incidence": 2e-5, "bent_normal": 1e-9, "tangent": 1e-9}
-# the full sweep (13 scenes x 9 cases x two paths, ~4 min) is marked slow; these three scenes
+# the full sweep (13 scenes x 11 cases x two paths, ~4 min) is marked slow; these three scenes
 # (thin slats, tall pillars, a floating table top) run by default
 QUICK_SCENES = ("slats", "pillars", "table")
 
@@ -251,7 +253,7 @@ def test_cases_cover_every_kernel_branch():
     seen = {key: {c.get(key, torchocc.options.GTAO_OPTIONS[key].default) for c in cases}
             for key in ("depth_sampling", "weighting", "falloff_shape", "occlusion", "bent_normals", "noise",
                         "thickness_model")}
-    assert seen["thickness_model"] == {"extent", "constant"}
+    assert seen["thickness_model"] == {"extent", "faces", "constant"}
     assert seen["depth_sampling"] == {"nearest", "bilinear", "bilinear_inv"}
     assert seen["weighting"] == {"cosine", "uniform"} and seen["falloff_shape"] == {"linear", "smooth"}
     assert seen["occlusion"] == {"horizon", "bitmask"} and seen["bent_normals"] == {True, False}

@@ -80,7 +80,7 @@ from .options import (  # noqa: F401  (re-exported: the option values are part o
     option_docs,
 )
 from .resample import tile_filter
-from .thickness import extent_back_depth, extent_thickness
+from .thickness import extent_back_depth, extent_thickness, face_thickness
 
 __all__ = ["GTAOResult", "SliceVisibility", "gtao", "GTAO", "PRESETS", "paper_noise", "r2_noise", "DEPTH_SAMPLING", "NOISE", "WEIGHTING", "OCCLUSION"]
 
@@ -260,21 +260,28 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     # the thickness of each object's visible width (torchocc/thickness.py), where the slabs are
     # finite: a fourth plane of the surface texture, read with it (no second layer's reads; with
     # nearest reads, which have no surface texture, the second layer it gives)
-    extent = o["occlusion"] == "bitmask" and o["thickness_model"] == "extent" and math.isfinite(opts.object_thickness)
+    # (thickness_model="faces" bounds that width by the faces around each pixel)
+    extent = o["occlusion"] == "bitmask" and o["thickness_model"] in ("extent", "faces") and math.isfinite(opts.object_thickness)
+    faces = extent and o["thickness_model"] == "faces"
 
     # the normals first: their temporaries are gone before the textures exist (peak memory;
     # docs/kernel.md, "Memory")
     n = prepare_normals(normal.to(work), z, k)
 
     def fill(plane):
-        extent_thickness(z, valid, k, opts.object_thickness, out=plane)
+        if faces:
+            face_thickness(z, valid, k, n, opts.object_thickness, out=plane)
+        else:
+            extent_thickness(z, valid, k, opts.object_thickness, out=plane)
 
     compiled = bool(o["compile"]) and not _is_compiling()
     kernel = _use_kernel(o["backend"], compiled, depth, normal, intrinsics, back_depth)
     texels = None
     if kernel and surface:  # the surface texture by Dr.Jit kernels too (docs/kernel.md, "The surface texture")
         from ._kernel_texture import surface_texels
-        texels = surface_texels(z, valid, k, opts.object_thickness if extent else None)
+        texels = surface_texels(z, valid, k, opts.object_thickness if extent and not faces else None)
+        if faces:  # the faces' bounds have no Dr.Jit version: the tensor ops fill the texels' fourth lane
+            fill(texels[:, 1:-1, 1:-1, 3].unsqueeze(1))
     texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=fill if extent and surface else None,
                             for_kernel=kernel, texels=texels, off_screen=opts.off_screen)
     if opts.off_screen == "extend" and not surface:  # (with a surface texture, its gradients continue the border)
@@ -282,7 +289,10 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     back = None
     zb = None if back_depth is None else back_depth.to(work)
     if zb is None and extent and not surface:
-        zb = extent_back_depth(z, valid, k, opts.object_thickness)
+        if faces:
+            zb = torch.where(valid, z + face_thickness(z, valid, k, n, opts.object_thickness), torch.zeros_like(z))
+        else:
+            zb = extent_back_depth(z, valid, k, opts.object_thickness)
     if zb is not None:
         back = build_texture(zb, valid_depth(zb) & valid & (zb > z), o["depth_sampling"],  # behind the first only
                              off_screen=opts.off_screen)
