@@ -25,7 +25,7 @@ WEIGHTING = ("cosine", "uniform")
 FALLOFF_SHAPES = ("linear", "smooth")
 OFF_SCREEN = ("extend", "empty")  # what a sample beyond the image's border reads (torchocc._scan.onto_image)
 OCCLUSION = ("horizon", "bitmask")
-THICKNESS_MODELS = ("extent", "constant")
+THICKNESS_MODELS = ("extent", "faces", "constant")
 TRANSFER = ("none", "sh2")
 BACKENDS = ("auto", "kernel", "torch")
 DOWNSAMPLE_MODES = ("nearest", "mean_inv", "min", "max")
@@ -231,13 +231,15 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "bitmask only: view-z distance from a sample's front to its back where no second layer is given, and "
         "the largest depth step between two samples of one surface (world units; ``math.inf`` reproduces "
         f"the horizon model). ``None``: ``{THICKNESS_PER_RADIUS} * radius`` (tuned against the mesh ground "
-        "truth; infinite for an infinite radius). With ``thickness_model=\"extent\"`` (the default) the cap of "
-        "each pixel's estimated thickness.")),
+        "truth; infinite for an infinite radius). With ``thickness_model=\"extent\"`` (the default) or "
+        "``\"faces\"`` the cap of each pixel's estimated thickness.")),
     Option("thickness_model", "choice", "extent", choices=THICKNESS_MODELS, doc=(
         "bitmask only, where no second layer is given: ``\"extent\"`` (the default) gives each pixel the thickness "
         "of its object's visible width (the smaller world extent of its surface along the image row and column, "
         "plus a pixel, at most ``object_thickness``), so that slats, posts and rails let light through behind "
-        "them; ``\"constant\"``: ``object_thickness`` everywhere (docs/bitmask.md).")),
+        "them; ``\"faces\"`` (the ``ultra`` preset's) bounds that also by the faces around the pixel: thin near its "
+        "object's silhouette, and a plate as thick as its rim is tall (needs 32 steps or more to pay: fewer steps "
+        "miss the thin things this finds); ``\"constant\"``: ``object_thickness`` everywhere (docs/bitmask.md).")),
     Option("sectors", "int", 32, low=1, high=MAX_SECTORS, doc=(
         "bitmask only: sectors per side of a slice, each carrying the same cosine-weighted measure "
         "(at most the bits of one int64 below its sign bit).")),
@@ -265,9 +267,11 @@ GTAO_OPTIONS: dict[str, Option] = _table(
 # steps is measured on every built-in scene against the mesh ground truth (`python
 # scripts/preset_study.py`, docs/results/preset_study.md, 320x240, R = 1): with 16 rotations per
 # slice in a filtered tile, steps buy more than slices, since a thin occluder between two steps is
-# missed by every slice alike. Mean MAE at 8 samples 0.0180 (1x8) against 0.0277 (2x4); at 16
-# 0.0130 (1x16) against 0.0169 (2x8); at 32 0.0119 (2x16, FLIP within 1% of 1x32's 0.0123)
-# against 0.0167 (4x8, the old "high"); at 128 0.0110 (4x32) against 0.0116 (8x16).
+# missed by every slice alike. Mean MAE without / with the second layer at 8 samples 0.0154 /
+# 0.0178 (1x8) against 0.0251 / 0.0281 (2x4); at 16 0.0117 / 0.0108 (1x16) against 0.0142 / 0.0168
+# (2x8); at 32 0.0105 / 0.0097 (2x16) against 0.0117 / 0.0089 (1x32) and 0.0140 / 0.0166 (4x8, the
+# old "high"; "high" takes the split that wins without the layer); at 128 0.0104 / 0.0075 (4x32)
+# against 0.0102 / 0.0094 (8x16).
 # "paper" is the paper's production setting (1 slice, 6 steps per side, its spatio-temporal
 # noise; meant for half resolution + temporal accumulation, XeGTAO README). "reference" keeps
 # 32 fixed directions and no filter: an exhaustive quadrature for studies, not for pictures.
@@ -281,7 +285,8 @@ PRESETS: dict[str, dict] = {
     "low": dict(slices=1, steps=8, noise="r2", spatial_filter=True, step_power=STEP_POWER),
     "medium": dict(slices=1, steps=16, noise="r2", spatial_filter=True, step_power=STEP_POWER),
     "high": dict(slices=2, steps=16, noise="r2", spatial_filter=True, step_power=STEP_POWER),
-    "ultra": dict(slices=4, steps=32, noise="r2", spatial_filter=True, step_power=STEP_POWER),
+    # 32 steps find enough of the thin things that the faces' thickness pays (docs/bitmask.md)
+    "ultra": dict(slices=4, steps=32, noise="r2", spatial_filter=True, step_power=STEP_POWER, thickness_model="faces"),
     "paper": dict(slices=1, steps=6, noise="paper", spatial_filter=True, occlusion="horizon"),
     "reference": dict(slices=32, steps=64),
 }
