@@ -292,6 +292,11 @@ def thickness_study(args) -> None:
         models[f"horizon, {slices}x{steps}"] = dict(occlusion="horizon", slices=slices, steps=steps)
         models[f"bitmask, {slices}x{steps}"] = dict(occlusion="bitmask", slices=slices, steps=steps, **library)
         models[f"bitmask + second layer, {slices}x{steps}"] = dict(occlusion="bitmask", back=True, slices=slices, steps=steps, **library)
+    # the thickness from the faces around each pixel ("ultra"'s; docs/bitmask.md), at "high" and at "ultra"
+    models["bitmask, faces thickness"] = dict(occlusion="bitmask", thickness_model="faces", **library)
+    models["bitmask, faces thickness, 4x32 (ultra)"] = dict(occlusion="bitmask", thickness_model="faces", slices=4, steps=32, **library)
+    models["bitmask + second layer, faces thickness, 4x32 (ultra)"] = dict(occlusion="bitmask", thickness_model="faces", back=True,
+                                                                             slices=4, steps=32, **library)
     rows = {}
     for label, opts in models.items():
         rows[label] = {str(r): _study_run(frames, r, {**PRESETS["high"], **opts}, halo) for r in radii}
