@@ -14,7 +14,8 @@ and thickness source this writes:
 
 * **slabs vs mesh**: the Monte Carlo of the slabs against the Embree AO of the mesh, the error that no
   estimator of this model can remove (what neither layer shows, and thickness priors that are wrong);
-* **GTAO vs slabs**: the "high" (2 x 16) and "ultra" (4 x 32) presets against that Monte Carlo, the
+* **GTAO vs slabs**: the "high" (2 x 16) and "ultra" (4 x 32) presets, with the extent thickness
+  (which "ultra" no longer uses by default), against that Monte Carlo, the
   estimator's own error (steps that miss thin slabs, footprints, sectors);
 * **GTAO vs mesh**, the sum as the other reports measure it.
 
@@ -88,7 +89,9 @@ def main() -> None:
                 again = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=RADIUS, spp=mc_spp, seed=2, **slab_inputs(g, thickness, layer))
                 add((source, "second seed"), fr.name, again, slabs, mask)
             for preset in ("high", "ultra"):
-                est = GTAO.preset(preset, radius=RADIUS, occlusion="bitmask")(
+                # the slabs traced are the extent's (or the layer's): the estimator reads the same ones
+                # ("ultra" itself now estimates its thickness from the faces, docs/bitmask.md)
+                est = GTAO.preset(preset, radius=RADIUS, occlusion="bitmask", thickness_model="extent")(
                     g.depth, g.normal, g.intrinsics, back_depth=g.back_depth if layer else None).visibility
                 add((source, f"{preset} vs floor"), fr.name, est, slabs, mask)
                 add((source, f"{preset} vs mesh"), fr.name, est, mesh, mask)
@@ -101,7 +104,7 @@ def main() -> None:
 
 
 WHAT = {"floor": "Monte Carlo of the model's surfaces vs mesh (the floor)", "second seed": "the same Monte Carlo, second seed, vs the first",
-        "high vs floor": '"high" (2 x 16) vs the Monte Carlo', "ultra vs floor": '"ultra" (4 x 32) vs the Monte Carlo',
+        "high vs floor": '"high" (2 x 16) vs the Monte Carlo', "ultra vs floor": '"ultra" (4 x 32, extent thickness) vs the Monte Carlo',
         "high vs mesh": '"high" vs mesh', "ultra vs mesh": '"ultra" vs mesh'}
 MODEL = {"horizon": "horizon (heightfield)", "extent": "bitmask, extent thickness", "second layer": "bitmask, second layer"}
 
