@@ -42,8 +42,9 @@ def main() -> None:
         g, truth, mask = frame.gbuffer, frame.reference(radius), frame.mask.to(torch.float32)
         est = [GTAO.preset("ultra", radius=radius, thickness_model=m)(g.depth, g.normal, g.intrinsics).visibility
                for m in ("extent", "faces")]
+        # background (no surface) white in every grey column, as the estimators return 1 there
         grey = [np.repeat(io.visibility_preview(torch.where(g.depth > 0, v, torch.ones_like(v)))[..., None], 3, axis=2)
-                if io.visibility_preview(v).ndim == 2 else io.visibility_preview(v) for v in [truth, *est]]
+                for v in [truth, *est]]
         rows.append(np.concatenate(grey + [signed(v - truth, mask) for v in est], axis=1))
         print(name, flush=True)
     sheet = np.concatenate(rows, axis=0)
