@@ -80,7 +80,7 @@ from .options import (  # noqa: F401  (re-exported: the option values are part o
     option_docs,
 )
 from .resample import tile_filter
-from .thickness import extent_back_depth, extent_thickness, face_thickness
+from .thickness import extent_thickness, face_thickness
 
 __all__ = ["GTAOResult", "SliceVisibility", "gtao", "GTAO", "PRESETS", "paper_noise", "r2_noise", "DEPTH_SAMPLING", "NOISE", "WEIGHTING", "OCCLUSION"]
 
@@ -268,11 +268,10 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     # docs/kernel.md, "Memory")
     n = prepare_normals(normal.to(work), z, k)
 
-    def fill(plane):
+    def fill(plane=None):  # the estimate, into ``plane`` where one is given
         if faces:
-            face_thickness(z, valid, k, n, opts.object_thickness, out=plane)
-        else:
-            extent_thickness(z, valid, k, opts.object_thickness, out=plane)
+            return face_thickness(z, valid, k, n, opts.object_thickness, out=plane)
+        return extent_thickness(z, valid, k, opts.object_thickness, out=plane)
 
     compiled = bool(o["compile"]) and not _is_compiling()
     kernel = _use_kernel(o["backend"], compiled, depth, normal, intrinsics, back_depth)
@@ -288,11 +287,8 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
         texture = texture._replace(border=border_slopes(z, valid))
     back = None
     zb = None if back_depth is None else back_depth.to(work)
-    if zb is None and extent and not surface:
-        if faces:
-            zb = torch.where(valid, z + face_thickness(z, valid, k, n, opts.object_thickness), torch.zeros_like(z))
-        else:
-            zb = extent_back_depth(z, valid, k, opts.object_thickness)
+    if zb is None and extent and not surface:  # the estimate as a second layer (0 without a surface)
+        zb = torch.where(valid, z + fill(), torch.zeros_like(z))
     if zb is not None:
         back = build_texture(zb, valid_depth(zb) & valid & (zb > z), o["depth_sampling"],  # behind the first only
                              off_screen=opts.off_screen)

@@ -100,6 +100,17 @@ def extent_thickness(depth: torch.Tensor, valid: torch.Tensor, intrinsics: torch
     differentiate, so it carries no gradient. Every intermediate is one block of rows or columns
     (``_BLOCK`` pixels), so the peak memory beyond ``out`` stays small at any resolution.
     """
+    return _estimate(depth, valid, intrinsics, cap, out,
+                     lambda z, iz, ok, rs, cs, along, across, inv_f, dim: _run_width(z, iz, ok, along, across, dim))
+
+
+def _estimate(depth: torch.Tensor, valid: torch.Tensor, intrinsics: torch.Tensor, cap: float, out: Optional[torch.Tensor],
+              bound) -> torch.Tensor:
+    """The block-wise frame of both estimates: ``bound(z, iz, ok, rs, cs, along, across, inv_f, dim)``
+    gives each pixel's width along ``dim`` within the block of rows ``rs`` and columns ``cs`` (its
+    inputs: the block's depth with 1 off the surfaces, ``1/z`` with 0, the surface mask, the rays'
+    coordinates along and across the lines, ``1/f``); the smaller of the row's and the column's, plus
+    one pixel's footprint, at most ``cap`` and 0 without a surface, is written into ``out``."""
     b, _, h, w = depth.shape
     k = batch_intrinsics(intrinsics, b).to(device=depth.device, dtype=depth.dtype)
     x, y = _ray_axes(k, h, w)  # (B,1,1,W), (B,1,H,1)
@@ -117,12 +128,12 @@ def extent_thickness(depth: torch.Tensor, valid: torch.Tensor, intrinsics: torch
     for r0 in range(0, h, step):
         rs = slice(r0, min(h, r0 + step))
         z, iz, ok = block(rs, slice(None))
-        out[:, :, rs] = _run_width(z, iz, ok, x, y[:, :, rs], 3)
+        out[:, :, rs] = bound(z, iz, ok, rs, slice(None), x, y[:, :, rs], inv_f, 3)
     step = max(1, _BLOCK // max(h, 1))
     for c0 in range(0, w, step):
         cs = slice(c0, min(w, c0 + step))
         z, iz, ok = block(slice(None), cs)
-        width = _run_width(z, iz, ok, y, x[:, :, :, cs], 2)
+        width = bound(z, iz, ok, slice(None), cs, y, x[:, :, :, cs], inv_f, 2)
         # plus one pixel's footprint, at most the cap, and 0 without a surface
         width = torch.minimum(out[:, :, :, cs], width).add_(z * inv_f)
         if math.isfinite(cap):
@@ -179,11 +190,12 @@ def _face_bounds(z: torch.Tensor, iz: torch.Tensor, valid: torch.Tensor, normal:
     # 2. its silhouettes: a run end beyond which the next pixel is farther (by more than the cut
     # test's tolerance) or holds no surface; the image's border is none (the object goes on)
     inf = torch.full_like(bound, math.inf)
-    for end, beyond, inside in ((first, first - 1, first > 0), (last, last + 1, last < n - 1)) if math.isfinite(slope) else ():
-        other = beyond.clamp(0, n - 1)
-        iz_end, iz_other = torch.gather(iz, dim, end), torch.gather(iz, dim, other)
-        outline = inside & (~torch.gather(valid, dim, other) | (iz_other < (1.0 - EDGE_TOLERANCE) * iz_end))
-        bound = torch.minimum(bound, torch.where(outline, slope * dist(index, end), inf))
+    if math.isfinite(slope):  # (an infinite slope bounds nothing, and inf * 0 at the outline is NaN)
+        for end, beyond, inside in ((first, first - 1, first > 0), (last, last + 1, last < n - 1)):
+            other = beyond.clamp(0, n - 1)
+            iz_end, iz_other = torch.gather(iz, dim, end), torch.gather(iz, dim, other)
+            outline = inside & (~torch.gather(valid, dim, other) | (iz_other < (1.0 - EDGE_TOLERANCE) * iz_end))
+            bound = torch.minimum(bound, torch.where(outline, slope * dist(index, end), inf))
     # 3. the faces: runs cut at depth edges and at creases, where the normals turn by more than
     # acos(crease)
     nx, ny, nz = normal[:, 0:1], normal[:, 1:2], normal[:, 2:3]
@@ -228,31 +240,9 @@ def face_thickness(depth: torch.Tensor, valid: torch.Tensor, intrinsics: torch.T
     (:func:`torchocc.camera.prepare_normals`). Other arguments as :func:`extent_thickness`; every
     intermediate is one block of rows or columns.
     """
-    b, _, h, w = depth.shape
-    k = batch_intrinsics(intrinsics, b).to(device=depth.device, dtype=depth.dtype)
-    x, y = _ray_axes(k, h, w)
-    inv_f = torch.rsqrt(k[:, 0, 0] * k[:, 1, 1]).view(b, 1, 1, 1)
-    if out is None:
-        out = torch.empty_like(depth)
     normal = normal.to(depth.dtype)
 
-    def block(rs: slice, cs: slice):
-        ok = valid[:, :, rs, cs]
-        z = torch.where(ok, depth[:, :, rs, cs], 1.0)
-        return z, torch.where(ok, 1.0 / z, 0.0), ok, normal[:, :, rs, cs]
+    def bound(z, iz, ok, rs, cs, along, across, inv_f, dim):
+        return _face_bounds(z, iz, ok, normal[:, :, rs, cs], along, across, inv_f, dim, crease, slope)
 
-    step = max(1, _BLOCK // max(w, 1))
-    for r0 in range(0, h, step):
-        rs = slice(r0, min(h, r0 + step))
-        z, iz, ok, nrm = block(rs, slice(None))
-        out[:, :, rs] = _face_bounds(z, iz, ok, nrm, x, y[:, :, rs], inv_f, 3, crease, slope)
-    step = max(1, _BLOCK // max(h, 1))
-    for c0 in range(0, w, step):
-        cs = slice(c0, min(w, c0 + step))
-        z, iz, ok, nrm = block(slice(None), cs)
-        width = _face_bounds(z, iz, ok, nrm, y, x[:, :, :, cs], inv_f, 2, crease, slope)
-        width = torch.minimum(out[:, :, :, cs], width).add_(z * inv_f)
-        if math.isfinite(cap):
-            width.clamp_(max=cap)
-        out[:, :, :, cs] = torch.where(ok, width, 0.0)
-    return out
+    return _estimate(depth, valid, intrinsics, cap, out, bound)
