@@ -58,6 +58,26 @@ def thickness_of(g, crease, slope) -> torch.Tensor:
     return face_thickness(z, valid, k, prepare_normals(g.normal.double(), z, k), CAP, crease=crease, slope=slope)
 
 
+def mae_bias(estimate: torch.Tensor, fr) -> dict:
+    """MAE and bias of ``estimate`` against frame ``fr``'s Embree AO at RADIUS."""
+    e = error_metrics(estimate, fr.reference(RADIUS), fr.mask)
+    return dict(mae=e["mae"], bias=e["bias"])
+
+
+def per_preset(frames, back, **options) -> dict:
+    """``{preset: {scene: mae_bias}}`` of GTAO at each of PRESETS with ``options``; ``back(gbuffer)``
+    (computed once per frame) the second layer it is given, or ``None``."""
+    per = {p: {} for p in PRESETS}
+    for fr in frames:
+        g = fr.gbuffer
+        layer = None if back is None else back(g)
+        for p, opts in PRESETS.items():
+            o = dict(opts)
+            est = GTAO.preset(o.pop("preset"), radius=RADIUS, **options, **o)(g.depth, g.normal, g.intrinsics, back_depth=layer)
+            per[p][fr.name] = mae_bias(est.visibility, fr)
+    return per
+
+
 def chosen(rows: list, procedural: list) -> list:
     """The faces rows of the lowest mean MAE on the procedural scenes over the presets of 32 steps
     or more per slice ("ultra", 2 x 64; the prior's use), ties to 1e-5 all listed."""
@@ -124,29 +144,16 @@ def main() -> None:
     rows = []
     for crease, slope in grid:
         label = "extent" if crease is None else f"faces, crease {crease}, slope {slope:g}"
-        per = {p: {} for p in PRESETS}
-        for fr in frames:
-            g = fr.gbuffer
-            back = torch.where(valid_depth(g.depth), g.depth + thickness_of(g, crease, slope).float(), torch.zeros_like(g.depth))
-            for p, opts in PRESETS.items():
-                o = dict(opts)
-                est = GTAO.preset(o.pop("preset"), radius=RADIUS, **o)(g.depth, g.normal, g.intrinsics, back_depth=back).visibility
-                e = error_metrics(est, fr.reference(RADIUS), fr.mask)
-                per[p][fr.name] = dict(mae=e["mae"], bias=e["bias"])
+        def back(g, crease=crease, slope=slope):
+            return torch.where(valid_depth(g.depth), g.depth + thickness_of(g, crease, slope).float(), torch.zeros_like(g.depth))
+
+        per = per_preset(frames, back)
         rows.append(dict(label=label, crease=crease, slope=slope, presets=per))
         print(label, {p: round(sum(v[n]["mae"] for n in procedural) / len(procedural), 4) for p, v in per.items()}, flush=True)
     # the library's own path, at its defaults
     library = {}
     for model in ("extent", "faces"):
-        per = {p: {} for p in PRESETS}
-        for fr in frames:
-            g = fr.gbuffer
-            for p, opts in PRESETS.items():
-                o = dict(opts)
-                est = GTAO.preset(o.pop("preset"), radius=RADIUS, thickness_model=model, **o)(g.depth, g.normal, g.intrinsics).visibility
-                e = error_metrics(est, fr.reference(RADIUS), fr.mask)
-                per[p][fr.name] = dict(mae=e["mae"], bias=e["bias"])
-        library[model] = per
+        library[model] = per_preset(frames, None, thickness_model=model)
     # the floor: each prior's slabs traced
     floor = {}
     for label, crease, slope in (("extent", None, None), ("faces (library defaults)", CREASE_COSINE, SILHOUETTE_SLOPE),
@@ -156,8 +163,7 @@ def main() -> None:
             g = fr.gbuffer
             mc = heightfield_ao(g.depth, g.normal, g.intrinsics, radius=RADIUS, spp=mc_spp, seed=1,
                                 thickness=thickness_of(g, crease, slope).float(), off_screen="extend")
-            e = error_metrics(mc, fr.reference(RADIUS), fr.mask)
-            floor[label][fr.name] = dict(mae=e["mae"], bias=e["bias"])
+            floor[label][fr.name] = mae_bias(mc, fr)
         print("floor", label, round(sum(v["mae"] for v in floor[label].values()) / len(frames), 4), flush=True)
     command = "python scripts/thickness_prior_study.py" + (" --quick" if args.quick else "") + f" --out {args.out}"
     result = dict(command=command, machine=machine(), size=[w, h], mesh_spp=spp, mc_spp=mc_spp, radius=RADIUS,
