@@ -74,6 +74,23 @@ def test_infinite_thickness_is_the_horizon_model(scene_cache):
         assert float(angle.mean()) <= 0.0243, name
 
 
+def test_sparse_steps_find_thin_boards_on_average(scene_cache):
+    """The shelves' 3 cm boards seen nearly edge-on are a pixel or two tall at 128x96, and 16 steps
+    per side step over most of them: each front that a step does hit stands for its footprint along
+    its own surface (docs/bitmask.md, "A slab's footprint"), so that on average the boards occlude
+    what they would if every step found them. Against the Monte Carlo of the same slabs (the second
+    layer; 64 rays per pixel, a fixed seed), the "high" preset's bias. Measured: +0.042 (64 steps
+    +0.027); with each front standing for its own point only, +0.074 (64 steps +0.034). Limit 1.5x."""
+    from torchocc import GTAO, reference
+
+    g, _ = scene_cache("shelves", 128, 96)
+    slabs = reference.heightfield_ao(g.depth, g.normal, g.intrinsics, radius=1.0, spp=64, back_depth=g.back_depth,
+                                     off_screen="extend")
+    v = GTAO.preset("high", radius=1.0)(g.depth, g.normal, g.intrinsics, back_depth=g.back_depth).visibility
+    valid = g.depth > 0
+    assert float((v - slabs)[valid].mean()) <= 0.064
+
+
 def test_thinner_slabs_let_more_light_through(scene_cache):
     g, _ = scene_cache("pillars", 80, 60)
     means = [float(gtao(g.depth, g.normal, g.intrinsics, occlusion="bitmask", object_thickness=t).visibility.mean())

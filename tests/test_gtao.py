@@ -108,7 +108,8 @@ def test_samples_beyond_the_border_continue_its_planes(backend):
     """A floor and a wall, both cut by the frame: with off_screen="extend" the frame alone gives the
     occlusion that the frame inside a guard band wide enough for every search (max_radius_px below
     the band) gives, since each border pixel's plane is the scene beyond it. Measured (both models,
-    float32 and float64, both backends): mean |difference| <= 4.2e-6, at most 1.5e-3 (where the
+    float32 and float64, both backends): mean |difference| <= 4.2e-6 for the horizon model and
+    6.5e-6 for the bitmask (whose fronts are widened along their surfaces), at most 1.6e-3 (where the
     floor-wall edge crosses the border, whose continuation is one plane or the other); with
     off_screen="empty" 0.014 mean (0.35 at most: the wall's foot loses the floor beyond the frame
     edge). Limits 1.5x; the last, that empty stays above 0.01, shows the case discriminates."""
@@ -125,7 +126,8 @@ def test_samples_beyond_the_border_continue_its_planes(backend):
             extended = (gtao(*args, off_screen="extend", **opts).visibility - banded).abs()
             empty = (gtao(*args, off_screen="empty", **opts).visibility - banded).abs()
             where = (dtype, occlusion)
-            assert float(extended.mean()) <= 6.3e-6 and float(extended.max()) <= 2.25e-3, where
+            limit = 6.3e-6 if occlusion == "horizon" else 9.7e-6
+            assert float(extended.mean()) <= limit and float(extended.max()) <= 2.4e-3, where
             assert float(empty.mean()) >= 0.01, where
 
 

@@ -31,6 +31,7 @@ from ._scan import (
     REACH_MARGIN,
     REACH_RAMP,
     SURFACE_LIMIT,
+    WIDEN_LIMIT,
     ChunkOutput,
     ScanOptions,
     Texture,
@@ -510,18 +511,32 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 join = dr.select(known, dr.maximum(join, ramp(along)), F(0.0)) * surface
             back_c = mix(cos_back, dr.minimum(cos_back, front), join)
             reaches = back_c <= low + (1.0 - low) * (REACH_MARGIN / n_sec)  # (reduce_bitmask)
-            lift = dr.maximum(lift, dr.select(reaches, weight * (dr.maximum(smp.cosine, low) - low), 0.0))
+            # the footprint, to the midpoints to the neighbouring steps (never back over the pixel)
+            below = dr.maximum(dr.minimum(dr.maximum(t - mid_before, 0.0), t - 1.0), 0.0)
+            above = mid_after - t
+            wide = smp.cosine
+            if surfaces:  # the front over the footprint along its surface's slope (_scan.widened_front)
+                for dt in (above, -below):
+                    change = iz_slope * dt  # (the end moved in along the surface to keep 1/z within the limits)
+                    room = dr.select(change < 0, (1.0 - WIDEN_LIMIT[0]) * iz, (WIDEN_LIMIT[1] - 1.0) * iz)
+                    scale = dr.minimum(room / dr.maximum(dr.abs(change), guard), 1.0)
+                    at = t + dt * scale
+                    iz_at = iz + change * scale
+                    cos_num_at = -ray_len + at * slope + iz_at * point_len
+                    wide = dr.maximum(wide, cos_num_at * dr.rsqrt(at * at * across2 + cos_num_at * cos_num_at))
+            lift = dr.maximum(lift, dr.select(reaches, weight * (dr.maximum(wide, low) - low), 0.0))
             def set_sectors(sectors):
                 """The slab over its footprint, to the midpoints to the neighbouring steps, as sector
                 bits. Only a slab that does not reach the tangent plane sets sectors; in a symbolic
                 conditional Dr.Jit branches around this where no lane of a SIMD packet does (an open
                 floor, a wall), and runs it masked where some do (docs/kernel.md, "Speed")."""
-                below = dr.maximum(dr.minimum(dr.maximum(t - mid_before, 0.0), t - 1.0), 0.0)
-                above = mid_after - t
                 top = mix(smp.cosine, dr.maximum(smp.cosine, front), join)
-                rate = rate_of(t, smp.cos_num, smp.inv_dist)
-                fade = dr.clip((back_c - low) * (n_sec / REACH_RAMP) / dr.maximum(1.0 - low, guard), 0.0, 1.0)
-                top = top + fade * dr.maximum(rate * above, -rate * below)
+                if surfaces:
+                    top = dr.maximum(top, wide)
+                else:  # (no slopes: at constant depth, to first order, fading out toward the tangent plane)
+                    rate = rate_of(t, smp.cos_num, smp.inv_dist)
+                    fade = dr.clip((back_c - low) * (n_sec / REACH_RAMP) / dr.maximum(1.0 - low, guard), 0.0, 1.0)
+                    top = top + fade * dr.maximum(rate * above, -rate * below)
                 rate = rate_of(t, cos_num_back, inv_back)
                 back = dr.minimum(back_c, cos_back + dr.minimum(rate * above, -rate * below))
                 top = dr.maximum(top, low)

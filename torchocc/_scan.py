@@ -238,12 +238,18 @@ def _gradient_block(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Te
 BLEND_LIMIT = 0.03
 SURFACE_LIMIT = 0.02
 # Continuous decisions (docs/bitmask.md, "Stability"): two fronts join by depth with a weight that
-# falls from 1 to 0 as their depth step goes from (1 - JOIN_RAMP) to (1 + JOIN_RAMP) thicknesses; a
-# slab's footprint widens its front fully once its back lies REACH_RAMP sectors' worth of cosine
-# above the tangent plane, and not at all where it reaches it (where it becomes a horizon, which has
-# no footprint), so that a slab crossing either threshold moves the occlusion by a fraction of a sector.
+# falls from 1 to 0 as their depth step goes from (1 - JOIN_RAMP) to (1 + JOIN_RAMP) thicknesses.
+# Without the surface texture (nearest reads), a slab's footprint widens its front at constant depth,
+# fully once its back lies REACH_RAMP sectors' worth of cosine above the tangent plane and not at all
+# where it reaches it (at constant depth a plane's own samples would occlude it), so that a slab
+# crossing either threshold moves the occlusion by a fraction of a sector.
 JOIN_RAMP = 0.25
 REACH_RAMP = 2.0
+# With the surface texture the front is widened along the surface's own slope of 1/z instead
+# (docs/bitmask.md, "A slab's footprint"); the continued 1/z stays within these factors of the
+# sample's (the footprint's end is moved in along the surface where it would not), so that a plane
+# seen nearly edge-on is not continued to infinity.
+WIDEN_LIMIT = (0.5, 2.0)
 # A slab whose back comes within REACH_MARGIN sectors' worth of cosine of the tangent plane reaches
 # it (becomes a horizon). Objects resting on a surface end their slabs exactly at its tangent plane,
 # a tie in the scene that a threshold at the plane itself would leave to float rounding
@@ -792,6 +798,27 @@ def _mix(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return a * (1.0 - w) + b * w
 
 
+def widened_front(samples: Samples, frame: SliceFrame, span: tuple) -> torch.Tensor:
+    """The largest cosine of a sample's surface over its footprint ``[t - below, t + above]``
+    (``span``): its own and those at the footprint's two ends, continued along the surface's slope of
+    ``1/z`` (``samples.iz_slope``; exact on a plane, which therefore never occludes itself). A thin
+    object that one step in ``k`` hits then occludes about what it would over ``k`` times its width,
+    so that its expected occlusion is its own (docs/bitmask.md, "A slab's footprint")."""
+    below, above = span
+    wide = samples.cosine
+    tiny = torch.finfo(wide.dtype).tiny
+    for dt in (above, -below):
+        # the end moved in (staying on the surface) where 1/z would leave the limits
+        change = samples.iz_slope * dt
+        room = torch.where(change < 0, (1.0 - WIDEN_LIMIT[0]) * samples.iz, (WIDEN_LIMIT[1] - 1.0) * samples.iz)
+        scale = (room / change.abs().clamp_min(tiny)).clamp(max=1.0)
+        at = samples.t + dt * scale
+        iz_at = samples.iz + change * scale
+        cos_num = torch.addcmul(torch.addcmul(frame.neg_ray_len, at, frame.slope), iz_at, frame.point_len)
+        wide = torch.maximum(wide, cos_num * torch.rsqrt(at * at * frame.across2 + cos_num * cos_num))
+    return wide
+
+
 def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Tensor], state: BitmaskState,
                    span: tuple, opts: ScanOptions) -> BitmaskState:
     """Add one step's samples to the bitmask state (docs/bitmask.md).
@@ -854,15 +881,20 @@ def reduce_bitmask(samples: Samples, frame: SliceFrame, back: Optional[torch.Ten
         join = join * surface
     back_c = _mix(cos_back, torch.minimum(cos_back, state.front), join)
     reaches = back_c <= low + (1.0 - low) * (REACH_MARGIN / opts.sectors)
-    lift = weight * (torch.maximum(samples.cosine, low) - low) * reaches
-    # the thin slab over its footprint [t - below, t + above]: the cosine along a line of constant
-    # depth is monotone in t, so its extremes are at the ends, here to first order; the front's
-    # widening fades out as the back comes down to the tangent plane
+    # the slab over its footprint [t - below, t + above]: its front along its surface's slope, a
+    # horizon's too (a board that one step in k hits stands for k times its width)
     below, above = span
+    wide = None if samples.iz_slope is None else widened_front(samples, frame, span)
+    lift = weight * (torch.maximum(samples.cosine if wide is None else wide, low) - low) * reaches
     front = _mix(samples.cosine, torch.maximum(samples.cosine, state.front), join)
-    rate = _cosine_rate(frame, samples.t, samples.cos_num, samples.inv_dist)
-    fade = ((back_c - low) * (opts.sectors / REACH_RAMP) / (1.0 - low).clamp_min(torch.finfo(low.dtype).tiny)).clamp(0.0, 1.0)
-    front = front + fade * torch.maximum(rate * above, -rate * below)
+    if wide is not None:
+        front = torch.maximum(front, wide)
+    else:  # no slopes (nearest reads): at constant depth, to first order, fading out toward the tangent plane
+        rate = _cosine_rate(frame, samples.t, samples.cos_num, samples.inv_dist)
+        fade = ((back_c - low) * (opts.sectors / REACH_RAMP) / (1.0 - low).clamp_min(torch.finfo(low.dtype).tiny)).clamp(0.0, 1.0)
+        front = front + fade * torch.maximum(rate * above, -rate * below)
+    # the back at constant depth: the cosine along such a line is monotone in t, so its extremes
+    # are at the ends, here to first order
     rate = _cosine_rate(frame, samples.t, cos_num_back, inv_back)
     back_c = torch.minimum(back_c, cos_back + torch.minimum(rate * above, -rate * below))
     front = torch.maximum(front, low)
