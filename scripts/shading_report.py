@@ -254,15 +254,22 @@ def _targets(result: dict) -> list:
             out.append(f"SH transfer / scalar AO diffuse MAE under '{light}' ({feed}-fed): worst {max(gains):.2f}, "
                        f"mean {statistics.mean(gains):.2f} (target <= {bar:g} on every scene: "
                        f"{'met' if max(gains) <= bar + 1e-9 else 'not met'})")
-    beat = []
+    beat, unreachable = [], []
     for n, x in s.items():
         for li in LIGHTS:
             rows = x["lights"][li]["rows"]
             best = min(rows[f"specular={m} GTAO"]["radiance_smooth"] for m in SPECULAR if m not in ("none", "lagarde"))
             if not (best < rows["specular=none GTAO"]["radiance_smooth"] and best < rows["specular=lagarde GTAO"]["radiance_smooth"]):
                 beat.append(f"{n}/{li}")
+                # the ray-traced specular visibility in the same shading: where even it does not beat
+                # both, no specular occlusion estimate can in this frame (the split sum's own error)
+                traced = rows["specular=traced"]["radiance_smooth"]
+                if not (traced < rows["specular=none GTAO"]["radiance_smooth"] and traced < rows["specular=lagarde GTAO"]["radiance_smooth"]):
+                    unreachable.append(f"{n}/{li}")
     out.append("best specular mode beats no occlusion and Lagarde on the total frame (roughness <= 0.5): "
-               + ("met" if not beat else f"not met on {len(beat)} of {len(s) * len(LIGHTS)}: {', '.join(beat)}"))
+               + ("met" if not beat else f"not met on {len(beat)} of {len(s) * len(LIGHTS)}: {', '.join(beat)}"
+                  + (f"; on {len(unreachable)} of them ({', '.join(unreachable)}) the ray-traced specular visibility "
+                     "does not beat both either" if unreachable else "")))
     worst_t = max(s.items(), key=lambda kv: kv[1]["transfer_ratio"])
     out.append(f"estimator's SH transfer against the traced one, mean coefficient MAE over the AO's (T_0's): worst "
                f"{worst_t[1]['transfer_ratio']:.2f} ({worst_t[0]}), median "
