@@ -21,8 +21,8 @@ Three parts:
 * the per-scene table of both.
 
 ``--timings`` (~2 min, on an otherwise idle machine) adds the cost at 1920x1080 to an existing
-report: each prior alone (tensor ops; the extent also as the kernel's texture build) and the
-"ultra" call with either, on the benchmark scene of ``bench_speed.py``.
+report: each prior alone (tensor ops, and as the kernel's texture build) and the "high" and
+"ultra" calls with either, on the benchmark scene of ``bench_speed.py``.
 
 Writes thickness_prior_study.json and thickness_prior_study.md.
 """
@@ -41,8 +41,9 @@ from torchocc import GTAO, scenes
 from torchocc.camera import prepare_normals, valid_depth
 from torchocc.evaluation import load_frames, machine, mae_bias_cells, mean_and_worst, write_report
 from torchocc.metrics import error_metrics
+from torchocc.options import SILHOUETTE_SLOPE
 from torchocc.reference import heightfield_ao
-from torchocc.thickness import CREASE_COSINE, SILHOUETTE_SLOPE, extent_thickness, face_thickness
+from torchocc.thickness import CREASE_COSINE, extent_thickness, face_thickness
 
 RADIUS = 1.0
 CAP = 0.3 * RADIUS  # the default object_thickness (docs/bitmask.md, "Parameters")
@@ -107,11 +108,18 @@ def timings(width: int, height: int) -> dict:
         return tb.Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads()).blocked_autorange(min_run_time=3.0).median
 
     ultra = {m: GTAO.preset("ultra", radius=RADIUS, thickness_model=m) for m in ("extent", "faces")}
+    # "high" as the library runs it (the faces without the silhouette bound) and with the extent
+    high = {m: GTAO.preset("high", radius=RADIUS, thickness_model=m) for m in ("extent", "faces")}
     return {"size": [width, height],
             "extent, tensor ops": median(lambda: extent_thickness(depth, valid, k, CAP)),
             "extent, kernel texture (with the gradient planes)": median(lambda: surface_texels(depth, valid, k, CAP)),
             "gradient planes alone, kernel": median(lambda: surface_texels(depth, valid, k, None)),
             "faces, tensor ops": median(lambda: face_thickness(depth, valid, k, n, CAP)),
+            "faces, kernel texture (with the gradient planes)": median(lambda: surface_texels(depth, valid, k, CAP, normal=n)),
+            "faces without the silhouette bound, kernel texture": median(
+                lambda: surface_texels(depth, valid, k, CAP, normal=n, slope=math.inf)),
+            "high, extent": median(lambda: high["extent"](depth, normal, k)),
+            "high, faces without the silhouette bound (the library's)": median(lambda: high["faces"](depth, normal, k)),
             "ultra, extent": median(lambda: ultra["extent"](depth, normal, k)),
             "ultra, faces": median(lambda: ultra["faces"](depth, normal, k))}
 
@@ -194,7 +202,9 @@ def markdown(r: dict) -> str:
     lines += ["", "Lowest mean MAE on the procedural scenes over \"ultra\" and 2 x 64 (the presets of 32 steps or more "
               f"per slice, where the prior is meant to be used; ties to 1e-5): **{'; '.join(r['chosen'])}**. The "
               f"library's defaults: crease {r['library_defaults']['crease']}, slope {r['library_defaults']['slope']:g}.", "",
-              "**The library** (`thickness_model`), mean MAE and worst scene over all scenes:", "",
+              "**The library** (`thickness_model`; with the faces, \"high\" and 2 x 64 take the high preset's "
+              "`silhouette_slope`, inf, and \"ultra\" the default, "
+              f"{r['library_defaults']['slope']:g}), mean MAE and worst scene over all scenes:", "",
               "| model | " + " | ".join(r["library"]["extent"]) + " |", "|---|" + "---|" * len(r["library"]["extent"])]
     for model, per in r["library"].items():
         lines.append(f"| {model} | " + " | ".join(mean_and_worst(v, names).replace(" | ", " / ") for v in per.values()) + " |")

@@ -285,8 +285,9 @@ def test_an_interrupt_inside_the_kernel_stays_an_interrupt(monkeypatch):
 
 
 # The surface texture built by Dr.Jit kernels (torchocc._kernel_texture) against build_texture's
-# tensor ops. Measured on every built-in scene at 96x72: float64 agrees to 4.3e-16 of each plane's
-# largest value (rounding), float32 to 2.4e-7 (a few units in the
+# tensor ops, with the extent's thickness and the faces' (with and without the silhouette bound).
+# Measured on every built-in scene at 96x72: float64 agrees to 4.3e-16 of each plane's
+# largest value (rounding), float32 to 2.5e-7 (a few units in the
 # last place: the kernel fuses multiply-adds), and no cut between runs of one surface flips. Limits:
 # 1e-12 and 2e-6 relative (rounding on another CPU moves these by orders, not by 1.5x: a wrong
 # neighbour, sign or run end is >= 1e-3), and at most 0.1% of texels off by more (a cut test that
@@ -296,23 +297,32 @@ def test_an_interrupt_inside_the_kernel_stays_an_interrupt(monkeypatch):
 def test_kernel_surface_texture_equals_the_tensor_ops(name):
     from torchocc._kernel_texture import surface_texels
     from torchocc._scan import build_texture
-    from torchocc.camera import valid_depth
-    from torchocc.thickness import extent_thickness
+    from torchocc.camera import prepare_normals, valid_depth
+    from torchocc.thickness import extent_thickness, face_thickness
 
     gb, _ = render_cached(name, *SIZE)
     for dtype, limit in ((torch.float64, 1e-12), (torch.float32, 2e-6)):
         z, k = gb.depth.to(dtype), gb.intrinsics.to(dtype)
         k = k if k.dim() == 3 else k[None]
         valid = valid_depth(z)
-        for cap in (0.3, None):
-            fill = None if cap is None else (lambda plane, z=z, valid=valid, k=k, cap=cap: extent_thickness(z, valid, k, cap, out=plane))
+        n = prepare_normals(gb.normal.to(dtype), z, k)
+        for cap, slope in ((0.3, None), (None, None), (0.3, 8.0), (0.3, math.inf)):
+            if cap is None:
+                fill = None
+            elif slope is None:
+                def fill(plane, z=z, valid=valid, k=k, cap=cap):
+                    extent_thickness(z, valid, k, cap, out=plane)
+            else:
+                def fill(plane, z=z, valid=valid, k=k, n=n, cap=cap, slope=slope):
+                    face_thickness(z, valid, k, n, cap, out=plane, slope=slope)
             ref = build_texture(z, valid, "bilinear_inv", surface=True, thickness=fill, for_kernel=True).surface
-            got = surface_texels(z, valid, k, cap).permute(0, 3, 1, 2)
+            got = surface_texels(z, valid, k, cap, normal=None if slope is None else n,
+                                 **({} if slope is None else dict(slope=slope))).permute(0, 3, 1, 2)
             for c in range(ref.shape[1]):
                 scale = float(ref[:, c].abs().max())
                 off = (got[:, c] - ref[:, c]).abs() > limit * scale
                 share = float(off.double().mean())
-                assert share <= (0.0 if dtype == torch.float64 else 0.001), f"{name} {dtype} cap {cap} plane {c}: {share}"
+                assert share <= (0.0 if dtype == torch.float64 else 0.001), f"{name} {dtype} cap {cap} slope {slope} plane {c}: {share}"
             assert float(got[:, :, 0].abs().max()) == 0 and float(got[:, :, -1].abs().max()) == 0  # the frame
             assert float(got[:, :, :, 0].abs().max()) == 0 and float(got[:, :, :, -1].abs().max()) == 0
             if cap is None:

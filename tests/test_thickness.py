@@ -275,3 +275,32 @@ def test_gtao_reads_the_faces_thickness_as_the_second_layer_it_states(backend, s
         assert float((faces - layer).abs().max()) <= 0.015  # 1.5 x 0.0099
         assert float((faces - layer).abs().mean()) <= 9e-4  # 1.5 x 6.0e-4
     assert float((extent - layer).abs().max()) > 0.03
+
+
+@pytest.mark.parametrize("backend", ["torch", "kernel"])
+def test_silhouette_slope_inf_leaves_the_bar_its_width_on_both_paths(backend):
+    """The same bar with ``silhouette_slope=math.inf`` (the ``high`` preset's): no silhouette bound, so
+    all four rows get the bar's visible width, 0.12, as with the extent. GTAO with the option reads
+    that (against the second layer z + 0.12 on the bar: measured max 0.0019, mean 6.0e-5 on both
+    paths; limits 1.5x), and differs from the default slope's estimate by more than 0.03 (measured
+    0.056): the option reaches the texture on both paths."""
+    from torchocc import _kernel
+
+    if backend == "kernel" and _kernel.unavailable_reason(torch.device("cpu"), torch.float64) is not None:
+        pytest.skip("the kernel needs the 'kernel' extra")
+    h, w = 48, 40
+    z = torch.full((1, 1, h, w), 3.2, dtype=torch.float64)
+    z[:, :, 22:26] = 3.0
+    n = _facing(z)
+    k = _k(h, w)
+    t = face_thickness(z, valid_depth(z), k, n, 0.3, slope=math.inf)
+    expected = torch.full_like(z, 0.3)
+    expected[:, :, 22:26] = 0.12
+    assert torch.allclose(t, expected, rtol=0, atol=1e-12)
+    opts = dict(radius=1.0, slices=8, steps=32, occlusion="bitmask", backend=backend)
+    layer = torchocc.gtao(z, n, k, thickness_model="constant", back_depth=z + t, **opts).visibility
+    no_bound = torchocc.gtao(z, n, k, thickness_model="faces", silhouette_slope=math.inf, **opts).visibility
+    bounded = torchocc.gtao(z, n, k, thickness_model="faces", **opts).visibility
+    assert float((no_bound - layer).abs().max()) <= 0.0028
+    assert float((no_bound - layer).abs().mean()) <= 9e-5
+    assert float((bounded - no_bound).abs().max()) > 0.03

@@ -18,21 +18,24 @@ prefix maxima are.
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import torch
 
 from ._kernel import _backend, _flat, _run
-from .thickness import EDGE_TOLERANCE
+from .thickness import CREASE_COSINE, EDGE_TOLERANCE, SILHOUETTE_SLOPE
 
 __all__ = ["surface_texels"]
 
 
-def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickness_cap: Optional[float]) -> torch.Tensor:
+def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickness_cap: Optional[float],
+                   normal: Optional[torch.Tensor] = None, crease: float = CREASE_COSINE,
+                   slope: float = SILHOUETTE_SLOPE) -> torch.Tensor:
     """``(B, H+2, W+2, 4)``: the framed surface texels of depth ``z (B,1,H,W)`` with surface mask
     ``valid``: ``1/z``, ``d/du``, ``d/dv`` and the thickness (``thickness_cap`` not ``None``: the
-    extent estimate capped there; else 0), all 0 in the frame and where ``valid`` is false.
-    ``k (B,3,3)``."""
+    extent estimate capped there, or with ``normal`` (``(B,3,H,W)``, unit, facing the camera) the
+    faces' estimate, :func:`torchocc.thickness.face_thickness` with ``crease`` and ``slope``; else
+    0), all 0 in the frame and where ``valid`` is false. ``k (B,3,3)``."""
     dr, tp = _backend(z.device, z.dtype)
     F, U, B = tp.F, tp.U, tp.B
     b, _, h, w = z.shape
@@ -50,11 +53,20 @@ def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickn
     extent = thickness_cap is not None
     if extent:
         first_r, width_r, first_c, width_c = fresh(U), fresh(F), fresh(U), fresh(F)
+        faces = None
+        if normal is not None:  # the faces' bounds: the normals, and each pixel's bounds from its run's first end
+            faces = _Faces(_flat(normal.to(z.dtype), F), fresh(F), float(crease), float(slope))
+
         # (forward and backward are two kernels: the backward march reads what the forward one wrote)
         def march(rows, n, lines, first, width):
             line = _Line(dr, tp, zf, vf, hw, n, lines, b * (h if rows else w), rows)
-            _run(dr, lambda: _march_forward(dr, tp, line, first, inv if rows else None), [first, inv] if rows else [first])
-            _run(dr, lambda: _march_backward(dr, tp, line, kf, first, width), [width])
+            if faces is None:
+                _run(dr, lambda: _march_forward(dr, tp, line, first, inv if rows else None), [first, inv] if rows else [first])
+                _run(dr, lambda: _march_backward(dr, tp, line, kf, first, width), [width])
+            else:
+                _run(dr, lambda: _faces_forward(dr, tp, line, kf, faces, first, inv if rows else None),
+                     [first, faces.ahead, inv] if rows else [first, faces.ahead])
+                _run(dr, lambda: _faces_backward(dr, tp, line, kf, faces, first, width), [width])
 
         march(True, wo, ho, first_r, width_r)
         march(False, ho, wo, first_c, width_c)
@@ -108,7 +120,7 @@ class _Line:
         self.n, self.rows = n, rows
         self.stride = U(1) if rows else lines_per_image  # along a row: the next pixel; down a column: W further
         self.base = self.bi * hw + (self.line * n if rows else self.line)  # a row starts at y * W; a column at x
-        self.dr, self.tp, self.zf, self.vf, self.n_lanes = dr, tp, zf, vf, n_lanes
+        self.dr, self.tp, self.zf, self.vf, self.n_lanes, self.hw = dr, tp, zf, vf, n_lanes, hw
 
     def at(self, j):
         """The flat pixel index of position ``j`` along the line."""
@@ -240,3 +252,164 @@ def _texel_pass(dr, tp, zf, inv, kf, out, widths, w, h, hw, n_lanes, cap):
     # kernel at the second and start another that computes everything again: docs/kernel.md)
     texel = (bi * (h + 2) + y + 1) * (w + 2) + x + 1
     dr.scatter(out, tp.F4(iz, g_u, g_v, thick), texel)
+
+
+class _Faces(NamedTuple):
+    """What the faces' marches read and write besides the extent's (thickness.face_thickness)."""
+
+    normal: object  # (B, 3, H, W) flat: unit view-space normals facing the camera
+    ahead: object  # per pixel, the bounds the forward march found (its run's and face's first end)
+    crease: float  # CREASE_COSINE
+    slope: float  # SILHOUETTE_SLOPE (infinite: no silhouette bound)
+
+
+class _Rays:
+    """Per lane of a :class:`_Line`: the pixel rays' coordinates along and across it, ``1/f``, the
+    world distance between two of its pixels (thickness._distance) and what the faces read."""
+
+    def __init__(self, dr, tp, line: "_Line", kf):
+        F = tp.F
+        bi = line.bi
+        fx, fy = dr.gather(F, kf, bi * 4), dr.gather(F, kf, bi * 4 + 1)
+        cx, cy = dr.gather(F, kf, bi * 4 + 2), dr.gather(F, kf, bi * 4 + 3)
+        # the ray's x varies along a row, its y (the line's) is fixed; down a column the reverse
+        self.c, self.f = (cx, fx) if line.rows else (cy, fy)
+        self.across = (F(line.line) - cy) / fy if line.rows else (F(line.line) - cx) / fx
+        self.inv_f = dr.rsqrt(fx * fy)
+        self.dr, self.tp, self.line = dr, tp, line
+
+    def along(self, j):
+        return (self.tp.F(j) - self.c) / self.f
+
+    def z(self, j, ok):
+        """The depth at ``j`` where it holds a surface, else 1 (thickness._estimate's ``block``)."""
+        return self.dr.select(ok, self.dr.gather(self.tp.F, self.line.zf, self.line.at(j), ok), self.tp.F(1.0))
+
+    def distance(self, zi, ri, zj, rj):
+        """thickness._distance between pixels ``i`` and ``j`` of the line, given their depths and
+        along-coordinates."""
+        dz = zj - zi
+        d_along = rj * zj - ri * zi
+        d_across = self.across * dz
+        return self.dr.sqrt(d_along * d_along + d_across * d_across + dz * dz)
+
+    def normal(self, faces: _Faces, j, ok):
+        """The normal at ``j`` (zero where ``ok`` is false)."""
+        line, hw = self.line, self.line.hw
+        at = line.at(j) + 2 * line.bi * hw  # (B, 3, H, W): channel c of pixel p at (3 bi + c) HW + p
+        return [self.dr.gather(self.tp.F, faces.normal, at + c * hw, ok) for c in range(3)]
+
+    def point(self, zj, rj):
+        """The view-space point of a pixel of the line (ray times depth)."""
+        x = rj * zj if self.line.rows else self.across * zj
+        y = self.across * zj if self.line.rows else rj * zj
+        return x, y, zj
+
+    def cos_view(self, n, rj):
+        """The view ray's cosine to the normal ``n`` at a pixel, at least 0.05 (thickness._face_bounds)."""
+        x, y = (rj, self.across) if self.line.rows else (self.across, rj)
+        c = self.dr.abs(n[0] * x + n[1] * y + n[2]) * self.dr.rsqrt(x * x + y * y + 1.0)
+        return self.dr.maximum(c, 0.05)
+
+
+def _behind(p_other, p_end, n_end):
+    """The other pixel's point lies behind the end pixel's tangent plane (a convex crease)."""
+    return ((p_other[0] - p_end[0]) * n_end[0] + (p_other[1] - p_end[1]) * n_end[1]
+            + (p_other[2] - p_end[2]) * n_end[2]) < 0
+
+
+def _faces_forward(dr, tp, line: _Line, kf, faces: _Faces, first, inv):
+    """thickness._face_bounds toward each run's and face's first end, along the line: each pixel's run
+    start (``first``) and the smaller of its silhouette bound (``slope`` times the distance to its
+    run's first pixel, where that is an outline) and its rim bound (the face before a convex crease
+    at its face's first pixel, over the pixel's view cosine) into ``faces.ahead``; ``inv`` as for
+    :func:`_march_forward`. At step ``j`` the pair ``(j-1, j)`` is tested (the window as there)."""
+    F, U, B = tp.F, tp.U, tp.B
+    n = line.n
+    rays = _Rays(dr, tp, line, kf)
+    inf = F(math.inf)
+    zero, no = F(0.0), dr.zeros(B, line.n_lanes)
+    yes = dr.full(B, True, line.n_lanes)
+    iz0, ok0 = line.read(U(0), yes)
+    n0 = rays.normal(faces, U(0), ok0)
+    slope = dr.opaque(F, faces.slope) if math.isfinite(faces.slope) else None
+    crease = dr.opaque(F, faces.crease)
+
+    def step(j, start, z_start, r_start, outline, f_z, f_r, rim_num, z_prev, r_prev, nx, ny, nz,
+             p, ok_p, a, ok_a, bb, ok_b):
+        q, ok_q = line.read(j + 1, j + 1 < n)
+        inside = j > 0
+        cut = ~inside | _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q)  # between j-1 and j
+        zj, rj = rays.z(j, ok_b), rays.along(j)
+        nj = rays.normal(faces, j, ok_b)
+        turn = inside & ((nx * nj[0] + ny * nj[1] + nz * nj[2]) < crease)
+        # a run starts at j: whether j-1 beyond it is an outline (empty, or farther by more than the
+        # cut test's tolerance)
+        start = dr.select(cut, j, start)
+        z_start, r_start = dr.select(cut, zj, z_start), dr.select(cut, rj, r_start)
+        outline = dr.select(cut, inside & (~ok_a | (a < (1.0 - EDGE_TOLERANCE) * bb)), outline)
+        # a face starts at j: the face before it, [its start, j-1], is complete; it bounds this face
+        # where the two meet at a convex crease with no depth edge between them
+        face = cut | turn
+        plate = inside & ~cut & _behind(rays.point(z_prev, r_prev), rays.point(zj, rj), nj)
+        width_before = rays.distance(f_z, f_r, z_prev, r_prev)
+        rim_num = dr.select(face, dr.select(plate, width_before + z_prev * rays.inv_f, inf), rim_num)
+        f_z, f_r = dr.select(face, zj, f_z), dr.select(face, rj, f_r)
+        bound = dr.maximum(rim_num / rays.cos_view(nj, rj) - zj * rays.inv_f, 0.0)
+        if slope is not None:
+            bound = dr.minimum(bound, dr.select(outline, slope * rays.distance(zj, rj, z_start, r_start), inf))
+        dr.scatter(first, start, line.at(j))
+        dr.scatter(faces.ahead, bound, line.at(j))
+        if inv is not None:
+            dr.scatter(inv, dr.select(ok_b, bb, F(-1.0)), line.at(j))
+        return (j + 1, start, z_start, r_start, outline, f_z, f_r, rim_num, zj, rj, nj[0], nj[1], nj[2],
+                a, ok_a, bb, ok_b, q, ok_q)
+
+    state = (U(0), U(0), F(1.0), zero, no, F(1.0), zero, inf, F(1.0), zero, *n0, zero, no, zero, no, iz0, ok0)
+    dr.while_loop(state, lambda j, *_: j < n, step)
+
+
+def _faces_backward(dr, tp, line: _Line, kf, faces: _Faces, first, width):
+    """Along the line backward, each pixel's bound along it (thickness._face_bounds): the smallest of
+    its run's width, the forward march's bounds and the same two bounds toward its run's and face's
+    last end. At step ``j`` the pair ``(j, j+1)`` is tested (the window as in :func:`_march_backward`)."""
+    F, U, B = tp.F, tp.U, tp.B
+    n = line.n
+    rays = _Rays(dr, tp, line, kf)
+    inf = F(math.inf)
+    zero, no = F(0.0), dr.zeros(B, line.n_lanes)
+    yes = dr.full(B, True, line.n_lanes)
+    last_j = n - 1
+    iz_last, ok_last = line.read(last_j, yes)
+    slope = dr.opaque(F, faces.slope) if math.isfinite(faces.slope) else None
+    crease = dr.opaque(F, faces.crease)
+
+    def step(i, z_end, r_end, outline, f_z, f_r, rim_num, z_next, r_next, nx, ny, nz, a, ok_a, bb, ok_b, q, ok_q):
+        j = last_j - i
+        p, ok_p = line.read(dr.select(j > 0, j - 1, U(0)), j > 0)
+        inside = j < last_j
+        cut = ~inside | _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q)  # between j and j+1
+        zj, rj = rays.z(j, ok_a), rays.along(j)
+        nj = rays.normal(faces, j, ok_a)
+        turn = inside & ((nj[0] * nx + nj[1] * ny + nj[2] * nz) < crease)
+        # a run ends at j (j+1 beyond it an outline or not)
+        z_end, r_end = dr.select(cut, zj, z_end), dr.select(cut, rj, r_end)
+        outline = dr.select(cut, inside & (~ok_b | (bb < (1.0 - EDGE_TOLERANCE) * a)), outline)
+        # a face ends at j: the face after it, [j+1, its end], is complete
+        face = cut | turn
+        plate = inside & ~cut & _behind(rays.point(z_next, r_next), rays.point(zj, rj), nj)
+        width_after = rays.distance(z_next, r_next, f_z, f_r)
+        rim_num = dr.select(face, dr.select(plate, width_after + z_next * rays.inv_f, inf), rim_num)
+        f_z, f_r = dr.select(face, zj, f_z), dr.select(face, rj, f_r)
+        start = dr.gather(U, first, line.at(j))
+        bound = rays.distance(rays.z(start, ok_a), rays.along(start), z_end, r_end)  # the run's width
+        bound = dr.minimum(bound, dr.gather(F, faces.ahead, line.at(j)))
+        bound = dr.minimum(bound, dr.maximum(rim_num / rays.cos_view(nj, rj) - zj * rays.inv_f, 0.0))
+        if slope is not None:
+            bound = dr.minimum(bound, dr.select(outline, slope * rays.distance(zj, rj, z_end, r_end), inf))
+        dr.scatter(width, bound, line.at(j))
+        return i + 1, z_end, r_end, outline, f_z, f_r, rim_num, zj, rj, nj[0], nj[1], nj[2], p, ok_p, a, ok_a, bb, ok_b
+
+    n_last = rays.normal(faces, last_j, ok_last)
+    state = (U(0), F(1.0), zero, no, F(1.0), zero, inf, F(1.0), zero, *n_last, iz_last, ok_last, zero, no, zero, no)
+    dr.while_loop(state, lambda i, *_: i < n, step)

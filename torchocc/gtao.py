@@ -270,7 +270,7 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
 
     def fill(plane=None):  # the estimate, into ``plane`` where one is given
         if faces:
-            return face_thickness(z, valid, k, n, opts.object_thickness, out=plane)
+            return face_thickness(z, valid, k, n, opts.object_thickness, out=plane, slope=float(o["silhouette_slope"]))
         return extent_thickness(z, valid, k, opts.object_thickness, out=plane)
 
     compiled = bool(o["compile"]) and not _is_compiling()
@@ -278,9 +278,8 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     texels = None
     if kernel and surface:  # the surface texture by Dr.Jit kernels too (docs/kernel.md, "The surface texture")
         from ._kernel_texture import surface_texels
-        texels = surface_texels(z, valid, k, opts.object_thickness if extent and not faces else None)
-        if faces:  # the faces' bounds have no Dr.Jit version: the tensor ops fill the texels' fourth lane
-            fill(texels[:, 1:-1, 1:-1, 3].unsqueeze(1))
+        texels = surface_texels(z, valid, k, opts.object_thickness if extent else None, normal=n if faces else None,
+                                slope=float(o["silhouette_slope"]))
     texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=fill if extent and surface else None,
                             for_kernel=kernel, texels=texels, off_screen=opts.off_screen)
     if opts.off_screen == "extend" and not surface:  # (with a surface texture, its gradients continue the border)

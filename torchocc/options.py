@@ -17,7 +17,7 @@ from ._errors import InputError
 __all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "INPUT_OPTIONS", "check_gtao_options", "check_shading_options", "defaults",
            "LAYOUTS", "DEPTH_KINDS", "NORMAL_FRAMES", "NORMAL_ENCODINGS", "VIEW_FRAMES", "FOV_AXES",
            "DEPTH_SAMPLING", "OFF_SCREEN", "BACKENDS", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "THICKNESS_MODELS", "TRANSFER", "OUTPUTS", "LIGHTS", "SHADING_DIFFUSE", "SHADING_SPECULAR", "SHADING_OPTIONS", "MAX_SECTORS",
-           "THICKNESS_PER_RADIUS", "CHUNK_SAMPLES", "SCENE_FRAMES", "SCENE_SIZE", "PRESETS", "PRESET_OPTION"]
+           "THICKNESS_PER_RADIUS", "SILHOUETTE_SLOPE", "CHUNK_SAMPLES", "SCENE_FRAMES", "SCENE_SIZE", "PRESETS", "PRESET_OPTION"]
 
 DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv")
 NOISE = ("none", "paper", "r2")
@@ -52,6 +52,10 @@ MAX_SECTORS = 62  # bits of one int64 per side, below its sign bit
 # at radius 1 and 0.0123 / 0.0087 at 0.5. The best constant, 0.2, gets 0.0182 / 0.0116 and 0.0150 /
 # 0.0082.
 THICKNESS_PER_RADIUS = 0.3
+# thickness_model="faces": near its silhouette an object's thickness grows from 0 at most this many
+# times as fast as the world distance to the outline (torchocc.thickness.face_thickness; tuned on the
+# procedural scenes with the meshes held out, scripts/thickness_prior_study.py)
+SILHOUETTE_SLOPE = 8.0
 # Samples per block of the horizon search (bench_speed.py measured 2^18..2^22 on 2 cores).
 CHUNK_SAMPLES = 1 << 20
 # `torchocc run`'s built-in scene inputs (scene:NAME): frames of the camera path, and their size
@@ -240,6 +244,11 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "them; ``\"faces\"`` (the ``ultra`` preset's) bounds that also by the faces around the pixel: thin near its "
         "object's silhouette, and a plate as thick as its rim is tall (needs 32 steps or more to pay: fewer steps "
         "miss the thin things this finds); ``\"constant\"``: ``object_thickness`` everywhere (docs/bitmask.md).")),
+    Option("silhouette_slope", "float", SILHOUETTE_SLOPE, low=0.0, low_open=True, high=INF, doc=(
+        "bitmask only, with ``thickness_model=\"faces\"``: near its object's silhouette a pixel's thickness grows "
+        "from zero at most this many times as fast as the world distance to the outline (a convex object is thin "
+        "there); ``math.inf``: no silhouette bound, only the extent and the rims (the ``high`` preset's: at 16 "
+        "steps the thin slabs it gives are the ones the steps miss; docs/bitmask.md).")),
     Option("sectors", "int", 32, low=1, high=MAX_SECTORS, doc=(
         "bitmask only: sectors per side of a slice, each carrying the same cosine-weighted measure "
         "(at most the bits of one int64 below its sign bit).")),

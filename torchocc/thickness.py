@@ -25,6 +25,7 @@ from typing import Optional
 import torch
 
 from .camera import _ray_axes, batch_intrinsics
+from .options import SILHOUETTE_SLOPE
 
 __all__ = ["EDGE_TOLERANCE", "CREASE_COSINE", "SILHOUETTE_SLOPE", "extent_thickness", "extent_back_depth", "face_thickness"]
 
@@ -39,7 +40,7 @@ EDGE_TOLERANCE = 0.05
 # the world distance to it. Both tuned on the procedural scenes, the meshes held out
 # (scripts/thickness_prior_study.py, docs/results/thickness_prior_study.md).
 CREASE_COSINE = 0.5
-SILHOUETTE_SLOPE = 8.0
+# (SILHOUETTE_SLOPE is the default of the option silhouette_slope, so it lives in the options table)
 # pixels per block of the run search (bounds the peak memory at any resolution)
 _BLOCK = 1 << 18
 
