@@ -225,11 +225,11 @@ def markdown(r: dict) -> str:
     names = r["scenes"]
     lines = [f"Command: `{r['command']}`; machine {r['machine']['platform']}, {r['machine']['threads']} threads, torch "
              f"{r['machine']['torch']}; {r['size'][0]}x{r['size'][1]}, R = {RADIUS}, the \"high\" preset (the bitmask, "
-             f"thickness from the visible extent or the second layer) against Embree ({r['spp']} rays per pixel). The "
+             f"thickness from the faces without the silhouette bound, or the second layer) against Embree ({r['spp']} rays per pixel). The "
              "footprint rows add one slab per step at the nearest depth found over the step's footprint "
              "(scripts/footprint_study.py says how); they are a study, not library options.", ""]
     for layer in (False, True):
-        lines += [f"**{'With the second depth layer' if layer else 'Thickness from the visible extent (no layer)'}**", "",
+        lines += [f"**{'With the second depth layer' if layer else 'The default thickness (no layer)'}**", "",
                   "| variant | extra reads | mean MAE | worst scene (MAE, bias) | shelves | table | slats | plane |",
                   "|---|---|---|---|---|---|---|---|"]
         for row in r["rows"]:
@@ -261,7 +261,7 @@ def main() -> None:
             per = run(frames, opts, loop, layer)
             rows.append(dict(variant=label, reads=reads, layer=layer, scenes=per))
             mean = sum(v["mae"] for v in per.values()) / len(per)
-            print(f"{'layer' if layer else 'extent'} {label}: mean {mean:.4f}", flush=True)
+            print(f"{'layer' if layer else 'no layer'} {label}: mean {mean:.4f}", flush=True)
     command = "python scripts/footprint_study.py" + (" --quick" if args.quick else "") + f" --out {args.out}"
     result = dict(command=command, machine=machine(), size=[w, h], spp=spp, scenes=[f.name for f in frames], rows=rows)
     write_report(args.out, "footprint_study", result, markdown(result))

@@ -47,7 +47,7 @@ from torchocc import scenes
 from torchocc.evaluation import evaluate, load_frames, machine, mean_metric, write_report
 from torchocc.gtao import PRESETS
 from torchocc.metrics import error_metrics
-from torchocc.options import GTAO_OPTIONS, THICKNESS_PER_RADIUS
+from torchocc.options import GTAO_OPTIONS, SILHOUETTE_SLOPE, THICKNESS_PER_RADIUS
 
 TUNING_SCENES = ("plane", "corner", "spheres", "pillars", "stairs", "box")
 
@@ -283,20 +283,24 @@ def thickness_study(args) -> None:
     library = {"per_radius": THICKNESS_PER_RADIUS, "radius_scale": GTAO_OPTIONS["radius_scale"].default,
                "falloff": GTAO_OPTIONS["falloff"].default}
     models = dict(STUDY_MODELS)
-    models[f"bitmask, extent thickness capped at {library['per_radius']} x radius (default)"] = dict(occlusion="bitmask", **library)
+    # "high"'s thickness: the faces around each pixel without the silhouette bound (docs/bitmask.md)
+    models[f"bitmask, faces thickness without the silhouette bound, capped at {library['per_radius']} x radius (default)"] = dict(
+        occlusion="bitmask", **library)
     if tuned != library:
-        models[f"bitmask, extent thickness, the search's best {tuned}"] = dict(occlusion="bitmask", **tuned)
+        models[f"bitmask, default thickness, the search's best {tuned}"] = dict(occlusion="bitmask", **tuned)
+    models[f"bitmask, extent thickness capped at {library['per_radius']} x radius"] = dict(occlusion="bitmask", thickness_model="extent", **library)
     models[f"bitmask, constant thickness {library['per_radius']} x radius"] = dict(occlusion="bitmask", thickness_model="constant", **library)
     models["bitmask + second layer"] = dict(occlusion="bitmask", back=True, **library)
     for slices, steps in ((4, 32), (8, 32)):
         models[f"horizon, {slices}x{steps}"] = dict(occlusion="horizon", slices=slices, steps=steps)
         models[f"bitmask, {slices}x{steps}"] = dict(occlusion="bitmask", slices=slices, steps=steps, **library)
         models[f"bitmask + second layer, {slices}x{steps}"] = dict(occlusion="bitmask", back=True, slices=slices, steps=steps, **library)
-    # the thickness from the faces around each pixel ("ultra"'s; docs/bitmask.md), at "high" and at "ultra"
-    models["bitmask, faces thickness"] = dict(occlusion="bitmask", thickness_model="faces", **library)
-    models["bitmask, faces thickness, 4x32 (ultra)"] = dict(occlusion="bitmask", thickness_model="faces", slices=4, steps=32, **library)
-    models["bitmask + second layer, faces thickness, 4x32 (ultra)"] = dict(occlusion="bitmask", thickness_model="faces", back=True,
-                                                                             slices=4, steps=32, **library)
+    # the thickness from the faces around each pixel with the silhouette bound ("ultra"'s; docs/bitmask.md),
+    # at "high" and at "ultra"
+    bounded = dict(occlusion="bitmask", thickness_model="faces", silhouette_slope=SILHOUETTE_SLOPE, **library)
+    models["bitmask, faces thickness with the silhouette bound"] = bounded
+    models["bitmask, faces thickness, 4x32 (ultra)"] = dict(bounded, slices=4, steps=32)
+    models["bitmask + second layer, faces thickness, 4x32 (ultra)"] = dict(bounded, back=True, slices=4, steps=32)
     rows = {}
     for label, opts in models.items():
         rows[label] = {str(r): _study_run(frames, r, {**PRESETS["high"], **opts}, halo) for r in radii}

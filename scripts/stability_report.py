@@ -30,7 +30,8 @@ from torchocc.gtao import PRESETS
 
 MODELS = {
     "horizon": dict(occlusion="horizon"),
-    "bitmask (default: extent thickness)": dict(occlusion="bitmask"),
+    "bitmask (default: faces thickness without the silhouette bound)": dict(occlusion="bitmask"),
+    "bitmask, extent thickness": dict(occlusion="bitmask", thickness_model="extent"),
     "bitmask, constant thickness": dict(occlusion="bitmask", thickness_model="constant"),
     "bitmask + second layer": dict(occlusion="bitmask", back=True),
 }

@@ -34,7 +34,8 @@ POWERS = (("bitmask (the default model)", {}, (1.0, 1.25, 1.5, 2.0)), ("horizon"
 THICKNESS = (("constant 0.15 x R", dict(thickness_model="constant", object_thickness=0.15 * RADIUS)),
              ("constant 0.2 x R", dict(thickness_model="constant", object_thickness=0.2 * RADIUS)),
              ("constant 0.3 x R", dict(thickness_model="constant")),
-             ("extent, at most 0.3 x R (default)", {}), ("second layer", dict(back=True)))
+             ("extent, at most 0.3 x R", dict(thickness_model="extent")),
+             ("faces without the silhouette bound, at most 0.3 x R (default)", {}), ("second layer", dict(back=True)))
 
 
 def run(frames, steps: int, opts: dict) -> dict:

@@ -672,9 +672,10 @@ def test_the_presets_spatial_filter_keeps_an_open_plane_at_one_and_runs_once_in_
 
 
 PRESET_VS_FIXED = {  # measured (MAE, FLIP) of noise="none" and of the "high" preset, 128x96, 256 rays/px
-    "spheres": ((0.0154, 0.0611), (0.0119, 0.0507)),
-    "box": ((0.0256, 0.1188), (0.0209, 0.1024)),
-    "table": ((0.0480, 0.1555), (0.0421, 0.1414)),
+    # (remeasured when "high" took the faces' thickness without the silhouette bound)
+    "spheres": ((0.0145, 0.0598), (0.0116, 0.0496)),
+    "box": ((0.0294, 0.1158), (0.0258, 0.0982)),
+    "table": ((0.0173, 0.0761), (0.0104, 0.0476)),
 }
 
 

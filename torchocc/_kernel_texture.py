@@ -52,25 +52,25 @@ def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickn
     inv = fresh(F)  # 1/z, or -1 where there is no surface
     extent = thickness_cap is not None
     if extent:
-        first_r, width_r, first_c, width_c = fresh(U), fresh(F), fresh(U), fresh(F)
-        faces = None
-        if normal is not None:  # the faces' bounds: the normals, and each pixel's bounds from its run's first end
-            faces = _Faces(_flat(normal.to(z.dtype), F), fresh(F), float(crease), float(slope))
+        normals = None if normal is None else _flat(normal.to(z.dtype), F)  # the faces' bounds read the normals
 
-        # (forward and backward are two kernels: the backward march reads what the forward one wrote)
-        def march(rows, n, lines, first, width):
+        def march(rows, n, lines):
+            """One direction's two marches; the line's bound per pixel. (Forward and backward are two
+            kernels: the backward march reads what the forward one wrote. The run starts, and with the
+            faces the bounds toward the first ends, live for one direction only: peak memory.)"""
             line = _Line(dr, tp, zf, vf, hw, n, lines, b * (h if rows else w), rows)
-            if faces is None:
+            first, width = fresh(U), fresh(F)
+            if normals is None:
                 _run(dr, lambda: _march_forward(dr, tp, line, first, inv if rows else None), [first, inv] if rows else [first])
                 _run(dr, lambda: _march_backward(dr, tp, line, kf, first, width), [width])
             else:
+                faces = _Faces(normals, fresh(F), float(crease), float(slope))
                 _run(dr, lambda: _faces_forward(dr, tp, line, kf, faces, first, inv if rows else None),
                      [first, faces.ahead, inv] if rows else [first, faces.ahead])
                 _run(dr, lambda: _faces_backward(dr, tp, line, kf, faces, first, width), [width])
+            return width
 
-        march(True, wo, ho, first_r, width_r)
-        march(False, ho, wo, first_c, width_c)
-        widths = (width_r, width_c)
+        widths = (march(True, wo, ho), march(False, ho, wo))
     else:
         def fill():
             index = dr.arange(U, n_pix)

@@ -238,12 +238,14 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "truth; infinite for an infinite radius). With ``thickness_model=\"extent\"`` (the default) or "
         "``\"faces\"`` the cap of each pixel's estimated thickness.")),
     Option("thickness_model", "choice", "extent", choices=THICKNESS_MODELS, doc=(
-        "bitmask only, where no second layer is given: ``\"extent\"`` (the default) gives each pixel the thickness "
+        "bitmask only, where no second layer is given: ``\"extent\"`` (the default, and the ``low`` and ``medium`` "
+        "presets') gives each pixel the thickness "
         "of its object's visible width (the smaller world extent of its surface along the image row and column, "
         "plus a pixel, at most ``object_thickness``), so that slats, posts and rails let light through behind "
-        "them; ``\"faces\"`` (the ``ultra`` preset's) bounds that also by the faces around the pixel: thin near its "
-        "object's silhouette, and a plate as thick as its rim is tall (needs 32 steps or more to pay: fewer steps "
-        "miss the thin things this finds); ``\"constant\"``: ``object_thickness`` everywhere (docs/bitmask.md).")),
+        "them; ``\"faces\"`` (the ``high`` and ``ultra`` presets') bounds that also by the faces around the pixel: a "
+        "plate as thick as its rim is tall, and thin near its object's silhouette (``silhouette_slope``; that bound "
+        "needs 32 steps or more to pay, so ``high`` leaves it off); ``\"constant\"``: ``object_thickness`` "
+        "everywhere (docs/bitmask.md).")),
     Option("silhouette_slope", "float", SILHOUETTE_SLOPE, low=0.0, low_open=True, high=INF, doc=(
         "bitmask only, with ``thickness_model=\"faces\"``: near its object's silhouette a pixel's thickness grows "
         "from zero at most this many times as fast as the world distance to the outline (a convex object is thin "
@@ -293,7 +295,10 @@ STEP_POWER = 1.5
 PRESETS: dict[str, dict] = {
     "low": dict(slices=1, steps=8, noise="r2", spatial_filter=True, step_power=STEP_POWER),
     "medium": dict(slices=1, steps=16, noise="r2", spatial_filter=True, step_power=STEP_POWER),
-    "high": dict(slices=2, steps=16, noise="r2", spatial_filter=True, step_power=STEP_POWER),
+    # the faces' thickness without its silhouette bound: at 16 steps the thin slabs near outlines are
+    # the ones the steps miss most (docs/bitmask.md, "Thickness from the faces around it")
+    "high": dict(slices=2, steps=16, noise="r2", spatial_filter=True, step_power=STEP_POWER, thickness_model="faces",
+                 silhouette_slope=INF),
     # 32 steps find enough of the thin things that the faces' thickness pays (docs/bitmask.md)
     "ultra": dict(slices=4, steps=32, noise="r2", spatial_filter=True, step_power=STEP_POWER, thickness_model="faces"),
     "paper": dict(slices=1, steps=6, noise="paper", spatial_filter=True, occlusion="horizon"),
