@@ -49,40 +49,36 @@ def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickn
         dr.make_opaque(a)
         return a
 
-    inv = fresh(F)  # 1/z, or -1 where there is no surface
     extent = thickness_cap is not None
+    cap = None if thickness_cap is None or not math.isfinite(thickness_cap) else dr.opaque(F, float(thickness_cap))
+    thick = None
     if extent:
         normals = None if normal is None else _flat(normal.to(z.dtype), F)  # the faces' bounds read the normals
 
-        def march(rows, n, lines):
-            """One direction's two marches; the line's bound per pixel. (Forward and backward are two
-            kernels: the backward march reads what the forward one wrote. The run starts, and with the
-            faces the bounds toward the first ends, live for one direction only: peak memory.)"""
+        def march(rows, n, lines, row_width=None):
+            """One direction's two marches; the line's bound per pixel, or down the columns (given the
+            rows' bounds) each pixel's thickness. (Forward and backward are two kernels: the backward
+            march reads what the forward one wrote. The run starts, and with the faces the bounds
+            toward the first ends, live for one direction only: peak memory.)"""
             line = _Line(dr, tp, zf, vf, hw, n, lines, b * (h if rows else w), rows)
             first, width = fresh(U), fresh(F)
+            finish = None if row_width is None else (row_width, cap)
             if normals is None:
-                _run(dr, lambda: _march_forward(dr, tp, line, first, inv if rows else None), [first, inv] if rows else [first])
-                _run(dr, lambda: _march_backward(dr, tp, line, kf, first, width), [width])
+                _run(dr, lambda: _march_forward(dr, tp, line, first), [first])
+                _run(dr, lambda: _march_backward(dr, tp, line, kf, first, width, finish), [width])
             else:
                 faces = _Faces(normals, fresh(F), float(crease), float(slope))
-                _run(dr, lambda: _faces_forward(dr, tp, line, kf, faces, first, inv if rows else None),
-                     [first, faces.ahead, inv] if rows else [first, faces.ahead])
-                _run(dr, lambda: _faces_backward(dr, tp, line, kf, faces, first, width), [width])
+                _run(dr, lambda: _faces_forward(dr, tp, line, kf, faces, first), [first, faces.ahead])
+                _run(dr, lambda: _faces_backward(dr, tp, line, kf, faces, first, width, finish), [width])
             return width
 
-        widths = (march(True, wo, ho), march(False, ho, wo))
-    else:
-        def fill():
-            index = dr.arange(U, n_pix)
-            iz, ok = _inverse(dr, tp, zf, vf, index)
-            dr.scatter(inv, dr.select(ok, iz, F(-1.0)), index)
-
-        _run(dr, fill, [inv])
-        widths = None
-    cap = None if thickness_cap is None or not math.isfinite(thickness_cap) else dr.opaque(F, float(thickness_cap))
+        thick = march(False, ho, wo, row_width=march(True, wo, ho))
+        # the marches' arrays are gone, but Dr.Jit keeps freed memory for reuse: hand it back before
+        # the texels are allocated, or the build's peak would hold both (docs/kernel.md, "Memory")
+        dr.flush_malloc_cache()
     out = dr.zeros(F, b * (h + 2) * (w + 2) * 4)
     dr.make_opaque(out)
-    _run(dr, lambda: _texel_pass(dr, tp, zf, inv, kf, out, widths, wo, ho, hw, n_pix, cap), [out])
+    _run(dr, lambda: _texel_pass(dr, tp, zf, vf, out, thick, wo, ho, hw, n_pix), [out])
     result = out.torch() if z.device.type == "cpu" else out.torch().to(z.device)
     return result.reshape(b, h + 2, w + 2, 4)
 
@@ -131,11 +127,10 @@ class _Line:
         return _inverse(self.dr, self.tp, self.zf, self.vf, self.at(self.dr.minimum(j, self.n - 1)), inside)
 
 
-def _march_forward(dr, tp, line: _Line, first, inv):
-    """Along the line, each pixel's run start (``first``); ``inv`` (rows only): also each pixel's
-    ``1/z`` (-1 without a surface) for the texel pass. At step ``j`` the pair ``(j-1, j)`` is tested,
-    with ``p = j-2`` and ``q = j+1``: the window ``(j-2, j-1, j)`` slides along, so a step reads one
-    new pixel."""
+def _march_forward(dr, tp, line: _Line, first):
+    """Along the line, each pixel's run start (``first``). At step ``j`` the pair ``(j-1, j)`` is
+    tested, with ``p = j-2`` and ``q = j+1``: the window ``(j-2, j-1, j)`` slides along, so a step
+    reads one new pixel."""
     F, U = tp.F, tp.U
     n = line.n
     zero, no = F(0.0), dr.zeros(tp.B, line.n_lanes)
@@ -146,22 +141,35 @@ def _march_forward(dr, tp, line: _Line, first, inv):
         starts = (j == 0) | _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q)
         start = dr.select(starts, j, start)
         dr.scatter(first, start, line.at(j))
-        if inv is not None:
-            dr.scatter(inv, dr.select(ok_b, bb, F(-1.0)), line.at(j))
         return j + 1, start, a, ok_a, bb, ok_b, q, ok_q
 
     dr.while_loop((U(0), U(0), zero, no, zero, no, iz0, ok0), lambda j, *_: j < n, step)
 
 
-def _march_backward(dr, tp, line: _Line, kf, first, width):
+def _thickness(dr, tp, line: "_Line", finish, bound, z, ok, inv_f, j):
+    """With ``finish = (the rows' bounds, the cap)``, down a column: the pixel's thickness from its
+    two bounds (thickness._estimate: the smaller, plus one pixel's footprint ``z / f``, at most the
+    cap, 0 without a surface); else the bound itself."""
+    if finish is None:
+        return bound
+    row_width, cap = finish
+    thick = dr.minimum(dr.gather(tp.F, row_width, line.at(j)), bound) + z * inv_f
+    if cap is not None:
+        thick = dr.minimum(thick, cap)
+    return dr.select(ok, thick, tp.F(0.0))
+
+
+def _march_backward(dr, tp, line: _Line, kf, first, width, finish=None):
     """Along the line backward, each pixel's run width (thickness._run_width: the world distance
-    between the run's two ends), the run's start read from ``first``. At step ``j`` the pair
-    ``(j, j+1)`` is tested, with ``p = j-1`` and ``q = j+2``; the window ``(j, j+1, j+2)`` slides."""
+    between the run's two ends; with ``finish``, the pixel's thickness, :func:`_thickness`), the
+    run's start read from ``first``. At step ``j`` the pair ``(j, j+1)`` is tested, with
+    ``p = j-1`` and ``q = j+2``; the window ``(j, j+1, j+2)`` slides."""
     F, U = tp.F, tp.U
     n, bi = line.n, line.bi
     zero, no = F(0.0), dr.zeros(tp.B, line.n_lanes)
     fx, fy = dr.gather(F, kf, bi * 4), dr.gather(F, kf, bi * 4 + 1)
     cx, cy = dr.gather(F, kf, bi * 4 + 2), dr.gather(F, kf, bi * 4 + 3)
+    inv_f = dr.rsqrt(fx * fy)
     if line.rows:  # the ray's x varies along a row, its y (the line's) is fixed; down a column the reverse
         def along(j):
             return (F(j) - cx) / fx
@@ -188,29 +196,28 @@ def _march_backward(dr, tp, line: _Line, kf, first, width):
         dz = z_end - z0
         d_along = along(end) * z_end - along(start) * z0
         d_across = across * dz
-        dr.scatter(width, dr.sqrt(d_along * d_along + d_across * d_across + dz * dz), line.at(j))
+        bound = dr.sqrt(d_along * d_along + d_across * d_across + dz * dz)
+        if finish is not None:
+            bound = _thickness(dr, tp, line, finish, bound, dr.select(ok_a, z_at(j), F(1.0)), ok_a, inv_f, j)
+        dr.scatter(width, bound, line.at(j))
         return i + 1, end, z_end, p, ok_p, a, ok_a, bb, ok_b
 
     dr.while_loop((U(0), U(0), F(1.0), iz_last, ok_last, zero, no, zero, no), lambda i, *_: i < n, step)
 
 
-def _texel_pass(dr, tp, zf, inv, kf, out, widths, w, h, hw, n_lanes, cap):
+def _texel_pass(dr, tp, zf, vf, out, thick, w, h, hw, n_lanes):
     """One lane per pixel: its texel's four values, from the ``1/z`` of it and its four neighbours
-    (``inv``, -1 without a surface) and its runs' widths along the row and the column."""
+    and its thickness (``thick``, the column march's; ``None``: 0)."""
     F, U = tp.F, tp.U
     lane = dr.arange(U, n_lanes)
     bi = lane // hw
     p = lane - bi * hw
     y = p // w
     x = p - y * w
-    own = dr.gather(F, inv, lane)
-    ok = own >= 0
-    iz = dr.select(ok, own, F(0.0))
+    iz, ok = _inverse(dr, tp, zf, vf, lane)
 
     def neighbour(index, exists):
-        value = dr.gather(F, inv, index, exists)
-        okn = exists & (value >= 0)
-        return dr.select(okn, value, F(0.0)), okn
+        return _inverse(dr, tp, zf, vf, index, exists)
 
     def gradient(prev_index, next_index, has_prev, has_next):
         """_scan._gradient_block at one pixel: the one-sided differences to surface neighbours, each
@@ -239,19 +246,11 @@ def _texel_pass(dr, tp, zf, inv, kf, out, widths, w, h, hw, n_lanes, cap):
 
     g_u = gradient(lane - 1, lane + 1, x > 0, x + 1 < w)
     g_v = gradient(lane - w, lane + w, y > 0, y + 1 < h)
-    thick = F(0.0)
-    if widths is not None:
-        # thickness.extent_thickness: the smaller run width plus one pixel's footprint, at most the cap
-        fx, fy = dr.gather(F, kf, bi * 4), dr.gather(F, kf, bi * 4 + 1)
-        zp = dr.select(ok, dr.gather(F, zf, lane, ok), F(1.0))
-        thick = dr.minimum(dr.gather(F, widths[0], lane), dr.gather(F, widths[1], lane)) + zp * dr.rsqrt(fx * fy)
-        if cap is not None:
-            thick = dr.minimum(thick, cap)
-        thick = dr.select(ok, thick, F(0.0))
+    thickness = F(0.0) if thick is None else dr.gather(F, thick, lane)
     # one packet scatter of the texel's four values (four scalar scatters into one array would end the
     # kernel at the second and start another that computes everything again: docs/kernel.md)
     texel = (bi * (h + 2) + y + 1) * (w + 2) + x + 1
-    dr.scatter(out, tp.F4(iz, g_u, g_v, thick), texel)
+    dr.scatter(out, tp.F4(iz, g_u, g_v, thickness), texel)
 
 
 class _Faces(NamedTuple):
@@ -318,12 +317,11 @@ def _behind(p_other, p_end, n_end):
             + (p_other[2] - p_end[2]) * n_end[2]) < 0
 
 
-def _faces_forward(dr, tp, line: _Line, kf, faces: _Faces, first, inv):
+def _faces_forward(dr, tp, line: _Line, kf, faces: _Faces, first):
     """thickness._face_bounds toward each run's and face's first end, along the line: each pixel's run
     start (``first``) and the smaller of its silhouette bound (``slope`` times the distance to its
     run's first pixel, where that is an outline) and its rim bound (the face before a convex crease
-    at its face's first pixel, over the pixel's view cosine) into ``faces.ahead``; ``inv`` as for
-    :func:`_march_forward`. At step ``j`` the pair ``(j-1, j)`` is tested (the window as there)."""
+    at its face's first pixel, over the pixel's view cosine) into ``faces.ahead``. At step ``j`` the pair ``(j-1, j)`` is tested (the window as there)."""
     F, U, B = tp.F, tp.U, tp.B
     n = line.n
     rays = _Rays(dr, tp, line, kf)
@@ -360,8 +358,6 @@ def _faces_forward(dr, tp, line: _Line, kf, faces: _Faces, first, inv):
             bound = dr.minimum(bound, dr.select(outline, slope * rays.distance(zj, rj, z_start, r_start), inf))
         dr.scatter(first, start, line.at(j))
         dr.scatter(faces.ahead, bound, line.at(j))
-        if inv is not None:
-            dr.scatter(inv, dr.select(ok_b, bb, F(-1.0)), line.at(j))
         return (j + 1, start, z_start, r_start, outline, f_z, f_r, rim_num, zj, rj, nj[0], nj[1], nj[2],
                 a, ok_a, bb, ok_b, q, ok_q)
 
@@ -369,10 +365,10 @@ def _faces_forward(dr, tp, line: _Line, kf, faces: _Faces, first, inv):
     dr.while_loop(state, lambda j, *_: j < n, step)
 
 
-def _faces_backward(dr, tp, line: _Line, kf, faces: _Faces, first, width):
+def _faces_backward(dr, tp, line: _Line, kf, faces: _Faces, first, width, finish=None):
     """Along the line backward, each pixel's bound along it (thickness._face_bounds): the smallest of
     its run's width, the forward march's bounds and the same two bounds toward its run's and face's
-    last end. At step ``j`` the pair ``(j, j+1)`` is tested (the window as in :func:`_march_backward`)."""
+    last end (with ``finish``, the pixel's thickness, :func:`_thickness`). At step ``j`` the pair ``(j, j+1)`` is tested (the window as in :func:`_march_backward`)."""
     F, U, B = tp.F, tp.U, tp.B
     n = line.n
     rays = _Rays(dr, tp, line, kf)
@@ -407,7 +403,7 @@ def _faces_backward(dr, tp, line: _Line, kf, faces: _Faces, first, width):
         bound = dr.minimum(bound, dr.maximum(rim_num / rays.cos_view(nj, rj) - zj * rays.inv_f, 0.0))
         if slope is not None:
             bound = dr.minimum(bound, dr.select(outline, slope * rays.distance(zj, rj, z_end, r_end), inf))
-        dr.scatter(width, bound, line.at(j))
+        dr.scatter(width, _thickness(dr, tp, line, finish, bound, zj, ok_a, rays.inv_f, j), line.at(j))
         return i + 1, z_end, r_end, outline, f_z, f_r, rim_num, zj, rj, nj[0], nj[1], nj[2], p, ok_p, a, ok_a, bb, ok_b
 
     n_last = rays.normal(faces, last_j, ok_last)

@@ -118,11 +118,24 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     Every full-size temporary is one plane at most (docs/kernel.md, "Memory").
     """
     b, _, h, w = z.shape
-    z_safe = torch.where(valid, z, 1.0)
-    value = torch.reciprocal(z_safe) if mode != "bilinear" else z_safe
-    del z_safe
-    value = torch.where(valid, value, 0.0)
-    largest = value.detach().amax(dim=(1, 2, 3), keepdim=True).clamp_min(1.0 if mode == "bilinear" else 1e-30)
+    value = None
+    if surface and texels is not None and for_kernel and mode == "bilinear_inv":
+        # the kernel reads 1/z from the texels: only the largest value is needed here, and a full-size
+        # 1/z beside the texels would raise the call's peak by two planes (docs/kernel.md, "Memory").
+        # 1/z rounds monotonically, so the largest 1/z is 1/(the smallest z), to the bit.
+        nearest = torch.full((b,), math.inf, dtype=z.dtype, device=z.device)
+        step = max(1, _GRADIENT_BLOCK // max(w * b, 1))
+        for r0 in range(0, h, step):
+            rows = slice(r0, min(h, r0 + step))
+            block = torch.where(valid[:, :, rows], z[:, :, rows], math.inf).detach()
+            nearest = torch.minimum(nearest, block.amin(dim=(1, 2, 3)))
+        largest = torch.reciprocal(nearest).view(b, 1, 1, 1).clamp_min(1e-30)
+    else:
+        z_safe = torch.where(valid, z, 1.0)
+        value = torch.reciprocal(z_safe) if mode != "bilinear" else z_safe
+        del z_safe
+        value = torch.where(valid, value, 0.0)
+        largest = value.detach().amax(dim=(1, 2, 3), keepdim=True).clamp_min(1.0 if mode == "bilinear" else 1e-30)
     far_below = (-1e8 * largest).clamp_min(-torch.finfo(z.dtype).max / 64)
     framed = None
     if not (for_kernel and surface and mode == "bilinear_inv"):

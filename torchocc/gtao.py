@@ -311,7 +311,9 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
         transfer = _cat_rows_of(parts, "transfer", work)
     elif o["transfer"] != "none":  # the torch path: from the slice record
         transfer = _transfer_image(record, n, k, valid)
-    del scan, texture, back, parts  # (freed before the filter's temporaries exist)
+    del scan, texture, back, parts, texels  # (freed before the filter's temporaries exist)
+    if kernel and surface:  # the texels are Dr.Jit's memory, which it keeps pooled once freed: hand it back
+        _kernel._drjit().flush_malloc_cache()
     if o["spatial_filter"]:
         visibility, bent, transfer = _spatial_filter(visibility, bent, z, n, frame, bool(o["clamp"]), transfer)
     if record is not None and o["return_slices"]:
