@@ -241,6 +241,14 @@ def test_a_convex_crease_bounds_the_face_beside_it_and_a_concave_one_does_not():
     assert bool((valley == 0.3).all()), float(valley.min())
 
 
+def _bar_close_to_a_wall():
+    """A bar 4 pixels tall, 0.2 in front of a wall at 3.2, facing the camera: depth, normal, K."""
+    h, w = 48, 40
+    z = torch.full((1, 1, h, w), 3.2, dtype=torch.float64)
+    z[:, :, 22:26] = 3.0
+    return z, _facing(z), _k(h, w)
+
+
 @pytest.mark.parametrize("backend", ["torch", "kernel"])
 @pytest.mark.parametrize("sampling", ["bilinear_inv", "nearest"])
 def test_gtao_reads_the_faces_thickness_as_the_second_layer_it_states(backend, sampling):
@@ -256,11 +264,7 @@ def test_gtao_reads_the_faces_thickness_as_the_second_layer_it_states(backend, s
 
     if backend == "kernel" and _kernel.unavailable_reason(torch.device("cpu"), torch.float64) is not None:
         pytest.skip("the kernel needs the 'kernel' extra")
-    h, w = 48, 40
-    z = torch.full((1, 1, h, w), 3.2, dtype=torch.float64)
-    z[:, :, 22:26] = 3.0
-    n = _facing(z)
-    k = _k(h, w)
+    z, n, k = _bar_close_to_a_wall()
     t = face_thickness(z, valid_depth(z), k, n, 0.3)
     expected = torch.full_like(z, 0.3)
     expected[:, :, 22:26] = torch.tensor([0.03, 0.12, 0.12, 0.03], dtype=torch.float64).view(4, 1)
@@ -288,11 +292,7 @@ def test_silhouette_slope_inf_leaves_the_bar_its_width_on_both_paths(backend):
 
     if backend == "kernel" and _kernel.unavailable_reason(torch.device("cpu"), torch.float64) is not None:
         pytest.skip("the kernel needs the 'kernel' extra")
-    h, w = 48, 40
-    z = torch.full((1, 1, h, w), 3.2, dtype=torch.float64)
-    z[:, :, 22:26] = 3.0
-    n = _facing(z)
-    k = _k(h, w)
+    z, n, k = _bar_close_to_a_wall()
     t = face_thickness(z, valid_depth(z), k, n, 0.3, slope=math.inf)
     expected = torch.full_like(z, 0.3)
     expected[:, :, 22:26] = 0.12

@@ -317,21 +317,54 @@ def _behind(p_other, p_end, n_end):
             + (p_other[2] - p_end[2]) * n_end[2]) < 0
 
 
+def _face_end(dr, rays: _Rays, inf, inside, cut, turn, zj, rj, nj, z_o, r_o, f_z, f_r, rim_num):
+    """At pixel ``j`` of a march, with ``o`` the pixel beyond it across the pair just tested (``cut``:
+    a depth edge there; ``turn``: a crease): a face boundary there completes the face beyond, whose
+    other end is ``(f_z, f_r)``, and it bounds ``j``'s face where the two meet at a convex crease with
+    no depth edge (thickness._face_bounds: the rim's width plus a pixel's footprint, the numerator of
+    the rim bound; inf elsewhere). The face's end and numerator, updated. (thickness._distance is
+    symmetric to the bit: swapping its ends negates both differences.)"""
+    face = cut | turn
+    plate = inside & ~cut & _behind(rays.point(z_o, r_o), rays.point(zj, rj), nj)
+    width = rays.distance(f_z, f_r, z_o, r_o)
+    rim_num = dr.select(face, dr.select(plate, width + z_o * rays.inv_f, inf), rim_num)
+    return dr.select(face, zj, f_z), dr.select(face, rj, f_r), rim_num
+
+
+def _end_bounds(dr, rays: _Rays, inf, slope, rim_num, nj, zj, rj, outline, z_run, r_run):
+    """Pixel ``j``'s bounds toward one end: the rim's over its view cosine, less its footprint, and
+    with a finite ``slope`` that many times its distance to its run's end where that is an outline."""
+    bound = dr.maximum(rim_num / rays.cos_view(nj, rj) - zj * rays.inv_f, 0.0)
+    if slope is not None:
+        bound = dr.minimum(bound, dr.select(outline, slope * rays.distance(zj, rj, z_run, r_run), inf))
+    return bound
+
+
+def _turn(inside, n_a, n_b, crease):
+    """The normals of two neighbouring pixels turn by more than the crease (thickness._face_bounds)."""
+    return inside & ((n_a[0] * n_b[0] + n_a[1] * n_b[1] + n_a[2] * n_b[2]) < crease)
+
+
+def _faces_setup(dr, tp, line: _Line, kf, faces: _Faces):
+    """What both faces' marches start from: the line's rays, infinity, a zero and a false per lane,
+    and the silhouette slope (``None`` where infinite) and the crease as kernel parameters."""
+    F = tp.F
+    slope = dr.opaque(F, faces.slope) if math.isfinite(faces.slope) else None
+    return (_Rays(dr, tp, line, kf), F(math.inf), F(0.0), dr.zeros(tp.B, line.n_lanes), slope,
+            dr.opaque(F, faces.crease))
+
+
 def _faces_forward(dr, tp, line: _Line, kf, faces: _Faces, first):
     """thickness._face_bounds toward each run's and face's first end, along the line: each pixel's run
     start (``first``) and the smaller of its silhouette bound (``slope`` times the distance to its
     run's first pixel, where that is an outline) and its rim bound (the face before a convex crease
-    at its face's first pixel, over the pixel's view cosine) into ``faces.ahead``. At step ``j`` the pair ``(j-1, j)`` is tested (the window as there)."""
-    F, U, B = tp.F, tp.U, tp.B
+    at its face's first pixel, over the pixel's view cosine) into ``faces.ahead``. At step ``j`` the
+    pair ``(j-1, j)`` is tested (the window as in :func:`_march_forward`)."""
+    F, U = tp.F, tp.U
     n = line.n
-    rays = _Rays(dr, tp, line, kf)
-    inf = F(math.inf)
-    zero, no = F(0.0), dr.zeros(B, line.n_lanes)
-    yes = dr.full(B, True, line.n_lanes)
-    iz0, ok0 = line.read(U(0), yes)
+    rays, inf, zero, no, slope, crease = _faces_setup(dr, tp, line, kf, faces)
+    iz0, ok0 = line.read(U(0), ~no)
     n0 = rays.normal(faces, U(0), ok0)
-    slope = dr.opaque(F, faces.slope) if math.isfinite(faces.slope) else None
-    crease = dr.opaque(F, faces.crease)
 
     def step(j, start, z_start, r_start, outline, f_z, f_r, rim_num, z_prev, r_prev, nx, ny, nz,
              p, ok_p, a, ok_a, bb, ok_b):
@@ -340,22 +373,15 @@ def _faces_forward(dr, tp, line: _Line, kf, faces: _Faces, first):
         cut = ~inside | _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q)  # between j-1 and j
         zj, rj = rays.z(j, ok_b), rays.along(j)
         nj = rays.normal(faces, j, ok_b)
-        turn = inside & ((nx * nj[0] + ny * nj[1] + nz * nj[2]) < crease)
+        turn = _turn(inside, (nx, ny, nz), nj, crease)
         # a run starts at j: whether j-1 beyond it is an outline (empty, or farther by more than the
         # cut test's tolerance)
         start = dr.select(cut, j, start)
         z_start, r_start = dr.select(cut, zj, z_start), dr.select(cut, rj, r_start)
         outline = dr.select(cut, inside & (~ok_a | (a < (1.0 - EDGE_TOLERANCE) * bb)), outline)
-        # a face starts at j: the face before it, [its start, j-1], is complete; it bounds this face
-        # where the two meet at a convex crease with no depth edge between them
-        face = cut | turn
-        plate = inside & ~cut & _behind(rays.point(z_prev, r_prev), rays.point(zj, rj), nj)
-        width_before = rays.distance(f_z, f_r, z_prev, r_prev)
-        rim_num = dr.select(face, dr.select(plate, width_before + z_prev * rays.inv_f, inf), rim_num)
-        f_z, f_r = dr.select(face, zj, f_z), dr.select(face, rj, f_r)
-        bound = dr.maximum(rim_num / rays.cos_view(nj, rj) - zj * rays.inv_f, 0.0)
-        if slope is not None:
-            bound = dr.minimum(bound, dr.select(outline, slope * rays.distance(zj, rj, z_start, r_start), inf))
+        # a face starts at j: the face before it, [its start, j-1], is complete
+        f_z, f_r, rim_num = _face_end(dr, rays, inf, inside, cut, turn, zj, rj, nj, z_prev, r_prev, f_z, f_r, rim_num)
+        bound = _end_bounds(dr, rays, inf, slope, rim_num, nj, zj, rj, outline, z_start, r_start)
         dr.scatter(first, start, line.at(j))
         dr.scatter(faces.ahead, bound, line.at(j))
         return (j + 1, start, z_start, r_start, outline, f_z, f_r, rim_num, zj, rj, nj[0], nj[1], nj[2],
@@ -368,17 +394,13 @@ def _faces_forward(dr, tp, line: _Line, kf, faces: _Faces, first):
 def _faces_backward(dr, tp, line: _Line, kf, faces: _Faces, first, width, finish=None):
     """Along the line backward, each pixel's bound along it (thickness._face_bounds): the smallest of
     its run's width, the forward march's bounds and the same two bounds toward its run's and face's
-    last end (with ``finish``, the pixel's thickness, :func:`_thickness`). At step ``j`` the pair ``(j, j+1)`` is tested (the window as in :func:`_march_backward`)."""
-    F, U, B = tp.F, tp.U, tp.B
+    last end (with ``finish``, the pixel's thickness, :func:`_thickness`). At step ``j`` the pair
+    ``(j, j+1)`` is tested (the window as in :func:`_march_backward`)."""
+    F, U = tp.F, tp.U
     n = line.n
-    rays = _Rays(dr, tp, line, kf)
-    inf = F(math.inf)
-    zero, no = F(0.0), dr.zeros(B, line.n_lanes)
-    yes = dr.full(B, True, line.n_lanes)
+    rays, inf, zero, no, slope, crease = _faces_setup(dr, tp, line, kf, faces)
     last_j = n - 1
-    iz_last, ok_last = line.read(last_j, yes)
-    slope = dr.opaque(F, faces.slope) if math.isfinite(faces.slope) else None
-    crease = dr.opaque(F, faces.crease)
+    iz_last, ok_last = line.read(last_j, ~no)
 
     def step(i, z_end, r_end, outline, f_z, f_r, rim_num, z_next, r_next, nx, ny, nz, a, ok_a, bb, ok_b, q, ok_q):
         j = last_j - i
@@ -387,22 +409,16 @@ def _faces_backward(dr, tp, line: _Line, kf, faces: _Faces, first, width, finish
         cut = ~inside | _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q)  # between j and j+1
         zj, rj = rays.z(j, ok_a), rays.along(j)
         nj = rays.normal(faces, j, ok_a)
-        turn = inside & ((nj[0] * nx + nj[1] * ny + nj[2] * nz) < crease)
+        turn = _turn(inside, nj, (nx, ny, nz), crease)
         # a run ends at j (j+1 beyond it an outline or not)
         z_end, r_end = dr.select(cut, zj, z_end), dr.select(cut, rj, r_end)
         outline = dr.select(cut, inside & (~ok_b | (bb < (1.0 - EDGE_TOLERANCE) * a)), outline)
         # a face ends at j: the face after it, [j+1, its end], is complete
-        face = cut | turn
-        plate = inside & ~cut & _behind(rays.point(z_next, r_next), rays.point(zj, rj), nj)
-        width_after = rays.distance(z_next, r_next, f_z, f_r)
-        rim_num = dr.select(face, dr.select(plate, width_after + z_next * rays.inv_f, inf), rim_num)
-        f_z, f_r = dr.select(face, zj, f_z), dr.select(face, rj, f_r)
+        f_z, f_r, rim_num = _face_end(dr, rays, inf, inside, cut, turn, zj, rj, nj, z_next, r_next, f_z, f_r, rim_num)
         start = dr.gather(U, first, line.at(j))
         bound = rays.distance(rays.z(start, ok_a), rays.along(start), z_end, r_end)  # the run's width
         bound = dr.minimum(bound, dr.gather(F, faces.ahead, line.at(j)))
-        bound = dr.minimum(bound, dr.maximum(rim_num / rays.cos_view(nj, rj) - zj * rays.inv_f, 0.0))
-        if slope is not None:
-            bound = dr.minimum(bound, dr.select(outline, slope * rays.distance(zj, rj, z_end, r_end), inf))
+        bound = dr.minimum(bound, _end_bounds(dr, rays, inf, slope, rim_num, nj, zj, rj, outline, z_end, r_end))
         dr.scatter(width, _thickness(dr, tp, line, finish, bound, zj, ok_a, rays.inv_f, j), line.at(j))
         return i + 1, z_end, r_end, outline, f_z, f_r, rim_num, zj, rj, nj[0], nj[1], nj[2], p, ok_p, a, ok_a, bb, ok_b
 
