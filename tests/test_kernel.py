@@ -315,9 +315,15 @@ def test_kernel_surface_texture_equals_the_tensor_ops(name):
             else:
                 def fill(plane, z=z, valid=valid, k=k, n=n, cap=cap, slope=slope):
                     face_thickness(z, valid, k, n, cap, out=plane, slope=slope)
-            ref = build_texture(z, valid, "bilinear_inv", surface=True, thickness=fill, for_kernel=True).surface
-            got = surface_texels(z, valid, k, cap, normal=None if slope is None else n,
-                                 **({} if slope is None else dict(slope=slope))).permute(0, 3, 1, 2)
+            ref_texture = build_texture(z, valid, "bilinear_inv", surface=True, thickness=fill, for_kernel=True)
+            ref = ref_texture.surface
+            texels = surface_texels(z, valid, k, cap, normal=None if slope is None else n,
+                                    **({} if slope is None else dict(slope=slope)))
+            got = texels.permute(0, 3, 1, 2)
+            # given the texels, build_texture takes the largest 1/z as 1/min z, in blocks: to the bit
+            with_texels = build_texture(z, valid, "bilinear_inv", surface=True, thickness=fill, for_kernel=True,
+                                        texels=texels)
+            assert torch.equal(with_texels.far_below, ref_texture.far_below), name
             for c in range(ref.shape[1]):
                 scale = float(ref[:, c].abs().max())
                 off = (got[:, c] - ref[:, c]).abs() > limit * scale
