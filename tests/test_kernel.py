@@ -287,7 +287,7 @@ def test_an_interrupt_inside_the_kernel_stays_an_interrupt(monkeypatch):
 # The surface texture built by Dr.Jit kernels (torchocc._kernel_texture) against build_texture's
 # tensor ops, with the extent's thickness and the faces' (with and without the silhouette bound).
 # Measured on every built-in scene at 96x72: float64 agrees to 4.3e-16 of each plane's
-# largest value (rounding), float32 to 2.5e-7 (a few units in the
+# largest value (rounding), float32 to 3.0e-7 (a few units in the
 # last place: the kernel fuses multiply-adds), and no cut between runs of one surface flips. Limits:
 # 1e-12 and 2e-6 relative (rounding on another CPU moves these by orders, not by 1.5x: a wrong
 # neighbour, sign or run end is >= 1e-3), and at most 0.1% of texels off by more (a cut test that

@@ -23,7 +23,8 @@ from typing import NamedTuple, Optional
 import torch
 
 from ._kernel import _backend, _flat, _run
-from .thickness import CREASE_COSINE, EDGE_TOLERANCE, SILHOUETTE_SLOPE
+from .options import SILHOUETTE_SLOPE
+from .thickness import CREASE_COSINE, EDGE_TOLERANCE
 
 __all__ = ["surface_texels"]
 
@@ -165,41 +166,22 @@ def _march_backward(dr, tp, line: _Line, kf, first, width, finish=None):
     run's start read from ``first``. At step ``j`` the pair ``(j, j+1)`` is tested, with
     ``p = j-1`` and ``q = j+2``; the window ``(j, j+1, j+2)`` slides."""
     F, U = tp.F, tp.U
-    n, bi = line.n, line.bi
+    n = line.n
     zero, no = F(0.0), dr.zeros(tp.B, line.n_lanes)
-    fx, fy = dr.gather(F, kf, bi * 4), dr.gather(F, kf, bi * 4 + 1)
-    cx, cy = dr.gather(F, kf, bi * 4 + 2), dr.gather(F, kf, bi * 4 + 3)
-    inv_f = dr.rsqrt(fx * fy)
-    if line.rows:  # the ray's x varies along a row, its y (the line's) is fixed; down a column the reverse
-        def along(j):
-            return (F(j) - cx) / fx
-        across = (F(line.line) - cy) / fy
-    else:
-        def along(j):
-            return (F(j) - cy) / fy
-        across = (F(line.line) - cx) / fx
-
-    def z_at(j):  # the depth of a run's end (a run with a surface has one at both ends)
-        return dr.gather(F, line.zf, line.at(j))
-
+    rays = _Rays(dr, tp, line, kf)
     last_j = n - 1
-    iz_last, ok_last = line.read(last_j, dr.full(tp.B, True, line.n_lanes))
+    iz_last, ok_last = line.read(last_j, ~no)
 
     def step(i, end, z_end, a, ok_a, bb, ok_b, q, ok_q):
         j = last_j - i
         p, ok_p = line.read(dr.select(j > 0, j - 1, U(0)), j > 0)
         ends = (j == last_j) | _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q)
         end = dr.select(ends, j, end)
-        z_end = dr.select(ends, dr.select(ok_a, z_at(j), F(1.0)), z_end)
+        zj = rays.z(j, ok_a)  # (a run with a surface has one at both ends)
+        z_end = dr.select(ends, zj, z_end)
         start = dr.gather(U, first, line.at(j))
-        z0 = dr.select(ok_a, z_at(start), F(1.0))
-        dz = z_end - z0
-        d_along = along(end) * z_end - along(start) * z0
-        d_across = across * dz
-        bound = dr.sqrt(d_along * d_along + d_across * d_across + dz * dz)
-        if finish is not None:
-            bound = _thickness(dr, tp, line, finish, bound, dr.select(ok_a, z_at(j), F(1.0)), ok_a, inv_f, j)
-        dr.scatter(width, bound, line.at(j))
+        bound = rays.distance(rays.z(start, ok_a), rays.along(start), z_end, rays.along(end))
+        dr.scatter(width, _thickness(dr, tp, line, finish, bound, zj, ok_a, rays.inv_f, j), line.at(j))
         return i + 1, end, z_end, p, ok_p, a, ok_a, bb, ok_b
 
     dr.while_loop((U(0), U(0), F(1.0), iz_last, ok_last, zero, no, zero, no), lambda i, *_: i < n, step)

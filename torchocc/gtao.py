@@ -268,9 +268,11 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     # docs/kernel.md, "Memory")
     n = prepare_normals(normal.to(work), z, k)
 
+    slope = float(o["silhouette_slope"])
+
     def fill(plane=None):  # the estimate, into ``plane`` where one is given
         if faces:
-            return face_thickness(z, valid, k, n, opts.object_thickness, out=plane, slope=float(o["silhouette_slope"]))
+            return face_thickness(z, valid, k, n, opts.object_thickness, out=plane, slope=slope)
         return extent_thickness(z, valid, k, opts.object_thickness, out=plane)
 
     compiled = bool(o["compile"]) and not _is_compiling()
@@ -279,7 +281,7 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     if kernel and surface:  # the surface texture by Dr.Jit kernels too (docs/kernel.md, "The surface texture")
         from ._kernel_texture import surface_texels
         texels = surface_texels(z, valid, k, opts.object_thickness if extent else None, normal=n if faces else None,
-                                slope=float(o["silhouette_slope"]))
+                                slope=slope)
     texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=fill if extent and surface else None,
                             for_kernel=kernel, texels=texels, off_screen=opts.off_screen)
     if opts.off_screen == "extend" and not surface:  # (with a surface texture, its gradients continue the border)
