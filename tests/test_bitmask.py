@@ -14,6 +14,7 @@ from torchocc._scan import (
     bent_slice,
     blended_read,
     build_texture,
+    plane_read,
     read_texture,
 )
 
@@ -29,7 +30,8 @@ def test_open_plane_is_one_with_slabs_and_a_second_layer(tilt, roll):
     z, n, k = analytic_plane(24, 32, 120.0, tilt, roll)
     valid = z > 0
     back = torch.where(valid, z + 0.1, z)
-    for opts in (dict(object_thickness=0.05), dict(back_depth=back), dict(radius=0.8, back_depth=back)):
+    for opts in (dict(object_thickness=0.05), dict(back_depth=back), dict(radius=0.8, back_depth=back),
+                 dict(depth_sampling="plane", back_depth=back), dict(depth_sampling="plane", thickness_model="faces", radius=0.8)):
         opts = {"radius": math.inf, **opts}
         v = gtao(z, n, k, slices=16, steps=8, occlusion="bitmask", **opts).visibility
         assert float((1 - v[valid]).abs().max()) <= 1e-6, opts
@@ -140,6 +142,31 @@ def test_blended_reads_are_flagged_at_depth_edges_only():
             assert bool(blend > 1.0) == flagged, (at, flat)  # off its planes by more than BLEND_LIMIT
 
 
+def test_plane_reads_are_on_one_surface_never_between_two():
+    """``depth_sampling="plane"`` reads the nearest texel's plane: on a steep plane the analytic 1/z
+    at any position (to rounding, measured 1e-16), and beside a 20% depth step exactly the 1/z of
+    the side whose texel is nearest, 0.5 or 1/2.4 (a bilinear read 40% of the way across gives a blend
+    of the two, off both by 6.7%: the test fails for a read that interpolates). A texel without a
+    surface reads none (0), the continued plane does not leak into it."""
+    rows = torch.arange(6, dtype=torch.float64).view(1, 1, 6, 1).expand(1, 1, 6, 8)
+    cols = torch.arange(8, dtype=torch.float64).view(1, 1, 1, 8)
+    steep = 1.0 / (0.5 - 0.06 * rows + 0.01 * cols)
+    step = torch.where(cols < 4, torch.tensor(2.0, dtype=torch.float64), torch.tensor(2.4, dtype=torch.float64)).expand(1, 1, 6, 8)
+    hole = step.clone()
+    hole[:, :, :, 6:] = 0.0  # background
+    # (framed texel coordinates: image pixel (x, y) is texel (x + 1, y + 1))
+    cases = ((steep, (4.0, 3.4), 0.5 - 0.06 * 2.4 + 0.01 * 3.0), (steep, (2.3, 5.6), 0.5 - 0.06 * 4.6 + 0.01 * 1.3),
+             (step, (4.4, 3.0), 0.5), (step, (4.6, 3.0), 1.0 / 2.4), (step, (6.3, 2.2), 1.0 / 2.4),
+             (hole, (6.4, 2.0), 1.0 / 2.4), (hole, (6.6, 2.0), 0.0))
+    for z, at, expected in cases:
+        tex = build_texture(z, z > 0, "plane", surface=True)
+        gx = torch.tensor([[at[0] * 2.0 / (tex.width - 1) - 1.0]], dtype=torch.float64).view(1, 1, 1)
+        gy = torch.tensor([[at[1] * 2.0 / (tex.height - 1) - 1.0]], dtype=torch.float64).view(1, 1, 1)
+        for flat in (False, True):
+            iz = plane_read(tex, gx, gy, torch.stack([gx, gy], -1), flat)[0]
+            assert abs(float(iz) - expected) < 1e-12, (at, flat, float(iz), expected)
+
+
 def test_surface_gradient_is_exact_on_a_plane_and_one_sided_at_edges():
     u = torch.arange(8, dtype=torch.float64).view(1, 1, 1, 8)
     v = torch.arange(5, dtype=torch.float64).view(1, 1, 5, 1)
@@ -150,6 +177,38 @@ def test_surface_gradient_is_exact_on_a_plane_and_one_sided_at_edges():
     d_u, d_v = tex.surface[0, 1, 1:-1, 1:-1], tex.surface[0, 2, 1:-1, 1:-1]
     assert torch.allclose(d_u[:, :6], torch.full_like(d_u[:, :6], 0.01), atol=1e-12)
     assert torch.allclose(d_v[:, :6], torch.full_like(d_v[:, :6], -0.02), atol=1e-12)
+
+
+@pytest.mark.parametrize("path", ["tensor ops", "kernel"])
+def test_a_plane_pixel_without_neighbours_along_an_axis_gets_the_planes_gradient(path):
+    """Pixels of a plane whose two neighbours along u (or v) are background, or the frame and
+    background, have no difference along that axis; they take the gradient of their neighbours
+    across it, which on a plane is the plane's own (exact to rounding, measured 1e-17). Without that
+    they read 0 (flat), which a plane read continues above the plane (the open plane at tilt 55,
+    roll 130 came out at 0.908 near its vanishing line). A pixel alone in every direction keeps 0."""
+    u = torch.arange(8, dtype=torch.float64).view(1, 1, 1, 8)
+    v = torch.arange(6, dtype=torch.float64).view(1, 1, 6, 1)
+    z = (1.0 / (0.4 + 0.01 * u - 0.02 * v)).expand(1, 1, 6, 8).clone()
+    z[0, 0, 2, 4] = z[0, 0, 2, 6] = 0.0  # (2, 5): background left and right
+    z[0, 0, 3, 0] = z[0, 0, 5, 0] = 0.0  # (4, 0): background above and below
+    z[0, 0, 1:, 7] = 0.0  # (0, 7): the frame above, background below
+    z[0, 0, 3, 3] = z[0, 0, 3, 5] = z[0, 0, 2, 4] = z[0, 0, 4, 4] = 0.0  # (3, 4): alone
+    valid = z > 0
+    if path == "kernel":
+        from torchocc import _kernel
+        from torchocc._kernel_texture import surface_texels
+
+        if _kernel.unavailable_reason(torch.device("cpu"), torch.float64) is not None:
+            pytest.skip("the kernel needs the 'kernel' extra")
+        k = torch.tensor([[[10.0, 0.0, 4.0], [0.0, 10.0, 3.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+        planes = surface_texels(z, valid, k, None).permute(0, 3, 1, 2)
+    else:
+        planes = build_texture(z, valid, "bilinear_inv", surface=True).surface
+    d_u, d_v = planes[0, 1, 1:-1, 1:-1], planes[0, 2, 1:-1, 1:-1]
+    for (row, col), axis in (((2, 5), "u"), ((4, 0), "v"), ((0, 7), "v")):
+        got = float((d_u if axis == "u" else d_v)[row, col])
+        assert abs(got - (0.01 if axis == "u" else -0.02)) < 1e-12, (path, row, col, axis, got)
+    assert float(d_u[3, 4]) == 0.0 and float(d_v[3, 4]) == 0.0
 
 
 def test_sector_direction_table_sums_to_the_open_side():

@@ -27,6 +27,10 @@ def test_open_plane_is_one_anywhere_in_a_wide_fov(tilt, roll):
     for slices, tol in ((16, 2e-3), (64, 1e-4)):
         v = gtao(z, n, k, radius=math.inf, slices=slices, steps=8).visibility
         assert float((1 - v[valid]).abs().max()) <= tol, (slices, tol)
+    # plane reads (the high preset's), both models: on the plane by construction, to its vanishing line
+    for occlusion in ("bitmask", "horizon"):
+        v = gtao(z, n, k, radius=math.inf, slices=16, steps=8, depth_sampling="plane", occlusion=occlusion).visibility
+        assert float((1 - v[valid]).abs().max()) <= 2e-3, occlusion
 
 
 def test_open_plane_finite_radius_float32_and_noise():

@@ -33,6 +33,8 @@ HORIZON_CASES = [
          incidence_slice=True),
     dict(occlusion="horizon", radius=math.inf, steps=6, step_power=1.3),  # a general power (dr.power)
     dict(occlusion="horizon", steps="all", radius=0.4, slices=2),
+    # plane reads: the surface texture read at its nearest texel, for the horizon model too
+    dict(occlusion="horizon", depth_sampling="plane", bent_normals=True, noise="r2"),
 ]
 BITMASK_CASES = [
     dict(occlusion="bitmask", bent_normals=True, return_slices=True, incidence_slice=True, noise="r2", step_power=1.5),
@@ -43,6 +45,9 @@ BITMASK_CASES = [
     dict(occlusion="bitmask", thickness_model="constant", bent_normals=True, step_power=2.5),
     # the faces' thickness, which the tensor ops write into the kernel's texels
     dict(occlusion="bitmask", thickness_model="faces", steps=24),
+    # the high preset's reads and thickness: plane reads, the faces without the silhouette bound
+    dict(occlusion="bitmask", depth_sampling="plane", thickness_model="faces", silhouette_slope=math.inf, noise="r2",
+         bent_normals=True, return_slices=True, incidence_slice=True),
 ]
 
 
@@ -254,7 +259,7 @@ def test_cases_cover_every_kernel_branch():
             for key in ("depth_sampling", "weighting", "falloff_shape", "occlusion", "bent_normals", "noise",
                         "thickness_model")}
     assert seen["thickness_model"] == {"extent", "faces", "constant"}
-    assert seen["depth_sampling"] == {"nearest", "bilinear", "bilinear_inv"}
+    assert seen["depth_sampling"] == {"nearest", "bilinear", "bilinear_inv", "plane"}
     assert seen["weighting"] == {"cosine", "uniform"} and seen["falloff_shape"] == {"linear", "smooth"}
     assert seen["occlusion"] == {"horizon", "bitmask"} and seen["bent_normals"] == {True, False}
     assert any(c.get("steps") == "all" for c in cases) and any(c.get("thickness", 0) > 0 for c in cases)

@@ -400,6 +400,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         return wgt
 
     nearest = opts.depth_sampling == "nearest"
+    plane = opts.depth_sampling == "plane"  # the nearest surface texel's plane (torchocc._scan.plane_read)
     extend = opts.off_screen == "extend"
 
     def inverse_depth(value):
@@ -432,6 +433,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         """How far a read is off the planes of its quad's four texels, weighted bilinearly, in units
         of BLEND_LIMIT of itself, and the weighted gradient (torchocc._scan.blended_read); ``quad``:
         :func:`quad_texels` at (su_, sv_), where the read already gathered them."""
+        if plane:  # the read lies on its texel's plane: (quad: that one texel)
+            texel = quad[0]
+            return F(0.0), texel.y, texel.z, (texel.w if thickness_plane else None)
         texels, au, av = quad_texels(su_, sv_) if quad is None else quad
         deviation, g_u, g_v, thick = F(0.0), F(0.0), F(0.0), None
         for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
@@ -484,10 +488,15 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             else:
                 pushed = F(0.0) if object_inf else iz / (1.0 + prm["object_thickness"] * iz)
             if inp.back is not None:
-                value = read(inp.back, smp.u, smp.v, nearest)
+                value = read(inp.back, smp.u, smp.v, nearest or plane)  # (plane: the front's texel)
                 if opts.depth_sampling == "bilinear":
                     value = dr.select(value > 0, 1.0 / dr.select(value > 0, value, F(1.0)), F(-1.0))
-                if extend:  # beyond the border: the border's depth gap behind the continued front (_scan._read_back)
+                if plane:  # the layer's depth gap at the texel, behind the continued front (_scan._read_back)
+                    c_iz = smp.quad[0].x
+                    on = (value > 0) & (c_iz > 0) & (iz > 0)
+                    gap = 1.0 / dr.select(on, value, F(1.0)) - 1.0 / dr.select(on, c_iz, F(1.0))
+                    value = dr.select(on, 1.0 / (1.0 / dr.select(on, iz, F(1.0)) + gap), value)
+                elif extend:  # beyond the border: the border's depth gap behind the continued front (_scan._read_back)
                     beyond = smp.beyond & (value > 0) & (smp.border_iz > 0) & (iz > 0)
                     gap = 1.0 / dr.select(beyond, value, F(1.0)) - 1.0 / dr.select(beyond, smp.border_iz, F(1.0))
                     value = dr.select(beyond, 1.0 / (1.0 / dr.select(beyond, iz, F(1.0)) + gap), value)
@@ -719,7 +728,13 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                         off_u, off_v = su_ - cu, sv_ - cv
                     su_, sv_ = cu, cv
                 quad = None
-                if inp.tex is None:  # 1/z from the surface texels, which surface_fit reads too
+                if plane:  # the nearest texel's 1/z continued by its gradient (one packet gather)
+                    ru, rv = dr.round(dr.clip(su_, 0.0, size.twf - 1.0)), dr.round(dr.clip(sv_, 0.0, size.thf - 1.0))
+                    texel = dr.gather(tp.F4, inp.surface, tex_base + dr.minimum(U(rv) * size.tw + U(ru), last_texel))
+                    quad = (texel,)
+                    on = texel.x + texel.y * (su_ - dr.round(su_)) + texel.z * (sv_ - dr.round(sv_))
+                    value = dr.select(texel.x > 0, dr.maximum(on, 0.0), F(0.0))
+                elif inp.tex is None:  # 1/z from the surface texels, which surface_fit reads too
                     quad = quad_texels(su_, sv_)
                     (t00, t01, t10, t11), au, av = quad[0], quad[1], quad[2]
                     t00, t01, t10, t11 = (dr.select(c.x > 0, c.x, far_below) for c in (t00, t01, t10, t11))
@@ -729,7 +744,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 iz = inverse_depth(value)
                 border_iz = iz
                 if extend:
-                    if surfaces:  # the surface texture's gradient at the border (as surface_fit weighs it)
+                    if plane:  # the read texel's own gradient
+                        ext = iz + quad[0].y * off_u + quad[0].z * off_v
+                    elif surfaces:  # the surface texture's gradient at the border (as surface_fit weighs it)
                         if quad is None:
                             quad = quad_texels(su_, sv_)
                         texels, au, av = quad

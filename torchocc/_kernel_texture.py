@@ -201,33 +201,58 @@ def _texel_pass(dr, tp, zf, vf, out, thick, w, h, hw, n_lanes):
     def neighbour(index, exists):
         return _inverse(dr, tp, zf, vf, index, exists)
 
-    def gradient(prev_index, next_index, has_prev, has_next):
-        """_scan._gradient_block at one pixel: the one-sided differences to surface neighbours, each
-        weighted by the eighth power of the other's magnitude over the larger."""
-        iz_p, ok_p = neighbour(prev_index, has_prev)
-        iz_n, ok_n = neighbour(next_index, has_next)
-        ok_ahead, ok_behind = ok & ok_n, ok & ok_p
-        ahead = dr.select(ok_ahead, iz_n - iz, F(0.0))
-        behind = dr.select(ok_behind, iz - iz_p, F(0.0))
+    def eighth(v):
+        v2 = v * v
+        v4 = v2 * v2
+        return v4 * v4
+
+    def side_weights(ahead, behind, ok_ahead, ok_behind):
+        """_scan._side_weights: each side the eighth power of the other's magnitude over the larger."""
         scale = dr.maximum(dr.abs(ahead), dr.abs(behind))
         scale = dr.select(scale == 0, F(1.0), scale)
-
-        def eighth(v):
-            v2 = v * v
-            v4 = v2 * v2
-            return v4 * v4
-
         wa = dr.select(ok_ahead, eighth(behind / scale), F(0.0))
         wb = dr.select(ok_behind, eighth(ahead / scale), F(0.0))
         wa = dr.select(ok_ahead & ~ok_behind, F(1.0), wa)
         wb = dr.select(ok_behind & ~ok_ahead, F(1.0), wb)
         total = wa + wb
-        total = dr.select(ok_ahead & ok_behind & (total == 0), F(1.0), total)
-        g = (wa * ahead + wb * behind) / total
-        return dr.select(ok_ahead | ok_behind, g, F(0.0))
+        return wa, wb, dr.select(ok_ahead & ok_behind & (total == 0), F(1.0), total)
 
-    g_u = gradient(lane - 1, lane + 1, x > 0, x + 1 < w)
-    g_v = gradient(lane - w, lane + w, y > 0, y + 1 < h)
+    def differences(c_iz, c_ok, prev_index, next_index, has_prev, has_next):
+        """The one-sided differences at a pixel (_scan.one_sided_differences) and whether they exist."""
+        iz_p, ok_p = neighbour(prev_index, has_prev)
+        iz_n, ok_n = neighbour(next_index, has_next)
+        ok_ahead, ok_behind = c_ok & ok_n, c_ok & ok_p
+        return dr.select(ok_ahead, iz_n - c_iz, F(0.0)), dr.select(ok_behind, c_iz - iz_p, F(0.0)), ok_ahead, ok_behind
+
+    def gradient(c_iz, c_ok, prev_index, next_index, has_prev, has_next):
+        """_scan._gradient_block at one pixel, and whether it has a surface neighbour along the axis."""
+        ahead, behind, ok_ahead, ok_behind = differences(c_iz, c_ok, prev_index, next_index, has_prev, has_next)
+        wa, wb, total = side_weights(ahead, behind, ok_ahead, ok_behind)
+        g = (wa * ahead + wb * behind) / total
+        known = ok_ahead | ok_behind
+        return dr.select(known, g, F(0.0)), known
+
+    left, right, up, down = x > 0, x + 1 < w, y > 0, y + 1 < h
+    g_u, known_u = gradient(iz, ok, lane - 1, lane + 1, left, right)
+    g_v, known_v = gradient(iz, ok, lane - w, lane + w, up, down)
+
+    def fill(g, along, across, has_before, has_after, has_along_before, has_along_after):
+        """_scan.fill_lone_gradients at one pixel: the gradient along ``along`` (an index step) of its
+        neighbours ``across`` (before and after it), weighted by the differences to them."""
+        ahead, behind, ok_ahead, ok_behind = differences(iz, ok, lane - across, lane + across, has_before, has_after)
+        iz_b, ok_b = neighbour(lane - across, has_before)
+        iz_a, ok_a = neighbour(lane + across, has_after)
+        g_b, known_b = gradient(iz_b, ok_b, lane - across - along, lane - across + along,
+                                has_before & has_along_before, has_before & has_along_after)
+        g_a, known_a = gradient(iz_a, ok_a, lane + across - along, lane + across + along,
+                                has_after & has_along_before, has_after & has_along_after)
+        ok_ahead, ok_behind = ok_ahead & known_a, ok_behind & known_b
+        wa, wb, total = side_weights(ahead, behind, ok_ahead, ok_behind)
+        return dr.select(ok_ahead | ok_behind, (wa * g_a + wb * g_b) / total, g)
+
+    # (rare: a symbolic branch, which a packet with no such pixel skips)
+    g_u = dr.if_stmt((g_u,), ok & ~known_u, lambda g: fill(g, 1, w, up, down, left, right), lambda g: g)
+    g_v = dr.if_stmt((g_v,), ok & ~known_v, lambda g: fill(g, w, 1, left, right, up, down), lambda g: g)
     thickness = F(0.0) if thick is None else dr.gather(F, thick, lane)
     # one packet scatter of the texel's four values (four scalar scatters into one array would end the
     # kernel at the second and start another that computes everything again: docs/kernel.md)

@@ -119,7 +119,7 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     """
     b, _, h, w = z.shape
     value = None
-    if surface and texels is not None and for_kernel and mode == "bilinear_inv":
+    if surface and texels is not None and for_kernel and mode in ("bilinear_inv", "plane"):
         # the kernel reads 1/z from the texels: only the largest value is needed here, and a full-size
         # 1/z beside the texels would raise the call's peak by two planes (docs/kernel.md, "Memory").
         # 1/z rounds monotonically, so the largest 1/z is 1/(the smallest z), to the bit.
@@ -138,7 +138,7 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
         largest = value.detach().amax(dim=(1, 2, 3), keepdim=True).clamp_min(1.0 if mode == "bilinear" else 1e-30)
     far_below = (-1e8 * largest).clamp_min(-torch.finfo(z.dtype).max / 64)
     framed = None
-    if not (for_kernel and surface and mode == "bilinear_inv"):
+    if not (for_kernel and surface and mode in ("bilinear_inv", "plane")):
         framed = far_below.expand(b, 1, h + 2, w + 2).contiguous()
         framed[:, :, 1:-1, 1:-1] = torch.where(valid, value, far_below)
         if off_screen == "extend":
@@ -162,6 +162,7 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
             thickness(planes[:, 3:4, 1:-1, 1:-1])
         _surface_gradient(iz, valid, 3, out=planes[:, 1:2, 1:-1, 1:-1])
         _surface_gradient(iz, valid, 2, out=planes[:, 2:3, 1:-1, 1:-1])
+        fill_lone_gradients(iz, valid, planes[:, 1:2, 1:-1, 1:-1], planes[:, 2:3, 1:-1, 1:-1])
     return Texture(framed, h + 2, w + 2, planes, far_below)
 
 
@@ -226,22 +227,75 @@ def one_sided_differences(iz: torch.Tensor, valid: torch.Tensor, dim: int):
     return ahead, behind, torch.cat([ok, no], dim=dim), torch.cat([no, ok], dim=dim)
 
 
-def _gradient_block(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
-    """:func:`_surface_gradient` of a whole (block of the) image at once."""
-    if iz.shape[dim] < 2:
-        return torch.zeros_like(iz)
-    ahead, behind, ok_ahead, ok_behind = one_sided_differences(iz, valid, dim)
+def _side_weights(ahead: torch.Tensor, behind: torch.Tensor, ok_ahead: torch.Tensor, ok_behind: torch.Tensor):
+    """The weights of the two one-sided differences (:func:`_surface_gradient`): each the eighth
+    power of the other's magnitude over the larger, a side alone 1, a side that is not ``ok`` 0;
+    and their sum (1 where both sides are ``ok`` and of zero size: a flat plane along this axis)."""
     scale = torch.maximum(ahead.abs(), behind.abs())
     scale.masked_fill_(scale == 0, 1.0)  # (it is >= 0)
     wa = behind.div(scale).pow_(8).masked_fill_(~ok_ahead, 0.0)  # the weight of ahead: behind's size
     wb = ahead.div(scale).pow_(8).masked_fill_(~ok_behind, 0.0)
     del scale
-    # one side only: that side; two alike zero-size sides (a flat plane in this direction): 0
     wa.masked_fill_(ok_ahead & ~ok_behind, 1.0)
     wb.masked_fill_(ok_behind & ~ok_ahead, 1.0)
     total = wa + wb
     total.masked_fill_(ok_ahead & ok_behind & (total == 0), 1.0)
+    return wa, wb, total
+
+
+def _gradient_block(iz: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
+    """:func:`_surface_gradient` of a whole (block of the) image at once."""
+    if iz.shape[dim] < 2:
+        return torch.zeros_like(iz)
+    ahead, behind, ok_ahead, ok_behind = one_sided_differences(iz, valid, dim)
+    wa, wb, total = _side_weights(ahead, behind, ok_ahead, ok_behind)
     return wa.mul_(ahead).add_(wb.mul_(behind)).div_(total).masked_fill_(~(ok_ahead | ok_behind), 0.0)
+
+
+def _shifted(x: torch.Tensor, dim: int, k: int, fill) -> torch.Tensor:
+    """``x[i + k]`` along ``dim`` (``k`` = +-1), ``fill`` beyond the ends."""
+    n = x.shape[dim]
+    pad_shape = list(x.shape)
+    pad_shape[dim] = 1
+    pad = torch.full(pad_shape, fill, dtype=x.dtype, device=x.device)
+    if k > 0:
+        return torch.cat([x.narrow(dim, 1, n - 1), pad], dim=dim)
+    return torch.cat([pad, x.narrow(dim, 0, n - 1)], dim=dim)
+
+
+def _fill_block(iz: torch.Tensor, valid: torch.Tensor, grad: torch.Tensor, dim: int) -> torch.Tensor:
+    """:func:`fill_lone_gradients` along image dimension ``dim`` of a whole (block of the) image."""
+    across = 5 - dim  # (2 <-> 3)
+    if iz.shape[dim] < 2 or iz.shape[across] < 2:
+        return grad
+    known = valid & (_shifted(valid, dim, 1, False) | _shifted(valid, dim, -1, False))
+    ahead, behind, ok_ahead, ok_behind = one_sided_differences(iz, valid, across)
+    ok_ahead = ok_ahead & _shifted(known, across, 1, False)  # (a neighbour that has the gradient)
+    ok_behind = ok_behind & _shifted(known, across, -1, False)
+    wa, wb, total = _side_weights(ahead, behind, ok_ahead, ok_behind)
+    del ahead, behind
+    fill = wa.mul_(_shifted(grad, across, 1, 0.0)).add_(wb.mul_(_shifted(grad, across, -1, 0.0))).div_(total)
+    return torch.where(valid & ~known & (ok_ahead | ok_behind), fill, grad)
+
+
+def fill_lone_gradients(iz: torch.Tensor, valid: torch.Tensor, d_u: torch.Tensor, d_v: torch.Tensor) -> None:
+    """A surface pixel with no surface neighbour along ``u`` (or ``v``) has no difference to take its
+    gradient along that axis from; it takes, in place, the gradient along it of its neighbours across
+    it that have one, weighted as :func:`_surface_gradient` weighs two sides (the neighbour of its own
+    surface wins). Exact on a plane, whose gradient is the same at every pixel: where a plane's
+    last texel before the frame or the background (its vanishing line at an image corner) would
+    otherwise read as flat, a plane read continuing it (``depth_sampling="plane"``) would rise
+    above the plane and occlude it. A pixel whose neighbours across have none either (a wire one
+    pixel wide) keeps 0. In blocks of rows, each with the rows above and below it; the neighbours
+    read keep their values, so the blocks may write in place."""
+    h, w = iz.shape[2], iz.shape[3]
+    rows = max(1, _GRADIENT_BLOCK // max(w * iz.shape[0], 1))
+    for grad, dim in ((d_u, 3), (d_v, 2)):
+        for r0 in range(0, h, rows):
+            r1 = min(h, r0 + rows)
+            a, e = max(0, r0 - 1), min(h, r1 + 1)
+            block = _fill_block(iz[:, :, a:e], valid[:, :, a:e], grad[:, :, a:e], dim)
+            grad[:, :, r0:r1] = block[:, :, r0 - a:r1 - a]
 
 
 # A bilinear read mixes two surfaces (a quad across a depth edge) where its 1/z is off the nearest
@@ -555,6 +609,21 @@ def read_surface(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Opt
     return iz, d_u, d_v, x - torch.round(x), y - torch.round(y)
 
 
+def plane_read(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Optional[torch.Tensor], flat_reads: bool):
+    """``depth_sampling="plane"``: the ``1/z`` of the nearest texel's surface at the read positions,
+    its ``1/z`` continued by its gradient over the offset from its centre (exact on a plane, where
+    ``1/z`` is affine on screen; docs/gtao.md, "Depth reads"), 0 where that texel holds no surface
+    or the continued plane does not reach the read; with the texel's gradient ``(d/du, d/dv)`` and
+    its thickness plane (``None`` without one) and its own ``1/z``: ``(iz, d_u, d_v, thickness, iz_texel)``."""
+    planes = Texture(texture.surface, texture.height, texture.width)
+    values = read_texture(planes, gx, gy, grid, True, flat_reads)
+    iz, d_u, d_v = values[:3]
+    x = (gx + 1.0) * ((texture.width - 1) / 2)
+    y = (gy + 1.0) * ((texture.height - 1) / 2)
+    on = torch.addcmul(torch.addcmul(iz, d_u, x - torch.round(x)), d_v, y - torch.round(y))
+    return torch.where(iz > 0, on, 0.0).clamp_min(0.0), d_u, d_v, (values[3] if len(values) == 4 else None), iz
+
+
 def _unnormalised(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, channels: int):
     """``grid_sample`` coordinates as framed texel coordinates, clamped onto the frame, and each batch
     element's offset into the flat texture of ``channels`` planes."""
@@ -635,6 +704,7 @@ class Samples(NamedTuple):
     iz_slope: Optional[torch.Tensor]  # d(iz)/dt of the surface under the sample, along the slice
     thickness: Optional[torch.Tensor] = None  # the object's thickness under the sample (a thickness plane)
     border_iz: Optional[torch.Tensor] = None  # off_screen="extend": iz as read at the border (continue_beyond)
+    texel_iz: Optional[torch.Tensor] = None  # plane reads: the read texel's own 1/z, at its centre (_read_back)
 
 
 def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, base, positions, opts: ScanOptions) -> Samples:
@@ -647,11 +717,17 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, ba
         positions, beyond = onto_image(texture, positions, opts.depth_sampling == "nearest")
     gx, gy, grid = positions
     nearest = opts.depth_sampling == "nearest"
-    value = read_texture(texture, gx, gy, grid, nearest, opts.flat_reads)
     blend = iz_slope = thick = gradient = None
+    texel_iz = None
+    if opts.depth_sampling == "plane":  # the nearest texel's plane, on it by construction
+        value, d_u, d_v, thick, texel_iz = plane_read(texture, gx, gy, grid, opts.flat_reads)
+        blend = torch.zeros_like(value)
+    else:
+        value = read_texture(texture, gx, gy, grid, nearest, opts.flat_reads)
     if texture.surface is not None:
-        iz_read = value if opts.depth_sampling != "bilinear" else 1.0 / torch.where(value > 0, value, torch.ones_like(value))
-        blend, d_u, d_v, thick = blended_read(texture, iz_read, gx, gy)
+        if blend is None:
+            iz_read = value if opts.depth_sampling != "bilinear" else 1.0 / torch.where(value > 0, value, torch.ones_like(value))
+            blend, d_u, d_v, thick = blended_read(texture, iz_read, gx, gy)
         iz_slope = _along_slice(d_u, d_v, frame, texture)
         gradient = (d_u, d_v)
     iz = _inverse_depth(value, opts)  # a quad touching the background or the frame reads negative: 0
@@ -682,7 +758,7 @@ def sample_cosines(frame: SliceFrame, texture: Texture, t: torch.Tensor, fxy, ba
     inv_dist = torch.rsqrt(dist2)
     cosine = cos_num * inv_dist
     return Samples(t, iz, hit, cos_num, across, cosine, inv_dist, falloff_weight(dist2 * inv_dist, iz, hit, opts), blend,
-                   iz_slope, thick, border_iz)
+                   iz_slope, thick, border_iz, texel_iz)
 
 
 def _along_slice(d_u: torch.Tensor, d_v: torch.Tensor, frame: SliceFrame, texture: Texture) -> torch.Tensor:
@@ -1259,14 +1335,24 @@ def _read_back(back: Texture, positions, opts: ScanOptions, samples: Optional[Sa
     """The second layer's inverse depth at the samples' ``positions`` (:func:`sample_grid`; the two
     layers are framed alike), <= 0 where it has no surface. Beyond the image's border
     (``off_screen="extend"``) it is read at the border, and with the ``samples`` continued there
-    (:func:`sample_cosines`), it keeps the border's depth gap (view z) behind the continued front."""
+    (:func:`sample_cosines`), it keeps the border's depth gap (view z) behind the continued front.
+    Plane reads (``depth_sampling="plane"``) take the layer at the front's texel and keep its gap
+    behind the front there, inside the image too."""
     beyond = None
     if opts.off_screen == "extend":
         positions, beyond = onto_image(back, positions, opts.depth_sampling == "nearest")
-    value = read_texture(back, *positions, opts.depth_sampling == "nearest", opts.flat_reads)
+    # (plane reads take the second layer's nearest texel, the one whose front they read)
+    value = read_texture(back, *positions, opts.depth_sampling in ("nearest", "plane"), opts.flat_reads)
     if opts.depth_sampling == "bilinear":
         value = torch.where(value > 0, 1.0 / torch.where(value > 0, value, 1.0), -1.0)
-    if samples is not None and samples.border_iz is not None:
+    if samples is not None and samples.texel_iz is not None:
+        # plane reads: the layer's depth gap at the texel, behind the front continued along its plane
+        # (a plane and a layer parallel to it stay so at every read; beyond the border too)
+        on = (value > 0) & (samples.texel_iz > 0) & (samples.iz > 0)
+        one = torch.ones_like(value)
+        gap = 1.0 / torch.where(on, value, one) - 1.0 / torch.where(on, samples.texel_iz, one)
+        value = torch.where(on, 1.0 / (1.0 / torch.where(on, samples.iz, one) + gap), value)
+    elif samples is not None and samples.border_iz is not None:
         outside = ((beyond[0] != 0) | (beyond[1] != 0)) & (value > 0) & (samples.border_iz > 0) & (samples.iz > 0)
         one = torch.ones_like(value)
         gap = 1.0 / torch.where(outside, value, one) - 1.0 / torch.where(outside, samples.border_iz, one)

@@ -256,7 +256,8 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     # reads that blend across depth edges and to join samples of one surface (an infinitely thick
     # scene is the heightfield, where such reads are part of the surface).
     finite_slabs = o["occlusion"] == "bitmask" and (back_depth is not None or math.isfinite(opts.object_thickness))
-    surface = finite_slabs and o["depth_sampling"] != "nearest"
+    # (plane reads are the surface texture's, for either model)
+    surface = (finite_slabs and o["depth_sampling"] != "nearest") or o["depth_sampling"] == "plane"
     # the thickness of each object's visible width (torchocc/thickness.py), where the slabs are
     # finite: a fourth plane of the surface texture, read with it (no second layer's reads; with
     # nearest reads, which have no surface texture, the second layer it gives)

@@ -19,7 +19,7 @@ __all__ = ["Option", "GTAO_OPTIONS", "PIPELINE_OPTIONS", "RUN_OPTIONS", "INPUT_O
            "DEPTH_SAMPLING", "OFF_SCREEN", "BACKENDS", "DOWNSAMPLE_MODES", "METHODS", "APERTURES", "NOISE", "WEIGHTING", "FALLOFF_SHAPES", "OCCLUSION", "THICKNESS_MODELS", "TRANSFER", "OUTPUTS", "LIGHTS", "SHADING_DIFFUSE", "SHADING_SPECULAR", "SHADING_OPTIONS", "MAX_SECTORS",
            "THICKNESS_PER_RADIUS", "SILHOUETTE_SLOPE", "CHUNK_SAMPLES", "SCENE_FRAMES", "SCENE_SIZE", "PRESETS", "PRESET_OPTION"]
 
-DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv")
+DEPTH_SAMPLING = ("nearest", "bilinear", "bilinear_inv", "plane")
 NOISE = ("none", "paper", "r2")
 WEIGHTING = ("cosine", "uniform")
 FALLOFF_SHAPES = ("linear", "smooth")
@@ -210,7 +210,11 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "``scripts/gtso_report.py`` measures 1x, 2x and 4x: twice the steps lowers GTSO's mean error by "
         "about 1% at twice this slice's cost (docs/gtso.md).")),
     Option("depth_sampling", "choice", "bilinear_inv", choices=DEPTH_SAMPLING, doc=(
-        "``\"nearest\"``, ``\"bilinear\"`` (in z) or ``\"bilinear_inv\"`` (in 1/z: exact for planes).")),
+        "``\"nearest\"``, ``\"bilinear\"`` (in z), ``\"bilinear_inv\"`` (in 1/z: exact for planes) or "
+        "``\"plane\"``: the nearest texel's 1/z continued along its surface's screen gradient to the sample "
+        "(exact for planes, and never a blend of two surfaces across a depth edge, so a board a few pixels "
+        "thin is found by as many steps as land on it; builds the surface texture for either model; the "
+        "``high`` and ``ultra`` presets' reads; docs/gtao.md, \"Depth reads\").")),
     Option("off_screen", "choice", "extend", choices=OFF_SCREEN, doc=(
         "what a sample beyond the image's border reads. ``\"extend\"``: the surface at the nearest border "
         "point, continued as a plane (``1/z`` is affine on screen on a plane) by its one-sided difference to "
@@ -298,9 +302,10 @@ PRESETS: dict[str, dict] = {
     # the faces' thickness without its silhouette bound: at 16 steps the thin slabs near outlines are
     # the ones the steps miss most (docs/bitmask.md, "Thickness from the faces around it")
     "high": dict(slices=2, steps=16, noise="r2", spatial_filter=True, step_power=STEP_POWER, thickness_model="faces",
-                 silhouette_slope=INF),
+                 silhouette_slope=INF, depth_sampling="plane"),
     # 32 steps find enough of the thin things that the faces' thickness pays (docs/bitmask.md)
-    "ultra": dict(slices=4, steps=32, noise="r2", spatial_filter=True, step_power=STEP_POWER, thickness_model="faces"),
+    "ultra": dict(slices=4, steps=32, noise="r2", spatial_filter=True, step_power=STEP_POWER, thickness_model="faces",
+                  depth_sampling="plane"),
     "paper": dict(slices=1, steps=6, noise="paper", spatial_filter=True, occlusion="horizon"),
     "reference": dict(slices=32, steps=64),
 }
