@@ -198,6 +198,7 @@ def _scan_loop(scan_rows):
 # (label, extra reads per step, gtao options, the scan loop or None for the library's)
 VARIANTS = (
     ("\"high\" (2 x 16, the default)", "0", {}, None),
+    ("\"high\" with bilinear 1/z reads (the default before plane reads)", "0", dict(depth_sampling="bilinear_inv"), None),
     ("32 steps", "16 per side", dict(steps=32), None),
     ("64 steps", "48 per side", dict(steps=64), None),
     ("nearest of 2 on the slice", "2 per step", {}, lambda: _scan_rows_with(_nearest_on_slice(2))),
@@ -254,7 +255,7 @@ def main() -> None:
     w, h, spp = (64, 48, 32) if args.quick else (256, 192, 256)
     names = ["plane", "shelves"] if args.quick else scenes.names()
     frames = load_frames(names, w, h, spp=spp, seed=5)
-    variants = VARIANTS[:2] + VARIANTS[3:4] + VARIANTS[7:8] if args.quick else VARIANTS
+    variants = VARIANTS[:3] + VARIANTS[4:5] + VARIANTS[8:9] if args.quick else VARIANTS
     rows = []
     for layer in (False, True):
         for label, reads, opts, loop in variants:

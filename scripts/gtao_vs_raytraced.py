@@ -291,6 +291,11 @@ def thickness_study(args) -> None:
     models[f"bitmask, extent thickness capped at {library['per_radius']} x radius"] = dict(occlusion="bitmask", thickness_model="extent", **library)
     models[f"bitmask, constant thickness {library['per_radius']} x radius"] = dict(occlusion="bitmask", thickness_model="constant", **library)
     models["bitmask + second layer"] = dict(occlusion="bitmask", back=True, **library)
+    # "high" reads the nearest texel's plane; the bilinear 1/z reads it took before (docs/gtao.md, "Depth reads")
+    models["bitmask, faces thickness, bilinear 1/z reads"] = dict(occlusion="bitmask", depth_sampling="bilinear_inv", **library)
+    models["bitmask + second layer, bilinear 1/z reads"] = dict(occlusion="bitmask", back=True, depth_sampling="bilinear_inv",
+                                                                 **library)
+    models["horizon, bilinear 1/z reads"] = dict(occlusion="horizon", depth_sampling="bilinear_inv")
     for slices, steps in ((4, 32), (8, 32)):
         models[f"horizon, {slices}x{steps}"] = dict(occlusion="horizon", slices=slices, steps=steps)
         models[f"bitmask, {slices}x{steps}"] = dict(occlusion="bitmask", slices=slices, steps=steps, **library)

@@ -81,8 +81,10 @@ def test_sparse_steps_find_thin_boards_on_average(scene_cache):
     per side step over most of them: each front that a step does hit stands for its footprint along
     its own surface (docs/bitmask.md, "A slab's footprint"), so that on average the boards occlude
     what they would if every step found them. Against the Monte Carlo of the same slabs (the second
-    layer; 64 rays per pixel, a fixed seed), the "high" preset's bias. Measured: +0.042 (64 steps
-    +0.027); with each front standing for its own point only, +0.074 (64 steps +0.034). Limit 1.5x."""
+    layer; 64 rays per pixel, a fixed seed), the "high" preset's bias. Measured with its plane reads
+    +0.0215; with bilinear 1/z reads, whose blends at the boards' edges occlude less, +0.042 (64
+    steps +0.027); and with each front standing for its own point only, +0.074 (64 steps +0.034).
+    Limit 1.5x."""
     from torchocc import GTAO, reference
 
     g, _ = scene_cache("shelves", 128, 96)
@@ -90,7 +92,7 @@ def test_sparse_steps_find_thin_boards_on_average(scene_cache):
                                      off_screen="extend")
     v = GTAO.preset("high", radius=1.0)(g.depth, g.normal, g.intrinsics, back_depth=g.back_depth).visibility
     valid = g.depth > 0
-    assert float((v - slabs)[valid].mean()) <= 0.064
+    assert float((v - slabs)[valid].mean()) <= 0.032
 
 
 def test_thinner_slabs_let_more_light_through(scene_cache):

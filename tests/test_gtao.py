@@ -676,10 +676,10 @@ def test_the_presets_spatial_filter_keeps_an_open_plane_at_one_and_runs_once_in_
 
 
 PRESET_VS_FIXED = {  # measured (MAE, FLIP) of noise="none" and of the "high" preset, 128x96, 256 rays/px
-    # (remeasured when "high" took the faces' thickness without the silhouette bound)
-    "spheres": ((0.0145, 0.0598), (0.0116, 0.0496)),
-    "box": ((0.0294, 0.1158), (0.0258, 0.0982)),
-    "table": ((0.0173, 0.0761), (0.0104, 0.0476)),
+    # (remeasured when "high" took plane reads: docs/gtao.md, "Plane reads")
+    "spheres": ((0.0145, 0.0598), (0.0104, 0.0457)),
+    "box": ((0.0294, 0.1158), (0.0217, 0.0875)),
+    "table": ((0.0173, 0.0761), (0.0098, 0.0478)),
 }
 
 

@@ -196,8 +196,8 @@ def test_white_dome_equality_with_true_visibility(scene_cache):
 def test_pipeline_gtso_stage_against_ray_traced_specular_occlusion(scene_cache):
     """The default pipeline's specular occlusion (GTAO "high" and the cone/lobe table, per face
     roughness) against the Embree specular occlusion of the same frame, radius infinite as the
-    config's: MAE within 1.5x of the measured 0.044, and below both no occlusion (0.114) and the AO
-    used as the specular occlusion (0.066). A G-buffer without roughness gets no GTSO stage."""
+    config's: MAE within 1.5x of the measured 0.042, and below both no occlusion (0.114) and the AO
+    used as the specular occlusion (0.062). A G-buffer without roughness gets no GTSO stage."""
     from torchocc.reference import comparison_mask, raytraced_specular_occlusion
 
     g, geo = scene_cache("spheres", 40, 30)
@@ -211,7 +211,7 @@ def test_pipeline_gtso_stage_against_ray_traced_specular_occlusion(scene_cache):
         return float((x - truth)[mask].abs().mean())
 
     error = mae(out["specular_occlusion"])
-    assert error <= 1.5 * 0.044, error
+    assert error <= 1.5 * 0.042, error
     assert error < mae(torch.ones_like(truth)) and error < mae(out["visibility"])
     pipe(g.replace(roughness=None))
     assert pipe.stages == ["gtao", "spatial"]
@@ -219,9 +219,9 @@ def test_pipeline_gtso_stage_against_ray_traced_specular_occlusion(scene_cache):
 
 GTSO_VS_TRUTH = {  # measured MAE of gtso(cone_lobe) against raytraced_specular_occlusion, R = 1, 64x48:
     # (scene, roughness): (fed by the ray-traced AO + bent normal, fed by GTAO's "high" preset)
-    # (remeasured when "high" took the faces' thickness without the silhouette bound)
-    ("spheres", 0.3): (0.0410, 0.0413), ("box", 0.3): (0.0364, 0.0518), ("stairs", 0.3): (0.0470, 0.0528),
-    ("spheres", 0.8): (0.0101, 0.0160), ("box", 0.8): (0.0155, 0.0273), ("stairs", 0.8): (0.0112, 0.0164),
+    # (remeasured when "high" took plane reads: docs/gtao.md, "Plane reads")
+    ("spheres", 0.3): (0.0410, 0.0408), ("box", 0.3): (0.0364, 0.0478), ("stairs", 0.3): (0.0470, 0.0490),
+    ("spheres", 0.8): (0.0101, 0.0140), ("box", 0.8): (0.0155, 0.0234), ("stairs", 0.8): (0.0112, 0.0208),
 }
 
 
@@ -361,8 +361,8 @@ def test_bitmask_method_refuses_bad_slices():
 
 THIN_VS_TRUTH = {  # measured MAE against raytraced_specular_occlusion, R = 1, 64x48, GTAO "high" with the bitmask:
     # (scene, roughness): (gtso(method="bitmask") on its slices, gtso(cone_lobe) on its AO and bent normal)
-    # (remeasured when "high" took the faces' thickness without the silhouette bound)
-    ("table", 0.3): (0.0249, 0.0913), ("slats", 0.3): (0.0798, 0.1221),
+    # (remeasured when "high" took plane reads: docs/gtao.md, "Plane reads")
+    ("table", 0.3): (0.0304, 0.1082), ("slats", 0.3): (0.0543, 0.1005),
 }
 
 
@@ -392,7 +392,7 @@ def test_bitmask_method_beats_the_cone_where_visibility_is_no_cone(name, scene_c
     measured_slices, measured_cone = THIN_VS_TRUTH[(name, rough)]
     assert mae_slices <= 1.5 * measured_slices and mae_cone <= 1.5 * measured_cone, (mae_slices, mae_cone)
     assert mae_slices < mae_cone
-    assert mae_slices < mae_no_plane  # the slice through the mirror direction (measured 0.053 and 0.103 without)
+    assert mae_slices < mae_no_plane  # the slice through the mirror direction (measured 0.060 and 0.078 without)
 
 
 @needs_embree

@@ -17,9 +17,11 @@ Where torchocc departs from the engines (each is measured, see the README):
 * **Horizon cosines from homogeneous points.** A sample at screen position ``q`` with inverse
   depth ``iz`` gives ``S - P ∝ r_q - iz P`` (``r_q`` the pixel ray with unit z), so background
   samples (``iz = 0``) are points at infinity and need no special case.
-* **Depth reads.** ``depth_sampling`` picks nearest texel, bilinear in z, or bilinear in ``1/z``
-  (default): a plane's ``1/z`` is affine in screen space, so bilinear ``1/z`` reconstructs planes
-  exactly between texel centres.
+* **Depth reads.** ``depth_sampling`` picks nearest texel, bilinear in z, bilinear in ``1/z``
+  (the raw default), or ``"plane"`` (the ``high`` and ``ultra`` presets'): the nearest texel's
+  ``1/z`` continued along its screen gradient. A plane's ``1/z`` is affine in screen space, so both
+  of the last reconstruct planes exactly between texel centres; a plane read is never a blend of
+  two surfaces across a depth edge (docs/gtao.md, "Plane reads").
 * **Two occlusion models.** ``occlusion="horizon"`` is the paper's (everything behind the depth
   buffer is solid); ``occlusion="bitmask"`` treats each sample as a slab of ``object_thickness``
   or reaching to a second depth layer (``back_depth``), with sectors of equal cosine-weighted
