@@ -91,7 +91,7 @@ def _differences(ref, out) -> dict:
 # error is >= 1e-4 (one texel or one sector of one slice); a float64 sector flip was not measured
 # and the test allows none.
 F64_LIMITS = {"visibility": 3.5e-7, "horizon": 1.5e-10, "incidence": 2e-5, "bent_normal": 1e-9, "tangent": 1e-9}
-# the full sweep (13 scenes x 11 cases x two paths, ~4 min) is marked slow; these three scenes
+# the full sweep (14 scenes x 13 cases x two paths, ~4 min) is marked slow; these three scenes
 # (thin slats, tall pillars, a floating table top) run by default
 QUICK_SCENES = ("slats", "pillars", "table")
 
