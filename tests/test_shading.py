@@ -283,6 +283,26 @@ def test_prefiltered_maps_against_direct_convolution(level):
     assert rel < {2: 0.013, 4: 0.015, 8: 0.033}[level]
 
 
+def test_specular_reads_every_level_at_its_own_size():
+    """The specular lookup reads the levels (16x32 up to the light's own 128x256) from one flat buffer
+    at each pixel's own offset and size: against each level's map read on its own (``_bilinear``),
+    mixed by the roughness between the two nearest levels: the same arithmetic, equal to the bit
+    (measured 0; the limit 1e-12 leaves room for another CPU's fused multiply-adds). Reading one
+    level too low is off by 1.4 here."""
+    light = _sky_sun64()
+    maps = light.prefiltered()
+    assert len({m.shape for m in maps}) > 2  # the levels differ in size
+    gen = torch.Generator().manual_seed(3)
+    q = _unit(torch.randn(500, 3, generator=gen, dtype=DT))
+    rough = torch.rand(500, generator=gen, dtype=DT)
+    got = light.specular(q, rough)
+    x = rough * (light.levels - 1)
+    lo = torch.floor(x).clamp(max=light.levels - 2)
+    want = torch.stack([(1 - (x[i] - lo[i])) * shading._bilinear(maps[int(lo[i])], q[i:i + 1])[0]
+                        + (x[i] - lo[i]) * shading._bilinear(maps[int(lo[i]) + 1], q[i:i + 1])[0] for i in range(500)])
+    assert float((got - want).abs().max()) < 1e-12
+
+
 @needs_exr
 def test_light_from_an_exr_file(tmp_path):
     from torchocc import io
