@@ -285,8 +285,10 @@ def test_prefiltered_maps_against_direct_convolution(level):
 
 def test_specular_reads_every_level_at_its_own_size():
     """The specular lookup reads the levels (16x32 up to the light's own 128x256) from one flat buffer
-    at each pixel's own offset and size: against each level's map read on its own (``_bilinear``),
-    mixed by the roughness between the two nearest levels: the same arithmetic, equal to the bit
+    at each pixel's own offset and size, chosen per pixel by its roughness: against each level's map
+    read as an image of its own (``_bilinear``), mixed by the roughness between the two nearest
+    levels. The bilinear arithmetic is the same, so this checks the levels' choice, offsets, sizes
+    and mixing: equal to the bit
     (measured 0; the limit 1e-12 leaves room for another CPU's fused multiply-adds). Reading one
     level too low is off by 1.4 here."""
     light = _sky_sun64()

@@ -416,11 +416,12 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     iz_pixel = ray_len / point_len  # 1/z
 
     def surface_at(su_, sv_):
-        """The nearest texel's 1/z and screen gradient, and the offsets to (su_, sv_) (read_surface)."""
+        """The nearest texel (one packet: 1/z, its screen gradient, the thickness plane or a zero) and
+        the offsets to (su_, sv_) (torchocc._scan.read_surface)."""
         tw, th = size.twf, size.thf
         texel = dr.gather(tp.F4, inp.surface, tex_base + dr.minimum(U(dr.round(dr.clip(sv_, 0.0, th - 1.0))) * size.tw
                                                                     + U(dr.round(dr.clip(su_, 0.0, tw - 1.0))), last_texel))
-        return texel.x, texel.y, texel.z, su_ - dr.round(su_), sv_ - dr.round(sv_)
+        return texel, su_ - dr.round(su_), sv_ - dr.round(sv_)
 
     def quad_texels(su_, sv_):
         """The surface texels of the bilinear quad at (su_, sv_), one packet each (1/z, d/du, d/dv
@@ -491,15 +492,14 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 value = read(inp.back, smp.u, smp.v, nearest or plane)  # (plane: the front's texel)
                 if opts.depth_sampling == "bilinear":
                     value = dr.select(value > 0, 1.0 / dr.select(value > 0, value, F(1.0)), F(-1.0))
-                if plane:  # the layer's depth gap at the texel, behind the continued front (_scan._read_back)
-                    c_iz = smp.quad[0].x
-                    on = (value > 0) & (c_iz > 0) & (iz > 0)
-                    gap = 1.0 / dr.select(on, value, F(1.0)) - 1.0 / dr.select(on, c_iz, F(1.0))
-                    value = dr.select(on, 1.0 / (1.0 / dr.select(on, iz, F(1.0)) + gap), value)
-                elif extend:  # beyond the border: the border's depth gap behind the continued front (_scan._read_back)
-                    beyond = smp.beyond & (value > 0) & (smp.border_iz > 0) & (iz > 0)
-                    gap = 1.0 / dr.select(beyond, value, F(1.0)) - 1.0 / dr.select(beyond, smp.border_iz, F(1.0))
-                    value = dr.select(beyond, 1.0 / (1.0 / dr.select(beyond, iz, F(1.0)) + gap), value)
+                if plane or extend:  # the layer's depth gap behind the continued front (_scan._read_back):
+                    # taken at the read texel's centre (plane reads), or at the border for reads beyond it
+                    ref = smp.quad[0].x if plane else smp.border_iz
+                    keep = (value > 0) & (ref > 0) & (iz > 0)
+                    if not plane:
+                        keep = keep & smp.beyond
+                    gap = 1.0 / dr.select(keep, value, F(1.0)) - 1.0 / dr.select(keep, ref, F(1.0))
+                    value = dr.select(keep, 1.0 / (1.0 / dr.select(keep, iz, F(1.0)) + gap), value)
                 iz_back = dr.select(value > 0, dr.minimum(value, iz), pushed)
             else:
                 iz_back = pushed
@@ -568,8 +568,8 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             return j + 1, lift, sectors, smp.cosine, iz, front_slope, front_t, mid_after
 
         if surfaces:  # the pixel's own gradient, at its texel
-            _, g_u, g_v, _, _ = surface_at(base_u, base_v)
-            start_slope = g_u * du + g_v * dv
+            texel, _, _ = surface_at(base_u, base_v)
+            start_slope = texel.y * du + texel.z * dv
         else:
             start_slope = F(0.0)
         # the midpoints between steps bound each slab's footprint; the one after step j is the one
@@ -729,10 +729,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                     su_, sv_ = cu, cv
                 quad = None
                 if plane:  # the nearest texel's 1/z continued by its gradient (one packet gather)
-                    ru, rv = dr.round(dr.clip(su_, 0.0, size.twf - 1.0)), dr.round(dr.clip(sv_, 0.0, size.thf - 1.0))
-                    texel = dr.gather(tp.F4, inp.surface, tex_base + dr.minimum(U(rv) * size.tw + U(ru), last_texel))
+                    texel, o_u, o_v = surface_at(su_, sv_)
                     quad = (texel,)
-                    on = texel.x + texel.y * (su_ - dr.round(su_)) + texel.z * (sv_ - dr.round(sv_))
+                    on = texel.x + texel.y * o_u + texel.z * o_v
                     value = dr.select(texel.x > 0, dr.maximum(on, 0.0), F(0.0))
                 elif inp.tex is None:  # 1/z from the surface texels, which surface_fit reads too
                     quad = quad_texels(su_, sv_)

@@ -217,42 +217,43 @@ def _texel_pass(dr, tp, zf, vf, out, thick, w, h, hw, n_lanes):
         total = wa + wb
         return wa, wb, dr.select(ok_ahead & ok_behind & (total == 0), F(1.0), total)
 
-    def differences(c_iz, c_ok, prev_index, next_index, has_prev, has_next):
-        """The one-sided differences at a pixel (_scan.one_sided_differences) and whether they exist."""
-        iz_p, ok_p = neighbour(prev_index, has_prev)
-        iz_n, ok_n = neighbour(next_index, has_next)
+    def differences(c_iz, c_ok, before, after):
+        """The one-sided differences at a pixel (_scan.one_sided_differences) and whether they exist;
+        ``before``, ``after``: its neighbours along the axis, each (1/z, whether a surface)."""
+        (iz_p, ok_p), (iz_n, ok_n) = before, after
         ok_ahead, ok_behind = c_ok & ok_n, c_ok & ok_p
         return dr.select(ok_ahead, iz_n - c_iz, F(0.0)), dr.select(ok_behind, c_iz - iz_p, F(0.0)), ok_ahead, ok_behind
 
-    def gradient(c_iz, c_ok, prev_index, next_index, has_prev, has_next):
+    def gradient(c_iz, c_ok, before, after):
         """_scan._gradient_block at one pixel, and whether it has a surface neighbour along the axis."""
-        ahead, behind, ok_ahead, ok_behind = differences(c_iz, c_ok, prev_index, next_index, has_prev, has_next)
+        ahead, behind, ok_ahead, ok_behind = differences(c_iz, c_ok, before, after)
         wa, wb, total = side_weights(ahead, behind, ok_ahead, ok_behind)
         g = (wa * ahead + wb * behind) / total
         known = ok_ahead | ok_behind
         return dr.select(known, g, F(0.0)), known
 
     left, right, up, down = x > 0, x + 1 < w, y > 0, y + 1 < h
-    g_u, known_u = gradient(iz, ok, lane - 1, lane + 1, left, right)
-    g_v, known_v = gradient(iz, ok, lane - w, lane + w, up, down)
+    n_left, n_right = neighbour(lane - 1, left), neighbour(lane + 1, right)
+    n_up, n_down = neighbour(lane - w, up), neighbour(lane + w, down)
+    g_u, known_u = gradient(iz, ok, n_left, n_right)
+    g_v, known_v = gradient(iz, ok, n_up, n_down)
 
-    def fill(g, along, across, has_before, has_after, has_along_before, has_along_after):
+    def fill(g, along, across, before, after, has_before, has_after, has_along_before, has_along_after):
         """_scan.fill_lone_gradients at one pixel: the gradient along ``along`` (an index step) of its
-        neighbours ``across`` (before and after it), weighted by the differences to them."""
-        ahead, behind, ok_ahead, ok_behind = differences(iz, ok, lane - across, lane + across, has_before, has_after)
-        iz_b, ok_b = neighbour(lane - across, has_before)
-        iz_a, ok_a = neighbour(lane + across, has_after)
-        g_b, known_b = gradient(iz_b, ok_b, lane - across - along, lane - across + along,
-                                has_before & has_along_before, has_before & has_along_after)
-        g_a, known_a = gradient(iz_a, ok_a, lane + across - along, lane + across + along,
-                                has_after & has_along_before, has_after & has_along_after)
+        neighbours ``across`` (``before`` and ``after`` it, read above), weighted by the differences
+        to them."""
+        ahead, behind, ok_ahead, ok_behind = differences(iz, ok, before, after)
+        g_b, known_b = gradient(*before, neighbour(lane - across - along, has_before & has_along_before),
+                                neighbour(lane - across + along, has_before & has_along_after))
+        g_a, known_a = gradient(*after, neighbour(lane + across - along, has_after & has_along_before),
+                                neighbour(lane + across + along, has_after & has_along_after))
         ok_ahead, ok_behind = ok_ahead & known_a, ok_behind & known_b
         wa, wb, total = side_weights(ahead, behind, ok_ahead, ok_behind)
         return dr.select(ok_ahead | ok_behind, (wa * g_a + wb * g_b) / total, g)
 
     # (rare: a symbolic branch, which a packet with no such pixel skips)
-    g_u = dr.if_stmt((g_u,), ok & ~known_u, lambda g: fill(g, 1, w, up, down, left, right), lambda g: g)
-    g_v = dr.if_stmt((g_v,), ok & ~known_v, lambda g: fill(g, w, 1, left, right, up, down), lambda g: g)
+    g_u = dr.if_stmt((g_u,), ok & ~known_u, lambda g: fill(g, 1, w, n_up, n_down, up, down, left, right), lambda g: g)
+    g_v = dr.if_stmt((g_v,), ok & ~known_v, lambda g: fill(g, w, 1, n_left, n_right, left, right, up, down), lambda g: g)
     thickness = F(0.0) if thick is None else dr.gather(F, thick, lane)
     # one packet scatter of the texel's four values (four scalar scatters into one array would end the
     # kernel at the second and start another that computes everything again: docs/kernel.md)

@@ -599,14 +599,15 @@ def read_texture(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Opt
 
 
 def read_surface(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Optional[torch.Tensor], flat_reads: bool):
-    """The nearest texel's ``1/z`` and gradient at the read positions, and the offsets (pixels)
-    from that texel's centre to them: ``(iz, d_u, d_v, off_u, off_v)``."""
+    """The nearest texel's ``1/z``, gradient and thickness plane (``None`` without one) at the read
+    positions, and the offsets (pixels) from that texel's centre to them:
+    ``(iz, d_u, d_v, thickness, off_u, off_v)``."""
     planes = Texture(texture.surface, texture.height, texture.width)
-    # every plane is read (a thickness plane too, unused here): slicing the planes would copy them
-    iz, d_u, d_v = read_texture(planes, gx, gy, grid, True, flat_reads)[:3]
+    # every plane is read: slicing the planes would copy them
+    values = read_texture(planes, gx, gy, grid, True, flat_reads)
     x = (gx + 1.0) * ((texture.width - 1) / 2)
     y = (gy + 1.0) * ((texture.height - 1) / 2)
-    return iz, d_u, d_v, x - torch.round(x), y - torch.round(y)
+    return (*values[:3], values[3] if len(values) == 4 else None), x - torch.round(x), y - torch.round(y)
 
 
 def plane_read(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Optional[torch.Tensor], flat_reads: bool):
@@ -615,13 +616,9 @@ def plane_read(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, grid: Optio
     ``1/z`` is affine on screen; docs/gtao.md, "Depth reads"), 0 where that texel holds no surface
     or the continued plane does not reach the read; with the texel's gradient ``(d/du, d/dv)`` and
     its thickness plane (``None`` without one) and its own ``1/z``: ``(iz, d_u, d_v, thickness, iz_texel)``."""
-    planes = Texture(texture.surface, texture.height, texture.width)
-    values = read_texture(planes, gx, gy, grid, True, flat_reads)
-    iz, d_u, d_v = values[:3]
-    x = (gx + 1.0) * ((texture.width - 1) / 2)
-    y = (gy + 1.0) * ((texture.height - 1) / 2)
-    on = torch.addcmul(torch.addcmul(iz, d_u, x - torch.round(x)), d_v, y - torch.round(y))
-    return torch.where(iz > 0, on, 0.0).clamp_min(0.0), d_u, d_v, (values[3] if len(values) == 4 else None), iz
+    (iz, d_u, d_v, thick), off_u, off_v = read_surface(texture, gx, gy, grid, flat_reads)
+    on = torch.addcmul(torch.addcmul(iz, d_u, off_u), d_v, off_v)
+    return torch.where(iz > 0, on, 0.0).clamp_min(0.0), d_u, d_v, thick, iz
 
 
 def _unnormalised(texture: Texture, gx: torch.Tensor, gy: torch.Tensor, channels: int):
@@ -1016,7 +1013,7 @@ def bitmask_start(frame: SliceFrame, texture: Texture, base, opts: ScanOptions) 
     slope = t = None
     if texture.surface is not None:  # the pixel's own gradient, at its texel
         zero = torch.zeros((), dtype=iz_pixel.dtype, device=iz_pixel.device)
-        _, d_u, d_v, _, _ = read_surface(texture, *sample_grid(*base, zero, frame, opts.flat_reads), opts.flat_reads)
+        (_, d_u, d_v, _), _, _ = read_surface(texture, *sample_grid(*base, zero, frame, opts.flat_reads), opts.flat_reads)
         slope, t = _along_slice(d_u, d_v, frame, texture), torch.zeros_like(frame.low)
     return BitmaskState(torch.zeros_like(frame.low), torch.zeros(frame.low.shape, dtype=torch.int64, device=frame.low.device),
                         frame.low, iz_pixel, slope, t)
@@ -1345,16 +1342,16 @@ def _read_back(back: Texture, positions, opts: ScanOptions, samples: Optional[Sa
     value = read_texture(back, *positions, opts.depth_sampling in ("nearest", "plane"), opts.flat_reads)
     if opts.depth_sampling == "bilinear":
         value = torch.where(value > 0, 1.0 / torch.where(value > 0, value, 1.0), -1.0)
-    if samples is not None and samples.texel_iz is not None:
-        # plane reads: the layer's depth gap at the texel, behind the front continued along its plane
-        # (a plane and a layer parallel to it stay so at every read; beyond the border too)
-        on = (value > 0) & (samples.texel_iz > 0) & (samples.iz > 0)
+    plane = samples is not None and samples.texel_iz is not None
+    if plane or (samples is not None and samples.border_iz is not None):
+        # the layer's depth gap behind the continued front: plane reads take it at the read texel's
+        # centre (a plane and a layer parallel to it stay so at every read, beyond the border too),
+        # the others at the border for the reads beyond it
+        ref = samples.texel_iz if plane else samples.border_iz
+        keep = (value > 0) & (ref > 0) & (samples.iz > 0)
+        if not plane:
+            keep = keep & ((beyond[0] != 0) | (beyond[1] != 0))
         one = torch.ones_like(value)
-        gap = 1.0 / torch.where(on, value, one) - 1.0 / torch.where(on, samples.texel_iz, one)
-        value = torch.where(on, 1.0 / (1.0 / torch.where(on, samples.iz, one) + gap), value)
-    elif samples is not None and samples.border_iz is not None:
-        outside = ((beyond[0] != 0) | (beyond[1] != 0)) & (value > 0) & (samples.border_iz > 0) & (samples.iz > 0)
-        one = torch.ones_like(value)
-        gap = 1.0 / torch.where(outside, value, one) - 1.0 / torch.where(outside, samples.border_iz, one)
-        value = torch.where(outside, 1.0 / (1.0 / torch.where(outside, samples.iz, one) + gap), value)
+        gap = 1.0 / torch.where(keep, value, one) - 1.0 / torch.where(keep, ref, one)
+        value = torch.where(keep, 1.0 / (1.0 / torch.where(keep, samples.iz, one) + gap), value)
     return value

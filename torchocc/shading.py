@@ -32,7 +32,7 @@ import torch.nn as nn
 
 from . import sh as _sh
 from ._checks import InputError, check_tensor, compute_dtype
-from .camera import valid_depth, view_vectors
+from .camera import channel_norm, valid_depth, view_vectors
 from .ggx import alpha_from_roughness, ggx_d, orthonormal_basis
 from .options import LIGHTS, METHODS, SHADING_DIFFUSE
 
@@ -74,25 +74,15 @@ def _bilinear(image: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     wrapping in azimuth and clamped at the poles (differentiable in the image)."""
     c, h, w = image.shape
     x, y = directions_to_latlong(d)
-    fx = x * w - 0.5
-    fy = (y * h - 0.5).clamp(0.0, h - 1.0)
-    x0, y0 = torch.floor(fx), torch.floor(fy).clamp(max=max(h - 2, 0))
-    ax, ay = (fx - x0)[..., None], (fy - y0)[..., None]
-    x0, y0 = x0.long(), y0.long()
-    x1, y1 = x0 + 1, (y0 + 1).clamp(max=h - 1)
-    x0, x1 = x0 % w, x1 % w
-    flat = image.reshape(c, -1).T  # (H W, C)
-
-    def at(yy, xx):
-        return flat[yy * w + xx]
-
-    return ((1 - ay) * ((1 - ax) * at(y0, x0) + ax * at(y0, x1)) + ay * ((1 - ax) * at(y1, x0) + ax * at(y1, x1)))
+    size = torch.tensor([h, w], device=d.device)
+    return _bilinear_at(image.reshape(c, -1).T, size, torch.zeros((), dtype=torch.long, device=d.device), x, y)
 
 
 def _bilinear_at(flat: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """``(..., C)``: :func:`_bilinear` at lat-long coordinates ``(x, y)`` (:func:`directions_to_latlong`)
-    of lat-long images stored one after another in ``flat (N, C)``, each read at its own ``size``
-    ``(..., 2)`` (H, W) and ``offset`` ``(...)`` into ``flat``: the same arithmetic, per element."""
+    """``(..., C)``: the bilinear read of :func:`_bilinear` at lat-long coordinates ``(x, y)``
+    (:func:`directions_to_latlong`) of lat-long images stored one after another in ``flat (N, C)``,
+    each element read in the image of its own ``size`` ``(..., 2)`` (H, W) at ``offset`` ``(...)``
+    into ``flat`` (one image: a ``(2,)`` size and a zero offset)."""
     h, w = size[..., 0], size[..., 1]
     hf, wf = h.to(x.dtype), w.to(x.dtype)
     fx = x * wf - 0.5
@@ -107,13 +97,6 @@ def _bilinear_at(flat: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, x
         return flat[offset + yy * w + xx]
 
     return ((1 - ay) * ((1 - ax) * at(y0, x0) + ax * at(y0, x1)) + ay * ((1 - ax) * at(y1, x0) + ax * at(y1, x1)))
-
-
-def _unit(x: torch.Tensor, dim: int = 1) -> torch.Tensor:
-    """``x`` over its length along ``dim`` (as ``torch.nn.functional.normalize``, eps 1e-12), from the
-    root of the channels' sum of squares: ``torch.linalg.vector_norm`` over the channel dimension
-    of an image took 173 ms at 1920x1080 on this machine's CPU (a development run's profile)."""
-    return x / (x * x).sum(dim, keepdim=True).sqrt().clamp_min(1e-12)
 
 
 def _downsample2(image: torch.Tensor) -> torch.Tensor:
@@ -417,7 +400,8 @@ class DeferredShading(nn.Module):
         pose = gbuffer.world_from_view.to(device=depth.device, dtype=work)
         rot = pose[:, :3, :3]
         valid = valid_depth(depth)
-        n = _unit(normal.to(work))
+        normal = normal.to(work)
+        n = normal / channel_norm(normal).clamp_min(1e-12)  # (as F.normalize, whose vector_norm is slow on CPU)
         view = view_vectors(k.to(work), h, w)
 
         def world(x):  # (B,3,H,W) view -> (B,H,W,3) world
@@ -461,7 +445,8 @@ class DeferredShading(nn.Module):
             transfer = _sh.rotate(need("transfer"), rot)  # (B,9,H,W), world
             return torch.einsum("bihw,ic->bchw", transfer, coefficients)
         if mode == "bent_normal":
-            bent = world(_unit(need("bent_normal")))
+            bent = need("bent_normal")
+            bent = world(bent / channel_norm(bent).clamp_min(1e-12))
             return _sh.irradiance(coefficients, bent).permute(0, 3, 1, 2) * need("visibility")
         e = _sh.irradiance(coefficients, world(n)).permute(0, 3, 1, 2)
         if mode == "none":
