@@ -185,7 +185,7 @@ def test_backend_choice(monkeypatch):
 def test_backend_falls_back_with_one_warning_or_refuses(monkeypatch):
     depth, normal, k = _plane()
     monkeypatch.setattr(_kernel, "unavailable_reason", lambda device, dtype: "drjit does not import (test)")
-    monkeypatch.setattr(gtao_module, "_WARNED", set())
+    monkeypatch.setattr(_kernel, "_WARNED", set())
     with pytest.warns(RuntimeWarning, match="drjit does not import"):
         first = torchocc.gtao(depth, normal, k)
     with warnings.catch_warnings():
@@ -338,3 +338,66 @@ def test_kernel_surface_texture_equals_the_tensor_ops(name):
             assert float(got[:, :, :, 0].abs().max()) == 0 and float(got[:, :, :, -1].abs().max()) == 0
             if cap is None:
                 assert float(got[:, 3].abs().max()) == 0
+
+
+def _filter_inputs(dtype):
+    """A batch of two with depth steps (a raised band), background (+inf and 0) and noisy normals,
+    five channels of values in [0, 1]."""
+    g = torch.Generator().manual_seed(1)
+    h, w = 37, 53
+    depth = 2.0 + torch.rand(2, 1, h, w, generator=g, dtype=dtype)
+    depth[:, :, 4:17] += 3.0
+    depth[1, 0, 9, 2:25] = float("inf")
+    depth[0, 0, 20:22, 30:40] = 0.0
+    normal = torch.nn.functional.normalize(torch.randn(2, 3, h, w, generator=g, dtype=dtype) + torch.tensor(
+        [0.0, 0.0, -3.0], dtype=dtype).view(1, 3, 1, 1), dim=1)
+    return torch.rand(2, 5, h, w, generator=g, dtype=dtype), depth, normal
+
+
+# largest |kernel - torch path| over the cases below, measured: 5.6e-16 (float64) and 3.3e-7
+# (float32), a few units of the last place of values <= 1 (the two paths round their taps' products
+# and sums in their own order; each lane sums its taps in one fixed order, so threads do not move
+# it); the limits are 1.5x those
+_FILTER_LIMIT = {torch.float64: 8.4e-16, torch.float32: 5e-7}
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_filter_kernel_equals_the_torch_filter(dtype):
+    """tile_filter's kernel (torchocc/_kernel_filter.py) against its tensor ops: both window placements
+    and one per batch element, with and without the normal term, integer (by squaring) and fractional
+    normal powers and no normal term (power 0), a narrow and a wide depth sigma. A window one pixel
+    off, a tap beyond the image that weighed something, a background tap or a wrong channel's read
+    would each be off by far more than rounding."""
+    from torchocc.resample import tile_filter
+
+    values, depth, normal = _filter_inputs(dtype)
+    worst = 0.0
+    for shift in (0, 1, torch.tensor([0, 1])):
+        for nrm, power in ((normal, 8.0), (None, 8.0), (normal, 2.5), (normal, 0.0), (normal, 3.0)):
+            for sigma in (0.05, 1.0):
+                ref = tile_filter(values, depth, nrm, shift=shift, backend="torch", normal_power=power, depth_sigma=sigma)
+                got = tile_filter(values, depth, nrm, shift=shift, backend="kernel", normal_power=power, depth_sigma=sigma)
+                assert got.shape == ref.shape and got.dtype == ref.dtype
+                worst = max(worst, float((got - ref).abs().max()))
+    assert worst <= _FILTER_LIMIT[dtype], worst
+
+
+def test_the_filter_runs_on_the_torch_path_for_grad_and_half_values(monkeypatch):
+    """Values that require grad are filtered by the tensor ops (the gradient exists); float16 values
+    too under 'auto', and backend='kernel' refuses them with the dtype named."""
+    from torchocc import _kernel_filter
+    from torchocc.resample import tile_filter
+
+    calls = []
+    real = _kernel_filter.tile_filter_rows
+    monkeypatch.setattr(_kernel_filter, "tile_filter_rows", lambda *a: calls.append(1) or real(*a))
+    values, depth, normal = _filter_inputs(torch.float32)
+    tile_filter(values, depth, normal)
+    assert calls == [1]  # 'auto' runs the kernel
+    v = values.clone().requires_grad_(True)
+    tile_filter(v, depth, normal, backend="kernel").sum().backward()
+    assert calls == [1] and v.grad is not None and torch.isfinite(v.grad).all()
+    half = tile_filter(values.half(), depth.half(), normal.half())
+    assert calls == [1] and half.dtype == torch.float16
+    with pytest.raises(torchocc.InputError, match="float16"):
+        tile_filter(values.half(), depth, normal, backend="kernel")

@@ -135,7 +135,8 @@ def _pins():
 
     p = PIPELINE_OPTIONS
     return {
-        "tile_filter": (tile_filter, {"depth_sigma": p["spatial_depth_sigma"], "normal_power": p["spatial_normal_power"]}),
+        "tile_filter": (tile_filter, {"depth_sigma": p["spatial_depth_sigma"], "normal_power": p["spatial_normal_power"],
+                                      "backend": GTAO_OPTIONS["backend"]}),
         "depth_aware_upsample": (depth_aware_upsample, {"depth_sigma": p["upsample_depth_sigma"]}),
         "downsample_gbuffer_tensors": (downsample_gbuffer_tensors, {"mode": p["downsample"]}),
         "downsample_back_depth": (downsample_back_depth, {"mode": p["downsample"]}),

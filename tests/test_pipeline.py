@@ -275,33 +275,45 @@ def _window_mean(values, level, y, x, size, shift):
     return sum(picked) / len(picked)
 
 
-def test_tile_filter_window_placement_shift_and_depth_edges():
+def _filter_backends():
+    from torchocc import _kernel
+
+    ok = _kernel.unavailable_reason(torch.device("cpu"), torch.float64) is None
+    return ["torch", pytest.param("kernel", marks=pytest.mark.skipif(not ok, reason="the kernel needs the 'kernel' extra"))]
+
+
+@pytest.mark.parametrize("backend", _filter_backends())
+def test_tile_filter_window_placement_shift_and_depth_edges(backend):
     """Against a per-pixel loop: on a fronto-parallel plane every in-image pixel of the window weighs 1,
     across a depth step (2 vs 4, 50 depth sigmas) none does, so the filter is the window's mean over
     the pixel's own side. Checks the window's placement, its alternation (``shift``, also one per batch
-    element) and the image border; a wrong offset or a window that did not move would fail."""
+    element) and the image border; a wrong offset or a window that did not move would fail. On the
+    torch path and in the kernel."""
     torch.manual_seed(0)
     h, w, size = 9, 11, 4
     level = (torch.arange(w) >= 6).long().view(1, w).expand(h, w)
     depth = (2.0 + 2.0 * level).to(torch.float64).view(1, 1, h, w).expand(2, 1, h, w).contiguous()
     normal = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64).view(1, 3, 1, 1).expand(2, 3, h, w)
     values = torch.rand(2, 1, h, w, dtype=torch.float64)
-    per_batch = tile_filter(values, depth, normal, size=size, shift=torch.tensor([0, 1]))
+    per_batch = tile_filter(values, depth, normal, size=size, shift=torch.tensor([0, 1]), backend=backend)
     for shift in (0, 1):
-        out = tile_filter(values, depth, normal, size=size, shift=shift)
+        out = tile_filter(values, depth, normal, size=size, shift=shift, backend=backend)
         for bi in range(2):
             expected = torch.tensor([[_window_mean(values[bi, 0], level, y, x, size, shift) for x in range(w)]
                                      for y in range(h)], dtype=torch.float64)
             assert torch.allclose(out[bi, 0], expected, atol=1e-12), (shift, bi)
         assert torch.equal(per_batch[shift], out[shift])
-    assert not torch.allclose(tile_filter(values, depth, normal, shift=0), tile_filter(values, depth, normal, shift=1))
+    assert not torch.allclose(tile_filter(values, depth, normal, shift=0, backend=backend),
+                              tile_filter(values, depth, normal, shift=1, backend=backend))
 
 
-def test_tile_filter_in_blocks_of_rows_is_the_whole_image_filter(monkeypatch):
+@pytest.mark.parametrize("backend", _filter_backends())
+def test_tile_filter_in_blocks_of_rows_is_the_whole_image_filter(monkeypatch, backend):
     """tile_filter works in blocks of rows, each with the window's rows above and below: every block
     size (down to one row, fewer than the window's context) gives the one-block result bit for bit,
     for both window placements and with several channels; a block that lost its context rows would
-    filter its edge rows as if they were the image's border."""
+    filter its edge rows as if they were the image's border. On the torch path and in the kernel
+    (each with its own block size)."""
     from torchocc import resample
 
     g = torch.Generator().manual_seed(1)
@@ -312,11 +324,12 @@ def test_tile_filter_in_blocks_of_rows_is_the_whole_image_filter(monkeypatch):
     normal = torch.nn.functional.normalize(torch.randn(2, 3, h, w, generator=g, dtype=torch.float64) + torch.tensor(
         [0.0, 0.0, -3.0], dtype=torch.float64).view(1, 3, 1, 1), dim=1)
     values = torch.rand(2, 3, h, w, generator=g, dtype=torch.float64)
+    block = "_KERNEL_FILTER_BLOCK" if backend == "kernel" else "_FILTER_BLOCK"
     for shift in (0, 1):
-        whole = tile_filter(values, depth, normal, shift=shift)
+        whole = tile_filter(values, depth, normal, shift=shift, backend=backend)
         for rows in (1, 2, 3, 12):
-            monkeypatch.setattr(resample, "_FILTER_BLOCK", rows * 2 * w)
-            assert torch.equal(tile_filter(values, depth, normal, shift=shift), whole), (shift, rows)
+            monkeypatch.setattr(resample, block, rows * 2 * w)
+            assert torch.equal(tile_filter(values, depth, normal, shift=shift, backend=backend), whole), (shift, rows)
         monkeypatch.undo()
 
 

@@ -19,11 +19,13 @@ another kernel. Dr.Jit caches compiled kernels on disk between processes.
 from __future__ import annotations
 
 import math
+import warnings
 from functools import lru_cache
 from typing import NamedTuple, Optional
 
 import torch
 
+from ._checks import InputError, _is_compiling, compute_dtype
 from ._scan import (
     _TABLE_GAMMAS,
     BLEND_LIMIT,
@@ -40,7 +42,7 @@ from ._scan import (
 )
 from .sh import COEFFICIENTS, COSINE_BANDS, band_of, linear_quadratic
 
-__all__ = ["unavailable_reason", "scan_image"]
+__all__ = ["unavailable_reason", "use_kernel", "scan_image"]
 
 _STATE: dict = {"drjit": None, "error": None}
 TILE_W, TILE_H = 16, 16  # the lanes' tiles (powers of two)
@@ -75,6 +77,29 @@ def unavailable_reason(device: torch.device, dtype: torch.dtype) -> Optional[str
             return "Dr.Jit found no CUDA driver"
         return None
     return f"the kernel runs on CPU and CUDA devices, not {device.type}"
+
+
+def use_kernel(backend: str, compiled: bool, *inputs, caller: str = "gtao", what: str = "the scan") -> bool:
+    """Whether ``what`` runs in its kernel (the ``backend`` option; docs/kernel.md): not for inputs
+    that require grad, nor compiled; the first input names the device and dtype."""
+    if backend == "torch" or compiled or _is_compiling():
+        return False
+    if torch.is_grad_enabled() and any(isinstance(x, torch.Tensor) and x.requires_grad for x in inputs):
+        return False  # the torch path is the differentiable one
+    depth = inputs[0]
+    reason = unavailable_reason(depth.device, compute_dtype(depth.dtype))
+    if reason is None:
+        return True
+    if backend == "kernel":
+        raise InputError(f"{caller}: backend='kernel' cannot run here: {reason}")
+    if (caller, reason) not in _WARNED:
+        _WARNED.add((caller, reason))
+        warnings.warn(f"torchocc.{caller}: {what} runs on the torch path (slower) because {reason}; "
+                      "backend='torch' chooses it without this warning", RuntimeWarning, stacklevel=3)
+    return False
+
+
+_WARNED: set = set()  # the (caller, reason) pairs already warned about (once per process each)
 
 
 class _Types(NamedTuple):

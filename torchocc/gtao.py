@@ -42,7 +42,6 @@ import dataclasses
 import difflib
 import inspect
 import math
-import warnings
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Optional, Union
@@ -279,7 +278,7 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
         return extent_thickness(z, valid, k, opts.object_thickness, out=plane)
 
     compiled = bool(o["compile"]) and not _is_compiling()
-    kernel = _use_kernel(o["backend"], compiled, depth, normal, intrinsics, back_depth)
+    kernel = _kernel.use_kernel(o["backend"], compiled, depth, normal, intrinsics, back_depth)
     texels = None
     if kernel and surface:  # the surface texture by Dr.Jit kernels too (docs/kernel.md, "The surface texture")
         from ._kernel_texture import surface_texels
@@ -320,7 +319,8 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     if kernel and surface:  # the texels are Dr.Jit's memory, which it keeps pooled once freed: hand it back
         _kernel._drjit().flush_malloc_cache()
     if o["spatial_filter"]:
-        visibility, bent, transfer = _spatial_filter(visibility, bent, z, n, frame, bool(o["clamp"]), transfer)
+        visibility, bent, transfer = _spatial_filter(visibility, bent, z, n, frame, bool(o["clamp"]), transfer,
+                                                     "kernel" if kernel else "torch")
     if record is not None and o["return_slices"]:
         record = _record_in(record, out_dtype)
     else:
@@ -449,13 +449,13 @@ if gtao.__doc__:  # the options' docs come from their one declaration (torchocc/
     gtao.__doc__ = gtao.__doc__.replace("{options}", option_docs(GTAO_OPTIONS))
 
 
-def _spatial_filter(visibility, bent, z, n, frame, clamp: bool, transfer=None):
+def _spatial_filter(visibility, bent, z, n, frame, clamp: bool, transfer=None, backend: str = "torch"):
     """The 4x4 edge-aware average of the unclamped estimate (and the bent normal, renormalised;
     the shading normal where the average cancels out; and the SH transfer), clamped after averaging
     so that it stays unbiased. The window alternates every other frame, per batch element."""
     parts = [x for x in (visibility, bent, transfer) if x is not None]
     values = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
-    values = tile_filter(values, z, n, size=4, shift=_filter_shift(frame, z.device))
+    values = tile_filter(values, z, n, size=4, shift=_filter_shift(frame, z.device), backend=backend)
     visibility = values[:, :1].clamp(0.0, 1.0) if clamp else values[:, :1]
     if bent is not None:
         bent = values[:, 1:4]
@@ -464,29 +464,6 @@ def _spatial_filter(visibility, bent, z, n, frame, clamp: bool, transfer=None):
     if transfer is not None:
         transfer = values[:, -transfer.shape[1]:]
     return visibility, bent, transfer
-
-
-def _use_kernel(backend: str, compiled: bool, *inputs, caller: str = "gtao", what: str = "the scan") -> bool:
-    """Whether ``what`` runs in its kernel (the ``backend`` option; docs/kernel.md): not for inputs
-    that require grad, nor compiled; the first input names the device and dtype."""
-    if backend == "torch" or compiled or _is_compiling():
-        return False
-    if torch.is_grad_enabled() and any(isinstance(x, torch.Tensor) and x.requires_grad for x in inputs):
-        return False  # the torch path is the differentiable one
-    depth = inputs[0]
-    reason = _kernel.unavailable_reason(depth.device, compute_dtype(depth.dtype))
-    if reason is None:
-        return True
-    if backend == "kernel":
-        raise InputError(f"{caller}: backend='kernel' cannot run here: {reason}")
-    if (caller, reason) not in _WARNED:
-        _WARNED.add((caller, reason))
-        warnings.warn(f"torchocc.{caller}: {what} runs on the torch path (slower) because {reason}; "
-                      "backend='torch' chooses it without this warning", RuntimeWarning, stacklevel=3)
-    return False
-
-
-_WARNED: set = set()  # the (caller, reason) pairs already warned about (once per process each)
 
 
 def _scan_image(texture, back, z, n, valid, k, dir_noise, step_noise, opts: ScanOptions, directions, chunk_samples: int,

@@ -388,7 +388,8 @@ def gtso(
 def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, backend: str = _BACKEND.default) -> torch.Tensor:
     """``method="bitmask"``: the lobe integrated over each pixel's slices (docs/gtso.md), by the
     kernel (torchocc/_kernel_gtso.py) or by tensor ops (:func:`_slices_so`)."""
-    from .gtao import SliceVisibility, _use_kernel
+    from ._kernel import use_kernel
+    from .gtao import SliceVisibility
 
     if not isinstance(slices, SliceVisibility):
         raise InputError("gtso(method='bitmask'): slices: expected the SliceVisibility of "
@@ -401,7 +402,7 @@ def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, backend:
                          "(the slices must come from gtao on the same G-buffer, at the same resolution)")
     work = n.dtype
     valid = valid_depth(depth)[:, 0]  # (B,H,W)
-    if _use_kernel(backend, False, n, rough, slices.horizon, caller="gtso", what="the lobe over the slices"):
+    if use_kernel(backend, False, n, rough, slices.horizon, caller="gtso", what="the lobe over the slices"):
         from . import _kernel_gtso
 
         def field(x):
@@ -411,7 +412,7 @@ def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, backend:
             field(slices.tangent), field(slices.horizon), field(slices.sectors), field(slices.incidence_horizon),
             field(slices.incidence_sectors), slices.sector_count, slices.weighting, n, view.expand_as(n), rough,
             valid[:, None], _lobe_points(lobe_samples, 3))
-        return _filtered_like_the_estimate(so, slices, depth, n, valid)
+        return _filtered_like_the_estimate(so, slices, depth, n, valid, "kernel")
 
     def rows(x):
         if x is None:
@@ -425,15 +426,16 @@ def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, backend:
     values = _slices_so(fields, rows(n), rows(view), rows(rough)[:, 0], lobe_samples, max(1, (1 << 18) // lobe_samples))
     so = torch.ones(b, h, w, dtype=work, device=n.device)
     so[valid] = values
-    return _filtered_like_the_estimate(so[:, None], slices, depth, n, valid)
+    return _filtered_like_the_estimate(so[:, None], slices, depth, n, valid, "torch")
 
 
-def _filtered_like_the_estimate(so, slices, depth, n, valid) -> torch.Tensor:
-    """Where the estimator averaged its AO over the 4x4 tile, the same average of ``so``."""
+def _filtered_like_the_estimate(so, slices, depth, n, valid, backend: str) -> torch.Tensor:
+    """Where the estimator averaged its AO over the 4x4 tile, the same average of ``so`` (in the
+    kernel where the lobe was integrated in its kernel)."""
     if slices.filter_shift is not None:
         from .resample import tile_filter
 
-        so = tile_filter(so, depth.to(n.dtype), n, size=4, shift=slices.filter_shift)
+        so = tile_filter(so, depth.to(n.dtype), n, size=4, shift=slices.filter_shift, backend=backend)
         so = torch.where(valid[:, None], so, torch.ones_like(so))
     return so.clamp(0.0, 1.0)
 

@@ -258,7 +258,8 @@ class OcclusionPipeline(nn.Module):
             # the window alternates every other frame, per batch element
             shift = _filter_shift(frame, values.device)
             values = tile_filter(values, depth, normal, size=4, depth_sigma=cfg.spatial_depth_sigma,
-                                 normal_power=cfg.spatial_normal_power, shift=shift)
+                                 normal_power=cfg.spatial_normal_power, shift=shift,
+                                 backend=cfg.gtao.get("backend", GTAO_OPTIONS["backend"].default))
         if "temporal" in stages:
             pose = gbuffer.world_from_view
             if want_transfer:  # accumulated in world space: the view-space coefficients turn with the camera

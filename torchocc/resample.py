@@ -16,10 +16,12 @@ import torch.nn.functional as F
 
 from ._blocks import in_row_blocks
 from ._checks import InputError, _is_compiling
+from ._kernel import use_kernel
 from .camera import channel_norm, scale_intrinsics, valid_depth
-from .options import DOWNSAMPLE_MODES, PIPELINE_OPTIONS, defaults
+from .options import DOWNSAMPLE_MODES, GTAO_OPTIONS, PIPELINE_OPTIONS, defaults
 
 _P = defaults(PIPELINE_OPTIONS)  # every default of this module is the options table's
+_BACKEND = GTAO_OPTIONS["backend"]  # tile_filter's backend is gtao's option of that name
 
 __all__ = ["DOWNSAMPLE_MODES", "downsample_gbuffer_tensors", "downsample_back_depth", "downsample_roughness", "tile_filter", "depth_aware_upsample"]
 
@@ -149,6 +151,7 @@ def tile_filter(
     depth_sigma: float = _P["spatial_depth_sigma"],
     normal_power: float = _P["spatial_normal_power"],
     shift: int | torch.Tensor = 0,
+    backend: str = _BACKEND.default,
 ) -> torch.Tensor:
     """Edge-aware ``size x size`` average (joint bilateral with depth and normal guidance).
 
@@ -156,8 +159,11 @@ def tile_filter(
     and left of it (``shift`` alternates the window's placement, as the paper does every other
     frame; an int, or a ``(B,)`` tensor with one shift per batch element). Weights:
     ``exp(-(Δz / (depth_sigma z))^2) * max(n·n', 0)^normal_power``; pixels off the image or on
-    background get weight 0. ``values`` is ``(B,C,H,W)``.
+    background get weight 0. ``values`` is ``(B,C,H,W)``. ``backend`` chooses what computes it, as
+    gtao's option of that name does (float32 and float64 values in the kernel; values that require
+    grad on the torch path).
     """
+    _BACKEND.check(backend, "backend", "tile_filter: ")
     if isinstance(shift, torch.Tensor):
         shifts = shift.reshape(-1).long().tolist()
         if len(shifts) not in (1, values.shape[0]):
@@ -169,24 +175,47 @@ def tile_filter(
             for s in sorted(set(shifts)):
                 idx = torch.tensor([i for i, v in enumerate(shifts) if v == s], device=values.device)
                 out[idx] = tile_filter(values[idx], depth[idx], None if normal is None else normal[idx], size=size,
-                                       depth_sigma=depth_sigma, normal_power=normal_power, shift=s)
+                                       depth_sigma=depth_sigma, normal_power=normal_power, shift=s, backend=backend)
             return out
     b, c, h, w = values.shape
     lo = size // 2 - shift
+    kernel = _filter_in_kernel(backend, values, depth, normal)
+    if kernel:
+        from . import _kernel_filter
+
+        depth = depth.to(values.dtype)
+        normal = None if normal is None else normal.to(values.dtype)
+    rows_fn = _kernel_filter.tile_filter_rows if kernel else _tile_filter_rows
 
     def rows_of(a: int, e: int) -> torch.Tensor:
-        return _tile_filter_rows(values[:, :, a:e], depth[:, :, a:e], None if normal is None else normal[:, :, a:e],
-                                 size, depth_sigma, normal_power, lo)
+        return rows_fn(values[:, :, a:e], depth[:, :, a:e], None if normal is None else normal[:, :, a:e],
+                       size, depth_sigma, normal_power, lo)
 
-    # in blocks of rows, each with the window's rows above and below it: the per-tap temporaries
-    # then stay in cache (faster) and small (at 3840x2160 each would be 33 MB a plane); traced, in
-    # one block (the loop would unroll into the graph)
-    rows = h if _is_compiling() else _FILTER_BLOCK // max(b * w, 1)
+    # in blocks of rows, each with the window's rows above and below it: the torch path's per-tap
+    # temporaries then stay in cache (faster) and small (at 3840x2160 each would be 33 MB a plane),
+    # the kernel's guide image too; traced, in one block (the loop would unroll into the graph)
+    rows = h if _is_compiling() else (_KERNEL_FILTER_BLOCK if kernel else _FILTER_BLOCK) // max(b * w, 1)
     return in_row_blocks(rows_of, h, rows, lo, size - 1 - lo, like=values)
 
 
-# pixels (of the whole batch) per block of rows of tile_filter
+# pixels (of the whole batch) per block of rows of tile_filter: on the torch path, and in the kernel
+# (whose only temporary is the (z, normal) guide of the block, 16 bytes a pixel)
 _FILTER_BLOCK = 1 << 18
+_KERNEL_FILTER_BLOCK = 1 << 22
+
+
+def _filter_in_kernel(backend: str, values: torch.Tensor, depth: torch.Tensor, normal) -> bool:
+    """Whether :func:`tile_filter` runs in its kernel: float32 or float64 values, the guides on
+    their device, and what gtao's ``backend`` decides for them (docs/kernel.md)."""
+    if backend == "torch" or values.numel() == 0:
+        return False
+    if values.dtype not in (torch.float32, torch.float64):
+        if backend == "kernel":
+            raise InputError(f"tile_filter: backend='kernel' filters float32 or float64 values, not {values.dtype}")
+        return False
+    if any(x is not None and x.device != values.device for x in (depth, normal)):
+        return False
+    return use_kernel(backend, False, values, depth, normal, caller="tile_filter", what="the 4x4 filter")
 
 
 def _tile_filter_rows(values, depth, normal, size: int, depth_sigma: float, normal_power: float, lo: int) -> torch.Tensor:
