@@ -35,6 +35,7 @@ CASES = {
     "horizon-scan": "dict(PRESETS['high'], occlusion='horizon', spatial_filter=False, backend='kernel')",
     "horizon-fixed": "dict(slices=2, steps=16, occlusion='horizon', step_power=1.5, backend='kernel')",
     "bitmask-preset-bent": "dict(PRESETS['high'], bent_normals=True, backend='kernel')",
+    "bitmask-preset-transfer": "dict(PRESETS['high'], transfer='sh2', backend='kernel')",
     # the AO with its slice record, then GTSO from the slices (roughness 0.3)
     "bitmask-preset-gtso": "dict(PRESETS['high'], backend='kernel')",
     # GTSO from the slices alone (the record computed once, before the timed calls)
