@@ -340,11 +340,11 @@ def test_kernel_surface_texture_equals_the_tensor_ops(name):
                 assert float(got[:, 3].abs().max()) == 0
 
 
-def _filter_inputs(dtype):
+def _filter_inputs(dtype, w=53):
     """A batch of two with depth steps (a raised band), background (+inf and 0) and noisy normals,
     five channels of values in [0, 1]."""
     g = torch.Generator().manual_seed(1)
-    h, w = 37, 53
+    h = 37
     depth = 2.0 + torch.rand(2, 1, h, w, generator=g, dtype=dtype)
     depth[:, :, 4:17] += 3.0
     depth[1, 0, 9, 2:25] = float("inf")
@@ -354,31 +354,34 @@ def _filter_inputs(dtype):
     return torch.rand(2, 5, h, w, generator=g, dtype=dtype), depth, normal
 
 
-# largest |kernel - torch path| over the cases below, measured: 5.6e-16 (float64) and 3.3e-7
+# largest |kernel - torch path| over the cases below, measured: 6.7e-16 (float64) and 4.2e-7
 # (float32), a few units of the last place of values <= 1 (the two paths round their taps' products
 # and sums in their own order; each lane sums its taps in one fixed order, so threads do not move
 # it); the limits are 1.5x those
-_FILTER_LIMIT = {torch.float64: 8.4e-16, torch.float32: 5e-7}
+_FILTER_LIMIT = {torch.float64: 1.0e-15, torch.float32: 6.3e-7}
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_the_filter_kernel_equals_the_torch_filter(dtype):
     """tile_filter's kernel (torchocc/_kernel_filter.py) against its tensor ops: both window placements
     and one per batch element, with and without the normal term, integer (by squaring) and fractional
-    normal powers and no normal term (power 0), a narrow and a wide depth sigma. A window one pixel
-    off, a tap beyond the image that weighed something, a background tap or a wrong channel's read
-    would each be off by far more than rounding."""
+    normal powers and no normal term (power 0), a narrow and a wide depth sigma, a width of whole
+    quads and one that the kernel pads, and windows of 2 and 5 besides 4. A window one pixel off, a
+    tap beyond the image that weighed something, a background tap, a wrong pixel of a quad or a wrong
+    channel's read would each be off by far more than rounding."""
     from torchocc.resample import tile_filter
 
-    values, depth, normal = _filter_inputs(dtype)
     worst = 0.0
-    for shift in (0, 1, torch.tensor([0, 1])):
-        for nrm, power in ((normal, 8.0), (None, 8.0), (normal, 2.5), (normal, 0.0), (normal, 3.0)):
-            for sigma in (0.05, 1.0):
-                ref = tile_filter(values, depth, nrm, shift=shift, backend="torch", normal_power=power, depth_sigma=sigma)
-                got = tile_filter(values, depth, nrm, shift=shift, backend="kernel", normal_power=power, depth_sigma=sigma)
-                assert got.shape == ref.shape and got.dtype == ref.dtype
-                worst = max(worst, float((got - ref).abs().max()))
+    for width in (53, 52):
+        values, depth, normal = _filter_inputs(dtype, width)
+        for shift in (0, 1, torch.tensor([0, 1])):
+            for nrm, power in ((normal, 8.0), (None, 8.0), (normal, 2.5), (normal, 0.0), (normal, 3.0)):
+                for sigma, size in ((0.05, 4), (1.0, 4), (0.05, 2), (0.05, 5)):
+                    kw = dict(shift=shift, normal_power=power, depth_sigma=sigma, size=size)
+                    ref = tile_filter(values, depth, nrm, backend="torch", **kw)
+                    got = tile_filter(values, depth, nrm, backend="kernel", **kw)
+                    assert got.shape == ref.shape and got.dtype == ref.dtype
+                    worst = max(worst, float((got - ref).abs().max()))
     assert worst <= _FILTER_LIMIT[dtype], worst
 
 

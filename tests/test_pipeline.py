@@ -307,13 +307,12 @@ def test_tile_filter_window_placement_shift_and_depth_edges(backend):
                               tile_filter(values, depth, normal, shift=1, backend=backend))
 
 
-@pytest.mark.parametrize("backend", _filter_backends())
-def test_tile_filter_in_blocks_of_rows_is_the_whole_image_filter(monkeypatch, backend):
+def test_tile_filter_in_blocks_of_rows_is_the_whole_image_filter(monkeypatch):
     """tile_filter works in blocks of rows, each with the window's rows above and below: every block
     size (down to one row, fewer than the window's context) gives the one-block result bit for bit,
     for both window placements and with several channels; a block that lost its context rows would
-    filter its edge rows as if they were the image's border. On the torch path and in the kernel
-    (each with its own block size)."""
+    filter its edge rows as if they were the image's border. (The torch path: the kernel filters the
+    whole image at once.)"""
     from torchocc import resample
 
     g = torch.Generator().manual_seed(1)
@@ -324,12 +323,11 @@ def test_tile_filter_in_blocks_of_rows_is_the_whole_image_filter(monkeypatch, ba
     normal = torch.nn.functional.normalize(torch.randn(2, 3, h, w, generator=g, dtype=torch.float64) + torch.tensor(
         [0.0, 0.0, -3.0], dtype=torch.float64).view(1, 3, 1, 1), dim=1)
     values = torch.rand(2, 3, h, w, generator=g, dtype=torch.float64)
-    block = "_KERNEL_FILTER_BLOCK" if backend == "kernel" else "_FILTER_BLOCK"
     for shift in (0, 1):
-        whole = tile_filter(values, depth, normal, shift=shift, backend=backend)
+        whole = tile_filter(values, depth, normal, shift=shift, backend="torch")
         for rows in (1, 2, 3, 12):
-            monkeypatch.setattr(resample, block, rows * 2 * w)
-            assert torch.equal(tile_filter(values, depth, normal, shift=shift, backend=backend), whole), (shift, rows)
+            monkeypatch.setattr(resample, "_FILTER_BLOCK", rows * 2 * w)
+            assert torch.equal(tile_filter(values, depth, normal, shift=shift, backend="torch"), whole), (shift, rows)
         monkeypatch.undo()
 
 

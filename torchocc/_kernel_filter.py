@@ -1,14 +1,18 @@
-"""The 4x4 edge-aware filter (:func:`torchocc.resample.tile_filter`) as one per-pixel Dr.Jit kernel
+"""The 4x4 edge-aware filter (:func:`torchocc.resample.tile_filter`) as one Dr.Jit kernel
 (docs/kernel.md, "The 4x4 filter").
 
-One lane a pixel, lanes in row-major order, so that a tap's reads of neighbouring lanes fall on
-neighbouring addresses. Each tap reads its pixel's depth and normal in one packet gather from a
-texel-interleaved guide ``(z, nx, ny, nz)`` (``z = -1`` off the surfaces), computes the joint
-bilateral weight once, and adds it times each channel's value, gathered from the values' own
-planes. Taps beyond the image read a clamped pixel and weigh nothing. The results are scattered
-into a torch buffer that Dr.Jit maps. :func:`torchocc.resample._tile_filter_rows`, the tensor-op
-version, stays the reference and the differentiable path (tests/test_pipeline.py holds the two
-equal).
+One lane filters four horizontally adjacent pixels (a *quad*, starting at a column that is a
+multiple of four). The window rows of a quad span a few aligned quads of each plane, so a lane
+reads every plane it needs (the depth, the three normal components, each value channel) by packet
+gathers of four floats straight from the tensors' own ``(B, C, H, W)`` memory, which Dr.Jit maps
+without a copy: no interleaved or padded copy of the image exists. Which of a packet's floats is a
+given tap of a given pixel of the quad is known when the kernel is traced, so picking them costs
+nothing. Per window row, the lane computes the joint bilateral weights of its four pixels once and
+adds them times each channel's values; the results leave as one packet scatter per channel. Taps
+beyond the image read a clamped quad and weigh nothing.
+
+:func:`torchocc.resample._tile_filter_rows`, the tensor-op version, stays the reference and the
+differentiable path (tests/test_kernel.py holds the two equal).
 """
 
 from __future__ import annotations
@@ -16,11 +20,13 @@ from __future__ import annotations
 from typing import Optional
 
 import torch
+import torch.nn.functional as F
 
 from ._kernel import _backend, _run
-from .camera import valid_depth
 
 __all__ = ["tile_filter_rows"]
+
+QUAD = 4  # pixels a lane filters (the packet width)
 
 
 def tile_filter_rows(values: torch.Tensor, depth: torch.Tensor, normal: Optional[torch.Tensor], size: int,
@@ -29,22 +35,21 @@ def tile_filter_rows(values: torch.Tensor, depth: torch.Tensor, normal: Optional
     ``depth`` and ``normal`` of one float dtype, float32 or float64), in the kernel."""
     dr, tp = _backend(values.device, values.dtype)
     b, c, h, w = values.shape
-    valid = valid_depth(depth)
-    guide = values.new_empty(b, h, w, 4)
-    guide[..., 0].copy_(torch.where(valid, depth, -1.0)[:, 0])
-    if normal is not None:
-        guide[..., 1:].copy_(normal.permute(0, 2, 3, 1))
-    else:
-        guide[..., 1:].zero_()
-    flat_values = values.contiguous().reshape(-1)
-    out = values.new_empty(c, b, h, w)
-    if values.device.type == "cuda":  # the buffers were written on torch's stream; Dr.Jit has its own
+    w4 = -(-w // QUAD) * QUAD
+    planes = [values, depth] + ([normal] if normal is not None else [])
+    if w4 != w:  # rows of whole quads: pad with pixels off the surfaces (depth 0), which weigh nothing
+        planes = [F.pad(x, (0, w4 - w)) for x in planes]
+    planes = [x.contiguous() for x in planes]
+    out = values.new_empty(c, b, h, w4)
+    if values.device.type == "cuda":  # torch wrote the inputs on its stream; Dr.Jit runs on its own
         torch.cuda.current_stream(values.device).synchronize()
     targets = [tp.F(out[i].reshape(-1)) for i in range(c)]
-    args = dict(guide=tp.F(guide.reshape(-1)), values=tp.F(flat_values), w=w, h=h, c=c, size=size, lo=lo,
-                sigma=float(depth_sigma), power=float(normal_power), with_normal=normal is not None)
-    _run(dr, lambda: _kernel(dr, tp, args, targets, b * h * w), targets)
-    return out.permute(1, 0, 2, 3)
+    args = dict(values=tp.F(planes[0].reshape(-1)), depth=tp.F(planes[1].reshape(-1)),
+                normal=tp.F(planes[2].reshape(-1)) if normal is not None else None,
+                h=h, w=w4, c=c, size=size, lo=lo, sigma=float(depth_sigma), power=float(normal_power))
+    _run(dr, lambda: _kernel(dr, tp, args, targets, b * h * (w4 // QUAD)), targets)
+    out = out.permute(1, 0, 2, 3)
+    return out if w4 == w else out[..., :w]
 
 
 def _power(dr, x, exponent: float):
@@ -63,58 +68,80 @@ def _power(dr, x, exponent: float):
 
 
 def _kernel(dr, tp, a: dict, targets: list, n_lanes: int) -> None:
-    F, U = tp.F, tp.U
+    Fl, U = tp.F, tp.U
     I32 = dr.int32_array_t(U)
-    size, lo = a["size"], a["lo"]
-    width = dr.opaque(U, a["w"])
-    plane = dr.opaque(U, a["w"] * a["h"])
-    wi, hi = dr.opaque(I32, a["w"]), dr.opaque(I32, a["h"])
+    size, lo, c = a["size"], a["lo"], a["c"]
+    h, quads = a["h"], a["w"] // QUAD
+    h_u, quads_u = dr.opaque(U, h), dr.opaque(U, quads)
+    h_i, quads_i = dr.opaque(I32, h), dr.opaque(I32, quads)
     idx = dr.arange(U, n_lanes)
-    bi = idx // plane
-    rest = idx - bi * plane
-    y = rest // width
-    x = rest - y * width
-    yi, xi = I32(y), I32(x)
-    guide, values = a["guide"], a["values"]
-    # the image's first guide texel and first value (of channel 0): the values are (B, C, H, W)
-    guide_base, value_base = bi * plane, bi * (plane * a["c"])
-    centre = dr.gather(tp.F4, guide, idx)
-    zc = centre.x
-    inv_scale = dr.rcp(dr.opaque(F, a["sigma"]) * dr.maximum(zc, 1e-12))
-    # each window row's first texel index and whether it is inside the image, each column's likewise
-    rows, row_in = [], []
+    row = idx // quads_u  # (image, row) of the quad
+    q = idx - row * quads_u
+    bi = row // h_u
+    y = row - bi * h_u
+    yi, qi = I32(y), I32(q)
+    # the window of a quad's pixel i covers the columns x0 + i - lo ... x0 + i - lo + size - 1 (x0 =
+    # QUAD q): the quads from q + first to q + last; column offset o from x0 is element o - QUAD first
+    first, last = (-lo) // QUAD, (QUAD - 1 + size - 1 - lo) // QUAD
+    spans = [qi + k for k in range(first, last + 1)]
+    span_quads = [U(dr.clip(s, 0, quads_i - 1)) for s in spans]
+
+    def row_of(array, plane: int, planes_per_image: int, yy):
+        """The floats of image rows ``yy`` of ``plane`` (of ``planes_per_image`` per image) over the
+        quads the windows span, as one list (column offset o at index o - QUAD * first)."""
+        base = ((bi * planes_per_image + plane) * h_u + yy) * quads_u
+        packets = [dr.gather(tp.F4, array, base + s) for s in span_quads]
+        return [p[k] for p in packets for k in range(QUAD)]
+
+    def at(offset: int) -> int:
+        return offset - QUAD * first
+
+    # the columns inside the image, per column offset from x0
+    col_in = {o: (qi * QUAD + o >= 0) & (qi * QUAD + o < quads_i * QUAD)
+              for o in range(-lo, QUAD - 1 + size - lo)}
+    with_normal = a["normal"] is not None and a["power"] != 0
+
+    def on_surface(z):
+        return (z > 0) & (z < float("inf"))
+
+    own_z = row_of(a["depth"], 0, 1, y)
+    zc = [own_z[at(i)] for i in range(QUAD)]
+    if with_normal:
+        own_n = [row_of(a["normal"], k, 3, y) for k in range(3)]
+        nc = [[own_n[k][at(i)] for k in range(3)] for i in range(QUAD)]
+    inv_scale = [dr.rcp(dr.opaque(Fl, a["sigma"]) * dr.maximum(z, 1e-12)) for z in zc]
+    acc = [[Fl(0.0) for _ in range(c)] for _ in range(QUAD)]
+    weight_sum = [Fl(0.0) for _ in range(QUAD)]
+    own_values = [[None] * c for _ in range(QUAD)]
     for dy in range(size):
         yy = yi + (dy - lo)
-        row_in.append((yy >= 0) & (yy < hi))
-        rows.append(U(dr.clip(yy, 0, hi - 1)) * width)
-    cols, col_in = [], []
-    for dx in range(size):
-        xx = xi + (dx - lo)
-        col_in.append((xx >= 0) & (xx < wi))
-        cols.append(U(dr.clip(xx, 0, wi - 1)))
-    acc = [F(0.0) for _ in range(a["c"])]
-    weight_sum = F(0.0)
-    for dy in range(size):
-        for dx in range(size):
-            tap = rest if dy == lo and dx == lo else rows[dy] + cols[dx]  # the pixel in its image
-            if dy == lo and dx == lo:
-                g, inside = centre, None
-            else:
-                g = dr.gather(tp.F4, guide, guide_base + tap)
-                inside = row_in[dy] & col_in[dx]
-            t = (g.x - zc) * inv_scale
-            weight = dr.exp(-(t * t))
-            if a["with_normal"] and a["power"] != 0:
-                cos = dr.maximum(centre.y * g.y + centre.z * g.z + centre.w * g.w, 0.0)
-                weight = weight * _power(dr, cos, a["power"])
-            on_surface = g.x > 0
-            weight = dr.select(on_surface if inside is None else inside & on_surface, weight, 0.0)
-            weight_sum += weight
-            for ch in range(a["c"]):
-                acc[ch] = dr.fma(weight, dr.gather(F, values, value_base + tap + ch * plane), acc[ch])
-    keep = (weight_sum > 1e-12) & (zc > 0)
-    weight_sum = dr.maximum(weight_sum, 1e-12)
+        row_in = (yy >= 0) & (yy < h_i)
+        yy = U(dr.clip(yy, 0, h_i - 1))
+        zs = row_of(a["depth"], 0, 1, yy)
+        ns = [row_of(a["normal"], k, 3, yy) for k in range(3)] if with_normal else None
+        weights = {}  # (pixel of the quad, dx): its weight
+        for i in range(QUAD):
+            for dx in range(size):
+                o = i - lo + dx
+                zt = zs[at(o)]
+                t = (zt - zc[i]) * inv_scale[i]
+                weight = dr.exp(-(t * t))
+                if with_normal:
+                    cos = dr.maximum(nc[i][0] * ns[0][at(o)] + nc[i][1] * ns[1][at(o)] + nc[i][2] * ns[2][at(o)], 0.0)
+                    weight = weight * _power(dr, cos, a["power"])
+                weight = dr.select(row_in & col_in[o] & on_surface(zt), weight, 0.0)
+                weights[i, dx] = weight
+                weight_sum[i] += weight
+        for ch in range(c):
+            vs = row_of(a["values"], ch, c, yy)
+            for i in range(QUAD):
+                for dx in range(size):
+                    acc[i][ch] = dr.fma(weights[i, dx], vs[at(i - lo + dx)], acc[i][ch])
+                if dy == lo:
+                    own_values[i][ch] = vs[at(i)]
+    keep = [(s > 1e-12) & on_surface(z) for s, z in zip(weight_sum, zc)]
+    sums = [dr.maximum(s, 1e-12) for s in weight_sum]
     for ch, target in enumerate(targets):
-        own = dr.gather(F, values, value_base + rest + ch * plane)
         # a division, as the tensor ops divide: a constant image then stays that constant to the bit
-        dr.scatter(target, dr.select(keep, acc[ch] / weight_sum, own), idx)
+        quad = tp.F4(*(dr.select(keep[i], acc[i][ch] / sums[i], own_values[i][ch]) for i in range(QUAD)))
+        dr.scatter(target, quad, idx)  # (lane idx is quad idx of each (B, H, W) output plane)

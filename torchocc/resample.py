@@ -191,17 +191,15 @@ def tile_filter(
         return rows_fn(values[:, :, a:e], depth[:, :, a:e], None if normal is None else normal[:, :, a:e],
                        size, depth_sigma, normal_power, lo)
 
-    # in blocks of rows, each with the window's rows above and below it: the torch path's per-tap
-    # temporaries then stay in cache (faster) and small (at 3840x2160 each would be 33 MB a plane),
-    # the kernel's guide image too; traced, in one block (the loop would unroll into the graph)
-    rows = h if _is_compiling() else (_KERNEL_FILTER_BLOCK if kernel else _FILTER_BLOCK) // max(b * w, 1)
+    # the torch path in blocks of rows, each with the window's rows above and below it: the per-tap
+    # temporaries then stay in cache (faster) and small (at 3840x2160 each would be 33 MB a plane);
+    # traced, in one block (the loop would unroll into the graph); the kernel has no temporaries
+    rows = h if _is_compiling() or kernel else _FILTER_BLOCK // max(b * w, 1)
     return in_row_blocks(rows_of, h, rows, lo, size - 1 - lo, like=values)
 
 
-# pixels (of the whole batch) per block of rows of tile_filter: on the torch path, and in the kernel
-# (whose only temporary is the (z, normal) guide of the block, 16 bytes a pixel)
+# pixels (of the whole batch) per block of rows of tile_filter's torch path
 _FILTER_BLOCK = 1 << 18
-_KERNEL_FILTER_BLOCK = 1 << 22
 
 
 def _filter_in_kernel(backend: str, values: torch.Tensor, depth: torch.Tensor, normal) -> bool:
