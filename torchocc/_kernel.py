@@ -204,34 +204,48 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     params["thickness_plane"] = texture.surface is not None and texture.surface.shape[1] == 4
     record = opts.slices_out
 
+    buffers = {}  # the torch memory that the float fields' arrays map: (channels, B, per image, H, W)
+
     def arrays(count, length, tp_=F):
         # One array per channel: each array takes one scatter per kernel, since Dr.Jit ends the
         # kernel at a second scatter into the same array and starts another that computes everything
-        # again (three channels in one array took three passes; docs/kernel.md, "Speed")
+        # again (three channels in one array took three passes; docs/kernel.md, "Speed"). The float
+        # fields' arrays map one torch buffer, which then is the output without a copy.
+        if tp_ is F:
+            buffer = torch.zeros(count, b, length // n_pix, h, w, dtype=z.dtype, device=z.device)
+            fields = tuple(F(buffer[i].reshape(-1)) for i in range(count))
+            buffers[id(fields)] = buffer
+            return fields
         fields = tuple(dr.zeros(tp_, length) for _ in range(count))
         for field in fields:
             dr.make_opaque(field)
         return fields
 
     out = _Outputs(
-        visibility=arrays(1, n_pix)[0], bent=arrays(3, n_pix) if opts.bent_normals else None,
+        visibility=arrays(1, n_pix), bent=arrays(3, n_pix) if opts.bent_normals else None,
         tangent=arrays(3, n_pix) if record else None,
         horizon=arrays(2, opts.slices * n_pix) if record else None,  # per half: (B, S, H, W)
         sectors=arrays(2, opts.slices * n_pix, tp.U64) if record and opts.occlusion == "bitmask" else None,
         transfer=arrays(COEFFICIENTS, n_pix) if opts.transfer else None,
     )
-    _run(dr, lambda: _kernel(dr, tp, inputs, size, params, out, opts, b * lanes),
-         [out.visibility, *[a for f in out[1:] if f is not None for a in f]])
+    if z.device.type == "cuda":  # torch zeroed the buffers on its stream; Dr.Jit runs on its own
+        torch.cuda.current_stream(z.device).synchronize()
+    _run(dr, lambda: _kernel(dr, tp, inputs, size, params, out._replace(visibility=out.visibility[0]), opts, b * lanes),
+         [a for f in out if f is not None for a in f])
 
     def back_to_torch(fields):
-        """``(B, C, H, W)`` of the channels' arrays (each ``(B, H, W)``, or ``(B, S, H, W)`` per half)."""
+        """``(B, C, H, W)`` of the channels' arrays (each ``(B, H, W)``, or ``(B, S, H, W)`` per half):
+        for B = 1 a view of the buffer the arrays map."""
         if fields is None:
             return None
+        buffer = buffers.get(id(fields))
+        if buffer is not None:
+            return buffer.permute(1, 0, 2, 3, 4).reshape(b, -1, h, w)
         parts = [(x.torch() if z.device.type == "cpu" else x.torch().to(z.device)).reshape(b, -1, h, w) for x in fields]
         return torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
 
     sectors = back_to_torch(out.sectors)
-    return ChunkOutput(back_to_torch((out.visibility,)), back_to_torch(out.bent), back_to_torch(out.tangent),
+    return ChunkOutput(back_to_torch(out.visibility), back_to_torch(out.bent), back_to_torch(out.tangent),
                        back_to_torch(out.horizon), None if sectors is None else sectors.to(torch.int64),
                        back_to_torch(out.transfer))
 

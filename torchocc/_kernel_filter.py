@@ -33,23 +33,33 @@ def tile_filter_rows(values: torch.Tensor, depth: torch.Tensor, normal: Optional
                      depth_sigma: float, normal_power: float, lo: int) -> torch.Tensor:
     """What :func:`torchocc.resample._tile_filter_rows` computes (the same arguments; ``values``,
     ``depth`` and ``normal`` of one float dtype, float32 or float64), in the kernel."""
-    dr, tp = _backend(values.device, values.dtype)
-    b, c, h, w = values.shape
+    return tile_filter_parts([values], depth, normal, size, depth_sigma, normal_power, lo)[0]
+
+
+def tile_filter_parts(parts: list, depth: torch.Tensor, normal: Optional[torch.Tensor], size: int,
+                      depth_sigma: float, normal_power: float, lo: int) -> list:
+    """:func:`tile_filter_rows` of several ``(B, C_i, H, W)`` tensors at once, as if concatenated
+    along the channels (one set of weights), without the concatenated copy: their filtered tensors."""
+    dr, tp = _backend(depth.device, parts[0].dtype)
+    b, _, h, w = depth.shape
     w4 = -(-w // QUAD) * QUAD
-    planes = [values, depth] + ([normal] if normal is not None else [])
+    planes = list(parts) + [depth] + ([normal] if normal is not None else [])
     if w4 != w:  # rows of whole quads: pad with pixels off the surfaces (depth 0), which weigh nothing
         planes = [F.pad(x, (0, w4 - w)) for x in planes]
     planes = [x.contiguous() for x in planes]
-    out = values.new_empty(c, b, h, w4)
-    if values.device.type == "cuda":  # torch wrote the inputs on its stream; Dr.Jit runs on its own
-        torch.cuda.current_stream(values.device).synchronize()
-    targets = [tp.F(out[i].reshape(-1)) for i in range(c)]
-    args = dict(values=tp.F(planes[0].reshape(-1)), depth=tp.F(planes[1].reshape(-1)),
-                normal=tp.F(planes[2].reshape(-1)) if normal is not None else None,
-                h=h, w=w4, c=c, size=size, lo=lo, sigma=float(depth_sigma), power=float(normal_power))
+    outs = [x.new_empty(x.shape[1], b, h, w4) for x in parts]
+    if depth.device.type == "cuda":  # torch wrote the inputs on its stream; Dr.Jit runs on its own
+        torch.cuda.current_stream(depth.device).synchronize()
+    targets = [tp.F(out[i].reshape(-1)) for out in outs for i in range(out.shape[0])]
+    # each channel as (its tensor's array, its plane in that tensor, that tensor's planes per image)
+    arrays = [tp.F(x.reshape(-1)) for x in planes[:len(parts)]]
+    channels = [(arrays[j], i, x.shape[1]) for j, x in enumerate(parts) for i in range(x.shape[1])]
+    args = dict(channels=channels, depth=tp.F(planes[len(parts)].reshape(-1)),
+                normal=tp.F(planes[len(parts) + 1].reshape(-1)) if normal is not None else None,
+                h=h, w=w4, size=size, lo=lo, sigma=float(depth_sigma), power=float(normal_power))
     _run(dr, lambda: _kernel(dr, tp, args, targets, b * h * (w4 // QUAD)), targets)
-    out = out.permute(1, 0, 2, 3)
-    return out if w4 == w else out[..., :w]
+    outs = [out.permute(1, 0, 2, 3) for out in outs]
+    return outs if w4 == w else [out[..., :w] for out in outs]
 
 
 def _power(dr, x, exponent: float):
@@ -70,7 +80,7 @@ def _power(dr, x, exponent: float):
 def _kernel(dr, tp, a: dict, targets: list, n_lanes: int) -> None:
     Fl, U = tp.F, tp.U
     I32 = dr.int32_array_t(U)
-    size, lo, c = a["size"], a["lo"], a["c"]
+    size, lo, c = a["size"], a["lo"], len(a["channels"])
     h, quads = a["h"], a["w"] // QUAD
     h_u, quads_u = dr.opaque(U, h), dr.opaque(U, quads)
     h_i, quads_i = dr.opaque(I32, h), dr.opaque(I32, quads)
@@ -132,8 +142,8 @@ def _kernel(dr, tp, a: dict, targets: list, n_lanes: int) -> None:
                 weight = dr.select(row_in & col_in[o] & on_surface(zt), weight, 0.0)
                 weights[i, dx] = weight
                 weight_sum[i] += weight
-        for ch in range(c):
-            vs = row_of(a["values"], ch, c, yy)
+        for ch, (array, plane, planes) in enumerate(a["channels"]):
+            vs = row_of(array, plane, planes, yy)
             for i in range(QUAD):
                 for dx in range(size):
                     acc[i][ch] = dr.fma(weights[i, dx], vs[at(i - lo + dx)], acc[i][ch])

@@ -80,7 +80,7 @@ from .options import (  # noqa: F401  (re-exported: the option values are part o
     defaults,
     option_docs,
 )
-from .resample import tile_filter
+from .resample import tile_filter_parts
 from .thickness import extent_thickness, face_thickness
 
 __all__ = ["GTAOResult", "SliceVisibility", "gtao", "GTAO", "PRESETS", "paper_noise", "r2_noise", "DEPTH_SAMPLING", "NOISE", "WEIGHTING", "OCCLUSION"]
@@ -454,15 +454,13 @@ def _spatial_filter(visibility, bent, z, n, frame, clamp: bool, transfer=None, b
     the shading normal where the average cancels out; and the SH transfer), clamped after averaging
     so that it stays unbiased. The window alternates every other frame, per batch element."""
     parts = [x for x in (visibility, bent, transfer) if x is not None]
-    values = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
-    values = tile_filter(values, z, n, size=4, shift=_filter_shift(frame, z.device), backend=backend)
-    visibility = values[:, :1].clamp(0.0, 1.0) if clamp else values[:, :1]
+    parts = tile_filter_parts(parts, z, n, size=4, shift=_filter_shift(frame, z.device), backend=backend)
+    visibility = parts[0].clamp(0.0, 1.0) if clamp else parts[0]
     if bent is not None:
-        bent = values[:, 1:4]
-        length = channel_norm(bent)
-        bent = torch.where(length > 0.5, bent / length.clamp_min(1e-12), n)
+        length = channel_norm(parts[1])
+        bent = torch.where(length > 0.5, parts[1] / length.clamp_min(1e-12), n)
     if transfer is not None:
-        transfer = values[:, -transfer.shape[1]:]
+        transfer = parts[-1]
     return visibility, bent, transfer
 
 
