@@ -350,9 +350,14 @@ def main() -> None:
                     torchocc.gtao(depth, normal, k, compile=True, **preset)
                     record("high preset (filter)", width, height, batch, dtype, "compile=True",
                            lambda: torchocc.gtao(depth, normal, k, compile=True, **preset), samples)
-                values = torch.rand(batch, 1, height, width, dtype=torch.float32, device=depth.device)
-                record("4x4 filter alone", width, height, batch, dtype, "eager",
-                       lambda: tile_filter(values, depth.float(), normal.float(), size=4), samples)
+                # the filter alone: the visibility (1 channel), and with the bent normal and the SH
+                # transfer (13), on the torch path and in the kernel
+                for channels in (1, 13):
+                    values = torch.rand(batch, channels, height, width, dtype=torch.float32, device=depth.device)
+                    label = "4x4 filter alone" + ("" if channels == 1 else f", {channels} channels")
+                    for backend in ("torch", "kernel") if kernel_ok else ("torch",):
+                        record(label, width, height, batch, dtype, backend,
+                               lambda: tile_filter(values, depth.float(), normal.float(), size=4, backend=backend), samples)
                 paper_rows(record, width, height, args.device, compiled)
                 for label, opts in (("gtao bitmask", dict(occlusion="bitmask")),
                                     ("gtao bitmask+layer", dict(occlusion="bitmask", back_depth=back))):
