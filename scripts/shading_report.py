@@ -113,30 +113,33 @@ def _scene(name: str, width: int, height: int, spp: int, preset: str, flip: bool
     return out
 
 
-def _cost(repeats: int = 3) -> dict:
-    """The transfer's share of the GTAO pass and the shading's time at 1920 x 1080 (table scene)."""
+def _cost(repeats: int = 5) -> dict:
+    """The transfer's share of the GTAO pass and the shading's time at 1920 x 1080 (table scene):
+    the best of ``repeats`` rounds, each round calling every measured function once in turn (this
+    machine's speed drifts over seconds; calls measured in blocks would compare different moments)."""
     g, _ = scenes.render("table", 1920, 1080)
     light = shading.EnvironmentLight.procedural("sky_sun")
     light.prefiltered()
     opts = dict(PRESETS["high"], radius=RADIUS)
-
-    def best(fn):
-        fn()
-        times = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t)
-        return min(times) * 1e3
-
-    plain = best(lambda: torchocc.gtao(g.depth, g.normal, g.intrinsics, **opts))
-    with_transfer = best(lambda: torchocc.gtao(g.depth, g.normal, g.intrinsics, **opts, transfer="sh2"))
     est = torchocc.gtao(g.depth, g.normal, g.intrinsics, **opts, transfer="sh2", bent_normals=True)
     so = torch.ones_like(g.depth)
-    shade = best(lambda: shading.DeferredShading("sh_transfer", "none")(g, light, est, specular_occlusion=so))
-    shade_ao = best(lambda: shading.DeferredShading("ao", "none")(g, light, est, specular_occlusion=so))
-    return {"gtao_ms": plain, "gtao_transfer_ms": with_transfer, "transfer_share": with_transfer / plain - 1.0,
-            "shading_sh_transfer_ms": shade, "shading_ao_ms": shade_ao, "size": "1920x1080"}
+    calls = {
+        "gtao_ms": lambda: torchocc.gtao(g.depth, g.normal, g.intrinsics, **opts),
+        "gtao_transfer_ms": lambda: torchocc.gtao(g.depth, g.normal, g.intrinsics, **opts, transfer="sh2"),
+        "shading_sh_transfer_ms": lambda: shading.DeferredShading("sh_transfer", "none")(g, light, est, specular_occlusion=so),
+        "shading_ao_ms": lambda: shading.DeferredShading("ao", "none")(g, light, est, specular_occlusion=so),
+    }
+    times = {name: [] for name in calls}
+    for fn in calls.values():  # warm-up
+        fn()
+    for _ in range(repeats):
+        for name, fn in calls.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    best = {name: min(ts) * 1e3 for name, ts in times.items()}
+    return {**best, "transfer_share": best["gtao_transfer_ms"] / best["gtao_ms"] - 1.0, "size": "1920x1080",
+            "rounds": repeats}
 
 
 def _figure(path: str, names, light_name: str, width: int, height: int, spp: int, preset: str) -> None:
@@ -220,7 +223,7 @@ def _markdown(result: dict) -> str:
     lines += ["## Targets", ""] + [f"- {t}" for t in result["targets"]] + [""]
     if result.get("cost"):
         c = result["cost"]
-        lines += ["## Cost", "", f"At {c['size']} (table scene, kernel backend, best of 3): GTAO 'high' "
+        lines += ["## Cost", "", f"At {c['size']} (table scene, kernel backend, best of {c.get('rounds', 3)} interleaved rounds): GTAO 'high' "
                   f"{c['gtao_ms']:.0f} ms, with `transfer=\"sh2\"` {c['gtao_transfer_ms']:.0f} ms "
                   f"(+{100 * c['transfer_share']:.0f}%); the shading with the SH transfer "
                   f"{c['shading_sh_transfer_ms']:.0f} ms, with the scalar AO {c['shading_ao_ms']:.0f} ms "

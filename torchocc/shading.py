@@ -405,7 +405,10 @@ class DeferredShading(nn.Module):
         view = view_vectors(k.to(work), h, w)
 
         def world(x):  # (B,3,H,W) view -> (B,H,W,3) world
-            return torch.einsum("bij,bjhw->bhwi", rot, x)
+            # three multiply-adds a channel (an einsum went through a batched matmul: 36 ms at 1080p)
+            r = rot[:, :, :, None, None]
+            return torch.stack([(r[:, i, 0] * x[:, 0]).addcmul_(r[:, i, 1], x[:, 1]).addcmul_(r[:, i, 2], x[:, 2])
+                                for i in range(3)], dim=-1)
 
         albedo = gbuffer.albedo.to(work)
         rough = gbuffer.roughness.to(work) if gbuffer.roughness is not None else torch.full_like(depth, self.roughness, dtype=work)
@@ -426,11 +429,14 @@ class DeferredShading(nn.Module):
         if so is None and self.specular_mode != "none":
             so = self._specular_occlusion(occlusion, gbuffer, n, rough, work)
         specular = spec_radiance * scale * (1.0 if so is None else so.to(work))
-        # background: the light seen along the pixel ray
-        sky = light.radiance_at(world(-view)).permute(0, 3, 1, 2).to(work)
         diffuse = torch.where(valid, diffuse, torch.zeros_like(diffuse))
         specular = torch.where(valid, specular, torch.zeros_like(specular))
-        radiance = torch.where(valid, diffuse + specular, sky)
+        radiance = diffuse + specular
+        background = ~valid[:, 0]
+        if bool(background.any()):  # the light seen along the ray of each background pixel (only there)
+            at = background.nonzero(as_tuple=True)
+            sky = light.radiance_at(world(-view)[at]).to(work)  # (pixels, 3)
+            radiance.permute(0, 2, 3, 1)[at] = sky
         dtype = depth.dtype
         return ShadingResult(radiance.to(dtype), diffuse.to(dtype), specular.to(dtype))
 
