@@ -205,6 +205,7 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     record = opts.slices_out
 
     buffers = {}  # the torch memory that the float fields' arrays map: (channels, B, per image, H, W)
+    dr.flush_malloc_cache()  # (the outputs are torch's memory now: Dr.Jit's pooled blocks would sit beside them)
 
     def arrays(count, length, tp_=F):
         # One array per channel: each array takes one scatter per kernel, since Dr.Jit ends the
