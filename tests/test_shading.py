@@ -488,3 +488,37 @@ def test_run_writes_the_lit_frame_and_its_png(tmp_path, scene_cache):
 
         pixels = torch.from_numpy(np.asarray(png.convert("RGB"), dtype=np.float64))
     assert 20 < float(pixels.mean()) < 235  # exposed: neither black nor blown out
+
+
+# largest |kernel - tensor ops| / largest value of the lookups below, measured: 9.1e-10 (float64;
+# at the two poles, where the kernel's acos of +-1 is not exactly 0 or pi; elsewhere 1e-14) and
+# 1.3e-6 (float32); the limits are 1.5x those
+_LOOKUP_LIMIT = {torch.float64: 1.4e-9, torch.float32: 2e-6}
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_specular_lookup_kernel_equals_the_tensor_ops(dtype, monkeypatch):
+    """EnvironmentLight.specular in its kernel (torchocc/_kernel_shading.py) against the tensor ops,
+    for three lights, random directions with the poles and straight back among them, roughness
+    across every level and beyond [0, 1]. A wrong level, a texel one off, an azimuth that did not
+    wrap or a pole read at the wrong azimuth (atan2 of two zeros) would each be off by far more."""
+    from torchocc import _kernel
+
+    if _kernel.unavailable_reason(torch.device("cpu"), dtype) is not None:
+        pytest.skip("the kernel needs the 'kernel' extra")
+    g = torch.Generator().manual_seed(0)
+    d = torch.nn.functional.normalize(torch.randn(2, 37, 53, 3, generator=g, dtype=dtype), dim=-1)
+    for i, special in enumerate(([0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [-0.0, 1.0, -0.0], [0.0, 0.0, 1.0])):
+        d[0, 0, i] = torch.tensor(special, dtype=dtype)
+    r = torch.rand(2, 37, 53, generator=g, dtype=dtype)
+    r[0, 1, :5] = torch.tensor([0.0, 1.0, 1.3, -0.2, 0.5], dtype=dtype)
+    worst = 0.0
+    for name in ("sky_sun", "studio", "sky"):
+        light = shading.EnvironmentLight.procedural(name)
+        got = light.specular(d, r)
+        with monkeypatch.context() as m:
+            m.setattr(shading, "use_kernel", lambda *a, **k: False)
+            ref = light.specular(d, r)
+        assert got.shape == ref.shape and got.dtype == ref.dtype
+        worst = max(worst, float((got - ref).abs().max() / ref.abs().max()))
+    assert worst <= _LOOKUP_LIMIT[dtype], worst

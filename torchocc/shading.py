@@ -32,6 +32,7 @@ import torch.nn as nn
 
 from . import sh as _sh
 from ._checks import InputError, check_tensor, compute_dtype
+from ._kernel import use_kernel
 from .camera import channel_norm, valid_depth, view_vectors
 from .ggx import alpha_from_roughness, ggx_d, orthonormal_basis
 from .options import LIGHTS, METHODS, SHADING_DIFFUSE
@@ -312,6 +313,11 @@ class EnvironmentLight:
         sizes = torch.tensor([[m.shape[1], m.shape[2]] for m in maps], device=reflection.device)
         offsets = torch.cumsum(torch.tensor([0] + [m.shape[1] * m.shape[2] for m in maps[:-1]], device=reflection.device), 0)
         flat = torch.cat([m.reshape(3, -1) for m in maps], dim=1).T  # (sum of H W, 3)
+        if self.levels >= 2 and reflection.dtype in (torch.float32, torch.float64) \
+                and use_kernel("auto", False, reflection, roughness, flat, caller="shading", what="the specular lookup"):
+            from . import _kernel_shading
+
+            return _kernel_shading.specular_lookup(flat, sizes, offsets, reflection, roughness, self.levels)
         u, v = directions_to_latlong(reflection)
         lower = _bilinear_at(flat, sizes[lo], offsets[lo], u, v)
         upper = _bilinear_at(flat, sizes[lo + 1], offsets[lo + 1], u, v)
@@ -448,8 +454,13 @@ class DeferredShading(nn.Module):
             return self._needed(occlusion, name, f"diffuse={mode!r}").to(work)
 
         if mode == "sh_transfer":
-            transfer = _sh.rotate(need("transfer"), rot)  # (B,9,H,W), world
-            return torch.einsum("bihw,ic->bchw", transfer, coefficients)
+            # T_world . L = (M T_view) . L = T_view . (M^T L) for the SH rotation M (orthogonal): the
+            # light's nine coefficients turn into each view's frame instead of every pixel's transfer
+            # into the world's (which took about 230 ms of a 1080p frame)
+            transfer = need("transfer")  # (B,9,H,W), view space
+            b, _, h, w = transfer.shape
+            light_view = _sh.rotation(rot).to(work).transpose(1, 2) @ coefficients  # (B,9,3)
+            return torch.bmm(light_view.transpose(1, 2), transfer.reshape(b, _sh.COEFFICIENTS, h * w)).reshape(b, 3, h, w)
         if mode == "bent_normal":
             bent = need("bent_normal")
             bent = world(bent / channel_norm(bent).clamp_min(1e-12))
