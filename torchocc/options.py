@@ -263,8 +263,9 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "occluded pixel can fall below 0; denoisers that average noisy estimates (``clamp=False``) clamp "
         "after averaging to stay unbiased. Set by the pipeline.")),
     Option("backend", "choice", "auto", choices=BACKENDS, doc=(
-        "what runs the scan: ``\"kernel\"`` the per-pixel kernel (Dr.Jit, the ``kernel`` extra; CPU and CUDA "
-        "from one source, docs/kernel.md), ``\"torch\"`` the tensor-op reference path, ``\"auto\"`` the kernel "
+        "what runs the scan and the 4x4 filter: ``\"kernel\"`` the per-pixel kernels (Dr.Jit, the ``kernel`` "
+        "extra; CPU and CUDA from one source, docs/kernel.md), ``\"torch\"`` the tensor-op reference path, "
+        "``\"auto\"`` the kernel "
         "where Dr.Jit imports and supports the device, else the torch path with one warning saying why. Inputs "
         "that require grad, ``compile=True`` and calls inside ``torch.compile`` always run the torch path.")),
     Option("compile", "bool", False, doc=(
