@@ -9,7 +9,8 @@
 # eager and with compile=True, the bitmask model, the paper's half-resolution slice (1 x 6 steps at
 # 960x540), the gather floors, the cold compiles and the peak memory. Expect 3-5 minutes, most of it
 # compiling. The kernel rows need the 'kernel' extra (drjit) in that python; without it they are
-# skipped with the reason printed.
+# skipped with the reason printed. Before the timings, scripts/check_kernels.py holds every kernel's
+# CUDA build to its torch path (the scan, the 4x4 filter, the shading's lookup; float64).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT_DIR=${1:-${OUT:-out/gpu}}
@@ -25,4 +26,9 @@ try:
 except ImportError:
     print("drjit is not installed: the kernel rows will be skipped (pip install 'torchocc[kernel]')")
 PYEOF
+# the kernels' CUDA build against the torch path first (written beside the timings; a failure is
+# reported and the timings still run)
+mkdir -p "$OUT_DIR"
+"$PY" scripts/check_kernels.py --device cuda | tee "$OUT_DIR/check_kernels.txt" \
+    || echo "bench_gpu.sh: a kernel differs from its torch path on CUDA (above, and $OUT_DIR/check_kernels.txt)"
 "$PY" scripts/bench_speed.py --device cuda --sizes 1920x1080,960x540,3840x2160 --out "$OUT_DIR"
