@@ -204,51 +204,49 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     params["thickness_plane"] = texture.surface is not None and texture.surface.shape[1] == 4
     record = opts.slices_out
 
-    buffers = {}  # the torch memory that the float fields' arrays map: (channels, B, per image, H, W)
+    buffers = {}  # per float field, the torch memory its arrays map: (channels, B, per image, H, W)
     dr.flush_malloc_cache()  # (the outputs are torch's memory now: Dr.Jit's pooled blocks would sit beside them)
 
-    def arrays(count, length, tp_=F):
+    def arrays(name, count, length, tp_=F):
         # One array per channel: each array takes one scatter per kernel, since Dr.Jit ends the
         # kernel at a second scatter into the same array and starts another that computes everything
         # again (three channels in one array took three passes; docs/kernel.md, "Speed"). The float
         # fields' arrays map one torch buffer, which then is the output without a copy.
         if tp_ is F:
-            buffer = torch.zeros(count, b, length // n_pix, h, w, dtype=z.dtype, device=z.device)
-            fields = tuple(F(buffer[i].reshape(-1)) for i in range(count))
-            buffers[id(fields)] = buffer
-            return fields
+            buffers[name] = torch.zeros(count, b, length // n_pix, h, w, dtype=z.dtype, device=z.device)
+            return tuple(F(buffers[name][i].reshape(-1)) for i in range(count))
         fields = tuple(dr.zeros(tp_, length) for _ in range(count))
         for field in fields:
             dr.make_opaque(field)
         return fields
 
     out = _Outputs(
-        visibility=arrays(1, n_pix), bent=arrays(3, n_pix) if opts.bent_normals else None,
-        tangent=arrays(3, n_pix) if record else None,
-        horizon=arrays(2, opts.slices * n_pix) if record else None,  # per half: (B, S, H, W)
-        sectors=arrays(2, opts.slices * n_pix, tp.U64) if record and opts.occlusion == "bitmask" else None,
-        transfer=arrays(COEFFICIENTS, n_pix) if opts.transfer else None,
+        visibility=arrays("visibility", 1, n_pix), bent=arrays("bent", 3, n_pix) if opts.bent_normals else None,
+        tangent=arrays("tangent", 3, n_pix) if record else None,
+        horizon=arrays("horizon", 2, opts.slices * n_pix) if record else None,  # per half: (B, S, H, W)
+        sectors=arrays("sectors", 2, opts.slices * n_pix, tp.U64) if record and opts.occlusion == "bitmask" else None,
+        transfer=arrays("transfer", COEFFICIENTS, n_pix) if opts.transfer else None,
     )
     if z.device.type == "cuda":  # torch zeroed the buffers on its stream; Dr.Jit runs on its own
         torch.cuda.current_stream(z.device).synchronize()
     _run(dr, lambda: _kernel(dr, tp, inputs, size, params, out._replace(visibility=out.visibility[0]), opts, b * lanes),
          [a for f in out if f is not None for a in f])
 
-    def back_to_torch(fields):
-        """``(B, C, H, W)`` of the channels' arrays (each ``(B, H, W)``, or ``(B, S, H, W)`` per half):
-        for B = 1 a view of the buffer the arrays map."""
+    def back_to_torch(name):
+        """``(B, C, H, W)`` of field ``name``'s channels (each ``(B, H, W)``, or ``(B, S, H, W)`` per
+        half): for B = 1 a view of the buffer its arrays map."""
+        fields = getattr(out, name)
         if fields is None:
             return None
-        buffer = buffers.get(id(fields))
-        if buffer is not None:
-            return buffer.permute(1, 0, 2, 3, 4).reshape(b, -1, h, w)
+        if name in buffers:
+            return buffers[name].permute(1, 0, 2, 3, 4).reshape(b, -1, h, w)
         parts = [(x.torch() if z.device.type == "cpu" else x.torch().to(z.device)).reshape(b, -1, h, w) for x in fields]
         return torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
 
-    sectors = back_to_torch(out.sectors)
-    return ChunkOutput(back_to_torch(out.visibility), back_to_torch(out.bent), back_to_torch(out.tangent),
-                       back_to_torch(out.horizon), None if sectors is None else sectors.to(torch.int64),
-                       back_to_torch(out.transfer))
+    sectors = back_to_torch("sectors")
+    return ChunkOutput(back_to_torch("visibility"), back_to_torch("bent"), back_to_torch("tangent"),
+                       back_to_torch("horizon"), None if sectors is None else sectors.to(torch.int64),
+                       back_to_torch("transfer"))
 
 
 def _texels(planes: torch.Tensor) -> torch.Tensor:

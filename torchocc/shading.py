@@ -441,7 +441,8 @@ class DeferredShading(nn.Module):
         background = ~valid[:, 0]
         if bool(background.any()):  # the light seen along the ray of each background pixel (only there)
             at = background.nonzero(as_tuple=True)
-            sky = light.radiance_at(world(-view)[at]).to(work)  # (pixels, 3)
+            ray = -view.permute(0, 2, 3, 1)[at]  # (pixels, 3), view space: turned to the world's only there
+            sky = light.radiance_at((rot[at[0]] @ ray[..., None])[..., 0]).to(work)
             radiance.permute(0, 2, 3, 1)[at] = sky
         dtype = depth.dtype
         return ShadingResult(radiance.to(dtype), diffuse.to(dtype), specular.to(dtype))
