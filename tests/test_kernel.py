@@ -385,6 +385,25 @@ def test_the_filter_kernel_equals_the_torch_filter(dtype):
     assert worst <= _FILTER_LIMIT[dtype], worst
 
 
+@needs_render
+@pytest.mark.parametrize("name", _scene_names())
+def test_the_filter_kernel_equals_the_torch_filter_on_every_scene(name):
+    """The same, on each built-in scene's own depth and normals (its edges, its background, its
+    batch), four channels, both window placements, float64 and float32. Measured worst over the
+    scenes at 96x72: 4.4e-16 and 4.2e-7, within the limits above."""
+    from torchocc.resample import tile_filter
+
+    gb, _ = render_cached(name, *SIZE)
+    g = torch.Generator().manual_seed(0)
+    for dtype in (torch.float64, torch.float32):
+        depth, normal = gb.depth.to(dtype), gb.normal.to(dtype)
+        values = torch.rand(depth.shape[0], 4, *depth.shape[2:], generator=g, dtype=dtype)
+        for shift in (0, 1):
+            got = tile_filter(values, depth, normal, shift=shift, backend="kernel")
+            ref = tile_filter(values, depth, normal, shift=shift, backend="torch")
+            assert float((got - ref).abs().max()) <= _FILTER_LIMIT[dtype], (name, dtype, shift)
+
+
 def test_the_filter_runs_on_the_torch_path_for_grad_and_half_values(monkeypatch):
     """Values that require grad are filtered by the tensor ops (the gradient exists); float16 values
     too under 'auto', and backend='kernel' refuses them with the dtype named."""

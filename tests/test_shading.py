@@ -9,7 +9,7 @@ from functools import lru_cache
 
 import pytest
 import torch
-from conftest import analytic_plane, needs_embree, needs_exr
+from conftest import analytic_plane, needs_embree, needs_exr, needs_render, render_cached
 
 import torchocc
 from torchocc import GBuffer, scenes, sh, shading
@@ -522,3 +522,37 @@ def test_the_specular_lookup_kernel_equals_the_tensor_ops(dtype, monkeypatch):
         assert got.shape == ref.shape and got.dtype == ref.dtype
         worst = max(worst, float((got - ref).abs().max() / ref.abs().max()))
     assert worst <= _LOOKUP_LIMIT[dtype], worst
+
+
+# the same on the built-in scenes' own frames (their normals, views and roughness), measured worst
+# over every scene at 96x72: 1.6e-15 (float64) and 9.7e-7 (float32) of the largest value; 1.5x those
+_SCENE_LOOKUP_LIMIT = {torch.float64: 2.4e-15, torch.float32: 1.5e-6}
+
+
+@lru_cache(maxsize=2)
+def _sky_sun(dtype):
+    """One light per dtype for the scene sweep (its prefiltered maps are computed once)."""
+    return shading.EnvironmentLight.procedural("sky_sun", dtype=dtype)
+
+
+@needs_render
+@pytest.mark.parametrize("name", scenes.names())
+def test_the_specular_lookup_kernel_equals_the_tensor_ops_on_every_scene(name, monkeypatch):
+    """The lit frame's specular part with the lookup in its kernel and as tensor ops, on each
+    built-in scene, under the sky with a sun."""
+    from torchocc import _kernel
+
+    if _kernel.unavailable_reason(torch.device("cpu"), torch.float64) is not None:
+        pytest.skip("the kernel needs the 'kernel' extra")
+    gb, _ = render_cached(name, 96, 72)
+    for dtype in (torch.float64, torch.float32):
+        light = _sky_sun(dtype)
+        g = GBuffer(*(x.to(dtype) for x in (gb.depth, gb.normal, gb.intrinsics, gb.albedo, gb.roughness,
+                                             gb.world_from_view)))
+        occlusion = torchocc.GTAOResult(torch.ones_like(g.depth))
+        got = shading.DeferredShading("ao", "none")(g, light, occlusion).specular
+        with monkeypatch.context() as m:
+            m.setattr(shading, "use_kernel", lambda *a, **k: False)
+            ref = shading.DeferredShading("ao", "none")(g, light, occlusion).specular
+        worst = float((got - ref).abs().max() / ref.abs().max())
+        assert worst <= _SCENE_LOOKUP_LIMIT[dtype], (dtype, worst)
