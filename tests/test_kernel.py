@@ -423,3 +423,129 @@ def test_the_filter_runs_on_the_torch_path_for_grad_and_half_values(monkeypatch)
     assert calls == [1] and half.dtype == torch.float16
     with pytest.raises(torchocc.InputError, match="float16"):
         tile_filter(values.half(), depth, normal, backend="kernel")
+
+
+# ------------------------------------------------------------- the frame's checks and normals
+def _scene_frame(name, dtype):
+    gb, _ = render_cached(name, *SIZE)
+    k = gb.intrinsics.to(dtype)
+    return gb.depth.to(dtype), gb.normal.to(dtype), (k if k.dim() == 3 else k[None])
+
+
+@needs_render
+@pytest.mark.parametrize("name", _scene_names())
+def test_the_frame_kernels_equal_the_tensor_ops_on_every_scene(name):
+    """On each built-in scene (its background, its edges, its batch), float64 and float32: the
+    check kernel clears the frame (no hand-back: these frames are far from every limit) with
+    frame_figures' figures, and the normals kernel gives prepare_normals' unit normals, with the
+    view vector where the scene's background has no normal. Measured here: both to the bit (the
+    same operations in the same order, the multiply-adds fused as this torch build's addcmul fuses
+    them). Limits: where another build does not fuse them, a component differs by one rounding
+    (the dtype's eps, at unit length) and a pixel on a threshold (n . ray = 0) may count the other
+    way, so the figures are held to two pixels' share."""
+    from torchocc import _kernel_frame
+    from torchocc._checks import frame_figures
+    from torchocc.camera import prepare_normals
+
+    for dtype in (torch.float64, torch.float32):
+        depth, normal, k = _scene_frame(name, dtype)
+        figures = _kernel_frame.frame_check(depth, normal, k)
+        ref = frame_figures(depth, normal, k, exact=False)
+        pixel = 2.0 / depth[0].numel()
+        assert figures is not None and figures.keys() == ref.keys(), (name, dtype, figures, ref)
+        assert all(figures[key] == pytest.approx(ref[key], abs=pixel) for key in ref), (name, dtype, figures, ref)
+        got = _kernel_frame.unit_normals(normal, depth, k)
+        assert got is not None, (name, dtype)
+        assert float((got - prepare_normals(normal, depth, k)).abs().max()) <= torch.finfo(dtype).eps, (name, dtype)
+
+
+def _counted_frame(dtype=torch.float32):
+    """An analytic plane (96x72, every normal facing and unit length) with a batch of two."""
+    depth, normal, k = analytic_plane(72, 96, 60.0, 30.0, dtype=dtype)
+    return depth.expand(2, -1, -1, -1).clone(), normal.expand(2, -1, -1, -1).clone(), k.expand(2, 3, 3)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_frame_check_kernel_counts_what_the_tensor_ops_count(dtype):
+    """Frames built to land on each count, in the second batch element: +inf at the border (not a
+    hole: the figures are the tensor ops'), +inf inside (a hole: handed back), NaN and negative
+    depth and a NaN normal (handed back), zero normals on a share of the surface, normals turned
+    away on a share (figures equal, or handed back within the slack of the 80% limit), normals off
+    unit length on more than half (handed back: the median must be measured)."""
+    from torchocc import _kernel_frame
+    from torchocc._checks import frame_figures
+
+    def same(d, n, k):
+        got = _kernel_frame.frame_check(d, n, k)
+        assert got == frame_figures(d, n, k, exact=False)
+        return got
+
+    d, n, k = _counted_frame(dtype)
+    assert same(d, n, k)["facing_fraction"] == 1.0
+    d[1, 0, 0, 5] = d[1, 0, 40, 0] = math.inf  # on the border: background, not a hole
+    assert same(d, n, k) is not None
+    hole = d.clone()
+    hole[1, 0, 30, 40] = math.inf
+    assert _kernel_frame.frame_check(hole, n, k) is None
+    hole[1, 0, 30, 41] = 0.0  # a neighbour is background: no longer a hole
+    assert same(hole, n, k) is not None
+    for value in (math.nan, -1.0):
+        bad = d.clone()
+        bad[1, 0, 7, 9] = value
+        assert _kernel_frame.frame_check(bad, n, k) is None
+    bad = n.clone()
+    bad[1, 2, 7, 9] = math.nan
+    assert _kernel_frame.frame_check(d, bad, k) is None
+    zero = n.clone()
+    zero[1, :, :20] = 0.0  # 20 of 72 rows
+    surface = torch.isfinite(d[1, 0]) & (d[1, 0] > 0)
+    assert same(d, zero, k)["zero_normal_fraction"] == pytest.approx(float(surface[:20].sum() / surface.sum()))
+    for rows in (10, 30):  # turned away on 10 or 30 rows: above and below the 80% limit, far from it
+        away = n.clone()
+        away[1, :, :rows] *= -1.0
+        assert same(d, away, k)["facing_fraction"] == pytest.approx(1 - float(surface[:rows].sum() / surface.sum()))
+    # turned away on exactly a fifth of the surface pixels (to the pixel): at the limit, handed back
+    away = n.clone().permute(0, 2, 3, 1)
+    flat = away[1].reshape(-1, 3)
+    turn = surface.reshape(-1).nonzero()[:, 0][: round(0.2 * int(surface.sum()))]
+    flat[turn] *= -1.0
+    away[1] = flat.reshape(away[1].shape)
+    assert _kernel_frame.frame_check(d, away.permute(0, 3, 1, 2).contiguous(), k) is None
+    long = n.clone()
+    long[1, :, :40] *= 1.2  # 40 of 72 rows off unit length by 0.2
+    assert _kernel_frame.frame_check(d, long, k) is None
+    long = n.clone()
+    long[1, :, :30] *= 1.2  # fewer than half: the median is within the limit, as the tensor ops find
+    assert same(d, long, k) is not None
+
+
+def test_the_frame_kernels_hand_broken_frames_to_the_tensor_ops():
+    """Every broken frame of tests/bad_inputs.py is refused by gtao's checks with the message of
+    the tensor ops alone; a surface pixel without a normal hands the normals to prepare_normals (the
+    rebuild from depth), a background one does not."""
+    from bad_inputs import CASES
+
+    from torchocc import _kernel_frame
+    from torchocc._checks import check_frame
+    from torchocc.camera import prepare_normals
+
+    d0, n0, k0 = _counted_frame()
+    for case, (change, _) in CASES.items():
+        d, n, k = change(d0, n0, k0)
+        messages = []
+        for prechecked in (None, _kernel_frame.frame_check):
+            with pytest.raises(torchocc.InputError) as info:
+                check_frame(d, n, k, prechecked=prechecked)
+            messages.append(str(info.value))
+        assert messages[0] == messages[1], case
+    n = n0.clone()
+    n[1, :, 30, 40] = 0.0
+    assert _kernel_frame.unit_normals(n, d0, k0) is None
+    d = d0.clone()
+    d[1, 0, 30, 40] = 0.0  # background there now
+    got = _kernel_frame.unit_normals(n, d, k0)
+    assert got is not None and float((got - prepare_normals(n, d, k0)).abs().max()) <= torch.finfo(got.dtype).eps
+    n[0, :, 3, 4] = math.inf  # (non-finite at background: the view vector, as the tensor ops give)
+    d[0, 0, 3, 4] = math.inf
+    got = _kernel_frame.unit_normals(n, d, k0)  # (the limit: the scenes' test says why)
+    assert got is not None and float((got - prepare_normals(n, d, k0)).abs().max()) <= torch.finfo(got.dtype).eps

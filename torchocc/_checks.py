@@ -255,12 +255,15 @@ def frame_figures(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics: 
 
 def frame_problems(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics: torch.Tensor, *,
                    names=("depth", "normal", "intrinsics"), min_size: int = 1, min_size_reason: str = "",
-                   figures: dict | None = None, orientation: bool = True, exact: bool = True) -> list[str]:
+                   figures: dict | None = None, orientation: bool = True, exact: bool = True,
+                   depth_values: bool = True) -> list[str]:
     """Everything wrong with a frame, each as a message naming the tensor, the measured figure and
     what would fix it (empty: the frame is good). The one validation behind :func:`check_frame`,
     the layouts' checks, ``torchocc inspect`` and ``torchocc run``. ``orientation=False`` leaves
     the facing and unit-length verdicts to the caller (the layouts judge the same figures against
-    the same limits and add the convention that would fix them)."""
+    the same limits and add the convention that would fix them). ``depth_values=False`` skips the
+    NaN, negative and hole checks of the depth (for ``figures`` from a pass that found none:
+    torchocc._kernel_frame.frame_check)."""
     dn, nn, kn = names
     problems = []
     b, _, h, w = depth.shape
@@ -287,11 +290,11 @@ def frame_problems(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics:
                         "image (expected near its centre, in pixels): are these intrinsics for another resolution, "
                         "or normalised?")
     d = depth.detach()
-    problem = _depth_value_problem(d, dn)
+    problem = _depth_value_problem(d, dn) if depth_values else None
     if problem:
         problems.append(problem)
-    inf = torch.isinf(d) & (d > 0)
-    if bool(inf.any()) and h >= 3 and w >= 3:
+    inf = torch.isinf(d) & (d > 0) if depth_values else None
+    if depth_values and bool(inf.any()) and h >= 3 and w >= 3:
         surf = (torch.isfinite(d) & (d > 0)).float()
         around = torch.nn.functional.max_pool2d(-surf, 3, stride=1, padding=1)  # -min of the 3x3 window
         inner = torch.nn.functional.avg_pool2d(surf, 3, stride=1, padding=1, count_include_pad=False) * 9 - surf
@@ -322,16 +325,21 @@ def frame_problems(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics:
 
 
 def check_frame(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics: torch.Tensor, *,
-                names=("depth", "normal", "intrinsics"), min_size: int = 1, min_size_reason: str = "") -> None:
+                names=("depth", "normal", "intrinsics"), min_size: int = 1, min_size_reason: str = "",
+                prechecked=None) -> None:
     """Raise :class:`InputError` listing every problem :func:`frame_problems` finds (value checks:
     skipped under ``torch.compile`` or with validation off; a frame smaller than ``min_size`` is
-    always refused)."""
+    always refused). ``prechecked``: ``None``, or a function of ``(depth, normal, intrinsics)``
+    that returns the figures of a frame whose depth values it found clean, or ``None`` where the
+    tensor ops must look (torchocc._kernel_frame.frame_check)."""
     h, w = depth.shape[-2:]
     if h < min_size or w < min_size:
         raise InputError(frame_problems(depth, None, intrinsics, names=names, min_size=min_size,
                                         min_size_reason=min_size_reason)[0])
     if not validation_enabled():
         return
-    problems = frame_problems(depth, normal, intrinsics, names=names, exact=False)
+    figures = None if prechecked is None or normal is None else prechecked(depth, normal, intrinsics)
+    problems = frame_problems(depth, normal, intrinsics, names=names, exact=False, figures=figures,
+                              depth_values=figures is None)
     if problems:
         raise InputError("; ".join(problems) + f" ({checks_off_hint()})")

@@ -49,7 +49,7 @@ from typing import Optional, Union
 import torch
 import torch.nn as nn
 
-from . import _kernel
+from . import _kernel, _kernel_frame
 from ._checks import (
     InputError,
     _is_compiling,
@@ -245,7 +245,11 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     o = resolve_options(options, "", "gtao: ")
     sizes = check_frame_shapes(depth, normal)
     k = batch_intrinsics(intrinsics, sizes["B"])
-    check_frame(depth, normal, k)
+    compiled = bool(o["compile"]) and not _is_compiling()
+    kernel = _kernel.use_kernel(o["backend"], compiled, depth, normal, intrinsics, back_depth)
+    # where the kernel runs, the frame's checks and normals run in kernels too (docs/kernel.md, "The
+    # frame's checks and normals"); they hand back to the tensor ops wherever those must decide
+    check_frame(depth, normal, k, prechecked=_kernel_frame.frame_check if kernel else None)
     _check_back_depth(back_depth, depth, sizes, o["occlusion"])
     out_dtype, work = depth.dtype, compute_dtype(depth.dtype)
     b, _, h, w = depth.shape
@@ -268,7 +272,8 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
 
     # the normals first: their temporaries are gone before the textures exist (peak memory;
     # docs/kernel.md, "Memory")
-    n = prepare_normals(normal.to(work), z, k)
+    n = _kernel_frame.unit_normals(normal.to(work), z, k) if kernel else None
+    n = prepare_normals(normal.to(work), z, k) if n is None else n
 
     slope = float(o["silhouette_slope"])
 
@@ -277,8 +282,6 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
             return face_thickness(z, valid, k, n, opts.object_thickness, out=plane, slope=slope)
         return extent_thickness(z, valid, k, opts.object_thickness, out=plane)
 
-    compiled = bool(o["compile"]) and not _is_compiling()
-    kernel = _kernel.use_kernel(o["backend"], compiled, depth, normal, intrinsics, back_depth)
     texels = None
     if kernel and surface:  # the surface texture by Dr.Jit kernels too (docs/kernel.md, "The surface texture")
         from ._kernel_texture import surface_texels

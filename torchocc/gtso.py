@@ -41,6 +41,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from . import _kernel_frame
 from ._checks import InputError, check_same, check_shape, check_tensor, compute_dtype
 from .camera import batch_intrinsics, channel_norm, prepare_normals, valid_depth, view_vectors
 from .ggx import alpha_from_roughness, orthonormal_basis, reflected_samples
@@ -375,7 +376,10 @@ def gtso(
     k = batch_intrinsics(intrinsics, b).to(device=depth.device, dtype=work)
     rough = torch.nan_to_num(roughness.to(work), nan=0.5).clamp(0.0, 1.0)
     view = view_vectors(k, h, w)
-    n = prepare_normals(normal.to(work), depth.to(work), k)
+    # (the normal policy in a kernel where gtso's kernels run: docs/kernel.md, "The frame's checks and normals")
+    n = _kernel_frame.unit_normals(normal.to(work), depth.to(work), k) \
+        if _kernel_frame.runs(backend, depth) and not (torch.is_grad_enabled() and normal.requires_grad) else None
+    n = prepare_normals(normal.to(work), depth.to(work), k) if n is None else n
     if from_slices:
         so = _gtso_from_slices(slices, n, view, rough, depth, int(lobe_samples), backend)
         return so.to(out_dtype)

@@ -25,6 +25,7 @@ from typing import Optional
 import torch
 import torch.nn as nn
 
+from . import _kernel_frame
 from ._checks import InputError, check_frame, validation
 from .camera import channel_norm, valid_depth
 from .gbuffer import GBuffer
@@ -215,8 +216,11 @@ class OcclusionPipeline(nn.Module):
         """Raise :class:`~torchocc.InputError` naming every problem of ``gbuffer`` for this config
         (the frame checks of docs/gbuffers.md and the minimum size)."""
         size, reason = min_frame_size(self.config)
+        backend = self.config.gtao.get("backend", GTAO_OPTIONS["backend"].default)
+        fast = gbuffer.normal is not None and _kernel_frame.runs(backend, gbuffer.depth)
         check_frame(gbuffer.depth, gbuffer.normal, gbuffer.intrinsics,
-                    names=("GBuffer.depth", "GBuffer.normal", "GBuffer.intrinsics"), min_size=size, min_size_reason=reason)
+                    names=("GBuffer.depth", "GBuffer.normal", "GBuffer.intrinsics"), min_size=size, min_size_reason=reason,
+                    prechecked=_kernel_frame.frame_check if fast else None)
 
     def forward(self, gbuffer: GBuffer, frame=None, reset: Optional[torch.Tensor] = None) -> dict:
         cfg = self.config
