@@ -141,19 +141,27 @@ F32_HORIZON_MEAN, F32_HORIZON_MAX = 1e-5, 2e-4
 # the issue's bar, 0.1% (seven pixels: 1.5x the one measured pixel would fail on the next one that
 # rounding flips on another machine); the size's limit is 1.5x the measured 0.0092.
 F32_BITMASK_FLIPPED, F32_BITMASK_MAX = 0.001, 0.014
+# float32, horizon model with plane reads (the "high" preset's): the kernel reads packed texels, the
+# gradient relative to 1/z in half precision (docs/kernel.md, "Packed texels"). Measured worst over
+# every built-in scene at 96x72: mean 3.2e-6 (the shelves), max 2.3e-4 (the pillars); with the
+# texels unpacked 7.6e-8 and 2.5e-5. Limits: the issue's mean bar, 1e-5, and 1.5x the max.
+F32_PACKED_MEAN, F32_PACKED_MAX = 1e-5, 3.5e-4
 
 
 @needs_render
 @pytest.mark.parametrize("name", _scene_names())
 def test_kernel_matches_the_torch_path_in_float32(name):
     gb, _ = render_cached(name, *SIZE)
-    for options in (dict(occlusion="horizon", bent_normals=True), dict(occlusion="bitmask", bent_normals=True)):
+    for options in (dict(occlusion="horizon", bent_normals=True), dict(occlusion="bitmask", bent_normals=True),
+                    dict(occlusion="horizon", depth_sampling="plane", bent_normals=True)):
         for back in (False, True) if options.get("occlusion") == "bitmask" else (False,):
             ref, out = _both(gb, torch.float32, back, **options)
             figures = _differences(ref, out)
             where = f"{name}, back layer {back}, {options}: {figures}"
             if options.get("occlusion") == "bitmask":
                 assert figures["flipped"] <= F32_BITMASK_FLIPPED and figures["visibility"] <= F32_BITMASK_MAX, where
+            elif options.get("depth_sampling") == "plane":
+                assert figures["mean"] <= F32_PACKED_MEAN and figures["visibility"] <= F32_PACKED_MAX, where
             else:
                 assert figures["mean"] <= F32_HORIZON_MEAN and figures["visibility"] <= F32_HORIZON_MAX, where
 
@@ -549,3 +557,44 @@ def test_the_frame_kernels_hand_broken_frames_to_the_tensor_ops():
     d[0, 0, 3, 4] = math.inf
     got = _kernel_frame.unit_normals(n, d, k0)  # (the limit: the scenes' test says why)
     assert got is not None and float((got - prepare_normals(n, d, k0)).abs().max()) <= torch.finfo(got.dtype).eps
+
+
+# ------------------------------------------------------------------------------ packed texels
+def test_the_kernel_decodes_every_half_as_torch_does():
+    """_kernel._from_half against torch's float16 -> float32 on every finite half (normals,
+    subnormals, both zeros): to the bit."""
+    from torchocc._kernel import _backend, _from_half
+
+    bits = torch.arange(1 << 16, dtype=torch.int32)
+    halves = bits.to(torch.int16).view(torch.float16)
+    finite = torch.isfinite(halves)
+    dr, tp = _backend(torch.device("cpu"), torch.float32)
+    got = _from_half(dr, tp.F, tp.U, tp.U(bits.to(torch.int64).to(torch.int32).numpy().astype("uint32"))).torch()
+    assert torch.equal(got[finite].view(torch.int32), halves[finite].float().view(torch.int32))
+
+
+@needs_render
+@pytest.mark.parametrize("name", QUICK_SCENES + ("plane", "mesh:spot"))
+def test_packed_texels_hold_the_surface_texture(name):
+    """surface_texels(packed=True): the first float is the texels' 1/z to the bit; the second's two
+    halves are their gradient over 1/z rounded to half precision, as torch rounds it (within one
+    unit of the half's last place: the kernel multiplies by 1/(1/z) where torch divides); the frame
+    and the background hold zeros."""
+    from torchocc._kernel_texture import surface_texels
+    from torchocc.camera import valid_depth
+
+    gb, _ = render_cached(name, *SIZE)
+    z, k = gb.depth.float(), gb.intrinsics.float()
+    k = k if k.dim() == 3 else k[None]
+    valid = valid_depth(z)
+    full = surface_texels(z, valid, k, None)
+    packed = surface_texels(z, valid, k, None, packed=True)
+    assert packed.shape == full.shape[:-1] + (2,)
+    assert torch.equal(packed[..., 0], full[..., 0])
+    halves = packed[..., 1:2].contiguous().view(torch.float16).float()  # (..., 2): u, v
+    iz = full[..., 0:1]
+    expected = torch.where(iz > 0, full[..., 1:3] / torch.where(iz > 0, iz, 1.0), 0.0).to(torch.float16)
+    ulp = torch.where(expected.float().abs() < 6.1e-5, 6e-8, expected.float().abs() * 2.0 ** -10)
+    assert bool(((halves - expected.float()).abs() <= ulp).all()), name
+    assert float(halves[:, 0].abs().max()) == 0 and float(halves[:, :, 0].abs().max()) == 0
+    assert float(halves[~(iz[..., 0] > 0)].abs().max()) == 0

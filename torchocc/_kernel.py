@@ -45,6 +45,7 @@ from .sh import COEFFICIENTS, COSINE_BANDS, band_of, linear_quadratic
 __all__ = ["unavailable_reason", "use_kernel", "scan_image"]
 
 _STATE: dict = {"drjit": None, "error": None}
+PACKED = True  # packs() (a switch for the comparison of docs/kernel.md, "Packed texels")
 TILE_W, TILE_H = 16, 16  # the lanes' tiles (powers of two)
 _TILE_W_SHIFT, _TILE_SHIFT = TILE_W.bit_length() - 1, (TILE_W * TILE_H).bit_length() - 1
 
@@ -110,6 +111,9 @@ class _Types(NamedTuple):
     U64: type  # the bitmask's sectors
     B: type  # masks
     F4: type  # four floats, read by one packet gather (the surface texture's texels)
+    F2: type  # two (the packed texels)
+    F16: type  # half floats (the packed texels' gradients)
+    F2h: type  # two of them, written by one packet scatter
 
 
 def _types(device: torch.device, dtype: torch.dtype) -> _Types:
@@ -117,7 +121,8 @@ def _types(device: torch.device, dtype: torch.dtype) -> _Types:
     mod = dr.cuda if device.type == "cuda" else dr.llvm
     double = dtype == torch.float64
     return _Types(mod.Float64 if double else mod.Float32, mod.UInt32, mod.UInt64, mod.Bool,
-                  mod.Array4f64 if double else mod.Array4f)
+                  mod.Array4f64 if double else mod.Array4f, mod.Array2f64 if double else mod.Array2f, mod.Float16,
+                  mod.Array2f16)
 
 
 def _flat(x: torch.Tensor, tp):
@@ -180,12 +185,13 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         sb = x.shape[2] * x.shape[3] if x.shape[0] == b and b > 1 else 0
         return _flat(x, F), sb, dr.opaque(U, x.shape[2]), dr.opaque(U, x.shape[3])
 
+    packed = texture.surface is not None and texture.surface.shape[1] == 2  # (surface_texels(packed=True))
     inputs = _Inputs(
         # (no image where the kernel reads 1/z from the surface texels: build_texture(for_kernel=True))
         tex=None if texture.image is None else _flat(texture.image, F),
         far_below=None if texture.image is not None else _flat(texture.far_below.reshape(-1), F),
         # the surface texture texel-interleaved and padded to four values: one packet gather reads a texel
-        surface=None if texture.surface is None else _flat(_texels(texture.surface), F),
+        surface=None if texture.surface is None or packed else _flat(_texels(texture.surface), F),
         back=None if back is None else _flat(back.image, F),
         z=_flat(z, F), normal=_flat(normal, F), valid=_flat(valid, tp.B),
         k=_flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), F),
@@ -193,6 +199,7 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         boundaries=_flat(_boundaries(opts.sectors, opts.weighting).to(device=z.device, dtype=z.dtype), F)
         if opts.occlusion == "bitmask" and (opts.bent_normals or opts.transfer) else None,
         border=None if texture.border is None else _flat(texture.border, F),
+        packed=_flat(texture.surface.permute(0, 2, 3, 1), F) if packed else None,  # (a view of the buffer)
     )
     n_pix = b * h * w
     tiles_x, tiles_y = -(-w // TILE_W), -(-h // TILE_H)
@@ -249,6 +256,13 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
                        back_to_torch("transfer"))
 
 
+def packs(occlusion: str, depth_sampling: str, dtype: torch.dtype) -> bool:
+    """Whether gtao's scan reads packed texels (surface_texels(packed=True); docs/kernel.md,
+    "Packed texels"): the horizon model's plane reads in float32 (float64 stays exact; the bitmask
+    also reads each texel's thickness)."""
+    return PACKED and occlusion == "horizon" and depth_sampling == "plane" and dtype == torch.float32
+
+
 def _texels(planes: torch.Tensor) -> torch.Tensor:
     """``(B, H, W, 4)``: the ``(B, 3|4, H, W)`` surface planes texel-interleaved (three padded with a
     zero). Planes that are already a view of such a buffer (``build_texture(for_kernel=True)``)
@@ -275,6 +289,18 @@ def _boundaries(sectors: int, weighting: str) -> torch.Tensor:
     return torch.cat([cumulative, angles, torch.zeros_like(angles)], dim=-1)
 
 
+def _from_half(dr, F, U, h):
+    """The float32 value of IEEE half-precision bits ``h`` (in the low 16 bits of a uint32): a
+    normal half's exponent and mantissa moved into float32's places with the exponent rebiased (+112),
+    a subnormal's mantissa times 2**-24 (a multiply of a float32 subnormal by 2**112 would read as 0:
+    the kernels run with denormals as zero); the sign set back. Half infinities and NaN come out as
+    large finite values (surface_texels clamps the halves it writes)."""
+    magnitude = h & 0x7FFF
+    normal = dr.reinterpret_array(F, (magnitude << 13) + 0x38000000)  # (127 - 15) << 23
+    value = dr.select(magnitude < 0x400, F(magnitude) * 5.960464477539063e-08, normal)  # 2 ** -24
+    return dr.reinterpret_array(F, dr.reinterpret_array(U, value) | ((h & 0x8000) << 16))
+
+
 class _Inputs(NamedTuple):
     tex: object  # None: 1/z from the surface texels' first lane, far_below where they have none
     far_below: object  # (B,): the image's value off the surfaces (build_texture), where tex is None
@@ -288,6 +314,7 @@ class _Inputs(NamedTuple):
     step_noise: tuple
     boundaries: object  # (G, N+1, 4): _boundaries
     border: object = None  # (B, 2H + 2W): the border texels' outward 1/z slopes (_scan.border_slopes)
+    packed: object = None  # (B, H, W, 2): _packed_texels, read instead of surface where given
 
 
 class _Size(NamedTuple):
@@ -431,11 +458,11 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             return F(0.0)
         if opts.falloff == 0:
             return dr.select((dist <= prm["radius"] * iz) & hit, F(1.0), F(0.0))
-        miss = dr.select(hit, F(0.0), F(1.0))
-        wgt = dr.clip(prm["inv_falloff"] - dist / (iz + miss) * prm["inv_falloff_radius"], 0.0, 1.0) * (1.0 - miss)
+        # (a miss divides by zero: its weight is selected away)
+        wgt = dr.clip(prm["inv_falloff"] - dist / iz * prm["inv_falloff_radius"], 0.0, 1.0)
         if opts.falloff_shape == "smooth":
             wgt = wgt * wgt * (3.0 - 2.0 * wgt)
-        return wgt
+        return dr.select(hit, wgt, 0.0)
 
     nearest = opts.depth_sampling == "nearest"
     plane = opts.depth_sampling == "plane"  # the nearest surface texel's plane (torchocc._scan.plane_read)
@@ -453,12 +480,27 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     object_inf = math.isinf(opts.object_thickness)
     iz_pixel = ray_len / point_len  # 1/z
 
-    def surface_at(su_, sv_):
+    def texel_at(index):
+        """The surface texel at ``index``: one packet gather of its four floats, or of the packed
+        texel's two (``_packed_texels``: 1/z, and its gradient relative to it as two halves)."""
+        if inp.packed is None:
+            return dr.gather(tp.F4, inp.surface, index)
+        pair = dr.gather(tp.F2, inp.packed, index)
+        bits = dr.reinterpret_array(U, pair.y)
+        return tp.F4(pair.x, _from_half(dr, F, U, bits & 0xFFFF) * pair.x, _from_half(dr, F, U, bits >> 16) * pair.x, 0.0)
+
+    def surface_at(su_, sv_, on_image=False):
         """The nearest texel (one packet: 1/z, its screen gradient, the thickness plane or a zero) and
-        the offsets to (su_, sv_) (torchocc._scan.read_surface)."""
+        the offsets to (su_, sv_) (torchocc._scan.read_surface). ``on_image``: (su_, sv_) is clamped
+        onto the image already (off_screen="extend"), so inside the frame: no second clamp, and the
+        rounded coordinates are the texel's."""
         tw, th = size.twf, size.thf
-        texel = dr.gather(tp.F4, inp.surface, tex_base + dr.minimum(U(dr.round(dr.clip(sv_, 0.0, th - 1.0))) * size.tw
-                                                                    + U(dr.round(dr.clip(su_, 0.0, tw - 1.0))), last_texel))
+        if on_image:
+            ru, rv = dr.round(su_), dr.round(sv_)
+            texel = texel_at(tex_base + dr.minimum(U(rv) * size.tw + U(ru), last_texel))
+            return texel, su_ - ru, sv_ - rv
+        texel = texel_at(tex_base + dr.minimum(U(dr.round(dr.clip(sv_, 0.0, th - 1.0))) * size.tw
+                                               + U(dr.round(dr.clip(su_, 0.0, tw - 1.0))), last_texel))
         return texel, su_ - dr.round(su_), sv_ - dr.round(sv_)
 
     def quad_texels(su_, sv_):
@@ -712,6 +754,40 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         bent_extra = (parts[0][1][0] + parts[1][1][0], parts[0][1][1] + parts[1][1][1]) if bent else None
         return extra, bent_extra, [part[2] for part in parts]
 
+    def march_both(sides):
+        """The horizon model's march over the steps of both sides of a slice in one loop (its
+        distances are the same on both sides where the radius is finite, and the loop's bookkeeping
+        is paid once): per side its horizon cosine, its low end, no sectors and its measure."""
+        if opts.thickness > 0:
+            keeps = [prm["thickness_log"] / dr.maximum(sd.reach, 1.0) for sd in sides]
+
+            def step(j, h0, h1, p0, p1):
+                out = []
+                for sd, keep, horizon, prev_t in zip(sides, keeps, (h0, h1), (p0, p1)):
+                    t = sd.distance(F(j))
+                    smp = sd.sample(t)
+                    inside = (smp.weight > 0) & smp.hit
+                    candidate = sd.low + smp.weight * (smp.cosine - sd.low)
+                    blend = 1.0 - dr.exp(keep * dr.maximum(t - prev_t, 0.0))
+                    updated = dr.select(candidate > horizon, candidate, horizon + blend * (candidate - horizon))
+                    out.append((dr.select(inside, dr.maximum(updated, sd.low), horizon), t))
+                return j + 1, out[0][0], out[1][0], out[0][1], out[1][1]
+
+            start = (U(0), F(sides[0].low), F(sides[1].low), F(0.0), F(0.0))
+            _, h0, h1, _, _ = dr.while_loop(start, lambda j, *_: (j < prm["steps"]) & valid, step)
+            horizons = (h0, h1)
+        else:
+            def step(j, b0, b1):
+                best = []
+                for sd, b in zip(sides, (b0, b1)):
+                    smp = sd.sample(sd.distance(F(j)))
+                    best.append(dr.maximum(b, smp.weight * (smp.cosine - sd.low)))
+                return j + 1, best[0], best[1]
+
+            _, b0, b1 = dr.while_loop((U(0), F(-math.inf), F(-math.inf)), lambda j, *_: (j < prm["steps"]) & valid, step)
+            horizons = tuple(sd.low + dr.maximum(b, 0.0) for sd, b in zip(sides, (b0, b1)))
+        return [(h, sd.low, None, sd.measure) for h, sd in zip(horizons, sides)]
+
     def slice_body(s, occluded, bt_x, bt_y, bt_z, bv, *acc):
         tx, ty, tz = tangent_of(s)
         # the image-plane direction spanning the slice with V, on screen (w_u, w_v) unit
@@ -733,8 +809,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             reach_both = dr.minimum(prm["radius"] * (screen_len / (d_len * zp)), prm["max_radius_px"])
 
         def one_side(side_index: int, side: float):
-            """March one side of the slice: its horizon cosine, its low end, its sectors (or None) and its
-            cumulative measure."""
+            """March one side of the slice with the bitmask model: its horizon cosine, its low end, its
+            sectors and its cumulative measure; the horizon model's side before its march (the two
+            sides march in one loop, march_both)."""
             du, dv = side * w_u, side * w_v
             if finite:
                 reach = reach_both
@@ -767,7 +844,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                     su_, sv_ = cu, cv
                 quad = None
                 if plane:  # the nearest texel's 1/z continued by its gradient (one packet gather)
-                    texel, o_u, o_v = surface_at(su_, sv_)
+                    texel, o_u, o_v = surface_at(su_, sv_, on_image=extend)
                     quad = (texel,)
                     on = texel.x + texel.y * o_u + texel.z * o_v
                     value = dr.select(texel.x > 0, dr.maximum(on, 0.0), F(0.0))
@@ -832,34 +909,14 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                                falloff_weight(dist2 * inv_dist, iz, hit), quad, border_iz,
                                ((off_u != 0.0) | (off_v != 0.0)) if extend else None)
 
-            if opts.occlusion == "horizon" and opts.thickness > 0:
-                log_keep = prm["thickness_log"] / dr.maximum(reach, 1.0)
-
-                def step(j, horizon, prev_t):
-                    t = distance(F(j))
-                    smp = sample(t)
-                    inside = (smp.weight > 0) & smp.hit
-                    candidate = low + smp.weight * (smp.cosine - low)
-                    blend = 1.0 - dr.exp(log_keep * dr.maximum(t - prev_t, 0.0))
-                    updated = dr.select(candidate > horizon, candidate, horizon + blend * (candidate - horizon))
-                    return j + 1, dr.select(inside, dr.maximum(updated, low), horizon), t
-
-                _, horizon, _ = dr.while_loop((U(0), F(low), F(0.0)), lambda j, hz, pt: (j < prm["steps"]) & valid, step)
-                sectors = None
-            elif opts.occlusion == "horizon":
-                def step(j, best):
-                    smp = sample(distance(F(j)))
-                    return j + 1, dr.maximum(best, smp.weight * (smp.cosine - low))
-
-                _, best = dr.while_loop((U(0), F(-math.inf)), lambda j, bst: (j < prm["steps"]) & valid, step)
-                horizon = low + dr.maximum(best, 0.0)
-                sectors = None
-            else:
-                lift, sectors = march_bitmask(distance, sample, measure, low, slope, across2, du, dv)
-                horizon = low + lift
-            return horizon, low, sectors, measure
+            if opts.occlusion == "horizon":  # marched with the other side (march_both)
+                return _Side(distance, sample, reach, low, measure)
+            lift, sectors = march_bitmask(distance, sample, measure, low, slope, across2, du, dv)
+            return low + lift, low, sectors, measure
 
         horizons = [one_side(0, 1.0), one_side(1, -1.0)]
+        if opts.occlusion == "horizon":
+            horizons = march_both(horizons)
 
         (c_pos, low_pos, _, _), (c_neg, low_neg, _, _) = horizons
         # the unoccluded sides, arc(gamma ± pi/2) (torchocc._scan._open_sides)
@@ -970,6 +1027,16 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                         blocked = blocked + weight * quad(r, col)
             value = COSINE_BANDS[band_of(i)] * lobe - scale * blocked
             dr.scatter(out.transfer[i], dr.select(valid, value, 0.0), idx, active)
+
+
+class _Side(NamedTuple):
+    """One side of a slice before its march: the step distance and the read at a distance."""
+
+    distance: object
+    sample: object
+    reach: object
+    low: object
+    measure: object
 
 
 class _Sample(NamedTuple):

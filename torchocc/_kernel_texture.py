@@ -31,12 +31,15 @@ __all__ = ["surface_texels"]
 
 def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickness_cap: Optional[float],
                    normal: Optional[torch.Tensor] = None, crease: float = CREASE_COSINE,
-                   slope: float = SILHOUETTE_SLOPE) -> torch.Tensor:
+                   slope: float = SILHOUETTE_SLOPE, packed: bool = False) -> torch.Tensor:
     """``(B, H+2, W+2, 4)``: the framed surface texels of depth ``z (B,1,H,W)`` with surface mask
     ``valid``: ``1/z``, ``d/du``, ``d/dv`` and the thickness (``thickness_cap`` not ``None``: the
     extent estimate capped there, or with ``normal`` (``(B,3,H,W)``, unit, facing the camera) the
     faces' estimate, :func:`torchocc.thickness.face_thickness` with ``crease`` and ``slope``; else
-    0), all 0 in the frame and where ``valid`` is false. ``k (B,3,3)``."""
+    0), all 0 in the frame and where ``valid`` is false. ``k (B,3,3)``.
+    ``packed`` (float32, no thickness): ``(B, H+2, W+2, 2)`` instead, ``1/z`` and in the second
+    float's bits the gradient relative to ``1/z`` as two IEEE halves, u in the low 16 bits (the
+    horizon model's plane reads: torchocc._kernel.PACKED, docs/kernel.md, "Packed texels")."""
     dr, tp = _backend(z.device, z.dtype)
     F, U, B = tp.F, tp.U, tp.B
     b, _, h, w = z.shape
@@ -77,6 +80,16 @@ def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickn
         # the marches' arrays are gone, but Dr.Jit keeps freed memory for reuse: hand it back before
         # the texels are allocated, or the build's peak would hold both (docs/kernel.md, "Memory")
         dr.flush_malloc_cache()
+    if packed:
+        if extent or z.dtype != torch.float32:
+            raise ValueError("packed texels hold no thickness, in float32 only")
+        buffer = torch.zeros(b, h + 2, w + 2, 2, dtype=z.dtype, device=z.device)
+        if z.device.type == "cuda":  # torch zeroed it on its stream; Dr.Jit runs on its own
+            torch.cuda.current_stream(z.device).synchronize()
+        # two views of one buffer: 1/z through the floats, the halves through its 16-bit units
+        out = (F(buffer.reshape(-1)), tp.F16(buffer.view(torch.float16).reshape(-1)))
+        _run(dr, lambda: _texel_pass(dr, tp, zf, vf, out, thick, wo, ho, hw, n_pix), list(out))
+        return buffer
     out = dr.zeros(F, b * (h + 2) * (w + 2) * 4)
     dr.make_opaque(out)
     _run(dr, lambda: _texel_pass(dr, tp, zf, vf, out, thick, wo, ho, hw, n_pix), [out])
@@ -189,7 +202,8 @@ def _march_backward(dr, tp, line: _Line, kf, first, width, finish=None):
 
 def _texel_pass(dr, tp, zf, vf, out, thick, w, h, hw, n_lanes):
     """One lane per pixel: its texel's four values, from the ``1/z`` of it and its four neighbours
-    and its thickness (``thick``, the column march's; ``None``: 0)."""
+    and its thickness (``thick``, the column march's; ``None``: 0). ``out``: the texels' array, or
+    a packed buffer's (floats, halves) views (surface_texels(packed=True))."""
     F, U = tp.F, tp.U
     lane = dr.arange(U, n_lanes)
     bi = lane // hw
@@ -258,6 +272,13 @@ def _texel_pass(dr, tp, zf, vf, out, thick, w, h, hw, n_lanes):
     # one packet scatter of the texel's four values (four scalar scatters into one array would end the
     # kernel at the second and start another that computes everything again: docs/kernel.md)
     texel = (bi * (h + 2) + y + 1) * (w + 2) + x + 1
+    if isinstance(out, tuple):  # packed: 1/z, then the relative gradient as two halves (one packet)
+        floats, halves = out
+        inverse = 1.0 / dr.select(iz > 0, iz, F(1.0))
+        relative = [dr.clip(dr.select(iz > 0, g * inverse, F(0.0)), -65504.0, 65504.0) for g in (g_u, g_v)]
+        dr.scatter(floats, iz, 2 * texel)
+        dr.scatter(halves, tp.F2h(*(tp.F16(r) for r in relative)), 2 * texel + 1)
+        return
     dr.scatter(out, tp.F4(iz, g_u, g_v, thickness), texel)
 
 

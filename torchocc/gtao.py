@@ -286,7 +286,7 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     if kernel and surface:  # the surface texture by Dr.Jit kernels too (docs/kernel.md, "The surface texture")
         from ._kernel_texture import surface_texels
         texels = surface_texels(z, valid, k, opts.object_thickness if extent else None, normal=n if faces else None,
-                                slope=slope)
+                                slope=slope, packed=_kernel.packs(o["occlusion"], o["depth_sampling"], work))
     texture = build_texture(z, valid, o["depth_sampling"], surface=surface, thickness=fill if extent and surface else None,
                             for_kernel=kernel, texels=texels, off_screen=opts.off_screen)
     if opts.off_screen == "extend" and not surface:  # (with a surface texture, its gradients continue the border)
