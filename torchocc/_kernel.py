@@ -474,7 +474,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             return dr.select(value > 0, 1.0 / dr.select(value > 0, value, F(1.0)), F(0.0))
         return dr.maximum(value, 0.0)
 
-    surfaces = inp.surface is not None
+    surfaces = inp.surface is not None or inp.packed is not None  # (packed: plane reads, which need no more)
     far_below = None if inp.far_below is None else dr.gather(F, inp.far_below, bi)
     thickness_plane = prm["thickness_plane"]  # each texel's object thickness in the packet's fourth lane
     object_inf = math.isinf(opts.object_thickness)
