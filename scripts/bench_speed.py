@@ -325,6 +325,10 @@ def main() -> None:
                 record("high preset (filter)", width, height, batch, dtype, "torch",
                        lambda: torchocc.gtao(depth, normal, k, backend="torch", **preset), samples)
                 if kernel_ok:
+                    # the scan with the preset's reads (plane reads: docs/kernel.md, "Packed texels"),
+                    # fixed directions and no filter, as the "gtao" rows
+                    record("gtao, plane reads", width, height, batch, dtype, "kernel",
+                           lambda: torchocc.gtao(depth, normal, k, backend="kernel", depth_sampling="plane", **high), samples)
                     record("high preset (filter)", width, height, batch, dtype, "kernel",
                            lambda: torchocc.gtao(depth, normal, k, backend="kernel", **preset), samples)
                     record("high preset + slices + gtso bitmask", width, height, batch, dtype, "kernel",
