@@ -83,8 +83,12 @@ def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickn
     if packed:
         if extent or z.dtype != torch.float32:
             raise ValueError("packed texels hold no thickness, in float32 only")
-        buffer = torch.zeros(b, h + 2, w + 2, 2, dtype=z.dtype, device=z.device)
-        if z.device.type == "cuda":  # torch zeroed it on its stream; Dr.Jit runs on its own
+        # every texel inside the frame is written by the kernel: only the frame is zeroed here (a
+        # zero fill of the whole buffer took longer than the kernel's writes, which fault its pages
+        # in on both threads)
+        buffer = torch.empty(b, h + 2, w + 2, 2, dtype=z.dtype, device=z.device)
+        buffer[:, 0], buffer[:, -1], buffer[:, :, 0], buffer[:, :, -1] = 0.0, 0.0, 0.0, 0.0
+        if z.device.type == "cuda":  # torch zeroed the frame on its stream; Dr.Jit runs on its own
             torch.cuda.current_stream(z.device).synchronize()
         # two views of one buffer: 1/z through the floats, the halves through its 16-bit units
         out = (F(buffer.reshape(-1)), tp.F16(buffer.view(torch.float16).reshape(-1)))
