@@ -64,7 +64,7 @@ def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickn
             rows' bounds) each pixel's thickness. (Forward and backward are two kernels: the backward
             march reads what the forward one wrote. The run starts, and with the faces the bounds
             toward the first ends, live for one direction only: peak memory.)"""
-            line = _Line(dr, tp, zf, vf, hw, n, lines, b * (h if rows else w), rows)
+            line = _Line(dr, tp, zf, vf, hw, n, lines, b * (h if rows else w), rows, count=w if rows else h)
             first, width = fresh(U), fresh(F)
             finish = None if row_width is None else (row_width, cap)
             if normals is None:
@@ -126,8 +126,9 @@ def _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q):
 class _Line:
     """One lane per image row (``rows``) or column: the lane's line and how to read ``1/z`` along it."""
 
-    def __init__(self, dr, tp, zf, vf, hw, n, lines_per_image, n_lanes, rows: bool):
+    def __init__(self, dr, tp, zf, vf, hw, n, lines_per_image, n_lanes, rows: bool, count: int = 0):
         U = tp.U
+        self.count = count  # (the line's length as an int: the bands of _march_loop)
         lane = dr.arange(U, n_lanes)
         self.bi = lane // lines_per_image
         self.line = lane - self.bi * lines_per_image
@@ -143,6 +144,26 @@ class _Line:
     def read(self, j, inside):
         """``1/z`` and the surface flag at position ``j`` (clamped into the line; false where not ``inside``)."""
         return _inverse(self.dr, self.tp, self.zf, self.vf, self.at(self.dr.minimum(j, self.n - 1)), inside)
+
+
+_BAND = 64  # the rows a march down the columns runs in one kernel (_march_loop)
+
+
+def _march_loop(dr, tp, line: _Line, state, step, outputs: list):
+    """``dr.while_loop`` over the line's positions, the counter first in ``state``. Down the columns,
+    in bands of ``_BAND`` rows, one kernel each, the state carried from band to band as the arrays
+    the last one evaluated: a SIMD packet marching 16 neighbouring columns down the whole image
+    touches a new page of every array at each row, more pages than the TLB holds, and the next
+    packet touches them all again; within a band the pages stay few (down the columns the march took
+    three times as long per step as along the rows; docs/kernel.md, "The surface texture").
+    ``outputs``: the arrays ``step`` scatters into, evaluated with each band."""
+    if line.rows or line.count <= _BAND:
+        return dr.while_loop(state, lambda j, *_: j < line.n, step)
+    for start in range(0, line.count, _BAND):
+        end = dr.opaque(tp.U, min(line.count, start + _BAND))  # (a parameter: every band is one kernel)
+        state = dr.while_loop(state, lambda j, *_, end=end: j < end, step)
+        dr.eval(*state, *outputs)
+    return state
 
 
 def _march_forward(dr, tp, line: _Line, first):
@@ -161,7 +182,7 @@ def _march_forward(dr, tp, line: _Line, first):
         dr.scatter(first, start, line.at(j))
         return j + 1, start, a, ok_a, bb, ok_b, q, ok_q
 
-    dr.while_loop((U(0), U(0), zero, no, zero, no, iz0, ok0), lambda j, *_: j < n, step)
+    _march_loop(dr, tp, line, (U(0), U(0), zero, no, zero, no, iz0, ok0), step, [first])
 
 
 def _thickness(dr, tp, line: "_Line", finish, bound, z, ok, inv_f, j):
@@ -201,7 +222,7 @@ def _march_backward(dr, tp, line: _Line, kf, first, width, finish=None):
         dr.scatter(width, _thickness(dr, tp, line, finish, bound, zj, ok_a, rays.inv_f, j), line.at(j))
         return i + 1, end, z_end, p, ok_p, a, ok_a, bb, ok_b
 
-    dr.while_loop((U(0), U(0), F(1.0), iz_last, ok_last, zero, no, zero, no), lambda i, *_: i < n, step)
+    _march_loop(dr, tp, line, (U(0), U(0), F(1.0), iz_last, ok_last, zero, no, zero, no), step, [width])
 
 
 def _texel_pass(dr, tp, zf, vf, out, thick, w, h, hw, n_lanes):
@@ -421,7 +442,7 @@ def _faces_forward(dr, tp, line: _Line, kf, faces: _Faces, first):
                 a, ok_a, bb, ok_b, q, ok_q)
 
     state = (U(0), U(0), F(1.0), zero, no, F(1.0), zero, inf, F(1.0), zero, *n0, zero, no, zero, no, iz0, ok0)
-    dr.while_loop(state, lambda j, *_: j < n, step)
+    _march_loop(dr, tp, line, state, step, [first, faces.ahead])
 
 
 def _faces_backward(dr, tp, line: _Line, kf, faces: _Faces, first, width, finish=None):
@@ -457,4 +478,4 @@ def _faces_backward(dr, tp, line: _Line, kf, faces: _Faces, first, width, finish
 
     n_last = rays.normal(faces, last_j, ok_last)
     state = (U(0), F(1.0), zero, no, F(1.0), zero, inf, F(1.0), zero, *n_last, iz_last, ok_last, zero, no, zero, no)
-    dr.while_loop(state, lambda i, *_: i < n, step)
+    _march_loop(dr, tp, line, state, step, [width])
