@@ -211,21 +211,20 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     params["thickness_plane"] = texture.surface is not None and texture.surface.shape[1] == 4
     record = opts.slices_out
 
-    buffers = {}  # per float field, the torch memory its arrays map: (channels, B, per image, H, W)
+    buffers = {}  # per field, the torch memory its arrays map: (channels, B, per image, H, W)
     dr.flush_malloc_cache()  # (the outputs are torch's memory now: Dr.Jit's pooled blocks would sit beside them)
 
     def arrays(name, count, length, tp_=F):
         # One array per channel: each array takes one scatter per kernel, since Dr.Jit ends the
         # kernel at a second scatter into the same array and starts another that computes everything
-        # again (three channels in one array took three passes; docs/kernel.md, "Speed"). The float
-        # fields' arrays map one torch buffer, which then is the output without a copy.
-        if tp_ is F:
-            buffers[name] = torch.zeros(count, b, length // n_pix, h, w, dtype=z.dtype, device=z.device)
-            return tuple(F(buffers[name][i].reshape(-1)) for i in range(count))
-        fields = tuple(dr.zeros(tp_, length) for _ in range(count))
-        for field in fields:
-            dr.make_opaque(field)
-        return fields
+        # again (three channels in one array took three passes; docs/kernel.md, "Speed"). Each
+        # field's arrays map one torch buffer, which then is the output without a copy (the sector
+        # bits: int64 seen as uint64; a concatenation and a conversion of the halves had cost two
+        # copies of 8 bytes a pixel, half and slice).
+        dtype = z.dtype if tp_ is F else torch.int64
+        buffers[name] = torch.zeros(count, b, length // n_pix, h, w, dtype=dtype, device=z.device)
+        return tuple(tp_((buffers[name][i] if tp_ is F else buffers[name][i].view(torch.uint64)).reshape(-1))
+                     for i in range(count))
 
     out = _Outputs(
         visibility=arrays("visibility", 1, n_pix), bent=arrays("bent", 3, n_pix) if opts.bent_normals else None,
@@ -245,15 +244,10 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         fields = getattr(out, name)
         if fields is None:
             return None
-        if name in buffers:
-            return buffers[name].permute(1, 0, 2, 3, 4).reshape(b, -1, h, w)
-        parts = [(x.torch() if z.device.type == "cpu" else x.torch().to(z.device)).reshape(b, -1, h, w) for x in fields]
-        return torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
+        return buffers[name].permute(1, 0, 2, 3, 4).reshape(b, -1, h, w)
 
-    sectors = back_to_torch("sectors")
     return ChunkOutput(back_to_torch("visibility"), back_to_torch("bent"), back_to_torch("tangent"),
-                       back_to_torch("horizon"), None if sectors is None else sectors.to(torch.int64),
-                       back_to_torch("transfer"))
+                       back_to_torch("horizon"), back_to_torch("sectors"), back_to_torch("transfer"))
 
 
 def packs(occlusion: str, depth_sampling: str, dtype: torch.dtype) -> bool:
