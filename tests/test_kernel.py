@@ -453,7 +453,7 @@ def test_the_frame_kernels_equal_the_tensor_ops_on_every_scene(name):
     way, so the figures are held to two pixels' share."""
     from torchocc import _kernel_frame
     from torchocc._checks import frame_figures
-    from torchocc.camera import prepare_normals
+    from torchocc.camera import prepare_normals, valid_depth
 
     for dtype in (torch.float64, torch.float32):
         depth, normal, k = _scene_frame(name, dtype)
@@ -462,9 +462,11 @@ def test_the_frame_kernels_equal_the_tensor_ops_on_every_scene(name):
         pixel = 2.0 / depth[0].numel()
         assert figures is not None and figures.keys() == ref.keys(), (name, dtype, figures, ref)
         assert all(figures[key] == pytest.approx(ref[key], abs=pixel) for key in ref), (name, dtype, figures, ref)
-        got = _kernel_frame.unit_normals(normal, depth, k)
+        got = _kernel_frame.unit_normals(normal, depth, k, with_valid=True)
         assert got is not None, (name, dtype)
+        got, valid = got
         assert float((got - prepare_normals(normal, depth, k)).abs().max()) <= torch.finfo(dtype).eps, (name, dtype)
+        assert torch.equal(valid, valid_depth(depth)), (name, dtype)  # the surface mask the kernel writes too
 
 
 def _counted_frame(dtype=torch.float32):
@@ -535,7 +537,7 @@ def test_the_frame_kernels_hand_broken_frames_to_the_tensor_ops():
 
     from torchocc import _kernel_frame
     from torchocc._checks import check_frame
-    from torchocc.camera import prepare_normals
+    from torchocc.camera import prepare_normals, valid_depth
 
     d0, n0, k0 = _counted_frame()
     for case, (change, _) in CASES.items():
@@ -557,6 +559,10 @@ def test_the_frame_kernels_hand_broken_frames_to_the_tensor_ops():
     d[0, 0, 3, 4] = math.inf
     got = _kernel_frame.unit_normals(n, d, k0)  # (the limit: the scenes' test says why)
     assert got is not None and float((got - prepare_normals(n, d, k0)).abs().max()) <= torch.finfo(got.dtype).eps
+    d[0, 0, 5, 6], d[0, 0, 7, 8], d[1, 0, 9, 10] = math.nan, -math.inf, -2.0  # (their normals: background's)
+    n[0, :, 5, 6] = n[0, :, 7, 8] = n[1, :, 9, 10] = 0.0
+    got = _kernel_frame.unit_normals(n, d, k0, with_valid=True)
+    assert got is not None and torch.equal(got[1], valid_depth(d))  # every kind of background, as the mask reads it
 
 
 # ------------------------------------------------------------------------------ packed texels

@@ -14,7 +14,7 @@ lane a pixel reads the depth and the three normal components once.
   that is clearly good.
 - :func:`unit_normals` is :func:`torchocc.camera.prepare_normals` for frames whose surface pixels
   all have a normal: normalised, back-facing ones flipped, the view vector where the normal is
-  missing (the background). Where a surface pixel lacks its normal it returns ``None``: the
+  missing (the background); with the surface mask (``camera.valid_depth``) on request. Where a surface pixel lacks its normal it returns ``None``: the
   rebuild from depth is the tensor ops' (kornia's gradient).
 
 The tensor ops stay the reference (tests/test_kernel.py holds the two equal on every built-in
@@ -181,17 +181,19 @@ def _counts(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor)
     return target.torch().to(device="cpu", dtype=torch.int64).reshape(b, n_counts)
 
 
-def unit_normals(normal: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor) -> Optional[torch.Tensor]:
+def unit_normals(normal: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor, with_valid: bool = False):
     """:func:`torchocc.camera.prepare_normals` (``eps`` 1e-12) where every surface pixel of
     ``depth`` has a finite normal longer than ``sqrt(eps)``; ``None`` where one lacks it (the tensor
     ops rebuild it from depth) or for a dtype the kernel does not take. ``normal (B,3,H,W)``,
-    ``depth (B,1,H,W)`` of one dtype, float32 or float64; ``intrinsics (B,3,3)``."""
+    ``depth (B,1,H,W)`` of one dtype, float32 or float64; ``intrinsics (B,3,3)``. ``with_valid``:
+    ``(unit normals, camera.valid_depth(depth))``, the mask written by the same kernel."""
     if not _supported(depth, normal) or depth.numel() == 0:
         return None
     dr, tp = _backend(depth.device, depth.dtype)
     F, U = tp.F, tp.U
     b, _, h, w = depth.shape
     out = torch.empty(b, 3, h, w, dtype=normal.dtype, device=normal.device)
+    mask = torch.empty(b, 1, h, w, dtype=torch.bool, device=normal.device) if with_valid else None
     if depth.device.type == "cuda":
         torch.cuda.current_stream(depth.device).synchronize()
     kf = _intrinsics(intrinsics, b, depth, F)
@@ -202,8 +204,9 @@ def unit_normals(normal: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Te
     for e in range(b):  # one kernel an element: its three output planes are flat arrays (one scatter each)
         zf, nf = _flat(depth[e], F), [_flat(normal[e, c], F) for c in range(3)]
         planes = [F(out[e, c].reshape(-1)) for c in range(3)]
+        surface_out = None if mask is None else tp.B(mask[e, 0].reshape(-1))
 
-        def trace(e=e, zf=zf, nf=nf, planes=planes):
+        def trace(e=e, zf=zf, nf=nf, planes=planes, surface_out=surface_out):
             idx = dr.arange(U, h * w)
             y = idx // wo
             x = idx - y * wo
@@ -222,8 +225,10 @@ def unit_normals(normal: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Te
             for c in range(3):
                 dr.scatter(planes[c], dr.select(degenerate, view[c], n[c] * scale), idx)
             dr.scatter_reduce(dr.ReduceOp.Add, missing, U(1), U(e), degenerate & surface, mode=dr.ReduceMode.Expand)
+            if surface_out is not None:
+                dr.scatter(surface_out, surface, idx)  # (camera.valid_depth: 0 < z < inf)
 
-        _run(dr, trace, planes + [missing])
+        _run(dr, trace, planes + [missing] + ([] if surface_out is None else [surface_out]))
     if int(missing.torch().sum()):
         return None
-    return out
+    return (out, mask) if with_valid else out

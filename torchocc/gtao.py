@@ -256,7 +256,10 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     k = k.to(device=depth.device, dtype=work)
     opts = _scan_options(o, h, w)
     z = depth.to(work)
-    valid = valid_depth(z)
+    # the normals first: their temporaries are gone before the textures exist (peak memory;
+    # docs/kernel.md, "Memory"); in the kernel with the surface mask, which it computes on the way
+    prepared = _kernel_frame.unit_normals(normal.to(work), z, k, with_valid=True) if kernel else None
+    n, valid = prepared if prepared is not None else (prepare_normals(normal.to(work), z, k), valid_depth(z))
     # Finite slabs also read the surface texture (1/z and its gradient at the nearest texel), to drop
     # reads that blend across depth edges and to join samples of one surface (an infinitely thick
     # scene is the heightfield, where such reads are part of the surface).
@@ -269,11 +272,6 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     # (thickness_model="faces" bounds that width by the faces around each pixel)
     extent = o["occlusion"] == "bitmask" and o["thickness_model"] in ("extent", "faces") and math.isfinite(opts.object_thickness)
     faces = extent and o["thickness_model"] == "faces"
-
-    # the normals first: their temporaries are gone before the textures exist (peak memory;
-    # docs/kernel.md, "Memory")
-    n = _kernel_frame.unit_normals(normal.to(work), z, k) if kernel else None
-    n = prepare_normals(normal.to(work), z, k) if n is None else n
 
     slope = float(o["silhouette_slope"])
 
