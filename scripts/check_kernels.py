@@ -34,7 +34,7 @@ LIMITS = {"scan": 1e-9, "filter": 1e-12, "lookup": 1e-8,
           # tests/test_kernel.py's: the packed texels' mean and largest difference (there against the
           # torch path in float32), the checks' figures (two pixels' share) and the unit normals (one
           # rounding at unit length, float32)
-          "packed mean": 1e-5, "packed max": 3.5e-4, "figures": None, "normals": 1.2e-7}
+          "packed mean": 1e-5, "packed max": 3.5e-4, "normals": 1.2e-7}
 
 
 def main() -> int:
@@ -49,7 +49,7 @@ def main() -> int:
         return 1
     torch.set_grad_enabled(False)
     w, h = (int(v) for v in args.size.split("x"))
-    LIMITS["figures"] = 2.0 / (w * h)
+    limits = dict(LIMITS, figures=2.0 / (w * h))  # (two pixels' share of this size)
     depth, normal, k, _ = synthetic_inputs(w, h, 1, torch.float64, args.device)
     worst = {}
     for occlusion in ("horizon", "bitmask"):
@@ -97,9 +97,9 @@ def main() -> int:
     worst["specular lookup (relative)"] = ("lookup", float((a - b).abs().max() / b.abs().max()))
     failed = False
     for name, (kind, value) in worst.items():
-        ok = value <= LIMITS[kind]
+        ok = value <= limits[kind]
         failed |= not ok
-        print(f"{name:28s} max |kernel - torch| {value:.2e}  (limit {LIMITS[kind]:.0e}) {'ok' if ok else 'FAILED'}")
+        print(f"{name:28s} max |kernel - torch| {value:.2e}  (limit {limits[kind]:.0e}) {'ok' if ok else 'FAILED'}")
     return 1 if failed else 0
 
 

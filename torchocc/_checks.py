@@ -290,11 +290,12 @@ def frame_problems(depth: torch.Tensor, normal: torch.Tensor | None, intrinsics:
                         "image (expected near its centre, in pixels): are these intrinsics for another resolution, "
                         "or normalised?")
     d = depth.detach()
-    problem = _depth_value_problem(d, dn) if depth_values else None
-    if problem:
-        problems.append(problem)
+    if depth_values:
+        problem = _depth_value_problem(d, dn)
+        if problem:
+            problems.append(problem)
     inf = torch.isinf(d) & (d > 0) if depth_values else None
-    if depth_values and bool(inf.any()) and h >= 3 and w >= 3:
+    if inf is not None and bool(inf.any()) and h >= 3 and w >= 3:
         surf = (torch.isfinite(d) & (d > 0)).float()
         around = torch.nn.functional.max_pool2d(-surf, 3, stride=1, padding=1)  # -min of the 3x3 window
         inner = torch.nn.functional.avg_pool2d(surf, 3, stride=1, padding=1, count_include_pad=False) * 9 - surf

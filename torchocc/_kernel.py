@@ -45,7 +45,6 @@ from .sh import COEFFICIENTS, COSINE_BANDS, band_of, linear_quadratic
 __all__ = ["unavailable_reason", "use_kernel", "scan_image"]
 
 _STATE: dict = {"drjit": None, "error": None}
-PACKED = True  # packs() (a switch for the comparison of docs/kernel.md, "Packed texels")
 TILE_W, TILE_H = 16, 16  # the lanes' tiles (powers of two)
 _TILE_W_SHIFT, _TILE_SHIFT = TILE_W.bit_length() - 1, (TILE_W * TILE_H).bit_length() - 1
 
@@ -130,6 +129,15 @@ def _flat(x: torch.Tensor, tp):
     return tp(x.detach().contiguous().reshape(-1))
 
 
+def _camera(k: torch.Tensor, b: int, like: torch.Tensor, tp):
+    """``(fx, fy, cx, cy)`` per batch element of intrinsics ``k`` (``(3,3)``, ``(1,3,3)`` or
+    ``(B,3,3)``), in ``like``'s dtype and device, as one flat array of type ``tp``: what the kernels
+    read at ``4 b + (0, 1, 2, 3)``."""
+    k = k.detach().reshape(-1, 3, 3).to(device=like.device, dtype=like.dtype)
+    k = k.expand(b, 3, 3) if k.shape[0] == 1 else k
+    return _flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), tp)
+
+
 def _backend(device: torch.device, dtype: torch.dtype):
     """``(drjit, its array types for device and dtype)``, with as many CPU threads as torch's
     (OMP_NUM_THREADS, torch.set_num_threads)."""
@@ -194,7 +202,7 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         surface=None if texture.surface is None or packed else _flat(_texels(texture.surface), F),
         back=None if back is None else _flat(back.image, F),
         z=_flat(z, F), normal=_flat(normal, F), valid=_flat(valid, tp.B),
-        k=_flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), F),
+        k=_camera(k, b, z, F),
         dir_noise=noise(dir_noise), step_noise=noise(step_noise),
         boundaries=_flat(_boundaries(opts.sectors, opts.weighting).to(device=z.device, dtype=z.dtype), F)
         if opts.occlusion == "bitmask" and (opts.bent_normals or opts.transfer) else None,
@@ -241,10 +249,8 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     def back_to_torch(name):
         """``(B, C, H, W)`` of field ``name``'s channels (each ``(B, H, W)``, or ``(B, S, H, W)`` per
         half): for B = 1 a view of the buffer its arrays map."""
-        fields = getattr(out, name)
-        if fields is None:
-            return None
-        return buffers[name].permute(1, 0, 2, 3, 4).reshape(b, -1, h, w)
+        buffer = buffers.get(name)  # (a field not computed has none)
+        return None if buffer is None else buffer.permute(1, 0, 2, 3, 4).reshape(b, -1, h, w)
 
     return ChunkOutput(back_to_torch("visibility"), back_to_torch("bent"), back_to_torch("tangent"),
                        back_to_torch("horizon"), back_to_torch("sectors"), back_to_torch("transfer"))
@@ -254,7 +260,7 @@ def packs(occlusion: str, depth_sampling: str, dtype: torch.dtype) -> bool:
     """Whether gtao's scan reads packed texels (surface_texels(packed=True); docs/kernel.md,
     "Packed texels"): the horizon model's plane reads in float32 (float64 stays exact; the bitmask
     also reads each texel's thickness)."""
-    return PACKED and occlusion == "horizon" and depth_sampling == "plane" and dtype == torch.float32
+    return occlusion == "horizon" and depth_sampling == "plane" and dtype == torch.float32
 
 
 def _texels(planes: torch.Tensor) -> torch.Tensor:
@@ -308,7 +314,7 @@ class _Inputs(NamedTuple):
     step_noise: tuple
     boundaries: object  # (G, N+1, 4): _boundaries
     border: object = None  # (B, 2H + 2W): the border texels' outward 1/z slopes (_scan.border_slopes)
-    packed: object = None  # (B, H, W, 2): _packed_texels, read instead of surface where given
+    packed: object = None  # (B, H, W, 2): surface_texels(packed=True), read instead of surface where given
 
 
 class _Size(NamedTuple):
@@ -476,7 +482,8 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
 
     def texel_at(index):
         """The surface texel at ``index``: one packet gather of its four floats, or of the packed
-        texel's two (``_packed_texels``: 1/z, and its gradient relative to it as two halves)."""
+        texel's two (``surface_texels(packed=True)``: 1/z, and its gradient relative to it as two
+        halves)."""
         if inp.packed is None:
             return dr.gather(tp.F4, inp.surface, index)
         pair = dr.gather(tp.F2, inp.packed, index)

@@ -14,8 +14,9 @@ lane a pixel reads the depth and the three normal components once.
   that is clearly good.
 - :func:`unit_normals` is :func:`torchocc.camera.prepare_normals` for frames whose surface pixels
   all have a normal: normalised, back-facing ones flipped, the view vector where the normal is
-  missing (the background); with the surface mask (``camera.valid_depth``) on request. Where a surface pixel lacks its normal it returns ``None``: the
-  rebuild from depth is the tensor ops' (kornia's gradient).
+  missing (the background); with the surface mask (``camera.valid_depth``) on request. Where a
+  surface pixel lacks its normal it returns ``None``: the rebuild from depth is the tensor ops'
+  (kornia's gradient).
 
 The tensor ops stay the reference (tests/test_kernel.py holds the two equal on every built-in
 scene and on the bad-input cases).
@@ -29,7 +30,7 @@ from typing import Optional
 import torch
 
 from ._checks import FRAME_LIMITS
-from ._kernel import _backend, _flat, _run
+from ._kernel import _backend, _camera, _flat, _run
 
 __all__ = ["frame_check", "unit_normals", "runs"]
 
@@ -39,13 +40,13 @@ _COUNTS = ("surface", "bad_depth", "holes", "zero_normal", "nonfinite_normal", "
 # other way here than in the tensor ops by rounding; a figure this close to its limit (in pixels:
 # a thousandth of the pixels it counts, and one) is left to the tensor ops.
 _SLACK = 1e-3
-_LANES = 1 << 15  # the lanes of the counting kernel (each counts hw / _LANES pixels)
+_LANES = 1 << 15  # about the lanes of the counting kernel: whole rows of them (_counts)
 
 
 def runs(backend: str, x: torch.Tensor) -> bool:
     """Whether these kernels run for the ``backend`` option and a tensor of the frame (its device
     and dtype; no warning: the scan's choice warns). Gradients do not matter here: the checks read
-    detached values, and the normal kernel is only taken where the scan's kernel runs."""
+    detached values, and :func:`unit_normals` hands normals that require grad to the tensor ops."""
     from ._checks import _is_compiling, compute_dtype
     from ._kernel import unavailable_reason
 
@@ -73,13 +74,6 @@ def _length2(dr, n0, n1, n2):
 def _toward_ray(dr, n0, n1, n2, rx, ry):
     """``n . (rx, ry, 1)``: negative where the normal faces the camera."""
     return dr.fma(n1, ry, n0 * rx) + n2
-
-
-def _intrinsics(k: torch.Tensor, b: int, like: torch.Tensor, tp):
-    """``(fx, fy, cx, cy)`` per batch element, in ``like``'s dtype and device, as a flat array."""
-    k = k.detach().reshape(-1, 3, 3).to(device=like.device, dtype=like.dtype)
-    k = k.expand(b, 3, 3) if k.shape[0] == 1 else k
-    return _flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), tp)
 
 
 def frame_check(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor) -> Optional[dict]:
@@ -125,7 +119,7 @@ def _counts(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor)
     b, _, h, w = depth.shape
     if depth.device.type == "cuda":
         torch.cuda.current_stream(depth.device).synchronize()
-    kf = _intrinsics(intrinsics, b, depth, F)
+    kf = _camera(intrinsics, b, depth, F)
     n_counts = len(_COUNTS)
     target = dr.zeros(U, b * n_counts)
     dr.make_opaque(target)
@@ -184,10 +178,11 @@ def _counts(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor)
 def unit_normals(normal: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor, with_valid: bool = False):
     """:func:`torchocc.camera.prepare_normals` (``eps`` 1e-12) where every surface pixel of
     ``depth`` has a finite normal longer than ``sqrt(eps)``; ``None`` where one lacks it (the tensor
-    ops rebuild it from depth) or for a dtype the kernel does not take. ``normal (B,3,H,W)``,
+    ops rebuild it from depth), for normals that require grad (the tensor ops are the differentiable
+    path) or for a dtype the kernel does not take. ``normal (B,3,H,W)``,
     ``depth (B,1,H,W)`` of one dtype, float32 or float64; ``intrinsics (B,3,3)``. ``with_valid``:
     ``(unit normals, camera.valid_depth(depth))``, the mask written by the same kernel."""
-    if not _supported(depth, normal) or depth.numel() == 0:
+    if not _supported(depth, normal) or depth.numel() == 0 or (torch.is_grad_enabled() and normal.requires_grad):
         return None
     dr, tp = _backend(depth.device, depth.dtype)
     F, U = tp.F, tp.U
@@ -196,7 +191,7 @@ def unit_normals(normal: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Te
     mask = torch.empty(b, 1, h, w, dtype=torch.bool, device=normal.device) if with_valid else None
     if depth.device.type == "cuda":
         torch.cuda.current_stream(depth.device).synchronize()
-    kf = _intrinsics(intrinsics, b, depth, F)
+    kf = _camera(intrinsics, b, depth, F)
     missing = dr.zeros(U, b)
     dr.make_opaque(missing)
     wo = dr.opaque(U, w)

@@ -22,7 +22,7 @@ from typing import NamedTuple, Optional
 
 import torch
 
-from ._kernel import _backend, _flat, _run
+from ._kernel import _backend, _camera, _flat, _run
 from .options import SILHOUETTE_SLOPE
 from .thickness import CREASE_COSINE, EDGE_TOLERANCE
 
@@ -39,12 +39,12 @@ def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickn
     0), all 0 in the frame and where ``valid`` is false. ``k (B,3,3)``.
     ``packed`` (float32, no thickness): ``(B, H+2, W+2, 2)`` instead, ``1/z`` and in the second
     float's bits the gradient relative to ``1/z`` as two IEEE halves, u in the low 16 bits (the
-    horizon model's plane reads: torchocc._kernel.PACKED, docs/kernel.md, "Packed texels")."""
+    horizon model's plane reads: torchocc._kernel.packs, docs/kernel.md, "Packed texels")."""
     dr, tp = _backend(z.device, z.dtype)
     F, U, B = tp.F, tp.U, tp.B
     b, _, h, w = z.shape
     zf, vf = _flat(z, F), _flat(valid, B)
-    kf = _flat(torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=1), F)
+    kf = _camera(k, b, z, F)
     n_pix = b * h * w
     hw, wo, ho = dr.opaque(U, h * w), dr.opaque(U, w), dr.opaque(U, h)
 
@@ -59,12 +59,12 @@ def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickn
     if extent:
         normals = None if normal is None else _flat(normal.to(z.dtype), F)  # the faces' bounds read the normals
 
-        def march(rows, n, lines, row_width=None):
+        def march(rows, row_width=None):
             """One direction's two marches; the line's bound per pixel, or down the columns (given the
             rows' bounds) each pixel's thickness. (Forward and backward are two kernels: the backward
             march reads what the forward one wrote. The run starts, and with the faces the bounds
             toward the first ends, live for one direction only: peak memory.)"""
-            line = _Line(dr, tp, zf, vf, hw, n, lines, b * (h if rows else w), rows, count=w if rows else h)
+            line = _Line(dr, tp, zf, vf, hw, w if rows else h, h if rows else w, b * (h if rows else w), rows)
             first, width = fresh(U), fresh(F)
             finish = None if row_width is None else (row_width, cap)
             if normals is None:
@@ -76,7 +76,7 @@ def surface_texels(z: torch.Tensor, valid: torch.Tensor, k: torch.Tensor, thickn
                 _run(dr, lambda: _faces_backward(dr, tp, line, kf, faces, first, width, finish), [width])
             return width
 
-        thick = march(False, ho, wo, row_width=march(True, wo, ho))
+        thick = march(False, row_width=march(True))
         # the marches' arrays are gone, but Dr.Jit keeps freed memory for reuse: hand it back before
         # the texels are allocated, or the build's peak would hold both (docs/kernel.md, "Memory")
         dr.flush_malloc_cache()
@@ -126,9 +126,10 @@ def _cut(dr, tp, p, ok_p, a, ok_a, bb, ok_b, q, ok_q):
 class _Line:
     """One lane per image row (``rows``) or column: the lane's line and how to read ``1/z`` along it."""
 
-    def __init__(self, dr, tp, zf, vf, hw, n, lines_per_image, n_lanes, rows: bool, count: int = 0):
+    def __init__(self, dr, tp, zf, vf, hw, count: int, lines_per_image: int, n_lanes, rows: bool):
         U = tp.U
-        self.count = count  # (the line's length as an int: the bands of _march_loop)
+        self.count = count  # the line's length (as an int: the bands of _march_loop)
+        n, lines_per_image = dr.opaque(U, count), dr.opaque(U, lines_per_image)  # (kernel parameters)
         lane = dr.arange(U, n_lanes)
         self.bi = lane // lines_per_image
         self.line = lane - self.bi * lines_per_image

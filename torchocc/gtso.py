@@ -377,8 +377,7 @@ def gtso(
     rough = torch.nan_to_num(roughness.to(work), nan=0.5).clamp(0.0, 1.0)
     view = view_vectors(k, h, w)
     # (the normal policy in a kernel where gtso's kernels run: docs/kernel.md, "The frame's checks and normals")
-    n = _kernel_frame.unit_normals(normal.to(work), depth.to(work), k) \
-        if _kernel_frame.runs(backend, depth) and not (torch.is_grad_enabled() and normal.requires_grad) else None
+    n = _kernel_frame.unit_normals(normal.to(work), depth.to(work), k) if _kernel_frame.runs(backend, depth) else None
     n = prepare_normals(normal.to(work), depth.to(work), k) if n is None else n
     if from_slices:
         so = _gtso_from_slices(slices, n, view, rough, depth, int(lobe_samples), backend)

@@ -217,7 +217,7 @@ class OcclusionPipeline(nn.Module):
         (the frame checks of docs/gbuffers.md and the minimum size)."""
         size, reason = min_frame_size(self.config)
         backend = self.config.gtao.get("backend", GTAO_OPTIONS["backend"].default)
-        fast = gbuffer.normal is not None and _kernel_frame.runs(backend, gbuffer.depth)
+        fast = _kernel_frame.runs(backend, gbuffer.depth)  # (check_frame takes no figures without normals)
         check_frame(gbuffer.depth, gbuffer.normal, gbuffer.intrinsics,
                     names=("GBuffer.depth", "GBuffer.normal", "GBuffer.intrinsics"), min_size=size, min_size_reason=reason,
                     prechecked=_kernel_frame.frame_check if fast else None)
