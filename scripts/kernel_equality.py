@@ -3,7 +3,8 @@
     python scripts/kernel_equality.py --out docs/results     # ~3 min on 2 cores
 
 For each scene (rendered at 96x72, the size tests/test_kernel.py uses) and each configuration
-(horizon and bitmask, with bent normals; the bitmask also with the second depth layer), in float64
+(horizon, with bilinear and with plane reads, and bitmask, with bent normals; the bitmask also with
+the second depth layer), in float64
 and float32: the largest and the mean difference of the visibility, the largest of the bent
 normal, and the share of pixels whose visibility differs by more than 1e-4. The tests' limits are
 1.5x the worst figures written here. Writes kernel_equality.json and .md.
@@ -25,6 +26,8 @@ from torchocc.evaluation import machine, write_report
 
 CONFIGS = {
     "horizon": dict(occlusion="horizon", bent_normals=True),
+    # the "high" preset's plane reads: in float32 the kernel reads packed texels (docs/kernel.md)
+    "horizon, plane reads": dict(occlusion="horizon", depth_sampling="plane", bent_normals=True),
     "bitmask": dict(occlusion="bitmask", bent_normals=True),
     "bitmask + layer": dict(occlusion="bitmask", bent_normals=True),
 }

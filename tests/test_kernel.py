@@ -143,8 +143,10 @@ F32_HORIZON_MEAN, F32_HORIZON_MAX = 1e-5, 2e-4
 F32_BITMASK_FLIPPED, F32_BITMASK_MAX = 0.001, 0.014
 # float32, horizon model with plane reads (the "high" preset's): the kernel reads packed texels, the
 # gradient relative to 1/z in half precision (docs/kernel.md, "Packed texels"). Measured worst over
-# every built-in scene at 96x72: mean 3.2e-6 (the shelves), max 2.3e-4 (the pillars); with the
-# texels unpacked 7.6e-8 and 2.5e-5. Limits: the mean bar, 1e-5, and 1.5x the max.
+# every built-in scene at 96x72 (scripts/kernel_equality.py, "float32 horizon, plane reads"): mean
+# 3.2e-6 (the shelves), max 2.3e-4 (the pillars); with the texels unpacked 7.6e-8 and 2.5e-5 (a
+# development run, before the switch that unpacked them was removed). Limits: the mean
+# bar, 1e-5, and 1.5x the max.
 F32_PACKED_MEAN, F32_PACKED_MAX = 1e-5, 3.5e-4
 
 
