@@ -45,8 +45,11 @@ from .sh import COEFFICIENTS, COSINE_BANDS, band_of, linear_quadratic
 __all__ = ["unavailable_reason", "use_kernel", "scan_image"]
 
 _STATE: dict = {"drjit": None, "error": None}
-TILE_W, TILE_H = 16, 16  # the lanes' tiles (powers of two)
-_TILE_W_SHIFT, _TILE_SHIFT = TILE_W.bit_length() - 1, (TILE_W * TILE_H).bit_length() - 1
+# The lanes' tiles: TILE x TILE pixels, and in each the pixels of one class of the noise's NOISE_TILE x
+# NOISE_TILE tile after the other (powers of two; docs/kernel.md, "Speed")
+TILE, NOISE_TILE = 64, 4
+_CLASS_SIZE = (TILE // NOISE_TILE) ** 2  # pixels of one class in a tile
+_TILE_SHIFT, _CLASS_SHIFT, _GRID_SHIFT, _NOISE_SHIFT = (v.bit_length() - 1 for v in (TILE * TILE, _CLASS_SIZE, TILE // NOISE_TILE, NOISE_TILE))
 
 
 def _drjit():
@@ -210,8 +213,8 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         packed=_flat(texture.surface.permute(0, 2, 3, 1), F) if packed else None,  # (a view of the buffer)
     )
     n_pix = b * h * w
-    tiles_x, tiles_y = -(-w // TILE_W), -(-h // TILE_H)
-    lanes = tiles_x * tiles_y * TILE_W * TILE_H  # per image: whole tiles
+    tiles_x, tiles_y = -(-w // TILE), -(-h // TILE)
+    lanes = tiles_x * tiles_y * TILE * TILE  # per image: whole tiles
     size = _Size(*(dr.opaque(U, v) for v in (w, h, h * w, w + 2, (h + 2) * (w + 2))), *(dr.opaque(F, v) for v in (w + 2, h + 2)),
                  dr.opaque(U, tiles_x), dr.opaque(U, lanes))
     params = _params(dr, F, U, opts)
@@ -362,18 +365,22 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     guard = torch.finfo(torch.float64 if F.__name__.endswith("64") else torch.float32).tiny  # the torch path's clamps
     acos_eps = 1e-7 if F.__name__.endswith("64") else 1e-6
     pi = math.pi
-    # Lanes run over tiles of TILE_W x TILE_H pixels, row-major inside a tile: a SIMD packet is a
-    # run of pixels along a row, and the samples of a tile's rows, which read nearby texels, run
-    # close together in time (faster than raster order in development runs; docs/kernel.md, "Speed").
-    # Lanes beyond the image's right or bottom edge compute on its last pixel and write nothing.
+    # Lanes run over tiles of TILE x TILE pixels, and inside a tile over the classes of the noise's
+    # tile one after the other: first every pixel at (x, y) = (0, 0) mod NOISE_TILE, row by row,
+    # then (1, 0), and so on. The pixels of one class march the same directions at the same step
+    # fractions, so a SIMD packet's reads, and those of the packets after it, fall on nearby texels
+    # of the same rows (faster than a tile's raster order in development runs; docs/kernel.md,
+    # "Speed"). Lanes beyond the image's right or bottom edge are off the surfaces (they march no
+    # steps) and write nothing.
     lane = dr.arange(U, n_lanes)
     bi = lane // size.lanes
     tile_lane = lane - bi * size.lanes
     tile = tile_lane >> _TILE_SHIFT
-    within = tile_lane & (TILE_W * TILE_H - 1)
+    within = tile_lane & (TILE * TILE - 1)
+    kind, at = within >> _CLASS_SHIFT, within & (_CLASS_SIZE - 1)
     tile_y = tile // size.tiles_x
-    x = (tile - tile_y * size.tiles_x) * TILE_W + (within & (TILE_W - 1))
-    y = tile_y * TILE_H + (within >> _TILE_W_SHIFT)
+    x = (tile - tile_y * size.tiles_x) * TILE + ((at & (TILE // NOISE_TILE - 1)) << _NOISE_SHIFT) + (kind & (NOISE_TILE - 1))
+    y = tile_y * TILE + ((at >> _GRID_SHIFT) << _NOISE_SHIFT) + (kind >> _NOISE_SHIFT)
     active = (x < size.w) & (y < size.h)
     x, y = dr.minimum(x, size.w - 1), dr.minimum(y, size.h - 1)
     p = y * size.w + x
@@ -385,7 +392,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     # Pixels off the surfaces march no steps: their step loops end at once, and a SIMD packet whose
     # lanes are all such pixels (the sky) skips the marches; their slice record is "unoccluded"
     # (a horizon measure of 1, no sectors), as the torch path's (gtao._slice_visibility).
-    valid = dr.gather(tp.B, inp.valid, idx)
+    valid = dr.gather(tp.B, inp.valid, idx) & active
     zp = dr.select(valid, dr.gather(F, inp.z, idx), 1.0)  # (the depth as given: any value off the surfaces)
     nbase = bi * (3 * size.hw) + p
     nx, ny, nz = (dr.gather(F, inp.normal, nbase + c * size.hw) for c in range(3))
