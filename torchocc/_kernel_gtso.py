@@ -175,6 +175,7 @@ def _kernel(dr, tp, a: dict, out, prm: dict, weighting: str, n_lanes: int) -> No
             visible = dr.select(nearer, plane, visible)
         return k + 1, total + weight, seen + dr.select(visible, weight, 0.0)
 
-    _, total, seen = dr.while_loop((U(0), F(0.0), F(0.0)), lambda k, *_: k < prm["samples"], sample)
+    # (pixels off the surfaces sample nothing: a packet of them, the sky, skips the loop)
+    _, total, seen = dr.while_loop((U(0), F(0.0), F(0.0)), lambda k, *_: (k < prm["samples"]) & valid, sample)
     so = dr.select(total > 0, seen / dr.maximum(total, 1e-30), 1.0)
     dr.scatter(out, dr.select(valid, so, 1.0), lane)
