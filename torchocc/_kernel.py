@@ -540,11 +540,10 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 thick = w * texel.w if k == 0 else thick + w * texel.w
         return deviation / dr.maximum(BLEND_LIMIT * dr.abs(iz_read), guard), g_u, g_v, thick
 
-    def bitmask_side(distance, sample, measure, low, slope, across2, du, dv):
+    def march_bitmask(distance, sample, measure, low, slope, across2, du, dv):
         """The bitmask model's march over the steps of one side (torchocc._scan.reduce_bitmask, its
-        start bitmask_start), as its loop state at the start and its step (``step(j, *state)``:
-        the state after step ``j``); the state's first two are the lift of the slabs that reach
-        the tangent plane and the sectors of the thinner ones."""
+        start bitmask_start): the lift of the slabs that reach the tangent plane and the sectors
+        of the thinner ones."""
         n_sec = F(prm["sector_count"])
 
         def ramp(ratio):  # _scan._ramp: a threshold at 1 made continuous
@@ -652,9 +651,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 def kept(previous, current):
                     return mix(current, previous, keep)
 
-                return (lift, sectors, kept(front, smp.cosine), kept(front_iz, iz), kept(front_slope, iz_slope),
+                return (j + 1, lift, sectors, kept(front, smp.cosine), kept(front_iz, iz), kept(front_slope, iz_slope),
                         kept(front_t, t), mid_after)
-            return lift, sectors, smp.cosine, iz, front_slope, front_t, mid_after
+            return j + 1, lift, sectors, smp.cosine, iz, front_slope, front_t, mid_after
 
         if surfaces:  # the pixel's own gradient, at its texel
             texel, _, _ = surface_at(base_u, base_v)
@@ -663,23 +662,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             start_slope = F(0.0)
         # the midpoints between steps bound each slab's footprint; the one after step j is the one
         # before step j + 1
-        return (F(0.0), tp.U64(0), F(low), F(iz_pixel), F(start_slope), F(0.0), distance(F(-0.5))), step
-
-    def march_bitmask_both(sides):
-        """The bitmask model's march over the steps of both sides of a slice in one loop (the two
-        sides' reads are independent, so both are in flight at once): per side its horizon cosine,
-        its low end, its sectors and its measure."""
-        (start0, step0), (start1, step1) = (sd[0] for sd in sides)
-        n0 = len(start0)
-
-        def step(j, *state):
-            return (j + 1, *step0(j, *state[:n0]), *step1(j, *state[n0:]))
-
-        _, *state = dr.while_loop((U(0), *start0, *start1), lambda j, *_: (j < prm["steps"]) & valid, step)
-        out = []
-        for (_, low, measure), (lift, sectors) in zip(sides, (state[:2], state[n0:n0 + 2])):
-            out.append((low + lift, low, sectors, measure))
-        return out
+        state = (U(0), F(0.0), tp.U64(0), F(low), F(iz_pixel), F(start_slope), F(0.0), distance(F(-0.5)))
+        _, lift, sectors, *_ = dr.while_loop(state, lambda j, *_: (j < prm["steps"]) & valid, step)
+        return lift, sectors
 
     transfer = opts.transfer
     bent = opts.bent_normals
@@ -832,9 +817,9 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             reach_both = dr.minimum(prm["radius"] * (screen_len / (d_len * zp)), prm["max_radius_px"])
 
         def one_side(side_index: int, side: float):
-            """One side of the slice before its march (the two sides march in one loop): the horizon
-            model's :class:`_Side` (march_both), or the bitmask's loop start and step with its low
-            end and its cumulative measure (march_bitmask_both)."""
+            """March one side of the slice with the bitmask model: its horizon cosine, its low end, its
+            sectors and its cumulative measure; the horizon model's side before its march (the two
+            sides march in one loop, march_both)."""
             du, dv = side * w_u, side * w_v
             if finite:
                 reach = reach_both
@@ -934,10 +919,12 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
 
             if opts.occlusion == "horizon":  # marched with the other side (march_both)
                 return _Side(distance, sample, reach, low, measure)
-            return bitmask_side(distance, sample, measure, low, slope, across2, du, dv), low, measure
+            lift, sectors = march_bitmask(distance, sample, measure, low, slope, across2, du, dv)
+            return low + lift, low, sectors, measure
 
         horizons = [one_side(0, 1.0), one_side(1, -1.0)]
-        horizons = march_both(horizons) if opts.occlusion == "horizon" else march_bitmask_both(horizons)
+        if opts.occlusion == "horizon":
+            horizons = march_both(horizons)
 
         (c_pos, low_pos, _, _), (c_neg, low_neg, _, _) = horizons
         # the unoccluded sides, arc(gamma ± pi/2) (torchocc._scan._open_sides)
