@@ -395,6 +395,30 @@ def test_the_filter_kernel_equals_the_torch_filter(dtype):
     assert worst <= _FILTER_LIMIT[dtype], worst
 
 
+def test_the_filter_kernel_clamps_the_first_part_only():
+    """gtao's filter clamps the filtered visibility into [0, 1] (its estimate is unclamped before the
+    filter, so it may leave that range): the kernel clips the first part's channels as it writes
+    them. Against the tensor ops' filter followed by a clamp of that part alone, on values spread
+    over [-0.5, 1.5] (so that the clip has work in every tile): the kernel within float32 rounding of
+    that (measured worst 6.6e-7, values of up to 1.5 in magnitude: the limit 1e-6 is 1.5x), and the
+    second part left unclamped. A clip missing from the kernel, or applied to another part, is off by
+    up to 0.5."""
+    limit = 1e-6
+    from torchocc.resample import tile_filter_parts
+
+    values, depth, normal = _filter_inputs(torch.float32, 52)
+    first = 2.0 * values[:, :1] - 0.5
+    second = 2.0 * values[:, 1:3] - 0.5
+    for shift in (0, 1):
+        got = tile_filter_parts([first, second], depth, normal, shift=shift, backend="kernel", clamp_first=True)
+        ref = tile_filter_parts([first, second], depth, normal, shift=shift, backend="torch")
+        assert float(ref[0].min()) < 0.0 and float(ref[0].max()) > 1.0  # (the clip has work)
+        assert float((got[0] - ref[0].clamp(0.0, 1.0)).abs().max()) <= limit
+        assert float((got[1] - ref[1]).abs().max()) <= limit
+        torch_clamped = tile_filter_parts([first, second], depth, normal, shift=shift, backend="torch", clamp_first=True)
+        assert torch.equal(torch_clamped[0], ref[0].clamp(0.0, 1.0)) and torch.equal(torch_clamped[1], ref[1])
+
+
 @needs_render
 @pytest.mark.parametrize("name", _scene_names())
 def test_the_filter_kernel_equals_the_torch_filter_on_every_scene(name):

@@ -200,7 +200,7 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
     inputs = _Inputs(
         # (no image where the kernel reads 1/z from the surface texels: build_texture(for_kernel=True))
         tex=None if texture.image is None else _flat(texture.image, F),
-        far_below=None if texture.image is not None else _flat(texture.far_below.reshape(-1), F),
+        far_below=None if texture.image is not None or texture.far_below is None else _flat(texture.far_below.reshape(-1), F),
         # the surface texture texel-interleaved and padded to four values: one packet gather reads a texel
         surface=None if texture.surface is None or packed else _flat(_texels(texture.surface), F),
         back=None if back is None else _flat(back.image, F),
@@ -232,8 +232,10 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         # field's arrays map one torch buffer, which then is the output without a copy (the sector
         # bits: int64 seen as uint64; a concatenation and a conversion of the halves had cost two
         # copies of 8 bytes a pixel, half and slice).
+        # (empty: a lane writes every pixel of every output; a torch fill is a full-size torch op
+        # between two kernels, docs/kernel.md, "Two thread pools on one machine")
         dtype = z.dtype if tp_ is F else torch.int64
-        buffers[name] = torch.zeros(count, b, length // n_pix, h, w, dtype=dtype, device=z.device)
+        buffers[name] = torch.empty(count, b, length // n_pix, h, w, dtype=dtype, device=z.device)
         return tuple(tp_((buffers[name][i] if tp_ is F else buffers[name][i].view(torch.uint64)).reshape(-1))
                      for i in range(count))
 

@@ -37,9 +37,11 @@ def tile_filter_rows(values: torch.Tensor, depth: torch.Tensor, normal: Optional
 
 
 def tile_filter_parts(parts: list, depth: torch.Tensor, normal: Optional[torch.Tensor], size: int,
-                      depth_sigma: float, normal_power: float, lo: int) -> list:
+                      depth_sigma: float, normal_power: float, lo: int, clamp_first: bool = False) -> list:
     """:func:`tile_filter_rows` of several ``(B, C_i, H, W)`` tensors at once, as if concatenated
-    along the channels (one set of weights), without the concatenated copy: their filtered tensors."""
+    along the channels (one set of weights), without the concatenated copy: their filtered tensors.
+    ``clamp_first``: the first part's channels clamped into [0, 1] as they are written (what a
+    ``clamp(0, 1)`` of that output gives, with no torch pass after the kernel)."""
     dr, tp = _backend(depth.device, parts[0].dtype)
     b, _, h, w = depth.shape
     w4 = -(-w // QUAD) * QUAD
@@ -56,7 +58,8 @@ def tile_filter_parts(parts: list, depth: torch.Tensor, normal: Optional[torch.T
     channels = [(arrays[j], i, x.shape[1]) for j, x in enumerate(parts) for i in range(x.shape[1])]
     args = dict(channels=channels, depth=tp.F(planes[len(parts)].reshape(-1)),
                 normal=tp.F(planes[len(parts) + 1].reshape(-1)) if normal is not None else None,
-                h=h, w=w4, size=size, lo=lo, sigma=float(depth_sigma), power=float(normal_power))
+                h=h, w=w4, size=size, lo=lo, sigma=float(depth_sigma), power=float(normal_power),
+                clamped=parts[0].shape[1] if clamp_first else 0)
     _run(dr, lambda: _kernel(dr, tp, args, targets, b * h * (w4 // QUAD)), targets)
     outs = [out.permute(1, 0, 2, 3) for out in outs]
     return outs if w4 == w else [out[..., :w] for out in outs]
@@ -154,4 +157,6 @@ def _kernel(dr, tp, a: dict, targets: list, n_lanes: int) -> None:
     for ch, target in enumerate(targets):
         # a division, as the tensor ops divide: a constant image then stays that constant to the bit
         quad = tp.F4(*(dr.select(keep[i], acc[i][ch] / sums[i], own_values[i][ch]) for i in range(QUAD)))
+        if ch < a["clamped"]:
+            quad = dr.clip(quad, 0.0, 1.0)
         dr.scatter(target, quad, idx)  # (lane idx is quad idx of each (B, H, W) output plane)

@@ -119,7 +119,13 @@ def build_texture(z: torch.Tensor, valid: torch.Tensor, mode: str, surface: bool
     """
     b, _, h, w = z.shape
     value = None
-    if surface and texels is not None and for_kernel and mode in ("bilinear_inv", "plane"):
+    if surface and texels is not None and for_kernel and mode == "plane":
+        # the kernel's plane reads never read far_below (a texel with no surface is a miss), and a
+        # pass over the depth here costs a full-size torch op between two kernels (docs/kernel.md,
+        # "Two thread pools on one machine")
+        planes = texels.permute(0, 3, 1, 2)[:, :3 if thickness is None else 4]
+        return Texture(None, h + 2, w + 2, planes, None)
+    if surface and texels is not None and for_kernel and mode == "bilinear_inv":
         # the kernel reads 1/z from the texels: only the largest value is needed here, and a full-size
         # 1/z beside the texels would raise the call's peak by two planes (docs/kernel.md, "Memory").
         # 1/z rounds monotonically, so the largest 1/z is 1/(the smallest z), to the bit.

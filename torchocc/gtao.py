@@ -455,8 +455,9 @@ def _spatial_filter(visibility, bent, z, n, frame, clamp: bool, transfer=None, b
     the shading normal where the average cancels out; and the SH transfer), clamped after averaging
     so that it stays unbiased. The window alternates every other frame, per batch element."""
     parts = [x for x in (visibility, bent, transfer) if x is not None]
-    parts = tile_filter_parts(parts, z, n, size=4, shift=_filter_shift(frame, z.device), backend=backend)
-    visibility = parts[0].clamp(0.0, 1.0) if clamp else parts[0]
+    parts = tile_filter_parts(parts, z, n, size=4, shift=_filter_shift(frame, z.device), backend=backend,
+                              clamp_first=clamp)
+    visibility = parts[0]
     if bent is not None:
         length = channel_norm(parts[1])
         bent = torch.where(length > 0.5, parts[1] / length.clamp_min(1e-12), n)

@@ -199,21 +199,25 @@ def tile_filter(
 
 
 def tile_filter_parts(parts: list, depth: torch.Tensor, normal: torch.Tensor | None = None, *, size: int = 4,
-                      shift: int | torch.Tensor = 0, backend: str = _BACKEND.default) -> list:
+                      shift: int | torch.Tensor = 0, backend: str = _BACKEND.default, clamp_first: bool = False) -> list:
     """:func:`tile_filter` of several ``(B, C_i, H, W)`` tensors of one dtype as if concatenated
     along the channels (the window's weights are the same for all), at the default sigma and power:
-    their filtered tensors. The kernel reads each where it is; the torch path concatenates them."""
+    their filtered tensors. The kernel reads each where it is; the torch path concatenates them.
+    ``clamp_first``: the first filtered tensor clamped into [0, 1] (in the kernel, as it is written)."""
     if isinstance(shift, torch.Tensor) and len(set(shift.reshape(-1).tolist())) == 1:
         shift = int(shift.reshape(-1)[0])
-    if len(parts) > 1 and isinstance(shift, int) and _filter_in_kernel(backend, parts[0], depth, normal):
+    if isinstance(shift, int) and _filter_in_kernel(backend, parts[0], depth, normal):
         from . import _kernel_filter
 
         return _kernel_filter.tile_filter_parts(
             list(parts), depth.to(parts[0].dtype), None if normal is None else normal.to(parts[0].dtype), size,
-            _P["spatial_depth_sigma"], _P["spatial_normal_power"], size // 2 - shift)
+            _P["spatial_depth_sigma"], _P["spatial_normal_power"], size // 2 - shift, clamp_first=clamp_first)
     values = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
     values = tile_filter(values, depth, normal, size=size, shift=shift, backend=backend)
-    return list(torch.split(values, [x.shape[1] for x in parts], dim=1))
+    out = list(torch.split(values, [x.shape[1] for x in parts], dim=1))
+    if clamp_first:
+        out[0] = out[0].clamp(0.0, 1.0)
+    return out
 
 
 # pixels (of the whole batch) per block of rows of tile_filter's torch path
