@@ -450,6 +450,31 @@ def test_bitmask_method_at_the_extremes():
         assert float((s16.float() - s).abs().mean()) < 0.0022  # measured 3.4e-4 (horizon), 1.4e-3 (bitmask)
 
 
+def test_bitmask_method_reads_roughness_out_of_range_as_the_torch_path_does():
+    """The kernel takes the roughness as given and reads NaN as 0.5 and anything outside [0, 1] as
+    its end (gtso._usable, which the torch path applies first): at pixels with NaN, -0.5, 1.7 and
+    +-inf roughness the two paths agree in float64 to rounding (the limit of the kernel test above,
+    1e-12), and a NaN pixel equals the same pixel at 0.5. A kernel that read NaN as 0, or did not
+    clamp, would move those pixels by far more."""
+    pytest.importorskip("drjit")
+    z, n, k = analytic_plane(16, 16, 70.0, 60, 10, dtype=torch.float64)
+    z = z.clone()
+    z[..., 6:9, 4:12] = z[..., 6:9, 4:12] * 0.5  # a step in depth: something occludes
+    est = torchocc.GTAO.preset("high", return_slices=True)(z, n, k)
+    rough = torch.full_like(z, 0.3)
+    odd = [(9, 5, float("nan")), (9, 7, -0.5), (9, 9, 1.7), (10, 6, float("inf")), (10, 8, -float("inf"))]
+    for y, x, value in odd:
+        rough[..., y, x] = value
+    so = {be: torchocc.gtso(None, None, n, rough, z, k, method="bitmask", slices=est.slices, backend=be,
+                            lobe_samples=64) for be in ("kernel", "torch")}
+    assert float((so["kernel"] - so["torch"]).abs().max()) < 1e-12
+    at_half = rough.clone()
+    at_half[..., 9, 5] = 0.5
+    ref = torchocc.gtso(None, None, n, at_half, z, k, method="bitmask", slices=est.slices, backend="torch",
+                        lobe_samples=64)
+    assert float((so["kernel"] - ref).abs().max()) < 1e-12
+
+
 @needs_embree
 def test_bitmask_method_batches(scene_cache):
     """A batch of two G-buffers at different frames (so different filter windows) gives each

@@ -17,7 +17,7 @@ from typing import Optional
 
 import torch
 
-from ._kernel import SelectMinMax, _backend, _flat, _run
+from ._kernel import SelectMinMax, _backend, _camera, _flat, _run
 from .ggx import MIN_ALPHA
 
 __all__ = ["slices_so"]
@@ -25,12 +25,14 @@ __all__ = ["slices_so"]
 
 def slices_so(tangent: torch.Tensor, horizon: torch.Tensor, sectors: Optional[torch.Tensor],
               incidence_horizon: Optional[torch.Tensor], incidence_sectors: Optional[torch.Tensor], count: int,
-              weighting: str, n: torch.Tensor, view: torch.Tensor, rough: torch.Tensor, valid: torch.Tensor,
+              weighting: str, n: torch.Tensor, k: torch.Tensor, rough: torch.Tensor, depth: torch.Tensor,
               points: torch.Tensor) -> torch.Tensor:
     """``(B,1,H,W)``: ``S = sum w V / sum w`` over the lobe samples ``points (K,2)`` at every pixel
-    (1 where ``valid (B,1,H,W)`` is false or no sample is above the horizon). The record's fields
-    as :class:`torchocc.gtao.SliceVisibility` holds them, ``(B,C,H,W)``; ``n``, ``view`` the
-    view-space normal and view vector, ``rough`` the perceptual roughness, all in one float dtype."""
+    (1 off the surfaces of ``depth (B,1,H,W)``, or where no sample is above the horizon). The
+    record's fields as :class:`torchocc.gtao.SliceVisibility` holds them, ``(B,C,H,W)``; ``n`` the
+    view-space unit normal, ``k (B,3,3)``, ``rough`` the perceptual roughness as given (NaN read as
+    0.5, clamped into [0, 1], as gtso._usable), all in one float dtype. The view vector is
+    camera.view_vectors' at each pixel."""
     dr, tp = _backend(n.device, n.dtype)
     b, halves, h, w = horizon.shape
     F, U = tp.F, tp.U
@@ -43,10 +45,10 @@ def slices_so(tangent: torch.Tensor, horizon: torch.Tensor, sectors: Optional[to
     args = dict(
         tangent=_flat(tangent, F), horizon=_flat(horizon, F), sectors=bits(sectors),
         inc_horizon=None if incidence_horizon is None else _flat(incidence_horizon, F),
-        inc_sectors=bits(incidence_sectors), n=_flat(n, F), view=_flat(view, F), rough=_flat(rough, F),
-        valid=_flat(valid, tp.B), disk=_flat(_disk_points(points.to(n.dtype)), F),
+        inc_sectors=bits(incidence_sectors), n=_flat(n, F), k=_camera(k, b, n, F), rough=_flat(rough, F),
+        depth=_flat(depth, F), disk=_flat(_disk_points(points.to(n.dtype)), F),
     )
-    prm = dict(hw=dr.opaque(U, h * w), halves=dr.opaque(U, halves), inv_halves=dr.opaque(F, 1.0 / halves),
+    prm = dict(hw=dr.opaque(U, h * w), w=dr.opaque(U, w), halves=dr.opaque(U, halves), inv_halves=dr.opaque(F, 1.0 / halves),
                count=dr.opaque(U, max(count, 1)), samples=dr.opaque(U, points.shape[0]))
     _run(dr, lambda: _kernel(dr, tp, args, out, prm, weighting, b * h * w), [out])
     result = out.torch() if n.device.type == "cpu" else out.torch().to(n.device)
@@ -89,9 +91,19 @@ def _kernel(dr, tp, a: dict, out, prm: dict, weighting: str, n_lanes: int) -> No
         inv = dr.rsqrt(dr.maximum(dot(x, x), tiny * tiny))
         return [c * inv for c in x]
 
-    n, v, t0 = vec(a["n"]), vec(a["view"]), vec(a["tangent"])
+    n, t0 = vec(a["n"]), vec(a["tangent"])
+    # camera.view_vectors: the pixel ray (u - cx) / fx, (v - cy) / fy, 1 times -1 / its length
+    y = p // prm["w"]
+    x = p - y * prm["w"]
+    fx, fy = dr.gather(F, a["k"], bi * 4), dr.gather(F, a["k"], bi * 4 + 1)
+    cx, cy = dr.gather(F, a["k"], bi * 4 + 2), dr.gather(F, a["k"], bi * 4 + 3)
+    ray = [(F(x) - cx) / fx, (F(y) - cy) / fy, F(1.0)]
+    scale = -dr.rsqrt((ray[0] * ray[0] + ray[1] * ray[1]) + 1.0)
+    v = [c * scale for c in ray]
     rough = dr.gather(F, a["rough"], lane)
-    valid = dr.gather(tp.B, a["valid"], lane)
+    rough = dr.select(dr.isnan(rough), 0.5, dr.clip(rough, 0.0, 1.0))  # gtso._usable
+    z = dr.gather(F, a["depth"], lane)
+    valid = (z > 0) & (z < math.inf)  # camera.valid_depth
     alpha = dr.maximum(rough * rough, MIN_ALPHA)  # ggx.alpha_from_roughness
     alpha2 = alpha * alpha
     # the lobe's frame (ggx.orthonormal_basis: Duff et al. 2017) and the view in it

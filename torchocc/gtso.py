@@ -374,23 +374,32 @@ def gtso(
     work = compute_dtype(out_dtype)
     b, _, h, w = depth.shape
     k = batch_intrinsics(intrinsics, b).to(device=depth.device, dtype=work)
-    rough = torch.nan_to_num(roughness.to(work), nan=0.5).clamp(0.0, 1.0)
-    view = view_vectors(k, h, w)
     # (the normal policy in a kernel where gtso's kernels run: docs/kernel.md, "The frame's checks and normals")
     n = _kernel_frame.unit_normals(normal.to(work), depth.to(work), k) if _kernel_frame.runs(backend, depth) else None
     n = prepare_normals(normal.to(work), depth.to(work), k) if n is None else n
-    if from_slices:
-        so = _gtso_from_slices(slices, n, view, rough, depth, int(lobe_samples), backend)
+    if from_slices:  # (the kernel takes the roughness as given, and the view vectors from k)
+        so = _gtso_from_slices(slices, n, k, roughness.to(work), depth, int(lobe_samples), backend)
         return so.to(out_dtype)
-    so = _from_cone(method, visibility, bent_normal, n, view, rough, depth, cone_aperture, normalize, work)
+    view = view_vectors(k, h, w)
+    so = _from_cone(method, visibility, bent_normal, n, view, _usable(roughness.to(work)), depth, cone_aperture,
+                    normalize, work)
     so = torch.nan_to_num(so, nan=1.0).clamp(0.0, 1.0)
     so = torch.where(valid_depth(depth), so, torch.ones_like(so))
     return so.to(out_dtype)
 
 
-def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, backend: str = _BACKEND.default) -> torch.Tensor:
+def _usable(rough: torch.Tensor) -> torch.Tensor:
+    """The roughness gtso reads: NaN as 0.5, clamped into [0, 1] (the GTSO kernel does the same
+    per pixel)."""
+    return torch.nan_to_num(rough, nan=0.5).clamp(0.0, 1.0)
+
+
+def _gtso_from_slices(slices, n, k, rough, depth, lobe_samples: int, backend: str = _BACKEND.default) -> torch.Tensor:
     """``method="bitmask"``: the lobe integrated over each pixel's slices (docs/gtso.md), by the
-    kernel (torchocc/_kernel_gtso.py) or by tensor ops (:func:`_slices_so`)."""
+    kernel (torchocc/_kernel_gtso.py) or by tensor ops (:func:`_slices_so`). ``rough`` as given
+    (:func:`_usable` makes it usable), ``k (B,3,3)``. In the kernel the roughness's policy, the
+    view vectors and the surface mask are computed per pixel, with no full-size torch operation
+    between the kernels (docs/kernel.md, "Two thread pools on one machine")."""
     from ._kernel import use_kernel
     from .gtao import SliceVisibility
 
@@ -404,7 +413,6 @@ def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, backend:
         raise InputError(f"gtso: slices: {tuple(slices.horizon.shape)} per half slice, but depth is {tuple(depth.shape)} "
                          "(the slices must come from gtao on the same G-buffer, at the same resolution)")
     work = n.dtype
-    valid = valid_depth(depth)[:, 0]  # (B,H,W)
     if use_kernel(backend, False, n, rough, slices.horizon, caller="gtso", what="the lobe over the slices"):
         from . import _kernel_gtso
 
@@ -413,9 +421,19 @@ def _gtso_from_slices(slices, n, view, rough, depth, lobe_samples: int, backend:
 
         so = _kernel_gtso.slices_so(
             field(slices.tangent), field(slices.horizon), field(slices.sectors), field(slices.incidence_horizon),
-            field(slices.incidence_sectors), slices.sector_count, slices.weighting, n, view.expand_as(n), rough,
-            valid[:, None], _lobe_points(lobe_samples, 3))
-        return _filtered_like_the_estimate(so, slices, depth, n, valid, "kernel")
+            field(slices.incidence_sectors), slices.sector_count, slices.weighting, n, k, rough,
+            depth.to(device=n.device, dtype=work), _lobe_points(lobe_samples, 3))
+        if slices.filter_shift is None:
+            return so
+        from .resample import tile_filter_parts
+
+        # (the kernel wrote 1 off the surfaces, which the filter's kernel keeps there: no torch pass
+        # resets them; the clip as the filter writes)
+        return tile_filter_parts([so], depth.to(work), n, size=4, shift=slices.filter_shift, backend="kernel",
+                                 clamp_first=True)[0]
+    valid = valid_depth(depth)[:, 0]  # (B,H,W)
+    view = view_vectors(k, h, w)
+    rough = _usable(rough)
 
     def rows(x):
         if x is None:
