@@ -123,11 +123,20 @@ def _kernel(dr, tp, a: dict, targets: list, n_lanes: int) -> None:
         own_n = [row_of(a["normal"], k, 3, y) for k in range(3)]
         nc = [[own_n[k][at(i)] for k in range(3)] for i in range(QUAD)]
     inv_scale = [dr.rcp(dr.opaque(Fl, a["sigma"]) * dr.maximum(z, 1e-12)) for z in zc]
-    acc = [[Fl(0.0) for _ in range(c)] for _ in range(QUAD)]
-    weight_sum = [Fl(0.0) for _ in range(QUAD)]
+    # the pixel's own values (kept where its window weighs nothing)
     own_values = [[None] * c for _ in range(QUAD)]
-    for dy in range(size):
-        yy = yi + (dy - lo)
+    for ch, (array, plane, planes) in enumerate(a["channels"]):
+        vs = row_of(array, plane, planes, y)
+        for i in range(QUAD):
+            own_values[i][ch] = vs[at(i)]
+
+    def window_row(dy, *state):
+        """One row of the windows (a symbolic loop over the rows: the trace holds one row, not
+        ``size``; docs/kernel.md, "The fixed cost of a call"): its weights and weighted values
+        added to the quad's sums (``state``: the QUAD x c sums, then the QUAD weight sums)."""
+        acc = [list(state[i * c:(i + 1) * c]) for i in range(QUAD)]
+        weight_sum = list(state[QUAD * c:])
+        yy = yi + (I32(dy) - lo)
         row_in = (yy >= 0) & (yy < h_i)
         yy = U(dr.clip(yy, 0, h_i - 1))
         zs = row_of(a["depth"], 0, 1, yy)
@@ -144,14 +153,18 @@ def _kernel(dr, tp, a: dict, targets: list, n_lanes: int) -> None:
                     weight = weight * _power(dr, cos, a["power"])
                 weight = dr.select(row_in & col_in[o] & on_surface(zt), weight, 0.0)
                 weights[i, dx] = weight
-                weight_sum[i] += weight
+                weight_sum[i] = weight_sum[i] + weight
         for ch, (array, plane, planes) in enumerate(a["channels"]):
             vs = row_of(array, plane, planes, yy)
             for i in range(QUAD):
                 for dx in range(size):
                     acc[i][ch] = dr.fma(weights[i, dx], vs[at(i - lo + dx)], acc[i][ch])
-                if dy == lo:
-                    own_values[i][ch] = vs[at(i)]
+        return (dy + 1, *[v for row in acc for v in row], *weight_sum)
+
+    start = (U(0), *[Fl(0.0) for _ in range(QUAD * c)], *[Fl(0.0) for _ in range(QUAD)])
+    _, *state = dr.while_loop(start, lambda dy, *_: dy < size, window_row)
+    acc = [state[i * c:(i + 1) * c] for i in range(QUAD)]
+    weight_sum = state[QUAD * c:]
     keep = [(s > 1e-12) & on_surface(z) for s, z in zip(weight_sum, zc)]
     sums = [dr.maximum(s, 1e-12) for s in weight_sum]
     for ch, target in enumerate(targets):
