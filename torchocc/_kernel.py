@@ -246,7 +246,7 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         sectors=arrays("sectors", 2, opts.slices * n_pix, tp.U64) if record and opts.occlusion == "bitmask" else None,
         transfer=arrays("transfer", COEFFICIENTS, n_pix) if opts.transfer else None,
     )
-    if z.device.type == "cuda":  # torch zeroed the buffers on its stream; Dr.Jit runs on its own
+    if z.device.type == "cuda":  # torch wrote the inputs on its stream; Dr.Jit runs on its own
         torch.cuda.current_stream(z.device).synchronize()
     _run(dr, lambda: _kernel(dr, tp, inputs, size, params, out._replace(visibility=out.visibility[0]), opts, b * lanes),
          [a for f in out if f is not None for a in f])

@@ -447,16 +447,17 @@ def _gtso_from_slices(slices, n, k, rough, depth, lobe_samples: int, backend: st
     values = _slices_so(fields, rows(n), rows(view), rows(rough)[:, 0], lobe_samples, max(1, (1 << 18) // lobe_samples))
     so = torch.ones(b, h, w, dtype=work, device=n.device)
     so[valid] = values
-    return _filtered_like_the_estimate(so[:, None], slices, depth, n, valid, "torch")
+    return _filtered_like_the_estimate(so[:, None], slices, depth, n, valid)
 
 
-def _filtered_like_the_estimate(so, slices, depth, n, valid, backend: str) -> torch.Tensor:
-    """Where the estimator averaged its AO over the 4x4 tile, the same average of ``so`` (in the
-    kernel where the lobe was integrated in its kernel)."""
+def _filtered_like_the_estimate(so, slices, depth, n, valid) -> torch.Tensor:
+    """The torch path's: where the estimator averaged its AO over the 4x4 tile, the same average
+    of ``so`` by tensor ops (the kernel path filters in the filter's kernel, in
+    :func:`_gtso_from_slices`)."""
     if slices.filter_shift is not None:
         from .resample import tile_filter
 
-        so = tile_filter(so, depth.to(n.dtype), n, size=4, shift=slices.filter_shift, backend=backend)
+        so = tile_filter(so, depth.to(n.dtype), n, size=4, shift=slices.filter_shift, backend="torch")
         so = torch.where(valid[:, None], so, torch.ones_like(so))
     return so.clamp(0.0, 1.0)
 
