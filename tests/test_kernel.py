@@ -606,6 +606,31 @@ def test_the_kernel_decodes_every_half_as_torch_does():
 
 
 @needs_render
+@pytest.mark.parametrize("name", ["table", "slats", "spheres"])
+def test_the_column_bands_give_the_unbanded_texture(name, monkeypatch):
+    """The marches down the columns run in bands of rows, one kernel each, the state carried from
+    band to band (_kernel_texture._march_loop); a 96x72 frame is one band at the default size, so
+    here the bands are forced to 16 rows at any width: five bands, the last one partial. The texels
+    (the faces' thickness and the extent's) equal the one-band march's to the bit: a state lost or
+    reset between bands, or a band's end off by one row, moves whole runs."""
+    from torchocc import _kernel_texture
+    from torchocc.camera import prepare_normals, valid_depth
+
+    gb, _ = render_cached(name, *SIZE)
+    z, k = gb.depth, gb.intrinsics if gb.intrinsics.dim() == 3 else gb.intrinsics[None]
+    valid = valid_depth(z)
+    n = prepare_normals(gb.normal, z, k)
+    for normal, slope in ((None, None), (n, math.inf), (n, 8.0)):
+        kw = {} if slope is None else dict(normal=normal, slope=slope)
+        one = _kernel_texture.surface_texels(z, valid, k, 0.3, **kw).clone()
+        with monkeypatch.context() as m:
+            m.setattr(_kernel_texture, "_BAND", 16)
+            m.setattr(_kernel_texture, "_BAND_WIDTH", 1)
+            banded = _kernel_texture.surface_texels(z, valid, k, 0.3, **kw)
+        assert z.shape[2] > 4 * 16 and torch.equal(banded, one), (name, slope)
+
+
+@needs_render
 @pytest.mark.parametrize("name", QUICK_SCENES + ("plane", "mesh:spot"))
 def test_packed_texels_hold_the_surface_texture(name):
     """surface_texels(packed=True): the first float is the texels' 1/z to the bit; the second's two

@@ -129,6 +129,7 @@ class _Line:
     def __init__(self, dr, tp, zf, vf, hw, count: int, lines_per_image: int, n_lanes, rows: bool):
         U = tp.U
         self.count = count  # the line's length (as an int: the bands of _march_loop)
+        self.width = lines_per_image if not rows else count  # the image's width (as an int: the bands)
         n, lines_per_image = dr.opaque(U, count), dr.opaque(U, lines_per_image)  # (kernel parameters)
         lane = dr.arange(U, n_lanes)
         self.bi = lane // lines_per_image
@@ -147,7 +148,9 @@ class _Line:
         return _inverse(self.dr, self.tp, self.zf, self.vf, self.at(self.dr.minimum(j, self.n - 1)), inside)
 
 
-_BAND = 64  # the rows a march down the columns runs in one kernel (_march_loop)
+# the rows a march down the columns runs in one kernel (_march_loop), at a width of _BAND_WIDTH or
+# more; a narrower image takes as many more rows as keep a band's bytes (a small image: one band)
+_BAND, _BAND_WIDTH = 64, 1024
 
 
 def _march_loop(dr, tp, line: _Line, state, step, outputs: list):
@@ -158,10 +161,11 @@ def _march_loop(dr, tp, line: _Line, state, step, outputs: list):
     packet touches them all again; within a band the pages stay few (down the columns the march took
     three times as long per step as along the rows; docs/kernel.md, "The surface texture").
     ``outputs``: the arrays ``step`` scatters into, evaluated with each band."""
-    if line.rows or line.count <= _BAND:
+    band = _BAND * max(1, _BAND_WIDTH // max(line.width, 1))
+    if line.rows or line.count <= band:
         return dr.while_loop(state, lambda j, *_: j < line.n, step)
-    for start in range(0, line.count, _BAND):
-        end = dr.opaque(tp.U, min(line.count, start + _BAND))  # (a parameter: every band is one kernel)
+    for start in range(0, line.count, band):
+        end = dr.opaque(tp.U, min(line.count, start + band))  # (a parameter: every band is one kernel)
         state = dr.while_loop(state, lambda j, *_, end=end: j < end, step)
         dr.eval(*state, *outputs)
     return state
