@@ -305,13 +305,16 @@ def test_bitmask_method_integrates_the_lobe_over_the_slices(rough, backend):
     assert so(_slices(0.0)) == 0.0 and so(_slices(1.0)) == 1.0
 
 
-GTSO_KERNEL_CASES = [dict(), dict(occlusion="horizon"), dict(incidence_slice=False), dict(spatial_filter=False, noise="r2")]
+# (the default's 4 slices: 8 half slices, which the kernel reads once per pixel; 6 slices: 12,
+# which it gathers per sample, _kernel_gtso._HALVES_HELD)
+GTSO_KERNEL_CASES = [dict(), dict(occlusion="horizon"), dict(incidence_slice=False), dict(spatial_filter=False, noise="r2"),
+                     dict(slices=6, steps=4)]
 
 
 @pytest.mark.parametrize("name", scenes.names())
 def test_bitmask_method_runs_the_same_on_the_kernel_and_the_torch_path(name, scene_cache):
     """The kernel's lobe over the slices (torchocc/_kernel_gtso.py) is the tensor ops' sample for
-    sample: in float64 to rounding (measured at 64x48 over every built-in scene and these four
+    sample: in float64 to rounding (measured at 64x48 over every built-in scene and these
     configurations, worst 8.9e-16; a sample that changed sides of a horizon would move its pixel
     by about 1e-3 or more, so 1e-12 still catches any), in float32 up to the samples that float32
     rounding moves across a horizon (measured: none above 1e-3, worst 1.8e-4 on the open plane's

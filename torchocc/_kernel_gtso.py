@@ -50,7 +50,7 @@ def slices_so(tangent: torch.Tensor, horizon: torch.Tensor, sectors: Optional[to
     )
     prm = dict(hw=dr.opaque(U, h * w), w=dr.opaque(U, w), halves=dr.opaque(U, halves), inv_halves=dr.opaque(F, 1.0 / halves),
                count=dr.opaque(U, max(count, 1)), samples=dr.opaque(U, points.shape[0]))
-    _run(dr, lambda: _kernel(dr, tp, args, out, prm, weighting, b * h * w), [out])
+    _run(dr, lambda: _kernel(dr, tp, args, out, prm, weighting, b * h * w, halves), [out])
     result = out.torch() if n.device.type == "cpu" else out.torch().to(n.device)
     return result.reshape(b, 1, h, w)
 
@@ -66,7 +66,13 @@ def _disk_points(points: torch.Tensor) -> torch.Tensor:
     return torch.stack([p1, r * torch.sin(phi), torch.sqrt((1.0 - p1 * p1).clamp_min(0.0))], dim=1).contiguous()
 
 
-def _kernel(dr, tp, a: dict, out, prm: dict, weighting: str, n_lanes: int) -> None:
+# Up to this many half slices, a pixel's horizons and sector bits are read once, before the loop
+# over the lobe samples, and each sample selects its half's among them (a select is far cheaper than
+# a gather, and a pixel's record is the same for all its samples); more are gathered per sample.
+_HALVES_HELD = 8
+
+
+def _kernel(dr, tp, a: dict, out, prm: dict, weighting: str, n_lanes: int, halves: int) -> None:
     dr = SelectMinMax(dr)
     F, U = tp.F, tp.U
     double = F.__name__.endswith("64")
@@ -150,13 +156,37 @@ def _kernel(dr, tp, a: dict, out, prm: dict, weighting: str, n_lanes: int) -> No
         edge = 0.25 * (2.0 * x + (2.0 * gamma + pi) * y)
         return dr.clip(covered / dr.maximum(edge, edge_guard), 0.0, 1.0)
 
-    def sees(horizons, masks, index, u):  # gtso._slice_visible of one half slice
-        at = (bi * index[1] + index[0]) * prm["hw"] + p
-        hz = dr.gather(F, horizons, at)
+    def held(horizons, masks, count):
+        """A pixel's ``count`` half slices' horizons and sector bits, read once (or ``None``: gathered
+        per sample)."""
+        if count > _HALVES_HELD:
+            return None
+        at = [(bi * count + i) * prm["hw"] + p for i in range(count)]
+        return ([dr.gather(F, horizons, i) for i in at],
+                None if masks is None else [dr.gather(tp.U64, masks, i) for i in at])
+
+    record = held(a["horizon"], a["sectors"] if sectors else None, halves)
+    incidence_record = held(a["inc_horizon"], a["inc_sectors"], 2) if incidence else None
+
+    def pick(values, index):
+        """``values[index]`` per lane, by selects."""
+        chosen = values[-1]
+        for i in range(len(values) - 2, -1, -1):
+            chosen = dr.select(index == i, values[i], chosen)
+        return chosen
+
+    def sees(horizons, masks, index, u, kept=None):  # gtso._slice_visible of one half slice
+        if kept is not None:
+            hz = pick(kept[0], index[0])
+            bits = None if kept[1] is None else pick(kept[1], index[0])
+        else:
+            at = (bi * index[1] + index[0]) * prm["hw"] + p
+            hz = dr.gather(F, horizons, at)
+            bits = None if masks is None else dr.gather(tp.U64, masks, at)
         visible = (u < hz) | (hz >= 1.0)
-        if masks is not None:
+        if bits is not None:
             bit = dr.minimum(U(dr.maximum(dr.floor(u * n_sec), 0.0)), prm["count"] - 1)
-            visible = visible & (((dr.gather(tp.U64, masks, at) >> tp.U64(bit)) & tp.U64(1)) == tp.U64(0))
+            visible = visible & (((bits >> tp.U64(bit)) & tp.U64(1)) == tp.U64(0))
         return visible
 
     def sample(k, total, seen):
@@ -178,12 +208,12 @@ def _kernel(dr, tp, a: dict, out, prm: dict, weighting: str, n_lanes: int) -> No
         j = dr.round(x)
         jj = U(j)
         jj = dr.select(jj >= prm["halves"], jj - prm["halves"], jj)
-        visible = sees(a["horizon"], a["sectors"] if sectors else None, (jj, prm["halves"]), u)
+        visible = sees(a["horizon"], a["sectors"] if sectors else None, (jj, prm["halves"]), u, record)
         if incidence:
             psi_i = dr.abs(dr.atan2(dot(world, e_side), dot(world, e_x)))
             far = psi_i > 0.5 * pi
             nearer = dr.select(far, pi - psi_i, psi_i) < dr.abs(x - j) * (2.0 * pi * prm["inv_halves"])
-            plane = sees(a["inc_horizon"], a["inc_sectors"], (dr.select(far, U(1), U(0)), U(2)), u)
+            plane = sees(a["inc_horizon"], a["inc_sectors"], (dr.select(far, U(1), U(0)), U(2)), u, incidence_record)
             visible = dr.select(nearer, plane, visible)
         return k + 1, total + weight, seen + dr.select(visible, weight, 0.0)
 
