@@ -155,7 +155,8 @@ _BAND, _BAND_WIDTH = 64, 1024
 
 def _march_loop(dr, tp, line: _Line, state, step, outputs: list):
     """``dr.while_loop`` over the line's positions, the counter first in ``state``. Down the columns,
-    in bands of ``_BAND`` rows, one kernel each, the state carried from band to band as the arrays
+    in bands of ``_BAND`` rows (more in an image narrower than ``_BAND_WIDTH``), one kernel each,
+    the state carried from band to band as the arrays
     the last one evaluated: a SIMD packet marching 16 neighbouring columns down the whole image
     touches a new page of every array at each row, more pages than the TLB holds, and the next
     packet touches them all again; within a band the pages stay few (down the columns the march took
