@@ -40,7 +40,7 @@ from ._scan import (
     _sector_directions_cpu,
     sector_angles,
 )
-from .sh import COEFFICIENTS, COSINE_BANDS, band_of, linear_quadratic
+from .sh import COSINE_BANDS, band_of, cubic_forms, linear_quadratic
 
 __all__ = ["unavailable_reason", "use_kernel", "scan_image"]
 
@@ -244,7 +244,7 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         tangent=arrays("tangent", 3, n_pix) if record else None,
         horizon=arrays("horizon", 2, opts.slices * n_pix) if record else None,  # per half: (B, S, H, W)
         sectors=arrays("sectors", 2, opts.slices * n_pix, tp.U64) if record and opts.occlusion == "bitmask" else None,
-        transfer=arrays("transfer", COEFFICIENTS, n_pix) if opts.transfer else None,
+        transfer=arrays("transfer", (int(opts.transfer) + 1) ** 2, n_pix) if opts.transfer else None,
     )
     if z.device.type == "cuda":  # torch wrote the inputs on its stream; Dr.Jit runs on its own
         torch.cuda.current_stream(z.device).synchronize()
@@ -669,16 +669,26 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         return lift, sectors
 
     transfer = opts.transfer
+    cubic = int(transfer) == 3  # band 3: five more monomials, of degree 5
+    n_moments = 12 if cubic else 7
     bent = opts.bent_normals
 
     def moments_at(theta, c, s):
         """The antiderivatives of the transfer's seven monomials ``c^2 s, c s^2, s^3, c^3 s, c^2 s^2,
-        c s^3, s^4`` at ``theta`` (``c, s`` its cosine and sine; torchocc._transfer._antiderivatives)."""
+        c s^3, s^4`` at ``theta`` (``c, s`` its cosine and sine; torchocc._transfer._antiderivatives),
+        and for band 3 of ``c^4 s, c^3 s^2, c^2 s^3, c s^4, s^5`` (each a polynomial in ``c`` or ``s``:
+        ``-c^5/5``, ``s^3/3 - s^5/5``, ``c^5/5 - c^3/3``, ``s^5/5``, ``-c + 2 c^3/3 - c^5/5``)."""
         c2, s2 = c * c, s * s
         sin2 = 2.0 * s * c
         sin4 = 2.0 * sin2 * (c2 - s2)
-        return (-c2 * c * (1.0 / 3.0), s2 * s * (1.0 / 3.0), c2 * c * (1.0 / 3.0) - c, -0.25 * c2 * c2,
-                0.125 * theta - sin4 * (1.0 / 32.0), 0.25 * s2 * s2, 0.375 * theta - 0.25 * sin2 + sin4 * (1.0 / 32.0))
+        out = (-c2 * c * (1.0 / 3.0), s2 * s * (1.0 / 3.0), c2 * c * (1.0 / 3.0) - c, -0.25 * c2 * c2,
+               0.125 * theta - sin4 * (1.0 / 32.0), 0.25 * s2 * s2, 0.375 * theta - 0.25 * sin2 + sin4 * (1.0 / 32.0))
+        if not cubic:
+            return out
+        c3, s3 = c2 * c, s2 * s
+        c5, s5 = c3 * c2, s3 * s2
+        return out + (-0.2 * c5, s3 * (1.0 / 3.0) - 0.2 * s5, 0.2 * c5 - c3 * (1.0 / 3.0), 0.2 * s5,
+                      -c + c3 * (2.0 / 3.0) - 0.2 * c5)
 
     def moments_of_angle(theta):
         s, c = dr.sincos(theta)
@@ -735,7 +745,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                     new += [a + m for a, m in zip(acc[len(new):], run_moments)]
                 return (rest, *new)
 
-            start = (tp.U64(below),) + (F(0.0),) * ((2 if bent else 0) + (7 if transfer else 0))
+            start = (tp.U64(below),) + (F(0.0),) * ((2 if bent else 0) + (n_moments if transfer else 0))
             _, *acc = dr.while_loop(start, lambda rest, *_: rest != tp.U64(0), run)
             k_cut = dr.minimum(cut, prm["sector_count"] - 1)
             b_cut = at_boundary(k_cut)
@@ -750,7 +760,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
             if transfer:
                 # ... and in the transfer: from its lower boundary to the horizon where it is occupied
                 cut_moments = between(at_horizons[half], moments_of_angle(b_cut.z))
-                moments = tuple(a + dr.select(cut_occupied, m, 0.0) for a, m in zip(acc[-7:], cut_moments))
+                moments = tuple(a + dr.select(cut_occupied, m, 0.0) for a, m in zip(acc[-n_moments:], cut_moments))
             return occluded, directions, moments
 
         parts = [half_sectors(half, *h) for half, h in enumerate(horizons)]
@@ -986,16 +996,30 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                 m = tuple(a + b for a, b in zip(m, below_moments[half]))
             a, b = ndv, side * y_g
             w.append((a * m[0] + b * m[1], a * m[1] + b * m[2], a * m[3] + b * m[4], a * m[4] + b * m[5],
-                      a * m[5] + b * m[6]))
-        (c_p, s_p, cc_p, cs_p, ss_p), (c_n, s_n, cc_n, cs_n, ss_n) = w
+                      a * m[5] + b * m[6])
+                     + ((a * m[7] + b * m[8], a * m[8] + b * m[9], a * m[9] + b * m[10], a * m[10] + b * m[11])
+                        if cubic else ()))
+        (c_p, s_p, cc_p, cs_p, ss_p, *cubic_p), (c_n, s_n, cc_n, cs_n, ss_n, *cubic_n) = w
         lin_t, cross_t, ss = s_p - s_n, cs_p - cs_n, ss_p + ss_n
-        a_sum, l_x, l_y, l_z, qcc, c_x, c_y, c_z, *s6 = acc
+        a_sum, l_x, l_y, l_z, qcc, c_x, c_y, c_z, *rest = acc
+        s6, rest = rest[:6], rest[6:]
         tt = (t[0] * t[0], t[1] * t[1], t[2] * t[2], t[0] * t[1], t[0] * t[2], t[1] * t[2])
-        return (a_sum + c_p + c_n, l_x + lin_t * t[0], l_y + lin_t * t[1], l_z + lin_t * t[2], qcc + cc_p + cc_n,
-                c_x + cross_t * t[0], c_y + cross_t * t[1], c_z + cross_t * t[2],
-                *(entry + ss * value for entry, value in zip(s6, tt)))
+        new = (a_sum + c_p + c_n, l_x + lin_t * t[0], l_y + lin_t * t[1], l_z + lin_t * t[2], qcc + cc_p + cc_n,
+               c_x + cross_t * t[0], c_y + cross_t * t[1], c_z + cross_t * t[2],
+               *(entry + ss * value for entry, value in zip(s6, tt)))
+        if not cubic:
+            return new
+        # band 3: per half w_vvv, w_vvt, w_vtt, w_ttt (the terms of (c v + s t)^3 with t^0..t^3); the
+        # other half's t is -t, so the odd ones enter as differences
+        (vvv_p, vvt_p, vtt_p, ttt_p), (vvv_n, vvt_n, vtt_n, ttt_n) = cubic_p, cubic_n
+        one_t, two_t, three_t = vvt_p - vvt_n, vtt_p + vtt_n, ttt_p - ttt_n
+        a3, b3, c6, d10 = rest[0], rest[1:4], rest[4:10], rest[10:20]
+        ttt = tuple(t[i] * t[j] * t[k] for i, j, k in _CUBE)
+        return new + (a3 + vvv_p + vvv_n, *(x + one_t * t[i] for i, x in enumerate(b3)),
+                      *(x + two_t * value for x, value in zip(c6, tt)),
+                      *(x + three_t * value for x, value in zip(d10, ttt)))
 
-    start = (U(0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0)) + ((F(0.0),) * 14 if transfer else ())
+    start = (U(0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0)) + ((F(0.0),) * (34 if cubic else 14) if transfer else ())
     _, occluded, bt_x, bt_y, bt_z, bv, *acc = dr.while_loop(start, lambda s, *_: s < prm["slices"], slice_body)
     visibility = 1.0 - occluded * prm["inv_slices"]
     if opts.clamp:
@@ -1011,7 +1035,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
     if out.transfer is not None:
         # T = A_l Y(n) (the open hemisphere, closed form) - pi / S * Y(blocked sums), with
         # Y_i(w) = g_i . w + w^T Q_i w applied to the sums' linear and quadratic parts
-        a_sum, l_x, l_y, l_z, qcc, c_x, c_y, c_z, s_xx, s_yy, s_zz, s_xy, s_xz, s_yz = acc
+        a_sum, l_x, l_y, l_z, qcc, c_x, c_y, c_z, s_xx, s_yy, s_zz, s_xy, s_xz, s_yz = acc[:14]
         v = (vx, vy, vz)
         linear = (a_sum * vx + l_x, a_sum * vy + l_y, a_sum * vz + l_z)
         cross = (c_x, c_y, c_z)
@@ -1023,7 +1047,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         normal = (nx, ny, nz)
         g_sh, q_sh = (x.tolist() for x in linear_quadratic(dtype=torch.float64))
         scale = pi * prm["inv_slices"]
-        for i in range(COEFFICIENTS):
+        for i in range(9):
             lobe = F(0.0)
             blocked = F(0.0)
             for r in range(3):
@@ -1037,6 +1061,27 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
                         blocked = blocked + weight * quad(r, col)
             value = COSINE_BANDS[band_of(i)] * lobe - scale * blocked
             dr.scatter(out.transfer[i], dr.select(valid, value, 0.0), idx, active)
+        if cubic:
+            # band 3 (its cosine band is 0: only the blocked part): the sums of w_i w_j w_k over the
+            # blocked directions, (c v + s t)^3 expanded, A v v v + 3 sym(B v v) + 3 sym(C v) + D
+            a3, b3, c6, d10 = acc[14], acc[15:18], acc[18:24], acc[24:34]
+            c_of = dict(zip(((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)), c6))
+            d_of = dict(zip(_CUBE, d10))
+
+            def cube(i, j, k):
+                return (a3 * v[i] * v[j] * v[k] + b3[i] * v[j] * v[k] + b3[j] * v[i] * v[k] + b3[k] * v[i] * v[j]
+                        + c_of[(min(i, j), max(i, j))] * v[k] + c_of[(min(i, k), max(i, k))] * v[j]
+                        + c_of[(min(j, k), max(j, k))] * v[i] + d_of[(i, j, k)])
+
+            for i, form in enumerate(cubic_forms()):
+                blocked = F(0.0)
+                for (r, c, u), factor in form.items():
+                    blocked = blocked + factor * cube(r, c, u)
+                dr.scatter(out.transfer[9 + i], dr.select(valid, -scale * blocked, 0.0), idx, active)
+
+
+# the ten index triples i <= j <= k of a symmetric 3-tensor (band 3's sums)
+_CUBE = tuple((i, j, k) for i in range(3) for j in range(i, 3) for k in range(j, 3))
 
 
 class _Side(NamedTuple):

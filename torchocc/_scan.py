@@ -65,7 +65,7 @@ class ScanOptions:
     clamp: bool
     flat_reads: bool  # flat-index gathers (compiled) instead of grid_sample (eager)
     slices_out: bool = False  # also return each slice's visibility (:func:`slice_record`)
-    transfer: bool = False  # the kernel also integrates the SH transfer (torchocc/_transfer.py; kernel only)
+    transfer: int = 0  # the kernel also integrates the SH transfer of bands 0..transfer (2 or 3; torchocc/_transfer.py; kernel only)
     off_screen: str = "extend"  # beyond the image's border: "extend" its surfaces as planes, or "empty" (onto_image)
 
 

@@ -10,6 +10,12 @@ monomials ``cos^p sin^q`` with closed-form antiderivatives: the integral over th
 the half slice is exact once the ends of its visible runs are known. The slice record places
 those ends by their cumulative measure ``u``; :func:`angle_of_measure` inverts ``u(theta)``
 (closed form for ``weighting="uniform"``, a safeguarded Newton iteration for the cosine).
+
+Band 3 (``transfer="sh3"``, sixteen coefficients) takes a second route to the same exact integral,
+:func:`_fourier_rows`: on a half slice the integrand is a trigonometric polynomial of degree at most
+``order + 2`` in ``theta``, so it is known exactly from ``N = 2 order + 6`` equally spaced samples on
+the whole circle, and so is its antiderivative: ``∫ f = sum_k f(theta_k) W_k(theta)`` with the
+weights ``W_k`` of :func:`_fourier_weights` (docs/shading.md, "Band 3").
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ from functools import lru_cache
 
 import torch
 
-from .sh import COEFFICIENTS, cosine_lobe, linear_quadratic
+from .sh import COEFFICIENTS, basis, coefficient_count, cosine_lobe, linear_quadratic
 
 __all__ = ["angle_of_measure", "transfer_rows"]
 
@@ -140,17 +146,53 @@ def _ends(horizon: torch.Tensor, sectors, count: int):
             torch.cat([-torch.ones_like(u_s), torch.ones_like(u_e)]))
 
 
-def transfer_rows(tangent: torch.Tensor, horizon: torch.Tensor, sectors, count: int, weighting: str, n: torch.Tensor,
-                  view: torch.Tensor, open_exact: bool = True) -> torch.Tensor:
-    """``(P, 9)`` transfer of pixels given as rows: the slice record's ``tangent (P,3)``, ``horizon
-    (P,2S)``, ``sectors (P,2S)`` int64 or ``None`` (``count`` sectors), the normal and ``V (P,3)``.
-    ``open_exact``: the open hemisphere's part in closed form, the slices' for the blocked part; the
-    half slices that nothing blocks then cancel out and are skipped."""
-    p, halves = horizon.shape
-    dtype = n.dtype
-    out = torch.zeros(p, COEFFICIENTS, device=n.device, dtype=dtype)
+def _fourier_weights(theta: torch.Tensor, order: int) -> torch.Tensor:
+    """``(..., N)``: ``W_k(theta) = (theta + sum_{m=1..M} (2/m) sin(m (theta - theta_k))) / N`` for the
+    ``N = 2 order + 6`` angles ``theta_k = 2 pi k / N`` and ``M = order + 2``. For every trigonometric
+    polynomial ``f`` of degree ``<= M``, ``sum_k f(theta_k) (W_k(b) - W_k(a))`` is ``∫_a^b f``: the
+    samples' discrete Fourier transform gives ``f``'s coefficients exactly (``N > 2 M``), and each
+    term's antiderivative is the sine above."""
+    big_m = order + 2
+    n = 2 * big_m + 2
+    nodes = torch.arange(n, device=theta.device, dtype=theta.dtype) * (2.0 * math.pi / n)
+    x = theta[..., None] - nodes  # (..., N)
+    out = theta[..., None].expand_as(x).clone()
+    for m in range(1, big_m + 1):
+        out = out + (2.0 / m) * torch.sin(m * x)
+    return out / n
+
+
+def _fourier_rows(t, v, a, b, idx, theta, sign, theta_max, order: int, open_exact: bool) -> torch.Tensor:
+    """``(A, C)``: each half slice's integral ``∫ (n.w) Y(w) sin(theta) dtheta`` over its visible runs
+    (ends ``theta`` of half ``idx`` with ``sign``), less the whole half's with ``open_exact``; the
+    integrand sampled at the ``N`` angles of :func:`_fourier_weights` (``t, v`` and ``n.v = a``,
+    ``n.t = b`` per half)."""
+    n = 2 * (order + 2) + 2
+    nodes = torch.arange(n, device=v.device, dtype=v.dtype) * (2.0 * math.pi / n)
+    c, s = torch.cos(nodes), torch.sin(nodes)  # (N,)
+    w = c[None, :, None] * v[:, None, :] + s[None, :, None] * t[:, None, :]  # (A, N, 3)
+    integrand = ((a[:, None] * c + b[:, None] * s) * s)[..., None] * basis(w, order)  # (A, N, C)
+    weights = torch.zeros(v.shape[0], n, device=v.device, dtype=v.dtype)
+    weights.index_add_(0, idx, sign[:, None] * _fourier_weights(theta, order))
     if open_exact:
-        out = cosine_lobe(n)
+        weights = weights - (_fourier_weights(theta_max, order) - _fourier_weights(torch.zeros_like(theta_max), order))
+    return torch.einsum("an,anc->ac", weights, integrand)
+
+
+def transfer_rows(tangent: torch.Tensor, horizon: torch.Tensor, sectors, count: int, weighting: str, n: torch.Tensor,
+                  view: torch.Tensor, open_exact: bool = True, order: int = 2, fourier: bool = False) -> torch.Tensor:
+    """``(P, 9)`` (``order`` 3: ``(P, 16)``) transfer of pixels given as rows: the slice record's
+    ``tangent (P,3)``, ``horizon (P,2S)``, ``sectors (P,2S)`` int64 or ``None`` (``count`` sectors),
+    the normal and ``V (P,3)``. ``open_exact``: the open hemisphere's part in closed form, the slices'
+    for the blocked part; the half slices that nothing blocks then cancel out and are skipped.
+    Order 2 integrates the monomials in closed form; order 3 (or ``fourier``) samples the integrand
+    (:func:`_fourier_rows`)."""
+    p, halves = horizon.shape
+    coefficients = coefficient_count(order)
+    dtype = n.dtype
+    out = torch.zeros(p, coefficients, device=n.device, dtype=dtype)
+    if open_exact:
+        out = cosine_lobe(n, order)
         active = horizon < _OPEN
         if sectors is not None:
             active = active | (sectors != 0)
@@ -173,6 +215,11 @@ def transfer_rows(tangent: torch.Tensor, horizon: torch.Tensor, sectors, count: 
     theta = torch.where(u >= 1.0, theta_max[idx], torch.zeros_like(u))
     inner = torch.nonzero((u > 0.0) & (u < 1.0)).squeeze(1)  # the ends that need the inversion
     theta[inner] = angle_of_measure(u[inner], cos_g[idx[inner]], sin_g[idx[inner]], weighting)
+    if order != 2 or fourier:
+        per_half = _fourier_rows(t, v, a, b, idx, theta, sign, theta_max, order, open_exact)
+        summed = torch.zeros(p, coefficients, device=n.device, dtype=dtype)
+        summed.index_add_(0, pixel, per_half)
+        return out + summed * (2.0 * math.pi / halves)
     moments = torch.zeros(half.numel(), 7, device=n.device, dtype=dtype)
     moments.index_add_(0, idx, sign[:, None] * _antiderivatives(theta))
     if open_exact:

@@ -75,6 +75,7 @@ from .options import (  # noqa: F401  (re-exported: the option values are part o
     OCCLUSION,
     PRESETS,
     THICKNESS_PER_RADIUS,
+    TRANSFER_ORDER,
     WEIGHTING,
     check_gtao_options,
     defaults,
@@ -101,8 +102,8 @@ class GTAOResult:
         visibility: ``(B,1,H,W)`` in [0,1]; 1 = unoccluded, also at background pixels.
         bent_normal: ``(B,3,H,W)`` unit view-space bent normal, or ``None`` when not requested.
         slices: the :class:`SliceVisibility` (``return_slices=True``), else ``None``.
-        transfer: ``(B,9,H,W)`` view-space SH transfer vector (``transfer="sh2"``; 0 at background
-            pixels), else ``None``.
+        transfer: ``(B,9,H,W)`` view-space SH transfer vector (``transfer="sh2"``; ``(B,16,H,W)``
+            for ``"sh3"``; 0 at background pixels), else ``None``.
     """
 
     visibility: torch.Tensor
@@ -305,7 +306,7 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     directions = sector_directions(o["sectors"], o["weighting"], work, depth.device) \
         if o["occlusion"] == "bitmask" and o["bent_normals"] and not kernel else None
     if kernel and o["transfer"] != "none":  # the kernel integrates the transfer in the same pass
-        opts = dataclasses.replace(opts, transfer=True, slices_out=bool(o["return_slices"]))
+        opts = dataclasses.replace(opts, transfer=TRANSFER_ORDER[o["transfer"]], slices_out=bool(o["return_slices"]))
     scan = (texture, back, z_safe, n, valid, k, dir_noise, step_noise)
     parts = _scan_image(*scan, opts, directions, o["chunk_samples"], compiled, kernel)
     visibility = _cat_rows_of(parts, "visibility", work)
@@ -315,7 +316,7 @@ def gtao(depth: torch.Tensor, normal: torch.Tensor, intrinsics: torch.Tensor, *,
     if opts.transfer:
         transfer = _cat_rows_of(parts, "transfer", work)
     elif o["transfer"] != "none":  # the torch path: from the slice record
-        transfer = _transfer_image(record, n, k, valid)
+        transfer = _transfer_image(record, n, k, valid, order=TRANSFER_ORDER[o["transfer"]])
     del scan, texture, back, parts, texels  # (freed before the filter's temporaries exist)
     if kernel and surface:  # the texels are Dr.Jit's memory, which it keeps pooled once freed: hand it back
         _kernel._drjit().flush_malloc_cache()
@@ -339,8 +340,12 @@ def _record_in(record: "SliceVisibility", dtype) -> "SliceVisibility":
 
 
 def _transfer_image(record: "SliceVisibility", n: torch.Tensor, k: torch.Tensor, valid: torch.Tensor,
-                    chunk: int = 1 << 16) -> torch.Tensor:
-    """``(B,9,H,W)``: the SH transfer of every surface pixel from its slices (torchocc/_transfer.py)."""
+                    chunk: int = 1 << 16, order: int = 2) -> torch.Tensor:
+    """``(B,9,H,W)`` (``order`` 3: ``(B,16,H,W)``): the SH transfer of every surface pixel from its
+    slices (torchocc/_transfer.py)."""
+    count = (order + 1) ** 2
+    if order != 2:  # band 3 samples the integrand per half slice: (halves, 12, 16) temporaries
+        chunk = max(1, chunk // 8)
     b, _, h, w = n.shape
     view = view_vectors(k, h, w)
     mask = valid[:, 0]
@@ -350,12 +355,12 @@ def _transfer_image(record: "SliceVisibility", n: torch.Tensor, k: torch.Tensor,
 
     tangent, horizon, nr, vr = rows(record.tangent), rows(record.horizon), rows(n), rows(view)
     sectors = rows(record.sectors) if record.sectors is not None else None
-    out = torch.zeros(b, h, w, 9, device=n.device, dtype=n.dtype)
-    values = torch.empty(nr.shape[0], 9, device=n.device, dtype=n.dtype)
+    out = torch.zeros(b, h, w, count, device=n.device, dtype=n.dtype)
+    values = torch.empty(nr.shape[0], count, device=n.device, dtype=n.dtype)
     for p0 in range(0, nr.shape[0], chunk):
         p1 = min(p0 + chunk, nr.shape[0])
         values[p0:p1] = transfer_rows(tangent[p0:p1], horizon[p0:p1], None if sectors is None else sectors[p0:p1],
-                                      record.sector_count, record.weighting, nr[p0:p1], vr[p0:p1])
+                                      record.sector_count, record.weighting, nr[p0:p1], vr[p0:p1], order=order)
     out[mask] = values
     return out.permute(0, 3, 1, 2)
 

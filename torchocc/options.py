@@ -26,7 +26,8 @@ FALLOFF_SHAPES = ("linear", "smooth")
 OFF_SCREEN = ("extend", "empty")  # what a sample beyond the image's border reads (torchocc._scan.onto_image)
 OCCLUSION = ("horizon", "bitmask")
 THICKNESS_MODELS = ("extent", "faces", "constant")
-TRANSFER = ("none", "sh2")
+TRANSFER = ("none", "sh2", "sh3")
+TRANSFER_ORDER = {"sh2": 2, "sh3": 3}  # the highest SH band of each transfer
 BACKENDS = ("auto", "kernel", "torch")
 DOWNSAMPLE_MODES = ("nearest", "mean_inv", "min", "max")
 METHODS = ("cone_lobe", "cone_lobe_3d", "bitmask", "cone_cone", "cone_cone_exact", "lagarde", "ao")  # GTSO's methods (torchocc.gtso)
@@ -200,7 +201,8 @@ GTAO_OPTIONS: dict[str, Option] = _table(
         "the projection of ``V(w) max(0, n.w)`` onto the real spherical harmonics of bands 0..2, integrated "
         "exactly over each slice's visible directions (docs/shading.md). Its dot product with a light's SH "
         "is the occluded irradiance under that light, which a scalar AO gets wrong wherever the light is "
-        "directional. Filtered with the visibility where ``spatial_filter`` is on.")),
+        "directional. ``\"sh3\"``: bands 0..3, ``(B,16,H,W)``, closer under a sun or a studio light. "
+        "Filtered with the visibility where ``spatial_filter`` is on.")),
     Option("incidence_slice", "bool", True, doc=(
         "with ``return_slices``: also scan one slice per pixel in the plane of the view vector and the normal, "
         "which holds the mirror direction, for ``gtso(method=\"bitmask\")`` only (not in the AO average; one "
@@ -350,7 +352,8 @@ PIPELINE_OPTIONS: dict[str, Option] = _table(
         "GGX lobe samples per pixel of ``gtso_method: bitmask`` (one Sobol set for every pixel).")),
     Option("outputs", "subset", ("visibility", "multibounce"), choices=OUTPUTS, doc=(
         "what to return / write (``specular_occlusion`` needs roughness, ``multibounce`` albedo; ``transfer`` the "
-        "nine SH transfer coefficients in view space; ``radiance`` the lit frame, which needs a ``shading`` block "
+        "nine SH transfer coefficients in view space, sixteen with ``shading.transfer: sh3``; ``radiance`` the lit "
+        "frame, which needs a ``shading`` block "
         "and is added by it).")),
     Option("temporal_required", "bool", False, doc="raise instead of skipping temporal when a G-buffer has no pose."),
 )
@@ -364,6 +367,10 @@ SHADING_OPTIONS: dict[str, Option] = _table(
         "how the occlusion darkens the diffuse light: ``none``, ``ao`` (times the visibility), ``multibounce`` "
         "(times the multi-bounce fit), ``bent_normal`` (the irradiance along the bent normal times the visibility) "
         "or ``sh_transfer`` (the SH transfer vector: directional, docs/shading.md).")),
+    Option("transfer", "choice", "sh2", choices=TRANSFER[1:], doc=(
+        "the SH transfer that ``diffuse: sh_transfer`` reads and the ``transfer`` output writes: ``sh2`` (bands "
+        "0..2, nine coefficients) or ``sh3`` (bands 0..3, sixteen: closer under a sun or a studio light, at a "
+        "larger share of the pass; docs/shading.md).")),
     Option("specular", "choice", "gtso", choices=SHADING_SPECULAR, doc=(
         "``gtso``: the specular light times the pipeline's specular occlusion (``gtso_method``); ``none``: unoccluded.")),
     Option("exposure", "float", 1.0, low=0.0, low_open=True, high=1e6, doc=(

@@ -50,15 +50,27 @@ def latlong_radiance(image: np.ndarray, d: np.ndarray) -> np.ndarray:
     return ((1 - fy) * ((1 - fx) * img[y0, x0] + fx * img[y0, x1]) + fy * ((1 - fx) * img[y1, x0] + fx * img[y1, x1]))
 
 
-def sh_basis(d: np.ndarray) -> np.ndarray:
-    """``(N,9)``: the real SH of bands 0..2 at unit ``d (N,3)`` (docs/shading.md's ordering)."""
+def sh_basis(d: np.ndarray, order: int = 2) -> np.ndarray:
+    """``(N,9)`` (``order`` 3: ``(N,16)``): the real SH of bands 0..order at unit ``d (N,3)``
+    (docs/shading.md's ordering)."""
     x, y, z = d[:, 0], d[:, 1], d[:, 2]
     c1 = math.sqrt(3.0 / (4.0 * math.pi))
     c2 = math.sqrt(15.0 / (4.0 * math.pi))
     c20 = math.sqrt(5.0 / (16.0 * math.pi))
     c22 = math.sqrt(15.0 / (16.0 * math.pi))
-    return np.stack([np.full_like(x, 1.0 / (2.0 * math.sqrt(math.pi))), c1 * y, c1 * z, c1 * x, c2 * x * y, c2 * y * z,
-                     c20 * (3.0 * z * z - 1.0), c2 * x * z, c22 * (x * x - y * y)], axis=1)
+    rows = [np.full_like(x, 1.0 / (2.0 * math.sqrt(math.pi))), c1 * y, c1 * z, c1 * x, c2 * x * y, c2 * y * z,
+            c20 * (3.0 * z * z - 1.0), c2 * x * z, c22 * (x * x - y * y)]
+    if order == 3:
+        # (2l+1)/(4 pi) (l-m)!/(l+m)! times the associated Legendre polynomials' factors, m = 3, 2, 1, 0
+        c33 = math.sqrt(35.0 / (32.0 * math.pi))
+        c32 = math.sqrt(105.0 / (4.0 * math.pi))
+        c31 = math.sqrt(21.0 / (32.0 * math.pi))
+        c30 = math.sqrt(7.0 / (16.0 * math.pi))
+        rows += [c33 * y * (3.0 * x * x - y * y), c32 * x * y * z, c31 * y * (5.0 * z * z - 1.0), c30 * z * (5.0 * z * z - 3.0),
+                 c31 * x * (5.0 * z * z - 1.0), 0.5 * c32 * z * (x * x - y * y), c33 * x * (x * x - 3.0 * y * y)]
+    elif order != 2:
+        raise InputError(f"sh_basis: order {order}: expected 2 or 3")
+    return np.stack(rows, axis=1)
 
 
 def _radiance_map(light) -> np.ndarray:
@@ -170,15 +182,16 @@ def raytraced_shading(geometry, gbuffer, light, *, radius: float = math.inf, bou
 
 @torch.no_grad()
 def raytraced_transfer(geometry, gbuffer, *, radius: float = math.inf, spp: int = 256, seed: int = 0,
-                       chunk_rays: int = 1 << 21) -> torch.Tensor:
-    """``(B,9,H,W)`` view-space SH transfer ``∫ V(w) max(0, n.w) Y_i(w) dw`` of the mesh (cosine
-    samples: ``pi`` times the mean of ``V Y_i``); 0 where the primary ray misses."""
+                       chunk_rays: int = 1 << 21, order: int = 2) -> torch.Tensor:
+    """``(B,9,H,W)`` (``order`` 3: ``(B,16,H,W)``) view-space SH transfer ``∫ V(w) max(0, n.w) Y_i(w) dw``
+    of the mesh (cosine samples: ``pi`` times the mean of ``V Y_i``); 0 where the primary ray misses."""
+    count = (order + 1) ** 2
     if spp < 1:
         raise InputError(f"raytraced_transfer: spp = {spp}: expected >= 1")
     tracer, (b, h, w), idx, positions, normals, _ = _surface_points(geometry, gbuffer, radius)
     view_from_world = np.linalg.inv(gbuffer.world_from_view.double().cpu().numpy())
     batch_of = idx // (h * w)
-    out = np.zeros((b * h * w, 9))
+    out = np.zeros((b * h * w, count))
     tfar = min(radius, _FAR)
     per_chunk = max(1, chunk_rays // spp)
     for start in range(0, len(idx), per_chunk):
@@ -191,6 +204,6 @@ def raytraced_transfer(geometry, gbuffer, *, radius: float = math.inf, spp: int 
         free = ~tracer.occluded(_offset(tracer, p, n), d, np.full(len(d), tfar))
         rot = view_from_world[np.repeat(batch_of[start:stop], spp), :3, :3]
         d_view = np.einsum("nij,nj->ni", rot, d)
-        y = sh_basis(d_view) * free[:, None]
-        out[idx[start:stop]] = math.pi * y.reshape(m, spp, 9).mean(axis=1)
-    return torch.from_numpy(out.reshape(b, h, w, 9)).permute(0, 3, 1, 2).float().to(gbuffer.device)
+        y = sh_basis(d_view, order) * free[:, None]
+        out[idx[start:stop]] = math.pi * y.reshape(m, spp, count).mean(axis=1)
+    return torch.from_numpy(out.reshape(b, h, w, count)).permute(0, 3, 1, 2).float().to(gbuffer.device)
