@@ -195,7 +195,9 @@ def _write_outputs(item: FrameItem, gbuffer: GBuffer, outputs: dict, config: Run
     for name in config.outputs:
         if name in outputs:
             value = outputs[name][0].detach().float().cpu()
-            layers[name] = value.half() if config.half_outputs else value
+            # (the transfer of bands 0..3 is the layer of sixteen channels)
+            layer = "transfer_sh3" if name == "transfer" and value.shape[0] == 16 else name
+            layers[layer] = value.half() if config.half_outputs else value
     write_outputs(item.output, layers, gbuffer.intrinsics[0], frame=item.frame)
     shade = config.pipeline.shading
     lit_png = "radiance" in layers and shade is not None and shade["png"]

@@ -78,6 +78,8 @@ LAYER_CHANNELS: dict[str, tuple[str, ...]] = {
     "multibounce": ("multibounce.R", "multibounce.G", "multibounce.B"),
     "specular_occlusion": ("specular_occlusion",),
     "transfer": tuple(f"transfer.{i}" for i in range(9)),
+    # the transfer of bands 0..3 (shading.transfer: sh3); its first nine channels are the layer above
+    "transfer_sh3": tuple(f"transfer.{i}" for i in range(16)),
     "radiance": ("radiance.R", "radiance.G", "radiance.B"),
 }
 

@@ -159,7 +159,7 @@ class OcclusionPipeline(nn.Module):
             from .shading import DeferredShading, EnvironmentLight
 
             self.shading_stage = DeferredShading(shade["diffuse"], "none", metalness=shade["metalness"],
-                                                 roughness=shade["roughness"])
+                                                 roughness=shade["roughness"], transfer=shade["transfer"])
             try:
                 self.light = EnvironmentLight.procedural(shade["light"]) if shade["light"] in EnvironmentLight.names() \
                     else EnvironmentLight.from_exr(shade["light"])
@@ -235,6 +235,8 @@ class OcclusionPipeline(nn.Module):
         mode = cfg.shading["diffuse"] if cfg.shading is not None else None
         want_bent = "bent_normal" in cfg.outputs or ("gtso" in stages and not from_slices) or mode == "bent_normal"
         want_transfer = "transfer" in cfg.outputs or mode == "sh_transfer"
+        transfer_kind = cfg.shading["transfer"] if cfg.shading is not None else "sh2"
+        count = 16 if transfer_kind == "sh3" else 9  # the transfer's channels
         depth, normal, k = gbuffer.depth, gbuffer.normal, gbuffer.intrinsics
         # the bitmask model takes the second depth layer where the G-buffer has one
         back = gbuffer.back_depth if cfg.gtao.get("occlusion", GTAO_OPTIONS["occlusion"].default) == "bitmask" else None
@@ -246,11 +248,11 @@ class OcclusionPipeline(nn.Module):
         options = {**cfg.gtao, "spatial_filter": False}
         with validation(False):  # checked above, at full resolution
             result = gtao(depth, normal, k, frame=frame, bent_normals=want_bent, clamp=False, back_depth=back,
-                          return_slices=from_slices, transfer="sh2" if want_transfer else "none", **options)
+                          return_slices=from_slices, transfer=transfer_kind if want_transfer else "none", **options)
         channels = [result.visibility] + ([result.bent_normal] if want_bent else [])
         if want_transfer:
             channels.append(result.transfer)
-        at = 1 + 3 * want_bent  # where the transfer's nine channels start
+        at = 1 + 3 * want_bent  # where the transfer's channels start
         if from_slices:
             # the lobe over the slices, where they are (at the estimator's resolution, with the
             # roughness averaged over each block), then filtered and upsampled like the AO
@@ -267,10 +269,10 @@ class OcclusionPipeline(nn.Module):
         if "temporal" in stages:
             pose = gbuffer.world_from_view
             if want_transfer:  # accumulated in world space: the view-space coefficients turn with the camera
-                values = _turn_transfer(values, at, pose[:, :3, :3])
+                values = _turn_transfer(values, at, pose[:, :3, :3], count)
             values = self.temporal(values, depth, k, pose, reset=reset, normal=normal)
             if want_transfer:
-                values = _turn_transfer(values, at, pose[:, :3, :3].transpose(1, 2))
+                values = _turn_transfer(values, at, pose[:, :3, :3].transpose(1, 2), count)
         if "upsample" in stages:
             values = depth_aware_upsample(values, depth, gbuffer.depth, cfg.resolution, depth_sigma=cfg.upsample_depth_sigma)
         visibility = values[:, :1].clamp(0.0, 1.0)
@@ -285,7 +287,8 @@ class OcclusionPipeline(nn.Module):
                 out["bent_normal"] = bent
         transfer = None
         if want_transfer:
-            transfer = torch.where(valid_depth(gbuffer.depth), values[:, at:at + 9], torch.zeros_like(values[:, at:at + 9]))
+            part = values[:, at:at + count]
+            transfer = torch.where(valid_depth(gbuffer.depth), part, torch.zeros_like(part))
             if "transfer" in cfg.outputs:
                 out["transfer"] = transfer
         if "multibounce" in stages:
@@ -313,9 +316,9 @@ class OcclusionPipeline(nn.Module):
         return out
 
 
-def _turn_transfer(values: torch.Tensor, at: int, rotation: torch.Tensor) -> torch.Tensor:
-    """The nine SH channels from ``at`` rotated by ``rotation (B,3,3)`` (torchocc.sh.rotate)."""
+def _turn_transfer(values: torch.Tensor, at: int, rotation: torch.Tensor, count: int = 9) -> torch.Tensor:
+    """The ``count`` (9 or 16) SH channels from ``at`` rotated by ``rotation (B,3,3)`` (torchocc.sh.rotate)."""
     from .sh import rotate
 
-    turned = rotate(values[:, at:at + 9], rotation.to(values.dtype))
-    return torch.cat([values[:, :at], turned, values[:, at + 9:]], dim=1)
+    turned = rotate(values[:, at:at + count], rotation.to(values.dtype))
+    return torch.cat([values[:, :at], turned, values[:, at + count:]], dim=1)

@@ -230,15 +230,15 @@ class EnvironmentLight:
         """``(..., 3)``: the radiance arriving from world directions ``d (..., 3)`` (bilinear)."""
         return _bilinear(self.radiance.to(d.dtype), d)
 
-    def sh(self) -> torch.Tensor:
-        """``(9, 3)``: ``L_i = ∫ L(w) Y_i(w) dw`` over the texels (exact solid angles)."""
+    def sh(self, order: int = 2) -> torch.Tensor:
+        """``(9, 3)`` (``order`` 3: ``(16, 3)``): ``L_i = ∫ L(w) Y_i(w) dw`` over the texels (exact solid angles)."""
         def build():
             _, h, w = self.radiance.shape
             d = latlong_directions(h, w, self.radiance.device, self.radiance.dtype)
             weight = _texel_solid_angles(h, w, self.radiance.device, self.radiance.dtype)  # (H,1)
-            y = _sh.basis(d) * weight[..., None]  # (H,W,9)
+            y = _sh.basis(d, order) * weight[..., None]  # (H,W,9|16)
             return torch.einsum("hwi,chw->ic", y, self.radiance)
-        return self._cached("sh", build)
+        return self._cached("sh" if order == 2 else f"sh{order}", build)
 
     def irradiance(self, normal: torch.Tensor) -> torch.Tensor:
         """``(..., 3)``: the unoccluded irradiance of the light's SH at world normals ``(..., 3)``."""
@@ -362,6 +362,9 @@ class DeferredShading(nn.Module):
         specular: ``"none"`` or a GTSO method (default ``"bitmask"``: the lobe over the slices).
         metalness: the metalness where the G-buffer has none (default 0: dielectrics, ``F0 = 0.04``).
         roughness: the perceptual roughness where the G-buffer has none (default 0.5).
+        transfer: the SH transfer that ``"sh_transfer"`` asks of the estimator (:meth:`needs`):
+            ``"sh2"`` (bands 0..2, the default) or ``"sh3"`` (bands 0..3); forward reads either, by
+            the transfer's channel count (9 or 16).
 
     Forward: ``(gbuffer, light, occlusion=None, *, specular_occlusion=None, metalness=None)`` with
     ``occlusion`` the :class:`~torchocc.GTAOResult` of the same G-buffer (it must hold what the modes
@@ -372,8 +375,11 @@ class DeferredShading(nn.Module):
     """
 
     def __init__(self, diffuse: str = "sh_transfer", specular: str = "bitmask", *, metalness: float = 0.0,
-                 roughness: float = 0.5) -> None:
+                 roughness: float = 0.5, transfer: str = "sh2") -> None:
         super().__init__()
+        if transfer not in ("sh2", "sh3"):
+            raise InputError(f"DeferredShading: transfer = {transfer!r}: expected 'sh2' or 'sh3'")
+        self.transfer = transfer
         if diffuse not in DIFFUSE_MODES:
             raise InputError(f"DeferredShading: diffuse = {diffuse!r}: expected one of {', '.join(DIFFUSE_MODES)}")
         if specular not in SPECULAR_MODES:
@@ -385,13 +391,14 @@ class DeferredShading(nn.Module):
         self.metalness, self.roughness = float(metalness), float(roughness)
 
     def extra_repr(self) -> str:
-        return f"diffuse={self.diffuse_mode!r}, specular={self.specular_mode!r}"
+        extra = f", transfer={self.transfer!r}" if self.transfer != "sh2" else ""
+        return f"diffuse={self.diffuse_mode!r}, specular={self.specular_mode!r}{extra}"
 
     def needs(self) -> dict:
         """What the modes read from the estimator: ``gtao`` options to request (``bent_normals``,
         ``transfer``, ``return_slices``)."""
         return {"bent_normals": self.diffuse_mode == "bent_normal" or self.specular_mode.startswith("cone"),
-                "transfer": "sh2" if self.diffuse_mode == "sh_transfer" else "none",
+                "transfer": self.transfer if self.diffuse_mode == "sh_transfer" else "none",
                 "return_slices": self.specular_mode == "bitmask"}
 
     def forward(self, gbuffer, light: EnvironmentLight, occlusion=None, *, specular_occlusion: Optional[torch.Tensor] = None,
@@ -458,10 +465,13 @@ class DeferredShading(nn.Module):
             # T_world . L = (M T_view) . L = T_view . (M^T L) for the SH rotation M (orthogonal): the
             # light's nine coefficients turn into each view's frame instead of every pixel's transfer
             # into the world's (which took about 230 ms of a 1080p frame)
-            transfer = need("transfer")  # (B,9,H,W), view space
-            b, _, h, w = transfer.shape
-            light_view = _sh.rotation(rot).to(work).transpose(1, 2) @ coefficients  # (B,9,3)
-            return torch.bmm(light_view.transpose(1, 2), transfer.reshape(b, _sh.COEFFICIENTS, h * w)).reshape(b, 3, h, w)
+            transfer = need("transfer")  # (B,9|16,H,W), view space
+            b, count, h, w = transfer.shape
+            order = _sh.order_of(count, "DeferredShading(diffuse='sh_transfer'): occlusion.transfer")
+            if order != 2:
+                coefficients = light.sh(order).to(device=n.device, dtype=work)
+            light_view = _sh.rotation(rot, order).to(work).transpose(1, 2) @ coefficients  # (B,9|16,3)
+            return torch.bmm(light_view.transpose(1, 2), transfer.reshape(b, count, h * w)).reshape(b, 3, h, w)
         if mode == "bent_normal":
             bent = need("bent_normal")
             bent = world(bent / channel_norm(bent).clamp_min(1e-12))
