@@ -19,10 +19,12 @@ from torchocc.gtso import _own_measure
 DT = torch.float64
 
 
-def _open_transfer(n: torch.Tensor) -> torch.Tensor:
-    """Funk-Hecke: the unoccluded transfer of normal ``n (..., 3)`` is ``A_l Y_lm(n)``."""
-    bands = torch.tensor([sh.COSINE_BANDS[sh.band_of(i)] for i in range(9)], dtype=n.dtype)
-    return sh.basis(n) * bands
+def _open_transfer(n: torch.Tensor, order: int = 2) -> torch.Tensor:
+    """Funk-Hecke: the unoccluded transfer of normal ``n (..., 3)`` is ``A_l Y_lm(n)`` (band 3: 0)."""
+    count = (order + 1) ** 2
+    bands = torch.tensor([(math.pi, 2.0 * math.pi / 3.0, math.pi / 4.0, 0.0)[math.isqrt(i)] for i in range(count)],
+                         dtype=n.dtype)
+    return sh.basis(n, order) * bands
 
 
 def _unit(x):
@@ -30,14 +32,28 @@ def _unit(x):
 
 
 # ------------------------------------------------------------------------------------ basis
-def test_basis_is_orthonormal_over_the_sphere():
+@pytest.mark.parametrize("order", [2, 3])
+def test_basis_is_orthonormal_over_the_sphere(order):
     # exact per-row solid angles of a fine lat-long grid: the Gram matrix is the identity up to the
-    # midpoint rule's error (measured 1.7e-5 at 256 x 512)
+    # midpoint rule's error (measured 1.7e-5 at 256 x 512 for bands 0..2, 2.3e-5 for 0..3)
     d = shading.latlong_directions(256, 512, dtype=DT).reshape(-1, 3)
     omega = shading._texel_solid_angles(256, 512, None, DT).expand(256, 512).reshape(-1)
-    y = sh.basis(d)
+    y = sh.basis(d, order)
     gram = (y * omega[:, None]).T @ y
-    assert float((gram - torch.eye(9, dtype=DT)).abs().max()) < 2.6e-5
+    assert float((gram - torch.eye((order + 1) ** 2, dtype=DT)).abs().max()) < (2.6e-5 if order == 2 else 3.4e-5)
+
+
+def test_band_three_against_the_reference_basis_and_its_cubic_forms():
+    """Band 3 of the library against the ground truth's own numpy basis (written apart, from the
+    Legendre factors), and the kernel's homogeneous cubics against the basis on unit vectors."""
+    from torchocc.reference.shading import sh_basis
+
+    d = _unit(torch.randn(500, 3, dtype=DT, generator=torch.Generator().manual_seed(3)))
+    ours = sh.basis(d, 3)
+    assert float((ours - torch.from_numpy(sh_basis(d.numpy(), 3))).abs().max()) < 1e-13
+    for i, form in enumerate(sh.cubic_forms()):
+        cubic = sum(f * d[:, a] * d[:, b] * d[:, c] for (a, b, c), f in form.items())
+        assert float((cubic - ours[:, 9 + i]).abs().max()) < 1e-13, 9 + i
 
 
 def test_linear_quadratic_form_reproduces_the_basis():
@@ -47,16 +63,17 @@ def test_linear_quadratic_form_reproduces_the_basis():
     assert float((form - sh.basis(d)).abs().max()) < 1e-13
 
 
-def test_rotation_moves_a_function_with_its_frame():
+@pytest.mark.parametrize("order", [2, 3])
+def test_rotation_moves_a_function_with_its_frame(order):
     torch.manual_seed(0)
     r = torch.linalg.qr(torch.randn(3, 3, 3, dtype=DT))[0]
-    c = torch.randn(3, 9, 2, 2, dtype=DT)
+    c = torch.randn(3, (order + 1) ** 2, 2, 2, dtype=DT)
     rotated = sh.rotate(c, r)
     d = _unit(torch.randn(100, 3, dtype=DT))
     for b in range(3):
         # f'(w) = f(R^T w): the row form of R^T w is w R
-        moved = torch.einsum("kn,nhw->khw", sh.basis(d), rotated[b])
-        original = torch.einsum("kn,nhw->khw", sh.basis(d @ r[b]), c[b])
+        moved = torch.einsum("kn,nhw->khw", sh.basis(d, order), rotated[b])
+        original = torch.einsum("kn,nhw->khw", sh.basis(d @ r[b], order), c[b])
         assert float((moved - original).abs().max()) < 1e-12
     # and back: the inverse rotation undoes it
     back = sh.rotate(rotated, r.transpose(1, 2))
@@ -117,19 +134,12 @@ def _record(points: int, halves: int, count: int, seed: int = 0):
     return tangent, horizon, sectors, n, view
 
 
-@pytest.mark.parametrize("weighting", ["cosine", "uniform"])
-@pytest.mark.parametrize("count", [0, 32])
-def test_transfer_integrates_the_slice_record_exactly(weighting, count):
-    """Against a brute-force midpoint rule along each half slice (20000 points, each placed in the
-    record by the estimator's own measure ``u``): measured 2.2e-5..9.1e-5 worst, the brute force's
-    own error at the visibility steps."""
-    halves = 8
-    tangent, horizon, sectors, n, view = _record(48, halves, count)
-    t = transfer_rows(tangent, horizon, sectors, count, weighting, n, view, open_exact=False)
+def _brute_force(tangent, horizon, sectors, count, weighting, n, view, halves, weight_fn, k: int = 20000):
+    """A midpoint rule along each half slice (``k`` points, each placed in the record by the
+    estimator's own measure ``u``) of ``V max(0, n.w) weight_fn(w) sin(theta)``, times the wedges."""
     psi = torch.arange(halves, dtype=DT) * (2.0 * math.pi / halves)
     side = torch.linalg.cross(tangent, view, dim=-1)
-    ref = torch.zeros_like(t)
-    k = 20000
+    ref = 0.0
     for j in range(halves):
         tj = math.cos(psi[j]) * tangent + math.sin(psi[j]) * side
         a, b = (n * view).sum(-1), (n * tj).sum(-1)
@@ -143,19 +153,71 @@ def test_transfer_integrates_the_slice_record_exactly(weighting, count):
             bit = torch.floor(u * count).long().clamp(0, count - 1)
             visible &= ((sectors[:, j:j + 1] >> bit) & 1) == 0
         f = visible * n_dot_w.clamp_min(0) * torch.sin(theta)
-        ref += (f[..., None] * sh.basis(w)).sum(1) * (top / k)[:, None] * (2.0 * math.pi / halves)
-    assert float((t - ref).abs().max()) < 1.4e-4
+        ref = ref + (f[..., None] * weight_fn(w)).sum(1) * (top / k)[:, None] * (2.0 * math.pi / halves)
+    return ref
+
+
+@pytest.mark.parametrize("weighting", ["cosine", "uniform"])
+@pytest.mark.parametrize("count", [0, 32])
+@pytest.mark.parametrize("order", [2, 3])
+def test_transfer_integrates_the_slice_record_exactly(weighting, count, order):
+    """Against a brute-force midpoint rule along each half slice (20000 points): measured
+    2.0e-5..1.0e-4 worst for bands 0..2 (closed-form monomials) and 2.7e-5..1.0e-4 for 0..3 (the
+    integrand's samples, docs/shading.md), the brute force's own error at the visibility steps."""
+    halves = 8
+    tangent, horizon, sectors, n, view = _record(48, halves, count)
+    t = transfer_rows(tangent, horizon, sectors, count, weighting, n, view, open_exact=False, order=order)
+    ref = _brute_force(tangent, horizon, sectors, count, weighting, n, view, halves, lambda w: sh.basis(w, order))
+    assert float((t - ref).abs().max()) < 1.5e-4
+
+
+@pytest.mark.parametrize("count", [0, 32])
+def test_the_two_routes_to_the_slice_integral_agree(count):
+    """Bands 0..2 by the closed-form monomials and by the integrand's samples (the route band 3
+    takes): two derivations of one integral, equal to float64 rounding (measured 1.0e-15)."""
+    tangent, horizon, sectors, n, view = _record(200, 6, count, seed=4)
+    for open_exact in (True, False):
+        a = transfer_rows(tangent, horizon, sectors, count, "cosine", n, view, open_exact=open_exact)
+        b = transfer_rows(tangent, horizon, sectors, count, "cosine", n, view, open_exact=open_exact, fourier=True)
+        assert float((a - b).abs().max()) < 1e-13
+
+
+def test_band_three_transfer_and_light_give_the_occluded_irradiance():
+    """For a light of bands 0..3 only, the transfer's dot product with the light's coefficients is
+    the occluded irradiance ``∫ V L max(0, n.w) dw`` exactly; bands 0..2 alone miss the light's band
+    3. Against the brute force of that integral: measured 8.3e-4 worst (the lat-long projection of
+    the light at 64 x 128 and the brute force's steps; the irradiance is about 3.4), where bands
+    0..2 alone are off by 0.37."""
+    def radiance_of(d):
+        x, y, z = d.unbind(-1)
+        return 2.0 + y + x * z + 1.5 * x * y * z + 0.8 * y * (3.0 * x * x - y * y)  # bands 0..3
+
+    d = shading.latlong_directions(64, 128, dtype=DT)
+    light = shading.EnvironmentLight(radiance_of(d)[None].expand(3, 64, 128).contiguous())
+    tangent, horizon, sectors, n, view = _record(48, 8, 32, seed=5)
+    ref = _brute_force(tangent, horizon, sectors, 32, "cosine", n, view, 8, lambda w: radiance_of(w)[..., None])[:, 0]
+    for order, bar in ((3, 1.2e-3), (2, None)):
+        # (the slices' quadrature of the whole hemisphere, as the brute force's)
+        t = transfer_rows(tangent, horizon, sectors, 32, "cosine", n, view, open_exact=False, order=order)
+        e = t @ light.sh(order)[:, 0]
+        err = float((e - ref).abs().max())
+        if bar is not None:
+            assert err < bar
+        else:
+            assert err > 0.1  # (without band 3 the test could not tell it was there)
 
 
 @pytest.mark.parametrize("occlusion", ["horizon", "bitmask"])
 @pytest.mark.parametrize("tilt", [0.0, 40.0, 75.0])
-def test_open_plane_transfer_is_the_cosine_lobe(occlusion, tilt):
-    """An unoccluded plane's transfer is ``A_l Y_lm(n)`` at every pixel, with two fixed slices
-    (the open part is in closed form): measured 1.5e-7 worst."""
+@pytest.mark.parametrize("transfer", ["sh2", "sh3"])
+def test_open_plane_transfer_is_the_cosine_lobe(occlusion, tilt, transfer):
+    """An unoccluded plane's transfer is ``A_l Y_lm(n)`` at every pixel (band 3: zero), with two
+    fixed slices (the open part is in closed form): measured 1.5e-7 worst."""
+    order = 2 if transfer == "sh2" else 3
     z, normal, k = analytic_plane(24, 32, 60.0, tilt, 20.0)
-    r = torchocc.gtao(z, normal, k, occlusion=occlusion, transfer="sh2", slices=2, steps=4)
-    valid = (z > 0).expand(-1, 9, -1, -1)
-    exact = _open_transfer(normal.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+    r = torchocc.gtao(z, normal, k, occlusion=occlusion, transfer=transfer, slices=2, steps=4)
+    valid = (z > 0).expand(-1, (order + 1) ** 2, -1, -1)
+    exact = _open_transfer(normal.permute(0, 2, 3, 1), order).permute(0, 3, 1, 2)
     assert float((r.transfer - exact)[valid].abs().max()) < 1e-6  # float64 rounding: 1.5e-7
     assert float(r.transfer[~valid].abs().sum()) == 0.0  # background (at the steepest tilt)
 
@@ -172,15 +234,17 @@ def test_transfer_band_zero_is_the_occlusion(occlusion, scene_cache):
 
 
 @pytest.mark.parametrize("name", scenes.names())
-def test_transfer_runs_the_same_on_the_kernel_and_the_torch_path(name, scene_cache):
+@pytest.mark.parametrize("transfer", ["sh2", "sh3"])
+def test_transfer_runs_the_same_on_the_kernel_and_the_torch_path(name, transfer, scene_cache):
     """The kernel's transfer (integrated in its pass) is the torch path's (integrated from the slice
     record) on every built-in scene, up to the float32 sectors that flip between the two (as their AO does: on the table 1.9% of the pixels differ by
     more than 1e-3 in the AO, by up to 0.0085). Measured for the transfer at 64x48, worst over the
     scenes: 1.9% of the pixels above 1e-3 (table), worst coefficient 0.0136 (stairs), mean 7.2e-5
-    (table)."""
+    (table). Band 3 (the kernel's closed-form monomials against the torch path's samples of the
+    integrand): no pixel above 1e-3, worst 1.2e-4 (shelves)."""
     pytest.importorskip("drjit")
     g, _ = scene_cache(name, 64, 48)
-    out = {be: torchocc.gtao(g.depth, g.normal, g.intrinsics, transfer="sh2", backend=be, noise="r2").transfer
+    out = {be: torchocc.gtao(g.depth, g.normal, g.intrinsics, transfer=transfer, backend=be, noise="r2").transfer
            for be in ("kernel", "torch")}
     diff = (out["kernel"] - out["torch"]).abs().amax(1)
     assert float((diff > 1e-3).double().mean()) < 0.028
@@ -190,22 +254,25 @@ def test_transfer_runs_the_same_on_the_kernel_and_the_torch_path(name, scene_cac
 
 @pytest.mark.parametrize("occlusion", ["bitmask", "horizon"])
 @pytest.mark.parametrize("weighting", ["cosine", "uniform"])
-def test_kernel_transfer_is_the_torch_paths_in_float64(occlusion, weighting, scene_cache):
+@pytest.mark.parametrize("transfer", ["sh2", "sh3"])
+def test_kernel_transfer_is_the_torch_paths_in_float64(occlusion, weighting, transfer, scene_cache):
     """In float64 no sector flips: the kernel (sector boundaries from a table over gamma, horizon
     angles as acos) and the torch path (both by inverting the measure) agree to the inversions'
     own precision. Measured at 64x48 over every built-in scene, worst 5.9e-7 (bitmask, cosine,
-    pillars); these three scenes hold the worst of each combination."""
+    pillars); these three scenes hold the worst of each combination. Band 3 (two derivations of
+    its integral, docs/shading.md): worst 6.3e-7 (spheres)."""
     pytest.importorskip("drjit")
     for name in ("pillars", "slats", "spheres"):
         g, _ = scene_cache(name, 64, 48)
         inputs = (g.depth.double(), g.normal.double(), g.intrinsics.double())
-        kw = dict(transfer="sh2", noise="r2", occlusion=occlusion, weighting=weighting)
+        kw = dict(transfer=transfer, noise="r2", occlusion=occlusion, weighting=weighting)
         out = {be: torchocc.gtao(*inputs, backend=be, **kw).transfer for be in ("kernel", "torch")}
         assert float((out["kernel"] - out["torch"]).abs().max()) < 9e-7, name
 
 
 @pytest.mark.parametrize("backend", ["kernel", "torch"])
-def test_transfer_batches(backend, scene_cache):
+@pytest.mark.parametrize("transfer", ["sh2", "sh3"])
+def test_transfer_batches(backend, transfer, scene_cache):
     """A batch of two G-buffers at different frames (different noise and filter windows) gives each
     element its own transfer: a mis-strided batch index in the kernel's outputs or the rows of the
     torch path would mix them (measured: 0 on the kernel, 3e-8 on the torch path)."""
@@ -216,7 +283,7 @@ def test_transfer_batches(backend, scene_cache):
     depth, normal = torch.cat([a.depth, b.depth]), torch.cat([a.normal, b.normal])
     k = torch.cat([a.intrinsics, b.intrinsics])
     frames = torch.tensor([0, 1])
-    est = torchocc.GTAO.preset("high", transfer="sh2", backend=backend)
+    est = torchocc.GTAO.preset("high", transfer=transfer, backend=backend)
     both = est(depth, normal, k, frame=frames).transfer
     for i in range(2):
         alone = est(depth[i:i + 1], normal[i:i + 1], k[i:i + 1], frame=int(frames[i])).transfer
@@ -370,6 +437,11 @@ def test_shading_names_what_is_missing():
         shading.DeferredShading("sh3")
     with pytest.raises(torchocc.InputError, match="specular = 'mirror'"):
         shading.DeferredShading("ao", "mirror")
+    with pytest.raises(torchocc.InputError, match="transfer = 'sh4'"):
+        shading.DeferredShading(transfer="sh4")
+    odd = torchocc.GTAOResult(torch.ones_like(g.depth), None, None, torch.zeros(1, 12, *g.depth.shape[-2:], dtype=DT))
+    with pytest.raises(torchocc.InputError, match="occlusion.transfer: 12 SH coefficients; expected 9"):
+        shading.DeferredShading("sh_transfer", "none")(g, light, odd)
 
 
 # ------------------------------------------------------------------------------------ ground truth
@@ -447,20 +519,55 @@ def test_pipeline_lit_frame_against_the_traced_frame(scene_cache):
     assert err < 0.078 and err < 0.6 * open_err
 
 
-def test_temporal_accumulates_the_transfer_in_world_space(scene_cache):
+@pytest.mark.parametrize("transfer", ["sh2", "sh3"])
+def test_temporal_accumulates_the_transfer_in_world_space(transfer, scene_cache):
     """Two frames of a moving camera (frames 0 and 12 of the table's path): with temporal
     accumulation the transfer of the second stays near its single-frame estimate, since the history
     is accumulated in world space. Measured MAE against that estimate: 0.0063; accumulated in view
-    space (the coefficients not turned with the camera) 0.0106, turned the wrong way 0.0161."""
+    space (the coefficients not turned with the camera) 0.0106, turned the wrong way 0.0161. Bands
+    0..3 (``shading.transfer: sh3``, sixteen channels), band 3 alone: 0.0063, against 0.0075 in view
+    space and 0.0072 turned the wrong way; its limit, 0.0069, sits between them rather than at 1.5x
+    (which neither mistake would reach), with a margin far above float rounding (the scan is
+    deterministic per pixel)."""
     g0, _ = scene_cache("table", 64, 48, 0)
     g1, _ = scene_cache("table", 64, 48, 12)
-    cfg = torchocc.PipelineConfig(temporal=True, outputs=("visibility", "transfer"))
+    shade = None if transfer == "sh2" else {"light": "sky", "transfer": "sh3"}
+    cfg = torchocc.PipelineConfig(temporal=True, outputs=("visibility", "transfer"), shading=shade)
     pipe = torchocc.OcclusionPipeline(cfg)
     pipe(g0, frame=0)
     accumulated = pipe(g1, frame=1)["transfer"]
     single = torchocc.OcclusionPipeline(cfg.replace(temporal=False))(g1, frame=1)["transfer"]
+    count = 9 if transfer == "sh2" else 16
+    assert accumulated.shape[1] == single.shape[1] == count
     valid = (g1.depth > 0).expand(-1, 9, -1, -1)
-    assert float((accumulated - single).abs()[valid].mean()) < 0.0094
+    assert float((accumulated[:, :9] - single[:, :9]).abs()[valid].mean()) < 0.0094
+    if transfer == "sh3":
+        band3 = (g1.depth > 0).expand(-1, 7, -1, -1)
+        assert float((accumulated[:, 9:] - single[:, 9:]).abs()[band3].mean()) < 0.0069
+
+
+@needs_exr
+def test_run_writes_the_band_three_transfer_and_resumes(tmp_path, scene_cache):
+    """``shading.transfer: sh3`` with the ``transfer`` output: the file holds the sixteen channels
+    (layer ``transfer_sh3``), they read back as the pipeline's transfer (half floats: 2^-11
+    relative), and a second run with ``--resume`` finds the frame complete and skips it."""
+    from torchocc import OcclusionPipeline, cli, io
+    from torchocc.config import load_config
+
+    g, _ = scene_cache("table", 40, 30)
+    src = tmp_path / "in" / "table" / "frame_0000.exr"
+    io.write_gbuffer(src, g, frame=0)
+    config = tmp_path / "sh3.yaml"
+    config.write_text("gtao:\n  preset: high\n  radius: 1.0\noutputs: [visibility, transfer, radiance]\n"
+                      "shading:\n  light: sky_sun\n  transfer: sh3\n  png: false\n")
+    assert cli.main(["run", str(config), "--input", str(tmp_path / "in"), "--out", str(tmp_path / "out")]) == 0
+    path = tmp_path / "out" / "table" / "frame_0000.exr"
+    got = io.read_layers(path, ("transfer_sh3",))["transfer_sh3"]
+    expected = OcclusionPipeline(load_config(config).pipeline)(torchocc.read_gbuffer(src), frame=0)["transfer"]
+    assert got.shape[1] == 16 and torch.allclose(got, expected, rtol=1e-3, atol=1e-3)
+    stamp = path.stat().st_mtime_ns
+    assert cli.main(["run", str(config), "--input", str(tmp_path / "in"), "--out", str(tmp_path / "out"), "--resume"]) == 0
+    assert path.stat().st_mtime_ns == stamp  # complete: not written again
 
 
 @needs_exr
