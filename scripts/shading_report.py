@@ -1,7 +1,7 @@
 """Lit frames against the path-traced frame: every built-in scene x every procedural light x every
 occlusion mode of ``DeferredShading``.
 
-    python scripts/shading_report.py --out docs/results --figure docs/shading.png   # ~15 min on 2 cores
+    python scripts/shading_report.py --out docs/results --figure docs/shading.png   # ~7 min on 2 cores
     python scripts/shading_report.py --quick --out out/shading                       # smoke run
     python scripts/shading_report.py --from-json docs/results/shading_report.json --cost-only --out docs/results
 
@@ -13,6 +13,9 @@ quantity the occlusion modes estimate). Each mode is fed twice:
 * ``GTAO``: the default estimator at the "high" preset (``transfer="sh2"``, bent normals, slices);
 * ``traced``: the ray-traced AO, bent normal, SH transfer and specular occlusion of the same
   rays' kind (the mode's own floor: the error that is left with perfect visibility).
+
+The SH transfer is also scored with bands 0..3 (``transfer="sh3"``, the rows ``diffuse=sh3``), fed
+both ways.
 
 Metrics over the pixels where the G-buffer and the mesh agree: MAE relative to the true frame's
 mean radiance, of the diffuse part, the specular part and the total; HDR-FLIP of the total. The
@@ -54,16 +57,19 @@ SPECULAR = ("none", "lagarde", "cone_lobe", "bitmask")
 DEFAULT = ("sh_transfer", "bitmask")  # DeferredShading()'s
 
 
-def _estimate(g: GBuffer, preset: str):
+def _estimate(g: GBuffer, preset: str, transfer: str = "sh2"):
     return torchocc.gtao(g.depth, g.normal, g.intrinsics, **dict(PRESETS[preset], radius=RADIUS), bent_normals=True,
-                         transfer="sh2", return_slices=True)
+                         transfer=transfer, return_slices=True)
 
 
 def _traced(geo, g: GBuffer, spp: int):
+    """The traced visibility with the transfer of bands 0..2 and, as a second result, of bands 0..3
+    (the same rays: the first nine coefficients are the same numbers)."""
     ao, bent = raytraced_ao(geo, g, radius=RADIUS, spp=spp, return_bent_normal=True, progress=False)
-    transfer = raytraced_transfer(geo, g, radius=RADIUS, spp=spp)
+    transfer = raytraced_transfer(geo, g, radius=RADIUS, spp=spp, order=3)
     so = raytraced_specular_occlusion(geo, g, radius=RADIUS, spp=spp)
-    return torchocc.GTAOResult(ao, bent, None, transfer), so
+    return (torchocc.GTAOResult(ao, bent, None, transfer[:, :9].contiguous()), so,
+            torchocc.GTAOResult(ao, bent, None, transfer))
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor, scale: float) -> float:
@@ -78,16 +84,19 @@ def _scene(name: str, width: int, height: int, spp: int, preset: str, flip: bool
     lights = [shading.EnvironmentLight.procedural(n) for n in LIGHTS]
     t0 = time.perf_counter()
     truths = raytraced_shading(geo, g, lights, radius=RADIUS, spp=spp)
-    traced, traced_so = _traced(geo, g, spp)
+    traced, traced_so, traced3 = _traced(geo, g, spp)
     trace_s = time.perf_counter() - t0
     est = _estimate(g, preset)
+    est3 = _estimate(g, preset, "sh3")
     # the estimator's transfer against the traced one: each coefficient's MAE, next to band 0's
     # (pi Y_0 times the AO's MAE)
     m1 = mask[:, 0]
     band = [float((est.transfer[:, i] - traced.transfer[:, i]).abs()[m1].mean()) for i in range(9)]
+    band3 = [float((est3.transfer[:, i] - traced3.transfer[:, i]).abs()[m1].mean()) for i in range(9, 16)]
     ao_err = float((est.visibility - traced.visibility).abs()[mask].mean())
     occluded = float((traced.visibility < 0.99)[mask].double().mean())
-    out = {"trace_s": trace_s, "pixels": int(mask.sum()), "transfer_mae": band, "ao_mae": ao_err, "occluded_share": occluded,
+    out = {"trace_s": trace_s, "pixels": int(mask.sum()), "transfer_mae": band, "transfer3_mae": band3, "ao_mae": ao_err,
+           "occluded_share": occluded,
             "transfer_ratio": statistics.mean(band) / max(band[0], 1e-12),
            "lights": {}}
     for light, truth in zip(lights, truths):
@@ -105,6 +114,8 @@ def _scene(name: str, width: int, height: int, spp: int, preset: str, flip: bool
         for mode in DIFFUSE:
             score(f"diffuse={mode} GTAO", shading.DeferredShading(mode, DEFAULT[1])(g, light, est))
             score(f"diffuse={mode} traced", shading.DeferredShading(mode, "none")(g, light, traced, specular_occlusion=traced_so))
+        score("diffuse=sh3 GTAO", shading.DeferredShading("sh_transfer", DEFAULT[1])(g, light, est3))
+        score("diffuse=sh3 traced", shading.DeferredShading("sh_transfer", "none")(g, light, traced3, specular_occlusion=traced_so))
         for mode in SPECULAR:
             score(f"specular={mode} GTAO", shading.DeferredShading(DEFAULT[0], mode)(g, light, est))
         score("specular=traced", shading.DeferredShading(DEFAULT[0], "none")(g, light, est, specular_occlusion=traced_so))
@@ -122,12 +133,15 @@ def _cost(repeats: int = 5) -> dict:
     light.prefiltered()
     opts = dict(PRESETS["high"], radius=RADIUS)
     est = torchocc.gtao(g.depth, g.normal, g.intrinsics, **opts, transfer="sh2", bent_normals=True)
+    est3 = torchocc.gtao(g.depth, g.normal, g.intrinsics, **opts, transfer="sh3", bent_normals=True)
     so = torch.ones_like(g.depth)
     calls = {
         "gtao_ms": lambda: torchocc.gtao(g.depth, g.normal, g.intrinsics, **opts),
         "gtao_transfer_ms": lambda: torchocc.gtao(g.depth, g.normal, g.intrinsics, **opts, transfer="sh2"),
+        "gtao_transfer3_ms": lambda: torchocc.gtao(g.depth, g.normal, g.intrinsics, **opts, transfer="sh3"),
         "shading_sh_transfer_ms": lambda: shading.DeferredShading("sh_transfer", "none")(g, light, est, specular_occlusion=so),
         "shading_ao_ms": lambda: shading.DeferredShading("ao", "none")(g, light, est, specular_occlusion=so),
+        "shading_sh3_ms": lambda: shading.DeferredShading("sh_transfer", "none")(g, light, est3, specular_occlusion=so),
     }
     times = {name: [] for name in calls}
     for fn in calls.values():  # warm-up
@@ -138,8 +152,8 @@ def _cost(repeats: int = 5) -> dict:
             fn()
             times[name].append(time.perf_counter() - t)
     best = {name: min(ts) * 1e3 for name, ts in times.items()}
-    return {**best, "transfer_share": best["gtao_transfer_ms"] / best["gtao_ms"] - 1.0, "size": "1920x1080",
-            "rounds": repeats}
+    return {**best, "transfer_share": best["gtao_transfer_ms"] / best["gtao_ms"] - 1.0,
+            "transfer3_share": best["gtao_transfer3_ms"] / best["gtao_ms"] - 1.0, "size": "1920x1080", "rounds": repeats}
 
 
 def _figure(path: str, names, light_name: str, width: int, height: int, spp: int, preset: str) -> None:
@@ -189,7 +203,7 @@ def _markdown(result: dict) -> str:
     for light in LIGHTS:
         lines += [f"## Light `{light}`", "",
                   "| scene | frame mean | unoccluded | AO | AO + multibounce | bent normal | SH transfer | SH transfer (traced) "
-                  "| default total | default HDR-FLIP | unoccluded HDR-FLIP |", "|---|" + "---|" * 10]
+                  "| SH3 transfer | SH3 (traced) | default total | default HDR-FLIP | unoccluded HDR-FLIP |", "|---|" + "---|" * 12]
         for name, s in scenes_.items():
             d = s["lights"][light]
             rows = d["rows"]
@@ -201,9 +215,11 @@ def _markdown(result: dict) -> str:
             fu = rows["unoccluded"].get("hdr_flip", math.nan)
             lines.append(f"| {name} | {d['frame_mean']:.2f} | {v('diffuse=none GTAO')} | {v('diffuse=ao GTAO')} | "
                          f"{v('diffuse=multibounce GTAO')} | {v('diffuse=bent_normal GTAO')} | {v('diffuse=sh_transfer GTAO')} | "
-                         f"{v('diffuse=sh_transfer traced')} | {v('diffuse=sh_transfer GTAO', 'radiance')} | {fl:.3f} | {fu:.3f} |")
-        lines += ["", "Diffuse part by mode (GTAO-fed; the traced column is the same mode fed by ray-traced visibility); "
-                  "'default total' is the whole frame of `DeferredShading()` (SH transfer + GTSO bitmask).", ""]
+                         f"{v('diffuse=sh_transfer traced')} | {v('diffuse=sh3 GTAO')} | {v('diffuse=sh3 traced')} | "
+                         f"{v('diffuse=sh_transfer GTAO', 'radiance')} | {fl:.3f} | {fu:.3f} |")
+        lines += ["", "Diffuse part by mode (GTAO-fed; the traced columns are the same mode fed by ray-traced visibility); "
+                  "SH3: the transfer of bands 0..3 (`transfer=\"sh3\"`); 'default total' is the whole frame of "
+                  "`DeferredShading()` (SH transfer of bands 0..2 + GTSO bitmask).", ""]
     lines += ["## Specular occlusion (total frame, pixels of roughness <= 0.5)", "",
               "| scene | light | none | lagarde | cone_lobe | bitmask | traced SO |", "|---|---|---|---|---|---|---|"]
     for name, s in scenes_.items():
@@ -212,11 +228,13 @@ def _markdown(result: dict) -> str:
             vals = [rows[f"specular={m} GTAO"]["radiance_smooth"] for m in SPECULAR] + [rows["specular=traced"]["radiance_smooth"]]
             lines.append(f"| {name} | {light} | " + " | ".join(f"{x:.4f}" for x in vals) + " |")
     lines += ["", "## The estimator's SH transfer against the traced transfer", "",
-              "| scene | AO MAE | T_0 MAE | T_1..T_3 MAE | T_4..T_8 MAE | mean over the 9 / T_0 |", "|---|---|---|---|---|---|"]
+              "| scene | AO MAE | T_0 MAE | T_1..T_3 MAE | T_4..T_8 MAE | T_9..T_15 MAE (sh3) | mean over the 9 / T_0 |",
+              "|---|---|---|---|---|---|---|"]
     for name, s in scenes_.items():
         b = s["transfer_mae"]
+        b3 = s.get("transfer3_mae")
         lines.append(f"| {name} | {s['ao_mae']:.4f} | {b[0]:.4f} | {statistics.mean(b[1:4]):.4f} | "
-                     f"{statistics.mean(b[4:]):.4f} | {s['transfer_ratio']:.2f} |")
+                     f"{statistics.mean(b[4:]):.4f} | {statistics.mean(b3) if b3 else math.nan:.4f} | {s['transfer_ratio']:.2f} |")
     lines += ["", "MAE of each transfer coefficient against the ray-traced transfer (same radius). `T_0` is "
               "`pi Y_0` times the AO, so its error is the AO's scaled; the last column says how much worse "
               "the directional bands are than the AO.", ""]
@@ -227,7 +245,10 @@ def _markdown(result: dict) -> str:
                   f"{c['gtao_ms']:.0f} ms, with `transfer=\"sh2\"` {c['gtao_transfer_ms']:.0f} ms "
                   f"(+{100 * c['transfer_share']:.0f}%); the shading with the SH transfer "
                   f"{c['shading_sh_transfer_ms']:.0f} ms, with the scalar AO {c['shading_ao_ms']:.0f} ms "
-                  "(specular occlusion given).", ""]
+                  "(specular occlusion given)."
+                  + (f" Bands 0..3 (`transfer=\"sh3\"`): the pass {c['gtao_transfer3_ms']:.0f} ms "
+                     f"(+{100 * c['transfer3_share']:.0f}%), the shading {c['shading_sh3_ms']:.0f} ms."
+                     if "gtao_transfer3_ms" in c else ""), ""]
     return "\n".join(lines)
 
 
@@ -242,6 +263,11 @@ def _targets(result: dict) -> list:
              if x["lights"][li]["rows"][f"diffuse={DEFAULT[0]} GTAO"]["radiance"] >= x["lights"][li]["rows"]["unoccluded"]["radiance"]]
     out.append(f"default frame below the unoccluded frame's error on every scene and light: "
                f"{'met' if not worse else 'not met: ' + ', '.join(f'{n}/{li}' for n, li in worse)}")
+    if all("diffuse=sh3 GTAO" in x["lights"][li]["rows"] for x in s.values() for li in LIGHTS):
+        worse3 = [(n, li) for n, x in s.items() for li in LIGHTS
+                  if x["lights"][li]["rows"]["diffuse=sh3 GTAO"]["radiance"] >= x["lights"][li]["rows"]["unoccluded"]["radiance"]]
+        out.append(f"the same with the transfer of bands 0..3 (`transfer=\"sh3\"`): "
+                   f"{'met' if not worse3 else 'not met: ' + ', '.join(f'{n}/{li}' for n, li in worse3)}")
     # under the white light the traced transfer is exact (the truth's own rays): no floor to compare with
     ratios = [(x["lights"][li]["rows"][f"diffuse={DEFAULT[0]} GTAO"]["diffuse"]
                / max(x["lights"][li]["rows"][f"diffuse={DEFAULT[0]} traced"]["diffuse"], 1e-12), n, li)
@@ -250,13 +276,18 @@ def _targets(result: dict) -> list:
     out.append(f"default diffuse within 1.5x of the same mode fed by the traced visibility (lights other than white): worst {worst[0]:.2f}x "
                f"({worst[1]}, {worst[2]}); {'met' if worst[0] <= 1.5 else 'not met'} "
                f"(median {statistics.median(r[0] for r in ratios):.2f}x)")
-    for light, bar in (("sky", 0.7), ("sky_sun", 0.7), ("white", 1.005)):  # white: no worse (within 0.5%)
-        for feed in ("GTAO", "traced"):
-            gains = [x["lights"][light]["rows"][f"diffuse=sh_transfer {feed}"]["diffuse"]
-                     / max(x["lights"][light]["rows"][f"diffuse=ao {feed}"]["diffuse"], 1e-12) for x in s.values()]
-            out.append(f"SH transfer / scalar AO diffuse MAE under '{light}' ({feed}-fed): worst {max(gains):.2f}, "
-                       f"mean {statistics.mean(gains):.2f} (target <= {bar:g} on every scene: "
-                       f"{'met' if max(gains) <= bar + 1e-9 else 'not met'})")
+    has3 = all("diffuse=sh3 GTAO" in x["lights"][li]["rows"] for x in s.values() for li in LIGHTS)
+    for mode, label in (("sh_transfer", "SH transfer"), ("sh3", "SH transfer of bands 0..3")):
+        if mode == "sh3" and not has3:
+            continue
+        for light, bar in (("sky", 0.7), ("sky_sun", 0.7), ("white", 1.005)):  # white: no worse (within 0.5%)
+            for feed in ("GTAO", "traced"):
+                gains = [(x["lights"][light]["rows"][f"diffuse={mode} {feed}"]["diffuse"]
+                          / max(x["lights"][light]["rows"][f"diffuse=ao {feed}"]["diffuse"], 1e-12), n) for n, x in s.items()]
+                worst_gain = max(gains)
+                out.append(f"{label} / scalar AO diffuse MAE under '{light}' ({feed}-fed): worst {worst_gain[0]:.2f} "
+                           f"({worst_gain[1]}), mean {statistics.mean(g for g, _ in gains):.2f} (target <= {bar:g} on every "
+                           f"scene: {'met' if worst_gain[0] <= bar + 1e-9 else 'not met'})")
     beat, unreachable = [], []
     for n, x in s.items():
         for li in LIGHTS:
