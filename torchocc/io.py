@@ -13,7 +13,8 @@ channel             type     meaning
 ==================  =======  =====================================================
 
 Output layers use ``visibility`` (1 channel), ``bent_normal.x/y/z``, ``multibounce.R/G/B``,
-``specular_occlusion``, ``transfer.0`` .. ``transfer.8`` (SH transfer, view space) and
+``specular_occlusion``, ``transfer.0`` .. ``transfer.8`` (SH transfer, view space; ``transfer.0`` ..
+``transfer.15``, the layer ``transfer_sh3``, for bands 0..3) and
 ``radiance.R/G/B`` (the lit frame, linear). Header attributes: ``torchocc.intrinsics`` (3x3 float64),
 ``torchocc.world_from_view`` (4x4 float64, optional), ``torchocc.layout`` (layout version) and
 ``torchocc.frame`` (int, optional).
@@ -478,7 +479,7 @@ def write_previews(prefix: str | os.PathLike, gbuffer: GBuffer, outputs: Mapping
         for name, value in (outputs or {}).items():
             v = value[i : i + 1]
             if name == "transfer":
-                continue  # nine SH coefficients, no picture (band 0 is the visibility's)
+                continue  # nine (or sixteen) SH coefficients, no picture (band 0 is the visibility's)
             if name == "radiance":
                 items[name] = tonemap(v[0])  # already sRGB-encoded
             else:
