@@ -331,6 +331,47 @@ def test_gradcheck_smooth_scene():
     assert torch.autograd.gradcheck(f, (depth.requires_grad_(), normal.requires_grad_()), eps=1e-6, atol=1e-5, fast_mode=True)
 
 
+@pytest.mark.parametrize("name", ["table", "shelves", "mesh:stanford-bunny"])
+def test_the_presets_gradients_are_finite(name, scene_cache):
+    """Every preset as it runs (4x4 filter, plane reads, the faces' thickness), with the second
+    layer, the bent normal and the transfer of bands 0..3, differentiated with respect to depth and
+    normal on the torch path: every gradient finite and some non-zero. Two masked 0/0 (the surface
+    gradient where no side has a neighbour, the widened front's limit on a flat surface) had made
+    the bitmask's gradients NaN, and the filter's in-place weights had made backward raise."""
+    g, _ = scene_cache(name, 40, 30)
+    for preset in ("high", "ultra", "medium"):
+        for layer in (None, g.back_depth):
+            d = g.depth.double().requires_grad_()
+            n = g.normal.double().requires_grad_()
+            r = GTAO.preset(preset, bent_normals=True, transfer="sh3")(d, n, g.intrinsics.double(),
+                                                                        back_depth=None if layer is None else layer.double())
+            (r.visibility.sum() + r.bent_normal.sum() + r.transfer.sum()).backward()
+            assert torch.isfinite(d.grad).all() and torch.isfinite(n.grad).all(), (preset, layer is None)
+            assert float(d.grad.abs().sum()) > 0 and float(n.grad.abs().sum()) > 0, (preset, layer is None)
+
+
+def test_the_filters_autograd_path_is_its_fast_path_and_gradchecks():
+    """tile_filter's tensor ops out of place (what autograd records) give the in-place path's values
+    to the bit, and their gradients with respect to the values, the depth and the normal pass
+    gradcheck on a small frame."""
+    from torchocc.resample import tile_filter
+
+    g = torch.Generator().manual_seed(7)
+    depth = (2.0 + 0.3 * torch.rand(1, 1, 6, 7, generator=g, dtype=torch.float64))
+    normal = torch.nn.functional.normalize(torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64).view(1, 3, 1, 1)
+                                           + 0.3 * torch.randn(1, 3, 6, 7, generator=g, dtype=torch.float64), dim=1)
+    values = torch.rand(1, 2, 6, 7, generator=g, dtype=torch.float64)
+    fast = tile_filter(values, depth, normal, backend="torch")
+    tracked = tile_filter(values.clone().requires_grad_(), depth, normal, backend="torch")
+    assert torch.equal(fast, tracked.detach())
+
+    def f(v, d, nrm):
+        return tile_filter(v, d, nrm, backend="torch")
+
+    assert torch.autograd.gradcheck(f, (values.requires_grad_(), depth.requires_grad_(), normal.requires_grad_()),
+                                    eps=1e-6, atol=1e-6)
+
+
 @pytest.mark.slow
 def test_compiled_equals_eager():
     z, n, k = _scene()

@@ -236,7 +236,8 @@ def one_sided_differences(iz: torch.Tensor, valid: torch.Tensor, dim: int):
 def _side_weights(ahead: torch.Tensor, behind: torch.Tensor, ok_ahead: torch.Tensor, ok_behind: torch.Tensor):
     """The weights of the two one-sided differences (:func:`_surface_gradient`): each the eighth
     power of the other's magnitude over the larger, a side alone 1, a side that is not ``ok`` 0;
-    and their sum (1 where both sides are ``ok`` and of zero size: a flat plane along this axis)."""
+    and their sum (1 where both sides are ``ok`` and of zero size: a flat plane along this axis; 1
+    where neither is, which the callers mask)."""
     scale = torch.maximum(ahead.abs(), behind.abs())
     scale.masked_fill_(scale == 0, 1.0)  # (it is >= 0)
     wa = behind.div(scale).pow_(8).masked_fill_(~ok_ahead, 0.0)  # the weight of ahead: behind's size
@@ -245,7 +246,9 @@ def _side_weights(ahead: torch.Tensor, behind: torch.Tensor, ok_ahead: torch.Ten
     wa.masked_fill_(ok_ahead & ~ok_behind, 1.0)
     wb.masked_fill_(ok_behind & ~ok_ahead, 1.0)
     total = wa + wb
-    total.masked_fill_(ok_ahead & ok_behind & (total == 0), 1.0)
+    # 1 also where neither side is ok: the callers mask those pixels out, and a 0/0 there, though
+    # masked, made the gradient NaN
+    total.masked_fill_(total == 0, 1.0)
     return wa, wb, total
 
 
@@ -898,12 +901,16 @@ def widened_front(samples: Samples, frame: SliceFrame, span: tuple) -> torch.Ten
     so that its expected occlusion is its own (docs/bitmask.md, "A slab's footprint")."""
     below, above = span
     wide = samples.cosine
-    tiny = torch.finfo(wide.dtype).tiny
     for dt in (above, -below):
         # the end moved in (staying on the surface) where 1/z would leave the limits
         change = samples.iz_slope * dt
         room = torch.where(change < 0, (1.0 - WIDEN_LIMIT[0]) * samples.iz, (WIDEN_LIMIT[1] - 1.0) * samples.iz)
-        scale = (room / change.abs().clamp_min(tiny)).clamp(max=1.0)
+        # min(room / max(|change|, tiny), 1), divided only where the limit binds: a division by the
+        # clamped |change| had a gradient of room / tiny^2 (inf) times the clamp's zero, NaN
+        size = change.abs()
+        binding = size > room
+        scale = torch.where(binding, room / torch.where(binding, size, torch.ones_like(size)),
+                            (room > 0).to(room.dtype))
         at = samples.t + dt * scale
         iz_at = samples.iz + change * scale
         cos_num = torch.addcmul(torch.addcmul(frame.neg_ray_len, at, frame.slope), iz_at, frame.point_len)

@@ -123,23 +123,24 @@ def _mean_inverse_depth(zb: torch.Tensor, vb: torch.Tensor) -> torch.Tensor:
     return torch.where(vb.sum(-1) > 0, 1.0 / mean_inv.clamp_min(1e-30), torch.zeros_like(mean_inv))
 
 
-def _power(x: torch.Tensor, exponent: float) -> torch.Tensor:
-    """``x ** exponent`` in place, by repeated squaring for small integer exponents (the filter's
-    default 8 is three squarings instead of a pow per pixel)."""
+def _power(x: torch.Tensor, exponent: float, in_place: bool = True) -> torch.Tensor:
+    """``x ** exponent`` in place (``in_place=False``: the same products out of place, for autograd),
+    by repeated squaring for small integer exponents (the filter's default 8 is three squarings
+    instead of a pow per pixel)."""
     if float(exponent).is_integer() and 0 <= exponent <= 64:
         n = int(exponent)
         if n == 0:
-            return x.fill_(1.0)
+            return x.fill_(1.0) if in_place else torch.ones_like(x)
         result = None
         base = x
         while n:
             if n & 1:  # the first factor is taken as it is (x itself, or a square made below)
-                result = base if result is None else result.mul_(base)
+                result = base if result is None else (result.mul_(base) if in_place else result * base)
             n >>= 1
             if n:
                 base = base * base
         return result
-    return x.pow_(exponent)
+    return x.pow_(exponent) if in_place else x.pow(exponent)
 
 
 def tile_filter(
@@ -252,17 +253,33 @@ def _tile_filter_rows(values, depth, normal, size: int, depth_sigma: float, norm
     acc = torch.zeros_like(values)
     wsum = torch.zeros_like(z)
     inv_scale = 1.0 / (depth_sigma * z.clamp_min(1e-12))
+    # where autograd records (an input requires grad), the same arithmetic out of place: in place,
+    # the weights overwrote what their backward needs
+    tracked = torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in (values, depth, normal))
     for dy in range(size):
         for dx in range(size):
             zs = zp[:, :, dy : dy + h, dx : dx + w]
-            t = (zs - z).mul_(inv_scale)
-            wgt = t.mul_(t).neg_().exp_().mul_(okp[:, :, dy : dy + h, dx : dx + w])
+            ok = okp[:, :, dy : dy + h, dx : dx + w]
+            if tracked:
+                t = (zs - z) * inv_scale
+                wgt = torch.exp(-(t * t)) * ok
+            else:
+                t = (zs - z).mul_(inv_scale)
+                wgt = t.mul_(t).neg_().exp_().mul_(ok)
             if np_ is not None:
                 ns = np_[:, :, dy : dy + h, dx : dx + w]
-                cos = (normal[:, 0:1] * ns[:, 0:1]).addcmul_(normal[:, 1:2], ns[:, 1:2]).addcmul_(normal[:, 2:3], ns[:, 2:3])
-                wgt.mul_(_power(cos.clamp_min_(0.0), normal_power))
-            acc.addcmul_(wgt, vp[:, :, dy : dy + h, dx : dx + w])
-            wsum.add_(wgt)
+                cos = torch.addcmul(torch.addcmul(normal[:, 0:1] * ns[:, 0:1], normal[:, 1:2], ns[:, 1:2]),
+                                    normal[:, 2:3], ns[:, 2:3])
+                if tracked:
+                    wgt = wgt * _power(cos.clamp_min(0.0), normal_power, in_place=False)
+                else:
+                    wgt.mul_(_power(cos.clamp_min_(0.0), normal_power))
+            if tracked:
+                acc = torch.addcmul(acc, wgt, vp[:, :, dy : dy + h, dx : dx + w])
+                wsum = wsum + wgt
+            else:
+                acc.addcmul_(wgt, vp[:, :, dy : dy + h, dx : dx + w])
+                wsum.add_(wgt)
     out = acc / wsum.clamp_min(1e-12)
     return torch.where((wsum > 1e-12) & valid, out, values)
 
