@@ -496,3 +496,31 @@ def test_bitmask_method_batches(scene_cache):
         alone = torchocc.gtso(None, None, normal[i:i + 1], rough[i:i + 1], depth[i:i + 1], k[i:i + 1], method="bitmask",
                               slices=one.slices)
         assert float((so[i:i + 1] - alone).abs().max()) < 1e-5, i
+
+
+@pytest.mark.parametrize("name", ["table", "plane"])
+def test_every_method_and_the_lit_pipeline_have_finite_gradients(name, scene_cache):
+    """Differentiated with respect to every input (visibility, bent normal, normal, roughness,
+    depth), every GTSO method gives finite gradients, and so does the pipeline with its lit frame
+    with respect to depth and normal. The arc cosines at +-1 (a normal facing the camera) and the
+    square root of 1 - ao at an unoccluded pixel had infinite derivatives that made them NaN."""
+    from torchocc.options import METHODS, PRESETS
+
+    g, _ = scene_cache(name, 32, 24)
+    r = torchocc.gtao(g.depth.double(), g.normal.double(), g.intrinsics.double(), **PRESETS["high"], bent_normals=True,
+                      return_slices=True)
+    for method in METHODS:
+        inputs = [x.detach().clone().requires_grad_() for x in (r.visibility, r.bent_normal, g.normal.double(),
+                                                                  g.roughness.double(), g.depth.double())]
+        so = torchocc.gtso(*inputs[:4], inputs[4], g.intrinsics.double(), method=method,
+                           slices=r.slices if method == "bitmask" else None)
+        so.sum().backward()
+        for x in inputs:
+            assert x.grad is None or torch.isfinite(x.grad).all(), method
+    d, n = g.depth.clone().requires_grad_(), g.normal.clone().requires_grad_()
+    gb = torchocc.GBuffer(d, n, g.intrinsics, g.albedo, g.roughness, g.world_from_view)
+    out = torchocc.OcclusionPipeline(torchocc.PipelineConfig(shading={"light": "sky_sun"},
+                                                             outputs=("visibility", "radiance")))(gb, frame=0)
+    (out["radiance"].sum() + out["visibility"].sum()).backward()
+    assert torch.isfinite(d.grad).all() and torch.isfinite(n.grad).all()
+    assert float(d.grad.abs().sum()) > 0

@@ -137,6 +137,28 @@ def env_brdf(n_dot_v: torch.Tensor, roughness: torch.Tensor) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------- cones
+def _acos(x: torch.Tensor) -> torch.Tensor:
+    """``acos(clamp(x, -1, 1))`` whose gradient stays finite: at +-1 the arc cosine's derivative is
+    infinite (a normal facing the camera, a cone around its own axis), and times the zero of a
+    mask or a clamp that made the gradient NaN. The gradient is taken from within ``1e-6`` of the
+    ends; the value is the arc cosine's (to an ulp where the two differ)."""
+    x = x.clamp(-1.0, 1.0)
+    if not (torch.is_grad_enabled() and x.requires_grad):
+        return torch.acos(x)
+    inner = x.clamp(-1.0 + 1e-6, 1.0 - 1e-6)
+    return torch.acos(inner) + (torch.acos(x) - torch.acos(inner)).detach()
+
+
+def _sqrt0(x: torch.Tensor) -> torch.Tensor:
+    """``sqrt(max(x, 0))`` whose gradient stays finite at 0 (an unoccluded pixel's ``1 - ao``), as
+    :func:`_acos`."""
+    x = x.clamp_min(0.0)
+    if not (torch.is_grad_enabled() and x.requires_grad):
+        return torch.sqrt(x)
+    inner = x.clamp_min(1e-12)
+    return torch.sqrt(inner) + (torch.sqrt(x) - torch.sqrt(inner)).detach()
+
+
 def reflection_cone_cos(alpha: torch.Tensor, aperture: str = "filament") -> torch.Tensor:
     """Cosine of the reflection cone's half angle for GGX ``alpha``."""
     if aperture == "filament":
@@ -153,11 +175,11 @@ def cap_intersection(cos1: torch.Tensor, cos2: torch.Tensor, cos_d: torch.Tensor
     ``2[π − acos((cos d − c1 c2)/(s1 s2)) − c1 acos((c2 − cos d c1)/(sin d s1)) − c2 acos((c1 − cos d c2)/(sin d s2))]``."""
     eps = 1e-7
     c1, c2, cd = cos1.clamp(-1, 1), cos2.clamp(-1, 1), cos_d.clamp(-1, 1)
-    t1, t2, d = torch.acos(c1), torch.acos(c2), torch.acos(cd)
+    t1, t2, d = _acos(c1), _acos(c2), _acos(cd)
     s1, s2, sd = torch.sin(t1).clamp_min(eps), torch.sin(t2).clamp_min(eps), torch.sin(d).clamp_min(eps)
-    a = torch.acos(((cd - c1 * c2) / (s1 * s2)).clamp(-1, 1))
-    b = torch.acos(((c2 - cd * c1) / (sd * s1)).clamp(-1, 1))
-    c = torch.acos(((c1 - cd * c2) / (sd * s2)).clamp(-1, 1))
+    a = _acos((cd - c1 * c2) / (s1 * s2))
+    b = _acos((c2 - cd * c1) / (sd * s1))
+    c = _acos((c1 - cd * c2) / (sd * s2))
     partial = 2.0 * (math.pi - a - c1 * b - c2 * c)
     smaller = 2.0 * math.pi * (1.0 - torch.maximum(c1, c2))
     out = torch.where(d <= (t1 - t2).abs(), smaller, partial)
@@ -167,7 +189,7 @@ def cap_intersection(cos1: torch.Tensor, cos2: torch.Tensor, cos_d: torch.Tensor
 
 def cap_intersection_oat_sander(cos1: torch.Tensor, cos2: torch.Tensor, cos_d: torch.Tensor) -> torch.Tensor:
     """Oat & Sander 2007 smoothstep approximation of the cap intersection (as HDRP and Filament ship)."""
-    r1, r2, d = torch.acos(cos1.clamp(-1, 1)), torch.acos(cos2.clamp(-1, 1)), torch.acos(cos_d.clamp(-1, 1))
+    r1, r2, d = _acos(cos1), _acos(cos2), _acos(cos_d)
     lo, hi = (r1 - r2).abs(), r1 + r2
     area = 2.0 * math.pi * (1.0 - torch.maximum(cos1, cos2))
     x = (1.0 - (d - lo) / (hi - lo).clamp_min(1e-7)).clamp(0, 1)
@@ -190,7 +212,7 @@ def _own_measure(c: torch.Tensor, n_dot_l: torch.Tensor, n_dot_v: torch.Tensor, 
     and their azimuth), from their cosines to ``V`` and to the normal and the normal's cosine to
     ``V``: the slice integral from ``V`` to them over the one from ``V`` to the tangent plane
     (docs/gtso.md; the estimator's sectors use the same measure)."""
-    sin_t = torch.sqrt((1.0 - c * c).clamp_min(0.0))
+    sin_t = _sqrt0(1.0 - c * c)
     x_g = n_dot_v.expand_as(c)
     if weighting == "uniform":
         y_g = (n_dot_l - c * x_g) / sin_t.clamp_min(1e-12)  # the normal's component along the azimuth
@@ -201,7 +223,7 @@ def _own_measure(c: torch.Tensor, n_dot_l: torch.Tensor, n_dot_v: torch.Tensor, 
     # sin_t |n_s| they are (n.v sin_t, n.l - c n.v), with no square root or division
     x, y = x_g * sin_t, n_dot_l - c * x_g
     gamma = torch.atan2(y, x)
-    theta = torch.acos(c.clamp(-1.0, 1.0))
+    theta = _acos(c)
     covered = 0.5 * x * sin_t * sin_t + 0.5 * y * (theta - sin_t * c)
     edge = 0.25 * (2.0 * x + (2.0 * gamma + math.pi) * y)
     return (covered / edge.clamp_min(torch.finfo(c.dtype).tiny)).clamp(0.0, 1.0)
@@ -282,7 +304,7 @@ def _from_cone(method: str, visibility, bent_normal, n, view, rough, depth, cone
     blen = channel_norm(bent)
     bent = torch.where(blen > 1e-6, bent / blen.clamp_min(1e-12), n)  # degenerate bent normal: the normal
     cos_beta = (bent * refl).sum(1, keepdim=True).clamp(-1.0, 1.0)
-    cos_av = torch.sqrt((1.0 - ao).clamp_min(0.0))
+    cos_av = _sqrt0(1.0 - ao)
     alpha = alpha_from_roughness(rough)
     if method == "ao":
         so = ao
@@ -299,18 +321,18 @@ def _from_cone(method: str, visibility, bent_normal, n, view, rough, depth, cone
             so = cap / (2.0 * math.pi * (1.0 - cos_s))
     elif method == "cone_lobe_3d":
         lobe = load_tables(depth.device, work).cone_lobe_3d
-        so = _lookup3(lobe, cos_av, torch.acos(cos_beta) / math.pi, rough)
+        so = _lookup3(lobe, cos_av, _acos(cos_beta) / math.pi, rough)
         if normalize:
             # cos(angle(N, R)) = n·R = n·v for a mirror reflection
-            so = so / _lookup3(lobe, torch.zeros_like(cos_av), torch.acos(n_dot_v) / math.pi, rough).clamp_min(1e-6)
+            so = so / _lookup3(lobe, torch.zeros_like(cos_av), _acos(n_dot_v) / math.pi, rough).clamp_min(1e-6)
     else:
         lobe = load_tables(depth.device, work).cone_lobe
-        theta_v = torch.acos(n_dot_v) / (0.5 * math.pi)
-        so = _lookup4(lobe, [rough, theta_v, torch.acos(cos_beta) / math.pi, cos_av])
+        theta_v = _acos(n_dot_v) / (0.5 * math.pi)
+        so = _lookup4(lobe, [rough, theta_v, _acos(cos_beta) / math.pi, cos_av])
         if normalize:
             # the open hemisphere: the cone of 90 degrees around N, at β = angle(N, R) = θ_v, in the
             # plane of incidence like every cone of the table
-            so = so / _lookup4(lobe, [rough, theta_v, torch.acos(n_dot_v) / math.pi, torch.zeros_like(cos_av)]).clamp_min(1e-6)
+            so = so / _lookup4(lobe, [rough, theta_v, _acos(n_dot_v) / math.pi, torch.zeros_like(cos_av)]).clamp_min(1e-6)
     return so
 
 
