@@ -330,6 +330,15 @@ def test_gradcheck_smooth_scene():
 
     assert torch.autograd.gradcheck(f, (depth.requires_grad_(), normal.requires_grad_()), eps=1e-6, atol=1e-5, fast_mode=True)
 
+    # the default model as the "high" preset runs it (the faces' thickness, plane reads, the 4x4
+    # filter), at a finite radius: the bump's slabs reach the tangent plane, so every decision is
+    # continuous there and the analytic gradient is the finite differences'
+    def g(d, nrm):
+        r = gtao(d, nrm, k, **dict(PRESETS["high"], radius=2.0), bent_normals=True)
+        return r.visibility, r.bent_normal
+
+    assert torch.autograd.gradcheck(g, (depth, normal), eps=1e-6, atol=1e-5, fast_mode=True)
+
 
 @pytest.mark.parametrize("name", ["table", "shelves", "mesh:stanford-bunny"])
 def test_the_presets_gradients_are_finite(name, scene_cache):
