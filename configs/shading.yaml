@@ -10,5 +10,6 @@ outputs: [visibility, specular_occlusion, radiance]
 shading:
   light: sky_sun        # white, sky, sky_sun, studio, or a lat-long EXR path relative to this file
   diffuse: sh_transfer  # none, ao, multibounce, bent_normal, sh_transfer
+  transfer: sh2         # sh3: bands 0..3, closer under a sun or lamps, a larger share of the pass
   specular: gtso        # the pipeline's specular occlusion (gtso_method), or none
   exposure: 0.5
