@@ -4,6 +4,7 @@ occlusion mode of ``DeferredShading``.
     python scripts/shading_report.py --out docs/results --figure docs/shading.png   # ~7 min on 2 cores
     python scripts/shading_report.py --quick --out out/shading                       # smoke run
     python scripts/shading_report.py --from-json docs/results/shading_report.json --cost-only --out docs/results
+    python scripts/shading_report.py --figure docs/shading.png --figure-only                           # the figure alone
 
 Per scene (128 x 96, radius 1 for the estimator and the rays alike) and light (``white``, ``sky``,
 ``sky_sun``, ``studio``), the truth is ``raytraced_shading`` (256 rays per pixel for the diffuse
@@ -163,18 +164,20 @@ def _figure(path: str, names, light_name: str, width: int, height: int, spp: int
     import matplotlib.pyplot as plt
 
     light = shading.EnvironmentLight.procedural(light_name)
-    cols = ("path traced", "no occlusion", "scalar AO", "SH transfer", "SH transfer + GTSO")
+    cols = ("path traced", "no occlusion", "scalar AO", "SH transfer", "SH transfer + GTSO", "bands 0..3 + GTSO")
     fig, axes = plt.subplots(len(names), len(cols), figsize=(2.6 * len(cols), 2.1 * len(names) + 0.3), squeeze=False)
     for r, name in enumerate(names):
         g, geo = scenes.render(name, width, height)
         mask = comparison_mask(geo, g)
         truth = raytraced_shading(geo, g, light, radius=RADIUS, spp=spp)["radiance"]
         est = _estimate(g, preset)
+        est3 = _estimate(g, preset, "sh3")
         frames = [truth,
                   shading.DeferredShading("none", "none")(g, light, est).radiance,
                   shading.DeferredShading("ao", "none")(g, light, est).radiance,
                   shading.DeferredShading("sh_transfer", "none")(g, light, est).radiance,
-                  shading.DeferredShading("sh_transfer", "bitmask")(g, light, est).radiance]
+                  shading.DeferredShading("sh_transfer", "bitmask")(g, light, est).radiance,
+                  shading.DeferredShading("sh_transfer", "bitmask")(g, light, est3).radiance]
         scale = float(truth[mask.expand(-1, 3, -1, -1)].mean())
         exposure = 0.6 / scale
         for c, (title, frame) in enumerate(zip(cols, frames)):
@@ -329,7 +332,13 @@ def main(argv=None) -> None:
     p.add_argument("--quick", action="store_true", help="two scenes at 48x36, 32 rays, no cost, no figure")
     p.add_argument("--from-json", default=None, help="rewrite the targets and the markdown of a written report")
     p.add_argument("--cost-only", action="store_true", help="with --from-json: measure the cost section again")
+    p.add_argument("--figure-only", action="store_true", help="with --figure: draw the figure alone, no report")
     a = p.parse_args(argv)
+    if a.figure_only:
+        if not a.figure:
+            p.error("--figure-only needs --figure PATH")
+        _figure(a.figure, ["table", "shelves"], "sky_sun", 256, 192, a.spp, a.preset)
+        return
     if a.from_json:
         import json
 
