@@ -40,7 +40,7 @@ from ._scan import (
     _sector_directions_cpu,
     sector_angles,
 )
-from .sh import COSINE_BANDS, band_of, cubic_forms, linear_quadratic
+from .sh import COEFFICIENTS, COSINE_BANDS, band_of, coefficient_count, cubic_forms, linear_quadratic
 
 __all__ = ["unavailable_reason", "use_kernel", "scan_image"]
 
@@ -244,7 +244,7 @@ def scan_image(texture: Texture, back: Optional[Texture], z: torch.Tensor, norma
         tangent=arrays("tangent", 3, n_pix) if record else None,
         horizon=arrays("horizon", 2, opts.slices * n_pix) if record else None,  # per half: (B, S, H, W)
         sectors=arrays("sectors", 2, opts.slices * n_pix, tp.U64) if record and opts.occlusion == "bitmask" else None,
-        transfer=arrays("transfer", (int(opts.transfer) + 1) ** 2, n_pix) if opts.transfer else None,
+        transfer=arrays("transfer", coefficient_count(int(opts.transfer)), n_pix) if opts.transfer else None,
     )
     if z.device.type == "cuda":  # torch wrote the inputs on its stream; Dr.Jit runs on its own
         torch.cuda.current_stream(z.device).synchronize()
@@ -1047,7 +1047,7 @@ def _kernel(dr, tp: _Types, inp: _Inputs, size: _Size, prm: dict, out: _Outputs,
         normal = (nx, ny, nz)
         g_sh, q_sh = (x.tolist() for x in linear_quadratic(dtype=torch.float64))
         scale = pi * prm["inv_slices"]
-        for i in range(9):
+        for i in range(COEFFICIENTS):  # bands 0..2
             lobe = F(0.0)
             blocked = F(0.0)
             for r in range(3):

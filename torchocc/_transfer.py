@@ -146,20 +146,25 @@ def _ends(horizon: torch.Tensor, sectors, count: int):
             torch.cat([-torch.ones_like(u_s), torch.ones_like(u_e)]))
 
 
+def _fourier_nodes(order: int, like: torch.Tensor) -> torch.Tensor:
+    """``(N,)``: the ``N = 2 order + 6`` equally spaced angles ``theta_k = 2 pi k / N`` on which
+    :func:`_fourier_rows` samples an integrand of degree ``order + 2``."""
+    n = 2 * (order + 2) + 2
+    return torch.arange(n, device=like.device, dtype=like.dtype) * (2.0 * math.pi / n)
+
+
 def _fourier_weights(theta: torch.Tensor, order: int) -> torch.Tensor:
     """``(..., N)``: ``W_k(theta) = (theta + sum_{m=1..M} (2/m) sin(m (theta - theta_k))) / N`` for the
     ``N = 2 order + 6`` angles ``theta_k = 2 pi k / N`` and ``M = order + 2``. For every trigonometric
     polynomial ``f`` of degree ``<= M``, ``sum_k f(theta_k) (W_k(b) - W_k(a))`` is ``∫_a^b f``: the
     samples' discrete Fourier transform gives ``f``'s coefficients exactly (``N > 2 M``), and each
     term's antiderivative is the sine above."""
-    big_m = order + 2
-    n = 2 * big_m + 2
-    nodes = torch.arange(n, device=theta.device, dtype=theta.dtype) * (2.0 * math.pi / n)
+    nodes = _fourier_nodes(order, theta)
     x = theta[..., None] - nodes  # (..., N)
     out = theta[..., None].expand_as(x).clone()
-    for m in range(1, big_m + 1):
+    for m in range(1, order + 3):  # m = 1..M
         out = out + (2.0 / m) * torch.sin(m * x)
-    return out / n
+    return out / nodes.numel()
 
 
 def _fourier_rows(t, v, a, b, idx, theta, sign, theta_max, order: int, open_exact: bool) -> torch.Tensor:
@@ -167,12 +172,11 @@ def _fourier_rows(t, v, a, b, idx, theta, sign, theta_max, order: int, open_exac
     (ends ``theta`` of half ``idx`` with ``sign``), less the whole half's with ``open_exact``; the
     integrand sampled at the ``N`` angles of :func:`_fourier_weights` (``t, v`` and ``n.v = a``,
     ``n.t = b`` per half)."""
-    n = 2 * (order + 2) + 2
-    nodes = torch.arange(n, device=v.device, dtype=v.dtype) * (2.0 * math.pi / n)
+    nodes = _fourier_nodes(order, v)
     c, s = torch.cos(nodes), torch.sin(nodes)  # (N,)
     w = c[None, :, None] * v[:, None, :] + s[None, :, None] * t[:, None, :]  # (A, N, 3)
     integrand = ((a[:, None] * c + b[:, None] * s) * s)[..., None] * basis(w, order)  # (A, N, C)
-    weights = torch.zeros(v.shape[0], n, device=v.device, dtype=v.dtype)
+    weights = torch.zeros(v.shape[0], nodes.numel(), device=v.device, dtype=v.dtype)
     weights.index_add_(0, idx, sign[:, None] * _fourier_weights(theta, order))
     if open_exact:
         weights = weights - (_fourier_weights(theta_max, order) - _fourier_weights(torch.zeros_like(theta_max), order))

@@ -82,6 +82,7 @@ from .options import (  # noqa: F401  (re-exported: the option values are part o
     option_docs,
 )
 from .resample import tile_filter_parts
+from .sh import coefficient_count
 from .thickness import extent_thickness, face_thickness
 
 __all__ = ["GTAOResult", "SliceVisibility", "gtao", "GTAO", "PRESETS", "paper_noise", "r2_noise", "DEPTH_SAMPLING", "NOISE", "WEIGHTING", "OCCLUSION"]
@@ -343,7 +344,7 @@ def _transfer_image(record: "SliceVisibility", n: torch.Tensor, k: torch.Tensor,
                     chunk: int = 1 << 16, order: int = 2) -> torch.Tensor:
     """``(B,9,H,W)`` (``order`` 3: ``(B,16,H,W)``): the SH transfer of every surface pixel from its
     slices (torchocc/_transfer.py)."""
-    count = (order + 1) ** 2
+    count = coefficient_count(order)
     if order != 2:  # band 3 samples the integrand per half slice: (halves, 12, 16) temporaries
         chunk = max(1, chunk // 8)
     b, _, h, w = n.shape

@@ -37,6 +37,7 @@ from .options import (
     PER_CALL,
     PIPELINE_OPTIONS,
     PRESETS,
+    TRANSFER_ORDER,
     check_gtao_options,
     check_shading_options,
     defaults,
@@ -48,6 +49,7 @@ from .resample import (
     downsample_roughness,
     tile_filter,
 )
+from .sh import coefficient_count
 from .temporal import TemporalAccumulator
 
 __all__ = ["PipelineConfig", "OcclusionPipeline"]
@@ -236,7 +238,7 @@ class OcclusionPipeline(nn.Module):
         want_bent = "bent_normal" in cfg.outputs or ("gtso" in stages and not from_slices) or mode == "bent_normal"
         want_transfer = "transfer" in cfg.outputs or mode == "sh_transfer"
         transfer_kind = cfg.shading["transfer"] if cfg.shading is not None else "sh2"
-        count = 16 if transfer_kind == "sh3" else 9  # the transfer's channels
+        count = coefficient_count(TRANSFER_ORDER[transfer_kind])  # the transfer's channels
         depth, normal, k = gbuffer.depth, gbuffer.normal, gbuffer.intrinsics
         # the bitmask model takes the second depth layer where the G-buffer has one
         back = gbuffer.back_depth if cfg.gtao.get("occlusion", GTAO_OPTIONS["occlusion"].default) == "bitmask" else None

@@ -35,7 +35,7 @@ from ._checks import InputError, check_tensor, compute_dtype
 from ._kernel import use_kernel
 from .camera import channel_norm, valid_depth, view_vectors
 from .ggx import alpha_from_roughness, ggx_d, orthonormal_basis
-from .options import LIGHTS, METHODS, SHADING_DIFFUSE
+from .options import LIGHTS, METHODS, SHADING_DIFFUSE, TRANSFER_ORDER
 
 __all__ = ["EnvironmentLight", "DeferredShading", "ShadingResult", "PROCEDURAL_LIGHTS", "DIFFUSE_MODES",
            "SPECULAR_MODES", "latlong_directions", "directions_to_latlong"]
@@ -377,8 +377,8 @@ class DeferredShading(nn.Module):
     def __init__(self, diffuse: str = "sh_transfer", specular: str = "bitmask", *, metalness: float = 0.0,
                  roughness: float = 0.5, transfer: str = "sh2") -> None:
         super().__init__()
-        if transfer not in ("sh2", "sh3"):
-            raise InputError(f"DeferredShading: transfer = {transfer!r}: expected 'sh2' or 'sh3'")
+        if transfer not in TRANSFER_ORDER:
+            raise InputError(f"DeferredShading: transfer = {transfer!r}: expected one of {', '.join(map(repr, TRANSFER_ORDER))}")
         self.transfer = transfer
         if diffuse not in DIFFUSE_MODES:
             raise InputError(f"DeferredShading: diffuse = {diffuse!r}: expected one of {', '.join(DIFFUSE_MODES)}")
