@@ -905,12 +905,11 @@ def widened_front(samples: Samples, frame: SliceFrame, span: tuple) -> torch.Ten
         # the end moved in (staying on the surface) where 1/z would leave the limits
         change = samples.iz_slope * dt
         room = torch.where(change < 0, (1.0 - WIDEN_LIMIT[0]) * samples.iz, (WIDEN_LIMIT[1] - 1.0) * samples.iz)
-        # min(room / max(|change|, tiny), 1), divided only where the limit binds: a division by the
-        # clamped |change| had a gradient of room / tiny^2 (inf) times the clamp's zero, NaN
-        size = change.abs()
-        binding = size > room
-        scale = torch.where(binding, room / torch.where(binding, size, torch.ones_like(size)),
-                            (room > 0).to(room.dtype))
+        # min(room / |change|, 1) as room / max(|change|, room), 0 where there is no room; a division
+        # by |change| clamped at the smallest float had a gradient of room / tiny^2 (inf) times the
+        # clamp's zero, NaN
+        limit = torch.maximum(change.abs(), room)
+        scale = room / torch.where(room > 0, limit, torch.ones_like(limit))
         at = samples.t + dt * scale
         iz_at = samples.iz + change * scale
         cos_num = torch.addcmul(torch.addcmul(frame.neg_ray_len, at, frame.slope), iz_at, frame.point_len)
